@@ -1,0 +1,94 @@
+//! The paper's pipeline as SQL functions: encode a scan, score a pair, draw a bitmap.
+
+use crate::model;
+use crate::errors::check;
+use crate::types::L2vEmbedding;
+use l2v_core::bitmap::{rasterize, to_png};
+use l2v_core::scan::{Scan, Window};
+use pgrx::prelude::*;
+
+fn scan_of(ranges: Vec<Option<f32>>, angle_min: f32, angle_increment: f32, range_max: f32) -> Scan {
+    // NULL elements are "no return", like NaN.
+    let r: Vec<f32> = ranges.into_iter().map(|x| x.unwrap_or(f32::NAN)).collect();
+    check(Scan::new(r, angle_min as f64, angle_increment as f64, range_max as f64))
+}
+
+fn encode(scan: &Scan, window: Option<Window>) -> L2vEmbedding {
+    let bm = rasterize(scan, window);
+    let m = model::current();
+    let mut m = m.borrow_mut();
+    let e = m.encoder().encode(&[&bm]).unwrap_or_else(|e| error!("l2v_encode: {e}"));
+    L2vEmbedding(e[0])
+}
+
+/// Embeds a whole scan. Ranges that are NULL, NaN, ±inf, ≤ 0 or ≥ range_max are "no return".
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_encode(ranges: Vec<Option<f32>>, angle_min: f32, angle_increment: f32, range_max: default!(f32, 10)) -> L2vEmbedding {
+    encode(&scan_of(ranges, angle_min, angle_increment, range_max), None)
+}
+
+/// Embeds the contiguous beams `first_beam..=last_beam` only (0-based): a partial scan,
+/// the paper's subset query.
+#[pg_extern(immutable, strict, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+fn l2v_encode_window(
+    ranges: Vec<Option<f32>>,
+    angle_min: f32,
+    angle_increment: f32,
+    first_beam: i32,
+    last_beam: i32,
+    range_max: default!(f32, 10),
+) -> L2vEmbedding {
+    let s = scan_of(ranges, angle_min, angle_increment, range_max);
+    let w = check(s.window(first_beam as i64, last_beam as i64));
+    encode(&s, Some(w))
+}
+
+/// The learned similarity of `b` to the query `a`, in (0, 1).
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_similarity(a: L2vEmbedding, b: L2vEmbedding) -> f32 {
+    model::current().borrow().bundle.similarity.similarity(&a.0, &b.0)
+}
+
+/// `a <~> b` = 1 − similarity: a distance for `ORDER BY embedding <~> q`.
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_similarity_distance(a: L2vEmbedding, b: L2vEmbedding) -> f32 {
+    1.0 - l2v_similarity(a, b)
+}
+
+/// The 256×256 bitmap the encoder sees, as PNG.
+#[pg_extern(immutable, strict, parallel_safe)]
+fn l2v_render(ranges: Vec<Option<f32>>, angle_min: f32, angle_increment: f32, range_max: default!(f32, 10)) -> Vec<u8> {
+    to_png(&rasterize(&scan_of(ranges, angle_min, angle_increment, range_max), None))
+}
+
+/// Number of occupied pixels of a scan's bitmap (what the encoder sees, as a number).
+#[pg_extern(immutable, strict, parallel_safe)]
+fn l2v_bitmap_pixels(ranges: Vec<Option<f32>>, angle_min: f32, angle_increment: f32, range_max: default!(f32, 10)) -> i32 {
+    rasterize(&scan_of(ranges, angle_min, angle_increment, range_max), None).occupied() as i32
+}
+
+/// Identity of the model in force: its manifest, where it came from, the ONNX Runtime path.
+#[pg_extern(stable, parallel_safe)]
+fn l2v_model_info() -> pgrx::JsonB {
+    let m = model::current();
+    let m = m.borrow();
+    let mut v = m.bundle.manifest_json.clone();
+    if let Some(o) = v.as_object_mut() {
+        o.insert("source".into(), serde_json::Value::String(m.bundle.source.clone()));
+        o.insert("onnxruntime_library".into(), serde_json::Value::String(model::runtime_library().display().to_string()));
+        let (h1, h2) = m.bundle.similarity.hidden();
+        o.insert("similarity_hidden".into(), serde_json::json!([h1, h2]));
+    }
+    pgrx::JsonB(v)
+}
+
+extension_sql!(
+    r#"
+CREATE OPERATOR <~> (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_similarity_distance
+);
+COMMENT ON OPERATOR <~> (l2v_embedding, l2v_embedding) IS '1 - l2v_similarity(left, right): learned Laser2Vec distance (left is the query)';
+"#,
+    name = "l2v_similarity_operator",
+    requires = [l2v_similarity_distance]
+);

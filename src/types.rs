@@ -1,0 +1,188 @@
+//! `l2v_embedding`: 32 × float4, fixed length, exactly 128 bytes on disk (no varlena
+//! header), so a table of them is as dense as the paper's representation.
+
+use l2v_core::embedding::{Embedding, BYTES, DIM};
+use pgrx::callconv::{Arg, ArgAbi, BoxRet, FcInfo};
+use pgrx::datum::Datum as FcxDatum;
+use pgrx::nullable::Nullable;
+use pgrx::pg_sys::{self, Datum, Oid};
+use pgrx::prelude::*;
+use crate::errors::{check, raise};
+use pgrx::{FromDatum, IntoDatum};
+use std::ffi::{CStr, CString};
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(transparent)]
+pub struct L2vEmbedding(pub Embedding);
+
+pgrx::impl_sql_translatable!(L2vEmbedding, "l2v_embedding");
+
+impl FromDatum for L2vEmbedding {
+    unsafe fn from_polymorphic_datum(datum: Datum, is_null: bool, _typoid: Oid) -> Option<Self> {
+        if is_null || datum.is_null() {
+            return None;
+        }
+        // Pass-by-reference fixed-length datum: a pointer to 128 bytes, 4-byte aligned.
+        let p = datum.cast_mut_ptr::<[f32; DIM]>();
+        Some(L2vEmbedding(Embedding(unsafe { std::ptr::read_unaligned(p) })))
+    }
+}
+
+impl IntoDatum for L2vEmbedding {
+    fn into_datum(self) -> Option<Datum> {
+        unsafe {
+            let p = pg_sys::palloc(BYTES) as *mut [f32; DIM];
+            std::ptr::write(p, self.0 .0);
+            Some(Datum::from(p))
+        }
+    }
+    fn type_oid() -> Oid {
+        embedding_type_oid()
+    }
+}
+
+unsafe impl<'fcx> ArgAbi<'fcx> for L2vEmbedding {
+    unsafe fn unbox_arg_unchecked(arg: Arg<'_, 'fcx>) -> Self {
+        let index = arg.index();
+        unsafe { arg.unbox_arg_using_from_datum().unwrap_or_else(|| panic!("argument {index} must not be null")) }
+    }
+    unsafe fn unbox_nullable_arg(arg: Arg<'_, 'fcx>) -> Nullable<Self> {
+        unsafe { arg.unbox_arg_using_from_datum().into() }
+    }
+}
+
+unsafe impl BoxRet for L2vEmbedding {
+    unsafe fn box_into<'fcx>(self, fcinfo: &mut FcInfo<'fcx>) -> FcxDatum<'fcx> {
+        match self.into_datum() {
+            Some(d) => unsafe { fcinfo.return_raw_datum(d) },
+            None => fcinfo.return_null(),
+        }
+    }
+}
+
+/// OID of `l2v_embedding`, looked up in the extension's schema (cached per backend).
+pub fn embedding_type_oid() -> Oid {
+    thread_local! { static OID: std::cell::Cell<Oid> = const { std::cell::Cell::new(Oid::INVALID) }; }
+    OID.with(|c| {
+        if c.get() == Oid::INVALID {
+            let oid = Spi::get_one::<Oid>(
+                "SELECT t.oid FROM pg_type t JOIN pg_extension e ON e.extnamespace = t.typnamespace \
+                 WHERE e.extname = 'laser2vec' AND t.typname = 'l2v_embedding'",
+            )
+            .ok()
+            .flatten()
+            .unwrap_or_else(|| error!("type l2v_embedding not found: is the laser2vec extension installed in this database?"));
+            c.set(oid);
+        }
+        c.get()
+    })
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_shell"])]
+fn l2v_embedding_in(input: &CStr) -> L2vEmbedding {
+    let text = input.to_str().unwrap_or_else(|_| error!("invalid l2v_embedding: not valid UTF-8"));
+    match Embedding::parse(text) {
+        Ok(e) => L2vEmbedding(e),
+        Err(e) => raise(PgSqlErrorCode::ERRCODE_INVALID_TEXT_REPRESENTATION, e.to_string()),
+    }
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_shell"])]
+fn l2v_embedding_out(e: L2vEmbedding) -> CString {
+    CString::new(e.0.to_text()).expect("no NUL in numbers")
+}
+
+/// Binary form: 32 float4 in network byte order, as `real[]`'s elements are sent.
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_shell"])]
+fn l2v_embedding_recv(mut internal: pgrx::datum::Internal) -> L2vEmbedding {
+    let buf = unsafe { internal.get_mut::<pg_sys::StringInfoData>() }.unwrap_or_else(|| error!("l2v_embedding_recv: no buffer"));
+    let mut v = [0f32; DIM];
+    for x in v.iter_mut() {
+        *x = f32::from_bits(unsafe { pg_sys::pq_getmsgint(buf, 4) });
+    }
+    L2vEmbedding(check(Embedding::from_slice(&v)))
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_shell"])]
+fn l2v_embedding_send(e: L2vEmbedding) -> Vec<u8> {
+    let mut out = Vec::with_capacity(BYTES);
+    for x in e.0 .0 {
+        out.extend_from_slice(&x.to_bits().to_be_bytes());
+    }
+    out
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_from_array(a: Vec<Option<f32>>) -> L2vEmbedding {
+    let v: Vec<f32> = a
+        .into_iter()
+        .enumerate()
+        .map(|(i, x)| x.unwrap_or_else(|| error!("invalid embedding: element {} is NULL", i + 1)))
+        .collect();
+    L2vEmbedding(check(Embedding::from_slice(&v)))
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_to_array(e: L2vEmbedding) -> Vec<f32> {
+    e.0 .0.to_vec()
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_eq(a: L2vEmbedding, b: L2vEmbedding) -> bool {
+    a.0 .0 == b.0 .0
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_ne(a: L2vEmbedding, b: L2vEmbedding) -> bool {
+    a.0 .0 != b.0 .0
+}
+
+/// Euclidean distance between embeddings: what a generic vector index would rank by
+/// (the paper's ε-graph is built with it).
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_l2_distance(a: L2vEmbedding, b: L2vEmbedding) -> f32 {
+    a.0.l2(&b.0)
+}
+
+extension_sql!(
+    "CREATE TYPE l2v_embedding; -- shell, completed below once its I/O functions exist\n",
+    name = "l2v_embedding_shell",
+    bootstrap
+);
+
+extension_sql!(
+    r#"
+CREATE TYPE l2v_embedding (
+    INPUT = l2v_embedding_in,
+    OUTPUT = l2v_embedding_out,
+    RECEIVE = l2v_embedding_recv,
+    SEND = l2v_embedding_send,
+    INTERNALLENGTH = 128,
+    ALIGNMENT = int4,
+    STORAGE = plain
+);
+COMMENT ON TYPE l2v_embedding IS 'Laser2Vec embedding of a 2D laser scan: 32 float4, 128 bytes';
+"#,
+    name = "l2v_embedding_type",
+    requires = [l2v_embedding_in, l2v_embedding_out, l2v_embedding_recv, l2v_embedding_send]
+);
+
+extension_sql!(
+    r#"
+CREATE CAST (real[] AS l2v_embedding) WITH FUNCTION l2v_embedding_from_array(real[]) AS ASSIGNMENT;
+CREATE CAST (l2v_embedding AS real[]) WITH FUNCTION l2v_embedding_to_array(l2v_embedding) AS ASSIGNMENT;
+CREATE OPERATOR = (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_embedding_eq,
+    COMMUTATOR = =, NEGATOR = <>, RESTRICT = eqsel, JOIN = eqjoinsel
+);
+CREATE OPERATOR <> (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_embedding_ne,
+    COMMUTATOR = <>, NEGATOR = =, RESTRICT = neqsel, JOIN = neqjoinsel
+);
+CREATE OPERATOR <-> (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_l2_distance, COMMUTATOR = <->
+);
+"#,
+    name = "l2v_embedding_operators",
+    requires = [l2v_embedding_from_array, l2v_embedding_to_array, l2v_embedding_eq, l2v_embedding_ne, l2v_l2_distance]
+);

@@ -1,0 +1,71 @@
+"""Command line: ``python3 -m training {train,bitmaps,verify}`` (run from the repo root)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def cmd_bitmaps(args):
+    from . import bitmap as bmp
+    from . import data as datamod
+    lg = datamod.read_log(args.log, args.limit)
+    out = open(args.out, "w") if args.out and args.out != "-" else sys.stdout
+    first = last = None
+    if args.window:
+        first, last = args.window
+    for i in range(len(lg)):
+        r = lg.ranges[i]
+        f = first
+        l = last
+        if f is not None:
+            l = min(l, len(r) - 1)
+        bm = bmp.rasterize(r, lg.angle_min, lg.angle_increment, lg.range_max, f, l)
+        rec = {"index": i, "ranges": [float(str(np.float32(v))) for v in r],
+               "angle_min": lg.angle_min, "angle_increment": lg.angle_increment,
+               "range_max": lg.range_max, "sha256": bmp.bitmap_sha256(bm)}
+        if f is not None:
+            rec["first_beam"], rec["last_beam"] = f, l
+        if args.pose:
+            rec["pose"] = [float(v) for v in lg.poses[i]]
+            rec["timestamp"] = float(lg.times[i]) if lg.time_valid else None
+        out.write(json.dumps(rec, allow_nan=False) + "\n")
+    if out is not sys.stdout:
+        out.close()
+
+
+def cmd_verify(args):
+    from . import export as ex
+    man = ex.verify_bundle(args.bundle)
+    print(f"ok: {args.bundle} model_id {man['model_id']}")
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(prog="python3 -m training")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    from . import train as trainmod
+    pt = sub.add_parser("train", help="retrain everything and write the bundle")
+    trainmod.add_args(pt)
+    pb = sub.add_parser("bitmaps", help="JSON lines: ranges, angles and contract bitmap sha256 per scan")
+    pb.add_argument("--log", required=True, help="CARMEN FLASER log or full-rate scans file (.gz ok)")
+    pb.add_argument("--limit", type=int, default=None)
+    pb.add_argument("--window", type=int, nargs=2, metavar=("FIRST", "LAST"), default=None)
+    pb.add_argument("--out", default="-")
+    pb.add_argument("--pose", action="store_true", help="also write the corrected pose / timestamp")
+    pv = sub.add_parser("verify", help="check manifest sha256s / model_id of a bundle")
+    pv.add_argument("--bundle", default="models")
+    args = p.parse_args(argv)
+    if args.cmd == "train":
+        trainmod.apply_smoke(args, argv[1:])
+        trainmod.run_train(args, argv)
+    elif args.cmd == "bitmaps":
+        cmd_bitmaps(args)
+    elif args.cmd == "verify":
+        cmd_verify(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,361 @@
+"""Similarity MLP (paper section V) and the construction of its training triples.
+
+Model: x = concat(q, v) (64) -> Linear(64, 128) -> ReLU -> Linear(128, 64) -> ReLU ->
+Linear(64, 1) -> sigmoid.  Trained as a siamese network: s_A = f(q, A), s_B = f(q, B),
+``MarginRankingLoss(margin=0.01)`` with y = +1 when A is the more similar one.
+
+Triples (q, A, B, y, difficulty) are built from real scans at the *scan* level (beams are
+mixed / injected / rotated, then rasterized with the contract rasterizer) by:
+
+* ``mixing``    q = A with a contiguous block of beams replaced by B's beams (same log, so
+  the same beam geometry); the block covers a fraction f of the FOV, f in [0, .35] or
+  [.65, 1] (f = 0: q = A, f = 1: q = B; fractions near one half are rejected); the label
+  prefers the majority source.  difficulty = 1 - |2f - 1|.
+* ``rotation``  three copies of A rotated by 0, t1, t2 (t ~ U(-90, 90) deg, added to
+  angle_min); the middle angle is q, the extremes are A and B; the one with the smaller
+  rotation relative to q is preferred.  difficulty = min(dA, dB) / max(dA, dB).
+* ``injection`` q = a contiguous window (10-40 % of the beams) of a scan C, shifted by k
+  beams (|k| <= 30 deg worth of beams, 0 half of the time: "rotate q before insertion");
+  A' = A with that shifted window replaced by q's beams, B' = B with a window of another
+  scan D injected the same way (so both candidates are modified); A' is preferred.
+  difficulty = 1 - window fraction (smaller windows are harder).
+* ``real``      (4th method) q = scan i, positive = a scan of the same building within
+  1.5 m and 30 deg heading taken > 30 s apart, negative = a scan of the same building
+  more than 4 m away.  difficulty = 4 / negative distance (closer negatives are harder).
+
+A common random rotation (and mirror) is applied to all three scans of a triple of the
+first three methods, which keeps the label.
+"""
+from __future__ import annotations
+
+import json
+import math
+from typing import List
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import bitmap as bmp
+
+H1, H2 = 128, 64
+METHODS = ["mixing", "rotation", "injection", "real"]
+
+
+class SimilarityMLP(nn.Module):
+    def __init__(self, dim: int = 32, h1: int = H1, h2: int = H2):
+        super().__init__()
+        self.l1 = nn.Linear(2 * dim, h1)
+        self.l2 = nn.Linear(h1, h2)
+        self.l3 = nn.Linear(h2, 1)
+
+    def forward(self, q, v):
+        x = torch.cat([q, v], dim=-1)
+        x = torch.relu(self.l1(x))
+        x = torch.relu(self.l2(x))
+        return torch.sigmoid(self.l3(x)).squeeze(-1)
+
+
+ARCH = {"input": "concat(query embedding, row embedding) = 64",
+        "layers": [[64, H1, "relu"], [H1, H2, "relu"], [H2, 1, "sigmoid"]]}
+
+
+def _f32_json(x: float) -> float:
+    # shortest repr of the float32 value, as a float64 JSON number (round-trips exactly)
+    return float(str(np.float32(x)))
+
+
+def to_json(model: SimilarityMLP) -> dict:
+    layers = []
+    for lin in (model.l1, model.l2, model.l3):
+        w = lin.weight.detach().cpu().numpy().astype(np.float32)
+        b = lin.bias.detach().cpu().numpy().astype(np.float32)
+        layers.append({"weight": [[_f32_json(v) for v in row] for row in w],
+                       "bias": [_f32_json(v) for v in b]})
+    return {"format": "l2v-similarity-mlp/1", "embedding_dim": model.l1.in_features // 2,
+            "layers": layers}
+
+
+def from_json(d: dict) -> SimilarityMLP:
+    assert d["format"] == "l2v-similarity-mlp/1"
+    dim = d["embedding_dim"]
+    L = d["layers"]
+    m = SimilarityMLP(dim, len(L[0]["bias"]), len(L[1]["bias"]))
+    with torch.no_grad():
+        for lin, layer in zip((m.l1, m.l2, m.l3), L):
+            lin.weight.copy_(torch.tensor(layer["weight"], dtype=torch.float32))
+            lin.bias.copy_(torch.tensor(layer["bias"], dtype=torch.float32))
+    return m
+
+
+def numpy_forward(d: dict, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Reference forward of similarity.json in float32 numpy (what the extension does)."""
+    x = np.concatenate([q, v], axis=-1).astype(np.float32)
+    Ls = d["layers"]
+    for k, layer in enumerate(Ls):
+        W = np.array(layer["weight"], dtype=np.float32)
+        b = np.array(layer["bias"], dtype=np.float32)
+        x = x @ W.T + b
+        x = np.maximum(x, 0) if k < len(Ls) - 1 else 1.0 / (1.0 + np.exp(-x))
+    return x[..., 0]
+
+
+# ----------------------------------------------------------------------------- triples
+
+class ScanSpec:
+    """A scan to rasterize: ranges + geometry + optional window."""
+    __slots__ = ("ranges", "angle_min", "inc", "rmax", "first", "last")
+
+    def __init__(self, ranges, angle_min, inc, rmax, first=None, last=None):
+        self.ranges, self.angle_min, self.inc, self.rmax = ranges, angle_min, inc, rmax
+        self.first, self.last = first, last
+
+    def rotated(self, theta):
+        return ScanSpec(self.ranges, self.angle_min + theta, self.inc, self.rmax,
+                        self.first, self.last)
+
+    def mirrored(self):
+        n = len(self.ranges)
+        f = None if self.last is None else n - 1 - self.last
+        l = None if self.first is None else n - 1 - self.first
+        return ScanSpec(self.ranges[::-1].copy(), -(self.angle_min + (n - 1) * self.inc),
+                        self.inc, self.rmax, f, l)
+
+    def raster(self, out):
+        bmp.rasterize_into(out, self.ranges, self.angle_min, self.inc, self.rmax,
+                           self.first, self.last)
+
+
+def _spec(log, i):
+    return ScanSpec(log.ranges[i], log.angle_min, log.angle_increment, log.range_max)
+
+
+def _common_aug(rng, specs):
+    theta = rng.uniform(-math.pi, math.pi)
+    flip = rng.random() < 0.5
+    out = []
+    for s in specs:
+        s = s.rotated(theta)
+        out.append(s.mirrored() if flip else s)
+    return out
+
+
+def _far_index(rng, log, i, min_dist=2.0, tries=20):
+    N = len(log)
+    for _ in range(tries):
+        j = int(rng.integers(N))
+        if np.hypot(*(log.poses[i, :2] - log.poses[j, :2])) > min_dist:
+            return j
+    return int(rng.integers(N))
+
+
+def triple_mixing(rng, log):
+    n = log.n_beams
+    i = int(rng.integers(len(log)))
+    j = _far_index(rng, log, i)
+    while True:
+        f = rng.uniform(0, 1)
+        if not (0.35 <= f <= 0.65):
+            break
+    if rng.random() < 0.1:
+        f = float(rng.integers(2))  # exact copies of A or B
+    m = int(round(f * n))
+    s0 = int(rng.integers(0, n - m + 1))
+    q = log.ranges[i].copy()
+    q[s0:s0 + m] = log.ranges[j][s0:s0 + m]
+    A, B = _spec(log, i), _spec(log, j)
+    Q = ScanSpec(q, log.angle_min, log.angle_increment, log.range_max)
+    y = 1.0 if m / n < 0.5 else -1.0
+    return _common_aug(rng, [Q, A, B]), y, 1.0 - abs(2 * m / n - 1)
+
+
+def triple_rotation(rng, log):
+    i = int(rng.integers(len(log)))
+    t = sorted([0.0, rng.uniform(-math.pi / 2, math.pi / 2), rng.uniform(-math.pi / 2, math.pi / 2)])
+    lo, mid, hi = t
+    dA, dB = mid - lo, hi - mid
+    base = _spec(log, i)
+    flip = rng.random() < 0.5
+    if flip:
+        base = base.mirrored()
+    Q, A, B = base.rotated(mid), base.rotated(lo), base.rotated(hi)
+    if rng.random() < 0.5:
+        A, B, dA, dB = B, A, dB, dA
+    y = 1.0 if dA < dB else -1.0
+    diff = min(dA, dB) / max(max(dA, dB), 1e-9)
+    return [Q, A, B], y, diff
+
+
+def _inject(rng, log, target_i, src_i, frac, shift):
+    n = log.n_beams
+    m = max(2, int(round(frac * n)))
+    lo = max(0, -shift)
+    hi = min(n - m, n - m - shift)
+    s0 = int(rng.integers(lo, hi + 1))
+    r = log.ranges[target_i].copy()
+    r[s0 + shift:s0 + shift + m] = log.ranges[src_i][s0:s0 + m]
+    return r, s0 + shift, s0 + shift + m - 1
+
+
+def triple_injection(rng, log):
+    n = log.n_beams
+    N = len(log)
+    a = int(rng.integers(N))
+    b = _far_index(rng, log, a)
+    c = _far_index(rng, log, a)
+    d = _far_index(rng, log, c)
+    frac = rng.uniform(0.1, 0.4)
+    kmax = int(round((math.pi / 6) / log.angle_increment))
+    shift = 0 if rng.random() < 0.5 else int(rng.integers(-kmax, kmax + 1))
+    rA, f0, f1 = _inject(rng, log, a, c, frac, shift)
+    shift2 = 0 if rng.random() < 0.5 else int(rng.integers(-kmax, kmax + 1))
+    rB, _, _ = _inject(rng, log, b, d, rng.uniform(0.1, 0.4), shift2)
+    Q = ScanSpec(rA, log.angle_min, log.angle_increment, log.range_max, f0, f1)
+    A = ScanSpec(rA, log.angle_min, log.angle_increment, log.range_max)
+    B = ScanSpec(rB, log.angle_min, log.angle_increment, log.range_max)
+    if rng.random() < 0.5:
+        return _common_aug(rng, [Q, A, B]), 1.0, 1.0 - frac
+    return _common_aug(rng, [Q, B, A]), -1.0, 1.0 - frac
+
+
+def _wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def triple_real(rng, log, tries=50):
+    """None if no revisit pair is found for a few random queries."""
+    P = log.poses
+    N = len(log)
+    for _ in range(tries):
+        i = int(rng.integers(N))
+        d = np.hypot(P[:, 0] - P[i, 0], P[:, 1] - P[i, 1])
+        dh = np.abs(_wrap(P[:, 2] - P[i, 2]))
+        idx = np.arange(N)
+        sep = log.separated(np.full(N, i), idx)
+        pos = np.flatnonzero((d < 1.5) & (dh < math.radians(30)) & sep)
+        neg = np.flatnonzero(d > 4.0)
+        if pos.size == 0 or neg.size == 0:
+            continue
+        j = int(rng.choice(pos))
+        k = int(rng.choice(neg))
+        Q, A, B = _spec(log, i), _spec(log, j), _spec(log, k)
+        diff = min(1.0, 4.0 / d[k])
+        if rng.random() < 0.5:
+            return [Q, A, B], 1.0, diff
+        return [Q, B, A], -1.0, diff
+    return None
+
+
+GENERATORS = {"mixing": triple_mixing, "rotation": triple_rotation,
+              "injection": triple_injection, "real": triple_real}
+
+
+def build_pool(logs, method: str, count: int, seed: int, embed_fn, batch: int = 256,
+               log=print):
+    """Generate ``count`` triples of one method from ``logs`` (log chosen proportionally
+    to its size), rasterize and embed them.  Returns dict of tensors q, a, b [count, 32],
+    y, diff [count]."""
+    rng = np.random.default_rng(seed)
+    gen = GENERATORS[method]
+    sizes = np.array([len(l) for l in logs], dtype=np.float64)
+    if method == "real":
+        # only logs where revisits exist
+        ok = [k for k, l in enumerate(logs) if triple_real(np.random.default_rng(0), l, 20) is not None]
+        sizes = np.array([sizes[k] if k in ok else 0.0 for k in range(len(logs))])
+        if sizes.sum() == 0:
+            return None
+    p = sizes / sizes.sum()
+    Q, A, B, Y, D = [], [], [], [], []
+    buf = np.zeros((batch * 3, 1, bmp.SIZE, bmp.SIZE), dtype=np.float32)
+    done = 0
+    while done < count:
+        nb = min(batch, count - done)
+        k = 0
+        ys, ds = [], []
+        while k < nb:
+            lg = logs[int(rng.choice(len(logs), p=p))]
+            t = gen(rng, lg)
+            if t is None:
+                continue
+            specs, y, d = t
+            for s_i, s in enumerate(specs):
+                s.raster(buf[3 * k + s_i, 0])
+            ys.append(y)
+            ds.append(d)
+            k += 1
+        e = embed_fn(buf[:3 * nb]).reshape(nb, 3, -1)
+        Q.append(e[:, 0]); A.append(e[:, 1]); B.append(e[:, 2])
+        Y.extend(ys); D.extend(ds)
+        done += nb
+    return {"q": torch.cat(Q), "a": torch.cat(A), "b": torch.cat(B),
+            "y": torch.tensor(Y, dtype=torch.float32), "diff": torch.tensor(D, dtype=torch.float32)}
+
+
+def merge_pools(pools: List[dict]) -> dict:
+    pools = [p for p in pools if p is not None]
+    return {k: torch.cat([p[k] for p in pools]) for k in pools[0]}
+
+
+@torch.no_grad()
+def ranking_accuracy(model, pool) -> float:
+    model.eval()
+    sa = model(pool["q"], pool["a"])
+    sb = model(pool["q"], pool["b"])
+    pred = torch.where(sa > sb, 1.0, torch.where(sa < sb, -1.0, 0.0))
+    return float((pred == pool["y"]).float().mean())
+
+
+def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
+                     batch: int = 256, max_epochs: int = 200, log=print,
+                     val_fn=None):
+    """Siamese training with MarginRankingLoss(0.01) and a difficulty curriculum: in
+    epoch e (of E planned) only triples whose difficulty is below the q(e) quantile are
+    used, q rising linearly from 0.4 to 1.0 over the first half of training."""
+    import time
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    model = SimilarityMLP()
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    loss_fn = nn.MarginRankingLoss(margin=0.01)
+    N = pool["y"].shape[0]
+    order = torch.argsort(pool["diff"])            # easy -> hard
+    t0 = time.time()
+    # estimate the epoch time with one epoch, then plan the number of epochs
+    epoch = 0
+    planned = max_epochs
+    hist = []
+    while epoch < planned:
+        frac = min(1.0, 0.4 + 0.6 * epoch / max(1, planned // 2))
+        allowed = order[: max(batch, int(frac * N))]
+        perm = allowed[torch.randperm(allowed.numel(), generator=g)]
+        model.train()
+        tot, nb = 0.0, 0
+        for s in range(0, perm.numel(), batch):
+            idx = perm[s:s + batch]
+            sa = model(pool["q"][idx], pool["a"][idx])
+            sb = model(pool["q"][idx], pool["b"][idx])
+            loss = loss_fn(sa, sb, pool["y"][idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            tot += float(loss); nb += 1
+        epoch += 1
+        el = time.time() - t0
+        if epoch == 1:
+            planned = int(max(2, min(max_epochs, seconds / max(el, 1e-3))))
+        hist.append(tot / nb)
+        if epoch % max(1, planned // 10) == 0 or epoch == planned:
+            msg = f"  sim epoch {epoch}/{planned} curriculum {frac:.2f} loss {tot / nb:.5f} " \
+                  f"({perm.numel() * epoch / el:.0f} triples/s)"
+            if val_fn is not None:
+                msg += " " + val_fn(model)
+            log(msg)
+        if el > seconds:
+            break
+    model.eval()
+    return model, {"epochs": epoch, "seconds": time.time() - t0, "final_loss": hist[-1]}
+
+
+def save_json(model, path):
+    with open(path, "w") as fh:
+        json.dump(to_json(model), fh, separators=(",", ":"))

@@ -1,0 +1,71 @@
+"""Self-consistency of a bundle (the shipped models/ and a freshly trained smoke bundle)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+from l2v_training import bitmap as bmp
+from l2v_training import export as ex
+from l2v_training import similarity as simmod
+
+
+def check_bundle(d: Path):
+    man = ex.verify_bundle(d)                       # sha256s + model_id
+    assert man["format_version"] == 1 and man["embedding_dim"] == 32
+    assert man["bitmap"] == {"format": "l2v-bitmap/1", "size": 256, "range_m": 10.0, "pixel_m": 0.078125}
+    assert man["epsilon"] > 0
+    for k in ("command", "data", "split", "epochs", "seconds", "seed", "torch"):
+        assert k in man["training"]
+    ref = json.loads((d / "reference.json").read_text())
+    bms = []
+    for s in ref["scans"]:
+        r = np.array(s["ranges"], dtype=np.float64).astype(np.float32)
+        bm = bmp.rasterize(r, s["angle_min"], s["angle_increment"], s["range_max"],
+                           s["first_beam"], s["last_beam"])
+        assert bmp.bitmap_sha256(bm) == s["bitmap_sha256"]
+        bms.append(bm)
+    assert any(s["last_beam"] - s["first_beam"] + 1 < len(s["ranges"]) for s in ref["scans"])
+    sess = ex.ort_session(d / "encoder.onnx")
+    assert [i.name for i in sess.get_inputs()] == ["bitmap"]
+    assert [o.name for o in sess.get_outputs()] == ["embedding"]
+    x = np.stack(bms)[:, None].astype(np.float32)
+    got = sess.run(["embedding"], {"bitmap": x})[0]
+    want = np.array([s["embedding"] for s in ref["scans"]], dtype=np.float32)
+    assert got.shape == (len(bms), 32)
+    assert np.abs(got - want).max() <= 1e-5
+    sim = json.loads((d / "similarity.json").read_text())
+    assert sim["format"] == "l2v-similarity-mlp/1" and len(sim["layers"]) == 3
+    assert np.array(sim["layers"][0]["weight"]).shape[1] == 64
+    for p in ref["pairs"]:
+        s = simmod.numpy_forward(sim, want[p["a"]], want[p["b"]])
+        assert abs(float(s) - p["similarity"]) <= 1e-5
+    # the JSON floats are float32 values
+    for layer in sim["layers"]:
+        w = np.array(layer["weight"], dtype=np.float64)
+        assert np.array_equal(w.astype(np.float32).astype(np.float64), w)
+    return man
+
+
+def test_shipped_bundle():
+    d = REPO / "models"
+    if not (d / "manifest.json").exists():
+        pytest.skip("models/manifest.json not present (run training/train.sh)")
+    man = check_bundle(d)
+    assert not man["training"]["smoke"]
+
+
+def test_smoke_training_end_to_end(data_dir, tmp_path):
+    out = tmp_path / "bundle"
+    subprocess.run([sys.executable, "-m", "training", "train", "--smoke", "--out", str(out),
+                    "--run-dir", str(tmp_path / "run")], cwd=REPO, check=True,
+                   stdout=subprocess.DEVNULL)
+    for f in ("encoder.onnx", "similarity.json", "reference.json", "manifest.json", "README.md",
+              "reconstructions.png"):
+        assert (out / f).exists(), f
+    man = check_bundle(out)
+    assert man["training"]["smoke"]
+    assert man["training"]["command"].startswith("python3 -m training train --smoke")
