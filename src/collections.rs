@@ -118,10 +118,12 @@ fn ext_schema() -> String {
 /// Exact top-k of a collection by learned similarity to `query`, best first.
 #[pg_extern(stable, parallel_safe, requires = ["l2v_collections_table"])]
 fn l2v_topk(
-    query: L2vEmbedding,
-    k: i32,
+    query: Option<L2vEmbedding>,
+    k: Option<i32>,
     collection: default!(Option<Regclass>, "NULL"),
 ) -> TableIterator<'static, (name!(id, i64), name!(similarity, f32))> {
+    let query = query.unwrap_or_else(|| raise(PgSqlErrorCode::ERRCODE_NULL_VALUE_NOT_ALLOWED, "l2v_topk: query must not be NULL"));
+    let k = k.unwrap_or_else(|| raise(PgSqlErrorCode::ERRCODE_NULL_VALUE_NOT_ALLOWED, "l2v_topk: k must not be NULL"));
     if k <= 0 || k > MAX_K {
         raise(PgSqlErrorCode::ERRCODE_INVALID_PARAMETER_VALUE, format!("k must be between 1 and {MAX_K}, got {k}"));
     }

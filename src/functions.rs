@@ -1,16 +1,27 @@
 //! The paper's pipeline as SQL functions: encode a scan, score a pair, draw a bitmap.
 
 use crate::model;
-use crate::errors::check;
+use crate::errors::{check, raise};
 use crate::types::L2vEmbedding;
 use l2v_core::bitmap::{rasterize, to_png};
 use l2v_core::scan::{Scan, Window};
 use pgrx::prelude::*;
 
-fn scan_of(ranges: Vec<Option<f32>>, angle_min: f32, angle_increment: f32, range_max: f32) -> Scan {
+/// A NULL argument is an ERROR rather than a NULL result: a scan that silently encodes to
+/// NULL would drop out of every search unnoticed.
+fn required<T>(v: Option<T>, name: &str) -> T {
+    v.unwrap_or_else(|| raise(PgSqlErrorCode::ERRCODE_NULL_VALUE_NOT_ALLOWED, format!("invalid scan: {name} must not be NULL")))
+}
+
+fn scan_of(ranges: Option<Vec<Option<f32>>>, angle_min: Option<f32>, angle_increment: Option<f32>, range_max: Option<f32>) -> Scan {
     // NULL elements are "no return", like NaN.
-    let r: Vec<f32> = ranges.into_iter().map(|x| x.unwrap_or(f32::NAN)).collect();
-    check(Scan::new(r, angle_min as f64, angle_increment as f64, range_max as f64))
+    let r: Vec<f32> = required(ranges, "ranges").into_iter().map(|x| x.unwrap_or(f32::NAN)).collect();
+    check(Scan::new(
+        r,
+        required(angle_min, "angle_min") as f64,
+        required(angle_increment, "angle_increment") as f64,
+        required(range_max, "range_max") as f64,
+    ))
 }
 
 fn encode(scan: &Scan, window: Option<Window>) -> L2vEmbedding {
@@ -22,24 +33,29 @@ fn encode(scan: &Scan, window: Option<Window>) -> L2vEmbedding {
 }
 
 /// Embeds a whole scan. Ranges that are NULL, NaN, ±inf, ≤ 0 or ≥ range_max are "no return".
-#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
-fn l2v_encode(ranges: Vec<Option<f32>>, angle_min: f32, angle_increment: f32, range_max: default!(f32, 10)) -> L2vEmbedding {
+#[pg_extern(immutable, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_encode(
+    ranges: Option<Vec<Option<f32>>>,
+    angle_min: Option<f32>,
+    angle_increment: Option<f32>,
+    range_max: default!(Option<f32>, 10),
+) -> L2vEmbedding {
     encode(&scan_of(ranges, angle_min, angle_increment, range_max), None)
 }
 
 /// Embeds the contiguous beams `first_beam..=last_beam` only (0-based): a partial scan,
 /// the paper's subset query.
-#[pg_extern(immutable, strict, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+#[pg_extern(immutable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
 fn l2v_encode_window(
-    ranges: Vec<Option<f32>>,
-    angle_min: f32,
-    angle_increment: f32,
-    first_beam: i32,
-    last_beam: i32,
-    range_max: default!(f32, 10),
+    ranges: Option<Vec<Option<f32>>>,
+    angle_min: Option<f32>,
+    angle_increment: Option<f32>,
+    first_beam: Option<i32>,
+    last_beam: Option<i32>,
+    range_max: default!(Option<f32>, 10),
 ) -> L2vEmbedding {
     let s = scan_of(ranges, angle_min, angle_increment, range_max);
-    let w = check(s.window(first_beam as i64, last_beam as i64));
+    let w = check(s.window(required(first_beam, "first_beam") as i64, required(last_beam, "last_beam") as i64));
     encode(&s, Some(w))
 }
 
@@ -56,14 +72,24 @@ fn l2v_similarity_distance(a: L2vEmbedding, b: L2vEmbedding) -> f32 {
 }
 
 /// The 256×256 bitmap the encoder sees, as PNG.
-#[pg_extern(immutable, strict, parallel_safe)]
-fn l2v_render(ranges: Vec<Option<f32>>, angle_min: f32, angle_increment: f32, range_max: default!(f32, 10)) -> Vec<u8> {
+#[pg_extern(immutable, parallel_safe)]
+fn l2v_render(
+    ranges: Option<Vec<Option<f32>>>,
+    angle_min: Option<f32>,
+    angle_increment: Option<f32>,
+    range_max: default!(Option<f32>, 10),
+) -> Vec<u8> {
     to_png(&rasterize(&scan_of(ranges, angle_min, angle_increment, range_max), None))
 }
 
 /// Number of occupied pixels of a scan's bitmap (what the encoder sees, as a number).
-#[pg_extern(immutable, strict, parallel_safe)]
-fn l2v_bitmap_pixels(ranges: Vec<Option<f32>>, angle_min: f32, angle_increment: f32, range_max: default!(f32, 10)) -> i32 {
+#[pg_extern(immutable, parallel_safe)]
+fn l2v_bitmap_pixels(
+    ranges: Option<Vec<Option<f32>>>,
+    angle_min: Option<f32>,
+    angle_increment: Option<f32>,
+    range_max: default!(Option<f32>, 10),
+) -> i32 {
     rasterize(&scan_of(ranges, angle_min, angle_increment, range_max), None).occupied() as i32
 }
 

@@ -1,0 +1,58 @@
+-- l2v_topk: exact top-k over a registered collection, joinable with metadata.
+CREATE TABLE scans (id bigint PRIMARY KEY, log text, w float8, h float8, embedding l2v_embedding);
+INSERT INTO scans
+  SELECT i, 'log' || (i % 3), 2 + (i % 10) * 0.7, 2 + (i / 10) * 0.9,
+         l2v_encode(test_room(2 + (i % 10) * 0.7, 2 + (i / 10) * 0.9), (-pi() / 2)::real, (pi() / 179)::real)
+  FROM generate_series(1, 100) i;
+INSERT INTO scans VALUES (101, 'log-null', 0, 0, NULL);  -- rows without an embedding are skipped
+-- not registered yet
+SELECT * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 10);
+SELECT l2v_register_collection('scans');
+SELECT collection, id_column, embedding_column, model_id = l2v_model_info()->>'model_id' AS current_model FROM l2v_collections;
+-- exact: the same ids as a brute-force ORDER BY (ties broken by id)
+CREATE FUNCTION topk_matches_brute_force(q l2v_embedding, k int) RETURNS boolean LANGUAGE sql AS $$
+  SELECT array_agg(id ORDER BY similarity DESC, id) = (SELECT array_agg(id) FROM (
+           SELECT id FROM scans WHERE embedding IS NOT NULL ORDER BY l2v_similarity(q, embedding) DESC, id LIMIT k) b)
+  FROM l2v_topk(q, k)
+$$;
+SELECT bool_and(topk_matches_brute_force(embedding, k)) AS exact
+  FROM scans, (VALUES (1), (7), (50), (200)) ks(k) WHERE id IN (3, 17, 42, 99);
+SELECT count(*) AS rows_for_k_200 FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 200);
+-- the reported similarity is l2v_similarity(query, row)
+SELECT bool_and(t.similarity = l2v_similarity(q.embedding, m.embedding)) AS reported_similarity
+  FROM scans q, l2v_topk(q.embedding, 10) t JOIN scans m USING (id) WHERE q.id = 42;
+-- results join with metadata
+SELECT count(*) AS joined, bool_and(m.log LIKE 'log%') AS has_metadata
+  FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 20) t JOIN scans m USING (id);
+-- a second collection in the same database
+CREATE TABLE other_scans (scan_id integer, emb l2v_embedding);
+INSERT INTO other_scans SELECT id + 1000, embedding FROM scans WHERE id <= 30;
+SELECT l2v_register_collection('other_scans', 'scan_id', 'emb');
+SELECT * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
+SELECT bool_and(id > 1000) AS from_other, count(*) FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5, 'other_scans');
+SELECT bool_and(id <= 101) AS from_scans, count(*) FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5, 'scans');
+SET l2v.collection = 'other_scans';
+SELECT bool_and(id > 1000) AS from_guc, count(*) FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
+RESET l2v.collection;
+SELECT l2v_unregister_collection('other_scans') AS unregistered;
+SELECT count(*) AS single_again FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
+-- bad calls
+SELECT * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 0);
+SELECT * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), -3);
+SELECT * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 2000000000);
+SELECT * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5, 'other_scans');
+SELECT * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5, 'no_such_table');
+SELECT count(*) FROM l2v_topk(NULL, 5);
+SELECT l2v_register_collection('scans', 'nope');
+SELECT l2v_register_collection('scans', 'log');
+SELECT l2v_register_collection('scans', 'id', 'w');
+-- embeddings made under another model are refused
+UPDATE l2v_collections SET model_id = 'another-model' WHERE collection = 'scans'::regclass;
+DO $$ BEGIN
+  PERFORM * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
+EXCEPTION WHEN data_exception THEN
+  RAISE NOTICE 'refused: %', regexp_replace(SQLERRM, 'in force is [0-9a-f]{16}', 'in force is <model_id>');
+END $$;
+SELECT l2v_register_collection('scans');
+SELECT count(*) AS after_reregister FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
+SELECT 'alive' AS backend;
