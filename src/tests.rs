@@ -1,0 +1,106 @@
+//! In-database tests (`cargo pgrx test pg15`): what needs a backend and the shipped model —
+//! parity with PyTorch, and a sanity check of the learned similarity on real scans.
+
+use pgrx::prelude::*;
+
+fn repo() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn data_dir() -> Option<std::path::PathBuf> {
+    let d = std::env::var_os("L2V_DATA_DIR").map(std::path::PathBuf::from).unwrap_or_else(|| repo().join("../shared/data"));
+    d.join("carmen-corrected").is_dir().then_some(d)
+}
+
+fn encode_sql(ranges: &[f32], angle_min: f32, inc: f32, range_max: f32, window: Option<(i32, i32)>) -> Vec<f32> {
+    let r = ranges.to_vec();
+    let q = match window {
+        Some((f, l)) => Spi::get_one_with_args::<Vec<f32>>(
+            "SELECT l2v_encode($1, $2, $3, $4, $5, $6)::real[]",
+            &[r.into(), angle_min.into(), inc.into(), f.into(), l.into(), range_max.into()],
+        ),
+        None => Spi::get_one_with_args::<Vec<f32>>(
+            "SELECT l2v_encode($1, $2, $3, $4)::real[]",
+            &[r.into(), angle_min.into(), inc.into(), range_max.into()],
+        ),
+    };
+    q.expect("l2v_encode runs").expect("not null")
+}
+
+fn similarity_sql(a: &[f32], b: &[f32]) -> f32 {
+    Spi::get_one_with_args::<f32>("SELECT l2v_similarity($1::l2v_embedding, $2::l2v_embedding)", &[a.to_vec().into(), b.to_vec().into()])
+        .expect("l2v_similarity runs")
+        .expect("not null")
+}
+
+#[pg_schema]
+mod tests {
+    use super::*;
+
+    #[pg_test]
+    fn embedding_is_128_bytes() {
+        let n = Spi::get_one::<i32>("SELECT pg_column_size(array_fill(1::real, ARRAY[32])::l2v_embedding)").unwrap();
+        assert_eq!(n, Some(128));
+    }
+
+    /// `l2v_encode` and `l2v_similarity` reproduce PyTorch (models/reference.json, written
+    /// by the training code) within 1e-4.
+    #[pg_test]
+    fn reproduces_pytorch_outputs() {
+        let path = repo().join("models/reference.json");
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).expect("models/reference.json")).unwrap();
+        let scans = r["scans"].as_array().unwrap();
+        let mut embs = Vec::new();
+        for s in scans {
+            let ranges: Vec<f32> = serde_json::from_value(s["ranges"].clone()).unwrap();
+            let (first, last) = (s["first_beam"].as_i64().unwrap() as i32, s["last_beam"].as_i64().unwrap() as i32);
+            let window = (first != 0 || last as usize != ranges.len() - 1).then_some((first, last));
+            let got = encode_sql(
+                &ranges,
+                s["angle_min"].as_f64().unwrap() as f32,
+                s["angle_increment"].as_f64().unwrap() as f32,
+                s["range_max"].as_f64().unwrap() as f32,
+                window,
+            );
+            let want: Vec<f32> = serde_json::from_value(s["embedding"].clone()).unwrap();
+            let err = got.iter().zip(want.iter()).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(err < 1e-4, "{}: max |l2v_encode - PyTorch| = {err}", s["source"]);
+            embs.push(got);
+        }
+        for p in r["pairs"].as_array().unwrap() {
+            let (a, b) = (p["a"].as_u64().unwrap() as usize, p["b"].as_u64().unwrap() as usize);
+            let got = similarity_sql(&embs[a], &embs[b]);
+            let want = p["similarity"].as_f64().unwrap() as f32;
+            assert!((got - want).abs() < 1e-4, "pair {a},{b}: {got} vs PyTorch {want}");
+        }
+    }
+
+    /// Sanity, not a tuned threshold: on average over many real scans, a scan is more similar
+    /// to itself than to scans of another building.
+    #[pg_test]
+    fn real_scans_are_most_similar_to_themselves() {
+        let Some(dir) = data_dir() else {
+            eprintln!("SKIP real_scans_are_most_similar_to_themselves: no shared data (set L2V_DATA_DIR)");
+            return;
+        };
+        use l2v_core::readers::carmen::{read, Format};
+        let load = |name: &str| -> Vec<Vec<f32>> {
+            let scans = read(&dir.join("carmen-corrected").join(name), Format::Carmen).expect("real log reads");
+            scans
+                .iter()
+                .step_by(scans.len() / 40)
+                .take(40)
+                .map(|s| encode_sql(&s.scan.ranges, s.scan.angle_min as f32, s.scan.angle_increment as f32, s.scan.range_max as f32, None))
+                .collect()
+        };
+        let a = load("intel-corrected.log.gz");
+        let b = load("aces-corrected.log.gz");
+        let (mut same, mut other) = (0f64, 0f64);
+        for (i, e) in a.iter().enumerate() {
+            same += similarity_sql(e, e) as f64;
+            other += similarity_sql(e, &b[i % b.len()]) as f64;
+        }
+        let n = a.len() as f64;
+        assert!(same / n > other / n, "mean self-similarity {} <= mean cross-building similarity {}", same / n, other / n);
+    }
+}
