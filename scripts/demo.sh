@@ -14,8 +14,15 @@ cluster_start "$PGDIR/data" "$PORT"
 psql_at "$PGDIR/data" "$PORT" postgres -tAc "SELECT 1 FROM pg_database WHERE datname = 'laser2vec'" | grep -q 1 \
     || psql_at "$PGDIR/data" "$PORT" postgres -c "CREATE DATABASE laser2vec"
 db() { psql_at "$PGDIR/data" "$PORT" laser2vec "$@"; }
-# A rebuilt extension may carry a new model: reinstall the SQL objects when the version
-# script changed, and re-encode below when the model changed.
+# A rebuilt extension may change its SQL script under the same version: then the demo
+# database starts over (the demo data reloads in seconds). A new model alone only
+# re-encodes, below.
+script_sha=$(cat "$("$PG_CONFIG" --sharedir)"/extension/laser2vec--*.sql | sha256sum | cut -c1-16)
+db -c "CREATE TABLE IF NOT EXISTS demo_state (key text PRIMARY KEY, value text)"
+if [ "$(db -tAc "SELECT value FROM demo_state WHERE key = 'script'")" != "$script_sha" ]; then
+    db -c "DROP TABLE IF EXISTS demo_scans" -c "DROP EXTENSION IF EXISTS laser2vec CASCADE" >/dev/null
+    db -c "INSERT INTO demo_state VALUES ('script', '$script_sha') ON CONFLICT (key) DO UPDATE SET value = EXCLUDED.value"
+fi
 db -c "CREATE EXTENSION IF NOT EXISTS laser2vec"
 
 db <<'SQL'
@@ -67,11 +74,11 @@ if [ "$registered" != "$model" ] || [ "$missing" != 0 ]; then
 fi
 
 qlog=$(db -tAc "SELECT log FROM demo_scans ORDER BY id LIMIT 1")
-log "top 10 scans like $qlog scan 400 (metres/seconds: how far and how long after the query they were taken)"
+log "top 10 scans like $qlog scan 400 (metres_away / seconds_after: where and when, for scans of the same building, by its corrected poses)"
 db -P pager=off <<SQL
 SELECT t.id, s.log, s.seq, round(t.similarity::numeric, 4) AS similarity,
-       round(sqrt((s.x - q.x) ^ 2 + (s.y - q.y) ^ 2)::numeric, 2) AS metres_away,
-       round((s.stamp - q.stamp)::numeric, 1) AS seconds_after
+       CASE WHEN s.log = q.log THEN round(sqrt((s.x - q.x) ^ 2 + (s.y - q.y) ^ 2)::numeric, 2) END AS metres_away,
+       CASE WHEN s.log = q.log THEN round((s.stamp - q.stamp)::numeric, 1) END AS seconds_after
   FROM demo_scans q
  CROSS JOIN LATERAL l2v_topk(q.embedding, 10, 'demo_scans') t
   JOIN demo_scans s ON s.id = t.id
