@@ -36,6 +36,33 @@ def cmd_bitmaps(args):
         out.close()
 
 
+def cmd_reference(args):
+    """Rewrites reference.json of a trained bundle from its run's checkpoint (the same
+    `pick_reference` the training run calls), and its sha256 in the manifest. For bundles
+    trained before the reference scans used float32 angles; `train` does this itself."""
+    from pathlib import Path
+    import torch
+    from . import data as datamod
+    from . import export as ex
+    from . import similarity as simmod
+    from . import train as trainmod
+    from .vae import VAE
+    out, run = Path(args.bundle), Path(args.run_dir)
+    man = json.loads((out / "manifest.json").read_text())
+    vae = VAE()
+    vae.load_state_dict(torch.load(run / "vae.pt", map_location="cpu"))
+    vae.eval()
+    sim = simmod.from_json(json.loads((out / "similarity.json").read_text())).eval()
+    split = trainmod.load_split(False)
+    test = [datamod.read_log(datamod.data_dir() / p, split.get("limit")) for p in split["test"]]
+    ref, xref = trainmod.pick_reference(test, vae, sim, man["training"]["seed"] + 7)
+    ex.write_json(ref, out / "reference.json")
+    err = ex.check_onnx_matches_torch(out / "encoder.onnx", vae.encoder, xref.numpy())
+    man["files"]["reference"]["sha256"] = ex.sha256_file(out / "reference.json")
+    ex.write_json(man, out / "manifest.json")
+    print(f"reference.json rewritten ({len(ref['scans'])} scans); ONNX vs PyTorch max |d| {err:.2e}")
+
+
 def cmd_verify(args):
     from . import export as ex
     man = ex.verify_bundle(args.bundle)
@@ -55,6 +82,9 @@ def main(argv=None):
     pb.add_argument("--window", type=int, nargs=2, metavar=("FIRST", "LAST"), default=None)
     pb.add_argument("--out", default="-")
     pb.add_argument("--pose", action="store_true", help="also write the corrected pose / timestamp")
+    pr = sub.add_parser("reference", help="rewrite a bundle's reference.json from its run's checkpoints")
+    pr.add_argument("--bundle", default="models")
+    pr.add_argument("--run-dir", required=True)
     pv = sub.add_parser("verify", help="check manifest sha256s / model_id of a bundle")
     pv.add_argument("--bundle", default="models")
     args = p.parse_args(argv)
@@ -63,6 +93,8 @@ def main(argv=None):
         trainmod.run_train(args, argv)
     elif args.cmd == "bitmaps":
         cmd_bitmaps(args)
+    elif args.cmd == "reference":
+        cmd_reference(args)
     elif args.cmd == "verify":
         cmd_verify(args)
 

@@ -125,7 +125,8 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log):
             augment_spec(rng, train_logs[k], i).raster(buf[t, 0])
         x = torch.from_numpy(buf).to(dev)
         out, mu, lv = model(x)
-        loss, rec, kl = vaemod.vae_loss(out, x, mu, lv)
+        beta = min(1.0, el / max(args.kl_warmup * budget, 1e-9)) if args.kl_warmup > 0 else 1.0
+        loss, rec, kl = vaemod.vae_loss(out, x, mu, lv, kl_weight=beta)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -133,9 +134,9 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log):
         seen += B
         if step % args.log_every == 0 or step == 1:
             el = time.time() - t0
-            log(f"vae step {step} epoch {seen / len(items):.2f} loss {float(loss):.1f} "
-                f"(rec {float(rec):.1f} kl {float(kl):.1f}) {seen / el:.0f} samples/s "
-                f"lr {opt.param_groups[0]['lr']:.2e}")
+            log(f"vae step {step} epoch {seen / len(items):.2f} loss {float(loss.detach()):.1f} "
+                f"(rec {float(rec.detach()):.1f} kl {float(kl.detach()):.1f}) {seen / el:.0f} samples/s "
+                f"lr {opt.param_groups[0]['lr']:.2e} beta {beta:.2f}")
         if step % (args.log_every * 5) == 0:
             vl = val_loss()
             hist.append([step, time.time() - t0, vl[0]])
@@ -175,13 +176,17 @@ def pick_reference(test_logs, vae, sim, seed):
             first, last = f, f + L - 1
         else:
             first, last = 0, n - 1
-        bm = bmp.rasterize(lg.ranges[i], lg.angle_min, lg.angle_increment, lg.range_max, first, last)
+        # SQL passes angles and range_max as real (float32): rasterize with exactly those
+        # values, so l2v_encode sees the same bitmap (ranges that sit exactly on a pixel edge
+        # would otherwise flip with the rounding).
+        amin, ainc, rmax = (float(np.float32(v)) for v in (lg.angle_min, lg.angle_increment, lg.range_max))
+        bm = bmp.rasterize(lg.ranges[i], amin, ainc, rmax, first, last)
         specs.append(bm)
         scans.append({"source": f"{Path(lg.path).parent.name}/{Path(lg.path).name}#scan={i}"
                                 f" (file index {int(lg.file_index[i])})",
                       "ranges": [ex.f32(v) for v in lg.ranges[i]],
-                      "angle_min": float(lg.angle_min), "angle_increment": float(lg.angle_increment),
-                      "range_max": float(lg.range_max), "first_beam": first, "last_beam": last,
+                      "angle_min": amin, "angle_increment": ainc,
+                      "range_max": rmax, "first_beam": first, "last_beam": last,
                       "bitmap_sha256": bmp.bitmap_sha256(bm)})
     x = torch.from_numpy(np.stack(specs)[:, None].astype(np.float32))
     with torch.no_grad():
@@ -292,7 +297,8 @@ def run_train(args, argv):
     xe = np.zeros((len(eidx), 1, 256, 256), np.float32)
     for tt, (k, i) in enumerate(eidx):
         bmp.rasterize_into(xe[tt, 0], vl[k].ranges[i], vl[k].angle_min, vl[k].angle_increment, vl[k].range_max)
-    eps_info = epsmod.estimate_epsilon(vae, embed_fn(xe), dirs=args.eps_dirs, seed=args.seed, log=log)
+    eps_info = epsmod.estimate_epsilon(vae, embed_fn(xe), torch.from_numpy(xe.reshape(len(xe), -1).sum(1)),
+                                       dirs=args.eps_dirs, seed=args.seed, log=log)
     log(f"epsilon = {eps_info['epsilon']} (median NN distance of real embeddings {eps_info['nn_distance_median']:.3f})")
     secs["epsilon"] = time.time() - t
 
@@ -302,10 +308,16 @@ def run_train(args, argv):
     ex.write_encoder(vae.encoder, enc_path)
     simmod.save_json(sim, out / "similarity.json")
     # the JSON must reproduce the PyTorch model exactly
+    # the shipped model is the JSON (standardisation folded into layer 1, float32); from
+    # here on every number is computed with exactly those weights
     sim_json = json.loads((out / "similarity.json").read_text())
-    sim_rt = simmod.from_json(sim_json)
-    for a, b in zip(sim.parameters(), sim_rt.parameters()):
-        assert torch.equal(a, b), "similarity.json does not round-trip"
+    sim_rt = simmod.from_json(sim_json).eval()
+    with torch.no_grad():
+        pq = val_pools["mixing"]["q"][:256]
+        pa = val_pools["mixing"]["a"][:256]
+        fold_err = float((sim(pq, pa) - sim_rt(pq, pa)).abs().max())
+    log(f"similarity.json (folded) vs trained model: max abs diff {fold_err:.2e}")
+    sim = sim_rt
     ref, xref = pick_reference(logs["test"], vae, sim, args.seed + 7)
     ex.write_json(ref, out / "reference.json")
     onnx_err = ex.check_onnx_matches_torch(enc_path, vae.encoder, xref.numpy())
@@ -372,7 +384,7 @@ def run_train(args, argv):
             "device": str(dev), "threads": torch.get_num_threads(),
             "vae": {k: v for k, v in vae_info.items() if k != "val_history"},
             "vae_loss": "sum over pixels of w*(p-t)^2, p=(hardtanh+1)/2, w=50 (t=1) / 1 (t=0); + KL",
-            "vae_batch": args.vae_batch, "vae_lr": args.vae_lr,
+            "vae_batch": args.vae_batch, "vae_lr": args.vae_lr, "kl_warmup": args.kl_warmup,
             "augmentation": "rotation U(-pi,pi) p=.5, mirror p=.5, beam window 15-100% p=.3",
             "similarity": {"batch": 256, "margin": 0.01, "optimizer": "Adam 1e-3",
                            "triples_per_method": args.triples, "arms": {a: {k: v for k, v in r.items() if k != "validation"}
@@ -401,8 +413,10 @@ def add_args(p):
     p.add_argument("--vae-batch", type=int, default=128)
     p.add_argument("--vae-lr", type=float, default=1e-3)
     p.add_argument("--vae-val-scans", type=int, default=512)
+    p.add_argument("--kl-warmup", type=float, default=0.25,
+                   help="KL weight rises linearly 0 -> 1 over this fraction of the VAE budget")
     p.add_argument("--sim-minutes", type=float, default=15.0)
-    p.add_argument("--triples", type=int, default=10000, help="training triples per method")
+    p.add_argument("--triples", type=int, default=20000, help="training triples per method")
     p.add_argument("--val-triples", type=int, default=1000)
     p.add_argument("--test-triples", type=int, default=1000)
     p.add_argument("--val-queries", type=int, default=300)
