@@ -1,123 +1,271 @@
 //! `l2v`: the command-line side of laser2vec — read robot logs, rasterize scans the way the
-//! extension does, and turn logs into rows for PostgreSQL's COPY.
+//! extension does, ingest logs into PostgreSQL, and ask for the scans most like one.
 
+mod args;
+mod db;
+mod ingest;
+mod query;
+mod simulate;
+
+use args::Spec;
 use l2v_core::bitmap::rasterize;
 use l2v_core::readers::carmen::{self, Format};
-use l2v_core::readers::LoggedScan;
+use l2v_core::readers::{self, LogFormat, LoggedScan, Options};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 const USAGE: &str = "\
 usage:
+  l2v info FILE... [--format F] [--topic T]...
+      what a log holds: format, topics, scans, beams, time span
+  l2v ingest FILE... --db URL [--topic T]... [--robot NAME] [--keep-ranges] [--no-embed]
+                     [--jobs N] [--batch N] [--format F]
+      logs into l2v_logs / l2v_scans (sql/schema.sql, created on first use), embedding each
+      scan with l2v_encode; idempotent: a log already ingested adds nothing, an interrupted
+      run resumes
+  l2v query --db URL --like LOG:SEQ [--k 20]
+      the k scans most like scan SEQ of LOG (a log id or part of its path), by l2v_topk
+  l2v render --db URL --like LOG:SEQ [--k 5] --out FILE.png
+  l2v render --log FILE --seq N[,N...] --out FILE.png
+      the bitmaps the encoder sees, side by side (the query first)
+  l2v simulate --out FILE [--scans N] [--seed S]
+      a CARMEN FLASER log from a laser in a generated floor plan, place labels in
+      FILE.places.csv
   l2v bitmaps --log FILE [--format carmen|fullrate] [--limit N] [--window FIRST LAST]
       one JSON line per scan: {\"index\", \"pixels\", \"sha256\"} of its 256x256 bitmap
   l2v copy --log FILE [--format carmen|fullrate] [--limit N] [--every N]
       COPY text rows: seq, stamp, x, y, theta, angle_min, angle_increment, range_max, ranges
+
+FILE: a CARMEN log (FLASER, ROBOTLASER1/2, RAWLASER1-4; .gz or plain), a full-rate log, a
+BreezySLAM .dat, a DP-SLAM log, a ROS 1 bag (2.0 or 1.2), a ROS 2 bag (.mcap, .db3 or a
+rosbag2 folder). The format is guessed from the content; F: carmen, fullrate, breezyslam,
+dpslam, rosbag1, mcap, rosbag2-sqlite3. --topic: a ROS topic or a CARMEN message kind
+(default: every laser topic; for CARMEN one kind per laser). URL: a libpq connection string
+(\"host=/tmp port=5432 user=me dbname=robots\" or postgresql://...).
 ";
 
-struct Args {
-    cmd: String,
-    log: Option<PathBuf>,
-    format: Option<Format>,
-    limit: usize,
-    every: usize,
-    window: Option<(i64, i64)>,
+/// Why a run failed: a usage mistake (exit 2, with the usage) or a failure (exit 1).
+enum Fail {
+    Usage(String),
+    Run(String),
 }
 
-fn parse_args() -> Result<Args, String> {
-    let mut it = std::env::args().skip(1);
-    let cmd = it.next().ok_or("missing command")?;
-    let mut a = Args { cmd, log: None, format: None, limit: usize::MAX, every: 1, window: None };
-    let num = |v: Option<String>, what: &str| -> Result<i64, String> {
-        v.ok_or(format!("{what} needs a value"))?.parse::<i64>().map_err(|_| format!("{what} needs an integer"))
+impl From<String> for Fail {
+    fn from(e: String) -> Self {
+        Fail::Run(e)
+    }
+}
+
+impl From<&str> for Fail {
+    fn from(e: &str) -> Self {
+        Fail::Run(e.to_string())
+    }
+}
+
+trait Usage<T> {
+    fn usage(self) -> Result<T, Fail>;
+}
+
+impl<T> Usage<T> for Result<T, String> {
+    fn usage(self) -> Result<T, Fail> {
+        self.map_err(Fail::Usage)
+    }
+}
+
+fn format_arg(a: &args::Args) -> Result<Option<LogFormat>, String> {
+    a.get("--format")
+        .map(|f| {
+            LogFormat::from_name(f).ok_or_else(|| {
+                let names: Vec<&str> = LogFormat::ALL.iter().map(|f| f.name()).collect();
+                format!("unknown --format {f:?} (one of {})", names.join(", "))
+            })
+        })
+        .transpose()
+}
+
+fn read_opts(a: &args::Args) -> Result<Options, Fail> {
+    Ok(Options { topics: a.all("--topic"), format: format_arg(a).usage()? })
+}
+
+/// `bitmaps`/`copy`: CARMEN and full-rate logs through `carmen::read`, as they always were
+/// (the parity test compares its output with training's reader); other formats by content.
+fn read_log(a: &args::Args) -> Result<Vec<LoggedScan>, Fail> {
+    let log = PathBuf::from(a.require("--log").usage()?);
+    let limit = a.num::<i64>("--limit", i64::MAX).usage()?.max(0) as usize;
+    let every = a.num::<i64>("--every", 1).usage()?.max(1) as usize;
+    let format = match format_arg(a).usage()? {
+        Some(f) => f,
+        None => readers::detect(&log).map_err(|e| e.to_string())?,
     };
-    while let Some(flag) = it.next() {
-        match flag.as_str() {
-            "--log" => a.log = Some(PathBuf::from(it.next().ok_or("--log needs a file")?)),
-            "--format" => {
-                a.format = Some(match it.next().as_deref() {
-                    Some("carmen") => Format::Carmen,
-                    Some("fullrate") => Format::FullRate,
-                    other => return Err(format!("unknown --format {other:?}")),
-                })
-            }
-            "--limit" => a.limit = num(it.next(), "--limit")?.max(0) as usize,
-            "--every" => a.every = num(it.next(), "--every")?.max(1) as usize,
-            "--window" => a.window = Some((num(it.next(), "--window")?, num(it.next(), "--window")?)),
-            "-h" | "--help" => return Err(String::new()),
-            other => return Err(format!("unknown argument {other}")),
-        }
+    let scans = match format {
+        LogFormat::Carmen => carmen::read(&log, Format::Carmen),
+        LogFormat::FullRate => carmen::read(&log, Format::FullRate),
+        _ => readers::read(&log, &Options { topics: a.all("--topic"), format: Some(format) }).map(|l| l.scans),
     }
-    Ok(a)
-}
-
-/// The shared data's naming: `NAME.scans.txt[.gz]` is the full-rate format, the rest CARMEN.
-fn guess_format(p: &Path) -> Format {
-    if p.to_string_lossy().contains(".scans.txt") {
-        Format::FullRate
-    } else {
-        Format::Carmen
-    }
-}
-
-fn read_log(a: &Args) -> Result<Vec<LoggedScan>, String> {
-    let log = a.log.as_ref().ok_or("--log FILE is required")?;
-    let scans = carmen::read(log, a.format.unwrap_or_else(|| guess_format(log))).map_err(|e| e.to_string())?;
-    Ok(scans.into_iter().step_by(a.every).take(a.limit).collect())
+    .map_err(|e| e.to_string())?;
+    Ok(scans.into_iter().step_by(every).take(limit).collect())
 }
 
 fn opt(v: Option<f64>) -> String {
     v.map(|x| format!("{x}")).unwrap_or_else(|| "\\N".into())
 }
 
-fn run(a: Args) -> Result<(), String> {
+const LOG_FLAGS: [Spec; 6] = [("--log", 1), ("--format", 1), ("--limit", 1), ("--every", 1), ("--window", 2), ("--topic", 1)];
+
+fn bitmaps(a: args::Args, out: &mut impl Write) -> Result<(), Fail> {
+    let window = a.all("--window");
+    let int = |v: &String| v.parse::<i64>().map_err(|_| Fail::Usage("--window needs integers".into()));
+    let window: Option<(i64, i64)> = match window.as_slice() {
+        [] => None,
+        [.., f, l] => Some((int(f)?, int(l)?)),
+        _ => return Err(Fail::Usage("--window needs FIRST LAST".into())),
+    };
+    for s in read_log(&a)? {
+        let w = window.map(|(f, l)| s.scan.window(f, l)).transpose().map_err(|e| e.to_string())?;
+        let bm = rasterize(&s.scan, w);
+        writeln!(out, "{{\"index\":{},\"pixels\":{},\"sha256\":\"{}\"}}", s.seq, bm.occupied(), bm.sha256_hex()).map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+fn copy(a: args::Args, out: &mut impl Write) -> Result<(), Fail> {
+    for s in read_log(&a)? {
+        let ranges: Vec<String> = s.scan.ranges.iter().map(|r| format!("{r}")).collect();
+        let (x, y, t) = s.pose.as_ref().map(|p| (Some(p.x), Some(p.y), Some(p.theta))).unwrap_or((None, None, None));
+        writeln!(
+            out,
+            "{}\t{}\t{}\t{}\t{}\t{}\t{}\t{}\t{{{}}}",
+            s.seq,
+            opt(s.stamp),
+            opt(x),
+            opt(y),
+            opt(t),
+            s.scan.angle_min,
+            s.scan.angle_increment,
+            s.scan.range_max,
+            ranges.join(",")
+        )
+        .map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+fn info(a: args::Args, out: &mut impl Write) -> Result<(), Fail> {
+    if a.positional.is_empty() {
+        return Err(Fail::Usage("info needs a FILE".into()));
+    }
+    let opts = read_opts(&a)?;
+    let w = |e: std::io::Error| e.to_string();
+    for f in &a.positional {
+        let log = readers::read(Path::new(f), &opts).map_err(|e| e.to_string())?;
+        writeln!(out, "{f}: {} log, {} laser scans{}", log.format.name(), log.scans.len(), log.host.map(|h| format!(", recorded on {h}")).unwrap_or_default()).map_err(w)?;
+        for t in &log.topics {
+            let kept: Vec<&LoggedScan> = log.scans.iter().filter(|s| s.topic.as_deref() == Some(t.name.as_str())).collect();
+            let mut line = format!("  {:<28} {:<30} {:>7} msgs", t.name, t.kind, t.count);
+            if let (Some(first), Some(last)) = (kept.first(), kept.last()) {
+                let s = &first.scan;
+                let span = (s.angle_increment * (s.ranges.len().max(1) - 1) as f64).to_degrees();
+                line += &format!(", {} read: {} beams over {span:.1}°, range_max {}", kept.len(), s.ranges.len(), s.range_max as f32);
+                if let (Some(t0), Some(t1)) = (first.stamp, last.stamp) {
+                    line += &format!(", {:.1} s", t1 - t0);
+                }
+            } else if t.laser {
+                line += ", not read (not chosen; name it with --topic)";
+            }
+            writeln!(out, "{line}").map_err(w)?;
+        }
+        if log.topics.is_empty() {
+            writeln!(out, "  {} scans", log.scans.len()).map_err(w)?;
+        }
+    }
+    Ok(())
+}
+
+fn run(argv: Vec<String>) -> Result<(), Fail> {
+    let mut it = argv.into_iter();
+    let cmd = it.next().ok_or(Fail::Usage("missing command".into()))?;
+    let rest: Vec<String> = it.collect();
     let out = std::io::stdout();
     let mut out = std::io::BufWriter::new(out.lock());
-    let w = |e: std::io::Error| e.to_string();
-    match a.cmd.as_str() {
-        "bitmaps" => {
-            for s in read_log(&a)? {
-                let window = a.window.map(|(f, l)| s.scan.window(f, l)).transpose().map_err(|e| e.to_string())?;
-                let bm = rasterize(&s.scan, window);
-                writeln!(out, "{{\"index\":{},\"pixels\":{},\"sha256\":\"{}\"}}", s.seq, bm.occupied(), bm.sha256_hex()).map_err(w)?;
+    let db_flag: Spec = ("--db", 1);
+    match cmd.as_str() {
+        "bitmaps" => bitmaps(args::parse(rest, &LOG_FLAGS).usage()?, &mut out)?,
+        "copy" => copy(args::parse(rest, &LOG_FLAGS).usage()?, &mut out)?,
+        "info" => info(args::parse(rest, &[("--format", 1), ("--topic", 1)]).usage()?, &mut out)?,
+        "ingest" => {
+            let a = args::parse(
+                rest,
+                &[db_flag, ("--topic", 1), ("--robot", 1), ("--keep-ranges", 0), ("--no-embed", 0), ("--jobs", 1), ("--batch", 1), ("--format", 1), ("--fail-after", 1)],
+            ).usage()?;
+            let s = ingest::Settings {
+                db: a.require("--db").usage()?.to_string(),
+                topics: a.all("--topic"),
+                format: format_arg(&a).usage()?,
+                robot: a.get("--robot").map(str::to_string),
+                keep_ranges: a.has("--keep-ranges"),
+                embed: !a.has("--no-embed"),
+                jobs: a.num("--jobs", 1usize).usage()?.max(1),
+                batch: a.num("--batch", 500usize).usage()?.max(1),
+                fail_after: a.get("--fail-after").map(|v| v.parse().map_err(|_| Fail::Usage("--fail-after needs a number".into()))).transpose()?,
+            };
+            drop(out);
+            let files: Vec<PathBuf> = a.positional.iter().map(PathBuf::from).collect();
+            if files.is_empty() {
+                return Err(Fail::Usage("ingest needs at least one FILE".into()));
+            }
+            return Ok(ingest::run(&files, &s)?);
+        }
+        "query" => {
+            let a = args::parse(rest, &[db_flag, ("--like", 1), ("--k", 1)]).usage()?;
+            let mut c = db::connect(a.require("--db").usage()?)?;
+            let (q, m) = query::top_k(&mut c, a.require("--like").usage()?, a.num("--k", 20).usage()?)?;
+            drop(out);
+            query::print(&q, &m);
+            return Ok(());
+        }
+        "render" => {
+            let a = args::parse(rest, &[db_flag, ("--like", 1), ("--k", 1), ("--out", 1), ("--log", 1), ("--seq", 1), ("--topic", 1), ("--format", 1)]).usage()?;
+            let png = PathBuf::from(a.require("--out").usage()?);
+            if let Some(log) = a.get("--log") {
+                let seqs = a.require("--seq").usage()?.split(',').map(|s| s.trim().parse::<usize>().map_err(|_| Fail::Usage(format!("--seq {s:?} is not a number")))).collect::<Result<Vec<_>, _>>()?;
+                query::render_file(Path::new(log), &seqs, &read_opts(&a)?, &png)?;
+                writeln!(out, "wrote {} ({} scans)", png.display(), seqs.len()).map_err(|e| e.to_string())?;
+            } else {
+                let mut c = db::connect(a.require("--db").usage()?)?;
+                let (q, m) = query::render_matches(&mut c, a.require("--like").usage()?, a.num("--k", 5).usage()?, &png)?;
+                drop(out);
+                query::print(&q, &m);
+                println!("wrote {} (the query, then its {} best matches)", png.display(), m.len());
+                return Ok(());
             }
         }
-        "copy" => {
-            for s in read_log(&a)? {
-                let ranges: Vec<String> = s.scan.ranges.iter().map(|r| format!("{r}")).collect();
-                let (x, y, t) = s.pose.as_ref().map(|p| (Some(p.x), Some(p.y), Some(p.theta))).unwrap_or((None, None, None));
-                writeln!(
-                    out,
-                    "{}\t{}\t{}\t{}\t{}\t{}\t{}\t{}\t{{{}}}",
-                    s.seq,
-                    opt(s.stamp),
-                    opt(x),
-                    opt(y),
-                    opt(t),
-                    s.scan.angle_min,
-                    s.scan.angle_increment,
-                    s.scan.range_max,
-                    ranges.join(",")
-                )
-                .map_err(w)?;
-            }
+        "simulate" => {
+            let a = args::parse(rest, &[("--out", 1), ("--scans", 1), ("--seed", 1)]).usage()?;
+            let path = PathBuf::from(a.require("--out").usage()?);
+            let s = simulate::run(&path, a.num("--scans", 2000usize).usage()?, a.num("--seed", 1u64).usage()?)?;
+            writeln!(out, "wrote {} ({} scans, {} places) and {}", path.display(), s.scans, s.places, s.labels.display()).map_err(|e| e.to_string())?;
         }
-        other => return Err(format!("unknown command {other}")),
+        "-h" | "--help" | "help" => return Err(Fail::Usage(String::new())),
+        other => return Err(Fail::Usage(format!("unknown command {other}"))),
     }
-    out.flush().map_err(w)
+    Ok(out.flush().map_err(|e| e.to_string())?)
 }
 
 fn main() -> ExitCode {
-    match parse_args().and_then(run) {
+    match run(std::env::args().skip(1).collect()) {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) if e.is_empty() => {
+        Err(Fail::Usage(e)) if e.is_empty() => {
             print!("{USAGE}");
             ExitCode::SUCCESS
         }
-        Err(e) => {
+        Err(Fail::Usage(e)) => {
             eprintln!("l2v: {e}\n{USAGE}");
             ExitCode::from(2)
+        }
+        Err(Fail::Run(e)) => {
+            eprintln!("l2v: {e}");
+            ExitCode::from(1)
         }
     }
 }

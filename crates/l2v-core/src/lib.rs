@@ -1,11 +1,16 @@
 //! Laser2Vec core: everything but the database. The paper's pipeline is
-//! scan → [`bitmap`] → [`encoder`] → [`embedding`] → [`similarity`] → [`topk`].
+//! scan → [`bitmap`] → [`encoder`] → [`embedding`] → [`similarity`] → [`topk`]; the query
+//! [`evaluator`]s order the scoring with the ε-[`graph`] (Algorithm 1) or prune it exactly
+//! with certified [`bounds`].
 
 pub mod bitmap;
+pub mod bounds;
 pub mod bundle;
 pub mod embedding;
 pub mod encoder;
 pub mod error;
+pub mod evaluator;
+pub mod graph;
 pub mod readers;
 pub mod scan;
 pub mod similarity;

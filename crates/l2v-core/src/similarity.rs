@@ -131,6 +131,253 @@ impl PreparedQuery<'_> {
     }
 }
 
+// ---------------------------------------------------------------------------------------
+// The block kernel: the same network as `score_rows`, written for speed and for one more
+// property the evaluators need: a row's score is bit-identical whether it is scored alone
+// or in any block. Every output is one fixed chain of fused multiply-adds,
+// `acc = init; acc = fma(x[i], w[i], acc)` for i = 0, 1, …, whatever the tile or the SIMD
+// width, so brute force, Algorithm 1 and the bounded evaluator agree to the last bit.
+// (`score_rows` uses the matrix crate's sums and may differ from it in the last bits.)
+// ---------------------------------------------------------------------------------------
+
+/// Rows per tile: enough independent FMA chains to hide latency, few enough that the
+/// accumulators stay in registers.
+const TILE_ROWS: usize = 4;
+/// Lanes of the last layer's dot product (see [`dot_lanes`]).
+const LANES: usize = 16;
+
+/// Read-only view of the weights, for analyses of the network such as interval bounds.
+/// Matrices are row-major and transposed (`[in][out]`), as the kernel reads them.
+pub struct MlpWeights<'a> {
+    pub h1: usize,
+    pub h2: usize,
+    /// `[DIM][h1]`: the row half of the first layer.
+    pub w1v_t: &'a [f32],
+    pub b1: &'a [f32],
+    /// `[h1][h2]`.
+    pub w2_t: &'a [f32],
+    pub b2: &'a [f32],
+    /// `[h2]`.
+    pub w3: &'a [f32],
+    pub b3: f32,
+}
+
+impl SimilarityMlp {
+    pub fn weights(&self) -> MlpWeights<'_> {
+        let (h1, h2) = self.hidden();
+        MlpWeights {
+            h1,
+            h2,
+            w1v_t: self.w1v_t.as_slice().expect("standard layout"),
+            b1: self.b1.as_slice().expect("contiguous"),
+            w2_t: self.w2_t.as_slice().expect("standard layout"),
+            b2: self.b2.as_slice().expect("contiguous"),
+            w3: self.w3.as_slice().expect("contiguous"),
+            b3: self.b3,
+        }
+    }
+}
+
+impl<'m> PreparedQuery<'m> {
+    pub fn mlp(&self) -> &'m SimilarityMlp {
+        self.mlp
+    }
+
+    /// `W1q · q + b1`: the query's constant part of the first layer.
+    pub fn first_layer_base(&self) -> &[f32] {
+        self.base.as_slice().expect("contiguous")
+    }
+
+    /// Scores `rows` into `out[..rows.len()]` with the block kernel (see above). Any block
+    /// size works; a few hundred rows keep the hidden activations in cache.
+    pub fn score_block(&self, rows: &[Embedding], out: &mut [f32]) {
+        assert!(out.len() >= rows.len(), "score_block: output shorter than input");
+        let w = self.mlp.weights();
+        let base = self.first_layer_base();
+        let x = embeddings_as_f32(rows);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if has_avx512() {
+                // SAFETY: the features were just detected.
+                return unsafe { score_avx512(&w, base, x, rows.len(), out) };
+            }
+            if has_avx2() {
+                // SAFETY: the features were just detected.
+                return unsafe { score_avx2(&w, base, x, rows.len(), out) };
+            }
+        }
+        score_rows_with::<8>(&w, base, x, rows.len(), out)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma")
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx2() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+// Column tiles per instruction set: 4 rows × 64 outputs = 16 zmm accumulators (AVX-512),
+// 4 rows × 16 outputs = 8 ymm (AVX2); the portable path (where `mul_add` is a library call:
+// slow, but the same bits) uses 8.
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn score_avx512(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+    score_rows_with::<64>(w, base, x, n, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn score_avx2(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+    score_rows_with::<16>(w, base, x, n, out)
+}
+
+/// The whole network for `n` rows, a tile of rows at a time (hidden activations stay in L1).
+#[inline(always)]
+fn score_rows_with<const C: usize>(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+    let mut h1 = vec![0f32; TILE_ROWS * w.h1];
+    let mut h2 = vec![0f32; TILE_ROWS * w.h2];
+    let mut r = 0;
+    while r < n {
+        let m = TILE_ROWS.min(n - r);
+        affine_rows::<TILE_ROWS, C>(&x[r * DIM..(r + m) * DIM], m, w.w1v_t, DIM, w.h1, base, &mut h1, true);
+        affine_rows::<TILE_ROWS, C>(&h1[..m * w.h1], m, w.w2_t, w.h1, w.h2, w.b2, &mut h2, true);
+        for i in 0..m {
+            out[r + i] = sigmoid(dot_lanes(&h2[i * w.h2..(i + 1) * w.h2], w.w3) + w.b3);
+        }
+        r += m;
+    }
+}
+
+/// A slice of embeddings as the contiguous `n × DIM` matrix it is.
+pub fn embeddings_as_f32(rows: &[Embedding]) -> &[f32] {
+    // Embedding is repr(C) [f32; DIM], so a slice of them is a contiguous n × DIM matrix.
+    unsafe { std::slice::from_raw_parts(rows.as_ptr() as *const f32, rows.len() * DIM) }
+}
+
+/// `out[r] = act(init + x[r] · w_t)` for `n` rows of `x` (`n × n_in`, row-major), `w_t`
+/// `n_in × n_out`, `act` ReLU or identity. Each output is the chain
+/// `acc = init[o]; acc = fma(x[r][i], w_t[i][o], acc)` for i ascending, in every code path.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn affine(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
+    assert!(x.len() >= n * n_in && out.len() >= n * n_out && w_t.len() == n_in * n_out && init.len() == n_out);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx512() {
+            // SAFETY: the features were just detected.
+            return unsafe { affine_avx512(x, n, w_t, n_in, n_out, init, out, relu) };
+        }
+        if has_avx2() {
+            // SAFETY: the features were just detected.
+            return unsafe { affine_avx2(x, n, w_t, n_in, n_out, init, out, relu) };
+        }
+    }
+    affine_rows::<TILE_ROWS, 8>(x, n, w_t, n_in, n_out, init, out, relu)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn affine_avx512(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
+    affine_rows::<TILE_ROWS, 64>(x, n, w_t, n_in, n_out, init, out, relu)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn affine_avx2(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
+    affine_rows::<TILE_ROWS, 16>(x, n, w_t, n_in, n_out, init, out, relu)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn affine_rows<const R: usize, const C: usize>(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
+    let mut r = 0;
+    while r + R <= n {
+        affine_cols::<R, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
+        r += R;
+    }
+    // Ragged bottom edge: a pair (the bounds evaluate children in pairs), then singles.
+    if R > 2 && r + 2 <= n {
+        affine_cols::<2, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
+        r += 2;
+    }
+    while r < n {
+        affine_cols::<1, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
+        r += 1;
+    }
+}
+
+#[inline(always)]
+fn affine_cols<const R: usize, const C: usize>(x: &[f32], w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
+    let mut c = 0;
+    while c + C <= n_out {
+        affine_tile::<R, C>(x, w_t, n_in, n_out, c, init, out, relu);
+        c += C;
+    }
+    // The ragged right edge, one output at a time: the same chain per output.
+    while c < n_out {
+        affine_tile::<R, 1>(x, w_t, n_in, n_out, c, init, out, relu);
+        c += 1;
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn affine_tile<const R: usize, const C: usize>(x: &[f32], w_t: &[f32], n_in: usize, n_out: usize, c0: usize, init: &[f32], out: &mut [f32], relu: bool) {
+    let mut acc = [[0f32; C]; R];
+    let init: &[f32; C] = init[c0..c0 + C].try_into().expect("C outputs");
+    for a in acc.iter_mut() {
+        *a = *init;
+    }
+    let x = &x[..R * n_in];
+    for i in 0..n_in {
+        let w: &[f32; C] = w_t[i * n_out + c0..i * n_out + c0 + C].try_into().expect("C weights");
+        for (r, a) in acc.iter_mut().enumerate() {
+            let xv = x[r * n_in + i];
+            for (a, w) in a.iter_mut().zip(w.iter()) {
+                *a = xv.mul_add(*w, *a);
+            }
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        let o: &mut [f32; C] = (&mut out[r * n_out + c0..r * n_out + c0 + C]).try_into().expect("C outputs");
+        for (o, a) in o.iter_mut().zip(a.iter()) {
+            *o = if relu { a.max(0.0) } else { *a };
+        }
+    }
+}
+
+/// `Σ h[o] · w[o]` in a fixed order that vectorises: lane `l` accumulates `o ≡ l (mod 16)`
+/// by FMA chains from 0, then the lanes are added pairwise (8+8, 4+4, 2+2, 1+1).
+#[inline(always)]
+pub(crate) fn dot_lanes(h: &[f32], w: &[f32]) -> f32 {
+    debug_assert_eq!(h.len(), w.len());
+    let mut lanes = [0f32; LANES];
+    let mut hc = h.chunks_exact(LANES);
+    let mut wc = w.chunks_exact(LANES);
+    for (hh, ww) in (&mut hc).zip(&mut wc) {
+        for l in 0..LANES {
+            lanes[l] = hh[l].mul_add(ww[l], lanes[l]);
+        }
+    }
+    for (l, (a, b)) in hc.remainder().iter().zip(wc.remainder()).enumerate() {
+        lanes[l] = a.mul_add(*b, lanes[l]);
+    }
+    let mut width = LANES / 2;
+    while width > 0 {
+        for l in 0..width {
+            lanes[l] += lanes[l + width];
+        }
+        width /= 2;
+    }
+    lanes[0]
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -195,6 +442,51 @@ pub(crate) mod tests {
             assert!((s - want).abs() < 1e-5, "{s} vs {want}");
             assert!(*s > 0.0 && *s < 1.0);
             assert!((mlp.similarity(&q, r) - want).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn block_kernel_matches_the_formula_and_is_bitwise_independent_of_blocking() {
+        let j = test_json();
+        let mlp = test_mlp();
+        let q = emb(7);
+        let pq = mlp.prepare(&q);
+        let rows: Vec<Embedding> = (0..203).map(|i| emb(1000 + i)).collect();
+        let mut all = vec![0f32; rows.len()];
+        pq.score_block(&rows, &mut all);
+        for (i, r) in rows.iter().enumerate() {
+            let want = reference(&j, &q, r);
+            assert!((all[i] - want).abs() < 1e-5, "{} vs {want}", all[i]);
+            let mut one = [0f32];
+            pq.score_block(std::slice::from_ref(r), &mut one);
+            assert_eq!(one[0].to_bits(), all[i].to_bits(), "row {i} alone");
+        }
+        for start in [1usize, 3, 5, 17] {
+            let mut part = vec![0f32; rows.len() - start];
+            pq.score_block(&rows[start..], &mut part);
+            for (i, s) in part.iter().enumerate() {
+                assert_eq!(s.to_bits(), all[start + i].to_bits());
+            }
+        }
+        let fallback = {
+            let w = mlp.weights();
+            let x = embeddings_as_f32(&rows[..9]);
+            let mut h1 = vec![0f32; 9 * w.h1];
+            affine_rows::<TILE_ROWS, 8>(x, 9, w.w1v_t, DIM, w.h1, pq.first_layer_base(), &mut h1, true);
+            let mut h1b = vec![0f32; 9 * w.h1];
+            affine(x, 9, w.w1v_t, DIM, w.h1, pq.first_layer_base(), &mut h1b, true);
+            h1 == h1b
+        };
+        assert!(fallback, "portable path and SIMD path give the same bits");
+    }
+
+    #[test]
+    fn dot_lanes_handles_ragged_lengths() {
+        for n in [0usize, 1, 5, 16, 17, 64, 70] {
+            let h: Vec<f32> = (0..n).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let w: Vec<f32> = (0..n).map(|i| 1.0 - i as f32 * 0.25).collect();
+            let want: f64 = h.iter().zip(&w).map(|(a, b)| *a as f64 * *b as f64).sum();
+            assert!((dot_lanes(&h, &w) as f64 - want).abs() < 1e-3 * (1.0 + want.abs()), "n={n}");
         }
     }
 

@@ -1,30 +1,298 @@
 //! Log readers: what robots write, as scans with time and pose.
+//!
+//! Every reader turns one log (a file, or a rosbag2 folder) into a [`Log`]: all its laser
+//! scans in file order, plus what topics (or CARMEN message kinds) it holds. [`read`] picks
+//! the format by looking at the content ([`detect`]) and keeps the topics asked for.
+//!
+//! `seq` numbers a scan among *all* laser scans of the log, whatever the topic filter, so
+//! it names the same scan however a log is read (the ingest's idempotency key).
+//! A reader never panics on bad input: corrupt input is an [`Error::Read`] naming the file
+//! and the line or byte where it went wrong.
 
+pub mod breezy;
 pub mod carmen;
+pub mod dpslam;
+pub mod rosbag1;
+#[cfg(feature = "ros2")]
+pub mod rosbag2;
+pub mod rosmsg;
+#[cfg(test)]
+mod tests;
 
+use crate::error::{Error, Result};
 use crate::scan::{Pose, Scan};
+use std::io::Read;
+use std::path::{Path, PathBuf};
 
 #[derive(Clone, Debug)]
 pub struct LoggedScan {
-    /// 0-based position of the scan in its log.
+    /// 0-based position of the scan among the laser scans of its log (all topics).
     pub seq: usize,
     pub scan: Scan,
-    /// Seconds (log time), when the format has it.
+    /// Seconds (log time; Unix time where the log has it), when the format has it.
     pub stamp: Option<f64>,
     /// The (corrected, where the log has one) pose in the log's map frame.
     pub pose: Option<Pose>,
+    /// The ROS topic, or the CARMEN message kind (`FLASER`, `ROBOTLASER1`, …).
+    pub topic: Option<String>,
+    /// The sensor's frame (ROS `header.frame_id`).
+    pub frame: Option<String>,
+    /// Readings below this are invalid (ROS `range_min`, a sensor's minimum), when known.
+    pub range_min: Option<f64>,
+}
+
+impl LoggedScan {
+    /// A scan with only the fields every format has; readers fill in the rest.
+    pub fn new(seq: usize, scan: Scan) -> Self {
+        LoggedScan { seq, scan, stamp: None, pose: None, topic: None, frame: None, range_min: None }
+    }
+}
+
+/// The container formats [`read`] knows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LogFormat {
+    /// CARMEN logs: `FLASER`, `RLASER`, `ROBOTLASER1/2`, `RAWLASER1..4` lines.
+    Carmen,
+    /// The shared data's full-rate text logs, `index n r… x y theta`.
+    FullRate,
+    /// BreezySLAM's `.dat` logs (Hokuyo URG-04LX, ranges in mm).
+    Breezy,
+    /// DP-SLAM logs: `Odometry x y theta` / `Laser n r…` lines.
+    DpSlam,
+    /// ROS 1 bags, `#ROSBAG V2.0` and the legacy `#ROSRECORD V1.2`.
+    RosBag1,
+    /// ROS 2 bags stored as MCAP (a `.mcap` file or a rosbag2 folder).
+    Mcap,
+    /// ROS 2 bags stored as sqlite3 (a `.db3` file or a rosbag2 folder).
+    Rosbag2Sqlite,
+}
+
+impl LogFormat {
+    pub const ALL: [LogFormat; 7] =
+        [LogFormat::Carmen, LogFormat::FullRate, LogFormat::Breezy, LogFormat::DpSlam, LogFormat::RosBag1, LogFormat::Mcap, LogFormat::Rosbag2Sqlite];
+
+    /// The name the CLI and the `l2v_logs.format` column use.
+    pub fn name(self) -> &'static str {
+        match self {
+            LogFormat::Carmen => "carmen",
+            LogFormat::FullRate => "fullrate",
+            LogFormat::Breezy => "breezyslam",
+            LogFormat::DpSlam => "dpslam",
+            LogFormat::RosBag1 => "rosbag1",
+            LogFormat::Mcap => "mcap",
+            LogFormat::Rosbag2Sqlite => "rosbag2-sqlite3",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<LogFormat> {
+        LogFormat::ALL.into_iter().find(|f| f.name() == s)
+    }
+}
+
+/// A topic (or CARMEN message kind) of a log, laser or not, with its message count.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TopicInfo {
+    pub name: String,
+    /// Message type (`sensor_msgs/LaserScan`, `FLASER`, …).
+    pub kind: String,
+    pub count: usize,
+    /// Whether its messages are laser scans this crate reads.
+    pub laser: bool,
+}
+
+/// One log, read.
+#[derive(Clone, Debug)]
+pub struct Log {
+    pub format: LogFormat,
+    pub scans: Vec<LoggedScan>,
+    pub topics: Vec<TopicInfo>,
+    /// The recording machine, where the log says (CARMEN's `ipc_hostname`).
+    pub host: Option<String>,
+}
+
+/// What to read.
+#[derive(Clone, Debug, Default)]
+pub struct Options {
+    /// Topics (ROS) or message kinds (CARMEN) to keep; empty: the default choice (every
+    /// laser topic; for CARMEN one message kind per laser, see [`carmen`]).
+    pub topics: Vec<String>,
+    /// The format, when not left to [`detect`].
+    pub format: Option<LogFormat>,
+}
+
+pub(crate) fn read_error(path: &Path, msg: impl Into<String>) -> Error {
+    Error::Read { path: path.display().to_string(), msg: msg.into() }
 }
 
 /// Opens a file, decompressing gzip when the file starts with the gzip magic bytes.
 pub fn open_maybe_gz(path: &std::path::Path) -> crate::Result<Box<dyn std::io::BufRead>> {
-    use std::io::{BufReader, Read};
-    let mut f = std::fs::File::open(path).map_err(|e| crate::Error::Read { path: path.display().to_string(), msg: e.to_string() })?;
+    use std::io::BufReader;
+    let mut f = std::fs::File::open(path).map_err(|e| read_error(path, e.to_string()))?;
     let mut magic = [0u8; 2];
-    let n = f.read(&mut magic)?;
-    let f = std::fs::File::open(path)?;
+    let n = f.read(&mut magic).map_err(|e| read_error(path, e.to_string()))?;
+    let f = std::fs::File::open(path).map_err(|e| read_error(path, e.to_string()))?;
     if n == 2 && magic == [0x1f, 0x8b] {
         Ok(Box::new(BufReader::new(flate2::read::MultiGzDecoder::new(f))))
     } else {
         Ok(Box::new(BufReader::new(f)))
+    }
+}
+
+/// The files that make up a log: the file itself, or a rosbag2 folder's storage files in
+/// order (what a log's checksum covers).
+pub fn source_files(path: &Path) -> Result<Vec<PathBuf>> {
+    if !path.is_dir() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    #[cfg(feature = "ros2")]
+    {
+        rosbag2::storage_files(path).map(|(_, files)| files)
+    }
+    #[cfg(not(feature = "ros2"))]
+    Err(read_error(path, "is a folder (a rosbag2?); this build reads no ROS 2 bags (feature ros2)"))
+}
+
+/// Guesses a log's format from its first bytes (after gunzip) and, for text, its first lines.
+pub fn detect(path: &Path) -> Result<LogFormat> {
+    if path.is_dir() {
+        #[cfg(feature = "ros2")]
+        return rosbag2::storage_files(path).map(|(f, _)| f);
+        #[cfg(not(feature = "ros2"))]
+        return Err(read_error(path, "is a folder (a rosbag2?); this build reads no ROS 2 bags (feature ros2)"));
+    }
+    let mut head = Vec::with_capacity(64 * 1024);
+    if let Err(e) = open_maybe_gz(path)?.take(64 * 1024).read_to_end(&mut head) {
+        // A cut or corrupt gzip: guess from what came out; the reader then names the line.
+        if head.is_empty() {
+            return Err(read_error(path, format!("reading the start: {e}")));
+        }
+    }
+    if head.starts_with(b"#ROSBAG V2.0") || head.starts_with(b"#ROSRECORD V1.2") {
+        return Ok(LogFormat::RosBag1);
+    }
+    if head.starts_with(b"#ROSBAG") || head.starts_with(b"#ROSRECORD") {
+        let line = head.split(|&b| b == b'\n').next().unwrap_or_default();
+        return Err(read_error(path, format!("unsupported ROS bag version {:?}", String::from_utf8_lossy(line))));
+    }
+    if head.starts_with(b"\x89MCAP") {
+        return Ok(LogFormat::Mcap);
+    }
+    if head.starts_with(b"SQLite format 3\0") {
+        return Ok(LogFormat::Rosbag2Sqlite);
+    }
+    let text = String::from_utf8_lossy(&head);
+    // The last line may be cut by the 64 KiB window: look at complete lines only.
+    let complete = text.rsplit_once('\n').map(|(a, _)| a).unwrap_or(&text);
+    for line in complete.lines() {
+        let toks: Vec<&str> = line.split_ascii_whitespace().collect();
+        let Some(first) = toks.first() else { continue };
+        if first.starts_with('#') {
+            // CARMEN logs open with `# CARMEN Logfile`; full-rate ones may have a header.
+            continue;
+        }
+        if *first == "Odometry" || *first == "Laser" {
+            return Ok(LogFormat::DpSlam);
+        }
+        if carmen::is_keyword(first) {
+            return Ok(LogFormat::Carmen);
+        }
+        let numeric = toks.iter().all(|t| t.parse::<f64>().is_ok());
+        if numeric {
+            if toks.get(1).and_then(|n| n.parse::<usize>().ok()).is_some_and(|n| toks.len() == n + 5) {
+                return Ok(LogFormat::FullRate);
+            }
+            if toks.len() == breezy::TOKENS {
+                return Ok(LogFormat::Breezy);
+            }
+        }
+        break;
+    }
+    Err(read_error(
+        path,
+        "unknown log format (not a CARMEN, full-rate, BreezySLAM or DP-SLAM text log, ROS 1 bag, MCAP or rosbag2 sqlite3 file); name it with --format",
+    ))
+}
+
+/// Reads a log, keeping the scans of the topics asked for. A topic that the log does not
+/// have, or whose messages are no laser scans, is an error naming the topics it has.
+pub fn read(path: &Path, opts: &Options) -> Result<Log> {
+    let format = match opts.format {
+        Some(f) => f,
+        None => detect(path)?,
+    };
+    let mut log = read_all(path, format)?;
+    let keep = choose_topics(path, &log, &opts.topics)?;
+    log.scans.retain(|s| s.topic.as_deref().is_none_or(|t| keep.iter().any(|k| k == t)));
+    Ok(log)
+}
+
+/// Every laser scan of a log, all topics.
+pub fn read_all(path: &Path, format: LogFormat) -> Result<Log> {
+    match format {
+        LogFormat::Carmen => carmen::read_log(path, carmen::Format::Carmen),
+        LogFormat::FullRate => carmen::read_log(path, carmen::Format::FullRate),
+        LogFormat::Breezy => breezy::read(path),
+        LogFormat::DpSlam => dpslam::read(path),
+        LogFormat::RosBag1 => rosbag1::read(path),
+        #[cfg(feature = "ros2")]
+        LogFormat::Mcap | LogFormat::Rosbag2Sqlite => rosbag2::read(path, format),
+        #[cfg(not(feature = "ros2"))]
+        LogFormat::Mcap | LogFormat::Rosbag2Sqlite => Err(read_error(path, "this build reads no ROS 2 bags (feature ros2)")),
+    }
+}
+
+/// ROS 1 writes `scan` and `/scan` for one topic in different tools: compare without the
+/// leading slash.
+fn same_topic(a: &str, b: &str) -> bool {
+    a.trim_start_matches('/') == b.trim_start_matches('/')
+}
+
+/// The topic names (as the log spells them) to keep.
+fn choose_topics(path: &Path, log: &Log, asked: &[String]) -> Result<Vec<String>> {
+    let lasers: Vec<&TopicInfo> = log.topics.iter().filter(|t| t.laser && t.count > 0).collect();
+    if asked.is_empty() {
+        return Ok(match log.format {
+            LogFormat::Carmen => carmen::default_kinds(&lasers),
+            _ => lasers.iter().map(|t| t.name.clone()).collect(),
+        });
+    }
+    let describe = || {
+        if log.topics.is_empty() {
+            "it has no messages".to_string()
+        } else {
+            let all: Vec<String> = log.topics.iter().map(|t| format!("{} ({} × {})", t.name, t.count, t.kind)).collect();
+            format!("it has {}", all.join(", "))
+        }
+    };
+    let mut keep = Vec::new();
+    for want in asked {
+        match log.topics.iter().find(|t| same_topic(&t.name, want)) {
+            Some(t) if t.laser => keep.push(t.name.clone()),
+            Some(t) => return Err(read_error(path, format!("topic {want} holds {} messages, not laser scans; {}", t.kind, describe()))),
+            None => return Err(read_error(path, format!("no topic {want}; {}", describe()))),
+        }
+    }
+    Ok(keep)
+}
+
+/// Counts messages per topic in first-seen order, for [`Log::topics`].
+#[derive(Default)]
+pub(crate) struct TopicCounter(Vec<TopicInfo>);
+
+impl TopicCounter {
+    pub fn add(&mut self, name: &str, kind: &str, laser: bool) {
+        match self.0.iter_mut().find(|t| t.name == name) {
+            Some(t) => t.count += 1,
+            None => self.0.push(TopicInfo { name: name.to_string(), kind: kind.to_string(), count: 1, laser }),
+        }
+    }
+    /// A topic known from its declaration (a bag's connection), perhaps without messages.
+    pub fn declare(&mut self, name: &str, kind: &str, laser: bool) {
+        if !self.0.iter().any(|t| t.name == name) {
+            self.0.push(TopicInfo { name: name.to_string(), kind: kind.to_string(), count: 0, laser });
+        }
+    }
+    pub fn into_vec(self) -> Vec<TopicInfo> {
+        self.0
     }
 }

@@ -1,0 +1,967 @@
+//! Certified upper bounds on the learned similarity over sets of rows, for exact pruning.
+//!
+//! The paper says no pruning is possible because the similarity network is not a metric.
+//! It does not need to be one: the network is a small ReLU MLP, and **interval bound
+//! propagation** (IBP) turns an interval on each first-layer unit into an interval on the
+//! output. With the first layer split as `W1q · q + b1` (exact, once per query) plus
+//! `W1v · v` (a linear image of the row), a set of rows only needs an interval of `W1v · v`
+//! per hidden unit:
+//!
+//! * from an axis-aligned **box** `[lo, hi]` of embeddings: centre `c`, radius `r`, then
+//!   `W1v · c ± |W1v| · r` (the positive/negative-part formula) — [`box_first_layer`];
+//! * or, tighter, from the rows themselves: the per-unit **hull** `min/max_v (W1v · v)`,
+//!   which is the best any box in first-layer space can do and what [`BoundsTree`] stores.
+//!
+//! Then `relu`, the second layer by IBP (again centre ± |W|·radius), `relu`, the last layer
+//! taking the upper end where a weight is positive and the lower end where it is negative,
+//! and the sigmoid, which is monotone.
+//!
+//! **Floating point.** The kernel ([`PreparedQuery::score_block`]) computes in f32, and so
+//! do the bounds; a bound that is right in real arithmetic could still fall a few ulps
+//! under a computed score. Every layer's interval is therefore widened by
+//! `SAFETY · γ(n) · Σ|w|·|x|max`, where `γ(n) = n·u / (1 − n·u)`, `u = 2⁻²⁴`, is the classic
+//! bound on the rounding error of an n-term dot product computed in any order (so it covers
+//! the kernel's FMA chains and the bound's own sums), and `|x|max` is a bound on the layer's
+//! input over *all* rows (from the tree's root), so the widening is one vector per query.
+//! The sigmoid is taken in f64 and raised by a relative `1e-6` (f32's `exp`, add and divide
+//! are each within a few ulps). With these, `bound ≥ computed score` holds for every row, so
+//! the bounded evaluator's answer is bit-for-bit the brute-force answer.
+//!
+//! **The tree.** [`BoundsTree`] splits the rows at the median of their projection on the
+//! principal axis (of the embeddings, or of the first-layer image `W1v · v`, see [`Split`]),
+//! down to leaves of `leaf_size` rows, and gives the caller the order that makes every node a
+//! contiguous range, so scoring a leaf reads memory sequentially. Each node stores its
+//! first-layer interval, which depends on the model but not on the query, as one byte per
+//! end and unit: a code on a 255-step grid over its *parent's* interval, lower ends rounded
+//! down and upper ends up, checked against the very f32 decoding the query uses, so the
+//! decoded interval always contains the node's (a quarter of f32's bytes; the loosening is
+//! under 1/255 of the parent's width). [`BestFirst`] walks the tree from the root,
+//! decoding as it goes.
+
+use crate::embedding::{Embedding, DIM};
+use crate::similarity::{affine, MlpWeights, PreparedQuery, SimilarityMlp};
+
+/// Widening factor over the textbook error bound: the bound itself is computed in f32 too,
+/// and a tighter accounting would save nothing measurable (the widening is ~1e-5 relative).
+const SAFETY: f64 = 4.0;
+const UNIT_ROUNDOFF: f64 = 1.0 / (1u64 << 24) as f64;
+
+fn gamma(n: usize) -> f64 {
+    let nu = n as f64 * UNIT_ROUNDOFF;
+    nu / (1.0 - nu)
+}
+
+/// How the tree chooses a node's split axis.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Split {
+    /// Principal axis of the embeddings.
+    Embedding,
+    /// Principal axis of `W1v · v`, the space the bounds live in (model-aware).
+    FirstLayer,
+}
+
+/// Where a node's first-layer interval comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FirstLayer {
+    /// Per-unit min/max of `W1v · v` over the node's rows (tight).
+    Hull,
+    /// IBP of the node's bounding box in embedding space (the textbook bound; for comparison).
+    Box,
+}
+
+#[derive(Clone, Debug)]
+pub struct TreeParams {
+    pub leaf_size: usize,
+    pub split: Split,
+    pub first_layer: FirstLayer,
+}
+
+impl Default for TreeParams {
+    fn default() -> Self {
+        TreeParams { leaf_size: 32, split: Split::FirstLayer, first_layer: FirstLayer::Hull }
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Node {
+    start: u32,
+    end: u32,
+    /// Index of the first child (the second is next to it); 0 for a leaf (the root is
+    /// never a child).
+    child: u32,
+}
+
+/// A binary tree of contiguous row ranges, each with a certified first-layer interval.
+#[derive(Clone, Debug)]
+pub struct BoundsTree {
+    nodes: Vec<Node>,
+    h1: usize,
+    /// The root's interval of `W1v · v` (without `W1q · q + b1`): `h1` lower ends, then `h1`
+    /// upper ends.
+    root: Vec<f32>,
+    /// `nodes × 2·h1`: per node its lower codes, then its upper codes, on its parent's
+    /// interval (see [`decode`]); the root's are unused.
+    codes: Vec<u8>,
+    /// Per dimension, the largest `|v_d|` of any row: bounds rounding errors (see module).
+    abs_max: [f32; DIM],
+    /// `|W1v|` (`[DIM][h1]`) and `|W2|` (`[h1][h2]`), for radii and error bounds.
+    abs_w1v_t: Vec<f32>,
+    abs_w2_t: Vec<f32>,
+    /// The model the intervals were computed with.
+    fingerprint: u64,
+}
+
+/// A node, as the evaluators see it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NodeRef {
+    pub index: u32,
+    /// Row range in storage order.
+    pub start: usize,
+    pub end: usize,
+    pub is_leaf: bool,
+}
+
+impl BoundsTree {
+    pub const ROOT: u32 = 0;
+
+    /// Builds the tree over `rows` for `mlp`. Returns it with the storage order: `order[p]`
+    /// is the index in `rows` of the row that must be stored at position `p`; node ranges
+    /// refer to positions.
+    pub fn build(rows: &[Embedding], mlp: &SimilarityMlp, p: &TreeParams) -> (BoundsTree, Vec<u32>) {
+        assert!(rows.len() < u32::MAX as usize);
+        let w = mlp.weights();
+        let leaf = p.leaf_size.max(1);
+        let metric = match p.split {
+            Split::Embedding => None,
+            Split::FirstLayer => Some(gram(&w)),
+        };
+        let mut order: Vec<u32> = (0..rows.len() as u32).collect();
+        let mut nodes = vec![Node { start: 0, end: rows.len() as u32, child: 0 }];
+        let mut keys: Vec<(f32, u32)> = Vec::new();
+        // Breadth-first, so children are appended in pairs after their parent.
+        let mut next = 0;
+        while next < nodes.len() {
+            let Node { start, end, .. } = nodes[next];
+            let len = (end - start) as usize;
+            if len > leaf {
+                let ids = &mut order[start as usize..end as usize];
+                let axis = principal_axis(rows, ids, metric.as_ref());
+                keys.clear();
+                keys.extend(ids.iter().map(|&i| (dot(&rows[i as usize].0, &axis), i)));
+                let mid = len / 2;
+                keys.select_nth_unstable_by(mid, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                for (slot, k) in ids.iter_mut().zip(&keys) {
+                    *slot = k.1;
+                }
+                let child = nodes.len() as u32;
+                nodes[next].child = child;
+                let m = start + mid as u32;
+                nodes.push(Node { start, end: m, child: 0 });
+                nodes.push(Node { start: m, end, child: 0 });
+            }
+            next += 1;
+        }
+        let mut abs_max = [0f32; DIM];
+        for r in rows {
+            for d in 0..DIM {
+                abs_max[d] = abs_max[d].max(r.0[d].abs());
+            }
+        }
+        let abs_w1v_t: Vec<f32> = w.w1v_t.iter().map(|x| x.abs()).collect();
+        let mut iv = intervals(&nodes, rows, &order, &w, &abs_w1v_t, p.first_layer);
+        let codes = encode(&nodes, w.h1, &mut iv);
+        let t = BoundsTree { h1: w.h1, root: iv[..2 * w.h1].to_vec(), codes, nodes, abs_max, abs_w1v_t, abs_w2_t: w.w2_t.iter().map(|x| x.abs()).collect(), fingerprint: fingerprint(&w) };
+        (t, order)
+    }
+
+    pub fn len(&self) -> usize {
+        self.nodes[0].end as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn node_count(&self) -> usize {
+        self.nodes.len()
+    }
+
+    pub fn node(&self, index: u32) -> NodeRef {
+        let n = self.nodes[index as usize];
+        NodeRef { index, start: n.start as usize, end: n.end as usize, is_leaf: n.child == 0 }
+    }
+
+    /// The two children of an inner node.
+    pub fn children(&self, index: u32) -> [u32; 2] {
+        let c = self.nodes[index as usize].child;
+        debug_assert!(c != 0, "a leaf has no children");
+        [c, c + 1]
+    }
+
+    /// Heap bytes of the tree (nodes, intervals, the `|W|` copies).
+    pub fn bytes(&self) -> usize {
+        self.nodes.len() * std::mem::size_of::<Node>() + self.codes.len() + 4 * (self.root.len() + self.abs_w1v_t.len() + self.abs_w2_t.len())
+    }
+
+    /// Whether the tree's intervals were computed for this model.
+    pub fn built_for(&self, mlp: &SimilarityMlp) -> bool {
+        fingerprint(&mlp.weights()) == self.fingerprint
+    }
+
+    /// The decoded interval of `child` (a child of the node whose decoded interval is
+    /// `parent`) into `out` (`2·h1`: lower ends, then upper ends).
+    pub fn child_interval(&self, child: u32, parent: &[f32], out: &mut [f32]) {
+        let h1 = self.h1;
+        let codes = &self.codes[child as usize * 2 * h1..(child as usize + 1) * 2 * h1];
+        let (plo, phi) = parent.split_at(h1);
+        let (lo, hi) = out.split_at_mut(h1);
+        decode_all(&codes[..h1], plo, phi, lo);
+        decode_all(&codes[h1..], plo, phi, hi);
+    }
+
+    /// The decoded interval of any node, from the root down (for tests and tools; the
+    /// traversal decodes incrementally).
+    pub fn interval(&self, node: u32) -> Vec<f32> {
+        let target = self.nodes[node as usize];
+        let mut cur = self.root.clone();
+        let mut next = vec![0f32; cur.len()];
+        let mut k = Self::ROOT;
+        while k != node {
+            let [a, b] = self.children(k);
+            k = if target.end <= self.nodes[a as usize].end { a } else { b };
+            self.child_interval(k, &cur, &mut next);
+            std::mem::swap(&mut cur, &mut next);
+        }
+        cur
+    }
+
+    /// Per-query state for bounds; panics if `pq` is for another model than the tree.
+    pub fn query<'t, 'q>(&'t self, pq: &'q PreparedQuery<'q>) -> QueryBounds<'t, 'q> {
+        let w = pq.mlp().weights();
+        assert_eq!(fingerprint(&w), self.fingerprint, "bounds tree was built for another similarity model");
+        let base = pq.first_layer_base();
+        let slack = Slack::new(&w, &self.abs_w1v_t, &self.abs_w2_t, base, &self.abs_max, &self.root[self.h1..]);
+        let lower: Vec<f32> = (0..self.h1).map(|u| base[u] - slack.s1[u]).collect();
+        let upper: Vec<f32> = (0..self.h1).map(|u| base[u] + slack.s1[u]).collect();
+        QueryBounds { tree: self, w, slack, lower, upper, scratch: Scratch::default() }
+    }
+}
+
+/// Per-query bounds over a tree's nodes.
+pub struct QueryBounds<'t, 'q> {
+    tree: &'t BoundsTree,
+    w: MlpWeights<'q>,
+    slack: Slack,
+    /// Per unit: `base ∓ s1`, added to a node's interval to get its widened pre-activations.
+    lower: Vec<f32>,
+    upper: Vec<f32>,
+    scratch: Scratch,
+}
+
+impl QueryBounds<'_, '_> {
+    /// Certified upper bounds on the similarity of every row whose first-layer image lies
+    /// in each decoded interval (`intervals[i]`, `2·h1`), into `out`.
+    pub fn upper_bounds(&mut self, intervals: &[&[f32]], out: &mut [f32]) {
+        let h1 = self.tree.h1;
+        let s = &mut self.scratch;
+        s.centre.resize(intervals.len() * h1, 0.0);
+        s.radius.resize(intervals.len() * h1, 0.0);
+        for (i, iv) in intervals.iter().enumerate() {
+            let (c, r) = (&mut s.centre[i * h1..(i + 1) * h1], &mut s.radius[i * h1..(i + 1) * h1]);
+            let (lo, hi) = iv.split_at(h1);
+            centre_radius(lo, hi, &self.lower, &self.upper, c, r);
+        }
+        propagate(&self.w, &self.tree.abs_w2_t, &self.slack, intervals.len(), s, out);
+    }
+
+    /// The bound of one node (decoding its path from the root).
+    pub fn upper_bound(&mut self, node: u32) -> f32 {
+        let iv = self.tree.interval(node);
+        let mut out = [0f32];
+        self.upper_bounds(&[&iv], &mut out);
+        out[0]
+    }
+}
+
+/// The tree's leaves in order of decreasing upper bound, skipping every subtree whose bound
+/// is below the caller's threshold: the traversal of the exact bounded evaluator.
+pub struct BestFirst<'t, 'q> {
+    tree: &'t BoundsTree,
+    bounds: QueryBounds<'t, 'q>,
+    heap: std::collections::BinaryHeap<ByBound>,
+    /// Decoded intervals of the nodes in the heap, `2·h1` per slot; freed slots are reused.
+    arena: Vec<f32>,
+    free: Vec<u32>,
+    /// The inner nodes being expanded together, with their slots, and their children's.
+    batch: Vec<(u32, u32)>,
+    children: Vec<(u32, u32)>,
+    bounds_out: Vec<f32>,
+    computed: usize,
+}
+
+/// Inner nodes expanded per batch: their children's bounds are computed in one call of the
+/// kernel (8 intervals fill its 4-row tiles). Expanding the few best inner nodes together
+/// reorders the walk slightly, never what it prunes: nodes are only skipped against the
+/// threshold, which changes only when a leaf is scored, and batches end at leaves.
+const BATCH: usize = 4;
+
+/// A node waiting in the heap: larger bound first, then smaller index (deterministic).
+struct ByBound {
+    bound: f32,
+    node: u32,
+    slot: u32,
+}
+
+impl PartialEq for ByBound {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp(o) == std::cmp::Ordering::Equal
+    }
+}
+impl Eq for ByBound {}
+impl Ord for ByBound {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        self.bound.total_cmp(&o.bound).then(o.node.cmp(&self.node))
+    }
+}
+impl PartialOrd for ByBound {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+impl<'t, 'q> BestFirst<'t, 'q> {
+    pub fn new(tree: &'t BoundsTree, pq: &'q PreparedQuery<'q>) -> Self {
+        let mut bounds = tree.query(pq);
+        let mut b = [0f32];
+        bounds.upper_bounds(&[&tree.root], &mut b);
+        let w = 2 * tree.h1;
+        let mut bf = BestFirst {
+            tree,
+            bounds,
+            heap: std::collections::BinaryHeap::new(),
+            arena: Vec::new(),
+            free: Vec::new(),
+            batch: Vec::new(),
+            children: Vec::new(),
+            bounds_out: Vec::new(),
+            computed: 1,
+        };
+        let slot = bf.alloc();
+        bf.arena[..w].copy_from_slice(&tree.root);
+        bf.heap.push(ByBound { bound: b[0], node: BoundsTree::ROOT, slot });
+        bf
+    }
+
+    fn alloc(&mut self) -> u32 {
+        self.free.pop().unwrap_or_else(|| {
+            self.arena.resize(self.arena.len() + 2 * self.tree.h1, 0.0);
+            (self.arena.len() / (2 * self.tree.h1) - 1) as u32
+        })
+    }
+
+    /// The next leaf with its bound, or None once every remaining node's bound is below
+    /// `threshold` (a row can join a full top-k only with a similarity ≥ the k-th; ties at
+    /// the threshold are visited, since a smaller id wins them). The threshold may only
+    /// rise between calls.
+    pub fn next_leaf(&mut self, threshold: Option<f32>) -> Option<(NodeRef, f32)> {
+        let below = |b: f32| threshold.is_some_and(|th| b < th);
+        let w = 2 * self.tree.h1;
+        while let Some(top) = self.heap.pop() {
+            if below(top.bound) {
+                // Every node left has a bound ≤ this one.
+                self.heap.clear();
+                return None;
+            }
+            let n = self.tree.node(top.node);
+            if n.is_leaf {
+                self.free.push(top.slot);
+                return Some((n, top.bound));
+            }
+            self.batch.clear();
+            self.batch.push((top.node, top.slot));
+            while self.batch.len() < BATCH {
+                match self.heap.peek() {
+                    Some(next) if !below(next.bound) && !self.tree.node(next.node).is_leaf => {
+                        let next = self.heap.pop().expect("peeked");
+                        self.batch.push((next.node, next.slot));
+                    }
+                    _ => break,
+                }
+            }
+            self.children.clear();
+            for i in 0..self.batch.len() {
+                let (node, slot) = self.batch[i];
+                for c in self.tree.children(node) {
+                    let s = self.alloc();
+                    // Parent and child slots are distinct; split the arena to borrow both.
+                    let (ps, cs) = (slot as usize * w, s as usize * w);
+                    let (parent, out) = if ps < cs {
+                        let (a, b) = self.arena.split_at_mut(cs);
+                        (&a[ps..ps + w], &mut b[..w])
+                    } else {
+                        let (a, b) = self.arena.split_at_mut(ps);
+                        (&b[..w], &mut a[cs..cs + w])
+                    };
+                    self.tree.child_interval(c, parent, out);
+                    self.children.push((c, s));
+                }
+                self.free.push(slot);
+            }
+            let ivs: Vec<&[f32]> = self.children.iter().map(|&(_, s)| &self.arena[s as usize * w..(s as usize + 1) * w]).collect();
+            self.bounds_out.resize(ivs.len(), 0.0);
+            self.bounds.upper_bounds(&ivs, &mut self.bounds_out);
+            self.computed += ivs.len();
+            for (&(c, s), &bound) in self.children.iter().zip(&self.bounds_out) {
+                if below(bound) {
+                    self.free.push(s);
+                } else {
+                    self.heap.push(ByBound { bound, node: c, slot: s });
+                }
+            }
+        }
+        None
+    }
+
+    /// Node bounds computed so far.
+    pub fn bounds_computed(&self) -> usize {
+        self.computed
+    }
+}
+
+/// Every node's first-layer interval in f32 (per node `h1` lower ends, then `h1` upper).
+fn intervals(nodes: &[Node], rows: &[Embedding], order: &[u32], w: &MlpWeights, abs_w1v_t: &[f32], how: FirstLayer) -> Vec<f32> {
+    let h1 = w.h1;
+    let mut all = vec![0f32; nodes.len() * 2 * h1];
+    let zero = vec![0f32; h1];
+    let mut buf: Vec<Embedding> = Vec::new();
+    let mut proj: Vec<f32> = Vec::new();
+    let (mut lo, mut hi) = (vec![0f32; h1], vec![0f32; h1]);
+    // Children come after their parent, so a reverse sweep sees children first.
+    for k in (0..nodes.len()).rev() {
+        let node = nodes[k];
+        if node.child != 0 && how == FirstLayer::Hull {
+            // The hull of a union is the union of the hulls.
+            let (a, b) = (node.child as usize * 2 * h1, (node.child as usize + 1) * 2 * h1);
+            for u in 0..h1 {
+                lo[u] = all[a + u].min(all[b + u]);
+                hi[u] = all[a + h1 + u].max(all[b + h1 + u]);
+            }
+        } else {
+            buf.clear();
+            buf.extend(order[node.start as usize..node.end as usize].iter().map(|&i| rows[i as usize]));
+            lo.fill(f32::INFINITY);
+            hi.fill(f32::NEG_INFINITY);
+            if buf.is_empty() {
+                // Only an empty root: nothing to bound.
+            } else if how == FirstLayer::Hull {
+                proj.resize(buf.len() * h1, 0.0);
+                affine(crate::similarity::embeddings_as_f32(&buf), buf.len(), w.w1v_t, DIM, h1, &zero, &mut proj, false);
+                for p in proj.chunks_exact(h1) {
+                    for u in 0..h1 {
+                        lo[u] = lo[u].min(p[u]);
+                        hi[u] = hi[u].max(p[u]);
+                    }
+                }
+            } else {
+                // Every node gets the IBP of its own bounding box (looser than the union of
+                // its children's intervals: that is the textbook bound being compared).
+                let (blo, bhi) = bounding_box(&buf);
+                (lo, hi) = box_first_layer_with(w, abs_w1v_t, &blo, &bhi);
+            }
+        }
+        all[k * 2 * h1..k * 2 * h1 + h1].copy_from_slice(&lo);
+        all[k * 2 * h1 + h1..(k + 1) * 2 * h1].copy_from_slice(&hi);
+    }
+    if nodes[0].end == 0 {
+        // No rows: a zero interval, so the root's bound is finite (nothing is ever scored).
+        all[..2 * h1].fill(0.0);
+    }
+    all
+}
+
+/// A code's value on the grid of 255 steps over `[lo, hi]`: the ends exactly, and in
+/// between `lo + c · (hi − lo) / 255` in f32 (monotone in `c`). The one decoding, used by the
+/// build to choose codes and by the traversal.
+#[inline(always)]
+fn decode(c: u8, lo: f32, hi: f32) -> f32 {
+    // Selects, not branches, so the loops over units vectorise.
+    let v = lo + c as f32 * ((hi - lo) * (1.0 / 255.0));
+    let v = if c == 0 { lo } else { v };
+    if c == 255 {
+        hi
+    } else {
+        v
+    }
+}
+
+/// The post-ReLU interval `[max(lo + add_lo, 0), max(hi + add_hi, 0)]` as centre and
+/// radius, vectorised where the CPU allows (same bits either way).
+fn centre_radius(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], c: &mut [f32], r: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the feature was just detected.
+        return unsafe { centre_radius_avx2(lo, hi, add_lo, add_hi, c, r) };
+    }
+    centre_radius_portable(lo, hi, add_lo, add_hi, c, r)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn centre_radius_avx2(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], c: &mut [f32], r: &mut [f32]) {
+    centre_radius_portable(lo, hi, add_lo, add_hi, c, r)
+}
+
+#[inline(always)]
+fn centre_radius_portable(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], c: &mut [f32], r: &mut [f32]) {
+    let n = c.len();
+    let (lo, hi, add_lo, add_hi, r) = (&lo[..n], &hi[..n], &add_lo[..n], &add_hi[..n], &mut r[..n]);
+    for u in 0..n {
+        let la = (lo[u] + add_lo[u]).max(0.0);
+        let ua = (hi[u] + add_hi[u]).max(0.0);
+        c[u] = 0.5 * (la + ua);
+        r[u] = 0.5 * (ua - la);
+    }
+}
+
+/// `out[u] = decode(codes[u], lo[u], hi[u])`, vectorised where the CPU allows (the same
+/// IEEE operations either way, so the same bits).
+fn decode_all(codes: &[u8], lo: &[f32], hi: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the feature was just detected.
+        return unsafe { decode_all_avx2(codes, lo, hi, out) };
+    }
+    decode_all_portable(codes, lo, hi, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn decode_all_avx2(codes: &[u8], lo: &[f32], hi: &[f32], out: &mut [f32]) {
+    decode_all_portable(codes, lo, hi, out)
+}
+
+#[inline(always)]
+fn decode_all_portable(codes: &[u8], lo: &[f32], hi: &[f32], out: &mut [f32]) {
+    for (((o, &c), &l), &h) in out.iter_mut().zip(codes).zip(lo).zip(hi) {
+        *o = decode(c, l, h);
+    }
+}
+
+/// Codes for every node below the root (`iv`: f32 intervals per node, `2·h1` each,
+/// overwritten with the decoded ones, which the children's codes are relative to).
+fn encode(nodes: &[Node], h1: usize, iv: &mut [f32]) -> Vec<u8> {
+    let w = 2 * h1;
+    let mut codes = vec![0u8; nodes.len() * w];
+    let mut parent = vec![0f32; w];
+    // Parents come before their children.
+    for k in 0..nodes.len() {
+        if nodes[k].child == 0 {
+            continue;
+        }
+        parent.copy_from_slice(&iv[k * w..(k + 1) * w]);
+        for c in [nodes[k].child as usize, nodes[k].child as usize + 1] {
+            for u in 0..h1 {
+                let (plo, phi) = (parent[u], parent[h1 + u]);
+                // A child's interval lies inside its parent's (hulls exactly; box bounds up
+                // to rounding, and an enclosure intersected with the parent's is one too).
+                let (lo, hi) = (iv[c * w + u].max(plo), iv[c * w + h1 + u].min(phi));
+                let guess = |x: f32| if phi > plo { ((x as f64 - plo as f64) / (phi as f64 - plo as f64) * 255.0).clamp(0.0, 255.0) } else { 0.0 };
+                let mut cl = guess(lo).floor() as u8;
+                while cl > 0 && decode(cl, plo, phi) > lo {
+                    cl -= 1;
+                }
+                let mut ch = guess(hi).ceil() as u8;
+                while ch < 255 && decode(ch, plo, phi) < hi {
+                    ch += 1;
+                }
+                codes[c * w + u] = cl;
+                codes[c * w + h1 + u] = ch;
+                iv[c * w + u] = decode(cl, plo, phi);
+                iv[c * w + h1 + u] = decode(ch, plo, phi);
+            }
+        }
+    }
+    codes
+}
+
+/// The first-layer interval (`W1v · v` for `v` in the box, without `W1q · q + b1`) of an
+/// axis-aligned box, by the positive/negative-part (centre ± |W|·radius) formula.
+pub fn box_first_layer(mlp: &SimilarityMlp, lo: &Embedding, hi: &Embedding) -> (Vec<f32>, Vec<f32>) {
+    let w = mlp.weights();
+    let abs: Vec<f32> = w.w1v_t.iter().map(|x| x.abs()).collect();
+    box_first_layer_with(&w, &abs, &lo.0, &hi.0)
+}
+
+fn box_first_layer_with(w: &MlpWeights, abs_w1v_t: &[f32], lo: &[f32; DIM], hi: &[f32; DIM]) -> (Vec<f32>, Vec<f32>) {
+    let c: [f32; DIM] = std::array::from_fn(|d| 0.5 * (lo[d] + hi[d]));
+    // The radius is rounded up so [c − r, c + r] ⊇ [lo, hi] despite the rounding of c.
+    let r: [f32; DIM] = std::array::from_fn(|d| (hi[d] - c[d]).max(c[d] - lo[d]).next_up().max(0.0));
+    let zero = vec![0f32; w.h1];
+    let mut cw = vec![0f32; w.h1];
+    let mut rw = vec![0f32; w.h1];
+    affine(&c, 1, w.w1v_t, DIM, w.h1, &zero, &mut cw, false);
+    affine(&r, 1, abs_w1v_t, DIM, w.h1, &zero, &mut rw, false);
+    (cw.iter().zip(&rw).map(|(c, r)| c - r).collect(), cw.iter().zip(&rw).map(|(c, r)| c + r).collect())
+}
+
+/// A certified upper bound on `pq`'s similarity to every embedding in the box `[lo, hi]`.
+pub fn box_upper_bound(pq: &PreparedQuery, lo: &Embedding, hi: &Embedding) -> f32 {
+    let w = pq.mlp().weights();
+    let abs_w1v_t: Vec<f32> = w.w1v_t.iter().map(|x| x.abs()).collect();
+    let abs_w2_t: Vec<f32> = w.w2_t.iter().map(|x| x.abs()).collect();
+    let (l1, h1) = box_first_layer_with(&w, &abs_w1v_t, &lo.0, &hi.0);
+    let abs_max: [f32; DIM] = std::array::from_fn(|d| lo.0[d].abs().max(hi.0[d].abs()));
+    let base = pq.first_layer_base();
+    let slack = Slack::new(&w, &abs_w1v_t, &abs_w2_t, base, &abs_max, &h1);
+    let mut s = Scratch::default();
+    for u in 0..w.h1 {
+        let la = (l1[u] + base[u] - slack.s1[u]).max(0.0);
+        let ua = (h1[u] + base[u] + slack.s1[u]).max(0.0);
+        s.centre.push(0.5 * (la + ua));
+        s.radius.push(0.5 * (ua - la));
+    }
+    let mut out = [0f32];
+    propagate(&w, &abs_w2_t, &slack, 1, &mut s, &mut out);
+    out[0]
+}
+
+/// Per-layer widening for rounding (see the module notes), one vector per query.
+struct Slack {
+    s1: Vec<f32>,
+    s2: Vec<f32>,
+    s3: f64,
+    /// `max(w3, 0)` and `min(w3, 0)`: the last layer's halves (kept here, computed once).
+    w3_pos: Vec<f32>,
+    w3_neg: Vec<f32>,
+}
+
+impl Slack {
+    /// `abs_max`: per dimension the largest |v_d| of any row; `hi1`: the top of a first-layer
+    /// interval containing every row (the root's), giving the magnitudes of later layers.
+    fn new(w: &MlpWeights, abs_w1v_t: &[f32], abs_w2_t: &[f32], base: &[f32], abs_max: &[f32; DIM], hi1: &[f32]) -> Slack {
+        let (h1, h2) = (w.h1, w.h2);
+        let mut s1 = vec![0f32; h1];
+        let mut a = vec![0f64; h1];
+        for u in 0..h1 {
+            let mut mag = base[u].abs() as f64;
+            for d in 0..DIM {
+                mag += abs_w1v_t[d * h1 + u] as f64 * abs_max[d] as f64;
+            }
+            let s = SAFETY * gamma(DIM + 2) * mag;
+            s1[u] = s as f32;
+            // The largest post-ReLU activation any row can have.
+            a[u] = ((hi1[u] + base[u]) as f64 + s).max(0.0);
+        }
+        let mut s2 = vec![0f32; h2];
+        let mut b = vec![0f64; h2];
+        for v in 0..h2 {
+            let mut mag = w.b2[v].abs() as f64;
+            let mut hi = w.b2[v] as f64;
+            for u in 0..h1 {
+                mag += abs_w2_t[u * h2 + v] as f64 * a[u];
+                hi += (w.w2_t[u * h2 + v] as f64).max(0.0) * a[u];
+            }
+            let s = SAFETY * gamma(h1 + 2) * mag;
+            s2[v] = s as f32;
+            b[v] = (hi + s).max(0.0);
+        }
+        let mut mag3 = w.b3.abs() as f64;
+        for v in 0..h2 {
+            mag3 += w.w3[v].abs() as f64 * b[v];
+        }
+        // The bound's own f32 sum over h2 terms is covered by SAFETY (it is one more γ(h2)).
+        Slack { s1, s2, s3: SAFETY * gamma(h2 + 2) * mag3, w3_pos: w.w3.iter().map(|x| x.max(0.0)).collect(), w3_neg: w.w3.iter().map(|x| x.min(0.0)).collect() }
+    }
+}
+
+#[derive(Default)]
+struct Scratch {
+    centre: Vec<f32>,
+    radius: Vec<f32>,
+    centre2: Vec<f32>,
+    radius2: Vec<f32>,
+}
+
+/// IBP from widened post-ReLU first-layer intervals (`s.centre ± s.radius`, `n × h1`) to
+/// similarity upper bounds (`out[..n]`).
+fn propagate(w: &MlpWeights, abs_w2_t: &[f32], slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32]) {
+    let (h1, h2) = (w.h1, w.h2);
+    s.centre2.resize(n * h2, 0.0);
+    s.radius2.resize(n * h2, 0.0);
+    affine(&s.centre, n, w.w2_t, h1, h2, w.b2, &mut s.centre2, false);
+    // The radius starts at the layer's widening s2 instead of 0.
+    affine(&s.radius, n, abs_w2_t, h1, h2, &slack.s2, &mut s.radius2, false);
+    for i in 0..n {
+        let (c2, r2) = (&s.centre2[i * h2..(i + 1) * h2], &s.radius2[i * h2..(i + 1) * h2]);
+        // relu is monotone: the top of the interval where w3 > 0, the bottom where < 0.
+        let mut z = 0f32;
+        for v in 0..h2 {
+            z += slack.w3_pos[v] * (c2[v] + r2[v]).max(0.0) + slack.w3_neg[v] * (c2[v] - r2[v]).max(0.0);
+        }
+        out[i] = sigmoid_upper(z as f64 + w.b3 as f64 + slack.s3);
+    }
+}
+
+/// An f32 at least the kernel's f32 sigmoid of any logit ≤ `z`.
+fn sigmoid_upper(z: f64) -> f32 {
+    let s = (1.0 / (1.0 + (-z).exp())) * (1.0 + 1e-6);
+    let f = s as f32;
+    if (f as f64) < s {
+        f.next_up()
+    } else {
+        f
+    }
+}
+
+fn bounding_box(rows: &[Embedding]) -> ([f32; DIM], [f32; DIM]) {
+    let mut lo = [f32::INFINITY; DIM];
+    let mut hi = [f32::NEG_INFINITY; DIM];
+    for r in rows {
+        for d in 0..DIM {
+            lo[d] = lo[d].min(r.0[d]);
+            hi[d] = hi[d].max(r.0[d]);
+        }
+    }
+    (lo, hi)
+}
+
+/// `W1vᵀ W1v` (`DIM × DIM`): principal axes of `W1v · v` come from it (see [`principal_axis`]).
+fn gram(w: &MlpWeights) -> [[f64; DIM]; DIM] {
+    let mut g = [[0f64; DIM]; DIM];
+    for a in 0..DIM {
+        for b in 0..DIM {
+            g[a][b] = (0..w.h1).map(|u| w.w1v_t[a * w.h1 + u] as f64 * w.w1v_t[b * w.h1 + u] as f64).sum();
+        }
+    }
+    g
+}
+
+/// The direction `d` whose projection `d · v` spreads the node's rows most: the top
+/// principal axis of the embeddings, or with `metric = G = W1vᵀW1v` of `W1v · v` (if `y`
+/// is the top eigenvector of `Σ G`, `W1v y` is that of `W1v Σ W1vᵀ`, and
+/// `(W1v y) · (W1v v) = (G y) · v`). Power iteration on a sample of the rows.
+fn principal_axis(rows: &[Embedding], ids: &[u32], metric: Option<&[[f64; DIM]; DIM]>) -> [f32; DIM] {
+    const SAMPLE: usize = 512;
+    let step = (ids.len() / SAMPLE).max(1);
+    let sample: Vec<&[f32; DIM]> = ids.iter().step_by(step).map(|&i| &rows[i as usize].0).collect();
+    let mut mean = [0f64; DIM];
+    for v in &sample {
+        for d in 0..DIM {
+            mean[d] += v[d] as f64;
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= sample.len() as f64);
+    let mut cov = [[0f64; DIM]; DIM];
+    for v in &sample {
+        let x: [f64; DIM] = std::array::from_fn(|d| v[d] as f64 - mean[d]);
+        for a in 0..DIM {
+            for b in a..DIM {
+                cov[a][b] += x[a] * x[b];
+            }
+        }
+    }
+    for a in 0..DIM {
+        for b in 0..a {
+            cov[a][b] = cov[b][a];
+        }
+    }
+    let apply = |m: &[[f64; DIM]; DIM], x: &[f64; DIM]| -> [f64; DIM] { std::array::from_fn(|a| (0..DIM).map(|b| m[a][b] * x[b]).sum()) };
+    // Start from the widest axis, so the iteration never starts orthogonal to the answer in
+    // the common case, and is deterministic.
+    let widest = (0..DIM).max_by(|&a, &b| cov[a][a].total_cmp(&cov[b][b])).unwrap_or(0);
+    let mut y = [0f64; DIM];
+    y[widest] = 1.0;
+    for _ in 0..16 {
+        let gy = match metric {
+            Some(g) => apply(g, &y),
+            None => y,
+        };
+        let next = apply(&cov, &gy);
+        let norm = next.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if norm == 0.0 || !norm.is_finite() {
+            break;
+        }
+        y = next.map(|x| x / norm);
+    }
+    let d = match metric {
+        Some(g) => apply(g, &y),
+        None => y,
+    };
+    d.map(|x| x as f32)
+}
+
+fn dot(a: &[f32; DIM], b: &[f32; DIM]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Identifies the weights a tree's intervals belong to (FNV-1a over the bits).
+fn fingerprint(w: &MlpWeights) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for part in [w.w1v_t, w.w2_t, w.b2, w.w3, &[w.b3]] {
+        for x in part {
+            h = (h ^ x.to_bits() as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    h ^ (w.h1 as u64) << 32 ^ w.h2 as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::SplitMix64;
+    use crate::evaluator::synthetic::random_mlp;
+    use crate::similarity::tests::test_mlp;
+
+    fn random_embedding(r: &mut SplitMix64, scale: f64) -> Embedding {
+        Embedding(std::array::from_fn(|_| (r.normal() * scale) as f32))
+    }
+
+    fn score(pq: &PreparedQuery, v: &Embedding) -> f32 {
+        let mut o = [0f32];
+        pq.score_block(std::slice::from_ref(v), &mut o);
+        o[0]
+    }
+
+    #[test]
+    fn box_bound_is_an_upper_bound_for_points_inside() {
+        let mut r = SplitMix64(11);
+        for (mi, mlp) in [test_mlp(), random_mlp(1, 128, 64), random_mlp(2, 16, 8)].iter().enumerate() {
+            for trial in 0..60 {
+                let pq = mlp.prepare(&random_embedding(&mut r, 1.0));
+                let centre = random_embedding(&mut r, 1.0);
+                let width = [0.0, 1e-3, 0.1, 1.0][trial % 4];
+                let half: [f32; DIM] = std::array::from_fn(|_| (r.unit() * width) as f32);
+                let lo = Embedding(std::array::from_fn(|d| centre.0[d] - half[d]));
+                let hi = Embedding(std::array::from_fn(|d| centre.0[d] + half[d]));
+                let ub = box_upper_bound(&pq, &lo, &hi);
+                for p in 0..200 {
+                    let v = Embedding(std::array::from_fn(|d| match p {
+                        0 => lo.0[d],
+                        1 => hi.0[d],
+                        _ => lo.0[d] + (r.unit() as f32) * (hi.0[d] - lo.0[d]),
+                    }));
+                    let s = score(&pq, &v);
+                    assert!(s <= ub, "model {mi} trial {trial}: score {s} above bound {ub}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_point_box_bound_is_tight() {
+        let mlp = random_mlp(3, 128, 64);
+        let mut r = SplitMix64(12);
+        for _ in 0..50 {
+            let pq = mlp.prepare(&random_embedding(&mut r, 1.0));
+            let v = random_embedding(&mut r, 1.0);
+            let (s, ub) = (score(&pq, &v), box_upper_bound(&pq, &v, &v));
+            assert!(s <= ub && ub - s < 1e-3, "{s} vs {ub}");
+        }
+    }
+
+    fn rows(n: usize, seed: u64) -> Vec<Embedding> {
+        let mut r = SplitMix64(seed);
+        let centres: Vec<Embedding> = (0..8).map(|_| random_embedding(&mut r, 1.5)).collect();
+        (0..n)
+            .map(|_| {
+                let c = centres[r.below(8)];
+                Embedding(std::array::from_fn(|d| c.0[d] + (r.normal() * 0.3) as f32))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn tree_nodes_are_contiguous_and_bounds_hold_for_every_row() {
+        let data = rows(3000, 4);
+        let mlp = random_mlp(5, 128, 64);
+        for split in [Split::Embedding, Split::FirstLayer] {
+            for how in [FirstLayer::Hull, FirstLayer::Box] {
+                let (t, order) = BoundsTree::build(&data, &mlp, &TreeParams { leaf_size: 64, split, first_layer: how });
+                let mut seen = order.clone();
+                seen.sort();
+                assert_eq!(seen, (0..3000).collect::<Vec<u32>>(), "order is a permutation");
+                let stored: Vec<Embedding> = order.iter().map(|&i| data[i as usize]).collect();
+                let mut r = SplitMix64(6);
+                for _ in 0..5 {
+                    let pq = mlp.prepare(&random_embedding(&mut r, 1.0));
+                    let mut qb = t.query(&pq);
+                    let mut scores = vec![0f32; stored.len()];
+                    pq.score_block(&stored, &mut scores);
+                    for k in 0..t.node_count() as u32 {
+                        let n = t.node(k);
+                        if n.is_leaf {
+                            assert!(n.end - n.start <= 64 && n.end > n.start);
+                        } else {
+                            let [a, b] = t.children(k);
+                            assert_eq!((t.node(a).start, t.node(a).end, t.node(b).end), (n.start, t.node(b).start, n.end));
+                        }
+                        let ub = qb.upper_bound(k);
+                        let max = scores[n.start..n.end].iter().fold(f32::NEG_INFINITY, |m, s| m.max(*s));
+                        assert!(max <= ub, "{split:?}/{how:?} node {k}: {max} > {ub}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn best_first_visits_every_leaf_in_bound_order_without_a_threshold() {
+        let data = rows(3000, 13);
+        let mlp = random_mlp(14, 128, 64);
+        let (t, _) = BoundsTree::build(&data, &mlp, &TreeParams { leaf_size: 32, ..Default::default() });
+        let pq = mlp.prepare(&data[5]);
+        let mut bf = BestFirst::new(&t, &pq);
+        let mut qb = t.query(&pq);
+        let (mut last, mut rows, mut leaves) = (f32::INFINITY, 0, 0);
+        while let Some((leaf, bound)) = bf.next_leaf(None) {
+            assert!(bound <= last, "bounds come in decreasing order");
+            assert_eq!(bound.to_bits(), qb.upper_bound(leaf.index).to_bits(), "incremental decoding = decoding from the root");
+            last = bound;
+            rows += leaf.end - leaf.start;
+            leaves += 1;
+        }
+        assert_eq!(rows, 3000);
+        assert_eq!(bf.bounds_computed(), t.node_count());
+        assert_eq!(leaves, (t.node_count() + 1) / 2);
+        let mut bf = BestFirst::new(&t, &pq);
+        assert!(bf.next_leaf(Some(2.0)).is_none(), "nothing reaches a similarity of 2");
+    }
+
+    #[test]
+    fn hull_is_at_least_as_tight_as_the_box() {
+        let data = rows(2000, 7);
+        let mlp = random_mlp(8, 128, 64);
+        let p = |how| TreeParams { leaf_size: 64, split: Split::Embedding, first_layer: how };
+        let (hull, _) = BoundsTree::build(&data, &mlp, &p(FirstLayer::Hull));
+        let (boxed, _) = BoundsTree::build(&data, &mlp, &p(FirstLayer::Box));
+        let pq = mlp.prepare(&data[0]);
+        let (mut a, mut b) = (hull.query(&pq), boxed.query(&pq));
+        for k in 0..hull.node_count() as u32 {
+            assert!(a.upper_bound(k) <= b.upper_bound(k));
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "another similarity model")]
+    fn refuses_a_query_for_another_model() {
+        let data = rows(100, 9);
+        let (t, _) = BoundsTree::build(&data, &random_mlp(1, 16, 8), &TreeParams::default());
+        let other = random_mlp(2, 16, 8);
+        let pq = other.prepare(&data[0]);
+        let _ = t.query(&pq);
+    }
+
+    #[test]
+    fn tiny_trees() {
+        let mlp = test_mlp();
+        let (t, order) = BoundsTree::build(&[], &mlp, &TreeParams::default());
+        assert!(t.is_empty() && order.is_empty() && t.node(0).is_leaf);
+        let one = [Embedding([0.25; DIM])];
+        let (t, _) = BoundsTree::build(&one, &mlp, &TreeParams { leaf_size: 1, ..Default::default() });
+        let pq = mlp.prepare(&one[0]);
+        assert!(score(&pq, &one[0]) <= t.query(&pq).upper_bound(0));
+        let same = vec![Embedding([0.25; DIM]); 500];
+        let (t, _) = BoundsTree::build(&same, &mlp, &TreeParams { leaf_size: 16, ..Default::default() });
+        assert!(t.node_count() > 1, "equal rows still split (median by index)");
+    }
+}

@@ -1,0 +1,892 @@
+//! The query evaluators (paper: Query Evaluation): which rows to score, in which order,
+//! for a top-k query under the learned similarity.
+//!
+//! * [`brute_force`]: every row in storage order, in blocks — the fastest way to score all.
+//! * [`LinearScan`]: every row in a random order, anytime — the paper's naive baseline.
+//! * [`Algorithm1`]: the paper's evaluator — random sampling, then expanding the ε-graph
+//!   neighbours of the top k while they enter it, then sampling again — anytime.
+//! * [`Index::bounded`]: exact with pruning — visits the [`BoundsTree`] best upper bound
+//!   first and skips every node whose certified bound is below the current k-th score.
+//!
+//! All of them score with [`PreparedQuery::score_block`], whose result for a row does not
+//! depend on the block it is in, so every complete evaluator returns exactly (bit for bit)
+//! what [`brute_force`] returns. Ties in similarity go to the smaller id, as in [`TopK`].
+//!
+//! An [`Index`] holds the rows in the tree's storage order (leaves contiguous) with their
+//! ids, the graph and the tree, and the similarity model the tree's bounds were built for.
+
+use crate::bounds::{BestFirst, BoundsTree, TreeParams};
+use crate::embedding::Embedding;
+use crate::error::{Error, Result};
+use crate::graph::{EpsilonGraph, GraphParams, SplitMix64};
+use crate::similarity::{PreparedQuery, SimilarityMlp};
+use crate::topk::{Scored, TopK};
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+/// Rows scored per call of the kernel when the evaluator is free to choose.
+pub const BLOCK: usize = 256;
+
+/// The exact top-k by scoring every row, best first.
+pub fn brute_force(pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], k: usize) -> Vec<Scored> {
+    assert_eq!(ids.len(), rows.len());
+    let mut top = TopK::new(k);
+    let mut scores = [0f32; BLOCK];
+    for (c, chunk) in rows.chunks(BLOCK).enumerate() {
+        pq.score_block(chunk, &mut scores);
+        for (i, s) in scores[..chunk.len()].iter().enumerate() {
+            top.offer(ids[c * BLOCK + i], *s);
+        }
+    }
+    top.into_sorted()
+}
+
+/// The paper's NARD numerator and denominator terms: `d = Σ_{v ∈ S} (1 − δ(q, v))`.
+pub fn residual_distance(top: &[Scored]) -> f64 {
+    top.iter().map(|s| 1.0 - s.similarity as f64).sum()
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct IndexParams {
+    pub graph: GraphParams,
+    pub tree: TreeParams,
+}
+
+/// Everything the evaluators need over one set of rows (see the module notes).
+pub struct Index {
+    mlp: SimilarityMlp,
+    ids: Vec<i64>,
+    rows: Vec<Embedding>,
+    graph: EpsilonGraph,
+    tree: BoundsTree,
+}
+
+/// Heap bytes of an index, by part.
+#[derive(Clone, Copy, Debug)]
+pub struct IndexBytes {
+    pub embeddings: usize,
+    pub ids: usize,
+    pub graph: usize,
+    pub tree: usize,
+}
+
+impl Index {
+    /// Orders the rows for the tree, then builds the graph over them (row ids are storage
+    /// positions inside the index; results carry `ids`).
+    pub fn build(ids: Vec<i64>, rows: Vec<Embedding>, mlp: SimilarityMlp, p: &IndexParams) -> Result<Index> {
+        check_rows(&ids, &rows)?;
+        let (tree, order) = BoundsTree::build(&rows, &mlp, &p.tree);
+        let (ids, rows) = reorder(&order, ids, rows);
+        let graph = EpsilonGraph::build(&rows, &p.graph);
+        Index::from_parts(mlp, ids, rows, graph, tree)
+    }
+
+    /// Assembles an index from parts built separately; `rows` must already be in the tree's
+    /// storage order (see [`reorder`]) and the tree built for `mlp`.
+    pub fn from_parts(mlp: SimilarityMlp, ids: Vec<i64>, rows: Vec<Embedding>, graph: EpsilonGraph, tree: BoundsTree) -> Result<Index> {
+        check_rows(&ids, &rows)?;
+        if graph.len() != rows.len() || tree.len() != rows.len() {
+            return Err(Error::InvalidEmbedding(format!("index parts disagree: {} rows, graph over {}, tree over {}", rows.len(), graph.len(), tree.len())));
+        }
+        if !tree.built_for(&mlp) {
+            return Err(Error::Model("the bounds tree was built for another similarity model".into()));
+        }
+        Ok(Index { mlp, ids, rows, graph, tree })
+    }
+
+    pub fn prepare(&self, q: &Embedding) -> PreparedQuery<'_> {
+        self.mlp.prepare(q)
+    }
+
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    /// Rows in storage order, and their ids.
+    pub fn rows(&self) -> &[Embedding] {
+        &self.rows
+    }
+
+    pub fn ids(&self) -> &[i64] {
+        &self.ids
+    }
+
+    pub fn graph(&self) -> &EpsilonGraph {
+        &self.graph
+    }
+
+    pub fn tree(&self) -> &BoundsTree {
+        &self.tree
+    }
+
+    pub fn bytes(&self) -> IndexBytes {
+        IndexBytes { embeddings: self.rows.len() * crate::embedding::BYTES, ids: 8 * self.ids.len(), graph: self.graph.bytes(), tree: self.tree.bytes() }
+    }
+
+    pub fn brute_force(&self, pq: &PreparedQuery, k: usize) -> Vec<Scored> {
+        brute_force(pq, &self.ids, &self.rows, k)
+    }
+
+    pub fn algorithm1<'a>(&'a self, pq: &'a PreparedQuery<'a>, k: usize, p: &Algorithm1Params) -> Algorithm1<'a> {
+        Algorithm1::new(self, pq, k, p)
+    }
+
+    pub fn linear_scan<'a>(&'a self, pq: &'a PreparedQuery<'a>, k: usize, seed: u64) -> LinearScan<'a> {
+        LinearScan::new(self, pq, k, seed)
+    }
+
+    /// Top-k with exact pruning (see [`BoundsTree`]): exact (equal to [`brute_force`]) unless
+    /// `max_evaluations` stops it first, which `stats.complete` reports.
+    pub fn bounded(&self, pq: &PreparedQuery, k: usize, max_evaluations: Option<usize>) -> (Vec<Scored>, BoundedStats) {
+        let mut stats = BoundedStats { complete: true, ..Default::default() };
+        if k == 0 || self.is_empty() {
+            return (Vec::new(), stats);
+        }
+        let budget = max_evaluations.unwrap_or(usize::MAX);
+        let mut top = TopK::new(k);
+        let mut leaves = BestFirst::new(&self.tree, pq);
+        let mut scores = vec![0f32; BLOCK];
+        while let Some((leaf, _bound)) = leaves.next_leaf(top.threshold()) {
+            let rows = &self.rows[leaf.start..leaf.end];
+            if stats.evaluated + rows.len() > budget {
+                stats.complete = false;
+                break;
+            }
+            if scores.len() < rows.len() {
+                scores.resize(rows.len(), 0.0);
+            }
+            pq.score_block(rows, &mut scores);
+            for (i, s) in scores[..rows.len()].iter().enumerate() {
+                top.offer(self.ids[leaf.start + i], *s);
+            }
+            stats.evaluated += rows.len();
+            stats.leaves += 1;
+        }
+        stats.bounds = leaves.bounds_computed();
+        (top.into_sorted(), stats)
+    }
+}
+
+fn check_rows(ids: &[i64], rows: &[Embedding]) -> Result<()> {
+    if ids.len() != rows.len() {
+        return Err(Error::InvalidEmbedding(format!("{} ids for {} embeddings", ids.len(), rows.len())));
+    }
+    if rows.len() >= u32::MAX as usize {
+        return Err(Error::InvalidEmbedding(format!("{} rows: at most {} fit one index", rows.len(), u32::MAX - 1)));
+    }
+    if let Some(i) = rows.iter().position(|r| r.0.iter().any(|x| !x.is_finite())) {
+        return Err(Error::InvalidEmbedding(format!("row {} (id {}) has a NaN or infinite value", i, ids[i])));
+    }
+    Ok(())
+}
+
+/// Puts ids and rows in storage order: position `p` gets input `order[p]`.
+pub fn reorder(order: &[u32], ids: Vec<i64>, rows: Vec<Embedding>) -> (Vec<i64>, Vec<Embedding>) {
+    (order.iter().map(|&i| ids[i as usize]).collect(), order.iter().map(|&i| rows[i as usize]).collect())
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BoundedStats {
+    /// Rows scored.
+    pub evaluated: usize,
+    /// Leaves scored.
+    pub leaves: usize,
+    /// Node bounds computed.
+    pub bounds: usize,
+    /// Whether the answer is certified exact (false only when `max_evaluations` stopped it).
+    pub complete: bool,
+}
+
+/// An evaluator that can stop at any time with its best answer so far.
+pub trait Anytime {
+    /// Scores up to `budget` more rows; returns how many it scored (0 once complete).
+    fn advance(&mut self, budget: usize) -> usize;
+    /// Rows scored so far.
+    fn evaluated(&self) -> usize;
+    /// Whether every row has been scored (the answer is then exact).
+    fn is_complete(&self) -> bool;
+    /// The current top-k, best first.
+    fn top_k(&self) -> Vec<Scored>;
+
+    /// Runs to completion, or until `max_evaluations` rows are scored.
+    fn run(&mut self, max_evaluations: Option<usize>) -> Vec<Scored> {
+        let mut left = max_evaluations.unwrap_or(usize::MAX).saturating_sub(self.evaluated());
+        while left > 0 && !self.is_complete() {
+            let did = self.advance(left.min(1 << 20));
+            if did == 0 {
+                break;
+            }
+            left -= did;
+        }
+        self.top_k()
+    }
+}
+
+/// The current top k with membership: the paper's `K`, which Algorithm 1 also needs to know
+/// what an entry pushed out. Same order as [`TopK`] (tested).
+struct KSet {
+    k: usize,
+    heap: BinaryHeap<Worst>,
+}
+
+#[derive(Clone, Copy)]
+struct Entry {
+    similarity: f32,
+    id: i64,
+    slot: u32,
+}
+
+impl Entry {
+    /// Better: higher similarity, then smaller id (as [`TopK`]).
+    fn order(&self, o: &Entry) -> Ordering {
+        o.similarity.total_cmp(&self.similarity).then(self.id.cmp(&o.id))
+    }
+}
+
+/// Heap order with the worst entry on top.
+struct Worst(Entry);
+impl PartialEq for Worst {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp(o) == Ordering::Equal
+    }
+}
+impl Eq for Worst {}
+impl Ord for Worst {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.0.order(&o.0)
+    }
+}
+impl PartialOrd for Worst {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+enum Offer {
+    Rejected,
+    Entered { evicted: Option<u32> },
+}
+
+impl KSet {
+    fn new(k: usize) -> Self {
+        KSet { k, heap: BinaryHeap::with_capacity(k.min(1 << 16) + 1) }
+    }
+
+    fn offer(&mut self, e: Entry) -> Offer {
+        if self.k == 0 {
+            return Offer::Rejected;
+        }
+        if self.heap.len() < self.k {
+            self.heap.push(Worst(e));
+            return Offer::Entered { evicted: None };
+        }
+        let mut worst = self.heap.peek_mut().expect("full and k > 0");
+        if e.order(&worst.0) != Ordering::Less {
+            return Offer::Rejected;
+        }
+        let evicted = worst.0.slot;
+        *worst = Worst(e);
+        Offer::Entered { evicted: Some(evicted) }
+    }
+
+    fn sorted(&self) -> Vec<Scored> {
+        let mut v: Vec<Entry> = self.heap.iter().map(|w| w.0).collect();
+        v.sort_by(|a, b| a.order(b));
+        v.into_iter().map(|e| Scored { id: e.id, similarity: e.similarity }).collect()
+    }
+}
+
+/// Every position in `0..n` once, in an order fixed by the seed, without storing it: a
+/// keyed bijection on `b`-bit integers (`2^b ≥ n`; odd multiplies, xor-shifts and adds
+/// modulo `2^b` are each invertible), skipping values `≥ n` (cycle walking, < 2× overhead).
+#[derive(Clone, Debug)]
+pub struct RandomOrder {
+    n: u64,
+    bits: u32,
+    mask: u64,
+    keys: [u64; 6],
+    next: u64,
+}
+
+impl RandomOrder {
+    pub fn new(n: usize, seed: u64) -> Self {
+        let bits = (64 - (n.max(2) as u64 - 1).leading_zeros()).max(1);
+        let mut r = SplitMix64(seed);
+        let keys = std::array::from_fn(|i| if i % 2 == 0 { r.next_u64() | 1 } else { r.next_u64() });
+        RandomOrder { n: n as u64, bits, mask: if bits == 64 { u64::MAX } else { (1 << bits) - 1 }, keys, next: 0 }
+    }
+
+    fn permute(&self, mut x: u64) -> u64 {
+        let half = self.bits.div_ceil(2);
+        for r in 0..3 {
+            x = x.wrapping_mul(self.keys[2 * r]).wrapping_add(self.keys[2 * r + 1]) & self.mask;
+            x ^= x >> half;
+        }
+        x
+    }
+}
+
+impl Iterator for RandomOrder {
+    type Item = u32;
+    fn next(&mut self) -> Option<u32> {
+        while self.next <= self.mask {
+            let x = self.permute(self.next);
+            self.next += 1;
+            if x < self.n {
+                return Some(x as u32);
+            }
+        }
+        None
+    }
+}
+
+/// The paper's naive evaluator: every row once, in a random order, anytime.
+pub struct LinearScan<'a> {
+    index: &'a Index,
+    pq: &'a PreparedQuery<'a>,
+    top: KSet,
+    order: RandomOrder,
+    evaluated: usize,
+    rows: Vec<Embedding>,
+    slots: Vec<u32>,
+    scores: Vec<f32>,
+}
+
+impl<'a> LinearScan<'a> {
+    pub fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, seed: u64) -> Self {
+        LinearScan { index, pq, top: KSet::new(k), order: RandomOrder::new(index.len(), seed), evaluated: 0, rows: Vec::new(), slots: Vec::new(), scores: vec![0.0; BLOCK] }
+    }
+}
+
+impl Anytime for LinearScan<'_> {
+    fn advance(&mut self, budget: usize) -> usize {
+        let mut done = 0;
+        while done < budget {
+            self.slots.clear();
+            self.slots.extend((&mut self.order).take((budget - done).min(BLOCK)));
+            if self.slots.is_empty() {
+                break;
+            }
+            self.rows.clear();
+            self.rows.extend(self.slots.iter().map(|&s| self.index.rows[s as usize]));
+            self.pq.score_block(&self.rows, &mut self.scores);
+            for (i, &slot) in self.slots.iter().enumerate() {
+                self.top.offer(Entry { similarity: self.scores[i], id: self.index.ids[slot as usize], slot });
+            }
+            done += self.slots.len();
+        }
+        self.evaluated += done;
+        done
+    }
+
+    fn evaluated(&self) -> usize {
+        self.evaluated
+    }
+
+    fn is_complete(&self) -> bool {
+        self.evaluated == self.index.len()
+    }
+
+    fn top_k(&self) -> Vec<Scored> {
+        self.top.sorted()
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Algorithm1Params {
+    /// t: random samples per sampling period (lines 5–9).
+    pub sample_period: usize,
+    pub seed: u64,
+}
+
+impl Default for Algorithm1Params {
+    fn default() -> Self {
+        Algorithm1Params { sample_period: 1024, seed: 0x5eed }
+    }
+}
+
+/// A row's place in Algorithm 1: not yet scored, in `K`, or in `E` (scored, not in `K`).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum State {
+    Unseen,
+    InK,
+    InE,
+}
+
+/// A member of `K` that may still have unexpanded neighbours, best first; `cursor` is how
+/// far its neighbour list (nearest first) has been walked.
+struct Frontier {
+    e: Entry,
+    cursor: u8,
+}
+impl PartialEq for Frontier {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp(o) == Ordering::Equal
+    }
+}
+impl Eq for Frontier {}
+impl Ord for Frontier {
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.e.order(&self.e)
+    }
+}
+impl PartialOrd for Frontier {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+/// The paper's Algorithm 1 (Laser2Vec Query Evaluator), anytime.
+///
+/// ```text
+///  3  K ← ∅; E ← ∅                               K: the top k so far; E: scored, not in K
+///  5  for t iterations: v ← getNewRandNode; K ← K ∪ (v, s(v))
+/// 10  E ← E ∪ notTopK(K); K ← topK(K)
+/// 12  while some v_i ∈ K has an unexpanded neighbour:
+/// 13      v_j ← getUnexpandedNeighbor(v_i); s ← s(v_j)
+/// 15      if s > minVal(K): K ← K ∪ (v_j, s) minus its minimum, which joins E
+/// 21  if G ∖ (K ∪ E) ≠ ∅: go to 5
+/// ```
+///
+/// Readings of the pseudo-code, where it is silent:
+/// * "unexpanded neighbour" of `v_i`: a graph neighbour not yet scored (not in K ∪ E);
+///   neighbours are taken nearest first.
+/// * Line 12 picks the **best-scoring** `v_i` in K that has one ("the neighbors of
+///   top-scoring nodes are immediately evaluated"), re-chosen after every evaluation, so a
+///   neighbour that enters K above `v_i` is expanded next (greedy, depth first).
+/// * A neighbour that does not enter K joins E (else line 21 would sample it again).
+/// * `getNewRandNode` is uniform over the unscored rows; a sampling period ends early if
+///   none is left. "s > minVal(K)" uses [`TopK`]'s order (ties: the smaller id is better),
+///   and any row enters while K holds fewer than k.
+/// * Lines 5–9 score their t rows as one block (the rows are chosen before any is scored,
+///   so this is the same algorithm, only faster).
+pub struct Algorithm1<'a> {
+    index: &'a Index,
+    pq: &'a PreparedQuery<'a>,
+    t: usize,
+    kset: KSet,
+    state: Vec<State>,
+    order: RandomOrder,
+    frontier: BinaryHeap<Frontier>,
+    /// Rows still to draw in the current sampling period; 0 while expanding.
+    sampling_left: usize,
+    evaluated: usize,
+    /// Rows scored by expansion (lines 12–20) rather than sampling.
+    pub expanded: usize,
+    rows: Vec<Embedding>,
+    slots: Vec<u32>,
+    scores: Vec<f32>,
+}
+
+impl<'a> Algorithm1<'a> {
+    pub fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, p: &Algorithm1Params) -> Self {
+        let t = p.sample_period.max(1);
+        Algorithm1 {
+            index,
+            pq,
+            t,
+            kset: KSet::new(k),
+            state: vec![State::Unseen; index.len()],
+            order: RandomOrder::new(index.len(), p.seed),
+            frontier: BinaryHeap::new(),
+            sampling_left: t,
+            evaluated: 0,
+            expanded: 0,
+            rows: Vec::new(),
+            slots: Vec::new(),
+            scores: vec![0.0; BLOCK],
+        }
+    }
+
+    /// Records a scored row in K or E; a row entering K joins the frontier.
+    fn record(&mut self, slot: u32, similarity: f32) {
+        let e = Entry { similarity, id: self.index.ids[slot as usize], slot };
+        self.evaluated += 1;
+        match self.kset.offer(e) {
+            Offer::Rejected => self.state[slot as usize] = State::InE,
+            Offer::Entered { evicted } => {
+                self.state[slot as usize] = State::InK;
+                if let Some(x) = evicted {
+                    self.state[x as usize] = State::InE;
+                }
+                if !self.index.graph.neighbours(slot as usize).is_empty() {
+                    self.frontier.push(Frontier { e, cursor: 0 });
+                }
+            }
+        }
+    }
+
+    /// Lines 12–13: the nearest unscored neighbour of the best member of K that has one.
+    fn next_expansion(&mut self) -> Option<u32> {
+        while let Some(mut top) = self.frontier.peek_mut() {
+            let slot = top.e.slot as usize;
+            if self.state[slot] != State::InK {
+                std::collections::binary_heap::PeekMut::pop(top);
+                continue;
+            }
+            let nb = self.index.graph.neighbours(slot);
+            let mut c = top.cursor as usize;
+            while c < nb.len() && self.state[nb[c] as usize] != State::Unseen {
+                c += 1;
+            }
+            if c == nb.len() {
+                std::collections::binary_heap::PeekMut::pop(top);
+                continue;
+            }
+            // The order key (similarity, id) is unchanged, so the heap stays valid.
+            top.cursor = (c + 1) as u8;
+            return Some(nb[c]);
+        }
+        None
+    }
+}
+
+impl Anytime for Algorithm1<'_> {
+    fn advance(&mut self, budget: usize) -> usize {
+        let start = self.evaluated;
+        let n = self.index.len();
+        while self.evaluated - start < budget && self.evaluated < n {
+            if self.sampling_left > 0 {
+                // Lines 5–9, in blocks.
+                let want = self.sampling_left.min(budget - (self.evaluated - start)).min(BLOCK);
+                self.slots.clear();
+                while self.slots.len() < want {
+                    match self.order.next() {
+                        Some(s) if self.state[s as usize] == State::Unseen => self.slots.push(s),
+                        Some(_) => continue,
+                        None => break,
+                    }
+                }
+                if self.slots.is_empty() {
+                    self.sampling_left = 0;
+                    continue;
+                }
+                self.rows.clear();
+                self.rows.extend(self.slots.iter().map(|&s| self.index.rows[s as usize]));
+                self.pq.score_block(&self.rows, &mut self.scores);
+                for i in 0..self.slots.len() {
+                    self.record(self.slots[i], self.scores[i]);
+                }
+                self.sampling_left -= self.slots.len();
+            } else if let Some(j) = self.next_expansion() {
+                // Lines 12–20.
+                let mut s = [0f32];
+                self.pq.score_block(std::slice::from_ref(&self.index.rows[j as usize]), &mut s);
+                self.record(j, s[0]);
+                self.expanded += 1;
+            } else {
+                // Line 21: go back to sampling.
+                self.sampling_left = self.t;
+            }
+        }
+        self.evaluated - start
+    }
+
+    fn evaluated(&self) -> usize {
+        self.evaluated
+    }
+
+    fn is_complete(&self) -> bool {
+        self.evaluated == self.index.len()
+    }
+
+    fn top_k(&self) -> Vec<Scored> {
+        self.kset.sorted()
+    }
+}
+
+/// Synthetic embeddings shaped like a robot's log, for tests and benchmarks when no real
+/// embeddings are at hand: runs of a robot walking (smooth heading, bouncing off walls) in
+/// one of a few environments, its pose `(x, y, cos θ, sin θ)` mapped into ℝ³² by a smooth
+/// random map per environment (random Fourier features), plus a little noise. So nearby
+/// poses give nearby embeddings, runs revisit places, and the data lie near 3-d manifolds,
+/// as a VAE's means of consecutive scans do — the local continuity Algorithm 1 relies on.
+pub mod synthetic {
+    use crate::embedding::{Embedding, DIM};
+    use crate::graph::SplitMix64;
+    use crate::similarity::{SimilarityMlp, FORMAT};
+
+    fn mlp(layers: [(Vec<Vec<f32>>, Vec<f32>); 3]) -> SimilarityMlp {
+        let layers: Vec<serde_json::Value> = layers.into_iter().map(|(w, b)| serde_json::json!({"weight": w, "bias": b})).collect();
+        let j = serde_json::json!({"format": FORMAT, "embedding_dim": DIM, "layers": layers});
+        SimilarityMlp::from_json(j.to_string().as_bytes()).expect("well-formed")
+    }
+
+    /// A random similarity network of the given hidden sizes (the real one is 128, 64),
+    /// He-initialised: the shape and cost of the trained model, none of its structure.
+    pub fn random_mlp(seed: u64, h1: usize, h2: usize) -> SimilarityMlp {
+        let mut r = SplitMix64(seed);
+        let mut w = |o: usize, i: usize| -> Vec<Vec<f32>> { (0..o).map(|_| (0..i).map(|_| (r.normal() * (2.0 / i as f64).sqrt()) as f32).collect()).collect() };
+        let (l1, l2, l3) = (w(h1, 2 * DIM), w(h2, h1), w(1, h2));
+        let mut r = SplitMix64(seed ^ 0x77);
+        let mut b = |n: usize| -> Vec<f32> { (0..n).map(|_| (r.normal() * 0.1) as f32).collect() };
+        let (b1, b2, b3) = (b(h1), b(h2), b(1));
+        mlp([(l1, b1), (l2, b2), (l3, b3)])
+    }
+
+    /// A similarity-shaped network of the real shape (64 → 128 → 64 → 1): 64 random
+    /// directions `a_u`, each through a ReLU pair giving `|a_u · (v − q)|`, summed, so
+    /// `s = sigmoid(2 − Σ_u |a_u · (v − q)| / 16)` ≈ `sigmoid(2 − ‖v − q‖)`: falls with
+    /// distance, as a trained model's score roughly does.
+    pub fn distance_mlp(seed: u64) -> SimilarityMlp {
+        let mut r = SplitMix64(seed);
+        let dirs: Vec<Vec<f32>> = (0..64).map(|_| (0..DIM).map(|_| (r.normal() * 0.3) as f32).collect()).collect();
+        let mut l1 = Vec::new();
+        for a in &dirs {
+            for sign in [1f32, -1.0] {
+                let mut row: Vec<f32> = a.iter().map(|x| -sign * x).collect(); // the q half
+                row.extend(a.iter().map(|x| sign * x)); // the v half
+                l1.push(row);
+            }
+        }
+        // Second layer: unit o adds the ReLU pair of direction o, giving |a_o · (v − q)|.
+        let l2: Vec<Vec<f32>> = (0..64).map(|o| (0..128).map(|i| if i / 2 % 64 == o { 1.0 } else { 0.0 }).collect()).collect();
+        mlp([(l1, vec![0.0; 128]), (l2, vec![0.0; 64]), (vec![vec![-1.0 / 16.0; 64]], vec![2.0])])
+    }
+
+    const ENVIRONMENTS: usize = 8;
+    const FEATURES: usize = 48;
+    const RUN: usize = 2000;
+    const ROOM_M: f64 = 10.0;
+    const STEP_M: f64 = 0.05;
+
+    pub fn robot_log(n: usize, seed: u64) -> Vec<Embedding> {
+        let mut r = SplitMix64(seed);
+        // Per environment: frequencies ω (FEATURES × 4), phases, and mixing weights (DIM × FEATURES).
+        let envs: Vec<(Vec<[f64; 4]>, Vec<f64>, Vec<f64>)> = (0..ENVIRONMENTS)
+            .map(|_| {
+                let omega = (0..FEATURES).map(|_| std::array::from_fn(|_| r.normal() * 0.8)).collect();
+                let phase = (0..FEATURES).map(|_| r.unit() * std::f64::consts::TAU).collect();
+                // Scaled so each dimension has unit variance, like a VAE's means.
+                let mix = (0..DIM * FEATURES).map(|_| r.normal() * (2.0 / FEATURES as f64).sqrt()).collect();
+                (omega, phase, mix)
+            })
+            .collect();
+        let mut out = Vec::with_capacity(n);
+        while out.len() < n {
+            let (omega, phase, mix) = &envs[r.below(ENVIRONMENTS)];
+            let (mut x, mut y, mut h) = (r.unit() * ROOM_M, r.unit() * ROOM_M, r.unit() * std::f64::consts::TAU);
+            for _ in 0..RUN.min(n - out.len()) {
+                h += r.normal() * 0.08;
+                x += STEP_M * h.cos();
+                y += STEP_M * h.sin();
+                if !(0.0..=ROOM_M).contains(&x) || !(0.0..=ROOM_M).contains(&y) {
+                    x = x.clamp(0.0, ROOM_M);
+                    y = y.clamp(0.0, ROOM_M);
+                    h += std::f64::consts::PI;
+                }
+                let pose = [0.35 * x, 0.35 * y, h.cos(), h.sin()];
+                let f: Vec<f64> = (0..FEATURES).map(|j| (omega[j].iter().zip(&pose).map(|(a, b)| a * b).sum::<f64>() + phase[j]).sin()).collect();
+                out.push(Embedding(std::array::from_fn(|d| {
+                    let v: f64 = (0..FEATURES).map(|j| mix[d * FEATURES + j] * f[j]).sum();
+                    (v + r.normal() * 0.03) as f32
+                })));
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+        use crate::bounds::{FirstLayer, Split};
+    use crate::embedding::DIM;
+    use crate::similarity::tests::test_mlp;
+
+    fn clustered(n: usize, seed: u64) -> Vec<Embedding> {
+        let mut r = SplitMix64(seed);
+        let centres: Vec<[f32; DIM]> = (0..12).map(|_| std::array::from_fn(|_| r.normal() as f32 * 1.5)).collect();
+        (0..n)
+            .map(|_| {
+                let c = centres[r.below(centres.len())];
+                Embedding(std::array::from_fn(|d| c[d] + r.normal() as f32 * 0.3))
+            })
+            .collect()
+    }
+
+    fn params(leaf: usize) -> IndexParams {
+        IndexParams { graph: GraphParams { max_degree: 8, ..Default::default() }, tree: TreeParams { leaf_size: leaf, ..Default::default() } }
+    }
+
+    fn index(rows: Vec<Embedding>, mlp: SimilarityMlp, leaf: usize) -> Index {
+        // Ids deliberately not in row order, with gaps, so id ties and reordering are tested.
+        let ids: Vec<i64> = (0..rows.len() as i64).map(|i| (i * 7919) % 100_003 - 50_000).collect();
+        Index::build(ids, rows, mlp, &params(leaf)).unwrap()
+    }
+
+    fn bits(v: &[Scored]) -> Vec<(i64, u32)> {
+        v.iter().map(|s| (s.id, s.similarity.to_bits())).collect()
+    }
+
+    #[test]
+    fn kset_agrees_with_topk() {
+        let mut r = SplitMix64(1);
+        for k in [0usize, 1, 3, 10] {
+            let mut a = KSet::new(k);
+            let mut b = TopK::new(k);
+            for slot in 0..300u32 {
+                // Coarse scores so that ties are frequent.
+                let s = (r.below(20) as f32) / 20.0;
+                let id = r.below(50) as i64;
+                a.offer(Entry { similarity: s, id, slot });
+                b.offer(id, s);
+            }
+            assert_eq!(bits(&a.sorted()), bits(&b.into_sorted()));
+        }
+    }
+
+    #[test]
+    fn random_order_is_a_permutation() {
+        for n in [0usize, 1, 2, 3, 17, 1000, 4097] {
+            let mut v: Vec<u32> = RandomOrder::new(n, 9).collect();
+            let first: Vec<u32> = v.iter().take(10).copied().collect();
+            v.sort();
+            assert_eq!(v, (0..n as u32).collect::<Vec<_>>(), "n={n}");
+            if n >= 1000 {
+                assert_ne!(first, (0..10).collect::<Vec<u32>>(), "not the identity");
+                let again: Vec<u32> = RandomOrder::new(n, 9).take(10).collect();
+                assert_eq!(first, again, "deterministic");
+                let other: Vec<u32> = RandomOrder::new(n, 10).take(10).collect();
+                assert_ne!(first, other, "seed matters");
+            }
+        }
+    }
+
+    #[test]
+    fn every_evaluator_is_exact_against_brute_force() {
+        let rows = clustered(4000, 2);
+        for (mi, mlp) in [synthetic::random_mlp(3, 128, 64), test_mlp(), synthetic::random_mlp(4, 32, 16)].into_iter().enumerate() {
+            let idx = index(rows.clone(), mlp, 64);
+            let mut r = SplitMix64(5 + mi as u64);
+            for qi in 0..30 {
+                // Queries near rows and far from everything.
+                let q = if qi % 3 == 2 {
+                    Embedding(std::array::from_fn(|_| r.normal() as f32 * 3.0))
+                } else {
+                    let b = rows[r.below(rows.len())];
+                    Embedding(std::array::from_fn(|d| b.0[d] + r.normal() as f32 * 0.1))
+                };
+                let pq = idx.prepare(&q);
+                let k = [1usize, 10, 200, 5000][qi % 4];
+                let want = idx.brute_force(&pq, k);
+                assert_eq!(want.len(), k.min(rows.len()));
+                let (got, stats) = idx.bounded(&pq, k, None);
+                assert!(stats.complete);
+                assert_eq!(bits(&got), bits(&want), "bounded, model {mi} query {qi} k {k}");
+                let mut a1 = idx.algorithm1(&pq, k, &Algorithm1Params { sample_period: 100, seed: qi as u64 });
+                assert_eq!(bits(&a1.run(None)), bits(&want), "Algorithm 1");
+                assert!(a1.is_complete() && a1.evaluated() == rows.len());
+                let mut ls = idx.linear_scan(&pq, k, qi as u64);
+                assert_eq!(bits(&ls.run(None)), bits(&want), "linear scan");
+            }
+        }
+    }
+
+    #[test]
+    fn bounded_prunes_on_a_distance_like_model() {
+        // A model whose score falls with distance (as a trained one does) must let the tree
+        // skip most leaves; exactness is tested elsewhere.
+        let rows = synthetic::robot_log(20_000, 3);
+        let idx = index(rows.clone(), synthetic::distance_mlp(42), 32);
+        let pq = idx.prepare(&rows[17]);
+        let (got, stats) = idx.bounded(&pq, 50, None);
+        assert_eq!(bits(&got), bits(&idx.brute_force(&pq, 50)));
+        assert!(stats.evaluated < rows.len() / 4, "evaluated {} of {}", stats.evaluated, rows.len());
+    }
+
+    #[test]
+    fn duplicates_ties_and_small_inputs() {
+        let mlp = synthetic::random_mlp(6, 128, 64);
+        // 300 copies of 3 distinct rows: ties everywhere, broken by id.
+        let base = clustered(3, 7);
+        let rows: Vec<Embedding> = (0..300).map(|i| base[i % 3]).collect();
+        let idx = index(rows, mlp.clone(), 16);
+        let pq = idx.prepare(&base[0]);
+        for k in [1usize, 5, 99, 100, 101, 299, 300, 301, 1000] {
+            let want = idx.brute_force(&pq, k);
+            assert_eq!(bits(&idx.bounded(&pq, k, None).0), bits(&want), "k={k}");
+            assert_eq!(bits(&idx.algorithm1(&pq, k, &Algorithm1Params::default()).run(None)), bits(&want));
+        }
+        for n in [0usize, 1, 2, 5] {
+            let idx = index(clustered(n, 8), mlp.clone(), 4);
+            let pq = idx.prepare(&base[1]);
+            for k in [0usize, 1, 3, 10] {
+                let want = idx.brute_force(&pq, k);
+                assert_eq!(want.len(), k.min(n));
+                assert_eq!(bits(&idx.bounded(&pq, k, None).0), bits(&want));
+                assert_eq!(bits(&idx.algorithm1(&pq, k, &Algorithm1Params::default()).run(None)), bits(&want));
+                assert_eq!(bits(&idx.linear_scan(&pq, k, 1).run(None)), bits(&want));
+            }
+        }
+    }
+
+    #[test]
+    fn box_bounds_tree_is_exact_too() {
+        let rows = clustered(3000, 9);
+        let mlp = synthetic::random_mlp(10, 128, 64);
+        for split in [Split::Embedding, Split::FirstLayer] {
+            let p = IndexParams { graph: GraphParams::default(), tree: TreeParams { leaf_size: 32, split, first_layer: FirstLayer::Box } };
+            let idx = Index::build((0..3000).collect(), rows.clone(), mlp.clone(), &p).unwrap();
+            for qi in 0..10 {
+                let pq = idx.prepare(&rows[qi * 97]);
+                assert_eq!(bits(&idx.bounded(&pq, 20, None).0), bits(&idx.brute_force(&pq, 20)));
+            }
+        }
+    }
+
+    #[test]
+    fn anytime_modes_stop_at_the_budget_and_are_deterministic() {
+        let rows = clustered(5000, 11);
+        let idx = index(rows, synthetic::random_mlp(12, 128, 64), 64);
+        let pq = idx.prepare(&idx.rows()[3]);
+        let p = Algorithm1Params { sample_period: 200, seed: 3 };
+        let mut a = idx.algorithm1(&pq, 20, &p);
+        let first = a.run(Some(1234));
+        assert_eq!(a.evaluated(), 1234);
+        assert!(!a.is_complete());
+        let mut b = idx.algorithm1(&pq, 20, &p);
+        let mut steps = 0;
+        while b.evaluated() < 1234 {
+            steps += b.advance(37.min(1234 - b.evaluated()));
+        }
+        assert_eq!(steps, 1234);
+        assert_eq!(bits(&b.top_k()), bits(&first), "same state whatever the step sizes");
+        assert!(a.expanded > 0, "the graph was used");
+        let (_, st) = idx.bounded(&pq, 20, Some(100));
+        assert!(!st.complete && st.evaluated <= 100);
+        let mut ls = idx.linear_scan(&pq, 20, 1);
+        ls.run(Some(999));
+        assert_eq!(ls.evaluated(), 999);
+    }
+
+    #[test]
+    fn algorithm1_beats_random_order_early_on_a_robot_log() {
+        let rows = synthetic::robot_log(20_000, 13);
+        let idx = index(rows.clone(), synthetic::distance_mlp(42), 128);
+        let (mut a1_sum, mut ls_sum) = (0.0, 0.0);
+        for qi in 0..10 {
+            let pq = idx.prepare(&rows[qi * 1999]);
+            let truth = idx.brute_force(&pq, 20);
+            let d_t = residual_distance(&truth);
+            let mut a1 = idx.algorithm1(&pq, 20, &Algorithm1Params { sample_period: 200, seed: qi as u64 });
+            let mut ls = idx.linear_scan(&pq, 20, qi as u64);
+            a1_sum += residual_distance(&a1.run(Some(2000))) - d_t;
+            ls_sum += residual_distance(&ls.run(Some(2000))) - d_t;
+        }
+        assert!(a1_sum < 0.5 * ls_sum, "Algorithm 1 residual {a1_sum} vs random order {ls_sum}");
+    }
+
+    #[test]
+    fn index_checks_its_input() {
+        let mlp = test_mlp();
+        assert!(Index::build(vec![1, 2], vec![Embedding([0.0; DIM])], mlp.clone(), &IndexParams::default()).is_err());
+        let mut bad = Embedding([0.0; DIM]);
+        bad.0[3] = f32::NAN;
+        assert!(Index::build(vec![1], vec![bad], mlp, &IndexParams::default()).is_err());
+    }
+}

@@ -1,0 +1,470 @@
+//! ROS 1 bags: format 2.0 (`#ROSBAG V2.0`) and the legacy 1.2 (`#ROSRECORD V1.2`).
+//!
+//! Both are a magic line and then records `u32 header_len, header, u32 data_len, data`,
+//! the header a list of `u32 len, name=value` fields with `op` the record kind.
+//!
+//! - 2.0: a bag header (op 3), then chunks (op 5, compression `none`, `bz2` or `lz4`) each
+//!   holding connection (op 7) and message (op 2) records, each chunk followed by index
+//!   data (op 4); at the end connections again and chunk infos (op 6).
+//! - 1.2: a file header (op 3), then message definitions (op 1) and messages (op 2) that
+//!   name their topic and type themselves, and an index at the end (op 4).
+//!
+//! The reader goes through the file once, in order, and never uses the index: an unindexed
+//! bag (a recording that was killed) reads as well as a closed one, and so does a bag whose
+//! index data records carry a wrong data length (the shared `laser_scan_matcher_demo.bag`,
+//! 20 bytes an entry claimed for the 12 there are): there the length is taken from the
+//! entry count when `data_len` does not land on a record. Messages come out in file order.
+
+use super::rosmsg::{self, decode_ros1};
+use super::{read_error, Log, LogFormat, LoggedScan, TopicCounter};
+use crate::error::Result;
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Read, Seek, SeekFrom};
+use std::path::Path;
+
+const OP_MSG_DEF: u8 = 0x01;
+const OP_MSG_DATA: u8 = 0x02;
+const OP_CHUNK: u8 = 0x05;
+const OP_INDEX_DATA: u8 = 0x04;
+const OP_CONNECTION: u8 = 0x07;
+
+/// Bounds what one header may claim, so a corrupt length cannot make us allocate gigabytes.
+const MAX_HEADER: u32 = 1 << 24;
+
+struct Header(Vec<(String, Vec<u8>)>);
+
+impl Header {
+    fn parse(b: &[u8]) -> std::result::Result<Header, String> {
+        let mut fields = Vec::new();
+        let mut i = 0usize;
+        while i < b.len() {
+            let len = b.get(i..i + 4).ok_or("header field length cut short")?;
+            let len = u32::from_le_bytes(len.try_into().expect("4 bytes")) as usize;
+            i += 4;
+            let f = b.get(i..i.saturating_add(len)).ok_or_else(|| format!("header field of {len} bytes runs past the header ({} bytes)", b.len()))?;
+            i += len;
+            let eq = f.iter().position(|&c| c == b'=').ok_or("header field without '='")?;
+            fields.push((String::from_utf8_lossy(&f[..eq]).into_owned(), f[eq + 1..].to_vec()));
+        }
+        Ok(Header(fields))
+    }
+    fn get(&self, name: &str) -> Option<&[u8]> {
+        self.0.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_slice())
+    }
+    fn op(&self) -> std::result::Result<u8, String> {
+        match self.get("op") {
+            Some([op]) => Ok(*op),
+            Some(v) => Err(format!("op field of {} bytes", v.len())),
+            None => Err("header has no op field".into()),
+        }
+    }
+    fn u32(&self, name: &str) -> std::result::Result<u32, String> {
+        match self.get(name) {
+            Some(v) if v.len() == 4 => Ok(u32::from_le_bytes(v.try_into().expect("4 bytes"))),
+            Some(v) => Err(format!("field {name} has {} bytes, not 4", v.len())),
+            None => Err(format!("no field {name}")),
+        }
+    }
+    fn string(&self, name: &str) -> std::result::Result<String, String> {
+        self.get(name).map(|v| String::from_utf8_lossy(v).into_owned()).ok_or_else(|| format!("no field {name}"))
+    }
+    /// A `time` field (u32 sec, u32 nsec) as seconds.
+    fn time(&self, name: &str) -> Option<f64> {
+        let v = self.get(name).filter(|v| v.len() == 8)?;
+        let sec = u32::from_le_bytes(v[..4].try_into().expect("4"));
+        let nsec = u32::from_le_bytes(v[4..].try_into().expect("4"));
+        Some(sec as f64 + nsec as f64 * 1e-9)
+    }
+}
+
+#[derive(Clone)]
+struct Connection {
+    topic: String,
+    kind: String,
+    laser: bool,
+}
+
+/// What the records seen so far add up to.
+struct Bag<'p> {
+    path: &'p Path,
+    connections: HashMap<u32, Connection>,
+    scans: Vec<LoggedScan>,
+    topics: TopicCounter,
+}
+
+impl Bag<'_> {
+    fn connection(&mut self, h: &Header, data: &[u8], at: &str) -> Result<()> {
+        let conn = h.u32("conn").map_err(|e| read_error(self.path, format!("{at}: connection record: {e}")))?;
+        let topic = h.string("topic").map_err(|e| read_error(self.path, format!("{at}: connection record: {e}")))?;
+        // The data is the connection header (type, md5sum, message_definition, …).
+        let ch = Header::parse(data).map_err(|e| read_error(self.path, format!("{at}: connection {conn} ({topic}): {e}")))?;
+        let kind = ch.string("type").unwrap_or_default();
+        let laser = kind == rosmsg::ROS1_TYPE || ch.get("md5sum") == Some(rosmsg::ROS1_MD5.as_bytes());
+        self.topics.declare(&topic, &kind, laser);
+        self.connections.insert(conn, Connection { topic, kind, laser });
+        Ok(())
+    }
+
+    fn message(&mut self, topic: &str, kind: &str, laser: bool, time: Option<f64>, data: &[u8], at: &str) -> Result<()> {
+        self.topics.add(topic, kind, laser);
+        if !laser {
+            return Ok(());
+        }
+        let seq = self.scans.len();
+        let s = decode_ros1(data)
+            .and_then(|m| m.into_logged(seq, topic, time))
+            .map_err(|e| read_error(self.path, format!("{at}: LaserScan on {topic}: {e}")))?;
+        self.scans.push(s);
+        Ok(())
+    }
+
+    /// The records of a v2.0 chunk's (uncompressed) data.
+    fn chunk_records(&mut self, buf: &[u8], chunk_at: u64) -> Result<()> {
+        let mut i = 0usize;
+        while i < buf.len() {
+            let at = format!("record at byte {i} of the chunk at byte {chunk_at}");
+            let bad = |msg: String| read_error(self.path, format!("{at}: {msg}"));
+            let u32_at = |j: usize| buf.get(j..j + 4).map(|b| u32::from_le_bytes(b.try_into().expect("4")) as usize);
+            let hl = u32_at(i).ok_or_else(|| bad("cut short".into()))?;
+            let header = buf.get(i + 4..(i + 4).saturating_add(hl)).ok_or_else(|| bad(format!("header of {hl} bytes runs past the chunk")))?;
+            let h = Header::parse(header).map_err(bad)?;
+            let dl_at = i + 4 + hl;
+            let dl = u32_at(dl_at).ok_or_else(|| bad("data length cut short".into()))?;
+            let data = buf.get(dl_at + 4..(dl_at + 4).saturating_add(dl)).ok_or_else(|| bad(format!("data of {dl} bytes runs past the chunk")))?;
+            match h.op().map_err(bad)? {
+                OP_CONNECTION => self.connection(&h, data, &at)?,
+                OP_MSG_DATA => self.v2_message(&h, data, &at)?,
+                _ => {}
+            }
+            i = dl_at + 4 + dl;
+        }
+        Ok(())
+    }
+
+    fn v2_message(&mut self, h: &Header, data: &[u8], at: &str) -> Result<()> {
+        let conn = h.u32("conn").map_err(|e| read_error(self.path, format!("{at}: message: {e}")))?;
+        let c = self
+            .connections
+            .get(&conn)
+            .cloned()
+            .ok_or_else(|| read_error(self.path, format!("{at}: message on connection {conn}, which no connection record declared")))?;
+        self.message(&c.topic, &c.kind, c.laser, h.time("time"), data, at)
+    }
+}
+
+/// The file, read record by record, with the byte offsets errors name.
+struct Records<R> {
+    r: R,
+    pos: u64,
+    len: u64,
+}
+
+struct RecordHead {
+    at: u64,
+    header: Header,
+    data_len: u64,
+}
+
+impl<R: Read + Seek> Records<R> {
+    fn u32(&mut self) -> std::io::Result<u32> {
+        let mut b = [0u8; 4];
+        self.r.read_exact(&mut b)?;
+        self.pos += 4;
+        Ok(u32::from_le_bytes(b))
+    }
+
+    /// The next record's header, or None at the end of the file.
+    fn next(&mut self, path: &Path) -> Result<Option<RecordHead>> {
+        if self.pos == self.len {
+            return Ok(None);
+        }
+        let (at, len) = (self.pos, self.len);
+        let cut = |what: &str, need: u64| {
+            read_error(path, format!("record at byte {at}: {what} needs {need} bytes but the file ends at byte {len}: the bag is truncated"))
+        };
+        if self.len - self.pos < 4 {
+            return Err(cut("header length", 4));
+        }
+        let hl = self.u32().map_err(|e| read_error(path, format!("byte {at}: {e}")))?;
+        if hl > MAX_HEADER || self.pos + hl as u64 + 4 > self.len {
+            return Err(if hl > MAX_HEADER {
+                read_error(path, format!("record at byte {at}: header length {hl} is not plausible: the bag is corrupt here"))
+            } else {
+                cut("header and data length", hl as u64 + 4)
+            });
+        }
+        let mut hb = vec![0u8; hl as usize];
+        self.r.read_exact(&mut hb).map_err(|e| read_error(path, format!("byte {at}: {e}")))?;
+        self.pos += hl as u64;
+        let header = Header::parse(&hb).map_err(|e| read_error(path, format!("record at byte {at}: {e}")))?;
+        let data_len = self.u32().map_err(|e| read_error(path, format!("byte {at}: {e}")))? as u64;
+        // An index data record's data_len may be wrong (see the module doc): the caller
+        // checks where it ends.
+        if self.pos + data_len > self.len && header.op() != Ok(OP_INDEX_DATA) {
+            return Err(cut("data", data_len));
+        }
+        Ok(Some(RecordHead { at, header, data_len }))
+    }
+
+    fn data(&mut self, n: u64, path: &Path) -> Result<Vec<u8>> {
+        let mut b = vec![0u8; n as usize];
+        self.r.read_exact(&mut b).map_err(|e| read_error(path, format!("byte {}: {e}", self.pos)))?;
+        self.pos += n;
+        Ok(b)
+    }
+
+    fn skip(&mut self, n: u64, path: &Path) -> Result<()> {
+        self.r.seek_relative(n as i64).map_err(|e| read_error(path, format!("byte {}: {e}", self.pos)))?;
+        self.pos += n;
+        Ok(())
+    }
+
+    /// Whether a record header starts at `pos` (or the file ends there); the reader is left
+    /// where it was.
+    fn record_at(&mut self, pos: u64) -> bool {
+        if pos == self.len {
+            return true;
+        }
+        if pos > self.len || self.len - pos < 8 {
+            return false;
+        }
+        let back = self.pos;
+        let ok = (|| -> std::io::Result<bool> {
+            self.r.seek(SeekFrom::Start(pos))?;
+            let mut b = [0u8; 4];
+            self.r.read_exact(&mut b)?;
+            let hl = u32::from_le_bytes(b) as u64;
+            if hl == 0 || hl > MAX_HEADER as u64 || pos + 8 + hl > self.len {
+                return Ok(false);
+            }
+            let mut hb = vec![0u8; hl as usize];
+            self.r.read_exact(&mut hb)?;
+            Ok(Header::parse(&hb).is_ok_and(|h| h.op().is_ok()))
+        })()
+        .unwrap_or(false);
+        let _ = self.r.seek(SeekFrom::Start(back));
+        ok
+    }
+}
+
+fn decompress(compression: &str, data: Vec<u8>, size: usize) -> std::result::Result<Vec<u8>, String> {
+    // The size comes from the (maybe corrupt) header: reserve a bounded amount up front.
+    let mut out = Vec::with_capacity(size.min(64 << 20));
+    let r = match compression {
+        "none" => return Ok(data),
+        "bz2" => bzip2::read::BzDecoder::new(data.as_slice()).take(size as u64 + 1).read_to_end(&mut out),
+        "lz4" => lz4_flex::frame::FrameDecoder::new(data.as_slice()).take(size as u64 + 1).read_to_end(&mut out),
+        other => return Err(format!("unknown compression \"{other}\"")),
+    };
+    r.map_err(|e| format!("{compression} data is corrupt: {e}"))?;
+    if out.len() != size {
+        return Err(format!("{compression} data holds {} bytes, the chunk header says {size}", out.len()));
+    }
+    Ok(out)
+}
+
+pub fn read(path: &Path) -> Result<Log> {
+    let f = std::fs::File::open(path).map_err(|e| read_error(path, e.to_string()))?;
+    let len = f.metadata().map_err(|e| read_error(path, e.to_string()))?.len();
+    let mut r = BufReader::with_capacity(1 << 16, f);
+    let mut magic = Vec::new();
+    (&mut r).take(64).read_until(b'\n', &mut magic).map_err(|e| read_error(path, e.to_string()))?;
+    let v12 = match magic.as_slice() {
+        b"#ROSBAG V2.0\n" => false,
+        b"#ROSRECORD V1.2\n" => true,
+        other => {
+            return Err(read_error(path, format!("not a ROS 1 bag of version 2.0 or 1.2 (starts with {:?})", String::from_utf8_lossy(other))))
+        }
+    };
+    let mut recs = Records { r, pos: magic.len() as u64, len };
+    let mut bag = Bag { path, connections: HashMap::new(), scans: Vec::new(), topics: TopicCounter::default() };
+    while let Some(rec) = recs.next(path)? {
+        let at = format!("record at byte {}", rec.at);
+        let op = rec.header.op().map_err(|e| read_error(path, format!("{at}: {e}")))?;
+        let h = &rec.header;
+        match (v12, op) {
+            (false, OP_CHUNK) => {
+                let compression = h.string("compression").map_err(|e| read_error(path, format!("chunk at byte {}: {e}", rec.at)))?;
+                let size = h.u32("size").map_err(|e| read_error(path, format!("chunk at byte {}: {e}", rec.at)))? as usize;
+                let data = recs.data(rec.data_len, path)?;
+                let plain = decompress(&compression, data, size).map_err(|e| read_error(path, format!("chunk at byte {}: {e}", rec.at)))?;
+                bag.chunk_records(&plain, rec.at)?;
+            }
+            (false, OP_CONNECTION) => {
+                let data = recs.data(rec.data_len, path)?;
+                bag.connection(h, &data, &at)?;
+            }
+            (false, OP_MSG_DATA) => {
+                let data = recs.data(rec.data_len, path)?;
+                bag.v2_message(h, &data, &at)?;
+            }
+            (false, OP_INDEX_DATA) => {
+                // Index data is 12 bytes an entry (ver 1); some writers put a wrong data_len.
+                let claimed = recs.pos + rec.data_len;
+                let by_count = h.u32("count").ok().filter(|_| h.u32("ver") == Ok(1)).map(|c| recs.pos + 12 * c as u64);
+                let next = match by_count {
+                    Some(p) if p != claimed && !recs.record_at(claimed) && recs.record_at(p) => p,
+                    _ => claimed,
+                };
+                if next > recs.len {
+                    return Err(read_error(path, format!("{at}: index data runs past the end of the file (byte {}): the bag is truncated", recs.len)));
+                }
+                let n = next - recs.pos;
+                recs.skip(n, path)?;
+            }
+            (true, OP_MSG_DEF) => {
+                let topic = h.string("topic").map_err(|e| read_error(path, format!("{at}: {e}")))?;
+                let kind = h.string("type").unwrap_or_default();
+                bag.topics.declare(&topic, &kind, kind == rosmsg::ROS1_TYPE);
+                recs.skip(rec.data_len, path)?;
+            }
+            (true, OP_MSG_DATA) => {
+                let topic = h.string("topic").map_err(|e| read_error(path, format!("{at}: {e}")))?;
+                let kind = h.string("type").unwrap_or_default();
+                let laser = kind == rosmsg::ROS1_TYPE || h.get("md5") == Some(rosmsg::ROS1_MD5.as_bytes());
+                let time = match (h.u32("sec"), h.u32("nsec")) {
+                    (Ok(s), Ok(n)) => Some(s as f64 + n as f64 * 1e-9),
+                    _ => None,
+                };
+                let data = recs.data(rec.data_len, path)?;
+                bag.message(&topic, &kind, laser, time, &data, &at)?;
+            }
+            _ => recs.skip(rec.data_len, path)?,
+        }
+    }
+    Ok(Log { format: LogFormat::RosBag1, scans: bag.scans, topics: bag.topics.into_vec(), host: None })
+}
+
+/// Writes small v2.0 bags, for the tests of this reader and of the CLI.
+#[cfg(test)]
+pub(crate) mod write {
+    fn field(out: &mut Vec<u8>, name: &str, value: &[u8]) {
+        out.extend(((name.len() + 1 + value.len()) as u32).to_le_bytes());
+        out.extend(name.as_bytes());
+        out.push(b'=');
+        out.extend(value);
+    }
+
+    pub fn record(out: &mut Vec<u8>, fields: &[(&str, &[u8])], data: &[u8]) {
+        let mut h = Vec::new();
+        for (k, v) in fields {
+            field(&mut h, k, v);
+        }
+        out.extend((h.len() as u32).to_le_bytes());
+        out.extend(h);
+        out.extend((data.len() as u32).to_le_bytes());
+        out.extend(data);
+    }
+
+    /// A bag of one chunk with `msgs` on `/scan` (LaserScan) and one `/chatter` message.
+    pub fn bag(msgs: &[Vec<u8>], compression: &str) -> Vec<u8> {
+        let mut chunk = Vec::new();
+        let mut conn = Vec::new();
+        field(&mut conn, "topic", b"/scan");
+        field(&mut conn, "type", super::rosmsg::ROS1_TYPE.as_bytes());
+        field(&mut conn, "md5sum", super::rosmsg::ROS1_MD5.as_bytes());
+        record(&mut chunk, &[("op", &[7]), ("conn", &0u32.to_le_bytes()), ("topic", b"/scan")], &conn);
+        let mut conn = Vec::new();
+        field(&mut conn, "topic", b"/chatter");
+        field(&mut conn, "type", b"std_msgs/String");
+        record(&mut chunk, &[("op", &[7]), ("conn", &1u32.to_le_bytes()), ("topic", b"/chatter")], &conn);
+        for (i, m) in msgs.iter().enumerate() {
+            let t = [(100 + i as u32).to_le_bytes(), 0u32.to_le_bytes()].concat();
+            record(&mut chunk, &[("op", &[2]), ("conn", &0u32.to_le_bytes()), ("time", &t)], m);
+        }
+        record(&mut chunk, &[("op", &[2]), ("conn", &1u32.to_le_bytes()), ("time", &[0; 8])], b"\x02\0\0\0hi");
+        let size = chunk.len() as u32;
+        let data = match compression {
+            "none" => chunk,
+            "bz2" => {
+                use std::io::Read;
+                let mut out = Vec::new();
+                bzip2::read::BzEncoder::new(chunk.as_slice(), bzip2::Compression::default()).read_to_end(&mut out).unwrap();
+                out
+            }
+            "lz4" => {
+                use std::io::Write;
+                let mut e = lz4_flex::frame::FrameEncoder::new(Vec::new());
+                e.write_all(&chunk).unwrap();
+                e.finish().unwrap()
+            }
+            _ => unreachable!(),
+        };
+        let mut bag = b"#ROSBAG V2.0\n".to_vec();
+        record(&mut bag, &[("op", &[3]), ("index_pos", &0u64.to_le_bytes()), ("conn_count", &2u32.to_le_bytes()), ("chunk_count", &1u32.to_le_bytes())], &[b' '; 16]);
+        record(&mut bag, &[("op", &[5]), ("compression", compression.as_bytes()), ("size", &size.to_le_bytes())], &data);
+        // Index data with a wrong length, like the shared laser_scan_matcher_demo.bag.
+        let n = msgs.len() as u32;
+        let entries = vec![0u8; 12 * n as usize];
+        let mut rec = Vec::new();
+        record(&mut rec, &[("op", &[4]), ("ver", &1u32.to_le_bytes()), ("conn", &0u32.to_le_bytes()), ("count", &n.to_le_bytes())], &entries);
+        let hl = u32::from_le_bytes(rec[..4].try_into().unwrap()) as usize;
+        rec[4 + hl..8 + hl].copy_from_slice(&(20 * n).to_le_bytes());
+        bag.extend(rec);
+        bag
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::readers::rosmsg::tests::{encode_ros1, sample};
+
+    fn tmp(name: &str, bytes: &[u8]) -> std::path::PathBuf {
+        let p = std::env::temp_dir().join(format!("l2v-bag-{}-{name}", std::process::id()));
+        std::fs::write(&p, bytes).unwrap();
+        p
+    }
+
+    #[test]
+    fn reads_every_compression_and_survives_a_wrong_index_length() {
+        let msgs: Vec<Vec<u8>> = (0..3)
+            .map(|i| {
+                let mut m = sample();
+                m.ranges[0] = i as f32;
+                encode_ros1(&m)
+            })
+            .collect();
+        for c in ["none", "bz2", "lz4"] {
+            let p = tmp(&format!("{c}.bag"), &write::bag(&msgs, c));
+            let log = read(&p).unwrap_or_else(|e| panic!("{c}: {e}"));
+            assert_eq!(log.scans.len(), 3, "{c}");
+            assert_eq!(log.scans[2].scan.ranges[0], 2.0);
+            assert_eq!(log.scans[1].topic.as_deref(), Some("/scan"));
+            let t: Vec<(&str, usize, bool)> = log.topics.iter().map(|t| (t.name.as_str(), t.count, t.laser)).collect();
+            assert_eq!(t, [("/scan", 3, true), ("/chatter", 1, false)]);
+        }
+    }
+
+    #[test]
+    fn a_bag_cut_mid_chunk_is_an_error_with_the_byte() {
+        let msgs = vec![encode_ros1(&sample()); 5];
+        let bag = write::bag(&msgs, "none");
+        let p = tmp("cut.bag", &bag[..bag.len() / 2]);
+        let e = read(&p).unwrap_err().to_string();
+        assert!(e.contains("record at byte") && e.contains("the bag is truncated"), "{e}");
+    }
+
+    #[test]
+    fn garbage_is_an_error_not_a_panic() {
+        let msgs = vec![encode_ros1(&sample()); 2];
+        let bag = write::bag(&msgs, "none");
+        // Flip bytes all through the bag: every outcome must be Ok or Err, never a panic.
+        for i in (13..bag.len()).step_by(7) {
+            let mut b = bag.clone();
+            b[i] ^= 0xA5;
+            let p = tmp("flip.bag", &b);
+            let _ = read(&p);
+        }
+        let p = tmp("magic.bag", b"#ROSBAG V3.0\nxxxx");
+        assert!(read(&p).unwrap_err().to_string().contains("not a ROS 1 bag"));
+        for c in ["bz2", "lz4"] {
+            let mut b = write::bag(&msgs, c);
+            let mid = 13 + 100 + 40;
+            for x in &mut b[mid..mid + 20] {
+                *x = 0x5A;
+            }
+            let _ = read(&tmp("bad-compressed.bag", &b));
+        }
+    }
+}

@@ -1,0 +1,261 @@
+//! `sensor_msgs/LaserScan` as ROS 1 serializes it and as ROS 2 does (CDR).
+//!
+//! ```text
+//! std_msgs/Header header     ROS 1: uint32 seq, time stamp (uint32 sec, nsec), string frame_id
+//!                            ROS 2: int32 sec, uint32 nanosec, string frame_id
+//! float32 angle_min, angle_max, angle_increment, time_increment, scan_time, range_min, range_max
+//! float32[] ranges
+//! float32[] intensities
+//! ```
+//!
+//! ROS 1 packs little-endian with no padding, strings as uint32 length + bytes. CDR (XCDR1)
+//! starts with a 4-byte encapsulation header (byte 1 = 1 little-, 0 big-endian), aligns
+//! each primitive to its size counted from after that header, and ends strings with a NUL
+//! that the length includes.
+
+use super::LoggedScan;
+use crate::scan::Scan;
+
+/// The ROS 1 type name and the md5sum of its definition (what a bag's connection names).
+pub const ROS1_TYPE: &str = "sensor_msgs/LaserScan";
+pub const ROS1_MD5: &str = "90c7ef2dc6895d81024acba2ac42f369";
+/// ROS 2 type names (rosbag2 metadata writes the first, MCAP schemas either).
+pub fn is_ros2_type(name: &str) -> bool {
+    name == "sensor_msgs/msg/LaserScan" || name == ROS1_TYPE
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct LaserScanMsg {
+    pub stamp_sec: i64,
+    pub stamp_nsec: u32,
+    pub frame_id: String,
+    pub angle_min: f32,
+    pub angle_max: f32,
+    pub angle_increment: f32,
+    pub time_increment: f32,
+    pub scan_time: f32,
+    pub range_min: f32,
+    pub range_max: f32,
+    pub ranges: Vec<f32>,
+}
+
+/// A cursor that reports where a message ran out.
+struct Cursor<'a> {
+    buf: &'a [u8],
+    pos: usize,
+    /// Where alignment counts from (CDR: after the encapsulation header).
+    origin: usize,
+    little: bool,
+    align: bool,
+}
+
+impl<'a> Cursor<'a> {
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], String> {
+        if self.align && n > 1 {
+            let rel = self.pos - self.origin;
+            self.pos += (n - rel % n) % n;
+        }
+        let end = self.pos.checked_add(n).filter(|&e| e <= self.buf.len());
+        match end {
+            Some(e) => {
+                let s = &self.buf[self.pos..e];
+                self.pos = e;
+                Ok(s)
+            }
+            None => Err(format!("message ends at byte {} inside {what} (needs {n} bytes at byte {})", self.buf.len(), self.pos)),
+        }
+    }
+    fn u32(&mut self, what: &str) -> Result<u32, String> {
+        let b: [u8; 4] = self.take(4, what)?.try_into().expect("4 bytes");
+        Ok(if self.little { u32::from_le_bytes(b) } else { u32::from_be_bytes(b) })
+    }
+    fn f32(&mut self, what: &str) -> Result<f32, String> {
+        Ok(f32::from_bits(self.u32(what)?))
+    }
+    fn string(&mut self, what: &str, nul: bool) -> Result<String, String> {
+        let n = self.u32(what)? as usize;
+        if n > self.buf.len() {
+            return Err(format!("{what} length {n} is longer than the message ({} bytes)", self.buf.len()));
+        }
+        let align = std::mem::replace(&mut self.align, false);
+        let b = self.take(n, what);
+        self.align = align;
+        let b = b?;
+        let b = if nul { b.strip_suffix(&[0]).unwrap_or(b) } else { b };
+        Ok(String::from_utf8_lossy(b).into_owned())
+    }
+    fn f32_array(&mut self, what: &str) -> Result<Vec<f32>, String> {
+        let n = self.u32(what)? as usize;
+        if n.checked_mul(4).is_none_or(|b| b > self.buf.len()) {
+            return Err(format!("{what} has {n} elements, more than the message ({} bytes) holds", self.buf.len()));
+        }
+        (0..n).map(|_| self.f32(what)).collect()
+    }
+}
+
+fn body(c: &mut Cursor, stamp_sec: i64, stamp_nsec: u32, frame_id: String) -> Result<LaserScanMsg, String> {
+    Ok(LaserScanMsg {
+        stamp_sec,
+        stamp_nsec,
+        frame_id,
+        angle_min: c.f32("angle_min")?,
+        angle_max: c.f32("angle_max")?,
+        angle_increment: c.f32("angle_increment")?,
+        time_increment: c.f32("time_increment")?,
+        scan_time: c.f32("scan_time")?,
+        range_min: c.f32("range_min")?,
+        range_max: c.f32("range_max")?,
+        ranges: c.f32_array("ranges")?,
+    })
+    // intensities are not read: the embedding uses ranges only.
+}
+
+/// Decodes a ROS 1 serialized LaserScan.
+pub fn decode_ros1(buf: &[u8]) -> Result<LaserScanMsg, String> {
+    let mut c = Cursor { buf, pos: 0, origin: 0, little: true, align: false };
+    let _seq = c.u32("header.seq")?;
+    let sec = c.u32("header.stamp")?;
+    let nsec = c.u32("header.stamp")?;
+    let frame = c.string("header.frame_id", false)?;
+    body(&mut c, sec as i64, nsec, frame)
+}
+
+/// Decodes a CDR (ROS 2) serialized LaserScan.
+pub fn decode_cdr(buf: &[u8]) -> Result<LaserScanMsg, String> {
+    if buf.len() < 4 {
+        return Err(format!("{} bytes: shorter than the CDR encapsulation header", buf.len()));
+    }
+    let little = match (buf[0], buf[1]) {
+        (0, 1) => true,
+        (0, 0) => false,
+        (a, b) => return Err(format!("CDR encapsulation {a:#04x}{b:02x} is not plain CDR (0x0000 or 0x0001)")),
+    };
+    let mut c = Cursor { buf, pos: 4, origin: 4, little, align: true };
+    let sec = c.u32("header.stamp.sec")? as i32;
+    let nsec = c.u32("header.stamp.nanosec")?;
+    let frame = c.string("header.frame_id", true)?;
+    body(&mut c, sec as i64, nsec, frame)
+}
+
+impl LaserScanMsg {
+    /// The scan as a [`LoggedScan`]. A negative angle_increment (an upside-down laser) is
+    /// turned into the same beams in increasing-angle order, which is what [`Scan`] holds.
+    /// `fallback_stamp` (the bag's receive time, seconds) stands in for a zero header stamp.
+    pub fn into_logged(self, seq: usize, topic: &str, fallback_stamp: Option<f64>) -> Result<LoggedScan, String> {
+        let (mut ranges, mut angle_min, mut inc) = (self.ranges, self.angle_min as f64, self.angle_increment as f64);
+        if inc < 0.0 && !ranges.is_empty() {
+            angle_min += inc * (ranges.len() - 1) as f64;
+            inc = -inc;
+            ranges.reverse();
+        }
+        let scan = Scan::new(ranges, angle_min, inc, self.range_max as f64).map_err(|e| e.to_string())?;
+        let mut s = LoggedScan::new(seq, scan);
+        s.stamp = if self.stamp_sec != 0 || self.stamp_nsec != 0 {
+            Some(self.stamp_sec as f64 + self.stamp_nsec as f64 * 1e-9)
+        } else {
+            fallback_stamp
+        };
+        s.topic = Some(topic.to_string());
+        s.frame = (!self.frame_id.is_empty()).then_some(self.frame_id);
+        s.range_min = Some(self.range_min as f64);
+        Ok(s)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub fn sample() -> LaserScanMsg {
+        LaserScanMsg {
+            stamp_sec: 1_600_000_000,
+            stamp_nsec: 500_000_000,
+            frame_id: "laser".into(),
+            angle_min: -1.5,
+            angle_max: 1.5,
+            angle_increment: 1.0,
+            time_increment: 0.0,
+            scan_time: 0.1,
+            range_min: 0.02,
+            range_max: 30.0,
+            ranges: vec![1.0, 2.0, f32::INFINITY, 4.0],
+        }
+    }
+
+    /// ROS 1 serialization, for building test bags.
+    pub fn encode_ros1(m: &LaserScanMsg) -> Vec<u8> {
+        let mut b = Vec::new();
+        b.extend(7u32.to_le_bytes());
+        b.extend((m.stamp_sec as u32).to_le_bytes());
+        b.extend(m.stamp_nsec.to_le_bytes());
+        b.extend((m.frame_id.len() as u32).to_le_bytes());
+        b.extend(m.frame_id.as_bytes());
+        for f in [m.angle_min, m.angle_max, m.angle_increment, m.time_increment, m.scan_time, m.range_min, m.range_max] {
+            b.extend(f.to_le_bytes());
+        }
+        b.extend((m.ranges.len() as u32).to_le_bytes());
+        for r in &m.ranges {
+            b.extend(r.to_le_bytes());
+        }
+        b.extend(0u32.to_le_bytes());
+        b
+    }
+
+    fn encode_cdr(m: &LaserScanMsg, little: bool) -> Vec<u8> {
+        let w = |v: u32| if little { v.to_le_bytes() } else { v.to_be_bytes() };
+        let mut b = vec![0u8, little as u8, 0, 0];
+        b.extend(w(m.stamp_sec as u32));
+        b.extend(w(m.stamp_nsec));
+        b.extend(w(m.frame_id.len() as u32 + 1));
+        b.extend(m.frame_id.as_bytes());
+        b.push(0);
+        while (b.len() - 4) % 4 != 0 {
+            b.push(0xAA);
+        }
+        for f in [m.angle_min, m.angle_max, m.angle_increment, m.time_increment, m.scan_time, m.range_min, m.range_max] {
+            b.extend(w(f.to_bits()));
+        }
+        b.extend(w(m.ranges.len() as u32));
+        for r in &m.ranges {
+            b.extend(w(r.to_bits()));
+        }
+        b.extend(w(0));
+        b
+    }
+
+    #[test]
+    fn round_trips() {
+        let m = sample();
+        assert_eq!(decode_ros1(&encode_ros1(&m)).unwrap(), m);
+        assert_eq!(decode_cdr(&encode_cdr(&m, true)).unwrap(), m);
+        assert_eq!(decode_cdr(&encode_cdr(&m, false)).unwrap(), m);
+    }
+
+    #[test]
+    fn truncated_messages_are_errors() {
+        let m = sample();
+        let b = encode_ros1(&m);
+        for cut in [0, 3, 10, 30, b.len() - 8] {
+            let e = decode_ros1(&b[..cut]).unwrap_err();
+            assert!(e.contains("message ends at byte"), "{cut}: {e}");
+        }
+        let mut huge = encode_ros1(&m);
+        let at = 4 * 3 + 4 + 5 + 28;
+        huge[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(decode_ros1(&huge).unwrap_err().contains("more than the message"));
+        assert!(decode_cdr(&[0, 9, 0, 0, 1, 2, 3, 4]).unwrap_err().contains("not plain CDR"));
+    }
+
+    #[test]
+    fn negative_increment_is_flipped() {
+        let mut m = sample();
+        m.angle_min = 1.5;
+        m.angle_increment = -1.0;
+        let s = m.into_logged(3, "/scan", None).unwrap();
+        assert_eq!(s.scan.angle_min, -1.5);
+        assert_eq!(s.scan.angle_increment, 1.0);
+        assert_eq!(s.scan.ranges[0], 4.0);
+        assert_eq!(s.stamp, Some(1_600_000_000.5));
+        assert_eq!(s.frame.as_deref(), Some("laser"));
+    }
+}

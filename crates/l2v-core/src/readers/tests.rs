@@ -1,0 +1,434 @@
+//! Every file of the shared data (`${L2V_DATA_DIR:-<repo>/../shared/data}`, README.md
+//! there): scan counts, beams, first and last ranges, cross-checks between containers and
+//! against the `.npz` arrays; and bad input. The data tests print SKIP and pass when the
+//! data is absent, so the crate tests anywhere.
+
+use super::*;
+use std::io::Write;
+
+fn data_dir() -> Option<PathBuf> {
+    let d = std::env::var_os("L2V_DATA_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+    if d.join("README.md").is_file() {
+        Some(d)
+    } else {
+        eprintln!("SKIP: no shared data at {} (set L2V_DATA_DIR to the data folder)", d.display());
+        None
+    }
+}
+
+/// ROS 2 bags need the `ros2` feature (the CLI turns it on; `cargo test -p l2v-core` alone
+/// builds without it).
+fn needs_ros2(rel: &str) -> bool {
+    !cfg!(feature = "ros2") && (rel.starts_with("rosbag2/") || rel.ends_with(".mcap") || rel.ends_with(".db3"))
+}
+
+fn read_topic(path: &Path, topics: &[&str]) -> Log {
+    let opts = Options { topics: topics.iter().map(|t| t.to_string()).collect(), format: None };
+    read(path, &opts).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Golden values computed independently (Python `str.split` of the text lines).
+struct Text {
+    file: &'static str,
+    scans: usize,
+    beams: usize,
+    first: [f64; 3],
+    last: [f64; 3],
+    sum_first: f64,
+    sum_last: f64,
+}
+
+/// laserazosSM3's first scan has `nan` readings: its sum is over the finite ones.
+const SUM_LASERAZOS_FIRST: f64 = 1480.367999999999;
+
+const TEXT_LOGS: &[Text] = &[
+    Text { file: "carmen-corrected/acapulco-corrected.log.gz", scans: 861, beams: 181, first: [3.3, 5.0, 5.05], last: [8.84, 8.64, 50.0], sum_first: 1620.19, sum_last: 1847.4300000000007 },
+    Text { file: "carmen-corrected/aces-corrected.log.gz", scans: 440, beams: 180, first: [6.66, 6.86, 7.16], last: [1.0, 0.97, 1.02], sum_first: 1374.4299999999996, sum_last: 801.1500000000002 },
+    Text { file: "carmen-corrected/belgioioso-corrected.log.gz", scans: 395, beams: 361, first: [4.66, 4.65, 4.74], last: [1.75, 1.75, 1.74], sum_first: 1922.4999999999993, sum_last: 1932.48 },
+    Text { file: "carmen-corrected/csail-corrected.log.gz", scans: 406, beams: 361, first: [81.91, 81.91, 81.91], last: [2.24, 2.26, 2.27], sum_first: 4560.609999999997, sum_last: 3502.3100000000018 },
+    Text { file: "carmen-corrected/edmonton-corrected.log.gz", scans: 340, beams: 180, first: [12.06, 12.11, 12.91], last: [2.05, 2.05, 1.75], sum_first: 2326.0900000000006, sum_last: 1166.5600000000002 },
+    Text { file: "carmen-corrected/fhw-corrected.log.gz", scans: 488, beams: 180, first: [18.35, 9.35, 9.2], last: [3.05, 2.95, 2.95], sum_first: 387.02000000000004, sum_last: 1077.3 },
+    Text { file: "carmen-corrected/freiburg-079-corrected.log.gz", scans: 4791, beams: 360, first: [1.65, 1.66, 1.63], last: [2.59, 2.68, 4.25], sum_first: 1373.16, sum_last: 1032.8800000000012 },
+    Text { file: "carmen-corrected/freiburg-101-corrected.log.gz", scans: 292, beams: 360, first: [1.16, 1.18, 1.18], last: [10.09, 10.05, 9.95], sum_first: 870.8500000000015, sum_last: 7172.979999999994 },
+    Text { file: "carmen-corrected/freiburg-campus-corrected.log.gz", scans: 2008, beams: 360, first: [19.56, 19.28, 19.26], last: [81.91, 81.91, 81.91], sum_first: 8719.929999999993, sum_last: 4374.370000000001 },
+    Text { file: "carmen-corrected/infinite-corridor-corrected.log.gz", scans: 1941, beams: 180, first: [1.33, 1.38, 1.33], last: [6.31, 4.51, 4.31], sum_first: 716.3000000000003, sum_last: 396.24999999999994 },
+    Text { file: "carmen-corrected/intel-corrected.log.gz", scans: 910, beams: 180, first: [1.09, 1.08, 1.08], last: [1.12, 1.12, 1.11], sum_first: 1614.2099999999996, sum_last: 1512.7000000000005 },
+    Text { file: "carmen-corrected/orebro-corrected.log.gz", scans: 237, beams: 181, first: [3.46, 3.382, 3.319], last: [1.899, 1.89, 1.473], sum_first: 600.756, sum_last: 783.1419999999997 },
+    Text { file: "carmen-corrected/seattle-corrected.log.gz", scans: 241, beams: 361, first: [6.4, 6.17, 5.72], last: [0.72, 0.71, 0.71], sum_first: 997.4100000000009, sum_last: 697.4500000000002 },
+    Text { file: "misc/laserazosSM3.log.gz", scans: 778, beams: 361, first: [3.727, 3.721, 3.706], last: [1.457, 1.457, 1.465], sum_first: SUM_LASERAZOS_FIRST, sum_last: 1054.4289999999999 },
+    Text { file: "fullrate/aces.scans.txt.gz", scans: 7374, beams: 180, first: [46.56, 47.31, 12.51], last: [1.02, 1.02, 1.02], sum_first: 1090.0699999999993, sum_last: 777.6700000000001 },
+    Text { file: "fullrate/fr079.scans.txt.gz", scans: 4934, beams: 360, first: [1.67, 1.65, 1.64], last: [2.59, 2.68, 4.25], sum_first: 1294.319999999999, sum_last: 1032.8800000000012 },
+    Text { file: "fullrate/intel.scans.txt.gz", scans: 13631, beams: 180, first: [1.07, 1.07, 1.08], last: [1.12, 1.12, 1.12], sum_first: 1599.349999999998, sum_last: 1593.9600000000005 },
+    Text { file: "fullrate/mit_csail.scans.txt.gz", scans: 1988, beams: 361, first: [1.4, 1.39, 1.39], last: [2.18, 2.2, 2.21], sum_first: 7310.159999999994, sum_last: 2013.5700000000013 },
+    Text { file: "misc/exp1.dat", scans: 756, beams: 682, first: [0.0, 0.0, 0.0], last: [0.0, 0.0, 0.0], sum_first: 379.37400000000014, sum_last: 479.75699999999983 },
+    Text { file: "misc/exp2.dat", scans: 641, beams: 682, first: [0.0, 0.0, 0.0], last: [0.0, 0.0, 0.0], sum_first: 425.32099999999986, sum_last: 468.72099999999983 },
+    Text { file: "misc/loop5.log.gz", scans: 551, beams: 181, first: [0.642, 0.645, 0.645], last: [0.806, 0.801, 0.8], sum_first: 401.64501099999984, sum_last: 416.9410139999998 },
+];
+
+struct Bag {
+    file: &'static str,
+    /// (topic, scans, beams)
+    topics: &'static [(&'static str, usize, usize)],
+}
+
+const BAGS: &[Bag] = &[
+    Bag { file: "rosbag1/demo_stationary_simple_environment.bag", topics: &[("/scan", 1265, 512)] },
+    Bag { file: "rosbag1/laser_scan_matcher_demo.bag", topics: &[("/scan", 360, 681)] },
+    Bag { file: "rosbag1/laser_scan_sparsifier_demo_v1.2.bag", topics: &[("scan", 123, 512)] },
+    // The data README says 435 each; the bag's own chunk infos count 434 on /right_scan.
+    Bag { file: "rosbag1/negative_2.bag", topics: &[("/left_scan", 435, 0), ("/rear_scan", 435, 0), ("/right_scan", 434, 0)] },
+    Bag { file: "rosbag1/scans_demo.bag", topics: &[("/rear_scan", 330, 726), ("/front_scan", 331, 726)] },
+    Bag { file: "rosbag2/obstacle_scans_demo_mcap", topics: &[("/rear_scan", 330, 726), ("/front_scan", 331, 726)] },
+    Bag { file: "rosbag2/obstacle_scans_demo_sqlite3", topics: &[("/rear_scan", 330, 726), ("/front_scan", 331, 726)] },
+    Bag { file: "rosbag2/leg_positive_2_extracted_mcap", topics: &[("/training_scan", 83, 768)] },
+];
+
+const POSITIVE_BAGS: [&str; 6] = ["1", "2", "3", "4", "6", "7"];
+
+/// Files of the data that are not scan logs, and why.
+fn not_a_log(rel: &str) -> bool {
+    rel == "README.md" || rel.ends_with(".npz") || rel.ends_with("metadata.yaml") || rel.contains("_corrected_keyframes") || rel.contains("derived_corrected_poses")
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * a.abs().max(1.0)
+}
+
+#[test]
+fn every_file_of_the_shared_data_is_covered() {
+    let Some(dir) = data_dir() else { return };
+    let mut covered: Vec<String> = TEXT_LOGS.iter().map(|t| t.file.to_string()).collect();
+    covered.extend(BAGS.iter().map(|b| b.file.to_string()));
+    covered.extend(POSITIVE_BAGS.iter().map(|n| format!("rosbag1/positive_{n}_extracted.bag")));
+    let mut missing = Vec::new();
+    for top in std::fs::read_dir(&dir).unwrap() {
+        let top = top.unwrap().path();
+        let entries: Vec<PathBuf> = if top.is_dir() { std::fs::read_dir(&top).unwrap().map(|e| e.unwrap().path()).collect() } else { vec![top] };
+        for p in entries {
+            let rel = p.strip_prefix(&dir).unwrap().to_string_lossy().into_owned();
+            if !not_a_log(&rel) && !covered.iter().any(|c| c == &rel) {
+                missing.push(rel);
+            }
+        }
+    }
+    assert!(missing.is_empty(), "files of the shared data no test reads: {missing:?}");
+}
+
+#[test]
+fn text_logs_counts_and_ranges() {
+    let Some(dir) = data_dir() else { return };
+    for t in TEXT_LOGS {
+        let p = dir.join(t.file);
+        let log = read(&p, &Options::default()).unwrap_or_else(|e| panic!("{e}"));
+        let want = match () {
+            _ if t.file.starts_with("fullrate/") => LogFormat::FullRate,
+            _ if t.file.ends_with(".dat") => LogFormat::Breezy,
+            _ if t.file.contains("loop5") => LogFormat::DpSlam,
+            _ => LogFormat::Carmen,
+        };
+        assert_eq!(log.format, want, "{}", t.file);
+        assert_eq!(log.scans.len(), t.scans, "{}", t.file);
+        let (first, last) = (&log.scans[0].scan, &log.scans[t.scans - 1].scan);
+        assert_eq!(first.ranges.len(), t.beams, "{}", t.file);
+        assert_eq!(last.ranges.len(), t.beams, "{}", t.file);
+        for (i, w) in t.first.iter().enumerate() {
+            assert_eq!(first.ranges[i], *w as f32, "{} first scan beam {i}", t.file);
+        }
+        for (i, w) in t.last.iter().enumerate() {
+            assert_eq!(last.ranges[t.beams - 3 + i], *w as f32, "{} last scan beam {}", t.file, t.beams - 3 + i);
+        }
+        let sum = |s: &Scan| s.ranges.iter().filter(|r| r.is_finite()).map(|&r| r as f64).sum::<f64>();
+        assert!((sum(first) - t.sum_first).abs() < 1e-3, "{}: {} vs {}", t.file, sum(first), t.sum_first);
+        assert!((sum(last) - t.sum_last).abs() < 1e-3, "{}: {} vs {}", t.file, sum(last), t.sum_last);
+        let seqs: Vec<usize> = log.scans.iter().map(|s| s.seq).collect();
+        assert_eq!(seqs, (0..t.scans).collect::<Vec<_>>(), "{}", t.file);
+        match want {
+            LogFormat::Carmen => {
+                assert!(log.scans.iter().all(|s| s.pose.is_some()), "{}", t.file);
+                if t.file.starts_with("carmen-corrected/") {
+                    assert!(log.scans.iter().all(|s| s.stamp.is_some()), "{}", t.file);
+                }
+                assert!(close(first.angle_min, -std::f64::consts::FRAC_PI_2));
+                assert_eq!(first.angle_increment, carmen::carmen_angle_increment(t.beams));
+                let max = log.scans.iter().flat_map(|s| s.scan.ranges.iter()).filter(|r| r.is_finite()).fold(0f32, |a, &b| a.max(b));
+                assert!((first.range_max - carmen::detect_range_max(max as f64)).abs() < 1e-6, "{}: range_max from the log's largest reading", t.file);
+            }
+            LogFormat::Breezy => {
+                assert!(log.scans.iter().all(|s| s.stamp.is_some() && s.range_min == Some(breezy::RANGE_MIN_M)));
+                assert!(log.scans.windows(2).all(|w| w[0].stamp < w[1].stamp), "{}: time goes forward", t.file);
+            }
+            LogFormat::DpSlam => {
+                assert!(log.scans.iter().all(|s| s.pose.is_some()));
+                assert_eq!(first.range_max, 8.183);
+            }
+            _ => assert!(log.scans.iter().all(|s| s.pose.is_some())),
+        }
+    }
+}
+
+/// The README: the keyframe files list, for each corrected CARMEN scan, the full-rate scan
+/// with exactly the same ranges. Two readers, one answer.
+#[test]
+fn carmen_keyframes_match_the_full_rate_scans() {
+    let Some(dir) = data_dir() else { return };
+    for (name, carmen) in [("intel", "intel"), ("aces", "aces"), ("fr079", "freiburg-079"), ("mit_csail", "csail")] {
+        let full = read(&dir.join(format!("fullrate/{name}.scans.txt.gz")), &Options::default()).unwrap();
+        let corrected = read(&dir.join(format!("carmen-corrected/{carmen}-corrected.log.gz")), &Options::default()).unwrap();
+        let kf_path = dir.join(format!("fullrate/{name}.ple_corrected_keyframes.txt"));
+        let keyframes: Vec<usize> = std::fs::read_to_string(&kf_path)
+            .unwrap()
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .map(|l| l.split_ascii_whitespace().next().unwrap().parse().unwrap())
+            .collect();
+        assert_eq!(keyframes.len(), corrected.scans.len(), "{name}");
+        for (k, &i) in keyframes.iter().enumerate() {
+            assert_eq!(corrected.scans[k].scan.ranges, full.scans[i].scan.ranges, "{name}: keyframe {k} = full-rate scan {i}");
+        }
+        // Not logs: the pose files are refused with a clear error.
+        let e = detect(&kf_path).unwrap_err().to_string();
+        assert!(e.contains("unknown log format"), "{e}");
+    }
+}
+
+#[test]
+fn ros_bags_counts_per_topic() {
+    let Some(dir) = data_dir() else { return };
+    for b in BAGS.iter().filter(|b| !needs_ros2(b.file)) {
+        let p = dir.join(b.file);
+        let all = read_topic(&p, &[]);
+        let total: usize = b.topics.iter().map(|t| t.1).sum();
+        assert_eq!(all.scans.len(), total, "{}", b.file);
+        for &(topic, n, beams) in b.topics {
+            let log = read_topic(&p, &[topic]);
+            assert_eq!(log.scans.len(), n, "{} {topic}", b.file);
+            assert!(log.scans.iter().all(|s| s.topic.as_deref() == Some(topic)));
+            if beams > 0 {
+                assert!(log.scans.iter().all(|s| s.scan.ranges.len() == beams), "{} {topic}", b.file);
+            }
+            assert!(log.scans.iter().all(|s| s.stamp.is_some_and(|t| t > 1e9) && s.range_min.is_some() && s.frame.is_some()));
+        }
+    }
+    let mut labelled = 0;
+    for n in POSITIVE_BAGS {
+        let log = read_topic(&dir.join(format!("rosbag1/positive_{n}_extracted.bag")), &[]);
+        assert!(log.scans.iter().all(|s| s.topic.as_deref() == Some("/training_scan") && s.scan.ranges.len() == 768));
+        assert!(log.topics.iter().any(|t| t.name == "/leg_cluster_positions" && !t.laser));
+        let span = log.scans[0].scan.angle_increment * 767.0;
+        assert!((span.to_degrees() - 270.0).abs() < 1.0, "270° scans, got {}", span.to_degrees());
+        labelled += log.scans.len();
+    }
+    assert_eq!(labelled, 1204);
+}
+
+fn same_scans(a: &Log, b: &Log, what: &str) {
+    assert_eq!(a.scans.len(), b.scans.len(), "{what}");
+    for (x, y) in a.scans.iter().zip(&b.scans) {
+        assert_eq!(x.topic, y.topic, "{what}");
+        assert_eq!(x.scan.ranges.len(), y.scan.ranges.len(), "{what}");
+        assert!(x.scan.ranges.iter().zip(&y.scan.ranges).all(|(p, q)| p.to_bits() == q.to_bits() || (p.is_nan() && q.is_nan())), "{what} seq {}", x.seq);
+        assert_eq!((x.scan.angle_min, x.scan.angle_increment, x.scan.range_max), (y.scan.angle_min, y.scan.angle_increment, y.scan.range_max));
+        assert!((x.stamp.unwrap() - y.stamp.unwrap()).abs() < 1e-6, "{what}");
+        assert_eq!(x.frame, y.frame);
+    }
+}
+
+/// rosbag2/ holds the same data as the ROS 1 bags, in other containers.
+#[cfg(feature = "ros2")]
+#[test]
+fn ros2_bags_equal_their_ros1_originals() {
+    let Some(dir) = data_dir() else { return };
+    let sorted = |mut l: Log| {
+        // rosbag2 stores by receive time; ROS 1 chunks in write order: compare per topic.
+        l.scans.sort_by_key(|s| (s.topic.clone(), s.stamp.unwrap().to_bits()));
+        l
+    };
+    let bag = sorted(read_topic(&dir.join("rosbag1/scans_demo.bag"), &[]));
+    for f in ["rosbag2/obstacle_scans_demo_mcap", "rosbag2/obstacle_scans_demo_sqlite3"] {
+        let l = read_topic(&dir.join(f), &[]);
+        assert_eq!(l.format, if f.ends_with("mcap") { LogFormat::Mcap } else { LogFormat::Rosbag2Sqlite });
+        same_scans(&sorted(l), &bag, f);
+    }
+    // The storage file alone reads as the folder does.
+    let file = read_topic(&dir.join("rosbag2/obstacle_scans_demo_sqlite3/obstacle_scans_demo_sqlite3.db3"), &[]);
+    same_scans(&sorted(file), &bag, "db3 file");
+    let legs = read_topic(&dir.join("rosbag2/leg_positive_2_extracted_mcap"), &["/training_scan"]);
+    same_scans(&sorted(legs), &sorted(read_topic(&dir.join("rosbag1/positive_2_extracted.bag"), &["/training_scan"])), "legs");
+}
+
+/// A `.npz` array: the zip's central directory, a deflated or stored member, the npy header.
+fn npz(path: &Path, name: &str) -> (Vec<usize>, Vec<f64>) {
+    let z = std::fs::read(path).unwrap();
+    let u16_at = |i: usize| u16::from_le_bytes([z[i], z[i + 1]]) as usize;
+    let u32_at = |i: usize| u32::from_le_bytes(z[i..i + 4].try_into().unwrap()) as usize;
+    let eocd = (0..z.len() - 21).rev().find(|&i| z[i..i + 4] == [0x50, 0x4b, 5, 6]).expect("zip end record");
+    let (entries, mut cd) = (u16_at(eocd + 10), u32_at(eocd + 16));
+    for _ in 0..entries {
+        let (method, csize, nlen, elen, clen, local) = (u16_at(cd + 10), u32_at(cd + 20), u16_at(cd + 28), u16_at(cd + 30), u16_at(cd + 32), u32_at(cd + 42));
+        let member = String::from_utf8_lossy(&z[cd + 46..cd + 46 + nlen]).into_owned();
+        cd += 46 + nlen + elen + clen;
+        if member != format!("{name}.npy") {
+            continue;
+        }
+        let start = local + 30 + u16_at(local + 26) + u16_at(local + 28);
+        let raw = &z[start..start + csize];
+        let mut npy = Vec::new();
+        match method {
+            0 => npy.extend_from_slice(raw),
+            8 => {
+                std::io::Read::read_to_end(&mut flate2::read::DeflateDecoder::new(raw), &mut npy).unwrap();
+            }
+            m => panic!("zip method {m}"),
+        }
+        let hlen = u16::from_le_bytes([npy[8], npy[9]]) as usize;
+        let header = String::from_utf8_lossy(&npy[10..10 + hlen]).into_owned();
+        let shape: Vec<usize> = header.split("'shape': (").nth(1).unwrap().split(')').next().unwrap().split(',').filter_map(|s| s.trim().parse().ok()).collect();
+        let body = &npy[10 + hlen..];
+        let values = if header.contains("'<f4'") {
+            body.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()
+        } else if header.contains("'<f8'") {
+            body.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()
+        } else {
+            panic!("npy dtype in {header}")
+        };
+        return (shape, values);
+    }
+    panic!("{name}.npy not in {}", path.display())
+}
+
+#[test]
+fn ros1_bags_match_their_npz_arrays() {
+    let Some(dir) = data_dir() else { return };
+    for (bag, npz_file) in [
+        ("rosbag1/laser_scan_matcher_demo.bag", "rosbag1/laser_scan_matcher_demo.npz"),
+        ("rosbag1/laser_scan_sparsifier_demo_v1.2.bag", "rosbag1/laser_scan_sparsifier_demo.npz"),
+    ] {
+        let log = read_topic(&dir.join(bag), &[]);
+        let z = dir.join(npz_file);
+        let (shape, ranges) = npz(&z, "ranges");
+        assert_eq!(shape, [log.scans.len(), log.scans[0].scan.ranges.len()], "{bag}");
+        let (_, stamps) = npz(&z, "stamp");
+        let one = |n: &str| npz(&z, n).1[0];
+        let beams = shape[1];
+        for (i, s) in log.scans.iter().enumerate() {
+            let want = &ranges[i * beams..(i + 1) * beams];
+            assert!(s.scan.ranges.iter().zip(want).all(|(&a, &b)| a as f64 == b || (a.is_nan() && b.is_nan())), "{bag} scan {i}");
+            assert!((s.stamp.unwrap() - stamps[i]).abs() < 1e-6, "{bag} scan {i}: stamp {} vs {}", s.stamp.unwrap(), stamps[i]);
+            assert_eq!(s.scan.angle_min, one("angle_min"), "{bag}");
+            assert_eq!(s.scan.angle_increment, one("angle_increment"), "{bag}");
+            assert_eq!(s.scan.range_max, one("range_max"), "{bag}");
+            assert_eq!(s.range_min, Some(one("range_min")), "{bag}");
+        }
+    }
+}
+
+// ---- bad input -------------------------------------------------------------------------
+
+fn tmp(name: &str, bytes: &[u8]) -> PathBuf {
+    let p = std::env::temp_dir().join(format!("l2v-readers-{}-{name}", std::process::id()));
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+fn gzip(body: &[u8]) -> Vec<u8> {
+    let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+    e.write_all(body).unwrap();
+    e.finish().unwrap()
+}
+
+#[test]
+fn truncated_gzip_is_an_error_with_the_line() {
+    let body: String = (0..20000).map(|i| format!("FLASER 3 1.0 2.0 {i}.5 0 0 0 0 0 0 {i} host {i}\n")).collect();
+    let gz = gzip(body.as_bytes());
+    let p = tmp("cut.log.gz", &gz[..gz.len() * 2 / 3]);
+    let e = read(&p, &Options::default()).unwrap_err().to_string();
+    assert!(e.contains("cut.log.gz") && e.contains("line "), "{e}");
+    let p = tmp("whole.log.gz", &gz);
+    assert_eq!(read(&p, &Options::default()).unwrap().scans.len(), 20000);
+    // Cut inside the first 64 KiB, where the format is guessed.
+    let p = tmp("cut-early.log.gz", &gz[..2000]);
+    let e = read(&p, &Options::default()).unwrap_err().to_string();
+    assert!(e.contains("line ") && e.contains("deflate"), "{e}");
+}
+
+#[test]
+fn garbage_lines_are_errors_with_the_line() {
+    let cases: &[(&str, &[u8], &str)] = &[
+        ("g1.log", b"# CARMEN\nFLASER 3 1 2 3 0 0 0\nFLASER 3 1 zz 3\n", "line 3: FLASER: range 1 \"zz\" is not a number"),
+        ("g2.log", b"ROBOTLASER1 0 -1 2 1 20 0.01 0 3 1 2\n", "line 1: ROBOTLASER1: missing range 2"),
+        ("g3.txt", b"0 2 1.0 2.0 0 0 0\n1 2 1.0\n", "line 2: missing range 1"),
+        ("g4.dat", &[b'1'; 10], "unknown log format"),
+        ("g5.log", b"Odometry 1 2 3\nLaser 181 1 2\n", "line 2: missing range 2"),
+        ("g6.log", b"Odometry 1 2 3\nSonar 1 2\n", "line 2: unknown line kind \"Sonar\""),
+        ("g7.bin", &[0xff, 0xfe, 0, 1, 2, 3, 0x80], "unknown log format"),
+    ];
+    for (name, body, want) in cases {
+        let e = read(&tmp(name, body), &Options::default()).unwrap_err().to_string();
+        assert!(e.contains(want), "{name}: {e}");
+    }
+    let mut dat: Vec<String> = (0..707).map(|i| i.to_string()).collect();
+    let good = dat.join(" ");
+    dat[300] = "x".into();
+    let e = read(&tmp("g8.dat", format!("{good}\n{}\n", dat.join(" ")).as_bytes()), &Options::default()).unwrap_err().to_string();
+    assert!(e.contains("line 2: value 301 \"x\" is not a number"), "{e}");
+    let e = read(&tmp("g9.dat", format!("{good}\n{good} 1\n").as_bytes()), &Options::default()).unwrap_err().to_string();
+    assert!(e.contains("line 2: 708 values"), "{e}");
+}
+
+#[test]
+fn a_real_bag_cut_mid_chunk_is_an_error() {
+    let Some(dir) = data_dir() else { return };
+    let bag = std::fs::read(dir.join("rosbag1/scans_demo.bag")).unwrap();
+    let e = read(&tmp("cut.bag", &bag[..bag.len() / 3]), &Options::default()).unwrap_err().to_string();
+    assert!(e.contains("record at byte 4117") && e.contains("truncated"), "{e}");
+    if needs_ros2("x.mcap") {
+        return;
+    }
+    let mcap = std::fs::read(dir.join("rosbag2/obstacle_scans_demo_mcap/obstacle_scans_demo_mcap.mcap")).unwrap();
+    let e = read(&tmp("cut.mcap", &mcap[..mcap.len() / 2]), &Options::default()).unwrap_err().to_string();
+    assert!(e.contains("MCAP"), "{e}");
+    let db = std::fs::read(dir.join("rosbag2/obstacle_scans_demo_sqlite3/obstacle_scans_demo_sqlite3.db3")).unwrap();
+    let e = read(&tmp("cut.db3", &db[..db.len() / 2]), &Options::default()).unwrap_err().to_string();
+    assert!(e.contains("sqlite3"), "{e}");
+}
+
+#[test]
+fn a_wrong_topic_is_an_error_naming_the_topics() {
+    let Some(dir) = data_dir() else { return };
+    let opts = |t: &str| Options { topics: vec![t.into()], format: None };
+    let p = dir.join("rosbag1/positive_2_extracted.bag");
+    let e = read(&p, &opts("/scan")).unwrap_err().to_string();
+    assert!(e.contains("no topic /scan") && e.contains("/training_scan (83 × sensor_msgs/LaserScan)"), "{e}");
+    let e = read(&p, &opts("/leg_cluster_positions")).unwrap_err().to_string();
+    assert!(e.contains("holds geometry_msgs/PoseArray messages, not laser scans"), "{e}");
+    // ROS 1 tools write `scan` and `/scan` for one topic.
+    assert_eq!(read(&dir.join("rosbag1/laser_scan_sparsifier_demo_v1.2.bag"), &opts("/scan")).unwrap().scans.len(), 123);
+    let e = read(&dir.join("carmen-corrected/intel-corrected.log.gz"), &opts("RAWLASER1")).unwrap_err().to_string();
+    assert!(e.contains("no topic RAWLASER1") && e.contains("FLASER (910 × FLASER)"), "{e}");
+}
+
+#[test]
+fn detects_each_format() {
+    let Some(dir) = data_dir() else { return };
+    for (f, want) in [
+        ("carmen-corrected/orebro-corrected.log.gz", LogFormat::Carmen),
+        ("fullrate/mit_csail.scans.txt.gz", LogFormat::FullRate),
+        ("misc/exp2.dat", LogFormat::Breezy),
+        ("misc/loop5.log.gz", LogFormat::DpSlam),
+        ("rosbag1/negative_2.bag", LogFormat::RosBag1),
+        ("rosbag1/laser_scan_sparsifier_demo_v1.2.bag", LogFormat::RosBag1),
+        ("rosbag2/obstacle_scans_demo_mcap", LogFormat::Mcap),
+        ("rosbag2/obstacle_scans_demo_mcap/obstacle_scans_demo_mcap.mcap", LogFormat::Mcap),
+        ("rosbag2/obstacle_scans_demo_sqlite3", LogFormat::Rosbag2Sqlite),
+    ] {
+        if needs_ros2(f) {
+            continue;
+        }
+        assert_eq!(detect(&dir.join(f)).unwrap(), want, "{f}");
+        assert_eq!(LogFormat::from_name(want.name()), Some(want));
+    }
+    #[cfg(feature = "ros2")]
+    assert_eq!(source_files(&dir.join("rosbag2/obstacle_scans_demo_mcap")).unwrap(), [dir.join("rosbag2/obstacle_scans_demo_mcap/obstacle_scans_demo_mcap.mcap")]);
+}
