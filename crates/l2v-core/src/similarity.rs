@@ -28,13 +28,13 @@ struct MlpJson {
 #[derive(Clone, Debug)]
 pub struct SimilarityMlp {
     /// Transposed first-layer halves, `[DIM, h1]`, so a block of rows multiplies as `V · W`.
-    w1q_t: Array2<f32>,
-    w1v_t: Array2<f32>,
-    b1: Array1<f32>,
-    w2_t: Array2<f32>,
-    b2: Array1<f32>,
-    w3: Array1<f32>,
-    b3: f32,
+    pub(crate) w1q_t: Array2<f32>,
+    pub(crate) w1v_t: Array2<f32>,
+    pub(crate) b1: Array1<f32>,
+    pub(crate) w2_t: Array2<f32>,
+    pub(crate) b2: Array1<f32>,
+    pub(crate) w3: Array1<f32>,
+    pub(crate) b3: f32,
 }
 
 /// A query prepared once: `W1q · q + b1`.
