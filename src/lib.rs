@@ -7,6 +7,7 @@ mod collections;
 mod errors;
 mod functions;
 mod gucs;
+mod index;
 mod model;
 mod types;
 
@@ -15,6 +16,7 @@ pgrx::pg_module_magic!();
 #[pg_guard]
 pub extern "C-unwind" fn _PG_init() {
     gucs::init();
+    index::init();
 }
 
 #[cfg(any(test, feature = "pg_test"))]

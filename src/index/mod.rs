@@ -1,0 +1,104 @@
+//! The `l2v` index access method: leaves of ~48 rows (one page each) ordered so each leaf's
+//! bounding box is tight, a directory of leaf boxes, and an exact best-first search for
+//! `ORDER BY embedding <~> q` that expands leaves in order of a certified upper bound of the
+//! similarity (interval bound propagation through the MLP, `l2v_core::bounds`).
+//!
+//! Phases: [`build`] (CREATE INDEX), [`insert`], [`scan`], [`vacuum`], [`cost`]; the page
+//! layout and RAII buffer / Generic WAL guards are in [`page`], reloptions in [`options`].
+
+use pgrx::pg_sys;
+use pgrx::prelude::*;
+
+mod build;
+mod cost;
+mod insert;
+mod options;
+mod page;
+mod scan;
+mod vacuum;
+
+/// Reloptions and settings (from `_PG_init`).
+pub fn init() {
+    options::init();
+    scan::init_gucs();
+}
+
+/// V1 call-convention record for the handler, which is written by hand because it returns
+/// an `IndexAmRoutine` node rather than an SQL value.
+#[no_mangle]
+pub extern "C" fn pg_finfo_l2v_amhandler() -> &'static pg_sys::Pg_finfo_record {
+    const V1: pg_sys::Pg_finfo_record = pg_sys::Pg_finfo_record { api_version: 1 };
+    &V1
+}
+
+#[no_mangle]
+#[pg_guard]
+pub unsafe extern "C-unwind" fn l2v_amhandler(_fcinfo: pg_sys::FunctionCallInfo) -> pg_sys::Datum {
+    unsafe {
+        let am = pg_sys::palloc0(std::mem::size_of::<pg_sys::IndexAmRoutine>()) as *mut pg_sys::IndexAmRoutine;
+        let a = &mut *am;
+        a.type_ = pg_sys::NodeTag::T_IndexAmRoutine;
+        a.amstrategies = 0;
+        a.amsupport = 1;
+        a.amoptsprocnum = 0;
+        a.amcanorder = false;
+        a.amcanorderbyop = true;
+        a.amcanbackward = false;
+        a.amcanunique = false;
+        a.amcanmulticol = false;
+        a.amoptionalkey = true;
+        a.amsearcharray = false;
+        a.amsearchnulls = false;
+        a.amstorage = false;
+        a.amclusterable = false;
+        a.ampredlocks = false;
+        a.amcanparallel = false;
+        a.amcaninclude = false;
+        a.amusemaintenanceworkmem = false;
+        a.amparallelvacuumoptions = 0;
+        a.amkeytype = pg_sys::InvalidOid;
+
+        a.ambuild = Some(build::ambuild);
+        a.ambuildempty = Some(build::ambuildempty);
+        a.aminsert = Some(insert::aminsert);
+        a.ambulkdelete = Some(vacuum::ambulkdelete);
+        a.amvacuumcleanup = Some(vacuum::amvacuumcleanup);
+        a.amcanreturn = None;
+        a.amcostestimate = Some(cost::amcostestimate);
+        a.amoptions = Some(options::amoptions);
+        a.amproperty = None;
+        a.ambuildphasename = None;
+        a.amvalidate = Some(amvalidate);
+        a.amadjustmembers = None;
+        a.ambeginscan = Some(scan::ambeginscan);
+        a.amrescan = Some(scan::amrescan);
+        a.amgettuple = Some(scan::amgettuple);
+        a.amgetbitmap = None;
+        a.amendscan = Some(scan::amendscan);
+        a.ammarkpos = None;
+        a.amrestrpos = None;
+        a.amestimateparallelscan = None;
+        a.aminitparallelscan = None;
+        a.amparallelrescan = None;
+        pg_sys::Datum::from(am)
+    }
+}
+
+#[pg_guard]
+unsafe extern "C-unwind" fn amvalidate(_opclassoid: pg_sys::Oid) -> bool {
+    true
+}
+
+extension_sql!(
+    r#"
+CREATE FUNCTION l2v_amhandler(internal) RETURNS index_am_handler
+    LANGUAGE c STRICT AS 'MODULE_PATHNAME', 'l2v_amhandler';
+CREATE ACCESS METHOD l2v TYPE INDEX HANDLER l2v_amhandler;
+COMMENT ON ACCESS METHOD l2v IS 'laser2vec: exact best-first search for ORDER BY embedding <~> query, leaves pruned by a certified bound of the learned similarity';
+CREATE OPERATOR CLASS l2v_similarity_ops DEFAULT FOR TYPE l2v_embedding USING l2v AS
+    OPERATOR 1 <~> (l2v_embedding, l2v_embedding) FOR ORDER BY float_ops,
+    FUNCTION 1 l2v_similarity(l2v_embedding, l2v_embedding);
+"#,
+    name = "l2v_index_am",
+    requires = ["l2v_similarity_operator", l2v_similarity]
+);

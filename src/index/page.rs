@@ -1,0 +1,270 @@
+//! On-disk layout of an `l2v` index and RAII guards for its buffers.
+//!
+//! Block 0 is the meta page. Every other block is a *leaf* page (items: heap TID + the
+//! 128-byte embedding) or a *directory* page (items: a leaf's block number and its
+//! bounding box lo[32], hi[32]); directory pages form a chain from the meta page.
+//!
+//! Every change goes through [`Wal`] (Generic WAL): register the buffers, change the
+//! returned page images, `commit()`. A `Wal` dropped without commit (an ERROR unwinding
+//! through Rust) aborts, leaving the pages untouched; a [`Buf`] dropped unlocks and unpins.
+//! Declare `Buf`s before the `Wal` that registers them so the `Wal` is dropped first.
+
+use l2v_core::embedding::DIM;
+use pgrx::pg_sys;
+use std::mem::size_of;
+
+pub const MAGIC: u32 = 0x4C32_5649; // "L2VI"
+pub const VERSION: u32 = 1;
+pub const META_BLKNO: pg_sys::BlockNumber = 0;
+pub const INVALID_BLOCK: pg_sys::BlockNumber = pg_sys::InvalidBlockNumber;
+
+pub const PAGE_META: u16 = 1;
+pub const PAGE_LEAF: u16 = 2;
+pub const PAGE_DIR: u16 = 3;
+const PAGE_ID: u16 = 0x4C32;
+
+/// Special space of every page.
+#[repr(C)]
+#[derive(Clone, Copy)]
+pub struct Opaque {
+    pub next: pg_sys::BlockNumber,
+    pub kind: u16,
+    pub page_id: u16,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy)]
+pub struct Meta {
+    pub magic: u32,
+    pub version: u32,
+    pub dim: u32,
+    pub leaf_size: u32,
+    pub first_dir: pg_sys::BlockNumber,
+    pub last_dir: pg_sys::BlockNumber,
+    pub last_leaf: pg_sys::BlockNumber,
+    pub n_leaves: u32,
+}
+
+/// One indexed row. 136 bytes, a multiple of MAXALIGN.
+#[repr(C)]
+#[derive(Clone, Copy)]
+pub struct LeafItem {
+    pub tid: pg_sys::ItemPointerData,
+    pub _pad: u16,
+    pub emb: [f32; DIM],
+}
+
+/// One leaf's directory entry. 264 bytes.
+#[repr(C)]
+#[derive(Clone, Copy)]
+pub struct DirItem {
+    pub blkno: pg_sys::BlockNumber,
+    pub _pad: u32,
+    pub lo: [f32; DIM],
+    pub hi: [f32; DIM],
+}
+
+const _: () = assert!(size_of::<LeafItem>() == 136);
+const _: () = assert!(size_of::<DirItem>() == 264);
+
+/// Rows a leaf page holds at most (line pointer included).
+pub const fn leaf_capacity() -> usize {
+    let usable = pg_sys::BLCKSZ as usize - size_of::<pg_sys::PageHeaderData>() - size_of::<Opaque>();
+    usable / (size_of::<LeafItem>() + size_of::<pg_sys::ItemIdData>())
+}
+
+/// A pinned and locked buffer, released on drop.
+pub struct Buf {
+    pub buf: pg_sys::Buffer,
+}
+
+impl Buf {
+    /// Reads block `blkno` of the main fork and locks it (`BUFFER_LOCK_SHARE` / `_EXCLUSIVE`).
+    pub unsafe fn read(rel: pg_sys::Relation, blkno: pg_sys::BlockNumber, lock: u32) -> Buf {
+        Self::read_with(rel, blkno, lock, std::ptr::null_mut())
+    }
+
+    pub unsafe fn read_with(rel: pg_sys::Relation, blkno: pg_sys::BlockNumber, lock: u32, strategy: pg_sys::BufferAccessStrategy) -> Buf {
+        unsafe {
+            let buf = pg_sys::ReadBufferExtended(rel, pg_sys::ForkNumber::MAIN_FORKNUM, blkno, pg_sys::ReadBufferMode::RBM_NORMAL, strategy);
+            // From here the pin is ours: release it even if the lock call raises.
+            let b = Buf { buf };
+            pg_sys::LockBuffer(buf, lock as i32);
+            b
+        }
+    }
+
+    /// A new block at the end of `fork`, exclusively locked.
+    pub unsafe fn extend(rel: pg_sys::Relation, fork: pg_sys::ForkNumber::Type) -> Buf {
+        unsafe {
+            // Two backends extending at once must not get the same block.
+            pg_sys::LockRelationForExtension(rel, pg_sys::ExclusiveLock as i32);
+            let buf = pg_sys::ReadBufferExtended(rel, fork, pg_sys::InvalidBlockNumber, pg_sys::ReadBufferMode::RBM_NORMAL, std::ptr::null_mut());
+            pg_sys::UnlockRelationForExtension(rel, pg_sys::ExclusiveLock as i32);
+            let b = Buf { buf };
+            pg_sys::LockBuffer(buf, pg_sys::BUFFER_LOCK_EXCLUSIVE as i32);
+            b
+        }
+    }
+
+    pub fn blkno(&self) -> pg_sys::BlockNumber {
+        unsafe { pg_sys::BufferGetBlockNumber(self.buf) }
+    }
+
+    pub fn page(&self) -> pg_sys::Page {
+        unsafe { pg_sys::BufferGetPage(self.buf) }
+    }
+}
+
+impl Drop for Buf {
+    fn drop(&mut self) {
+        unsafe { pg_sys::UnlockReleaseBuffer(self.buf) }
+    }
+}
+
+/// A Generic WAL record in progress (at most 4 buffers).
+pub struct Wal {
+    state: *mut pg_sys::GenericXLogState,
+}
+
+impl Wal {
+    pub unsafe fn start(rel: pg_sys::Relation) -> Wal {
+        Wal { state: unsafe { pg_sys::GenericXLogStart(rel) } }
+    }
+
+    /// The page image to change; `full` for a new or rewritten page.
+    pub unsafe fn register(&mut self, b: &Buf, full: bool) -> pg_sys::Page {
+        let flags = if full { pg_sys::GENERIC_XLOG_FULL_IMAGE as i32 } else { 0 };
+        unsafe { pg_sys::GenericXLogRegisterBuffer(self.state, b.buf, flags) }
+    }
+
+    pub fn commit(mut self) {
+        let s = std::mem::replace(&mut self.state, std::ptr::null_mut());
+        unsafe { pg_sys::GenericXLogFinish(s) };
+    }
+}
+
+impl Drop for Wal {
+    fn drop(&mut self) {
+        if !self.state.is_null() {
+            unsafe { pg_sys::GenericXLogAbort(self.state) }
+        }
+    }
+}
+
+// ---- page access -------------------------------------------------------------------------
+
+pub unsafe fn init_page(page: pg_sys::Page, kind: u16) {
+    unsafe {
+        pg_sys::PageInit(page, pg_sys::BLCKSZ as usize, size_of::<Opaque>());
+        *opaque(page) = Opaque { next: INVALID_BLOCK, kind, page_id: PAGE_ID };
+    }
+}
+
+pub unsafe fn opaque(page: pg_sys::Page) -> *mut Opaque {
+    unsafe { pg_sys::PageGetSpecialPointer(page) as *mut Opaque }
+}
+
+/// The page's kind, or 0 when it is not an initialised `l2v` page.
+pub unsafe fn page_kind(page: pg_sys::Page) -> u16 {
+    unsafe {
+        if pg_sys::PageIsNew(page) {
+            return 0;
+        }
+        let hdr = page as *const pg_sys::PageHeaderData;
+        if (*hdr).pd_special as usize != pg_sys::BLCKSZ as usize - size_of::<Opaque>() {
+            return 0;
+        }
+        let o = *opaque(page);
+        if o.page_id != PAGE_ID {
+            0
+        } else {
+            o.kind
+        }
+    }
+}
+
+pub unsafe fn write_meta(page: pg_sys::Page, m: &Meta) {
+    unsafe {
+        let p = pg_sys::PageGetContents(page) as *mut Meta;
+        std::ptr::write_unaligned(p, *m);
+        // Keep pd_lower past the struct so Generic WAL does not treat it as the hole.
+        let hdr = page as *mut pg_sys::PageHeaderData;
+        (*hdr).pd_lower = ((p as usize + size_of::<Meta>()) - page as usize) as u16;
+    }
+}
+
+pub unsafe fn read_meta(page: pg_sys::Page) -> Meta {
+    unsafe { std::ptr::read_unaligned(pg_sys::PageGetContents(page) as *const Meta) }
+}
+
+pub unsafe fn n_items(page: pg_sys::Page) -> u16 {
+    unsafe { pg_sys::PageGetMaxOffsetNumber(page) }
+}
+
+/// Item `off` (1-based) copied out, or None for an unused line pointer or a wrong size.
+pub unsafe fn get_item<T: Copy>(page: pg_sys::Page, off: u16) -> Option<T> {
+    unsafe {
+        let id = pg_sys::PageGetItemId(page, off);
+        if (*id).lp_flags() != pg_sys::LP_NORMAL || (*id).lp_len() as usize != size_of::<T>() {
+            return None;
+        }
+        Some(std::ptr::read_unaligned(pg_sys::PageGetItem(page, id) as *const T))
+    }
+}
+
+/// Pointer to item `off` in place, for changing it on a registered page image.
+pub unsafe fn item_ptr<T>(page: pg_sys::Page, off: u16) -> *mut T {
+    unsafe { pg_sys::PageGetItem(page, pg_sys::PageGetItemId(page, off)) as *mut T }
+}
+
+/// Appends an item; false when the page is full.
+pub unsafe fn add_item<T: Copy>(page: pg_sys::Page, item: &T) -> bool {
+    unsafe {
+        let off = pg_sys::PageAddItemExtended(
+            page,
+            item as *const T as pg_sys::Item,
+            size_of::<T>(),
+            pg_sys::InvalidOffsetNumber,
+            0,
+        );
+        off != pg_sys::InvalidOffsetNumber
+    }
+}
+
+pub unsafe fn has_room<T>(page: pg_sys::Page) -> bool {
+    unsafe { pg_sys::PageGetFreeSpace(page) >= size_of::<T>() }
+}
+
+/// Checks the meta page and returns its contents; a damaged index is an ERROR.
+pub unsafe fn check_meta(rel: pg_sys::Relation, page: pg_sys::Page) -> Meta {
+    unsafe {
+        let m = read_meta(page);
+        if page_kind(page) != PAGE_META || m.magic != MAGIC || m.version != VERSION || m.dim != DIM as u32 {
+            let name = rel_name(rel);
+            crate::errors::raise_hint(
+                pgrx::PgSqlErrorCode::ERRCODE_INDEX_CORRUPTED,
+                format!("l2v index \"{name}\" has no valid meta page"),
+                "REINDEX it.",
+            );
+        }
+        m
+    }
+}
+
+/// Box of a set of embeddings.
+pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DIM], [f32; DIM]) {
+    let mut lo = [f32::INFINITY; DIM];
+    let mut hi = [f32::NEG_INFINITY; DIM];
+    for r in rows {
+        for d in 0..DIM {
+            lo[d] = lo[d].min(r[d]);
+            hi[d] = hi[d].max(r[d]);
+        }
+    }
+    (lo, hi)
+}
+
+pub unsafe fn rel_name(rel: pg_sys::Relation) -> String {
+    unsafe { std::ffi::CStr::from_ptr((*(*rel).rd_rel).relname.data.as_ptr()).to_string_lossy().into_owned() }
+}

@@ -1,0 +1,94 @@
+//! VACUUM: remove the dead TIDs from the leaf pages (Generic WAL per changed page). Leaf
+//! boxes are not shrunk: a box that is too wide is still a valid bound; REINDEX tightens.
+
+use super::page::*;
+use pgrx::pg_sys;
+use pgrx::prelude::*;
+
+unsafe fn new_stats(stats: *mut pg_sys::IndexBulkDeleteResult) -> *mut pg_sys::IndexBulkDeleteResult {
+    if stats.is_null() {
+        unsafe { pg_sys::palloc0(std::mem::size_of::<pg_sys::IndexBulkDeleteResult>()) as *mut pg_sys::IndexBulkDeleteResult }
+    } else {
+        stats
+    }
+}
+
+/// Visits every leaf page; `dead(tid)` says which rows to delete (None: count only).
+unsafe fn each_leaf(
+    info: *mut pg_sys::IndexVacuumInfo,
+    stats: *mut pg_sys::IndexBulkDeleteResult,
+    mut dead: Option<&mut dyn FnMut(&mut pg_sys::ItemPointerData) -> bool>,
+) {
+    unsafe {
+        let index = (*info).index;
+        let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
+        let mut live = 0f64;
+        for blk in 1..nblocks {
+            pg_sys::vacuum_delay_point();
+            let lock = if dead.is_some() { pg_sys::BUFFER_LOCK_EXCLUSIVE } else { pg_sys::BUFFER_LOCK_SHARE };
+            let b = Buf::read_with(index, blk, lock, (*info).strategy);
+            if page_kind(b.page()) != PAGE_LEAF {
+                continue;
+            }
+            let mut gone: Vec<pg_sys::OffsetNumber> = Vec::new();
+            for off in 1..=n_items(b.page()) {
+                if let Some(mut it) = get_item::<LeafItem>(b.page(), off) {
+                    let is_dead = match dead.as_mut() {
+                        Some(f) => f(&mut it.tid),
+                        None => false,
+                    };
+                    if is_dead {
+                        gone.push(off);
+                    } else {
+                        live += 1.0;
+                    }
+                }
+            }
+            if !gone.is_empty() {
+                let mut wal = Wal::start(index);
+                let p = wal.register(&b, false);
+                pg_sys::PageIndexMultiDelete(p, gone.as_mut_ptr(), gone.len() as i32);
+                wal.commit();
+                (*stats).tuples_removed += gone.len() as f64;
+            }
+        }
+        (*stats).num_pages = nblocks;
+        (*stats).num_index_tuples = live;
+    }
+}
+
+#[pg_guard]
+pub unsafe extern "C-unwind" fn ambulkdelete(
+    info: *mut pg_sys::IndexVacuumInfo,
+    stats: *mut pg_sys::IndexBulkDeleteResult,
+    callback: pg_sys::IndexBulkDeleteCallback,
+    callback_state: *mut std::ffi::c_void,
+) -> *mut pg_sys::IndexBulkDeleteResult {
+    unsafe {
+        let stats = new_stats(stats);
+        let cb = callback.expect("bulk-delete callback");
+        let mut f = |tid: &mut pg_sys::ItemPointerData| cb(tid as *mut _, callback_state);
+        each_leaf(info, stats, Some(&mut f));
+        stats
+    }
+}
+
+#[pg_guard]
+pub unsafe extern "C-unwind" fn amvacuumcleanup(
+    info: *mut pg_sys::IndexVacuumInfo,
+    stats: *mut pg_sys::IndexBulkDeleteResult,
+) -> *mut pg_sys::IndexBulkDeleteResult {
+    unsafe {
+        if (*info).analyze_only {
+            return stats;
+        }
+        if stats.is_null() {
+            // No bulk delete ran (nothing dead): count the rows for the statistics.
+            let stats = new_stats(stats);
+            each_leaf(info, stats, None);
+            return stats;
+        }
+        (*stats).num_pages = pg_sys::RelationGetNumberOfBlocksInFork((*info).index, pg_sys::ForkNumber::MAIN_FORKNUM);
+        stats
+    }
+}

@@ -1,0 +1,110 @@
+-- The l2v index access method: exact ORDER BY embedding <~> q through the index.
+-- Model-dependent numbers are not printed; every check is a boolean or a count.
+CREATE TABLE iscans (id bigint PRIMARY KEY, grp int, embedding l2v_embedding);
+INSERT INTO iscans
+  SELECT i, i % 5, l2v_encode(test_room(1.5 + (i % 30) * 0.25, 1.5 + (i / 30) * 0.25), (-pi() / 2)::real, (pi() / 179)::real)
+  FROM generate_series(1, 600) i;
+INSERT INTO iscans VALUES (0, 0, NULL);  -- NULL embeddings are not indexed
+CREATE INDEX iscans_l2v ON iscans USING l2v (embedding) WITH (leaf_size = 16);
+SELECT amname FROM pg_am a JOIN pg_class c ON c.relam = a.oid WHERE c.relname = 'iscans_l2v';
+-- queries: rows of the table and rooms that are not in it
+CREATE TABLE iqueries (qid int, q l2v_embedding);
+INSERT INTO iqueries SELECT id, embedding FROM iscans WHERE id IN (1, 77, 150, 299, 451, 600);
+INSERT INTO iqueries SELECT 1000 + i, l2v_encode(test_room(2.1 + i * 0.9, 7.3 - i * 0.8), (-pi() / 2)::real, (pi() / 179)::real)
+  FROM generate_series(1, 4) i;
+-- the index order is chosen by cost for ORDER BY <~> LIMIT k
+EXPLAIN (COSTS OFF) SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10;
+-- and with a filter on top
+SET enable_seqscan = off;
+EXPLAIN (COSTS OFF) SELECT id FROM iscans WHERE grp = 2 ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10;
+-- exact: the index returns the same rows in the same order as a brute-force sort by
+-- similarity (ties by ctid, as the index breaks them by TID)
+CREATE FUNCTION index_matches_brute_force(tbl regclass, q l2v_embedding, k int, g int DEFAULT NULL) RETURNS boolean
+LANGUAGE plpgsql AS $$
+DECLARE via_index bigint[]; brute bigint[]; filt text := CASE WHEN g IS NULL THEN '' ELSE format('AND grp = %s', g) END;
+BEGIN
+  EXECUTE format('SELECT array_agg(id) FROM (SELECT id FROM %s WHERE true %s ORDER BY embedding <~> $1 LIMIT $2) s', tbl, filt)
+    INTO via_index USING q, k;
+  EXECUTE format('SELECT array_agg(id) FROM (SELECT id FROM %s WHERE embedding IS NOT NULL %s ORDER BY l2v_similarity($1, embedding) DESC, ctid LIMIT $2) s', tbl, filt)
+    INTO brute USING q, k;
+  RETURN via_index IS NOT DISTINCT FROM brute;
+END $$;
+-- the function's query runs as an index scan
+CREATE FUNCTION plan_of(tbl regclass, q l2v_embedding) RETURNS SETOF text LANGUAGE plpgsql AS $$
+BEGIN RETURN QUERY EXECUTE format('EXPLAIN (COSTS OFF) SELECT id FROM %s WHERE true ORDER BY embedding <~> %L::l2v_embedding LIMIT 5', tbl, q); END $$;
+SELECT count(*) > 0 AS uses_index FROM plan_of('iscans', (SELECT q FROM iqueries WHERE qid = 1)) p WHERE p LIKE '%Index Scan using iscans_l2v%';
+CREATE VIEW ks(k) AS VALUES (1), (5), (16), (17), (100), (599), (2000);
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact FROM iqueries, ks;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, g)) AS exact_filtered
+  FROM iqueries, (VALUES (1), (10), (50)) ks(k), generate_series(0, 4) g;
+-- a full index scan returns every non-NULL row once, in non-increasing similarity
+SELECT count(*) AS rows, count(DISTINCT id) AS distinct_rows, bool_and(prev IS NULL OR sim <= prev) AS non_increasing
+  FROM (SELECT id, sim, lag(sim) OVER (ORDER BY rn) AS prev
+        FROM (SELECT id, l2v_similarity(qq.q, embedding) AS sim, row_number() OVER () AS rn
+              FROM (SELECT id, embedding FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1001) LIMIT 100000) s,
+                   (SELECT q FROM iqueries WHERE qid = 1001) qq) t) u;
+-- scan statistics: every leaf visited or pruned, rows scored no more than rows indexed
+SELECT id IS NOT NULL AS got_row FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 77) LIMIT 1;
+SELECT (s->>'leaves_visited')::int + (s->>'leaves_pruned')::int = (s->>'leaves_total')::int AS leaves_add_up,
+       (s->>'leaves_total')::int = 600 / 16 + 1 AS leaves_of_16,
+       (s->>'rows_scored')::int BETWEEN 1 AND 600 AS rows_scored_ok, (s->>'rows_returned')::int AS returned,
+       (s->>'exact')::boolean AS exact
+  FROM l2v_last_scan_stats() s;
+-- inserts after the build (new leaves, widened boxes)
+INSERT INTO iscans
+  SELECT i, i % 5, l2v_encode(test_room(1.6 + (i % 17) * 0.33, 1.4 + (i % 23) * 0.29), (-pi() / 2)::real, (pi() / 179)::real)
+  FROM generate_series(601, 800) i;
+INSERT INTO iscans SELECT 800 + id, grp, embedding FROM iscans WHERE id BETWEEN 1 AND 20;  -- duplicates: exact ties
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_insert FROM iqueries, ks;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, 3)) AS exact_filtered_after_insert
+  FROM iqueries, (VALUES (1), (7), (60)) ks(k);
+-- DELETE + VACUUM removes the dead rows from the index
+DELETE FROM iscans WHERE id % 7 = 0 OR id BETWEEN 300 AND 340;
+VACUUM iscans;
+SELECT count(*) AS index_rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 100000) s;
+SELECT (l2v_last_scan_stats()->>'rows_scored')::int = (SELECT count(*) FROM iscans WHERE embedding IS NOT NULL) AS dead_rows_gone;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_vacuum FROM iqueries, ks;
+-- new rows reuse the freed heap space; still exact
+INSERT INTO iscans SELECT 2000 + row_number() OVER (), i % 5, q FROM iqueries, generate_series(1, 3) i;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_reuse FROM iqueries, ks;
+REINDEX INDEX iscans_l2v;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_reindex FROM iqueries, ks;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, g)) AS exact_filtered_after_reindex
+  FROM iqueries, (VALUES (3), (30)) ks(k), generate_series(0, 4) g;
+-- a second indexed table in the same database (default leaf_size), queried together
+CREATE TABLE iscans2 (id bigint, grp int, embedding l2v_embedding);
+INSERT INTO iscans2 SELECT 10000 + id, grp, embedding FROM iscans WHERE id % 3 = 0;
+CREATE INDEX ON iscans2 USING l2v (embedding);
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans2', q, k)) AS exact_second_table FROM iqueries, ks;
+SELECT (SELECT count(*) FROM (SELECT id FROM iscans ORDER BY embedding <~> q.q LIMIT 3) a WHERE id < 10000) AS from_first,
+       (SELECT count(*) FROM (SELECT id FROM iscans2 ORDER BY embedding <~> q.q LIMIT 3) b WHERE id >= 10000) AS from_second
+  FROM iqueries q WHERE qid = 1;
+-- an index built on an empty table, then filled by inserts; and an unlogged table
+CREATE TABLE iempty (id bigint, grp int, embedding l2v_embedding);
+CREATE INDEX ON iempty USING l2v (embedding);
+SELECT count(*) AS empty_rows FROM (SELECT id FROM iempty ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 5) s;
+INSERT INTO iempty SELECT id, grp, embedding FROM iscans WHERE id <= 150;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iempty', q, k)) AS exact_filled_by_inserts FROM iqueries, ks;
+CREATE UNLOGGED TABLE iunlogged (id bigint, grp int, embedding l2v_embedding);
+INSERT INTO iunlogged SELECT id, grp, embedding FROM iscans WHERE id <= 100;
+CREATE INDEX ON iunlogged USING l2v (embedding);
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iunlogged', q, k)) AS exact_unlogged FROM iqueries, ks;
+-- anytime mode: a budget of rows to score makes the scan approximate, and says so
+SET l2v.max_evaluations = 20;
+SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
+SELECT (l2v_last_scan_stats()->>'rows_scored')::int < 100 AS few_scored;
+RESET l2v.max_evaluations;
+SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
+SELECT (l2v_last_scan_stats()->>'exact')::boolean AS exact_again;
+-- a NULL query: rows come back (all at distance NULL), no crash
+SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> NULL LIMIT 7) s;
+-- without ORDER BY the index is never used
+EXPLAIN (COSTS OFF) SELECT count(*) FROM iscans WHERE embedding IS NOT NULL;
+RESET enable_seqscan;
+-- bad definitions
+CREATE INDEX ON iscans USING l2v (grp);
+CREATE INDEX ON iscans USING l2v (embedding, embedding);
+CREATE INDEX ON iscans USING l2v (embedding) WITH (leaf_size = 1);
+CREATE INDEX ON iscans USING l2v (embedding) WITH (leaf_size = 1000);
+CREATE INDEX ON iscans USING l2v (embedding) WITH (nope = 3);
+SELECT 'alive' AS backend;
