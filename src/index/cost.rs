@@ -1,5 +1,5 @@
 //! Planner costs. The index is only useful for `ORDER BY embedding <~> q`: without an
-//! ORDER BY it costs "disabled". With one, the startup cost is reading the directory and
+//! ORDER BY it costs infinity. With one, the startup cost is reading the directory and
 //! bounding every leaf plus the leaves expanded before the first row can be emitted; the
 //! total adds scoring every remaining row (the worst case). With a LIMIT the planner charges
 //! only a fraction of (total − startup), so `ORDER BY <~> LIMIT k` picks the index.
@@ -17,7 +17,6 @@ const BOX_BOUND: f64 = 30.0;
 /// Share of the rows scored before the first row comes out (measured: see
 /// scripts/bench_index.sh).
 const FIRST_ROW_FRACTION: f64 = 0.05;
-const DISABLE_COST: f64 = 1.0e10;
 
 #[pg_guard]
 #[allow(clippy::too_many_arguments)]
@@ -33,8 +32,10 @@ pub unsafe extern "C-unwind" fn amcostestimate(
 ) {
     unsafe {
         if (*path).indexorderbys.is_null() {
-            *startup = DISABLE_COST;
-            *total = DISABLE_COST;
+            // Infinite, not disable_cost: with enable_seqscan = off a seq scan costs
+            // disable_cost too, and `SELECT count(*)` must still not pick this index.
+            *startup = f64::INFINITY;
+            *total = f64::INFINITY;
             *selectivity = 0.0;
             *correlation = 0.0;
             *pages = 0.0;

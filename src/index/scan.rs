@@ -272,6 +272,9 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
         if direction != pg_sys::ScanDirection::ForwardScanDirection {
             error!("l2v index scans go forward only");
         }
+        if (*scan).xs_want_itup {
+            error!("l2v indexes do not support index-only scans");
+        }
         let index = (*scan).indexRelation;
         let st = state(scan);
         if !st.loaded {

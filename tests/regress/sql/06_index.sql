@@ -100,6 +100,9 @@ SELECT (l2v_last_scan_stats()->>'exact')::boolean AS exact_again;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> NULL LIMIT 7) s;
 -- without ORDER BY the index is never used
 EXPLAIN (COSTS OFF) SELECT count(*) FROM iscans WHERE embedding IS NOT NULL;
+-- not even when seq scans are disabled and no column is needed (no index-only scans)
+EXPLAIN (COSTS OFF) SELECT count(*) FROM iscans2;
+SELECT count(*) AS counted FROM iscans2;
 RESET enable_seqscan;
 -- bad definitions
 CREATE INDEX ON iscans USING l2v (grp);

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Crash safety of the l2v index: kill -9 the postmaster during a bulk insert into an indexed
+# table, restart (WAL replay of the Generic WAL records), then check that the index answers
+# exactly like a brute-force sort and like a freshly rebuilt index, and holds every row.
+# Expects the extension installed (scripts/setup.sh). Usage: tests/crash/index_crash.sh
+source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
+PORT="${L2V_CRASH_PORT:-54352}"
+DIR="$(mktemp -d /tmp/l2v-crash.XXXXXX)"; chmod 755 "$DIR"
+trap 'cluster_stop "$DIR/data"; rm -rf "$DIR"' EXIT
+cluster_start "$DIR/data" "$PORT"
+q() { psql_at "$DIR/data" "$PORT" crash -At "$@"; }
+psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE crash"
+q <<'SQL'
+CREATE EXTENSION laser2vec;
+CREATE TABLE t (id bigint, embedding l2v_embedding);
+CREATE FUNCTION rnd_emb(seed bigint) RETURNS l2v_embedding LANGUAGE sql AS $$
+  SELECT array_agg((sin(seed * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding FROM generate_series(1, 32) d $$;
+INSERT INTO t SELECT i, rnd_emb(i) FROM generate_series(1, 3000) i;
+CREATE INDEX t_l2v ON t USING l2v (embedding);
+SQL
+# Bulk insert in many small transactions (new leaves, new directory pages, widened boxes).
+( for b in $(seq 0 400); do
+    q -c "INSERT INTO t SELECT i, rnd_emb(i) FROM generate_series(10000 + $b * 200, 10000 + $b * 200 + 199) i" >/dev/null 2>&1 || exit 0
+  done ) &
+LOADER=$!
+sleep "${L2V_CRASH_AFTER_S:-4}"
+PM=$(head -1 "$DIR/data/postmaster.pid")
+CHILDREN=$(pgrep -P "$PM" || true)
+log "kill -9 postmaster $PM (rows so far: the loader is mid-insert)"
+kill -9 "$PM"
+for c in $CHILDREN; do kill -9 "$c" 2>/dev/null || true; done
+wait "$LOADER" || true
+for c in $PM $CHILDREN; do while kill -0 "$c" 2>/dev/null; do sleep 0.2; done; done
+if ! as_postgres "$PG_BIN/pg_ctl" -D "$DIR/data" -l "$DIR/data/server.log" -w -t 120 start >/dev/null; then
+    tail -20 "$DIR/data/server.log"; exit 1
+fi
+grep -q "redo done\|database system is ready" "$DIR/data/server.log" && log "recovered: $(grep -c 'redo' "$DIR/data/server.log") redo lines in the log"
+q <<'SQL'
+SET enable_seqscan = off;
+CREATE FUNCTION answer(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS $$
+  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY embedding <~> q LIMIT k) s $$;
+CREATE FUNCTION brute(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS $$
+  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY l2v_similarity(q, embedding) DESC, ctid LIMIT k) s $$;
+CREATE TABLE qs AS SELECT i, rnd_emb(i * 7919) AS q, k FROM generate_series(1, 10) i, (VALUES (1), (10), (200)) ks(k);
+SELECT 'rows in table: ' || count(*) FROM t;
+SELECT 'index holds every row: ' || ((SELECT count(*) FROM (SELECT id FROM t ORDER BY embedding <~> rnd_emb(1) LIMIT 10000000) s) = (SELECT count(*) FROM t));
+CREATE TABLE before AS SELECT i, k, answer(q, k) AS a FROM qs;
+SELECT 'after crash, index = brute force: ' || bool_and(answer(q, k) = brute(q, k)) FROM qs;
+REINDEX INDEX t_l2v;
+SELECT 'after crash, index = fresh REINDEX: ' || bool_and(b.a = answer(qs.q, qs.k)) FROM qs JOIN before b USING (i, k);
+INSERT INTO t VALUES (-1, rnd_emb(-1));
+SELECT 'inserts still work: ' || (answer(rnd_emb(-1), 1) = ARRAY[-1::bigint]);
+SQL
