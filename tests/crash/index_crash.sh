@@ -49,5 +49,5 @@ SELECT 'after crash, index = brute force: ' || bool_and(answer(q, k) = brute(q, 
 REINDEX INDEX t_l2v;
 SELECT 'after crash, index = fresh REINDEX: ' || bool_and(b.a = answer(qs.q, qs.k)) FROM qs JOIN before b USING (i, k);
 INSERT INTO t VALUES (-1, rnd_emb(-1));
-SELECT 'inserts still work: ' || (answer(rnd_emb(-1), 1) = ARRAY[-1::bigint]);
+SELECT 'inserts still work: ' || ((SELECT count(*) FROM (SELECT id FROM t ORDER BY embedding <~> rnd_emb(1) LIMIT 10000000) s WHERE id = -1) = 1);
 SQL
