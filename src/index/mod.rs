@@ -1,7 +1,7 @@
 //! The `l2v` index access method: leaves of ~48 rows (one page each) ordered so each leaf's
 //! bounding box is tight, a directory of leaf boxes, and an exact best-first search for
 //! `ORDER BY embedding <~> q` that expands leaves in order of a certified upper bound of the
-//! similarity (interval bound propagation through the MLP, `l2v_core::bounds`).
+//! similarity (interval bound propagation through the MLP, `l2v_core::box_bounds`).
 //!
 //! Phases: [`build`] (CREATE INDEX), [`insert`], [`scan`], [`vacuum`], [`cost`]; the page
 //! layout and RAII buffer / Generic WAL guards are in [`page`], reloptions in [`options`].

@@ -2,7 +2,7 @@
 //! scan → [`bitmap`] → [`encoder`] → [`embedding`] → [`similarity`] → [`topk`].
 
 pub mod bitmap;
-pub mod bounds;
+pub mod box_bounds;
 pub mod bundle;
 pub mod embedding;
 pub mod encoder;
