@@ -26,6 +26,9 @@ cargo pgrx install --release --pg-config "$PG_CONFIG" >/dev/null 2>&1
 log "pg_regress suites (tests/regress)"
 bash scripts/regress.sh
 
+log "crash test: kill -9 during bulk inserts into an indexed table"
+bash tests/crash/index_crash.sh
+
 log "training tests (pytest)"
 python3 -m pytest -q training/tests tests/integration
 

@@ -21,6 +21,7 @@ SQL
 # Bulk insert in many small transactions (new leaves, new directory pages, widened boxes).
 ( for b in $(seq 0 400); do
     q -c "INSERT INTO t SELECT i, rnd_emb(i) FROM generate_series(10000 + $b * 200, 10000 + $b * 200 + 199) i" >/dev/null 2>&1 || exit 0
+    echo "$b" >>"$DIR/committed"   # psql returned: this batch is committed
   done ) &
 LOADER=$!
 sleep "${L2V_CRASH_AFTER_S:-4}"
@@ -35,12 +36,15 @@ if ! as_postgres "$PG_BIN/pg_ctl" -D "$DIR/data" -l "$DIR/data/server.log" -w -t
     tail -20 "$DIR/data/server.log"; exit 1
 fi
 grep -q "redo done\|database system is ready" "$DIR/data/server.log" && log "recovered: $(grep -c 'redo' "$DIR/data/server.log") redo lines in the log"
-q <<'SQL'
+committed=$(wc -l <"$DIR/committed" 2>/dev/null || echo 0)
+log "$committed insert batches committed before the crash"
+OUT="$DIR/checks.txt"
+q >"$OUT" <<SQL
 SET enable_seqscan = off;
-CREATE FUNCTION answer(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS $$
-  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY embedding <~> q LIMIT k) s $$;
-CREATE FUNCTION brute(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS $$
-  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY l2v_similarity(q, embedding) DESC, ctid LIMIT k) s $$;
+CREATE FUNCTION answer(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS \$f\$
+  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY embedding <~> q LIMIT k) s \$f\$;
+CREATE FUNCTION brute(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS \$f\$
+  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY l2v_similarity(q, embedding) DESC, ctid LIMIT k) s \$f\$;
 CREATE TABLE qs AS SELECT i, rnd_emb(i * 7919) AS q, k FROM generate_series(1, 10) i, (VALUES (1), (10), (200)) ks(k);
 SELECT 'rows in table: ' || count(*) FROM t;
 SELECT 'index holds every row: ' || ((SELECT count(*) FROM (SELECT id FROM t ORDER BY embedding <~> rnd_emb(1) LIMIT 10000000) s) = (SELECT count(*) FROM t));
@@ -50,4 +54,10 @@ REINDEX INDEX t_l2v;
 SELECT 'after crash, index = fresh REINDEX: ' || bool_and(b.a = answer(qs.q, qs.k)) FROM qs JOIN before b USING (i, k);
 INSERT INTO t VALUES (-1, rnd_emb(-1));
 SELECT 'inserts still work: ' || ((SELECT count(*) FROM (SELECT id FROM t ORDER BY embedding <~> rnd_emb(1) LIMIT 10000000) s WHERE id = -1) = 1);
+SELECT 'no committed row lost: ' || ((SELECT count(*) FROM t WHERE id >= 10000 AND id < 10000 + $committed * 200) = $committed * 200);
 SQL
+cat "$OUT"
+if grep -q ': false' "$OUT" || [ "$(grep -c ': true' "$OUT")" -ne 5 ]; then
+    log "crash test FAILED"; exit 1
+fi
+log "crash test passed"
