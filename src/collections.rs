@@ -19,6 +19,10 @@ use pgrx::FromDatum;
 /// The largest k: far more than anyone reads, and a bound on the memory one call takes.
 pub const MAX_K: i32 = 1_000_000;
 
+/// Bound on how much a later row of `ORDER BY embedding <~> q` can out-score an earlier one:
+/// two float4 roundings of `1 − similarity` (similarity in (0, 1), ulp ≤ 6e-8).
+const SORT_SLACK: f32 = 1e-6;
+
 /// Rows scored per block by the similarity kernel.
 const BLOCK: usize = 256;
 
@@ -108,6 +112,19 @@ fn resolve(collection: Option<Regclass>) -> Collection {
     .unwrap_or_else(|e| error!("l2v_topk: {e}"))
 }
 
+/// Does the collection's embedding column have a valid `l2v` index?
+fn has_l2v_index(c: &Collection) -> bool {
+    Spi::get_one_with_args::<bool>(
+        "SELECT EXISTS (SELECT 1 FROM pg_index i JOIN pg_class ic ON ic.oid = i.indexrelid JOIN pg_am am ON am.oid = ic.relam \
+           JOIN pg_attribute a ON a.attrelid = i.indrelid AND a.attnum = i.indkey[0] \
+          WHERE i.indrelid = $1::regclass AND am.amname = 'l2v' AND a.attname = $2 AND i.indisvalid AND i.indpred IS NULL)",
+        &[c.relation.clone().into(), c.embedding_column.clone().into()],
+    )
+    .ok()
+    .flatten()
+    .unwrap_or(false)
+}
+
 fn ext_schema() -> String {
     Spi::get_one::<String>("SELECT quote_ident(n.nspname) FROM pg_extension e JOIN pg_namespace n ON n.oid = e.extnamespace WHERE e.extname = 'laser2vec'")
         .ok()
@@ -138,25 +155,47 @@ fn l2v_topk(
         );
     }
     let prepared = m.bundle.similarity.prepare(&query.0);
-    let sql = format!(
-        "SELECT {id}::bigint, {emb} FROM {rel} WHERE {emb} IS NOT NULL AND {id} IS NOT NULL",
-        id = quote_ident(&c.id_column),
-        emb = quote_ident(&c.embedding_column),
-        rel = c.relation
-    );
+    let (id, emb) = (quote_ident(&c.id_column), quote_ident(&c.embedding_column));
+    // No WHERE clause: NULL ids and embeddings are skipped below, and a filter on them would
+    // keep the planner from the index's ordered scan.
+    let from = format!("FROM {}", c.relation);
     let mut top = TopK::new(k as usize);
+    let indexed = has_l2v_index(&c);
+    // With an l2v index the rows arrive best first (exact best-first search over certified
+    // bounds), so reading stops once k rows are in and the next is strictly worse; without
+    // one every row is scored (the paper's naive evaluator), in blocks.
+    let sql = if indexed {
+        format!("SELECT {id}::bigint, {emb} {from} ORDER BY {emb} OPERATOR({}.<~>) $1", ext_schema())
+    } else {
+        format!("SELECT {id}::bigint, {emb} {from}")
+    };
+    let fetch = if indexed { (k as i64 + 1).min(10_000) } else { 10_000 };
     Spi::connect(|client| {
-        let mut cursor = client.open_cursor(&sql, &[]);
+        let args = if indexed { vec![query.into()] } else { vec![] };
+        let mut cursor = client.open_cursor(&sql, &args);
         let mut ids = Vec::with_capacity(BLOCK);
         let mut rows: Vec<Embedding> = Vec::with_capacity(BLOCK);
-        loop {
-            let batch = cursor.fetch(10_000)?;
+        'fetching: loop {
+            let batch = cursor.fetch(fetch as _)?;
             if batch.is_empty() {
                 break;
             }
             for row in batch {
-                let id = row.get::<i64>(1)?.expect("id IS NOT NULL");
-                let e = row.get::<L2vEmbedding>(2)?.expect("embedding IS NOT NULL");
+                let (Some(id), Some(e)) = (row.get::<i64>(1)?, row.get::<L2vEmbedding>(2)?) else {
+                    continue;
+                };
+                if indexed {
+                    let s = prepared.score(&e.0);
+                    // Rows come by non-decreasing `<~>`: by exact similarity from the index,
+                    // or by 1 − similarity rounded to float4 if the planner sorts instead, so
+                    // a later row beats this one by at most SORT_SLACK. Past the k-th score by
+                    // more than that nothing can enter (ties with it still may, by id).
+                    if top.threshold().is_some_and(|t| s + SORT_SLACK < t) {
+                        break 'fetching;
+                    }
+                    top.offer(id, s);
+                    continue;
+                }
                 ids.push(id);
                 rows.push(e.0);
                 if rows.len() == BLOCK {

@@ -65,10 +65,12 @@ fn l2v_similarity(a: L2vEmbedding, b: L2vEmbedding) -> f32 {
     model::current().borrow().bundle.similarity.similarity(&a.0, &b.0)
 }
 
-/// `a <~> b` = 1 − similarity: a distance for `ORDER BY embedding <~> q`.
+/// `row <~> query` = 1 − l2v_similarity(query, row): a distance for
+/// `ORDER BY embedding <~> q`. The network is not symmetric, so the right operand is the
+/// query, as the `l2v` index reads it.
 #[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
-fn l2v_similarity_distance(a: L2vEmbedding, b: L2vEmbedding) -> f32 {
-    1.0 - l2v_similarity(a, b)
+fn l2v_similarity_distance(row: L2vEmbedding, query: L2vEmbedding) -> f32 {
+    1.0 - l2v_similarity(query, row)
 }
 
 /// The 256×256 bitmap the encoder sees, as PNG.
@@ -113,7 +115,7 @@ extension_sql!(
 CREATE OPERATOR <~> (
     LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_similarity_distance
 );
-COMMENT ON OPERATOR <~> (l2v_embedding, l2v_embedding) IS '1 - l2v_similarity(left, right): learned Laser2Vec distance (left is the query)';
+COMMENT ON OPERATOR <~> (l2v_embedding, l2v_embedding) IS 'row <~> query = 1 - l2v_similarity(query, row): learned Laser2Vec distance (the right operand is the query)';
 "#,
     name = "l2v_similarity_operator",
     requires = [l2v_similarity_distance]

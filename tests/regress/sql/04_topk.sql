@@ -55,4 +55,16 @@ EXCEPTION WHEN data_exception THEN
 END $$;
 SELECT l2v_register_collection('scans');
 SELECT count(*) AS after_reregister FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
+-- with an l2v index, l2v_topk reads rows best first from it, with the same answers
+CREATE INDEX scans_l2v ON scans USING l2v (embedding);
+SELECT bool_and(topk_matches_brute_force(embedding, k)) AS exact_whatever_the_plan
+  FROM scans, (VALUES (1), (7), (50), (200)) ks(k) WHERE id IN (3, 17, 42, 99);
+SET enable_seqscan = off;  -- 100 rows: the planner would rather sort; show the index path
+SELECT bool_and(topk_matches_brute_force(embedding, k)) AS exact_with_index
+  FROM scans, (VALUES (1), (7), (50), (200)) ks(k) WHERE id IN (3, 17, 42, 99);
+SELECT count(*) AS rows_k_5 FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
+SELECT (l2v_last_scan_stats()->>'leaves_total')::int > 0 AS used_the_index,
+       (l2v_last_scan_stats()->>'rows_returned')::int <= 100 AS stopped_early;
+RESET enable_seqscan;
+DROP INDEX scans_l2v;
 SELECT 'alive' AS backend;
