@@ -73,8 +73,13 @@ if [ "$registered" != "$model" ] || [ "$missing" != 0 ]; then
        -c "SELECT l2v_register_collection('demo_scans')" >/dev/null
 fi
 
-qlog=$(db -tAc "SELECT log FROM demo_scans ORDER BY id LIMIT 1")
-log "top 10 scans like $qlog scan 400 (metres_away / seconds_after: where and when, for scans of the same building, by its corrected poses)"
+# The query: L2V_DEMO_QUERY=LOG:SEQ (default: a Freiburg 079 scan; fr079 is a held-out test
+# building of the shipped model), else the first loaded log's scan 400.
+IFS=: read -r qlog qseq <<<"${L2V_DEMO_QUERY:-fr079:100}"
+if [ "$(db -tAc "SELECT count(*) FROM demo_scans WHERE log = '$qlog' AND seq = ${qseq:-0}")" != 1 ]; then
+    qlog=$(db -tAc "SELECT log FROM demo_scans ORDER BY id LIMIT 1"); qseq=400
+fi
+log "top 10 scans like $qlog scan $qseq (metres_away / seconds_after: where and when, for scans of the same building, by its corrected poses)"
 db -P pager=off <<SQL
 SELECT t.id, s.log, s.seq, round(t.similarity::numeric, 4) AS similarity,
        CASE WHEN s.log = q.log THEN round(sqrt((s.x - q.x) ^ 2 + (s.y - q.y) ^ 2)::numeric, 2) END AS metres_away,
@@ -82,7 +87,7 @@ SELECT t.id, s.log, s.seq, round(t.similarity::numeric, 4) AS similarity,
   FROM demo_scans q
  CROSS JOIN LATERAL l2v_topk(q.embedding, 10, 'demo_scans') t
   JOIN demo_scans s ON s.id = t.id
- WHERE q.log = '$qlog' AND q.seq = 400
+ WHERE q.log = '$qlog' AND q.seq = $qseq
  ORDER BY t.similarity DESC, t.id;
 SQL
 log "scripts/psql opens psql on this database"

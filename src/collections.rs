@@ -133,7 +133,8 @@ fn ext_schema() -> String {
 }
 
 /// Exact top-k of a collection by learned similarity to `query`, best first.
-#[pg_extern(stable, parallel_safe, requires = ["l2v_collections_table"])]
+// PARALLEL RESTRICTED: it opens cursors through SPI, which parallel workers cannot.
+#[pg_extern(stable, parallel_restricted, requires = ["l2v_collections_table"])]
 fn l2v_topk(
     query: Option<L2vEmbedding>,
     k: Option<i32>,

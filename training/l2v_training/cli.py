@@ -63,6 +63,17 @@ def cmd_reference(args):
     print(f"reference.json rewritten ({len(ref['scans'])} scans); ONNX vs PyTorch max |d| {err:.2e}")
 
 
+def cmd_report(args):
+    """Regenerate README.md of a bundle from its manifest (no numbers are computed here:
+    they all come from the manifest's metrics, written by `train`)."""
+    from pathlib import Path
+    from . import report
+    out = Path(args.bundle)
+    man = json.loads((out / "manifest.json").read_text())
+    report.write_readme(out / "README.md", man)
+    print(f"{out / 'README.md'} rewritten from {out / 'manifest.json'}")
+
+
 def cmd_verify(args):
     from . import export as ex
     man = ex.verify_bundle(args.bundle)
@@ -85,6 +96,8 @@ def main(argv=None):
     pr = sub.add_parser("reference", help="rewrite a bundle's reference.json from its run's checkpoints")
     pr.add_argument("--bundle", default="models")
     pr.add_argument("--run-dir", required=True)
+    pp = sub.add_parser("report", help="rewrite a bundle's README.md from its manifest.json")
+    pp.add_argument("--bundle", default="models")
     pv = sub.add_parser("verify", help="check manifest sha256s / model_id of a bundle")
     pv.add_argument("--bundle", default="models")
     args = p.parse_args(argv)
@@ -95,6 +108,8 @@ def main(argv=None):
         cmd_bitmaps(args)
     elif args.cmd == "reference":
         cmd_reference(args)
+    elif args.cmd == "report":
+        cmd_report(args)
     elif args.cmd == "verify":
         cmd_verify(args)
 

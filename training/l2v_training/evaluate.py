@@ -91,6 +91,7 @@ def reconstruction(vae, logs: List[Log], n: int, seed: int, png_path=None) -> di
         bmp.rasterize_into(x[t, 0], lg.ranges[i], lg.angle_min, lg.angle_increment, lg.range_max)
     tp = fp = fn = 0.0
     tpt_p = tpt_r = 0.0
+    tpk = 0.0
     probs = []
     for s in range(0, n, 128):
         xt = torch.from_numpy(x[s:s + 128])
@@ -103,10 +104,17 @@ def reconstruction(vae, logs: List[Log], n: int, seed: int, png_path=None) -> di
         dil_p = F.max_pool2d(pred.float(), 3, 1, 1) > 0
         tpt_p += float((pred & dil_t).sum())
         tpt_r += float((tgt & dil_p).sum())
+        # threshold-free operating point: the K most likely pixels, K = input's occupied count
+        pf, tf = p.flatten(1), tgt.flatten(1)
+        for row in range(pf.shape[0]):
+            k = int(tf[row].sum())
+            if k:
+                tpk += float(tf[row][torch.topk(pf[row], k).indices].sum())
     npred, ntgt = tp + fp, tp + fn
     res = {"scans": n, "threshold": 0.5,
            "precision": tp / max(npred, 1), "recall": tp / max(ntgt, 1),
            "precision_1px": tpt_p / max(npred, 1), "recall_1px": tpt_r / max(ntgt, 1),
+           "topk_precision_recall": tpk / max(ntgt, 1),
            "occupied_pixels_per_scan_target": ntgt / n, "occupied_pixels_per_scan_pred": npred / n}
     if png_path is not None:
         write_png(x[:8], torch.cat(probs)[:8].numpy(), png_path)
@@ -314,7 +322,7 @@ PAPER = {
 def evaluate_all(vae, sim, test_logs: List[Log], test_pools: dict, cfg: dict, seed: int,
                  png_path=None, log=print) -> dict:
     t0 = time.time()
-    m = {}
+    m = {"eval_config": dict(cfg, seed=seed)}
     log("eval: reconstruction")
     m["reconstruction"] = reconstruction(vae, test_logs, cfg["recon_scans"], seed, png_path)
     log("eval: synthetic triples")

@@ -52,10 +52,13 @@ def write_readme(path, man: dict) -> None:
     w("## Results on the TEST buildings\n")
     r = m["reconstruction"]
     w("### VAE reconstruction (occupied pixels, output p=(hardtanh+1)/2 > 0.5)\n")
-    w("| scans | precision | recall | precision ±1 px | recall ±1 px | occupied px/scan (input → output) |")
-    w("|---|---|---|---|---|---|")
+    w("| scans | precision | recall | precision ±1 px | recall ±1 px | occupied px/scan (input → output) | top-K precision = recall |")
+    w("|---|---|---|---|---|---|---|")
     w(f"| {r['scans']} | {_f(r['precision'])} | {_f(r['recall'])} | {_f(r['precision_1px'])} | "
-      f"{_f(r['recall_1px'])} | {r['occupied_pixels_per_scan_target']:.0f} → {r['occupied_pixels_per_scan_pred']:.0f} |\n")
+      f"{_f(r['recall_1px'])} | {r['occupied_pixels_per_scan_target']:.0f} → {r['occupied_pixels_per_scan_pred']:.0f} | "
+      f"{_f(r.get('topk_precision_recall'))} |\n")
+    w("top-K: the K most likely output pixels, K = the input's number of occupied pixels "
+      "(threshold-free; precision = recall there).\n")
     w("±1 px: a predicted pixel counts as correct if an input pixel is within its 3×3 "
       "neighbourhood (and vice versa for recall).  The 50:1 miss:false-return weighting makes "
       "the decoder paint a thick band (any pixel with more than ~1/51 chance of a return is "
@@ -83,12 +86,13 @@ def write_readme(path, man: dict) -> None:
       "between the range vectors (no-return and > 10 m set to 10 m).  The paper's Table I "
       "(episode recall of T-junctions/lobbies/hallways with k = 10× the number of episodes) uses "
       "hand-labelled episodes we do not have, so it is not directly comparable.\n")
+    cfg = m.get("eval_config", {})
     w("### Ordinal consistency (paper Table II protocol, Spearman ρ, means of "
-      f"{tr.get('rho_queries', 10) if False else 10} queries)\n")
-    w("MNSS: database = 400 copies of one test scan turned in place by a random ±45° (beam shift; "
+      f"{cfg.get('rho_queries', '?')} queries)\n")
+    w(f"MNSS: database = {cfg.get('mnss_db', '?')} copies of one test scan turned in place by a random ±45° (beam shift; "
       "vacated beams = no return), query = the original; ρ between score and −|rotation| over the top k.  "
       "SNMS: the same rotation θ ~ U(0, π/4) (added to angle_min) applied to the query and to a database "
-      "of 400 test scans; ρ between the original top-k scores and the scores of the same items after "
+      f"of {cfg.get('snms_db', '?')} test scans; ρ between the original top-k scores and the scores of the same items after "
       "the rotation (the raw range vectors do not change under this rotation, so raw scan gets 1.0 by "
       "construction, as in the paper).\n")
     w("| method | MNSS 50 | MNSS 100 | MNSS 200 | SNMS 50 | SNMS 100 | SNMS 200 |")
@@ -109,15 +113,42 @@ def write_readme(path, man: dict) -> None:
     notes = []
     for lg, pr in m["place_retrieval"].items():
         a, b, c = pr["laser2vec"]["recall@1"], pr["raw_scan"]["recall@1"], pr["embedding_l2"]["recall@1"]
+        a10, b10, c10 = (pr[k]["recall@10"] for k in ("laser2vec", "raw_scan", "embedding_l2"))
         rel = "better than" if a > b else ("equal to" if a == b else "worse than")
-        notes.append(f"- {lg}: Laser2Vec recall@1 {a:.3f} is {rel} the raw-scan baseline ({b:.3f}); "
-                     f"L2 on embeddings {c:.3f}.")
-    ml = m["mnss"]["laser2vec"]["50"]; sl = m["snms"]["laser2vec"]["50"]
-    notes.append(f"- MNSS ρ@50 {ml:.2f} vs paper 0.84; SNMS ρ@50 {sl:.2f} vs paper 0.76. The paper's "
-                 "rotation protocol is only loosely specified (how rotation is applied, the noise range); "
-                 "ours is written above, so the comparison is indicative only.")
-    notes.append("- Training is far shorter than the paper's (a ~1 h CPU budget on 2 shared cores, "
-                 "~20k training scans); the numbers are what this budget gives.")
+        rel2 = "better than" if a > c else ("equal to" if a == c else "worse than")
+        notes.append(f"- {lg}: Laser2Vec recall@1 {a:.3f} / @10 {a10:.3f} is {rel} the raw-scan "
+                     f"baseline ({b:.3f} / {b10:.3f}) and {rel2} plain L2 on the same embeddings "
+                     f"({c:.3f} / {c10:.3f}).")
+    tri = m["triples"]
+    worse = [k for k, v in tri.items() if v["laser2vec"] < v["embedding_l2"]]
+    if worse:
+        notes.append(f"- On the synthetic triples the MLP is below plain L2 on the embeddings for "
+                     f"{', '.join(worse)} (it wins on the others); most of the ranking ability comes "
+                     "from the embedding itself.")
+    ml = m["mnss"]; sn = m["snms"]
+    notes.append(f"- MNSS ρ@50/100/200 {ml['laser2vec']['50']:.2f}/{ml['laser2vec']['100']:.2f}/"
+                 f"{ml['laser2vec']['200']:.2f} (paper 0.84/0.78/0.69); SNMS "
+                 f"{sn['laser2vec']['50']:.2f}/{sn['laser2vec']['100']:.2f}/{sn['laser2vec']['200']:.2f} "
+                 "(paper 0.76/0.71/0.68).  In our protocol both the raw-scan baseline and plain L2 on "
+                 f"the embeddings are more ordinally consistent than the MLP (MNSS@50 raw "
+                 f"{ml['raw_scan']['50']:.2f}, L2 {ml['embedding_l2']['50']:.2f}; SNMS@50 L2 "
+                 f"{sn['embedding_l2']['50']:.2f}) — unlike the paper, where raw scans got 0.45 in MNSS. "
+                 "The paper does not say how it rotates a scan for MNSS; with our beam-shift rotation "
+                 "the range vectors degrade smoothly with the shift, which favours the raw baseline.  "
+                 "The comparison with the paper's numbers is indicative only.")
+    rc = m["reconstruction"]
+    notes.append(f"- Reconstructions are blurry (see reconstructions.png): precision at 0.5 is "
+                 f"{rc['precision']:.3f} (±1 px {rc['precision_1px']:.3f}) — the 50:1 weighting plus a "
+                 "short training make the decoder paint a band of likely returns.  Embeddings are "
+                 "what the extension uses; the decoder is only used for ε.")
+    notes.append(f"- ε = {man['epsilon']} is about the median nearest-neighbour distance of real "
+                 f"validation embeddings ({e['nn_distance_median']:.3f}; median pairwise distance "
+                 f"{e.get('pairwise_distance_median', float('nan')):.3f}), i.e. a sparse graph.")
+    notes.append(f"- Training is far shorter than the paper's: {secs.get('total', 0) / 60:.0f} min on "
+                 f"{tr['threads']} CPU threads (shared with a Rust build here); the VAE saw "
+                 f"{v['epochs']:.1f} epochs of {v.get('train_scans', '?')} training scans.  The numbers "
+                 "are what this budget gives; a longer VAE run should sharpen reconstructions and "
+                 "embeddings.")
     L.extend(notes)
     with open(path, "w") as fh:
         fh.write("\n".join(L) + "\n")

@@ -48,9 +48,13 @@ class SimilarityMLP(nn.Module):
         self.l1 = nn.Linear(2 * dim, h1)
         self.l2 = nn.Linear(h1, h2)
         self.l3 = nn.Linear(h2, 1)
+        # per-dimension standardisation of the embeddings (fitted on the training pool),
+        # folded into the first layer when exported (to_json), so the file is the plain MLP
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
 
     def forward(self, q, v):
-        x = torch.cat([q, v], dim=-1)
+        x = torch.cat([(q - self.mean) / self.std, (v - self.mean) / self.std], dim=-1)
         x = torch.relu(self.l1(x))
         x = torch.relu(self.l2(x))
         return torch.sigmoid(self.l3(x)).squeeze(-1)
@@ -65,11 +69,26 @@ def _f32_json(x: float) -> float:
     return float(str(np.float32(x)))
 
 
+def folded_first_layer(model: SimilarityMLP):
+    """W1, b1 (float64) of the first layer with the input standardisation folded in:
+    W1 ((x - m) / s) + b1 = (W1 / s) x + (b1 - W1 (m / s))."""
+    W = model.l1.weight.detach().double().cpu().numpy()
+    b = model.l1.bias.detach().double().cpu().numpy()
+    m = model.mean.detach().double().cpu().numpy()
+    sd = model.std.detach().double().cpu().numpy()
+    m2, s2 = np.concatenate([m, m]), np.concatenate([sd, sd])
+    return W / s2[None, :], b - W @ (m2 / s2)
+
+
 def to_json(model: SimilarityMLP) -> dict:
     layers = []
-    for lin in (model.l1, model.l2, model.l3):
-        w = lin.weight.detach().cpu().numpy().astype(np.float32)
-        b = lin.bias.detach().cpu().numpy().astype(np.float32)
+    W1, b1 = folded_first_layer(model)
+    for k, lin in enumerate((model.l1, model.l2, model.l3)):
+        if k == 0:
+            w, b = W1.astype(np.float32), b1.astype(np.float32)
+        else:
+            w = lin.weight.detach().cpu().numpy().astype(np.float32)
+            b = lin.bias.detach().cpu().numpy().astype(np.float32)
         layers.append({"weight": [[_f32_json(v) for v in row] for row in w],
                        "bias": [_f32_json(v) for v in b]})
     return {"format": "l2v-similarity-mlp/1", "embedding_dim": model.l1.in_features // 2,
@@ -315,6 +334,9 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     model = SimilarityMLP()
+    allv = torch.cat([pool["q"], pool["a"], pool["b"]])
+    model.mean.copy_(allv.mean(0))
+    model.std.copy_(allv.std(0).clamp(min=1e-6))
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     loss_fn = nn.MarginRankingLoss(margin=0.01)
     N = pool["y"].shape[0]

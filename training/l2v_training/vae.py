@@ -10,24 +10,28 @@ from torch import nn
 import torch.nn.functional as F
 
 LATENT = 32
+# channel widths of the 4 conv layers (decoder mirrors them).  Half of the widths first
+# suggested (16/32/64/64): on 2 shared CPU cores this trains ~3-4x more samples per minute.
+C1, C2, C3, C4 = 8, 16, 32, 32
+FLAT = C4 * 8 * 8
 
 ARCH = {
     "input": [1, 256, 256],
     "encoder": [
-        {"op": "conv", "in": 1, "out": 16, "kernel": 4, "stride": 4, "padding": 0},   # 64x64
-        {"op": "conv", "in": 16, "out": 32, "kernel": 4, "stride": 2, "padding": 1},  # 32x32
-        {"op": "conv", "in": 32, "out": 64, "kernel": 4, "stride": 2, "padding": 1},  # 16x16
-        {"op": "conv", "in": 64, "out": 64, "kernel": 4, "stride": 2, "padding": 1},  # 8x8
-        {"op": "fc", "in": 4096, "out": 256},
+        {"op": "conv", "in": 1, "out": C1, "kernel": 4, "stride": 4, "padding": 0},   # 64x64
+        {"op": "conv", "in": C1, "out": C2, "kernel": 4, "stride": 2, "padding": 1},  # 32x32
+        {"op": "conv", "in": C2, "out": C3, "kernel": 4, "stride": 2, "padding": 1},  # 16x16
+        {"op": "conv", "in": C3, "out": C4, "kernel": 4, "stride": 2, "padding": 1},  # 8x8
+        {"op": "fc", "in": FLAT, "out": 256},
         {"op": "fc", "in": 256, "out": 2 * LATENT, "note": "mean | logvar"},
     ],
     "decoder": [
         {"op": "fc", "in": LATENT, "out": 256},
-        {"op": "fc", "in": 256, "out": 4096},
-        {"op": "convT", "in": 64, "out": 64, "kernel": 4, "stride": 2, "padding": 1},
-        {"op": "convT", "in": 64, "out": 32, "kernel": 4, "stride": 2, "padding": 1},
-        {"op": "convT", "in": 32, "out": 16, "kernel": 4, "stride": 2, "padding": 1},
-        {"op": "convT", "in": 16, "out": 1, "kernel": 4, "stride": 4, "padding": 0},
+        {"op": "fc", "in": 256, "out": FLAT},
+        {"op": "convT", "in": C4, "out": C3, "kernel": 4, "stride": 2, "padding": 1},
+        {"op": "convT", "in": C3, "out": C2, "kernel": 4, "stride": 2, "padding": 1},
+        {"op": "convT", "in": C2, "out": C1, "kernel": 4, "stride": 2, "padding": 1},
+        {"op": "convT", "in": C1, "out": 1, "kernel": 4, "stride": 4, "padding": 0},
         {"op": "hardtanh"},
     ],
     "activation": "relu",
@@ -38,11 +42,11 @@ ARCH = {
 class Encoder(nn.Module):
     def __init__(self):
         super().__init__()
-        self.c1 = nn.Conv2d(1, 16, 4, 4, 0)
-        self.c2 = nn.Conv2d(16, 32, 4, 2, 1)
-        self.c3 = nn.Conv2d(32, 64, 4, 2, 1)
-        self.c4 = nn.Conv2d(64, 64, 4, 2, 1)
-        self.f1 = nn.Linear(4096, 256)
+        self.c1 = nn.Conv2d(1, C1, 4, 4, 0)
+        self.c2 = nn.Conv2d(C1, C2, 4, 2, 1)
+        self.c3 = nn.Conv2d(C2, C3, 4, 2, 1)
+        self.c4 = nn.Conv2d(C3, C4, 4, 2, 1)
+        self.f1 = nn.Linear(FLAT, 256)
         self.f2 = nn.Linear(256, 2 * LATENT)
 
     def forward(self, x):
@@ -59,15 +63,15 @@ class Decoder(nn.Module):
     def __init__(self):
         super().__init__()
         self.f1 = nn.Linear(LATENT, 256)
-        self.f2 = nn.Linear(256, 4096)
-        self.d1 = nn.ConvTranspose2d(64, 64, 4, 2, 1)
-        self.d2 = nn.ConvTranspose2d(64, 32, 4, 2, 1)
-        self.d3 = nn.ConvTranspose2d(32, 16, 4, 2, 1)
-        self.d4 = nn.ConvTranspose2d(16, 1, 4, 4, 0)
+        self.f2 = nn.Linear(256, FLAT)
+        self.d1 = nn.ConvTranspose2d(C4, C3, 4, 2, 1)
+        self.d2 = nn.ConvTranspose2d(C3, C2, 4, 2, 1)
+        self.d3 = nn.ConvTranspose2d(C2, C1, 4, 2, 1)
+        self.d4 = nn.ConvTranspose2d(C1, 1, 4, 4, 0)
 
     def forward(self, z):
         x = F.relu(self.f1(z))
-        x = F.relu(self.f2(x)).view(-1, 64, 8, 8)
+        x = F.relu(self.f2(x)).view(-1, C4, 8, 8)
         x = F.relu(self.d1(x))
         x = F.relu(self.d2(x))
         x = F.relu(self.d3(x))

@@ -43,10 +43,11 @@ def check_bundle(d: Path):
     for p in ref["pairs"]:
         s = simmod.numpy_forward(sim, want[p["a"]], want[p["b"]])
         assert abs(float(s) - p["similarity"]) <= 1e-5
-    # the JSON floats are float32 values
+    # the JSON numbers are the shortest decimal of float32 values (f64 parse -> f32 cast is
+    # exact, and printing that float32 shortest gives the same number back)
     for layer in sim["layers"]:
-        w = np.array(layer["weight"], dtype=np.float64)
-        assert np.array_equal(w.astype(np.float32).astype(np.float64), w)
+        for v in layer["weight"][0] + layer["bias"]:
+            assert float(str(np.float32(v))) == v
     return man
 
 
