@@ -11,7 +11,8 @@ import torch.nn.functional as F
 
 LATENT = 32
 # channel widths of the 4 conv layers (decoder mirrors them).  Half of the widths first
-# suggested (16/32/64/64): on 2 shared CPU cores this trains ~3-4x more samples per minute.
+# suggested (16/32/64/64): ~1/4 of the FLOPs; on the 2 shared CPU cores a training batch of
+# 128 took 0.9-1.35 s instead of 1.75 s (measured back to back).
 C1, C2, C3, C4 = 8, 16, 32, 32
 FLAT = C4 * 8 * 8
 
