@@ -17,6 +17,16 @@ as_postgres() {
     if [ "$(id -u)" = 0 ]; then sudo -u postgres "$@"; else "$@"; fi
 }
 
+# free_port BASE: the first port from BASE up that nothing listens on (test clusters must
+# not collide with a cluster left running, or with each other).
+free_port() {
+    local p
+    for p in $(seq "$1" $(($1 + 100))); do
+        if ! (exec 3<>"/dev/tcp/127.0.0.1/$p") 2>/dev/null; then echo "$p"; return 0; fi
+    done
+    echo "no free port from $1" >&2; return 1
+}
+
 # cluster_start DIR PORT: create (once) and start a cluster in DIR on 127.0.0.1:PORT.
 cluster_start() {
     local dir="$1" port="$2"

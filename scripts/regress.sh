@@ -4,7 +4,7 @@
 # the expected files from the results, for reviewing with git diff.
 source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 cd "$L2V_ROOT"
-PORT="${L2V_REGRESS_PORT:-54339}"
+PORT="$(free_port "${L2V_REGRESS_PORT:-54339}")"
 DIR="$(mktemp -d /tmp/l2v-regress.XXXXXX)"; chmod 755 "$DIR"
 OUT="$DIR/out"
 trap 'cluster_stop "$DIR/data"; rm -rf "$DIR"' EXIT

@@ -6,7 +6,7 @@ cd "$L2V_ROOT"
 export L2V_ONNXRUNTIME="$L2V_ROOT/.ort/$ORT_FILE"
 
 # A throwaway cluster for the CLI's end-to-end tests (ingest into a real database).
-E2E_PORT="${L2V_E2E_PORT:-54338}"
+E2E_PORT="$(free_port "${L2V_E2E_PORT:-54360}")"
 E2E_DIR="$(mktemp -d /tmp/l2v-e2e.XXXXXX)"; chmod 755 "$E2E_DIR"
 trap 'cluster_stop "$E2E_DIR/data"; rm -rf "$E2E_DIR"' EXIT
 cluster_start "$E2E_DIR/data" "$E2E_PORT"
