@@ -70,3 +70,26 @@ def test_smoke_training_end_to_end(data_dir, tmp_path):
     man = check_bundle(out)
     assert man["training"]["smoke"]
     assert man["training"]["command"].startswith("python3 -m training train --smoke")
+    # ... and loads from Rust, reproducing PyTorch within 1e-4
+    got = _rust_check_bundle(out)
+    assert got["scans"] == 8 and got["pairs"] == 10 and got["model_id"] == man["model_id"]
+    assert got["max_embedding_error"] <= 1e-4 and got["max_similarity_error"] <= 1e-4
+
+
+def _rust_check_bundle(bundle: Path) -> dict:
+    """`l2v check-bundle`: the bundle loaded from Rust as the extension loads it (manifest
+    sha256s, ONNX Runtime), reproducing the PyTorch outputs of its reference.json within 1e-4."""
+    import os
+    l2v = Path(os.environ.get("L2V_BIN", REPO / "target" / "release" / "l2v"))
+    ort = os.environ.get("L2V_ONNXRUNTIME", str(REPO / ".ort" / "libonnxruntime.so.1.32.0"))
+    if not l2v.exists() or not Path(ort).exists():
+        pytest.skip(f"needs {l2v} and {ort} (scripts/setup.sh builds and fetches them)")
+    out = subprocess.run([str(l2v), "check-bundle", str(bundle), "--onnxruntime", ort],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_shipped_bundle_loads_from_rust():
+    got = _rust_check_bundle(REPO / "models")
+    assert got["model_id"] == json.loads((REPO / "models" / "manifest.json").read_text())["model_id"]

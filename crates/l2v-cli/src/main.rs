@@ -2,6 +2,7 @@
 //! extension does, ingest logs into PostgreSQL, and ask for the scans most like one.
 
 mod args;
+mod check_bundle;
 mod db;
 mod ingest;
 mod query;
@@ -36,6 +37,9 @@ usage:
       one JSON line per scan: {\"index\", \"pixels\", \"sha256\"} of its 256x256 bitmap
   l2v copy --log FILE [--format carmen|fullrate] [--limit N] [--every N]
       COPY text rows: seq, stamp, x, y, theta, angle_min, angle_increment, range_max, ranges
+  l2v check-bundle DIR [--onnxruntime LIB]
+      load a model bundle as the extension does and check it reproduces its reference.json
+      (PyTorch outputs) within 1e-4; LIB defaults to $L2V_ONNXRUNTIME
 
 FILE: a CARMEN log (FLASER, ROBOTLASER1/2, RAWLASER1-4; .gz or plain), a full-rate log, a
 BreezySLAM .dat, a DP-SLAM log, a ROS 1 bag (2.0 or 1.2), a ROS 2 bag (.mcap, .db3 or a
@@ -192,6 +196,15 @@ fn run(argv: Vec<String>) -> Result<(), Fail> {
     match cmd.as_str() {
         "bitmaps" => bitmaps(args::parse(rest, &LOG_FLAGS).usage()?, &mut out)?,
         "copy" => copy(args::parse(rest, &LOG_FLAGS).usage()?, &mut out)?,
+        "check-bundle" => {
+            let a = args::parse(rest, &[("--onnxruntime", 1)]).usage()?;
+            let [dir] = a.positional.as_slice() else {
+                return Err(Fail::Usage("check-bundle needs one bundle DIR".into()));
+            };
+            let lib = a.get("--onnxruntime").map(PathBuf::from).or_else(|| std::env::var_os("L2V_ONNXRUNTIME").map(PathBuf::from));
+            let lib = lib.ok_or(Fail::Usage("check-bundle needs --onnxruntime LIB or $L2V_ONNXRUNTIME".into()))?;
+            check_bundle::run(Path::new(dir), &lib, &mut out)?;
+        }
         "info" => info(args::parse(rest, &[("--format", 1), ("--topic", 1)]).usage()?, &mut out)?,
         "ingest" => {
             let a = args::parse(

@@ -7,12 +7,12 @@
 //!                      `real` (real scans embedded by models/, scored by models/similarity.json),
 //!                      `distance` (synthetic robot log, similarity-shaped model),
 //!                      `random` (synthetic robot log, random model of the real shape)
-//!   --rows LIST        database sizes [100000,1000000]
+//!   --rows LIST        database sizes [100000,1000000]; 0 runs none
 //!   --queries N        timed queries per size [30]
 //!   --k K              top-k [200]
 //!   --leaf N           rows per bounds-tree leaf [32]
 //!   --degree M         graph degree cap [16]
-//!   --t N              Algorithm 1's sampling period [1024]
+//!   --t N              Algorithm 1's sampling period [the library's default, 200]
 //!   --nard-rows N      database size of the NARD experiment [100000]
 //!   --nard-queries N   queries of the NARD experiment [100]; 0 skips it
 //!   --out DIR          where results go [docs/results at the workspace root]
@@ -60,7 +60,7 @@ fn options() -> Options {
         k: 200,
         leaf: 32,
         degree: 16,
-        t: 1024,
+        t: Algorithm1Params::default().sample_period,
         nard_rows: 100_000,
         nard_queries: 100,
         out: workspace().join("docs/results"),
@@ -557,7 +557,7 @@ fn main() {
     }
     println!("{report}");
     for s in scenarios(&o) {
-        for &n in &o.rows {
+        for &n in o.rows.iter().filter(|&&n| n > 0) {
             let mut r = String::new();
             run_size(&s, n, &o, &mut r);
             report.push_str(&r);

@@ -16,6 +16,13 @@
 //! taking the upper end where a weight is positive and the lower end where it is negative,
 //! and the sigmoid, which is monotone.
 //!
+//! IBP treats the 64 second-layer units as independent, which on trained weights (mixed
+//! signs, compressed scores) leaves it nearly useless: measured on the shipped model, a
+//! leaf's IBP bound is ~0.5 above its best row. So every bound is also computed by
+//! **CROWN** (linear relaxation, backward; see `crown()` below) on IBP's intervals, ~4× tighter
+//! there, and the smaller of the two is used; CROWN runs only where IBP has not already
+//! pruned the node.
+//!
 //! **Floating point.** The kernel ([`PreparedQuery::score_block`]) computes in f32, and so
 //! do the bounds; a bound that is right in real arithmetic could still fall a few ulps
 //! under a computed score. Every layer's interval is therefore widened by
@@ -37,6 +44,9 @@
 //! decoded interval always contains the node's (a quarter of f32's bytes; the loosening is
 //! under 1/255 of the parent's width). [`BestFirst`] walks the tree from the root,
 //! decoding as it goes.
+
+// Index loops here mirror the formulas: several arrays indexed by the same unit.
+#![allow(clippy::needless_range_loop)]
 
 use crate::embedding::{Embedding, DIM};
 use crate::similarity::{affine, MlpWeights, PreparedQuery, SimilarityMlp};
@@ -107,6 +117,8 @@ pub struct BoundsTree {
     /// `|W1v|` (`[DIM][h1]`) and `|W2|` (`[h1][h2]`), for radii and error bounds.
     abs_w1v_t: Vec<f32>,
     abs_w2_t: Vec<f32>,
+    /// `W2` itself (`[h2][h1]`), for CROWN's backward product.
+    w2: Vec<f32>,
     /// The model the intervals were computed with.
     fingerprint: u64,
 }
@@ -170,7 +182,17 @@ impl BoundsTree {
         let abs_w1v_t: Vec<f32> = w.w1v_t.iter().map(|x| x.abs()).collect();
         let mut iv = intervals(&nodes, rows, &order, &w, &abs_w1v_t, p.first_layer);
         let codes = encode(&nodes, w.h1, &mut iv);
-        let t = BoundsTree { h1: w.h1, root: iv[..2 * w.h1].to_vec(), codes, nodes, abs_max, abs_w1v_t, abs_w2_t: w.w2_t.iter().map(|x| x.abs()).collect(), fingerprint: fingerprint(&w) };
+        let t = BoundsTree {
+            h1: w.h1,
+            root: iv[..2 * w.h1].to_vec(),
+            codes,
+            nodes,
+            abs_max,
+            abs_w1v_t,
+            abs_w2_t: w.w2_t.iter().map(|x| x.abs()).collect(),
+            w2: transpose(w.w2_t, w.h1, w.h2),
+            fingerprint: fingerprint(&w),
+        };
         (t, order)
     }
 
@@ -200,7 +222,7 @@ impl BoundsTree {
 
     /// Heap bytes of the tree (nodes, intervals, the `|W|` copies).
     pub fn bytes(&self) -> usize {
-        self.nodes.len() * std::mem::size_of::<Node>() + self.codes.len() + 4 * (self.root.len() + self.abs_w1v_t.len() + self.abs_w2_t.len())
+        self.nodes.len() * std::mem::size_of::<Node>() + self.codes.len() + 4 * (self.root.len() + self.abs_w1v_t.len() + self.abs_w2_t.len() + self.w2.len())
     }
 
     /// Whether the tree's intervals were computed for this model.
@@ -262,16 +284,23 @@ impl QueryBounds<'_, '_> {
     /// Certified upper bounds on the similarity of every row whose first-layer image lies
     /// in each decoded interval (`intervals[i]`, `2·h1`), into `out`.
     pub fn upper_bounds(&mut self, intervals: &[&[f32]], out: &mut [f32]) {
+        self.upper_bounds_against(intervals, out, None)
+    }
+
+    /// As [`QueryBounds::upper_bounds`], but only bounds that could be `≥ threshold` are
+    /// refined by CROWN: a node IBP already puts below the threshold is pruned either way.
+    pub fn upper_bounds_against(&mut self, intervals: &[&[f32]], out: &mut [f32], threshold: Option<f32>) {
         let h1 = self.tree.h1;
         let s = &mut self.scratch;
-        s.centre.resize(intervals.len() * h1, 0.0);
-        s.radius.resize(intervals.len() * h1, 0.0);
-        for (i, iv) in intervals.iter().enumerate() {
-            let (c, r) = (&mut s.centre[i * h1..(i + 1) * h1], &mut s.radius[i * h1..(i + 1) * h1]);
-            let (lo, hi) = iv.split_at(h1);
-            centre_radius(lo, hi, &self.lower, &self.upper, c, r);
+        for v in [&mut s.centre, &mut s.radius, &mut s.pre_lo, &mut s.pre_hi] {
+            v.resize(intervals.len() * h1, 0.0);
         }
-        propagate(&self.w, &self.tree.abs_w2_t, &self.slack, intervals.len(), s, out);
+        for (i, iv) in intervals.iter().enumerate() {
+            let k = i * h1..(i + 1) * h1;
+            let (lo, hi) = iv.split_at(h1);
+            centre_radius(lo, hi, &self.lower, &self.upper, &mut s.pre_lo[k.clone()], &mut s.pre_hi[k.clone()], &mut s.centre[k.clone()], &mut s.radius[k]);
+        }
+        propagate(&self.w, &self.tree.abs_w2_t, &self.tree.w2, &self.slack, intervals.len(), s, out, threshold);
     }
 
     /// The bound of one node (decoding its path from the root).
@@ -297,6 +326,8 @@ pub struct BestFirst<'t, 'q> {
     children: Vec<(u32, u32)>,
     bounds_out: Vec<f32>,
     computed: usize,
+    /// Rows under the nodes in the heap.
+    waiting: usize,
 }
 
 /// Inner nodes expanded per batch: their children's bounds are computed in one call of the
@@ -305,7 +336,9 @@ pub struct BestFirst<'t, 'q> {
 /// threshold, which changes only when a leaf is scored, and batches end at leaves.
 const BATCH: usize = 4;
 
-/// A node waiting in the heap: larger bound first, then smaller index (deterministic).
+/// A node waiting in the heap: larger bound first, then larger index, i.e. deeper (nodes
+/// are numbered breadth first): where bounds tie, as when they all saturate at 1 for a
+/// model they cannot bound, the walk dives to a leaf instead of bounding a whole level.
 struct ByBound {
     bound: f32,
     node: u32,
@@ -320,7 +353,7 @@ impl PartialEq for ByBound {
 impl Eq for ByBound {}
 impl Ord for ByBound {
     fn cmp(&self, o: &Self) -> std::cmp::Ordering {
-        self.bound.total_cmp(&o.bound).then(o.node.cmp(&self.node))
+        self.bound.total_cmp(&o.bound).then(self.node.cmp(&o.node))
     }
 }
 impl PartialOrd for ByBound {
@@ -345,6 +378,7 @@ impl<'t, 'q> BestFirst<'t, 'q> {
             children: Vec::new(),
             bounds_out: Vec::new(),
             computed: 1,
+            waiting: tree.len(),
         };
         let slot = bf.alloc();
         bf.arena[..w].copy_from_slice(&tree.root);
@@ -370,9 +404,11 @@ impl<'t, 'q> BestFirst<'t, 'q> {
             if below(top.bound) {
                 // Every node left has a bound ≤ this one.
                 self.heap.clear();
+                self.waiting = 0;
                 return None;
             }
             let n = self.tree.node(top.node);
+            self.waiting -= n.end - n.start;
             if n.is_leaf {
                 self.free.push(top.slot);
                 return Some((n, top.bound));
@@ -383,6 +419,8 @@ impl<'t, 'q> BestFirst<'t, 'q> {
                 match self.heap.peek() {
                     Some(next) if !below(next.bound) && !self.tree.node(next.node).is_leaf => {
                         let next = self.heap.pop().expect("peeked");
+                        let nn = self.tree.node(next.node);
+                        self.waiting -= nn.end - nn.start;
                         self.batch.push((next.node, next.slot));
                     }
                     _ => break,
@@ -409,12 +447,14 @@ impl<'t, 'q> BestFirst<'t, 'q> {
             }
             let ivs: Vec<&[f32]> = self.children.iter().map(|&(_, s)| &self.arena[s as usize * w..(s as usize + 1) * w]).collect();
             self.bounds_out.resize(ivs.len(), 0.0);
-            self.bounds.upper_bounds(&ivs, &mut self.bounds_out);
+            self.bounds.upper_bounds_against(&ivs, &mut self.bounds_out, threshold);
             self.computed += ivs.len();
             for (&(c, s), &bound) in self.children.iter().zip(&self.bounds_out) {
                 if below(bound) {
                     self.free.push(s);
                 } else {
+                    let cn = self.tree.node(c);
+                    self.waiting += cn.end - cn.start;
                     self.heap.push(ByBound { bound, node: c, slot: s });
                 }
             }
@@ -425,6 +465,26 @@ impl<'t, 'q> BestFirst<'t, 'q> {
     /// Node bounds computed so far.
     pub fn bounds_computed(&self) -> usize {
         self.computed
+    }
+
+    /// Rows under the nodes still waiting (neither scored nor pruned yet).
+    pub fn rows_waiting(&self) -> usize {
+        self.waiting
+    }
+
+    /// Rows under the waiting nodes whose bound is not below `threshold`: those a walk
+    /// would still have to refine or score (`O(waiting nodes)`).
+    pub fn rows_live(&self, threshold: Option<f32>) -> usize {
+        self.heap.iter().filter(|e| !threshold.is_some_and(|th| e.bound < th)).map(|e| self.tree.node(e.node)).map(|n| n.end - n.start).sum()
+    }
+
+    /// Ends the walk: every waiting node whose bound is not below `threshold`, in storage
+    /// order (for a caller that stops refining and scores them whole).
+    pub fn drain(&mut self, threshold: Option<f32>) -> Vec<NodeRef> {
+        self.waiting = 0;
+        let mut v: Vec<NodeRef> = self.heap.drain().filter(|e| !threshold.is_some_and(|th| e.bound < th)).map(|e| self.tree.node(e.node)).collect();
+        v.sort_by_key(|n| n.start);
+        v
     }
 }
 
@@ -496,28 +556,32 @@ fn decode(c: u8, lo: f32, hi: f32) -> f32 {
 
 /// The post-ReLU interval `[max(lo + add_lo, 0), max(hi + add_hi, 0)]` as centre and
 /// radius, vectorised where the CPU allows (same bits either way).
-fn centre_radius(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], c: &mut [f32], r: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+fn centre_radius(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], pl: &mut [f32], pu: &mut [f32], c: &mut [f32], r: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the feature was just detected.
-        return unsafe { centre_radius_avx2(lo, hi, add_lo, add_hi, c, r) };
+        return unsafe { centre_radius_avx2(lo, hi, add_lo, add_hi, pl, pu, c, r) };
     }
-    centre_radius_portable(lo, hi, add_lo, add_hi, c, r)
+    centre_radius_portable(lo, hi, add_lo, add_hi, pl, pu, c, r)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn centre_radius_avx2(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], c: &mut [f32], r: &mut [f32]) {
-    centre_radius_portable(lo, hi, add_lo, add_hi, c, r)
+#[allow(clippy::too_many_arguments)]
+unsafe fn centre_radius_avx2(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], pl: &mut [f32], pu: &mut [f32], c: &mut [f32], r: &mut [f32]) {
+    centre_radius_portable(lo, hi, add_lo, add_hi, pl, pu, c, r)
 }
 
 #[inline(always)]
-fn centre_radius_portable(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], c: &mut [f32], r: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+fn centre_radius_portable(lo: &[f32], hi: &[f32], add_lo: &[f32], add_hi: &[f32], pl: &mut [f32], pu: &mut [f32], c: &mut [f32], r: &mut [f32]) {
     let n = c.len();
-    let (lo, hi, add_lo, add_hi, r) = (&lo[..n], &hi[..n], &add_lo[..n], &add_hi[..n], &mut r[..n]);
+    let (lo, hi, add_lo, add_hi, pl, pu, r) = (&lo[..n], &hi[..n], &add_lo[..n], &add_hi[..n], &mut pl[..n], &mut pu[..n], &mut r[..n]);
     for u in 0..n {
-        let la = (lo[u] + add_lo[u]).max(0.0);
-        let ua = (hi[u] + add_hi[u]).max(0.0);
+        pl[u] = lo[u] + add_lo[u];
+        pu[u] = hi[u] + add_hi[u];
+        let (la, ua) = (pl[u].max(0.0), pu[u].max(0.0));
         c[u] = 0.5 * (la + ua);
         r[u] = 0.5 * (ua - la);
     }
@@ -615,13 +679,15 @@ pub fn box_upper_bound(pq: &PreparedQuery, lo: &Embedding, hi: &Embedding) -> f3
     let slack = Slack::new(&w, &abs_w1v_t, &abs_w2_t, base, &abs_max, &h1);
     let mut s = Scratch::default();
     for u in 0..w.h1 {
-        let la = (l1[u] + base[u] - slack.s1[u]).max(0.0);
-        let ua = (h1[u] + base[u] + slack.s1[u]).max(0.0);
+        let (pl, pu) = (l1[u] + base[u] - slack.s1[u], h1[u] + base[u] + slack.s1[u]);
+        let (la, ua) = (pl.max(0.0), pu.max(0.0));
+        s.pre_lo.push(pl);
+        s.pre_hi.push(pu);
         s.centre.push(0.5 * (la + ua));
         s.radius.push(0.5 * (ua - la));
     }
     let mut out = [0f32];
-    propagate(&w, &abs_w2_t, &slack, 1, &mut s, &mut out);
+    propagate(&w, &abs_w2_t, &transpose(w.w2_t, w.h1, w.h2), &slack, 1, &mut s, &mut out, None);
     out[0]
 }
 
@@ -629,6 +695,9 @@ pub fn box_upper_bound(pq: &PreparedQuery, lo: &Embedding, hi: &Embedding) -> f3
 struct Slack {
     s1: Vec<f32>,
     s2: Vec<f32>,
+    /// Per second-layer unit, `Σ_u |W2_ju| · (largest activation of unit u)`: bounds the
+    /// rounding of CROWN's backward product `W2ᵀ λ`.
+    m2: Vec<f64>,
     s3: f64,
     /// `max(w3, 0)` and `min(w3, 0)`: the last layer's halves (kept here, computed once).
     w3_pos: Vec<f32>,
@@ -653,15 +722,15 @@ impl Slack {
             a[u] = ((hi1[u] + base[u]) as f64 + s).max(0.0);
         }
         let mut s2 = vec![0f32; h2];
+        let mut m2 = vec![0f64; h2];
         let mut b = vec![0f64; h2];
         for v in 0..h2 {
-            let mut mag = w.b2[v].abs() as f64;
             let mut hi = w.b2[v] as f64;
             for u in 0..h1 {
-                mag += abs_w2_t[u * h2 + v] as f64 * a[u];
+                m2[v] += abs_w2_t[u * h2 + v] as f64 * a[u];
                 hi += (w.w2_t[u * h2 + v] as f64).max(0.0) * a[u];
             }
-            let s = SAFETY * gamma(h1 + 2) * mag;
+            let s = SAFETY * gamma(h1 + 2) * (m2[v] + w.b2[v].abs() as f64);
             s2[v] = s as f32;
             b[v] = (hi + s).max(0.0);
         }
@@ -670,21 +739,33 @@ impl Slack {
             mag3 += w.w3[v].abs() as f64 * b[v];
         }
         // The bound's own f32 sum over h2 terms is covered by SAFETY (it is one more γ(h2)).
-        Slack { s1, s2, s3: SAFETY * gamma(h2 + 2) * mag3, w3_pos: w.w3.iter().map(|x| x.max(0.0)).collect(), w3_neg: w.w3.iter().map(|x| x.min(0.0)).collect() }
+        Slack { s1, s2, m2, s3: SAFETY * gamma(h2 + 2) * mag3, w3_pos: w.w3.iter().map(|x| x.max(0.0)).collect(), w3_neg: w.w3.iter().map(|x| x.min(0.0)).collect() }
     }
 }
 
 #[derive(Default)]
 struct Scratch {
+    /// Widened first-layer pre-activations (`n × h1`), and their ReLU as centre ± radius.
+    pre_lo: Vec<f32>,
+    pre_hi: Vec<f32>,
     centre: Vec<f32>,
     radius: Vec<f32>,
     centre2: Vec<f32>,
     radius2: Vec<f32>,
+    /// CROWN's backward coefficients on the second layer's outputs and inputs, and the
+    /// constant part of each node's bound.
+    lambda: Vec<f32>,
+    g: Vec<f32>,
+    constant: Vec<f64>,
+    selected: Vec<usize>,
+    zero: Vec<f32>,
 }
 
-/// IBP from widened post-ReLU first-layer intervals (`s.centre ± s.radius`, `n × h1`) to
-/// similarity upper bounds (`out[..n]`).
-fn propagate(w: &MlpWeights, abs_w2_t: &[f32], slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32]) {
+/// Bounds from widened first-layer intervals (`s.pre_lo/pre_hi`, and their ReLU as
+/// `s.centre ± s.radius`, `n × h1`) to similarity upper bounds (`out[..n]`): the smaller of
+/// IBP's and CROWN's (CROWN only where IBP's is not already below `threshold`).
+#[allow(clippy::too_many_arguments)]
+fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32], threshold: Option<f32>) {
     let (h1, h2) = (w.h1, w.h2);
     s.centre2.resize(n * h2, 0.0);
     s.radius2.resize(n * h2, 0.0);
@@ -700,6 +781,85 @@ fn propagate(w: &MlpWeights, abs_w2_t: &[f32], slack: &Slack, n: usize, s: &mut 
         }
         out[i] = sigmoid_upper(z as f64 + w.b3 as f64 + slack.s3);
     }
+    s.selected.clear();
+    s.selected.extend((0..n).filter(|&i| !threshold.is_some_and(|th| out[i] < th)));
+    crown(w, w2, slack, s, out);
+}
+
+/// CROWN (linear relaxation, backward; Zhang et al. 2018) on IBP's intervals: each ReLU with
+/// an interval `[l, u]` is replaced by a line above it (where its output is multiplied by a
+/// positive coefficient) or below it (negative), from the last layer back to the first, so
+/// the bound is `const + Σ_u μ_u · h1_u`, maximised over the first-layer interval. Unlike
+/// IBP it keeps the second layer's units coupled, which is what makes it tight on trained
+/// weights. Sound for the kernel's f32 values: the intervals are the widened ones, the
+/// second layer's rounding enters as `|λ|·s2`, the f32 product `W2ᵀλ` as its γ bound, and
+/// the f64 arithmetic by a relative 1e-9. Lowers `out[i]` where it is tighter.
+fn crown(w: &MlpWeights, w2: &[f32], slack: &Slack, s: &mut Scratch, out: &mut [f32]) {
+    let (h1, h2) = (w.h1, w.h2);
+    let m = s.selected.len();
+    s.lambda.resize(m * h2, 0.0);
+    s.g.resize(m * h1, 0.0);
+    s.constant.resize(m, 0.0);
+    s.zero.resize(h1, 0.0);
+    // Row `r` of lambda / g / constant belongs to node `selected[r]` of the batch.
+    for (r, &i) in s.selected.iter().enumerate() {
+        let (mut c, mut mag, mut eg) = (w.b3 as f64 + slack.s3, 0.0f64, 0.0f64);
+        for j in 0..h2 {
+            let k = i * h2 + j;
+            let (centre, radius) = (s.centre2[k] as f64, s.radius2[k] as f64);
+            let (l, u) = (centre - radius, centre + radius);
+            let w3 = w.w3[j] as f64;
+            let (slope, intercept) = relax(l, u, w3 >= 0.0);
+            let lambda = w3 * slope;
+            let lf = lambda as f32;
+            // Σ_j λ_j p_j with p_j = (W2 x)_j + b2_j + rounding ≤ s2_j; λ is used rounded to
+            // f32, and the difference costs at most |δλ_j| · max|p_j|.
+            let terms = [w3 * intercept, lf as f64 * w.b2[j] as f64, (lf as f64).abs() * slack.s2[j] as f64, (lambda - lf as f64).abs() * l.abs().max(u.abs())];
+            c += terms.iter().sum::<f64>();
+            mag += terms.iter().map(|t| t.abs()).sum::<f64>();
+            eg += (lf as f64).abs() * slack.m2[j];
+            s.lambda[r * h2 + j] = lf;
+        }
+        s.constant[r] = c + SAFETY * gamma(h2 + 1) * eg + 1e-9 * (mag + c.abs());
+    }
+    // g = W2ᵀ λ: the bound as a linear function of the first layer's activations.
+    affine(&s.lambda, m, w2, h2, h1, &s.zero, &mut s.g, false);
+    for (r, &i) in s.selected.iter().enumerate() {
+        let (mut z, mut mag) = (s.constant[r], 0.0f64);
+        for u in 0..h1 {
+            let k = i * h1 + u;
+            let (l, up, g) = (s.pre_lo[k] as f64, s.pre_hi[k] as f64, s.g[r * h1 + u] as f64);
+            let (slope, intercept) = relax(l, up, g >= 0.0);
+            let mu = g * slope;
+            let t = g * intercept + (mu * l).max(mu * up);
+            z += t;
+            mag += t.abs();
+        }
+        let bound = sigmoid_upper(z + 1e-9 * mag);
+        if bound < out[i] {
+            out[i] = bound;
+        }
+    }
+}
+
+/// A line `slope · p + intercept` above (`upper`) or below relu on `[l, u]`: exact where the
+/// unit is stable, the chord above, and below the better of `0` and `p` (CROWN's choice).
+fn relax(l: f64, u: f64, upper: bool) -> (f64, f64) {
+    if u <= 0.0 {
+        (0.0, 0.0)
+    } else if l >= 0.0 {
+        (1.0, 0.0)
+    } else if upper {
+        let slope = u / (u - l);
+        (slope, -slope * l)
+    } else {
+        (if u > -l { 1.0 } else { 0.0 }, 0.0)
+    }
+}
+
+/// `[rows][cols]` → `[cols][rows]`.
+fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    (0..cols * rows).map(|k| m[(k % rows) * cols + k / rows]).collect()
 }
 
 /// An f32 at least the kernel's f32 sigmoid of any logit ≤ `z`.
@@ -810,6 +970,7 @@ mod tests {
     use super::*;
     use crate::graph::SplitMix64;
     use crate::evaluator::synthetic::random_mlp;
+    use crate::evaluator::tests::scaled;
     use crate::similarity::tests::test_mlp;
 
     fn random_embedding(r: &mut SplitMix64, scale: f64) -> Embedding {
@@ -826,7 +987,7 @@ mod tests {
     fn box_bound_is_an_upper_bound_for_points_inside() {
         let mut r = SplitMix64(11);
         for (mi, mlp) in [test_mlp(), random_mlp(1, 128, 64), random_mlp(2, 16, 8)].iter().enumerate() {
-            for trial in 0..60 {
+            for trial in 0..scaled(60) {
                 let pq = mlp.prepare(&random_embedding(&mut r, 1.0));
                 let centre = random_embedding(&mut r, 1.0);
                 let width = [0.0, 1e-3, 0.1, 1.0][trial % 4];
@@ -872,17 +1033,17 @@ mod tests {
 
     #[test]
     fn tree_nodes_are_contiguous_and_bounds_hold_for_every_row() {
-        let data = rows(3000, 4);
+        let data = rows(scaled(3000), 4);
         let mlp = random_mlp(5, 128, 64);
         for split in [Split::Embedding, Split::FirstLayer] {
             for how in [FirstLayer::Hull, FirstLayer::Box] {
                 let (t, order) = BoundsTree::build(&data, &mlp, &TreeParams { leaf_size: 64, split, first_layer: how });
                 let mut seen = order.clone();
                 seen.sort();
-                assert_eq!(seen, (0..3000).collect::<Vec<u32>>(), "order is a permutation");
+                assert_eq!(seen, (0..data.len() as u32).collect::<Vec<u32>>(), "order is a permutation");
                 let stored: Vec<Embedding> = order.iter().map(|&i| data[i as usize]).collect();
                 let mut r = SplitMix64(6);
-                for _ in 0..5 {
+                for _ in 0..scaled(6) {
                     let pq = mlp.prepare(&random_embedding(&mut r, 1.0));
                     let mut qb = t.query(&pq);
                     let mut scores = vec![0f32; stored.len()];
@@ -914,6 +1075,7 @@ mod tests {
         let mut qb = t.query(&pq);
         let (mut last, mut rows, mut leaves) = (f32::INFINITY, 0, 0);
         while let Some((leaf, bound)) = bf.next_leaf(None) {
+            assert_eq!(bf.rows_waiting(), 3000 - rows - (leaf.end - leaf.start), "rows waiting are counted");
             assert!(bound <= last, "bounds come in decreasing order");
             assert_eq!(bound.to_bits(), qb.upper_bound(leaf.index).to_bits(), "incremental decoding = decoding from the root");
             last = bound;
@@ -922,7 +1084,7 @@ mod tests {
         }
         assert_eq!(rows, 3000);
         assert_eq!(bf.bounds_computed(), t.node_count());
-        assert_eq!(leaves, (t.node_count() + 1) / 2);
+        assert_eq!(leaves, t.node_count().div_ceil(2));
         let mut bf = BestFirst::new(&t, &pq);
         assert!(bf.next_leaf(Some(2.0)).is_none(), "nothing reaches a similarity of 2");
     }

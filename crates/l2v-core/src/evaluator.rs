@@ -6,7 +6,10 @@
 //! * [`Algorithm1`]: the paper's evaluator — random sampling, then expanding the ε-graph
 //!   neighbours of the top k while they enter it, then sampling again — anytime.
 //! * [`Index::bounded`]: exact with pruning — visits the [`BoundsTree`] best upper bound
-//!   first and skips every node whose certified bound is below the current k-th score.
+//!   first and skips every node whose certified bound (IBP and CROWN, see [`crate::bounds`])
+//!   is below the current k-th score. Where the bounds do not pay (a model they cannot
+//!   bound tightly), it stops refining after a quarter of a scan's work and scores the rest:
+//!   never much slower than brute force, always exact.
 //!
 //! All of them score with [`PreparedQuery::score_block`], whose result for a row does not
 //! depend on the block it is in, so every complete evaluator returns exactly (bit for bit)
@@ -150,21 +153,41 @@ impl Index {
         let mut top = TopK::new(k);
         let mut leaves = BestFirst::new(&self.tree, pq);
         let mut scores = vec![0f32; BLOCK];
-        while let Some((leaf, _bound)) = leaves.next_leaf(top.threshold()) {
-            let rows = &self.rows[leaf.start..leaf.end];
-            if stats.evaluated + rows.len() > budget {
+        let n = self.len();
+        let mut score = |range: std::ops::Range<usize>, top: &mut TopK, stats: &mut BoundedStats| -> bool {
+            if stats.evaluated + range.len() > budget {
                 stats.complete = false;
+                return false;
+            }
+            for chunk in range.clone().step_by(BLOCK) {
+                let rows = &self.rows[chunk..(chunk + BLOCK).min(range.end)];
+                pq.score_block(rows, &mut scores);
+                for (i, s) in scores[..rows.len()].iter().enumerate() {
+                    top.offer(self.ids[chunk + i], *s);
+                }
+            }
+            stats.evaluated += range.len();
+            true
+        };
+        while let Some((leaf, _bound)) = leaves.next_leaf(top.threshold()) {
+            if !score(leaf.start..leaf.end, &mut top, &mut stats) {
                 break;
             }
-            if scores.len() < rows.len() {
-                scores.resize(rows.len(), 0.0);
-            }
-            pq.score_block(rows, &mut scores);
-            for (i, s) in scores[..rows.len()].iter().enumerate() {
-                top.offer(self.ids[leaf.start + i], *s);
-            }
-            stats.evaluated += rows.len();
             stats.leaves += 1;
+            // When the bounds are not paying (the walk has cost a quarter of a full scan, yet
+            // half the rows are still under nodes bounded above the k-th score), stop refining
+            // and score those whole: still exact, and not much slower than brute force on a
+            // model whose bounds are loose. Checked every few leaves (it scans the heap).
+            let work = stats.evaluated + leaves.bounds_computed() * BOUND_COST_IN_ROWS;
+            if stats.leaves.is_multiple_of(16) && work >= (n / GIVE_UP_WORK).max(GIVE_UP_MIN_WORK) && leaves.rows_waiting() * 2 >= n && leaves.rows_live(top.threshold()) * 2 >= n {
+                stats.gave_up = true;
+                for node in leaves.drain(top.threshold()) {
+                    if !score(node.start..node.end, &mut top, &mut stats) {
+                        break;
+                    }
+                }
+                break;
+            }
         }
         stats.bounds = leaves.bounds_computed();
         (top.into_sorted(), stats)
@@ -199,7 +222,18 @@ pub struct BoundedStats {
     pub bounds: usize,
     /// Whether the answer is certified exact (false only when `max_evaluations` stopped it).
     pub complete: bool,
+    /// Whether the bounds were abandoned as not paying (see [`Index::bounded`]).
+    pub gave_up: bool,
 }
+
+/// A node bound (IBP and CROWN) costs about as much as scoring this many rows (measured:
+/// ~2.5 µs against ~0.35 µs per row).
+const BOUND_COST_IN_ROWS: usize = 7;
+/// The bounded evaluator gives up refining once its work (rows scored plus bounds, in rows)
+/// reaches `1/GIVE_UP_WORK` of a full scan, and at least `GIVE_UP_MIN_WORK` rows' worth,
+/// while half the rows still wait.
+const GIVE_UP_WORK: usize = 4;
+const GIVE_UP_MIN_WORK: usize = 4096;
 
 /// An evaluator that can stop at any time with its best answer so far.
 pub trait Anytime {
@@ -405,7 +439,7 @@ pub struct Algorithm1Params {
 
 impl Default for Algorithm1Params {
     fn default() -> Self {
-        Algorithm1Params { sample_period: 1024, seed: 0x5eed }
+        Algorithm1Params { sample_period: 200, seed: 0x5eed }
     }
 }
 
@@ -657,7 +691,8 @@ pub mod synthetic {
     pub fn robot_log(n: usize, seed: u64) -> Vec<Embedding> {
         let mut r = SplitMix64(seed);
         // Per environment: frequencies ω (FEATURES × 4), phases, and mixing weights (DIM × FEATURES).
-        let envs: Vec<(Vec<[f64; 4]>, Vec<f64>, Vec<f64>)> = (0..ENVIRONMENTS)
+        type Environment = (Vec<[f64; 4]>, Vec<f64>, Vec<f64>);
+        let envs: Vec<Environment> = (0..ENVIRONMENTS)
             .map(|_| {
                 let omega = (0..FEATURES).map(|_| std::array::from_fn(|_| r.normal() * 0.8)).collect();
                 let phase = (0..FEATURES).map(|_| r.unit() * std::f64::consts::TAU).collect();
@@ -692,11 +727,21 @@ pub mod synthetic {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
         use crate::bounds::{FirstLayer, Split};
     use crate::embedding::DIM;
     use crate::similarity::tests::test_mlp;
+
+    /// Test sizes: as given under `--release`, a third in debug builds (the kernel is slow
+    /// unoptimised), so `cargo test` stays quick and `cargo test --release` is thorough.
+    pub(crate) fn scaled(n: usize) -> usize {
+        if cfg!(debug_assertions) {
+            n / 3
+        } else {
+            n
+        }
+    }
 
     fn clustered(n: usize, seed: u64) -> Vec<Embedding> {
         let mut r = SplitMix64(seed);
@@ -759,11 +804,11 @@ mod tests {
 
     #[test]
     fn every_evaluator_is_exact_against_brute_force() {
-        let rows = clustered(4000, 2);
-        for (mi, mlp) in [synthetic::random_mlp(3, 128, 64), test_mlp(), synthetic::random_mlp(4, 32, 16)].into_iter().enumerate() {
+        let rows = clustered(scaled(4000), 2);
+        for (mi, mlp) in [synthetic::random_mlp(3, 128, 64), test_mlp(), synthetic::random_mlp(4, 32, 16), synthetic::distance_mlp(5)].into_iter().enumerate() {
             let idx = index(rows.clone(), mlp, 64);
             let mut r = SplitMix64(5 + mi as u64);
-            for qi in 0..30 {
+            for qi in 0..scaled(30) {
                 // Queries near rows and far from everything.
                 let q = if qi % 3 == 2 {
                     Embedding(std::array::from_fn(|_| r.normal() as f32 * 3.0))
@@ -788,15 +833,40 @@ mod tests {
     }
 
     #[test]
+    fn bounded_gives_up_exactly_when_bounds_do_not_pay() {
+        // A random model's bounds are loose: the walk must stop refining and still be exact.
+        // Large enough for the give-up rule's minimum work (4 × 4096 rows).
+        let rows = synthetic::robot_log(if cfg!(debug_assertions) { 17_000 } else { 30_000 }, 17);
+        let idx = index(rows.clone(), synthetic::random_mlp(18, 128, 64), 32);
+        for qi in 0..scaled(3).max(1) {
+            let pq = idx.prepare(&rows[qi * 7777]);
+            let (got, st) = idx.bounded(&pq, 200, None);
+            assert!(st.gave_up && st.complete, "{st:?}");
+            assert_eq!(bits(&got), bits(&idx.brute_force(&pq, 200)));
+            assert!(st.bounds * BOUND_COST_IN_ROWS < rows.len() / 2, "gave up early: {st:?}");
+        }
+    }
+
+    #[test]
     fn bounded_prunes_on_a_distance_like_model() {
         // A model whose score falls with distance (as a trained one does) must let the tree
-        // skip most leaves; exactness is tested elsewhere.
+        // skip most leaves. The walk itself, without the give-up rule (tested above).
         let rows = synthetic::robot_log(20_000, 3);
         let idx = index(rows.clone(), synthetic::distance_mlp(42), 32);
         let pq = idx.prepare(&rows[17]);
-        let (got, stats) = idx.bounded(&pq, 50, None);
-        assert_eq!(bits(&got), bits(&idx.brute_force(&pq, 50)));
-        assert!(stats.evaluated < rows.len() / 4, "evaluated {} of {}", stats.evaluated, rows.len());
+        let mut top = TopK::new(50);
+        let mut walk = BestFirst::new(idx.tree(), &pq);
+        let mut evaluated = 0;
+        while let Some((leaf, _)) = walk.next_leaf(top.threshold()) {
+            let mut s = vec![0f32; leaf.end - leaf.start];
+            pq.score_block(&idx.rows()[leaf.start..leaf.end], &mut s);
+            for (i, x) in s.iter().enumerate() {
+                top.offer(idx.ids()[leaf.start + i], *x);
+            }
+            evaluated += s.len();
+        }
+        assert_eq!(bits(&top.into_sorted()), bits(&idx.brute_force(&pq, 50)));
+        assert!(evaluated < rows.len() / 4, "evaluated {evaluated} of {}", rows.len());
     }
 
     #[test]
@@ -827,12 +897,12 @@ mod tests {
 
     #[test]
     fn box_bounds_tree_is_exact_too() {
-        let rows = clustered(3000, 9);
+        let rows = clustered(scaled(3000), 9);
         let mlp = synthetic::random_mlp(10, 128, 64);
         for split in [Split::Embedding, Split::FirstLayer] {
             let p = IndexParams { graph: GraphParams::default(), tree: TreeParams { leaf_size: 32, split, first_layer: FirstLayer::Box } };
-            let idx = Index::build((0..3000).collect(), rows.clone(), mlp.clone(), &p).unwrap();
-            for qi in 0..10 {
+            let idx = Index::build((0..rows.len() as i64).collect(), rows.clone(), mlp.clone(), &p).unwrap();
+            for qi in 0..scaled(10) {
                 let pq = idx.prepare(&rows[qi * 97]);
                 assert_eq!(bits(&idx.bounded(&pq, 20, None).0), bits(&idx.brute_force(&pq, 20)));
             }
@@ -866,17 +936,17 @@ mod tests {
 
     #[test]
     fn algorithm1_beats_random_order_early_on_a_robot_log() {
-        let rows = synthetic::robot_log(20_000, 13);
+        let rows = synthetic::robot_log(scaled(20_000), 13);
         let idx = index(rows.clone(), synthetic::distance_mlp(42), 128);
         let (mut a1_sum, mut ls_sum) = (0.0, 0.0);
         for qi in 0..10 {
-            let pq = idx.prepare(&rows[qi * 1999]);
+            let pq = idx.prepare(&rows[qi * rows.len() / 10]);
             let truth = idx.brute_force(&pq, 20);
             let d_t = residual_distance(&truth);
             let mut a1 = idx.algorithm1(&pq, 20, &Algorithm1Params { sample_period: 200, seed: qi as u64 });
             let mut ls = idx.linear_scan(&pq, 20, qi as u64);
-            a1_sum += residual_distance(&a1.run(Some(2000))) - d_t;
-            ls_sum += residual_distance(&ls.run(Some(2000))) - d_t;
+            a1_sum += residual_distance(&a1.run(Some(rows.len() / 10))) - d_t;
+            ls_sum += residual_distance(&ls.run(Some(rows.len() / 10))) - d_t;
         }
         assert!(a1_sum < 0.5 * ls_sum, "Algorithm 1 residual {a1_sum} vs random order {ls_sum}");
     }

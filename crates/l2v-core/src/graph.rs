@@ -322,7 +322,7 @@ impl SplitMix64 {
 
     /// Uniform in `0..n` (`n > 0`), by Lemire's multiply-shift (bias below 2⁻³² for our n).
     pub fn below(&mut self, n: usize) -> usize {
-        ((self.next_u64() >> 32) * n as u64 >> 32) as usize
+        (((self.next_u64() >> 32) * n as u64) >> 32) as usize
     }
 
     /// Uniform in `[0, 1)`.
@@ -392,7 +392,7 @@ mod tests {
 
     #[test]
     fn approximate_graph_is_close_to_exact() {
-        let rows = clustered(3000, 3);
+        let rows = clustered(crate::evaluator::tests::scaled(3000), 3);
         let p = GraphParams { max_degree: 10, ..Default::default() };
         let g = EpsilonGraph::build(&rows, &p);
         let e = EpsilonGraph::exact(&rows, f32::INFINITY, 10);
