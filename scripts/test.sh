@@ -29,6 +29,9 @@ bash scripts/regress.sh
 log "crash test: kill -9 during bulk inserts into an indexed table"
 bash tests/crash/index_crash.sh
 
+log "dump/restore: pg_dump + pg_restore give identical answers"
+bash tests/dump/dump_restore.sh
+
 log "training tests (pytest)"
 python3 -m pytest -q training/tests tests/integration
 
