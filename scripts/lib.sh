@@ -56,6 +56,16 @@ cluster_stop() {
     fi
 }
 
+# throwaway_cluster NAME BASEPORT: a fresh cluster for a test, in /tmp/l2v-NAME.XXXXXX on the
+# first free port from BASEPORT; sets DIR and PORT, and stops and removes it on exit. The
+# directory is world-writable so server-side tools running as postgres can write there.
+throwaway_cluster() {
+    PORT="$(free_port "$2")"
+    DIR="$(mktemp -d "/tmp/l2v-$1.XXXXXX")"; chmod 777 "$DIR"
+    trap 'cluster_stop "$DIR/data"; rm -rf "$DIR"' EXIT
+    cluster_start "$DIR/data" "$PORT"
+}
+
 # psql_at DIR PORT DB ARGS...: psql over the cluster's own socket directory.
 psql_at() {
     local dir="$1" port="$2" db="$3"

@@ -4,12 +4,9 @@
 # the expected files from the results, for reviewing with git diff.
 source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 cd "$L2V_ROOT"
-PORT="$(free_port "${L2V_REGRESS_PORT:-54339}")"
-DIR="$(mktemp -d /tmp/l2v-regress.XXXXXX)"; chmod 755 "$DIR"
+throwaway_cluster regress "${L2V_REGRESS_PORT:-54339}"
 OUT="$DIR/out"
-trap 'cluster_stop "$DIR/data"; rm -rf "$DIR"' EXIT
-cluster_start "$DIR/data" "$PORT"
-mkdir -p "$OUT"; chmod 777 "$OUT" "$DIR"
+mkdir -p "$OUT"; chmod 777 "$OUT"
 psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE l2v_regress"
 PG_REGRESS="$("$PG_CONFIG" --pkglibdir)/pgxs/src/test/regress/pg_regress"
 tests=$(cd tests/regress/sql && ls *.sql | sed 's/\.sql$//')

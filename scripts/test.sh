@@ -6,11 +6,8 @@ cd "$L2V_ROOT"
 export L2V_ONNXRUNTIME="$L2V_ROOT/.ort/$ORT_FILE"
 
 # A throwaway cluster for the CLI's end-to-end tests (ingest into a real database).
-E2E_PORT="$(free_port "${L2V_E2E_PORT:-54360}")"
-E2E_DIR="$(mktemp -d /tmp/l2v-e2e.XXXXXX)"; chmod 755 "$E2E_DIR"
-trap 'cluster_stop "$E2E_DIR/data"; rm -rf "$E2E_DIR"' EXIT
-cluster_start "$E2E_DIR/data" "$E2E_PORT"
-export L2V_TEST_DB_URL="host=$E2E_DIR/data port=$E2E_PORT user=postgres dbname=postgres"
+throwaway_cluster e2e "${L2V_E2E_PORT:-54360}"
+export L2V_TEST_DB_URL="host=$DIR/data port=$PORT user=postgres dbname=postgres"
 
 log "cargo test: l2v-core, l2v-cli"
 cargo test --release -p l2v-core -p l2v-cli

@@ -58,7 +58,7 @@ fn quote_ident(s: &str) -> String {
 
 /// Which collection a call means: the one named, else `l2v.collection`, else the only
 /// registered one.
-fn resolve(collection: Option<Regclass>) -> Collection {
+fn resolve(collection: Option<Regclass>, schema: &str) -> Collection {
     let oid: Oid = match collection {
         Some(r) => r.0,
         None => match crate::gucs::get(&crate::gucs::COLLECTION) {
@@ -67,7 +67,7 @@ fn resolve(collection: Option<Regclass>) -> Collection {
                 .flatten()
                 .unwrap_or_else(|| raise_hint(PgSqlErrorCode::ERRCODE_UNDEFINED_TABLE, format!("l2v.collection = '{name}' is not a table"), "SET l2v.collection to a table registered with l2v_register_collection().")),
             None => {
-                let n = Spi::get_one::<i64>("SELECT count(*) FROM @extschema@.l2v_collections".replace("@extschema@", &ext_schema()).as_str())
+                let n = Spi::get_one::<i64>(&format!("SELECT count(*) FROM {schema}.l2v_collections"))
                     .ok()
                     .flatten()
                     .unwrap_or(0);
@@ -77,7 +77,7 @@ fn resolve(collection: Option<Regclass>) -> Collection {
                         "no collection is registered",
                         "Register a table with SELECT l2v_register_collection('scans'); (columns id bigint, embedding l2v_embedding).",
                     ),
-                    1 => Spi::get_one::<Oid>(&format!("SELECT collection::oid FROM {}.l2v_collections", ext_schema())).ok().flatten().expect("one row"),
+                    1 => Spi::get_one::<Oid>(&format!("SELECT collection::oid FROM {schema}.l2v_collections")).ok().flatten().expect("one row"),
                     _ => raise_hint(
                         PgSqlErrorCode::ERRCODE_AMBIGUOUS_PARAMETER,
                         format!("{n} collections are registered; say which one to search"),
@@ -88,8 +88,7 @@ fn resolve(collection: Option<Regclass>) -> Collection {
         },
     };
     let q = format!(
-        "SELECT collection::text, id_column::text, embedding_column::text, model_id FROM {}.l2v_collections WHERE collection::oid = $1",
-        ext_schema()
+        "SELECT collection::text, id_column::text, embedding_column::text, model_id FROM {schema}.l2v_collections WHERE collection::oid = $1"
     );
     Spi::connect(|client| {
         let t = client.select(&q, Some(1), &[oid.into()])?;
@@ -145,7 +144,8 @@ fn l2v_topk(
     if k <= 0 || k > MAX_K {
         raise(PgSqlErrorCode::ERRCODE_INVALID_PARAMETER_VALUE, format!("k must be between 1 and {MAX_K}, got {k}"));
     }
-    let c = resolve(collection);
+    let schema = ext_schema();
+    let c = resolve(collection, &schema);
     let m = model::current();
     let m = m.borrow();
     if c.model_id != m.bundle.model_id() {
@@ -166,7 +166,7 @@ fn l2v_topk(
     // bounds), so reading stops once k rows are in and the next is strictly worse; without
     // one every row is scored (the paper's naive evaluator), in blocks.
     let sql = if indexed {
-        format!("SELECT {id}::bigint, {emb} {from} ORDER BY {emb} OPERATOR({}.<~>) $1", ext_schema())
+        format!("SELECT {id}::bigint, {emb} {from} ORDER BY {emb} OPERATOR({schema}.<~>) $1")
     } else {
         format!("SELECT {id}::bigint, {emb} {from}")
     };

@@ -4,10 +4,7 @@
 # exactly like a brute-force sort and like a freshly rebuilt index, and holds every row.
 # Expects the extension installed (scripts/setup.sh). Usage: tests/crash/index_crash.sh
 source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
-PORT="$(free_port "${L2V_CRASH_PORT:-54352}")"
-DIR="$(mktemp -d /tmp/l2v-crash.XXXXXX)"; chmod 755 "$DIR"
-trap 'cluster_stop "$DIR/data"; rm -rf "$DIR"' EXIT
-cluster_start "$DIR/data" "$PORT"
+throwaway_cluster crash "${L2V_CRASH_PORT:-54352}"
 q() { psql_at "$DIR/data" "$PORT" crash -At "$@"; }
 psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE crash"
 q <<'SQL'

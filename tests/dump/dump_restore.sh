@@ -4,10 +4,7 @@
 # rebuilt, and the collection registry (an extension configuration table) comes along.
 # Expects the extension installed (scripts/setup.sh). Usage: tests/dump/dump_restore.sh
 source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
-PORT="$(free_port "${L2V_DUMP_PORT:-54370}")"
-DIR="$(mktemp -d /tmp/l2v-dump.XXXXXX)"; chmod 777 "$DIR"   # pg_dump runs as postgres
-trap 'cluster_stop "$DIR/data"; rm -rf "$DIR"' EXIT
-cluster_start "$DIR/data" "$PORT"
+throwaway_cluster dump "${L2V_DUMP_PORT:-54370}"   # pg_dump (as postgres) writes into $DIR
 q() { local db="$1"; shift; psql_at "$DIR/data" "$PORT" "$db" -At "$@"; }
 q postgres -c "CREATE DATABASE src" -c "CREATE DATABASE dst" >/dev/null
 q src >/dev/null <<'SQL'

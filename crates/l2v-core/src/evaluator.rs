@@ -744,8 +744,14 @@ pub(crate) mod tests {
     }
 
     fn clustered(n: usize, seed: u64) -> Vec<Embedding> {
+        clustered_around(n, seed, 12, 1.5)
+    }
+
+    /// `n` embeddings in Gaussian clusters (σ 0.3) around `centres` random centres of spread
+    /// `spread`: rows that come in groups, like the scans of a log.
+    pub(crate) fn clustered_around(n: usize, seed: u64, centres: usize, spread: f64) -> Vec<Embedding> {
         let mut r = SplitMix64(seed);
-        let centres: Vec<[f32; DIM]> = (0..12).map(|_| std::array::from_fn(|_| r.normal() as f32 * 1.5)).collect();
+        let centres: Vec<[f32; DIM]> = (0..centres).map(|_| std::array::from_fn(|_| r.normal() as f32 * spread as f32)).collect();
         (0..n)
             .map(|_| {
                 let c = centres[r.below(centres.len())];

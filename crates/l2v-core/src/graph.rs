@@ -343,14 +343,7 @@ mod tests {
     use super::*;
 
     fn clustered(n: usize, seed: u64) -> Vec<Embedding> {
-        let mut r = SplitMix64(seed);
-        let centres: Vec<[f32; DIM]> = (0..20).map(|_| std::array::from_fn(|_| r.normal() as f32 * 2.0)).collect();
-        (0..n)
-            .map(|_| {
-                let c = centres[r.below(centres.len())];
-                Embedding(std::array::from_fn(|d| c[d] + r.normal() as f32 * 0.3))
-            })
-            .collect()
+        crate::evaluator::tests::clustered_around(n, seed, 20, 2.0)
     }
 
     #[test]
