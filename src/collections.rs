@@ -2,8 +2,9 @@
 //! `l2v_embedding` column, registered in `l2v_collections` together with the model its
 //! embeddings were made with, so a query under another model is refused.
 //!
-//! `l2v_topk` here is the exact linear scan (the paper's naive evaluator); the graph-guided
-//! evaluator of Algorithm 1 replaces it in the index.
+//! `l2v_topk` reads the collection through its `l2v` index when it has one (Algorithm 1 with
+//! certified pruning, `src/index/scan.rs`, told this call's k), else scores every row (the
+//! paper's naive evaluator); both are exact.
 
 use crate::model;
 use crate::types::L2vEmbedding;
@@ -171,6 +172,7 @@ fn l2v_topk(
         format!("SELECT {id}::bigint, {emb} {from}")
     };
     let fetch = if indexed { (k as i64 + 1).min(10_000) } else { 10_000 };
+    let _hint = indexed.then(|| crate::index::KHint::set(k as usize));
     Spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };
         let mut cursor = client.open_cursor(&sql, &args);

@@ -1,10 +1,15 @@
 //! CREATE INDEX: collect (TID, embedding) from the heap, order the rows into leaves with
-//! tight boxes (recursive median split on the widest dimension), write the leaf pages, the
-//! directory of leaf boxes and the meta page, all through Generic WAL.
+//! tight boxes (`l2v_core::paged::order_into_leaves`), build the paper's ε-graph over them
+//! (ε from the model manifest, degree capped at `MAX_DEGREE`), write the leaf pages with
+//! each row's neighbour refs, the directory of leaf boxes and the meta page, all through
+//! Generic WAL. Leaf `i` is block `1 + i`: the refs are computed before the pages exist.
 
 use super::options::leaf_size;
 use super::page::*;
-use l2v_core::embedding::DIM;
+use crate::model;
+use l2v_core::embedding::{Embedding, DIM};
+use l2v_core::graph::GraphParams;
+use l2v_core::paged::{bounding_box, graph_refs, order_into_leaves, MAX_DEGREE, NO_REF};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
 
@@ -29,30 +34,14 @@ unsafe extern "C-unwind" fn build_callback(
             return; // NULL embeddings are not indexed
         }
         let emb = std::ptr::read_unaligned((*values).cast_mut_ptr::<[f32; DIM]>());
-        st.rows.push(LeafItem { tid: *tid, _pad: 0, emb });
+        st.rows.push(LeafItem { tid: *tid, _pad: 0, emb, neighbours: [NO_REF; MAX_DEGREE] });
         if st.rows.len() % 1024 == 0 {
             pg_sys::check_for_interrupts!();
         }
     }
 }
 
-/// Orders `rows` so that consecutive runs of `leaf` rows have tight boxes: split on the
-/// widest dimension at a multiple of `leaf` rows near the median, recursively.
-pub fn order_into_leaves(rows: &mut [LeafItem], leaf: usize) {
-    if rows.len() <= leaf {
-        return;
-    }
-    let (lo, hi) = bounding_box(rows.iter().map(|r| &r.emb));
-    let dim = (0..DIM).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
-    let n_leaves = rows.len().div_ceil(leaf);
-    let split = (n_leaves / 2) * leaf;
-    rows.select_nth_unstable_by(split, |a, b| a.emb[dim].total_cmp(&b.emb[dim]));
-    let (left, right) = rows.split_at_mut(split);
-    order_into_leaves(left, leaf);
-    order_into_leaves(right, leaf);
-}
-
-fn new_meta(leaf: usize) -> Meta {
+fn new_meta(leaf: usize, epsilon: f32) -> Meta {
     Meta {
         magic: MAGIC,
         version: VERSION,
@@ -62,6 +51,8 @@ fn new_meta(leaf: usize) -> Meta {
         last_dir: INVALID_BLOCK,
         last_leaf: INVALID_BLOCK,
         n_leaves: 0,
+        epsilon,
+        _reserved: 0,
     }
 }
 
@@ -81,16 +72,19 @@ unsafe fn write_new_meta(index: pg_sys::Relation, fork: pg_sys::ForkNumber::Type
 }
 
 /// Writes the leaves and directory for `rows` (already ordered) and updates the meta page.
-unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize) -> usize {
+unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, epsilon: f32) -> usize {
     unsafe {
         let mut dir: Vec<DirItem> = Vec::with_capacity(rows.len().div_ceil(leaf));
-        for chunk in rows.chunks(leaf) {
+        for (i, chunk) in rows.chunks(leaf).enumerate() {
             let b = Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM);
+            if b.blkno() != 1 + i as u32 {
+                error!("l2v: leaf {i} landed in block {}, not {}", b.blkno(), 1 + i);
+            }
             let mut wal = Wal::start(index);
             let p = wal.register(&b, true);
             init_page(p, PAGE_LEAF);
             for it in chunk {
-                if !add_item(p, it) {
+                if add_item(p, it).is_none() {
                     error!("l2v: leaf page overflow");
                 }
             }
@@ -99,7 +93,7 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize) -
             dir.push(DirItem { blkno: b.blkno(), _pad: 0, lo, hi });
             pg_sys::check_for_interrupts!();
         }
-        let mut m = new_meta(leaf);
+        let mut m = new_meta(leaf, epsilon);
         m.n_leaves = dir.len() as u32;
         m.last_leaf = dir.last().map(|d| d.blkno).unwrap_or(INVALID_BLOCK);
         // Directory pages, chained: write each page, then link the previous one to it.
@@ -150,11 +144,13 @@ pub unsafe extern "C-unwind" fn ambuild(
             error!("l2v: index \"{}\" already contains data", rel_name(index));
         }
         let leaf = leaf_size(index);
-        write_new_meta(index, pg_sys::ForkNumber::MAIN_FORKNUM, &new_meta(leaf));
+        let epsilon = graph_epsilon();
+        write_new_meta(index, pg_sys::ForkNumber::MAIN_FORKNUM, &new_meta(leaf, epsilon));
         let mut st = Collect { rows: Vec::new(), heap_tuples: 0.0 };
         pg_sys::IndexBuildHeapScan(heap, index, index_info, Some(build_callback), &mut st);
-        order_into_leaves(&mut st.rows, leaf);
-        write_index(index, &st.rows, leaf);
+        order_into_leaves(&mut st.rows, leaf, |r| &r.emb);
+        link_rows(&mut st.rows, leaf, epsilon);
+        write_index(index, &st.rows, leaf, epsilon);
         let res = pg_sys::palloc0(std::mem::size_of::<pg_sys::IndexBuildResult>()) as *mut pg_sys::IndexBuildResult;
         (*res).heap_tuples = st.heap_tuples;
         (*res).index_tuples = st.rows.len() as f64;
@@ -162,8 +158,25 @@ pub unsafe extern "C-unwind" fn ambuild(
     }
 }
 
+/// ε of the model in force (its manifest's `epsilon`; without one, the M nearest rows).
+fn graph_epsilon() -> f32 {
+    let m = model::current();
+    let e = m.borrow().bundle.manifest.epsilon;
+    e.map(|e| e as f32).filter(|e| e.is_finite() && *e > 0.0).unwrap_or(f32::INFINITY)
+}
+
+/// Fills every row's neighbour refs from the ε-graph over the rows in leaf order.
+fn link_rows(rows: &mut [LeafItem], leaf: usize, epsilon: f32) {
+    let embs: Vec<Embedding> = rows.iter().map(|r| Embedding(r.emb)).collect();
+    let params = GraphParams { epsilon, max_degree: MAX_DEGREE, ..Default::default() };
+    let refs = graph_refs(&embs, leaf, &params, |i| 1 + i as u32);
+    for (r, n) in rows.iter_mut().zip(refs) {
+        r.neighbours = n;
+    }
+}
+
 /// The init fork of an unlogged index: just a meta page.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn ambuildempty(index: pg_sys::Relation) {
-    unsafe { write_new_meta(index, pg_sys::ForkNumber::INIT_FORKNUM, &new_meta(leaf_size(index))) }
+    unsafe { write_new_meta(index, pg_sys::ForkNumber::INIT_FORKNUM, &new_meta(leaf_size(index), graph_epsilon())) }
 }

@@ -2,9 +2,15 @@
 //! leaf's box in the directory, in one Generic WAL record. Inserts are serialised by the
 //! exclusive lock on the meta page; rows arriving in log order stay in tight-ish leaves
 //! because consecutive scans of a robot log are alike. REINDEX re-packs everything.
+//!
+//! The new row joins the ε-graph through the rows of the leaf it lands in (or, for a new
+//! leaf, of the previous last leaf): those within ε become its neighbours, and on its own
+//! page it is added to the lists of rows within ε that have a free slot — consecutive scans
+//! of a log link to each other, which is what Algorithm 1 walks.
 
 use super::page::*;
-use l2v_core::embedding::DIM;
+use l2v_core::embedding::{Embedding, DIM};
+use l2v_core::paged::{make_ref, neighbours_among, split_ref, MAX_DEGREE, NO_REF};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
 
@@ -12,6 +18,33 @@ fn widen(d: &mut DirItem, e: &[f32; DIM]) {
     for i in 0..DIM {
         d.lo[i] = d.lo[i].min(e[i]);
         d.hi[i] = d.hi[i].max(e[i]);
+    }
+}
+
+/// The rows of a leaf page with their refs.
+unsafe fn rows_of(page: pg_sys::Page, blkno: pg_sys::BlockNumber) -> Vec<(Embedding, u32)> {
+    unsafe {
+        (1..=n_items(page))
+            .filter_map(|off| get_item::<LeafItem>(page, off).map(|it| (Embedding(it.emb), make_ref(blkno, off as usize - 1))))
+            .collect()
+    }
+}
+
+/// Adds the new row (`new_ref`, at offset `at`) to the lists of its page's rows within ε
+/// that have a free slot.
+unsafe fn link_back(page: pg_sys::Page, at: u16, emb: &[f32; DIM], peers: &[(Embedding, u32)], new_ref: u32, epsilon: f32) {
+    unsafe {
+        let near = neighbours_among(&Embedding(*emb), peers, epsilon);
+        for r in near.iter().take_while(|r| **r != NO_REF) {
+            let off = split_ref(*r).1 as u16 + 1;
+            if off == at || get_item::<LeafItem>(page, off).is_none() {
+                continue;
+            }
+            let it = &mut *item_ptr::<LeafItem>(page, off);
+            if let Some(slot) = it.neighbours.iter().position(|n| *n == NO_REF) {
+                it.neighbours[slot] = new_ref;
+            }
+        }
     }
 }
 
@@ -35,7 +68,7 @@ pub unsafe extern "C-unwind" fn aminsert(
         if emb.iter().any(|x| !x.is_finite()) {
             error!("l2v: cannot index a non-finite embedding");
         }
-        let item = LeafItem { tid: *heap_tid, _pad: 0, emb };
+        let mut item = LeafItem { tid: *heap_tid, _pad: 0, emb, neighbours: [NO_REF; MAX_DEGREE] };
         let meta_buf = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_EXCLUSIVE);
         let mut m = check_meta(index, meta_buf.page());
 
@@ -48,12 +81,15 @@ pub unsafe extern "C-unwind" fn aminsert(
                 let entry: Option<DirItem> = if off > 0 { get_item(dir.page(), off) } else { None };
                 match entry {
                     Some(d) if d.blkno == m.last_leaf => {
+                        let peers = rows_of(leaf.page(), leaf.blkno());
+                        item.neighbours = neighbours_among(&Embedding(emb), &peers, m.epsilon);
                         let mut wal = Wal::start(index);
                         let lp = wal.register(&leaf, false);
                         let dp = wal.register(&dir, false);
-                        if !add_item(lp, &item) {
+                        let Some(at) = add_item(lp, &item) else {
                             error!("l2v: leaf page overflow");
-                        }
+                        };
+                        link_back(lp, at, &emb, &peers, make_ref(leaf.blkno(), at as usize - 1), m.epsilon);
                         widen(&mut *item_ptr::<DirItem>(dp, off), &emb);
                         wal.commit();
                         return false;
@@ -63,7 +99,14 @@ pub unsafe extern "C-unwind" fn aminsert(
             }
         }
 
-        // A new leaf, and its directory entry on the last directory page or a new one.
+        // A new leaf, and its directory entry on the last directory page or a new one. The
+        // row's neighbours come from the previous last leaf.
+        if m.last_leaf != INVALID_BLOCK {
+            let prev = Buf::read(index, m.last_leaf, pg_sys::BUFFER_LOCK_SHARE);
+            if page_kind(prev.page()) == PAGE_LEAF {
+                item.neighbours = neighbours_among(&Embedding(emb), &rows_of(prev.page(), prev.blkno()), m.epsilon);
+            }
+        }
         let leaf = Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM);
         let entry = DirItem { blkno: leaf.blkno(), _pad: 0, lo: emb, hi: emb };
         let old_dir = if m.last_dir != INVALID_BLOCK { Some(Buf::read(index, m.last_dir, pg_sys::BUFFER_LOCK_EXCLUSIVE)) } else { None };
@@ -74,18 +117,22 @@ pub unsafe extern "C-unwind" fn aminsert(
         let mp = wal.register(&meta_buf, false);
         let lp = wal.register(&leaf, true);
         init_page(lp, PAGE_LEAF);
-        if !add_item(lp, &item) {
+        if add_item(lp, &item).is_none() {
             error!("l2v: leaf page overflow");
         }
         match (&old_dir, &new_dir) {
             (Some(od), None) => {
                 let dp = wal.register(od, false);
-                add_item(dp, &entry);
+                if add_item(dp, &entry).is_none() {
+                    error!("l2v: directory page overflow");
+                }
             }
             (od, Some(nd)) => {
                 let np = wal.register(nd, true);
                 init_page(np, PAGE_DIR);
-                add_item(np, &entry);
+                if add_item(np, &entry).is_none() {
+                    error!("l2v: directory page overflow");
+                }
                 match od {
                     Some(od) => {
                         let op = wal.register(od, false);

@@ -1,21 +1,27 @@
-//! The `l2v` index access method: leaves of ~48 rows (one page each) ordered so each leaf's
-//! bounding box is tight, a directory of leaf boxes, and an exact best-first search for
-//! `ORDER BY embedding <~> q` that expands leaves in order of a certified upper bound of the
-//! similarity (interval bound propagation through the MLP, `l2v_core::box_bounds`).
+//! The `l2v` index access method: leaves of 47 rows (one page each) ordered so each leaf's
+//! bounding box is tight, every row linked to its ε-graph neighbours, a directory of leaf
+//! boxes, and for `ORDER BY embedding <~> q` the paper's Algorithm 1 over the leaves with
+//! certified pruning by an upper bound of the similarity over each box (interval bound
+//! propagation through the MLP, `l2v_core::box_bounds`), then exact ordered emission
+//! (`l2v_core::paged`).
 //!
-//! Phases: [`build`] (CREATE INDEX), [`insert`], [`scan`], [`vacuum`], [`cost`]; the page
-//! layout and RAII buffer / Generic WAL guards are in [`page`], reloptions in [`options`].
+//! Phases: [`build`] (CREATE INDEX), [`insert`], [`scan`], [`vacuum`], [`cost`], and
+//! [`check`] (`l2v_index_check`); the page layout and RAII buffer / Generic WAL guards are
+//! in [`page`], reloptions in [`options`].
 
 use pgrx::pg_sys;
 use pgrx::prelude::*;
 
 mod build;
+mod check;
 mod cost;
 mod insert;
 mod options;
 mod page;
 mod scan;
 mod vacuum;
+
+pub use scan::KHint;
 
 /// Reloptions and settings (from `_PG_init`).
 pub fn init() {

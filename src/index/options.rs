@@ -1,10 +1,11 @@
-//! Reloptions of an `l2v` index: `WITH (leaf_size = 48)`, rows per leaf page at build time.
+//! Reloptions of an `l2v` index: `WITH (leaf_size = 47)`, rows per leaf page at build time.
 
 use super::page::leaf_capacity;
 use pgrx::pg_sys;
 use std::cell::Cell;
 
-pub const DEFAULT_LEAF_SIZE: i32 = 48;
+/// A full page.
+pub const DEFAULT_LEAF_SIZE: i32 = leaf_capacity() as i32;
 pub const MIN_LEAF_SIZE: i32 = 4;
 
 #[repr(C)]

@@ -1,8 +1,13 @@
 //! On-disk layout of an `l2v` index and RAII guards for its buffers.
 //!
-//! Block 0 is the meta page. Every other block is a *leaf* page (items: heap TID + the
-//! 128-byte embedding) or a *directory* page (items: a leaf's block number and its
+//! Block 0 is the meta page. Every other block is a *leaf* page (items: heap TID, the
+//! 128-byte embedding and the row's ε-graph neighbours as refs `block << 6 | slot`, see
+//! `l2v_core::paged::make_ref`) or a *directory* page (items: a leaf's block number and its
 //! bounding box lo[32], hi[32]); directory pages form a chain from the meta page.
+//!
+//! Line pointers of leaf pages are never moved (VACUUM marks them unused), so a ref keeps
+//! naming the same slot; a ref to a slot reused later names another row of the same page,
+//! which only changes the order of work, never an answer.
 //!
 //! Every change goes through [`Wal`] (Generic WAL): register the buffers, change the
 //! returned page images, `commit()`. A `Wal` dropped without commit (an ERROR unwinding
@@ -10,11 +15,13 @@
 //! Declare `Buf`s before the `Wal` that registers them so the `Wal` is dropped first.
 
 use l2v_core::embedding::DIM;
+use l2v_core::paged::MAX_DEGREE;
 use pgrx::pg_sys;
 use std::mem::size_of;
 
 pub const MAGIC: u32 = 0x4C32_5649; // "L2VI"
-pub const VERSION: u32 = 1;
+/// 2: leaf items carry ε-graph neighbours (laser2vec 0.2).
+pub const VERSION: u32 = 2;
 pub const META_BLKNO: pg_sys::BlockNumber = 0;
 pub const INVALID_BLOCK: pg_sys::BlockNumber = pg_sys::InvalidBlockNumber;
 
@@ -43,15 +50,20 @@ pub struct Meta {
     pub last_dir: pg_sys::BlockNumber,
     pub last_leaf: pg_sys::BlockNumber,
     pub n_leaves: u32,
+    /// ε of the graph (from the model manifest at build; inserts link within it).
+    pub epsilon: f32,
+    pub _reserved: u32,
 }
 
-/// One indexed row. 136 bytes, a multiple of MAXALIGN.
+/// One indexed row. 168 bytes, a multiple of MAXALIGN.
 #[repr(C)]
 #[derive(Clone, Copy)]
 pub struct LeafItem {
     pub tid: pg_sys::ItemPointerData,
     pub _pad: u16,
     pub emb: [f32; DIM],
+    /// Nearest first, `NO_REF`-padded.
+    pub neighbours: [u32; MAX_DEGREE],
 }
 
 /// One leaf's directory entry. 264 bytes.
@@ -64,7 +76,8 @@ pub struct DirItem {
     pub hi: [f32; DIM],
 }
 
-const _: () = assert!(size_of::<LeafItem>() == 136);
+const _: () = assert!(size_of::<LeafItem>() == 168);
+const _: () = assert!(leaf_capacity() <= l2v_core::paged::MAX_LEAF_ROWS);
 const _: () = assert!(size_of::<DirItem>() == 264);
 
 /// Rows a leaf page holds at most (line pointer included).
@@ -218,8 +231,9 @@ pub unsafe fn item_ptr<T>(page: pg_sys::Page, off: u16) -> *mut T {
     unsafe { pg_sys::PageGetItem(page, pg_sys::PageGetItemId(page, off)) as *mut T }
 }
 
-/// Appends an item; false when the page is full.
-pub unsafe fn add_item<T: Copy>(page: pg_sys::Page, item: &T) -> bool {
+/// Adds an item (in a line pointer VACUUM freed, else at the end); its offset, or None
+/// when the page is full.
+pub unsafe fn add_item<T: Copy>(page: pg_sys::Page, item: &T) -> Option<u16> {
     unsafe {
         let off = pg_sys::PageAddItemExtended(
             page,
@@ -228,7 +242,21 @@ pub unsafe fn add_item<T: Copy>(page: pg_sys::Page, item: &T) -> bool {
             pg_sys::InvalidOffsetNumber,
             0,
         );
-        off != pg_sys::InvalidOffsetNumber
+        (off != pg_sys::InvalidOffsetNumber).then_some(off)
+    }
+}
+
+/// A heap TID as the evaluator's row key (block, then offset: the order ties are broken in).
+pub fn tid_key(t: &pg_sys::ItemPointerData) -> i64 {
+    let blk = ((t.ip_blkid.bi_hi as u32) << 16) | t.ip_blkid.bi_lo as u32;
+    ((blk as i64) << 16) | t.ip_posid as i64
+}
+
+pub fn key_tid(k: i64) -> pg_sys::ItemPointerData {
+    let blk = (k >> 16) as u32;
+    pg_sys::ItemPointerData {
+        ip_blkid: pg_sys::BlockIdData { bi_hi: (blk >> 16) as u16, bi_lo: (blk & 0xffff) as u16 },
+        ip_posid: (k & 0xffff) as u16,
     }
 }
 
@@ -250,19 +278,6 @@ pub unsafe fn check_meta(rel: pg_sys::Relation, page: pg_sys::Page) -> Meta {
         }
         m
     }
-}
-
-/// Box of a set of embeddings.
-pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DIM], [f32; DIM]) {
-    let mut lo = [f32::INFINITY; DIM];
-    let mut hi = [f32::NEG_INFINITY; DIM];
-    for r in rows {
-        for d in 0..DIM {
-            lo[d] = lo[d].min(r[d]);
-            hi[d] = hi[d].max(r[d]);
-        }
-    }
-    (lo, hi)
 }
 
 pub unsafe fn rel_name(rel: pg_sys::Relation) -> String {

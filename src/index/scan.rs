@@ -1,107 +1,154 @@
-//! `ORDER BY embedding <~> q`: an exact incremental best-first search.
+//! `ORDER BY embedding <~> q`: the paper's Algorithm 1 over leaf pages with certified
+//! pruning, then exact ordered emission (`l2v_core::paged`, where the method is described).
 //!
 //! On the first `amgettuple` the directory is read and every leaf gets a certified upper
 //! bound of the similarity of its rows to `q` (IBP through the MLP over the leaf's box).
-//! Leaves are expanded best bound first; a max-heap holds the rows scored so far. Before a
-//! row is emitted, leaves are expanded while the best unexpanded bound is ≥ the best scored
-//! row, so no unexpanded leaf can hold a better (or equal, earlier-TID) row: rows come out
-//! in non-increasing similarity, ties by TID, for any LIMIT and any filter on top (the
-//! executor just keeps pulling). `l2v.max_evaluations` > 0 stops expanding early once that
-//! many rows were scored (anytime mode, approximate); `l2v_last_scan_stats()` reports.
+//! Phase 1 runs Algorithm 1 with k = `l2v.search_k` (or the k of the `l2v_topk` call that
+//! opened the scan): random leaves, then the leaves of the ε-graph neighbours of the best
+//! rows, skipping leaves whose bound is below the k-th score. Phase 2 returns rows best
+//! first, scoring further leaves best bound first whenever one could still hold a better
+//! row. So rows come out in non-increasing similarity, ties by TID, for any LIMIT and any
+//! filter on top (the executor just keeps pulling).
+//!
+//! Anytime mode: `l2v.max_evaluations` and `l2v.max_time_ms` stop the scoring early (the
+//! rows then come best first among those scored); `l2v_last_scan_stats()` reports.
 
 use super::page::*;
 use crate::model;
 use l2v_core::embedding::{Embedding, DIM};
+use l2v_core::paged::{split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
 use ndarray::ArrayView2;
 use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
 use std::cell::Cell;
-use std::cmp::Ordering;
-use std::collections::BinaryHeap;
+use std::time::{Duration, Instant};
 
 pub static MAX_EVALUATIONS: GucSetting<i32> = GucSetting::<i32>::new(0);
+pub static MAX_TIME_MS: GucSetting<i32> = GucSetting::<i32>::new(0);
+pub static SEARCH_K: GucSetting<i32> = GucSetting::<i32>::new(200);
+pub static SAMPLING_PERIOD: GucSetting<i32> = GucSetting::<i32>::new(200);
 
 pub fn init_gucs() {
     GucRegistry::define_int_guc(
         c"l2v.max_evaluations",
-        c"Most rows an l2v index scan scores before it stops expanding leaves (0 = exact).",
-        c"With a limit the scan is approximate (anytime mode): it returns the best rows among those scored, then the rest unpruned leaf by leaf.",
+        c"Most rows an l2v index scan scores before it stops (0 = no limit: exact).",
+        c"With a limit the scan is approximate (anytime mode): it returns the best rows among those scored, then scores more only when those run out.",
         &MAX_EVALUATIONS,
         0,
         i32::MAX,
         GucContext::Userset,
         GucFlags::default(),
     );
+    GucRegistry::define_int_guc(
+        c"l2v.max_time_ms",
+        c"Most milliseconds an l2v index scan spends scoring before it stops (0 = no limit: exact).",
+        c"Anytime mode, like l2v.max_evaluations.",
+        &MAX_TIME_MS,
+        0,
+        i32::MAX,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
+    GucRegistry::define_int_guc(
+        c"l2v.search_k",
+        c"k of Algorithm 1 in l2v index scans: the best rows whose graph neighbours are scored first, and the rank whose score prunes leaves.",
+        c"Any value gives exact answers; near the LIMIT of the query is fastest. l2v_topk uses its own k.",
+        &SEARCH_K,
+        1,
+        1_000_000,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
+    GucRegistry::define_int_guc(
+        c"l2v.sampling_period",
+        c"t of Algorithm 1: rows scored at random before each round of graph expansion.",
+        c"",
+        &SAMPLING_PERIOD,
+        1,
+        i32::MAX,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
 }
 
-#[derive(Clone, Copy, Default)]
-pub struct Stats {
-    pub rows_scored: u64,
-    pub rows_returned: u64,
-    pub leaves_total: u64,
-    pub leaves_visited: u64,
-    pub budget_stopped: bool,
-    pub valid: bool,
+thread_local! { static TOPK_HINT: Cell<Option<usize>> = const { Cell::new(None) }; }
+
+/// While alive, index scans started by this backend use `k` for Algorithm 1 (l2v_topk).
+pub struct KHint(Option<usize>);
+
+impl KHint {
+    pub fn set(k: usize) -> KHint {
+        KHint(TOPK_HINT.with(|h| h.replace(Some(k))))
+    }
 }
 
-thread_local! { static LAST: Cell<Stats> = const { Cell::new(Stats { rows_scored: 0, rows_returned: 0, leaves_total: 0, leaves_visited: 0, budget_stopped: false, valid: false }) }; }
+impl Drop for KHint {
+    fn drop(&mut self) {
+        TOPK_HINT.with(|h| h.set(self.0));
+    }
+}
 
-/// Counts of the last `l2v` index scan of this backend (rows scored, leaves visited and
-/// pruned, rows returned), as JSON; NULL when none ran yet.
+thread_local! { static LAST: Cell<Option<SearchStats>> = const { Cell::new(None) }; }
+
+/// Counts of the last `l2v` index scan of this backend, as JSON; NULL when none ran yet.
+/// Leaves are scored by random sampling, by ε-graph expansion (Algorithm 1) or while rows
+/// are returned; pruned ones were skipped on a certified bound.
 #[pg_extern(volatile, parallel_unsafe)]
 fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
-    let s = LAST.with(|l| l.get());
-    if !s.valid {
-        return None;
-    }
+    let s = LAST.with(|l| l.get())?;
+    let scored = s.leaves_sampled + s.leaves_expanded + s.leaves_emission;
     Some(pgrx::JsonB(serde_json::json!({
         "rows_scored": s.rows_scored,
         "rows_returned": s.rows_returned,
         "leaves_total": s.leaves_total,
-        "leaves_visited": s.leaves_visited,
-        "leaves_pruned": s.leaves_total - s.leaves_visited,
+        "leaves_visited": scored,
+        "leaves_sampled": s.leaves_sampled,
+        "leaves_expanded": s.leaves_expanded,
+        "leaves_emission": s.leaves_emission,
+        "leaves_pruned": s.leaves_total - scored,
         "exact": !s.budget_stopped,
     })))
 }
 
-struct Cand {
-    sim: f32,
-    key: (u32, u16),
-    tid: pg_sys::ItemPointerData,
+/// The leaves of one index as the evaluator reads them.
+struct PgLeaves {
+    index: pg_sys::Relation,
+    blknos: Vec<pg_sys::BlockNumber>,
+    /// Leaf position by block number (u32::MAX: not a leaf in the directory).
+    leaf_at: Vec<u32>,
 }
 
-fn tid_key(t: &pg_sys::ItemPointerData) -> (u32, u16) {
-    (((t.ip_blkid.bi_hi as u32) << 16) | t.ip_blkid.bi_lo as u32, t.ip_posid)
-}
+impl LeafStore for PgLeaves {
+    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
+        let blk = self.blknos[leaf];
+        unsafe {
+            let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
+            let p = b.page();
+            if page_kind(p) != PAGE_LEAF {
+                error!("l2v index \"{}\": block {blk} is not a leaf page; REINDEX it", rel_name(self.index));
+            }
+            for off in 1..=n_items(p) {
+                if let Some(it) = get_item::<LeafItem>(p, off) {
+                    out.embeddings.push(Embedding(it.emb));
+                    out.keys.push(tid_key(&it.tid));
+                    out.neighbours.push(it.neighbours);
+                }
+            }
+        }
+        pg_sys::check_for_interrupts!();
+    }
 
-impl PartialEq for Cand {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
-    }
-}
-impl Eq for Cand {}
-impl PartialOrd for Cand {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for Cand {
-    /// Max-heap order: higher similarity first, then the smaller TID.
-    fn cmp(&self, o: &Self) -> Ordering {
-        self.sim.total_cmp(&o.sim).then_with(|| o.key.cmp(&self.key))
+    fn leaf_of(&self, r: u32) -> Option<usize> {
+        let (blk, _) = split_ref(r);
+        self.leaf_at.get(blk as usize).filter(|l| **l != u32::MAX).map(|l| *l as usize)
     }
 }
 
 struct State {
     query: Option<Embedding>,
-    loaded: bool,
-    /// (upper bound, leaf block), best first.
-    leaves: Vec<(f32, pg_sys::BlockNumber)>,
-    next: usize,
-    heap: BinaryHeap<Cand>,
-    stats: Stats,
-    budget: u64,
+    search: Option<(PagedSearch, PgLeaves)>,
+    params: SearchParams,
 }
 
 /// Owner of the Rust state, in the scan's memory context: freed by amendscan, or by the
@@ -134,15 +181,7 @@ unsafe fn state<'a>(scan: pg_sys::IndexScanDesc) -> &'a mut State {
 pub unsafe extern "C-unwind" fn ambeginscan(index: pg_sys::Relation, nkeys: i32, norderbys: i32) -> pg_sys::IndexScanDesc {
     unsafe {
         let scan = pg_sys::RelationGetIndexScan(index, nkeys, norderbys);
-        let st = Box::new(State {
-            query: None,
-            loaded: false,
-            leaves: Vec::new(),
-            next: 0,
-            heap: BinaryHeap::new(),
-            stats: Stats::default(),
-            budget: 0,
-        });
+        let st = Box::new(State { query: None, search: None, params: SearchParams::default() });
         let h = pg_sys::palloc0(std::mem::size_of::<Holder>()) as *mut Holder;
         (*h).state = Box::into_raw(st);
         (*h).cb.func = Some(free_state);
@@ -162,6 +201,16 @@ pub unsafe extern "C-unwind" fn amrescan(
     norderbys: i32,
 ) {
     unsafe {
+        // Rows are returned from copies of the leaves, without holding pins that would keep
+        // VACUUM from recycling their TIDs: safe only because an MVCC snapshot cannot see a
+        // tuple that reuses a TID after the scan began (as nbtree argues when it drops pins).
+        let snap = (*scan).xs_snapshot;
+        if !snap.is_null() {
+            let t = (*snap).snapshot_type;
+            if t != pg_sys::SnapshotType::SNAPSHOT_MVCC && t != pg_sys::SnapshotType::SNAPSHOT_HISTORIC_MVCC {
+                error!("l2v index scans need an MVCC snapshot");
+            }
+        }
         let st = state(scan);
         st.query = None;
         if norderbys > 0 && !orderbys.is_null() {
@@ -171,23 +220,28 @@ pub unsafe extern "C-unwind" fn amrescan(
                 st.query = Some(Embedding(e));
             }
         }
-        st.loaded = false;
-        st.leaves.clear();
-        st.next = 0;
-        st.heap.clear();
-        st.stats = Stats { valid: true, ..Stats::default() };
-        st.budget = MAX_EVALUATIONS.get().max(0) as u64;
+        st.search = None;
+        let budget = MAX_EVALUATIONS.get();
+        let ms = MAX_TIME_MS.get();
+        st.params = SearchParams {
+            k: TOPK_HINT.with(|h| h.get()).unwrap_or(SEARCH_K.get().max(1) as usize),
+            sample_period: SAMPLING_PERIOD.get().max(1) as usize,
+            max_evaluations: (budget > 0).then_some(budget as u64),
+            deadline: (ms > 0).then(|| Instant::now() + Duration::from_millis(ms as u64)),
+            ..SearchParams::default()
+        };
     }
 }
 
 impl State {
-    /// Reads the directory and bounds every leaf.
-    unsafe fn load(&mut self, index: pg_sys::Relation) {
+    /// Reads the directory, bounds every leaf and runs phase 1 (Algorithm 1).
+    unsafe fn start(&mut self, index: pg_sys::Relation) {
         unsafe {
             let first = {
                 let mb = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
                 check_meta(index, mb.page()).first_dir
             };
+            let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
             let mut blknos = Vec::new();
             let mut lo: Vec<f32> = Vec::new();
             let mut hi: Vec<f32> = Vec::new();
@@ -208,60 +262,36 @@ impl State {
                 }
                 blk = (*opaque(p)).next;
                 pages += 1;
-                if pages > pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM) as u64 {
+                if pages > nblocks as u64 {
                     error!("l2v index \"{}\": directory chain loops; REINDEX it", rel_name(index));
                 }
             }
             let n = blknos.len();
-            let bounds: Vec<f32> = match &self.query {
-                Some(q) => {
-                    let m = model::current();
-                    let m = m.borrow();
-                    let bb = m.bundle.similarity.box_bounds(q);
-                    bb.upper_bounds(
-                        ArrayView2::from_shape((n, DIM), &lo).expect("n×DIM"),
-                        ArrayView2::from_shape((n, DIM), &hi).expect("n×DIM"),
-                    )
-                }
-                None => vec![0.0; n],
-            };
-            self.leaves = bounds.into_iter().zip(blknos).collect();
-            self.leaves.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-            self.stats.leaves_total = n as u64;
-            self.loaded = true;
-        }
-    }
-
-    unsafe fn expand(&mut self, index: pg_sys::Relation, blk: pg_sys::BlockNumber) {
-        unsafe {
-            let mut rows: Vec<Embedding> = Vec::new();
-            let mut tids: Vec<pg_sys::ItemPointerData> = Vec::new();
-            {
-                let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
-                let p = b.page();
-                if page_kind(p) != PAGE_LEAF {
-                    error!("l2v index \"{}\": block {blk} is not a leaf page; REINDEX it", rel_name(index));
-                }
-                for off in 1..=n_items(p) {
-                    if let Some(it) = get_item::<LeafItem>(p, off) {
-                        rows.push(Embedding(it.emb));
-                        tids.push(it.tid);
-                    }
+            let mut leaf_at = vec![u32::MAX; nblocks as usize];
+            for (i, b) in blknos.iter().enumerate() {
+                if let Some(slot) = leaf_at.get_mut(*b as usize) {
+                    *slot = i as u32;
                 }
             }
-            let sims = match &self.query {
-                Some(q) if !rows.is_empty() => {
-                    let m = model::current();
-                    let m = m.borrow();
-                    m.bundle.similarity.prepare(q).score_many(&rows)
-                }
-                _ => vec![0.0; rows.len()],
+            // Without a query (ORDER BY embedding <~> NULL) every row still comes out, in an
+            // arbitrary order: all bounds equal, scored against zeros.
+            let q = self.query.unwrap_or(Embedding([0.0; DIM]));
+            let m = model::current();
+            let m = m.borrow();
+            let bounds: Vec<f32> = if self.query.is_some() {
+                m.bundle.similarity.box_bounds(&q).upper_bounds(
+                    ArrayView2::from_shape((n, DIM), &lo).expect("n×DIM"),
+                    ArrayView2::from_shape((n, DIM), &hi).expect("n×DIM"),
+                )
+            } else {
+                vec![1.0; n]
             };
-            for (sim, tid) in sims.into_iter().zip(tids) {
-                self.heap.push(Cand { sim, key: tid_key(&tid), tid });
+            let mut store = PgLeaves { index, blknos, leaf_at };
+            let mut search = PagedSearch::new(bounds, self.params.clone());
+            if self.query.is_some() {
+                search.run(&mut store, &m.bundle.similarity.prepare(&q));
             }
-            self.stats.rows_scored += rows.len() as u64;
-            self.stats.leaves_visited += 1;
+            self.search = Some((search, store));
         }
     }
 }
@@ -277,42 +307,20 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
         }
         let index = (*scan).indexRelation;
         let st = state(scan);
-        if !st.loaded {
-            st.load(index);
+        if st.search.is_none() {
+            st.start(index);
         }
-        loop {
-            if st.next >= st.leaves.len() {
-                break;
-            }
-            let expand = match st.heap.peek() {
-                None => true,
-                Some(best) => {
-                    if st.leaves[st.next].0 < best.sim {
-                        false
-                    } else if st.budget > 0 && st.stats.rows_scored >= st.budget {
-                        st.stats.budget_stopped = true;
-                        false
-                    } else {
-                        true
-                    }
-                }
-            };
-            if !expand {
-                break;
-            }
-            let blk = st.leaves[st.next].1;
-            st.next += 1;
-            st.expand(index, blk);
-            pg_sys::check_for_interrupts!();
-        }
-        let out = st.heap.pop();
-        if out.is_some() {
-            st.stats.rows_returned += 1;
-        }
-        LAST.with(|l| l.set(st.stats));
+        let q = st.query.unwrap_or(Embedding([0.0; DIM]));
+        let (search, store) = st.search.as_mut().expect("started");
+        let out = {
+            let m = model::current();
+            let m = m.borrow();
+            search.next(store, &m.bundle.similarity.prepare(&q))
+        };
+        LAST.with(|l| l.set(Some(search.stats())));
         match out {
-            Some(c) => {
-                (*scan).xs_heaptid = c.tid;
+            Some((key, _)) => {
+                (*scan).xs_heaptid = key_tid(key);
                 (*scan).xs_recheck = false;
                 (*scan).xs_recheckorderby = false;
                 true
@@ -327,7 +335,9 @@ pub unsafe extern "C-unwind" fn amendscan(scan: pg_sys::IndexScanDesc) {
     unsafe {
         let h = (*scan).opaque as *mut Holder;
         if !h.is_null() && !(*h).state.is_null() {
-            LAST.with(|l| l.set((*(*h).state).stats));
+            if let Some((s, _)) = &(*(*h).state).search {
+                LAST.with(|l| l.set(Some(s.stats())));
+            }
             drop(Box::from_raw((*h).state));
             (*h).state = std::ptr::null_mut();
         }

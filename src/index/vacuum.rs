@@ -1,5 +1,7 @@
-//! VACUUM: remove the dead TIDs from the leaf pages (Generic WAL per changed page). Leaf
-//! boxes are not shrunk: a box that is too wide is still a valid bound; REINDEX tightens.
+//! VACUUM: remove the dead TIDs from the leaf pages (Generic WAL per changed page). Their
+//! line pointers become unused without moving the others, so the ε-graph refs of the
+//! remaining rows stay valid (see `page`). Leaf boxes are not shrunk: a box that is too
+//! wide is still a valid bound; REINDEX tightens.
 
 use super::page::*;
 use pgrx::pg_sys;
@@ -47,7 +49,13 @@ unsafe fn each_leaf(
             if !gone.is_empty() {
                 let mut wal = Wal::start(index);
                 let p = wal.register(&b, false);
-                pg_sys::PageIndexMultiDelete(p, gone.as_mut_ptr(), gone.len() as i32);
+                // Highest offset first: deleting the last line pointer truncates the array.
+                for off in gone.iter().rev() {
+                    pg_sys::PageIndexTupleDeleteNoCompact(p, *off);
+                }
+                // So inserts reuse the freed line pointers instead of growing the array
+                // (slots must stay below the 64 a ref can name).
+                (*(p as *mut pg_sys::PageHeaderData)).pd_flags |= pg_sys::PD_HAS_FREE_LINES as u16;
                 wal.commit();
                 (*stats).tuples_removed += gone.len() as f64;
             }

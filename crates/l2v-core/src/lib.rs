@@ -12,6 +12,7 @@ pub mod encoder;
 pub mod error;
 pub mod evaluator;
 pub mod graph;
+pub mod paged;
 pub mod readers;
 pub mod scan;
 pub mod similarity;

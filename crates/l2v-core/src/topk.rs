@@ -59,6 +59,20 @@ impl TopK {
         (self.heap.len() == self.k).then(|| self.heap.peek().map(|w| w.0.similarity)).flatten()
     }
 
+    /// The worst member once k rows are in: a row belongs to the top k iff it ranks at least
+    /// as high as this one (similarity, then the smaller id).
+    pub fn worst(&self) -> Option<Scored> {
+        (self.heap.len() == self.k).then(|| self.heap.peek().map(|w| w.0)).flatten()
+    }
+
+    /// Whether `(id, similarity)`, once offered, is (still) among the top k.
+    pub fn holds(&self, id: i64, similarity: f32) -> bool {
+        match self.worst() {
+            None => self.k > 0,
+            Some(w) => Worst(Scored { id, similarity }) <= Worst(w),
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.heap.len()
     }

@@ -50,6 +50,36 @@ SELECT (s->>'leaves_visited')::int + (s->>'leaves_pruned')::int = (s->>'leaves_t
        (s->>'rows_scored')::int BETWEEN 1 AND 600 AS rows_scored_ok, (s->>'rows_returned')::int AS returned,
        (s->>'exact')::boolean AS exact
   FROM l2v_last_scan_stats() s;
+-- Algorithm 1 ran: leaves were sampled at random; every leaf was sampled, expanded through
+-- the ε-graph, scored while emitting, or pruned
+SELECT (s->>'leaves_sampled')::int > 0 AS sampled,
+       (s->>'leaves_sampled')::int + (s->>'leaves_expanded')::int + (s->>'leaves_emission')::int = (s->>'leaves_visited')::int AS phases_add_up
+  FROM l2v_last_scan_stats() s;
+-- the structure check: every live heap row reachable, pages and graph refs well formed
+CREATE FUNCTION index_ok(idx regclass) RETURNS TABLE (rows_match boolean, missing bigint, has_edges boolean) LANGUAGE sql AS $$
+  SELECT (c->>'index_rows')::bigint >= (c->>'heap_rows')::bigint, (c->>'heap_rows_missing')::bigint, (c->>'edges')::bigint > 0
+  FROM l2v_index_check(idx) c $$;
+SELECT * FROM index_ok('iscans_l2v');
+-- exact for any k of Algorithm 1 and any sampling period (they order the work only)
+CREATE VIEW ks_small(k) AS VALUES (1), (17), (100);
+SET l2v.search_k = 1;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_search_k_1 FROM iqueries, ks_small;
+SET l2v.search_k = 5000;
+SET l2v.sampling_period = 1;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_search_k_5000_t_1 FROM iqueries, ks_small;
+SET l2v.sampling_period = 100000;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, 2)) AS exact_t_all_filtered FROM iqueries, ks_small;
+RESET l2v.search_k;
+RESET l2v.sampling_period;
+-- l2v_topk reads through the index (with its own k) and equals the brute-force top k
+SELECT l2v_register_collection('iscans');
+SELECT count(*) AS checks, bool_and(via_topk IS NOT DISTINCT FROM brute) AS topk_exact
+  FROM iqueries, ks_small,
+       LATERAL (SELECT array_agg(id ORDER BY similarity DESC, id) AS via_topk FROM l2v_topk(q, k, 'iscans')) a,
+       LATERAL (SELECT array_agg(id ORDER BY sim DESC, id) AS brute FROM
+                  (SELECT id, l2v_similarity(q, embedding) AS sim FROM iscans WHERE embedding IS NOT NULL
+                    ORDER BY l2v_similarity(q, embedding) DESC, id LIMIT k) s) b;
+SELECT l2v_unregister_collection('iscans');
 -- inserts after the build (new leaves, widened boxes)
 INSERT INTO iscans
   SELECT i, i % 5, l2v_encode(test_room(1.6 + (i % 17) * 0.33, 1.4 + (i % 23) * 0.29), (-pi() / 2)::real, (pi() / 179)::real)
@@ -58,16 +88,20 @@ INSERT INTO iscans SELECT 800 + id, grp, embedding FROM iscans WHERE id BETWEEN 
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_insert FROM iqueries, ks;
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, 3)) AS exact_filtered_after_insert
   FROM iqueries, (VALUES (1), (7), (60)) ks(k);
+SELECT * FROM index_ok('iscans_l2v');
 -- DELETE + VACUUM removes the dead rows from the index
 DELETE FROM iscans WHERE id % 7 = 0 OR id BETWEEN 300 AND 340;
 VACUUM iscans;
 SELECT count(*) AS index_rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 100000) s;
 SELECT (l2v_last_scan_stats()->>'rows_scored')::int = (SELECT count(*) FROM iscans WHERE embedding IS NOT NULL) AS dead_rows_gone;
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_vacuum FROM iqueries, ks;
+SELECT * FROM index_ok('iscans_l2v');
 -- new rows reuse the freed heap space; still exact
 INSERT INTO iscans SELECT 2000 + row_number() OVER (), i % 5, q FROM iqueries, generate_series(1, 3) i;
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_reuse FROM iqueries, ks;
+SELECT * FROM index_ok('iscans_l2v');
 REINDEX INDEX iscans_l2v;
+SELECT * FROM index_ok('iscans_l2v');
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_reindex FROM iqueries, ks;
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, g)) AS exact_filtered_after_reindex
   FROM iqueries, (VALUES (3), (30)) ks(k), generate_series(0, 4) g;
@@ -94,6 +128,10 @@ SET l2v.max_evaluations = 20;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
 SELECT (l2v_last_scan_stats()->>'rows_scored')::int < 100 AS few_scored;
 RESET l2v.max_evaluations;
+-- a time budget works the same way (1 ms: it may or may not stop, but rows always come)
+SET l2v.max_time_ms = 1;
+SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
+RESET l2v.max_time_ms;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
 SELECT (l2v_last_scan_stats()->>'exact')::boolean AS exact_again;
 -- a NULL query: rows come back (all at distance NULL), no crash
@@ -110,4 +148,7 @@ CREATE INDEX ON iscans USING l2v (embedding, embedding);
 CREATE INDEX ON iscans USING l2v (embedding) WITH (leaf_size = 1);
 CREATE INDEX ON iscans USING l2v (embedding) WITH (leaf_size = 1000);
 CREATE INDEX ON iscans USING l2v (embedding) WITH (nope = 3);
+-- the check refuses what is not an l2v index
+SELECT l2v_index_check('iscans');
+SELECT l2v_index_check('iscans_pkey');
 SELECT 'alive' AS backend;

@@ -1,0 +1,588 @@
+//! The evaluator behind the `l2v` index: the paper's **Algorithm 1** run over *leaves*
+//! (pages of ~47 rows) instead of single rows, combined with **certified pruning** by an
+//! upper bound of the similarity over each leaf's box, and then an exact ordered emission.
+//!
+//! Why leaves: in a database the unit of reading is a page, and scoring the other rows of a
+//! page already read costs less than reading another, so "evaluate a row" becomes "evaluate
+//! its leaf". Leaves are built so their rows are alike (a median split on the widest
+//! dimension, [`order_into_leaves`]), and every row keeps up to [`MAX_DEGREE`] ε-graph
+//! neighbours as *refs* (leaf unit and slot, see [`make_ref`]) to rows of any leaf.
+//!
+//! [`PagedSearch`] has two phases:
+//!
+//! 1. **Algorithm 1** ([`PagedSearch::run`]), with `k` the size of the best set K:
+//!    sample random unscored leaves until `t` rows were scored (lines 5–9), then expand:
+//!    take the best row of K with an unvisited neighbour, score that neighbour's leaf, and
+//!    repeat while rows keep entering K (lines 12–20); then sample again (line 21). A leaf
+//!    whose certified bound is below the k-th score so far is never scored (it cannot hold
+//!    a row of the top k); the phase ends when every leaf is scored or pruned — or early, in
+//!    anytime mode, when `max_evaluations` or the deadline is reached.
+//! 2. **Ordered emission** ([`PagedSearch::next`]): scored rows leave best first; before a row
+//!    leaves, unscored leaves are scored best bound first while their bound is ≥ that row's
+//!    similarity. So rows come out in exact non-increasing similarity (ties: smaller key
+//!    first) for *any* number of rows pulled, whatever `k` phase 1 used: the first k without
+//!    further work, later ones (a filter above the scan rejected some) by best-first search.
+//!
+//! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::box_bounds`]);
+//! the graph and the sampling decide the order of work, never the answer.
+
+use crate::embedding::{Embedding, DIM};
+use crate::evaluator::RandomOrder;
+use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
+use crate::similarity::PreparedQuery;
+use crate::topk::TopK;
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+use std::time::Instant;
+
+/// Neighbours kept per row (the ε-graph's degree cap in the index).
+pub const MAX_DEGREE: usize = 8;
+/// An empty neighbour slot.
+pub const NO_REF: u32 = u32::MAX;
+/// Bits of a ref that hold the slot within its leaf: leaves hold at most 64 rows.
+pub const SLOT_BITS: u32 = 6;
+pub const MAX_LEAF_ROWS: usize = 1 << SLOT_BITS;
+/// The largest leaf unit a ref can name.
+pub const MAX_UNIT: u32 = (u32::MAX >> SLOT_BITS) - 1;
+
+/// A row's address as its neighbours store it: the leaf's unit (the index uses the block
+/// number) and the row's slot (0-based) in it; [`NO_REF`] if either is out of range.
+pub fn make_ref(unit: u32, slot: usize) -> u32 {
+    if unit > MAX_UNIT || slot >= MAX_LEAF_ROWS {
+        NO_REF
+    } else {
+        (unit << SLOT_BITS) | slot as u32
+    }
+}
+
+/// `(unit, slot)` of a ref.
+pub fn split_ref(r: u32) -> (u32, usize) {
+    (r >> SLOT_BITS, (r & (MAX_LEAF_ROWS as u32 - 1)) as usize)
+}
+
+/// Orders `rows` so that consecutive runs of `leaf` rows have tight boxes: split on the
+/// widest dimension at a multiple of `leaf` rows near the median, recursively.
+pub fn order_into_leaves<T>(rows: &mut [T], leaf: usize, emb: fn(&T) -> &[f32; DIM]) {
+    let leaf = leaf.max(1);
+    if rows.len() <= leaf {
+        return;
+    }
+    let (lo, hi) = bounding_box(rows.iter().map(emb));
+    let dim = (0..DIM).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
+    let split = (rows.len().div_ceil(leaf) / 2) * leaf;
+    rows.select_nth_unstable_by(split, |a, b| emb(a)[dim].total_cmp(&emb(b)[dim]));
+    let (left, right) = rows.split_at_mut(split);
+    order_into_leaves(left, leaf, emb);
+    order_into_leaves(right, leaf, emb);
+}
+
+/// Box of a set of embeddings.
+pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DIM], [f32; DIM]) {
+    let mut lo = [f32::INFINITY; DIM];
+    let mut hi = [f32::NEG_INFINITY; DIM];
+    for r in rows {
+        for d in 0..DIM {
+            lo[d] = lo[d].min(r[d]);
+            hi[d] = hi[d].max(r[d]);
+        }
+    }
+    (lo, hi)
+}
+
+/// The ε-graph of rows already in leaf order (runs of `leaf` rows), as refs: leaf `i` is
+/// unit `unit_of_leaf(i)`. Nearest neighbours first, [`NO_REF`]-padded.
+pub fn graph_refs(rows: &[Embedding], leaf: usize, params: &GraphParams, unit_of_leaf: impl Fn(usize) -> u32) -> Vec<[u32; MAX_DEGREE]> {
+    assert!(leaf >= 1 && leaf <= MAX_LEAF_ROWS, "leaves hold 1 to {MAX_LEAF_ROWS} rows");
+    let p = GraphParams { max_degree: params.max_degree.min(MAX_DEGREE), ..params.clone() };
+    let g = EpsilonGraph::build(rows, &p);
+    (0..rows.len())
+        .map(|i| {
+            let mut out = [NO_REF; MAX_DEGREE];
+            for (o, &j) in out.iter_mut().zip(g.neighbours(i)) {
+                let j = j as usize;
+                *o = make_ref(unit_of_leaf(j / leaf), j % leaf);
+            }
+            out
+        })
+        .collect()
+}
+
+/// Neighbours of a new row among `candidates` (embedding, ref): those within ε, nearest
+/// first, at most [`MAX_DEGREE`] — how a row inserted after the build joins the graph.
+pub fn neighbours_among(row: &Embedding, candidates: &[(Embedding, u32)], epsilon: f32) -> [u32; MAX_DEGREE] {
+    let eps2 = if epsilon.is_finite() { epsilon * epsilon } else { f32::INFINITY };
+    let mut c: Vec<(f32, u32)> = candidates.iter().map(|(e, r)| (squared_distance(row, e), *r)).filter(|(d, _)| *d <= eps2).collect();
+    c.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut out = [NO_REF; MAX_DEGREE];
+    for (o, (_, r)) in out.iter_mut().zip(c) {
+        *o = r;
+    }
+    out
+}
+
+/// One leaf's rows as read from storage.
+#[derive(Default)]
+pub struct LeafRows {
+    pub embeddings: Vec<Embedding>,
+    /// The row's key (the index: its heap TID as a number); ties go to the smaller key.
+    pub keys: Vec<i64>,
+    pub neighbours: Vec<[u32; MAX_DEGREE]>,
+}
+
+impl LeafRows {
+    pub fn clear(&mut self) {
+        self.embeddings.clear();
+        self.keys.clear();
+        self.neighbours.clear();
+    }
+}
+
+/// Where the leaves live (index pages, or memory in tests and benchmarks).
+pub trait LeafStore {
+    /// Appends the rows of leaf `leaf` (0-based, in the order the bounds were given) to `out`.
+    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows);
+    /// The leaf holding the row `r` names, if any.
+    fn leaf_of(&self, r: u32) -> Option<usize>;
+}
+
+#[derive(Clone, Debug)]
+pub struct SearchParams {
+    /// k of Algorithm 1: the size of the best set whose neighbours are expanded, and the
+    /// rank whose score prunes leaves.
+    pub k: usize,
+    /// t: rows sampled per sampling period.
+    pub sample_period: usize,
+    /// Anytime mode: stop phase 1 and further scoring once this many rows were scored.
+    pub max_evaluations: Option<u64>,
+    /// Anytime mode: the same, at this instant.
+    pub deadline: Option<Instant>,
+    pub seed: u64,
+}
+
+impl Default for SearchParams {
+    fn default() -> Self {
+        SearchParams { k: 100, sample_period: 200, max_evaluations: None, deadline: None, seed: 0x5eed }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SearchStats {
+    pub rows_scored: u64,
+    pub leaves_total: u64,
+    /// Leaves scored by sampling (lines 5–9), by expansion (12–20), and while emitting.
+    pub leaves_sampled: u64,
+    pub leaves_expanded: u64,
+    pub leaves_emission: u64,
+    /// Leaves phase 1 skipped because their bound was below the k-th score.
+    pub leaves_pruned: u64,
+    pub rows_returned: u64,
+    /// Whether a budget stopped the search (the order may then be approximate).
+    pub budget_stopped: bool,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Leaf {
+    Unscored,
+    Pruned,
+    Scored,
+}
+
+/// A scored row waiting to be returned: best first, ties by the smaller key.
+#[derive(Clone, Copy)]
+struct Row {
+    sim: f32,
+    key: i64,
+}
+impl PartialEq for Row {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp(o) == Ordering::Equal
+    }
+}
+impl Eq for Row {}
+impl PartialOrd for Row {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Row {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.sim.total_cmp(&o.sim).then_with(|| o.key.cmp(&self.key))
+    }
+}
+
+/// A member of K whose neighbours may still be unvisited.
+struct Frontier {
+    row: Row,
+    neighbours: [u32; MAX_DEGREE],
+    cursor: u8,
+}
+impl PartialEq for Frontier {
+    fn eq(&self, o: &Self) -> bool {
+        self.row == o.row
+    }
+}
+impl Eq for Frontier {}
+impl PartialOrd for Frontier {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Frontier {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.row.cmp(&o.row)
+    }
+}
+
+/// One query's search over a set of leaves (see the module notes).
+pub struct PagedSearch {
+    bounds: Vec<f32>,
+    state: Vec<Leaf>,
+    params: SearchParams,
+    kset: TopK,
+    frontier: BinaryHeap<Frontier>,
+    waiting: BinaryHeap<Row>,
+    /// Unscored leaves best bound first, built when emission starts.
+    by_bound: Vec<u32>,
+    cursor: usize,
+    emitting: bool,
+    stats: SearchStats,
+    rows: LeafRows,
+    scores: Vec<f32>,
+}
+
+impl PagedSearch {
+    /// `bounds[i]`: a certified upper bound of the similarity of every row of leaf `i`.
+    pub fn new(bounds: Vec<f32>, params: SearchParams) -> Self {
+        let n = bounds.len();
+        PagedSearch {
+            state: vec![Leaf::Unscored; n],
+            kset: TopK::new(params.k.max(1)),
+            params,
+            bounds,
+            frontier: BinaryHeap::new(),
+            waiting: BinaryHeap::new(),
+            by_bound: Vec::new(),
+            cursor: 0,
+            emitting: false,
+            stats: SearchStats { leaves_total: n as u64, ..Default::default() },
+            rows: LeafRows::default(),
+            scores: Vec::new(),
+        }
+    }
+
+    pub fn stats(&self) -> SearchStats {
+        self.stats
+    }
+
+    fn out_of_budget(&mut self) -> bool {
+        let over = self.params.max_evaluations.is_some_and(|m| self.stats.rows_scored >= m)
+            || self.params.deadline.is_some_and(|d| Instant::now() >= d);
+        if over {
+            self.stats.budget_stopped = true;
+        }
+        over
+    }
+
+    /// Whether leaf `i` cannot hold a row of the top k (its bound is below the k-th score).
+    fn prunable(&self, i: usize) -> bool {
+        self.kset.threshold().is_some_and(|t| self.bounds[i] < t)
+    }
+
+    fn score_leaf(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, i: usize) {
+        self.state[i] = Leaf::Scored;
+        self.rows.clear();
+        store.read_leaf(i, &mut self.rows);
+        let n = self.rows.embeddings.len();
+        self.scores.resize(n, 0.0);
+        pq.score_block(&self.rows.embeddings, &mut self.scores);
+        for r in 0..n {
+            let row = Row { sim: self.scores[r], key: self.rows.keys[r] };
+            self.waiting.push(row);
+            if !self.emitting && self.kset.offer(row.key, row.sim) && self.rows.neighbours[r][0] != NO_REF {
+                self.frontier.push(Frontier { row, neighbours: self.rows.neighbours[r], cursor: 0 });
+            }
+        }
+        self.stats.rows_scored += n as u64;
+    }
+
+    /// Lines 12–13: the unscored leaf of the nearest unvisited neighbour of the best member
+    /// of K that has one; leaves found prunable on the way are marked.
+    fn next_expansion(&mut self, store: &dyn LeafStore) -> Option<usize> {
+        loop {
+            let mut top = self.frontier.peek_mut()?;
+            if !self.kset.holds(top.row.key, top.row.sim) {
+                std::collections::binary_heap::PeekMut::pop(top);
+                continue;
+            }
+            let mut found = None;
+            while (top.cursor as usize) < MAX_DEGREE {
+                let r = top.neighbours[top.cursor as usize];
+                top.cursor += 1;
+                if r == NO_REF {
+                    top.cursor = MAX_DEGREE as u8;
+                    break;
+                }
+                if let Some(leaf) = store.leaf_of(r) {
+                    if self.state[leaf] == Leaf::Unscored {
+                        found = Some(leaf);
+                        break;
+                    }
+                }
+            }
+            if (top.cursor as usize) >= MAX_DEGREE {
+                std::collections::binary_heap::PeekMut::pop(top);
+            } else {
+                drop(top);
+            }
+            if let Some(leaf) = found {
+                if self.prunable(leaf) {
+                    self.state[leaf] = Leaf::Pruned;
+                    self.stats.leaves_pruned += 1;
+                    continue;
+                }
+                return Some(leaf);
+            }
+        }
+    }
+
+    /// Phase 1: Algorithm 1 with pruning, until every leaf is scored or pruned, or a budget
+    /// stops it.
+    pub fn run(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery) {
+        let n = self.bounds.len();
+        let mut order = RandomOrder::new(n, self.params.seed);
+        let t = self.params.sample_period.max(1) as u64;
+        let mut sampling_left = t;
+        loop {
+            if self.out_of_budget() {
+                return;
+            }
+            if sampling_left == 0 {
+                if let Some(leaf) = self.next_expansion(store) {
+                    self.score_leaf(store, pq, leaf);
+                    self.stats.leaves_expanded += 1;
+                    continue;
+                }
+                sampling_left = t; // line 21
+            }
+            // Lines 5–9: the next random unscored leaf.
+            let leaf = loop {
+                match order.next() {
+                    None => break None,
+                    Some(i) if self.state[i as usize] != Leaf::Unscored => continue,
+                    Some(i) if self.prunable(i as usize) => {
+                        self.state[i as usize] = Leaf::Pruned;
+                        self.stats.leaves_pruned += 1;
+                    }
+                    Some(i) => break Some(i as usize),
+                }
+            };
+            match leaf {
+                Some(leaf) => {
+                    let before = self.stats.rows_scored;
+                    self.score_leaf(store, pq, leaf);
+                    self.stats.leaves_sampled += 1;
+                    sampling_left = sampling_left.saturating_sub(self.stats.rows_scored - before);
+                }
+                None => {
+                    // Nothing left to sample: expand what remains, then stop.
+                    while let Some(leaf) = self.next_expansion(store) {
+                        if self.out_of_budget() {
+                            return;
+                        }
+                        self.score_leaf(store, pq, leaf);
+                        self.stats.leaves_expanded += 1;
+                    }
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Phase 2: the next row, best first (see the module notes); None when all are out.
+    pub fn next(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery) -> Option<(i64, f32)> {
+        if !self.emitting {
+            self.emitting = true;
+            self.frontier.clear();
+            let mut v: Vec<u32> = (0..self.bounds.len() as u32).filter(|&i| self.state[i as usize] != Leaf::Scored).collect();
+            v.sort_by(|&a, &b| self.bounds[b as usize].total_cmp(&self.bounds[a as usize]).then(a.cmp(&b)));
+            self.by_bound = v;
+        }
+        while self.cursor < self.by_bound.len() {
+            let leaf = self.by_bound[self.cursor] as usize;
+            if self.state[leaf] == Leaf::Scored {
+                self.cursor += 1;
+                continue;
+            }
+            if let Some(best) = self.waiting.peek().map(|r| r.sim) {
+                if self.bounds[leaf] < best {
+                    break;
+                }
+                // Anytime: return what was scored before scoring more.
+                if self.stats.budget_stopped || self.out_of_budget() {
+                    break;
+                }
+            }
+            self.cursor += 1;
+            self.score_leaf(store, pq, leaf);
+            self.stats.leaves_emission += 1;
+        }
+        let r = self.waiting.pop()?;
+        self.stats.rows_returned += 1;
+        Some((r.key, r.sim))
+    }
+}
+
+/// Leaves in memory, for tests and benchmarks; a ref's unit is the leaf's position.
+pub struct MemoryLeaves {
+    pub leaves: Vec<LeafRows>,
+}
+
+impl MemoryLeaves {
+    /// Leaves of `leaf` rows over `rows` (ids in `ids`), ordered and linked as the index
+    /// builds them; returns the store and each leaf's box.
+    pub fn build(ids: &[i64], rows: &[Embedding], leaf: usize, graph: &GraphParams) -> (MemoryLeaves, Vec<(Embedding, Embedding)>) {
+        let mut order: Vec<(Embedding, i64)> = rows.iter().copied().zip(ids.iter().copied()).collect();
+        order_into_leaves(&mut order, leaf, |r| &r.0 .0);
+        let embs: Vec<Embedding> = order.iter().map(|r| r.0).collect();
+        let refs = graph_refs(&embs, leaf, graph, |i| i as u32);
+        let mut leaves = Vec::new();
+        let mut boxes = Vec::new();
+        for (c, chunk) in order.chunks(leaf).enumerate() {
+            let (lo, hi) = bounding_box(chunk.iter().map(|r| &r.0 .0));
+            boxes.push((Embedding(lo), Embedding(hi)));
+            leaves.push(LeafRows {
+                embeddings: chunk.iter().map(|r| r.0).collect(),
+                keys: chunk.iter().map(|r| r.1).collect(),
+                neighbours: refs[c * leaf..c * leaf + chunk.len()].to_vec(),
+            });
+        }
+        (MemoryLeaves { leaves }, boxes)
+    }
+}
+
+impl LeafStore for MemoryLeaves {
+    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
+        let l = &self.leaves[leaf];
+        out.embeddings.extend_from_slice(&l.embeddings);
+        out.keys.extend_from_slice(&l.keys);
+        out.neighbours.extend_from_slice(&l.neighbours);
+    }
+
+    fn leaf_of(&self, r: u32) -> Option<usize> {
+        let (unit, slot) = split_ref(r);
+        self.leaves.get(unit as usize).filter(|l| slot < l.keys.len()).map(|_| unit as usize)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::evaluator::{brute_force, synthetic};
+    use ndarray::ArrayView2;
+
+    fn setup(n: usize, leaf: usize) -> (crate::similarity::SimilarityMlp, Vec<i64>, Vec<Embedding>, MemoryLeaves, Vec<(Embedding, Embedding)>) {
+        let mlp = synthetic::random_mlp(3, 64, 32);
+        let rows = synthetic::robot_log(n, 9);
+        let ids: Vec<i64> = (0..n as i64).map(|i| i * 7 % 1013 + i * 1000).collect();
+        let (store, boxes) = MemoryLeaves::build(&ids, &rows, leaf, &GraphParams { epsilon: f32::INFINITY, max_degree: MAX_DEGREE, ..Default::default() });
+        (mlp, ids, rows, store, boxes)
+    }
+
+    fn bounds_of(mlp: &crate::similarity::SimilarityMlp, q: &Embedding, boxes: &[(Embedding, Embedding)]) -> Vec<f32> {
+        let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
+        let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
+        let n = boxes.len();
+        mlp.box_bounds(q).upper_bounds(ArrayView2::from_shape((n, DIM), &lo).unwrap(), ArrayView2::from_shape((n, DIM), &hi).unwrap())
+    }
+
+    #[test]
+    fn refs_round_trip_and_saturate() {
+        assert_eq!(split_ref(make_ref(12345, 63)), (12345, 63));
+        assert_eq!(make_ref(MAX_UNIT + 1, 0), NO_REF);
+        assert_eq!(make_ref(7, MAX_LEAF_ROWS), NO_REF);
+    }
+
+    #[test]
+    fn emits_exactly_the_brute_force_order_for_any_k() {
+        let (mlp, ids, rows, mut store, boxes) = setup(3000, 47);
+        for (qi, k) in [(5usize, 1usize), (700, 10), (1999, 200), (2500, 5000)] {
+            let q = Embedding(std::array::from_fn(|d| rows[qi].0[d] + 0.01 * d as f32));
+            let pq = mlp.prepare(&q);
+            let want = brute_force(&pq, &ids, &rows, rows.len());
+            let mut s = PagedSearch::new(bounds_of(&mlp, &q, &boxes), SearchParams { k, sample_period: 100, ..Default::default() });
+            s.run(&mut store, &pq);
+            // Pull past k: the order stays exact (later rows come by best-first search).
+            let pull = (k + 300).min(rows.len());
+            for w in want.iter().take(pull) {
+                let (key, sim) = s.next(&mut store, &pq).expect("a row");
+                assert_eq!((key, sim.to_bits()), (w.id, w.similarity.to_bits()), "k = {k}");
+            }
+            assert!(!s.stats().budget_stopped);
+        }
+    }
+
+    #[test]
+    fn every_row_comes_out_once() {
+        let (mlp, _ids, rows, mut store, boxes) = setup(500, 20);
+        let q = rows[17];
+        let pq = mlp.prepare(&q);
+        let mut s = PagedSearch::new(bounds_of(&mlp, &q, &boxes), SearchParams { k: 10, ..Default::default() });
+        s.run(&mut store, &pq);
+        let mut got = Vec::new();
+        while let Some((key, _)) = s.next(&mut store, &pq) {
+            got.push(key);
+        }
+        got.sort();
+        got.dedup();
+        assert_eq!(got.len(), rows.len());
+        assert_eq!(s.stats().rows_scored, rows.len() as u64);
+    }
+
+    #[test]
+    fn budget_stops_early_and_still_returns_every_row() {
+        let (mlp, _ids, rows, mut store, boxes) = setup(2000, 40);
+        let q = rows[3];
+        let pq = mlp.prepare(&q);
+        let mut s = PagedSearch::new(bounds_of(&mlp, &q, &boxes), SearchParams { k: 10, max_evaluations: Some(400), ..Default::default() });
+        s.run(&mut store, &pq);
+        assert!(s.stats().budget_stopped);
+        assert!(s.stats().rows_scored < 500, "scored {}", s.stats().rows_scored);
+        let mut n = 0;
+        while s.next(&mut store, &pq).is_some() {
+            n += 1;
+        }
+        assert_eq!(n, rows.len());
+    }
+
+    #[test]
+    fn graph_expansion_runs_and_pruning_is_safe_on_a_distance_like_model() {
+        // A model whose bounds are tight prunes leaves; the answer stays exact.
+        let mlp = synthetic::distance_mlp(4);
+        let rows = synthetic::robot_log(4000, 2);
+        let ids: Vec<i64> = (0..rows.len() as i64).collect();
+        let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 32, &GraphParams { epsilon: f32::INFINITY, max_degree: MAX_DEGREE, ..Default::default() });
+        let q = rows[1234];
+        let pq = mlp.prepare(&q);
+        let want = brute_force(&pq, &ids, &rows, 50);
+        let mut s = PagedSearch::new(bounds_of(&mlp, &q, &boxes), SearchParams { k: 50, ..Default::default() });
+        s.run(&mut store, &pq);
+        let st = s.stats();
+        assert!(st.leaves_expanded > 0, "{st:?}");
+        assert!(st.leaves_pruned > 0, "{st:?}");
+        for w in &want {
+            assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
+        }
+    }
+
+    #[test]
+    fn new_rows_link_to_near_candidates_only() {
+        let a = Embedding([0.0; DIM]);
+        let mut b = a;
+        b.0[0] = 0.5;
+        let mut c = a;
+        c.0[0] = 2.0;
+        let got = neighbours_among(&a, &[(c, 3), (b, 7)], 1.0);
+        assert_eq!(got[0], 7);
+        assert_eq!(got[1], NO_REF);
+    }
+}
