@@ -9,7 +9,7 @@
 //! * the sigmoid is monotone, so the bound of the logit gives the bound of the score.
 //!
 //! The bound is computed in f64 and widened by a worst-case estimate of the f32 rounding of
-//! the scorer (`PreparedQuery::score_rows`), so it holds for the f32 scores the database
+//! the scorer (`PreparedQuery::score_block`), so it holds for the f32 scores the database
 //! compares, not only for exact arithmetic.
 
 use crate::embedding::{Embedding, DIM};

@@ -7,7 +7,7 @@
 
 use crate::embedding::{Embedding, DIM};
 use crate::error::{Error, Result};
-use ndarray::{Array1, Array2, ArrayView2, Axis};
+use ndarray::{Array1, Array2};
 use serde::Deserialize;
 
 pub const FORMAT: &str = "l2v-similarity-mlp/1";
@@ -106,38 +106,28 @@ impl SimilarityMlp {
 }
 
 impl PreparedQuery<'_> {
+    /// One row, by the block kernel: the same bits as in any block (see below), so SQL's
+    /// `l2v_similarity`, the index and every evaluator agree to the last bit.
     pub fn score(&self, v: &Embedding) -> f32 {
-        let rows = ArrayView2::from_shape((1, DIM), &v.0[..]).expect("1×DIM");
-        self.score_rows(rows)[0]
-    }
-
-    /// Scores a block of rows stored contiguously (`n × DIM`); blocks of a few hundred rows
-    /// keep the matrices in cache and let the matrix kernel vectorise.
-    pub fn score_rows(&self, rows: ArrayView2<f32>) -> Vec<f32> {
-        let m = self.mlp;
-        let mut h1 = rows.dot(&m.w1v_t);
-        h1 += &self.base.view().insert_axis(Axis(0));
-        h1.mapv_inplace(|x| x.max(0.0));
-        let mut h2 = h1.dot(&m.w2_t);
-        h2 += &m.b2.view().insert_axis(Axis(0));
-        h2.mapv_inplace(|x| x.max(0.0));
-        h2.dot(&m.w3).iter().map(|&z| sigmoid(z + m.b3)).collect()
+        let mut out = [0f32];
+        self.score_block(std::slice::from_ref(v), &mut out);
+        out[0]
     }
 
     pub fn score_many(&self, rows: &[Embedding]) -> Vec<f32> {
-        // Embedding is repr(C) [f32; DIM], so a slice of them is a contiguous n × DIM matrix.
-        let flat: &[f32] = unsafe { std::slice::from_raw_parts(rows.as_ptr() as *const f32, rows.len() * DIM) };
-        self.score_rows(ArrayView2::from_shape((rows.len(), DIM), flat).expect("n×DIM"))
+        let mut out = vec![0f32; rows.len()];
+        self.score_block(rows, &mut out);
+        out
     }
 }
 
 // ---------------------------------------------------------------------------------------
-// The block kernel: the same network as `score_rows`, written for speed and for one more
+// The block kernel: the network as a plain matrix product would compute it, written for
+// speed and for one more
 // property the evaluators need: a row's score is bit-identical whether it is scored alone
 // or in any block. Every output is one fixed chain of fused multiply-adds,
 // `acc = init; acc = fma(x[i], w[i], acc)` for i = 0, 1, …, whatever the tile or the SIMD
 // width, so brute force, Algorithm 1 and the bounded evaluator agree to the last bit.
-// (`score_rows` uses the matrix crate's sums and may differ from it in the last bits.)
 // ---------------------------------------------------------------------------------------
 
 /// Rows per tile: enough independent FMA chains to hide latency, few enough that the
