@@ -10,6 +10,7 @@ pub mod bundle;
 pub mod embedding;
 pub mod encoder;
 pub mod error;
+pub mod eval;
 pub mod evaluator;
 pub mod graph;
 pub mod readers;
