@@ -4,6 +4,7 @@
 mod args;
 mod check_bundle;
 mod db;
+mod eval;
 mod ingest;
 mod query;
 mod simulate;
@@ -37,6 +38,11 @@ usage:
       one JSON line per scan: {\"index\", \"pixels\", \"sha256\"} of its 256x256 bitmap
   l2v copy --log FILE [--format carmen|fullrate] [--limit N] [--every N]
       COPY text rows: seq, stamp, x, y, theta, angle_min, angle_increment, range_max, ranges
+  l2v eval [--quick] [--out DIR] [--data DIR] [--onnxruntime LIB] [--models DIR] [--seed S]
+      the paper's experiments on the shared real data (episode recall, revisits, MNSS/SNMS,
+      subset retrieval, bytes per scan) for Laser2Vec and four baselines: Markdown, CSV and
+      PNG in DIR (default docs/results); --quick is a < 2 min pass; DATA defaults to
+      $L2V_DATA_DIR or ../shared/data (absent: says SKIP and succeeds)
   l2v check-bundle DIR [--onnxruntime LIB]
       load a model bundle as the extension does and check it reproduces its reference.json
       (PyTorch outputs) within 1e-4; LIB defaults to $L2V_ONNXRUNTIME
@@ -204,6 +210,21 @@ fn run(argv: Vec<String>) -> Result<(), Fail> {
             let lib = a.get("--onnxruntime").map(PathBuf::from).or_else(|| std::env::var_os("L2V_ONNXRUNTIME").map(PathBuf::from));
             let lib = lib.ok_or(Fail::Usage("check-bundle needs --onnxruntime LIB or $L2V_ONNXRUNTIME".into()))?;
             check_bundle::run(Path::new(dir), &lib, &mut out)?;
+        }
+        "eval" => {
+            let a = args::parse(rest, &[("--quick", 0), ("--out", 1), ("--data", 1), ("--onnxruntime", 1), ("--models", 1), ("--seed", 1)]).usage()?;
+            let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+            let s = eval::Settings {
+                quick: a.has("--quick"),
+                out: a.get("--out").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("docs/results")),
+                data: a.get("--data").map(PathBuf::from).or_else(|| std::env::var_os("L2V_DATA_DIR").map(PathBuf::from)).unwrap_or_else(|| root.join("../shared/data")),
+                onnxruntime: a.get("--onnxruntime").map(PathBuf::from).or_else(|| std::env::var_os("L2V_ONNXRUNTIME").map(PathBuf::from)),
+                models: a.get("--models").map(PathBuf::from),
+                seed: a.num("--seed", 1u64).usage()?,
+                command: std::iter::once("l2v".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" "),
+            };
+            drop(out);
+            return Ok(eval::run(&s)?);
         }
         "info" => info(args::parse(rest, &[("--format", 1), ("--topic", 1)]).usage()?, &mut out)?,
         "ingest" => {
