@@ -32,4 +32,6 @@ bash tests/dump/dump_restore.sh
 log "training tests (pytest)"
 python3 -m pytest -q training/tests tests/integration
 
+log "l2v eval --quick"; cargo run --release -q -p l2v-cli -- eval --quick --out "$(mktemp -d)"
+
 log "all tests passed"

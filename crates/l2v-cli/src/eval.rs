@@ -340,8 +340,9 @@ pub fn run(s: &Settings) -> Result<(), String> {
     header.push("mean".into());
     let mut t4 = Table::new("subset", "4. Subset retrieval: precision of the top k (paper Table III)", &header.iter().map(String::as_str).collect::<Vec<_>>());
     let mut sub_groups = Vec::new();
-    for (variant, how) in [("identical", Injection { max_rotation: 0.0, sigma: 0.0 }), ("noised", Injection { max_rotation: 30f64.to_radians(), sigma: 0.05 })] {
-        let p = ex::subset(&methods, &mut emb, &base, &tpl, sizes.subset_injected, sizes.subset_k, how, &mut rng).map_err(|e| e.to_string())?;
+    let (injected, k) = (sizes.subset_injected, sizes.subset_k);
+    for (variant, how) in [("identical", Injection { injected, k, max_rotation: 0.0, sigma: 0.0 }), ("noised", Injection { injected, k, max_rotation: 30f64.to_radians(), sigma: 0.05 })] {
+        let p = ex::subset(&methods, &mut emb, &base, &tpl, how, &mut rng).map_err(|e| e.to_string())?;
         for (mi, name) in names.iter().enumerate() {
             let vals: Vec<f64> = p.iter().map(|r| r[mi]).collect();
             let mut row = vec![variant.to_string(), format!("{name} (ours)")];

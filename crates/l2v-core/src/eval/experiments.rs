@@ -180,23 +180,25 @@ pub fn snms(methods: &[Box<dyn Baseline>], embedder: &mut dyn Embedder, pool: &[
     Ok(rho_means(per_query, methods.len(), ks))
 }
 
-/// How a template goes into the database scans.
+/// How many database scans get a template, how it goes in, and the k of the top k.
 #[derive(Clone, Copy, Debug)]
 pub struct Injection {
+    pub injected: usize,
+    pub k: usize,
     /// Turned by a uniform angle in ±this (radians); 0 keeps the heading.
     pub max_rotation: f64,
     /// Gaussian range noise (m).
     pub sigma: f64,
 }
 
-/// Subset retrieval (paper Table III): for each template, `injected` of the `base` scans get
+/// Subset retrieval (paper Table III): for each template, `how.injected` of the `base` scans get
 /// it; the query is the template alone (its beam window); precision of the top k = the
 /// fraction of the k results that contain the template. Returns [template][method].
-pub fn subset(methods: &[Box<dyn Baseline>], embedder: &mut dyn Embedder, base: &[Item], templates: &[Template], injected: usize, k: usize, how: Injection, rng: &mut SplitMix64) -> crate::Result<Vec<Vec<f64>>> {
+pub fn subset(methods: &[Box<dyn Baseline>], embedder: &mut dyn Embedder, base: &[Item], templates: &[Template], how: Injection, rng: &mut SplitMix64) -> crate::Result<Vec<Vec<f64>>> {
     let base_idx: Vec<_> = methods.iter().map(|m| m.index(base)).collect();
     let mut out = Vec::new();
     for t in templates {
-        let at = sample(base.len(), injected, rng);
+        let at = sample(base.len(), how.injected, rng);
         let scans: Vec<(Scan, Option<crate::scan::Window>)> = at
             .iter()
             .map(|&i| {
@@ -216,7 +218,7 @@ pub fn subset(methods: &[Box<dyn Baseline>], embedder: &mut dyn Embedder, base: 
                 for (&i, v) in at.iter().zip(m.index(&inj).scores(&q)) {
                     s[i] = v;
                 }
-                precision_at(&top_k(&s, k, |_| true), k, |i| is_pos[i])
+                precision_at(&top_k(&s, how.k, |_| true), how.k, |i| is_pos[i])
             })
             .collect();
         out.push(row);
@@ -311,7 +313,7 @@ mod tests {
         let src = scan(|a| if a.abs() < 0.3 { 0.8 } else { 5.0 });
         let t = Template { name: "t", paper: None, source: "test".into(), scan: src, window: crate::scan::Window { first: 70, last: 110 } };
         let m = methods();
-        let p = subset(&m, &mut FakeEmbedder, &base, &[t], 10, 10, Injection { max_rotation: 0.0, sigma: 0.0 }, &mut SplitMix64(6)).unwrap();
+        let p = subset(&m, &mut FakeEmbedder, &base, &[t], Injection { injected: 10, k: 10, max_rotation: 0.0, sigma: 0.0 }, &mut SplitMix64(6)).unwrap();
         assert_eq!(p[0][0], 1.0, "raw scan on the query's beams: {p:?}");
         assert!(p[0].iter().all(|x| (0.0..=1.0).contains(x)));
         let b = bytes_per_scan(&m, &base);
