@@ -1,21 +1,33 @@
 #!/usr/bin/env bash
-# Benchmark of the l2v index: exact indexed top-k vs a sequential scan + sort, on N synthetic
-# embeddings (clusters of rows, like the scans of a robot log: consecutive scans are alike).
+# Benchmark of top-k search inside PostgreSQL (issue 4's table), on real embeddings: every
+# scan of ../shared/data/{fullrate,carmen-corrected} ingested and encoded with `l2v ingest`
+# (l2v_encode, the shipped model), tiled to N rows with small perturbations (Gaussian,
+# σ = 0.0228 per dimension, as in the core benchmark), queries = random rows + the same noise.
 #
-#   scripts/bench_index.sh            # N=100000, k=200, 20 queries
-#   L2V_BENCH_N=20000 scripts/bench_index.sh
+#   scripts/bench_index.sh                      # N = 100000 and 1000000, k = 200
+#   L2V_BENCH_NS="100000" L2V_BENCH_QUERIES=10 scripts/bench_index.sh
 #
-# Connects with the usual libpq variables (PGHOST, PGPORT, PGUSER), as a superuser, and
-# creates the database l2v_bench. Two similarity models are measured:
-#   * shipped  — the built-in bundle (the smoke model in models/ is near-constant: its scores
-#                of all rows differ by ~1e-4, so no bound can prune and the index scores
-#                everything; it shows the index's overhead),
-#   * l1kernel — a synthetic 3-layer MLP in the same format, sigmoid(4 − ‖q − v‖₁), a
-#                similarity with the spread of a trained model (and one IBP bounds tightly).
+# Connects with the usual libpq variables (PGHOST, PGPORT, PGUSER) as a superuser and
+# (re)creates the database l2v_bench. One backend, one core. Per N it prints, over the same
+# queries: the linear scan in SQL (seq scan + top-N sort by <~>), l2v_topk without an index
+# (the extension's brute-force block kernel over every row), the l2v index (Algorithm 1 with
+# certified pruning, exact) through ORDER BY <~> LIMIT k and through l2v_topk, the index in
+# anytime mode (l2v.max_evaluations) at the smallest budget with mean recall ≥ 0.99; rows
+# scored per query; index build time and bytes per row; insert throughput into the indexed
+# table; l2v_index_check time. Then the same index under a distance-like synthetic model
+# (sigmoid(4 − ‖q − v‖₁), one IBP bounds tightly) to show what the pruning does when the
+# bounds are tight. Exactness is checked against the seq scan's similarities.
 set -euo pipefail
-N="${L2V_BENCH_N:-100000}"; K="${L2V_BENCH_K:-200}"; Q="${L2V_BENCH_QUERIES:-20}"
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+NS="${L2V_BENCH_NS:-100000 1000000}"; K="${L2V_BENCH_K:-200}"; Q="${L2V_BENCH_QUERIES:-20}"
+QSEQ="${L2V_BENCH_SEQ_QUERIES:-5}"   # the slow linear plans run on the first QSEQ queries
+DATA="${L2V_DATA_DIR:-$ROOT/../shared/data}"
 PSQL=(psql -X -q -v ON_ERROR_STOP=1 -At)
+export PGOPTIONS="${PGOPTIONS:-} -c client_min_messages=warning"
+[ -d "$DATA/fullrate" ] || { echo "SKIP: no real data at $DATA"; exit 0; }
+L2V="$ROOT/target/release/l2v"
+[ -x "$L2V" ] || (cd "$ROOT" && cargo build --release -q -p l2v-cli)
+
 BUNDLE="$(mktemp -d /tmp/l2v-bench-model.XXXXXX)"; chmod 755 "$BUNDLE"
 trap 'rm -rf "$BUNDLE"' EXIT
 cp "$ROOT"/models/{manifest.json,encoder.onnx,reference.json} "$BUNDLE"/
@@ -32,60 +44,148 @@ b = json.dumps(mlp).encode(); open(f"{d}/similarity.json", "wb").write(b)
 m = json.load(open(f"{d}/manifest.json")); m["files"]["similarity"]["sha256"] = hashlib.sha256(b).hexdigest()
 m["model_id"] = "bench-l1kernel"; json.dump(m, open(f"{d}/manifest.json", "w"), indent=1)
 PY
+
 "${PSQL[@]}" -d postgres -c "DROP DATABASE IF EXISTS l2v_bench" -c "CREATE DATABASE l2v_bench"
 DB=(-d l2v_bench)
-"${PSQL[@]}" "${DB[@]}" <<SQL
-CREATE EXTENSION laser2vec;
+URL="dbname=l2v_bench${PGHOST:+ host=$PGHOST}${PGPORT:+ port=$PGPORT}${PGUSER:+ user=$PGUSER}"
+t0=$(date +%s.%N)
+"$L2V" ingest "$DATA"/fullrate/*.scans.txt.gz "$DATA"/carmen-corrected/*.log.gz --db "$URL" --jobs 1 >/dev/null
+REAL=$("${PSQL[@]}" "${DB[@]}" -c "SELECT count(*) FROM l2v_scans WHERE embedding IS NOT NULL")
+echo "# $REAL real scans ingested and encoded in $(printf '%.0f' "$(echo "$(date +%s.%N) - $t0" | bc)") s; model $("${PSQL[@]}" "${DB[@]}" -c "SELECT l2v_model_info()->>'model_id'")"
+echo "# $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs); load average at start: $(cut -d' ' -f1-3 /proc/loadavg)"
+
+"${PSQL[@]}" "${DB[@]}" <<'SQL'
+SET check_function_bodies = off;
 SELECT setseed(0.42);
-CREATE TABLE centres AS SELECT c, array_agg((random() * 2 - 1)::real ORDER BY d) AS v
-  FROM generate_series(0, $N / 500) c, generate_series(1, 32) d GROUP BY c;
-CREATE TABLE bench (id bigint, embedding l2v_embedding);
-INSERT INTO bench SELECT i, (SELECT array_agg(v[d] + (0.1 * sqrt(-2 * ln(1 - random())) * cos(2 * pi() * random()))::real ORDER BY d)
-                              FROM generate_series(1, 32) d)::l2v_embedding
-  FROM generate_series(1, $N) i JOIN centres ON c = i / 500;
-CREATE TABLE queries AS SELECT row_number() OVER () AS qid, embedding AS q FROM bench ORDER BY random() LIMIT $Q;
-VACUUM ANALYZE bench;
-CREATE FUNCTION bench_run(indexed boolean, k int) RETURNS TABLE(ms float8, scored bigint, exact boolean) LANGUAGE plpgsql AS \$\$
-DECLARE r record; t0 timestamptz; got bigint[]; want bigint[];
+CREATE TABLE real_emb AS SELECT row_number() OVER (ORDER BY log_id, seq) - 1 AS rid, embedding::real[] AS v
+  FROM l2v_scans WHERE embedding IS NOT NULL;
+-- 4096 perturbations, σ = 0.0228 per dimension (Box–Muller)
+CREATE TABLE noise AS SELECT n, array_agg((0.0228 * sqrt(-2 * ln(1 - random())) * cos(2 * pi() * random()))::real ORDER BY d) AS e
+  FROM generate_series(0, 4095) n, generate_series(1, 32) d GROUP BY n;
+CREATE FUNCTION plus(a real[], b real[]) RETURNS l2v_embedding LANGUAGE sql IMMUTABLE AS
+  $$ SELECT array_agg(a[d] + b[d] ORDER BY d)::l2v_embedding FROM generate_series(1, 32) d $$;
+-- Times one plan over the queries; checks each answer's similarities against the seq scan's.
+CREATE FUNCTION bench_run(plan text, k int, nq int, budget int DEFAULT 0)
+RETURNS TABLE(qid int, ms float8, scored bigint, ids bigint[]) LANGUAGE plpgsql AS $$
+DECLARE r record; t0 timestamptz;
 BEGIN
-  FOR r IN SELECT q FROM queries ORDER BY qid LOOP
-    PERFORM set_config('enable_indexscan', CASE WHEN indexed THEN 'on' ELSE 'off' END, true);
+  PERFORM set_config('l2v.max_evaluations', budget::text, true);
+  PERFORM set_config('enable_indexscan', CASE WHEN plan IN ('index', 'topk') THEN 'on' ELSE 'off' END, true);
+  PERFORM set_config('enable_seqscan', CASE WHEN plan IN ('index', 'topk') THEN 'off' ELSE 'on' END, true);
+  FOR r IN SELECT qq.qid, qq.q FROM queries qq WHERE qq.qid <= nq ORDER BY qq.qid LOOP
+    qid := r.qid;
     t0 := clock_timestamp();
-    SELECT array_agg(id) INTO got FROM (SELECT id FROM bench ORDER BY embedding <~> r.q LIMIT k) s;
+    IF plan IN ('topk', 'topk_noindex') THEN
+      SELECT array_agg(id ORDER BY similarity DESC, id) INTO ids FROM l2v_topk(r.q, k, 'bench');
+    ELSIF plan = 'seqscan' THEN
+      -- by the similarity itself: ORDER BY <~> sorts by 1 − similarity in float4, which
+      -- ties rows whose similarities differ, so its order could not be compared exactly
+      SELECT array_agg(id) INTO ids FROM (SELECT id FROM bench ORDER BY l2v_similarity(r.q, embedding) DESC, ctid LIMIT k) s;
+    ELSE
+      SELECT array_agg(id) INTO ids FROM (SELECT id FROM bench ORDER BY embedding <~> r.q LIMIT k) s;
+    END IF;
     ms := extract(epoch FROM clock_timestamp() - t0) * 1000;
-    scored := CASE WHEN indexed THEN (l2v_last_scan_stats()->>'rows_scored')::bigint ELSE (SELECT count(*) FROM bench) END;
-    PERFORM set_config('enable_indexscan', 'off', true);
-    SELECT array_agg(id) INTO want FROM (SELECT id FROM bench ORDER BY l2v_similarity(r.q, embedding) DESC, ctid LIMIT k) s;
-    -- compare similarities in order (ties may be listed in either order by the seq sort)
-    exact := (SELECT array_agg(l2v_similarity(r.q, b.embedding) ORDER BY o) FROM unnest(got) WITH ORDINALITY u(id, o) JOIN bench b USING (id))
-           = (SELECT array_agg(l2v_similarity(r.q, b.embedding) ORDER BY o) FROM unnest(want) WITH ORDINALITY u(id, o) JOIN bench b USING (id));
+    scored := CASE WHEN plan = 'index' THEN (l2v_last_scan_stats()->>'rows_scored')::bigint
+                   WHEN plan = 'topk' THEN (l2v_last_scan_stats()->>'rows_scored')::bigint
+                   ELSE (SELECT count(*) FROM bench) END;
     RETURN NEXT;
   END LOOP;
-END \$\$;
+END $$;
+CREATE FUNCTION sims(q l2v_embedding, ids bigint[]) RETURNS real[] LANGUAGE sql AS
+  $$ SELECT array_agg(l2v_similarity(q, b.embedding) ORDER BY o) FROM unnest(ids) WITH ORDINALITY u(id, o) JOIN bench b USING (id) $$;
 SQL
-# same_order: the k rows' similarities, in order, equal a brute-force ORDER BY l2v_similarity DESC.
-# (A seq scan sorts by 1 − similarity in float4, which can tie rows whose similarities differ.)
-printf '%-9s %-8s %8s %8s %8s %12s %10s %10s %10s\n' model plan N p50_ms p95_ms rows_scored same_order build_s bytes/row
-for model in shipped l1kernel; do
-  SET=""; [ "$model" = l1kernel ] && SET="SET l2v.model_dir = '$BUNDLE';"
-  "${PSQL[@]}" "${DB[@]}" -c "DROP INDEX IF EXISTS bench_l2v" >/dev/null
+
+row() { printf '| %9s | %-44s | %8s | %8s | %11s | %7s | %s |\n' "$@"; }
+for N in $NS; do
+  echo
+  echo "## N = $N, top-$K, $Q queries ($QSEQ for the linear plans)"
+  echo
+  row N plan "p50 ms" "p95 ms" "rows scored" recall notes
+  row ---: --- ---: ---: ---: ---: ---
+  "${PSQL[@]}" "${DB[@]}" <<SQL
+DROP TABLE IF EXISTS bench, queries, truth, runs;
+CREATE TABLE bench (id bigint, embedding l2v_embedding);
+INSERT INTO bench SELECT i, CASE WHEN i < (SELECT count(*) FROM real_emb) THEN r.v::l2v_embedding
+                                 ELSE plus(r.v, (SELECT e FROM noise WHERE n = (i * 2654435761) % 4096)) END
+  FROM generate_series(0, $N - 1) i JOIN real_emb r ON r.rid = i % (SELECT count(*) FROM real_emb);
+VACUUM ANALYZE bench;
+SELECT l2v_register_collection('bench');
+CREATE TABLE queries AS SELECT row_number() OVER ()::int AS qid, plus(embedding::real[], (SELECT e FROM noise WHERE n = 7)) AS q
+  FROM (SELECT embedding FROM bench ORDER BY random() LIMIT $Q) s;
+CREATE TABLE runs (plan text, qid int, ms float8, scored bigint, ids bigint[], budget int DEFAULT 0);
+INSERT INTO runs SELECT 'seqscan', * FROM bench_run('seqscan', $K, $QSEQ);
+INSERT INTO runs SELECT 'topk_noindex', * FROM bench_run('topk_noindex', $K, $QSEQ);
+SQL
   build=$("${PSQL[@]}" "${DB[@]}" <<SQL
-$SET
-SELECT set_config('maintenance_work_mem', '512MB', false) \\g /dev/null
 CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
 CREATE INDEX bench_l2v ON bench USING l2v (embedding);
-SELECT round(extract(epoch FROM clock_timestamp() - t)::numeric, 2) || ' ' || round(pg_relation_size('bench_l2v')::numeric / $N, 1) FROM t0;
+SELECT round(extract(epoch FROM clock_timestamp() - t)::numeric, 1) || ' ' || round(pg_relation_size('bench_l2v')::numeric / $N, 1) FROM t0;
 SQL
 )
-  for indexed in true false; do
-    plan=$([ $indexed = true ] && echo index || echo seqscan)
-    "${PSQL[@]}" "${DB[@]}" <<SQL
-$SET
-SELECT format('%-9s %-8s %8s %8s %8s %12s %10s %10s %10s', '$model', '$plan', $N,
-              round(percentile_cont(0.5) WITHIN GROUP (ORDER BY ms)::numeric, 1),
-              round(percentile_cont(0.95) WITHIN GROUP (ORDER BY ms)::numeric, 1),
-              round(avg(scored)), bool_and(exact), split_part('$build', ' ', 1), split_part('$build', ' ', 2))
-  FROM bench_run($indexed, $K);
+  "${PSQL[@]}" "${DB[@]}" <<SQL
+INSERT INTO runs SELECT 'index', * FROM bench_run('index', $K, $Q);
+INSERT INTO runs SELECT 'topk', * FROM bench_run('topk', $K, $Q);
+-- the exact answer of each query, checked against the seq scan where it ran
+CREATE TABLE truth AS SELECT qid, ids FROM runs WHERE plan = 'index';
 SQL
+  # anytime: budgets as fractions of N, smallest first, until mean recall ≥ 0.99
+  for f in 0.005 0.01 0.02 0.05 0.1 0.2 0.4 0.7; do
+    b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
+    rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
+INSERT INTO runs SELECT 'anytime', *, $b FROM bench_run('index', $K, $Q, $b);
+SELECT round(avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K), 3)
+  FROM runs r JOIN truth t USING (qid) WHERE r.plan = 'anytime' AND r.budget = $b;
+SQL
+)
+    if [ "$(echo "$rec >= 0.99" | bc)" = 1 ]; then break; fi
   done
+  "${PSQL[@]}" "${DB[@]}" <<SQL
+WITH s AS (
+  SELECT r.plan, r.budget, percentile_cont(0.5) WITHIN GROUP (ORDER BY r.ms) AS p50, percentile_cont(0.95) WITHIN GROUP (ORDER BY r.ms) AS p95,
+         avg(r.scored) AS scored,
+         avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K) AS recall,
+         bool_and(r.plan = 'anytime' OR r.ids = t.ids OR sims(q.q, r.ids) = sims(q.q, t.ids)) AS same
+    FROM runs r JOIN truth t USING (qid) JOIN queries q USING (qid) GROUP BY r.plan, r.budget),
+exact AS (SELECT bool_and(sims(q.q, r.ids) = sims(q.q, t.ids)) AS ok FROM runs r JOIN truth t USING (qid) JOIN queries q USING (qid) WHERE r.plan = 'seqscan')
+SELECT format('| %9s | %-44s | %8s | %8s | %11s | %7s | %s |', $N,
+  CASE plan WHEN 'seqscan' THEN 'linear scan in SQL (seq scan + top-N sort)'
+            WHEN 'topk_noindex' THEN 'l2v_topk, no index (brute-force kernel)'
+            WHEN 'index' THEN 'l2v index, exact (ORDER BY <~> LIMIT k)'
+            WHEN 'topk' THEN 'l2v index, exact (l2v_topk)'
+            ELSE 'l2v index, anytime (max_evaluations ' || budget || ')' END,
+  round(p50::numeric, 1), round(p95::numeric, 1), round(scored), round(recall, 3),
+  CASE WHEN plan = 'anytime' THEN 'approximate'
+       WHEN plan = 'index' THEN 'exact: same similarities as the seq scan: ' || (SELECT ok FROM exact)
+       ELSE 'exact: ' || same END)
+FROM s WHERE plan <> 'anytime' OR budget = (SELECT max(budget) FROM runs WHERE plan = 'anytime')
+ORDER BY CASE plan WHEN 'seqscan' THEN 0 WHEN 'topk_noindex' THEN 1 WHEN 'index' THEN 2 WHEN 'topk' THEN 3 ELSE 4 END;
+SQL
+  ins=$("${PSQL[@]}" "${DB[@]}" <<SQL
+CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
+INSERT INTO bench SELECT $N + i, plus(r.v, (SELECT e FROM noise WHERE n = (i * 40503) % 4096))
+  FROM generate_series(0, 9999) i JOIN real_emb r ON r.rid = (i * 7) % (SELECT count(*) FROM real_emb);
+SELECT round(10000 / extract(epoch FROM clock_timestamp() - t)::numeric) FROM t0;
+SQL
+)
+  chk=$("${PSQL[@]}" "${DB[@]}" <<SQL
+CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
+SELECT (l2v_index_check('bench_l2v')->>'heap_rows_missing') \\g /dev/null
+SELECT round(extract(epoch FROM clock_timestamp() - t)::numeric, 1) FROM t0;
+SQL
+)
+  echo
+  echo "N = $N: CREATE INDEX $(cut -d' ' -f1 <<<"$build") s, $(cut -d' ' -f2 <<<"$build") index bytes per row ($(echo "$(cut -d' ' -f2 <<<"$build") - 128" | bc) beyond the 128-byte embedding); INSERT into the indexed table (one statement, 10000 rows, l2v_embedding values): $ins rows/s; l2v_index_check: $chk s."
+  # the same index under the distance-like model, checked against its own seq scan
+  "${PSQL[@]}" "${DB[@]}" <<SQL
+SET l2v.model_dir = '$BUNDLE';
+DROP INDEX bench_l2v;
+CREATE INDEX bench_l2v ON bench USING l2v (embedding);
+CREATE TEMP TABLE l1 AS SELECT * FROM bench_run('index', $K, $Q);
+CREATE TEMP TABLE l1_seq AS SELECT * FROM bench_run('seqscan', $K, $QSEQ);
+SELECT format('| %9s | %-44s | %8s | %8s | %11s | %7s | %s |', $N, 'l2v index, exact, distance-like model',
+  round(percentile_cont(0.5) WITHIN GROUP (ORDER BY ms)::numeric, 1), round(percentile_cont(0.95) WITHIN GROUP (ORDER BY ms)::numeric, 1),
+  round(avg(scored)), '',
+  'sigmoid(4 − ‖q − v‖₁), certified pruning at work; same similarities as its seq scan: '
+    || (SELECT bool_and(sims(q.q, a.ids) = sims(q.q, b.ids)) FROM l1 a JOIN l1_seq b USING (qid) JOIN queries q USING (qid))) FROM l1;
+SQL
 done
