@@ -14,8 +14,12 @@
 //! index data records carry a wrong data length (the shared `laser_scan_matcher_demo.bag`,
 //! 20 bytes an entry claimed for the 12 there are): there the length is taken from the
 //! entry count when `data_len` does not land on a record. Messages come out in file order.
+//!
+//! [`read_with_pose_arrays`] also decodes `geometry_msgs/PoseArray` messages (the labels of
+//! labelled bags, e.g. leg positions); [`read`] leaves them alone, so a bad label message
+//! never stops the scans from being read.
 
-use super::rosmsg::{self, decode_ros1};
+use super::rosmsg::{self, decode_pose_array_ros1, decode_ros1, PoseArrayMsg};
 use super::{read_error, Log, LogFormat, LoggedScan, TopicCounter};
 use crate::error::Result;
 use std::collections::HashMap;
@@ -84,12 +88,29 @@ struct Connection {
     laser: bool,
 }
 
+/// A `geometry_msgs/PoseArray` message of a bag, with its topic and bag receive time.
+#[derive(Clone, Debug)]
+pub struct LoggedPoseArray {
+    pub topic: String,
+    /// Seconds: the bag's receive time of the message, when the record has one.
+    pub time: Option<f64>,
+    pub msg: PoseArrayMsg,
+    /// The laser scan (index into [`Log::scans`]) whose bag receive time is closest to
+    /// `time`: labelled bags stamp labels only at receive time (the leg_tracker bags'
+    /// headers are zero, their scans' header stamps a year older than the recording).
+    pub nearest_scan: Option<usize>,
+}
+
 /// What the records seen so far add up to.
 struct Bag<'p> {
     path: &'p Path,
     connections: HashMap<u32, Connection>,
     scans: Vec<LoggedScan>,
     topics: TopicCounter,
+    /// Some: PoseArray messages are decoded into it.
+    pose_arrays: Option<Vec<LoggedPoseArray>>,
+    /// Bag receive time of each scan (kept when decoding PoseArrays).
+    scan_times: Vec<Option<f64>>,
 }
 
 impl Bag<'_> {
@@ -107,6 +128,10 @@ impl Bag<'_> {
 
     fn message(&mut self, topic: &str, kind: &str, laser: bool, time: Option<f64>, data: &[u8], at: &str) -> Result<()> {
         self.topics.add(topic, kind, laser);
+        if let Some(out) = self.pose_arrays.as_mut().filter(|_| kind == rosmsg::POSE_ARRAY_TYPE) {
+            let msg = decode_pose_array_ros1(data).map_err(|e| read_error(self.path, format!("{at}: PoseArray on {topic}: {e}")))?;
+            out.push(LoggedPoseArray { topic: topic.to_string(), time, msg, nearest_scan: None });
+        }
         if !laser {
             return Ok(());
         }
@@ -115,6 +140,9 @@ impl Bag<'_> {
             .and_then(|m| m.into_logged(seq, topic, time))
             .map_err(|e| read_error(self.path, format!("{at}: LaserScan on {topic}: {e}")))?;
         self.scans.push(s);
+        if self.pose_arrays.is_some() {
+            self.scan_times.push(time);
+        }
         Ok(())
     }
 
@@ -264,6 +292,15 @@ fn decompress(compression: &str, data: Vec<u8>, size: usize) -> std::result::Res
 }
 
 pub fn read(path: &Path) -> Result<Log> {
+    read_bag(path, false).map(|(log, _)| log)
+}
+
+/// The log and every `geometry_msgs/PoseArray` message of the bag (all topics, file order).
+pub fn read_with_pose_arrays(path: &Path) -> Result<(Log, Vec<LoggedPoseArray>)> {
+    read_bag(path, true)
+}
+
+fn read_bag(path: &Path, pose_arrays: bool) -> Result<(Log, Vec<LoggedPoseArray>)> {
     let f = std::fs::File::open(path).map_err(|e| read_error(path, e.to_string()))?;
     let len = f.metadata().map_err(|e| read_error(path, e.to_string()))?.len();
     let mut r = BufReader::with_capacity(1 << 16, f);
@@ -277,7 +314,7 @@ pub fn read(path: &Path) -> Result<Log> {
         }
     };
     let mut recs = Records { r, pos: magic.len() as u64, len };
-    let mut bag = Bag { path, connections: HashMap::new(), scans: Vec::new(), topics: TopicCounter::default() };
+    let mut bag = Bag { path, connections: HashMap::new(), scans: Vec::new(), topics: TopicCounter::default(), pose_arrays: pose_arrays.then(Vec::new), scan_times: Vec::new() };
     while let Some(rec) = recs.next(path)? {
         let at = format!("record at byte {}", rec.at);
         let op = rec.header.op().map_err(|e| read_error(path, format!("{at}: {e}")))?;
@@ -332,7 +369,13 @@ pub fn read(path: &Path) -> Result<Log> {
             _ => recs.skip(rec.data_len, path)?,
         }
     }
-    Ok(Log { format: LogFormat::RosBag1, scans: bag.scans, topics: bag.topics.into_vec(), host: None })
+    let mut labels = bag.pose_arrays.unwrap_or_default();
+    for l in &mut labels {
+        let Some(t) = l.time else { continue };
+        l.nearest_scan = bag.scan_times.iter().enumerate().filter_map(|(i, s)| s.map(|s| (i, (s - t).abs()))).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(i, _)| i);
+    }
+    let log = Log { format: LogFormat::RosBag1, scans: bag.scans, topics: bag.topics.into_vec(), host: None };
+    Ok((log, labels))
 }
 
 /// Writes small v2.0 bags, for the tests of this reader and of the CLI.

@@ -1,4 +1,5 @@
-//! `sensor_msgs/LaserScan` as ROS 1 serializes it and as ROS 2 does (CDR).
+//! `sensor_msgs/LaserScan` as ROS 1 serializes it and as ROS 2 does (CDR), and the
+//! `geometry_msgs/PoseArray` that labelled bags carry their labels in (ROS 1 only).
 //!
 //! ```text
 //! std_msgs/Header header     ROS 1: uint32 seq, time stamp (uint32 sec, nsec), string frame_id
@@ -22,6 +23,21 @@ pub const ROS1_MD5: &str = "90c7ef2dc6895d81024acba2ac42f369";
 /// ROS 2 type names (rosbag2 metadata writes the first, MCAP schemas either).
 pub fn is_ros2_type(name: &str) -> bool {
     name == "sensor_msgs/msg/LaserScan" || name == ROS1_TYPE
+}
+
+/// `geometry_msgs/PoseArray` (header, then `Pose[]`: float64 position x, y, z and orientation
+/// x, y, z, w each); e.g. the leg_tracker bags' hand-checked leg positions.
+pub const POSE_ARRAY_TYPE: &str = "geometry_msgs/PoseArray";
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PoseArrayMsg {
+    pub stamp_sec: i64,
+    pub stamp_nsec: u32,
+    pub frame_id: String,
+    /// position (x, y, z) of each pose, in `frame_id`.
+    pub positions: Vec<[f64; 3]>,
+    /// orientation quaternion (x, y, z, w) of each pose.
+    pub orientations: Vec<[f64; 4]>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -72,6 +88,10 @@ impl<'a> Cursor<'a> {
     fn f32(&mut self, what: &str) -> Result<f32, String> {
         Ok(f32::from_bits(self.u32(what)?))
     }
+    fn f64(&mut self, what: &str) -> Result<f64, String> {
+        let b: [u8; 8] = self.take(8, what)?.try_into().expect("8 bytes");
+        Ok(f64::from_bits(if self.little { u64::from_le_bytes(b) } else { u64::from_be_bytes(b) }))
+    }
     fn string(&mut self, what: &str, nul: bool) -> Result<String, String> {
         let n = self.u32(what)? as usize;
         if n > self.buf.len() {
@@ -118,6 +138,26 @@ pub fn decode_ros1(buf: &[u8]) -> Result<LaserScanMsg, String> {
     let nsec = c.u32("header.stamp")?;
     let frame = c.string("header.frame_id", false)?;
     body(&mut c, sec as i64, nsec, frame)
+}
+
+/// Decodes a ROS 1 serialized PoseArray.
+pub fn decode_pose_array_ros1(buf: &[u8]) -> Result<PoseArrayMsg, String> {
+    let mut c = Cursor { buf, pos: 0, origin: 0, little: true, align: false };
+    let _seq = c.u32("header.seq")?;
+    let sec = c.u32("header.stamp")?;
+    let nsec = c.u32("header.stamp")?;
+    let frame_id = c.string("header.frame_id", false)?;
+    let n = c.u32("poses")? as usize;
+    // 56 bytes a pose: refuse a count the message cannot hold before allocating for it.
+    if n.checked_mul(56).is_none_or(|b| b > buf.len()) {
+        return Err(format!("poses has {n} elements, more than the message ({} bytes) holds", buf.len()));
+    }
+    let (mut positions, mut orientations) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for _ in 0..n {
+        positions.push([c.f64("pose.position")?, c.f64("pose.position")?, c.f64("pose.position")?]);
+        orientations.push([c.f64("pose.orientation")?, c.f64("pose.orientation")?, c.f64("pose.orientation")?, c.f64("pose.orientation")?]);
+    }
+    Ok(PoseArrayMsg { stamp_sec: sec as i64, stamp_nsec: nsec, frame_id, positions, orientations })
 }
 
 /// Decodes a CDR (ROS 2) serialized LaserScan.
@@ -244,6 +284,48 @@ pub(crate) mod tests {
         huge[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
         assert!(decode_ros1(&huge).unwrap_err().contains("more than the message"));
         assert!(decode_cdr(&[0, 9, 0, 0, 1, 2, 3, 4]).unwrap_err().contains("not plain CDR"));
+    }
+
+    /// ROS 1 serialization of a PoseArray, for building test bags.
+    pub fn encode_pose_array_ros1(m: &PoseArrayMsg) -> Vec<u8> {
+        let mut b = Vec::new();
+        b.extend(3u32.to_le_bytes());
+        b.extend((m.stamp_sec as u32).to_le_bytes());
+        b.extend(m.stamp_nsec.to_le_bytes());
+        b.extend((m.frame_id.len() as u32).to_le_bytes());
+        b.extend(m.frame_id.as_bytes());
+        b.extend((m.positions.len() as u32).to_le_bytes());
+        for (p, o) in m.positions.iter().zip(&m.orientations) {
+            for v in p.iter().chain(o) {
+                b.extend(v.to_le_bytes());
+            }
+        }
+        b
+    }
+
+    pub fn sample_poses() -> PoseArrayMsg {
+        PoseArrayMsg {
+            stamp_sec: 1_400_000_000,
+            stamp_nsec: 7,
+            frame_id: "laser".into(),
+            positions: vec![[1.5, -0.25, 0.0], [1.75, 0.125, 0.0]],
+            orientations: vec![[0.0, 0.0, 0.0, 1.0]; 2],
+        }
+    }
+
+    #[test]
+    fn pose_arrays_round_trip_and_truncation_is_an_error() {
+        let m = sample_poses();
+        let b = encode_pose_array_ros1(&m);
+        assert_eq!(decode_pose_array_ros1(&b).unwrap(), m);
+        for cut in [0, 10, 24, b.len() - 1] {
+            let e = decode_pose_array_ros1(&b[..cut]).unwrap_err();
+            assert!(e.contains("message ends at byte"), "{cut}: {e}");
+        }
+        let mut huge = b.clone();
+        let at = 12 + 4 + 5;
+        huge[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(decode_pose_array_ros1(&huge).unwrap_err().contains("more than the message"));
     }
 
     #[test]

@@ -432,3 +432,37 @@ fn detects_each_format() {
     #[cfg(feature = "ros2")]
     assert_eq!(source_files(&dir.join("rosbag2/obstacle_scans_demo_mcap")).unwrap(), [dir.join("rosbag2/obstacle_scans_demo_mcap/obstacle_scans_demo_mcap.mcap")]);
 }
+
+#[test]
+fn leg_labels_of_the_positive_bags() {
+    let Some(dir) = data_dir() else { return };
+    // (bag, label messages, leg positions in all of them)
+    let want = [(1, 197, 324), (2, 83, 116), (3, 175, 309), (4, 295, 415), (6, 187, 303), (7, 267, 385)];
+    for (n, msgs, legs) in want {
+        let (log, labels) = rosbag1::read_with_pose_arrays(&dir.join(format!("rosbag1/positive_{n}_extracted.bag"))).unwrap();
+        assert_eq!((labels.len(), log.scans.len()), (msgs, msgs), "positive_{n}");
+        assert_eq!(labels.iter().map(|l| l.msg.positions.len()).sum::<usize>(), legs, "positive_{n}");
+        assert!(labels.iter().all(|l| l.topic == "/leg_cluster_positions"));
+        // One label a scan, each right after its scan.
+        assert!(labels.iter().enumerate().all(|(i, l)| l.nearest_scan == Some(i)), "positive_{n}");
+    }
+    let (log, labels) = rosbag1::read_with_pose_arrays(&dir.join("rosbag1/positive_2_extracted.bag")).unwrap();
+    let first = &labels[0].msg;
+    assert_eq!(first.frame_id, "right_laser");
+    assert_eq!(first.positions, [[1.8198952674865723, -0.1904856115579605, 0.0], [1.6064690351486206, -0.06417302042245865, 0.0]]);
+    // The labels are in the laser frame: each leg of the first label has a return of its
+    // scan within 0.15 m.
+    let s = &log.scans[0].scan;
+    for p in &first.positions {
+        let d = (0..s.ranges.len())
+            .filter(|&i| s.ranges[i].is_finite())
+            .map(|i| {
+                let (r, a) = (s.ranges[i] as f64, s.angle_min + i as f64 * s.angle_increment);
+                (r * a.cos() - p[0]).hypot(r * a.sin() - p[1])
+            })
+            .fold(f64::INFINITY, f64::min);
+        assert!(d < 0.15, "leg {p:?}: nearest return {d} m away");
+    }
+    // Scans alone: the labels are not decoded, the scans are the same.
+    assert_eq!(rosbag1::read(&dir.join("rosbag1/positive_2_extracted.bag")).unwrap().scans.len(), log.scans.len());
+}
