@@ -367,13 +367,15 @@ pub fn run(s: &Settings) -> Result<(), String> {
         "Database: {} scans ({}); for each template, {} random database scans get it injected (their readings over the template's bearings replaced by the template's), the query is the template alone (a partial scan: its beam window; \
          `l2v_encode(ranges, …, first_beam, last_beam)` for the learned methods), and the score is the fraction of the top {} that contain the template. \
          identical: same bearings, no noise; noised: turned by U(−30°, 30°) and N(0, 0.05 m²) range noise. raw_scan compares only the query's beams (as in the paper). \
-         Templates (found by the geometric rules in crates/l2v-core/src/eval/templates.rs in TRAIN-building logs, the person by background subtraction in a stationary scanner's bag): {}. \
-         Paper columns matched by kind (left ↔ Left, door ↔ Fire Door, person ↔ Human, …); templates with no paper counterpart show —. Plot: `eval-subset.png`, one group per template, identical then noised ({}).",
+         Templates (found by the geometric rules in crates/l2v-core/src/eval/templates.rs in TRAIN-building logs, the person from the hand-labelled leg positions of the leg_tracker bags): {}. \
+         Paper column ← our template: {}; ours without a paper column (its paper cells show —): {}. The paper's `(all 10)` means are over its ten columns. Plot: `eval-subset.png`, one group per template, identical then noised ({}).",
         base.len(),
         base_desc.join(", "),
         sizes.subset_injected,
         sizes.subset_k,
         tpl.iter().map(|t| format!("{} = {} beams {}..={}", t.name, t.source, t.window.first, t.window.last)).collect::<Vec<_>>().join("; "),
+        PAPER_COLS.iter().map(|c| format!("{c} ← {}", tpl.iter().find(|t| t.paper == Some(*c)).map_or("— (no such template)", |t| t.name))).collect::<Vec<_>>().join(", "),
+        tpl.iter().filter(|t| t.paper.is_none()).map(|t| t.name).collect::<Vec<_>>().join(", "),
         legend(&methods)
     );
     pngs.push(("eval-subset.png".into(), bars(&sub_groups, &COLOURS)));
@@ -419,7 +421,7 @@ pub fn run(s: &Settings) -> Result<(), String> {
 }
 
 /// The subset templates: each kind's first match in the TRAIN-building logs (CARMEN
-/// corrected, in a fixed order), and a person from the stationary leg_tracker bag.
+/// corrected, in a fixed order), and a person from the leg-labelled leg_tracker bags.
 fn find_templates(data: &Path, logs: &[EvalLog], quick: bool) -> Result<Vec<Template>, String> {
     let mut sources: Vec<(String, Vec<Scan>)> = Vec::new();
     if quick {
@@ -442,11 +444,19 @@ fn find_templates(data: &Path, logs: &[EvalLog], quick: bool) -> Result<Vec<Temp
             }
         }
     }
-    let bag = data.join("rosbag1/demo_stationary_simple_environment.bag");
-    if let Ok(log) = l2v_core::readers::read(&bag, &Default::default()) {
-        let scans: Vec<Scan> = log.scans.into_iter().map(|s| s.scan).collect();
-        if let Some((i, w)) = templates::find_person(&scans) {
-            out.push(Template { name: "person", paper: templates::paper_column("person"), source: format!("rosbag1/demo_stationary_simple_environment.bag scan {i}"), scan: scans[i].clone(), window: w });
+    // The person: the first leg-labelled scan of the leg_tracker bags with a whole person
+    // (two legs) in view, cut around the labelled legs.
+    'person: for n in ["1", "2", "3", "4", "6", "7"] {
+        let rel = format!("rosbag1/positive_{n}_extracted.bag");
+        let Ok((log, labels)) = l2v_core::readers::rosbag1::read_with_pose_arrays(&data.join(&rel)) else { continue };
+        for l in labels.iter().filter(|l| l.topic == "/leg_cluster_positions") {
+            let Some(si) = l.nearest_scan else { continue };
+            if let Some(w) = templates::person_from_legs(&log.scans[si].scan, &l.msg.positions) {
+                let legs: Vec<String> = l.msg.positions.iter().map(|p| format!("({:.2}, {:.2})", p[0], p[1])).collect();
+                let source = format!("{rel} scan {si} (legs labelled at {} m)", legs.join(", "));
+                out.push(Template { name: "person", paper: templates::paper_column("person"), source, scan: log.scans[si].scan.clone(), window: w });
+                break 'person;
+            }
         }
     }
     if out.is_empty() {

@@ -96,57 +96,62 @@ fn opening(b: &Beams, side: f64) -> Option<Window> {
     None
 }
 
-/// Doorways: a 0.7–1.2 m gap in a straight wall (both sides straight over ≥ 0.5 m, the gap's
-/// beams deeper by ≥ 0.5 m). Returns (first wall beam, last wall beam) of each.
+/// Doorways: a 0.7–1.2 m gap in a straight wall, seen from any angle: a straight wall piece
+/// of ≥ 0.5 m, then beams that see through the wall's line (no return, or a return ≥ 0.3 m
+/// behind it; returns 0.1–0.3 m behind, a door's frame or leaf, may come between), then
+/// the wall again on the same line (within 10 cm) for another straight ≥ 0.5 m. Returns (first wall beam, last wall beam) of each, in beam order.
 fn doorways(b: &Beams) -> Vec<(usize, usize)> {
-    let mut out = Vec::new();
-    let n = b.n();
-    let mut i = 0;
-    while i + 1 < n {
-        let (Some(pa), Some(ra)) = (b.p(i), b.r(i)) else {
-            i += 1;
-            continue;
-        };
-        // The gap: beams after i deeper than the wall.
-        let mut j = i + 1;
-        while j < n && b.r(j).is_none_or(|r| r > ra + 0.5) {
-            j += 1;
-        }
-        if j >= n || j == i + 1 {
-            i += 1;
-            continue;
-        }
-        let pb = b.p(j).expect("a return ends the gap");
-        let width = (pa.0 - pb.0).hypot(pa.1 - pb.1);
-        let ok_depth = b.r(j).is_some_and(|rb| (rb - ra).abs() < 0.5);
-        if ok_depth && (0.7..=1.2).contains(&width) {
-            // Straight wall pieces of ≥ 0.5 m each side, on the line through pa and pb.
-            let reach = |from: usize, dir: isize| -> Option<usize> {
-                let mut k = from as isize;
-                let p0 = b.p(from)?;
-                while k >= 0 && (k as usize) < n {
-                    let p = b.p(k as usize)?;
-                    if (p.0 - p0.0).hypot(p.1 - p0.1) >= 0.5 {
-                        return Some(k as usize);
-                    }
-                    k += dir;
-                }
-                None
-            };
-            if let (Some(a0), Some(b1)) = (reach(i, -1), reach(j, 1)) {
-                if b.straight(a0, i, 0.05) && b.straight(j, b1, 0.05) {
-                    let (l0, l1) = (b.p(a0).unwrap(), b.p(b1).unwrap());
-                    let (dx, dy) = (l1.0 - l0.0, l1.1 - l0.1);
-                    let off = |p: (f64, f64)| ((p.0 - l0.0) * dy - (p.1 - l0.1) * dx).abs() / dx.hypot(dy);
-                    if off(pa) < 0.08 && off(pb) < 0.08 {
-                        out.push((a0, b1));
-                        i = b1;
-                        continue;
-                    }
-                }
+    // The beam where the wall from `from` reaches 0.5 m away, stepping by `dir`.
+    let reach = |from: usize, dir: isize| -> Option<usize> {
+        let p0 = b.p(from)?;
+        let mut k = from as isize;
+        while k >= 0 && (k as usize) < b.n() {
+            let p = b.p(k as usize)?;
+            if (p.0 - p0.0).hypot(p.1 - p0.1) >= 0.5 {
+                return Some(k as usize);
             }
+            k += dir;
         }
-        i += 1;
+        None
+    };
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i + 1 < b.n() {
+        let found = (|| {
+            let a0 = reach(i, -1).filter(|&a0| b.straight(a0, i, 0.05))?;
+            let (l0, pa) = (b.p(a0)?, b.p(i)?);
+            let (dx, dy) = (pa.0 - l0.0, pa.1 - l0.1);
+            let len = dx.hypot(dy);
+            // Signed distance from the wall's line, positive on the robot's side.
+            let robot = (-l0.0 * dy + l0.1 * dx).signum();
+            let side = |p: (f64, f64)| robot * ((p.0 - l0.0) * dy - (p.1 - l0.1) * dx) / len;
+            let (mut j, mut through) = (i + 1, false);
+            while j < b.n() {
+                match b.p(j) {
+                    None => through = true,
+                    Some(p) if side(p) < -0.3 => through = true,
+                    // The door's frame or leaf, set back from the wall.
+                    Some(p) if side(p) < -0.1 => {}
+                    Some(p) if side(p).abs() <= 0.1 => break,
+                    Some(_) => return None, // something in front of the wall
+                }
+                if b.p(j).is_some_and(|p| (p.0 - pa.0).hypot(p.1 - pa.1) > 1.3) {
+                    return None;
+                }
+                j += 1;
+            }
+            let pb = (j < b.n()).then(|| b.p(j)).flatten()?;
+            let width = (pa.0 - pb.0).hypot(pa.1 - pb.1);
+            let b1 = reach(j, 1).filter(|&b1| b.straight(j, b1, 0.05))?;
+            ((0.7..=1.2).contains(&width) && through && side(b.p(b1)?).abs() <= 0.1).then_some((a0, b1))
+        })();
+        match found {
+            Some(d) => {
+                out.push(d);
+                i = d.1;
+            }
+            None => i += 1,
+        }
     }
     out
 }
@@ -237,7 +242,8 @@ pub fn find(name: &str, s: &Scan) -> Option<Window> {
         "door" => doorways(&b).first().map(|&(i, j)| Window { first: i, last: j }),
         "two_doors" => {
             let d = doorways(&b);
-            d.windows(2).find(|p| p[1].0 - p[0].1 < (Beams::deg(40.0) / s.angle_increment) as usize).map(|p| Window { first: p[0].0, last: p[1].1 })
+            // Wall pieces may overlap (doors 0.5–1 m apart share one).
+            d.windows(2).find(|p| p[1].0.saturating_sub(p[0].1) < (Beams::deg(40.0) / s.angle_increment) as usize).map(|p| Window { first: p[0].0, last: p[1].1 })
         }
         "convex_corner" => corner(&b, true),
         "concave_corner" => corner(&b, false),
@@ -250,48 +256,32 @@ pub fn find(name: &str, s: &Scan) -> Option<Window> {
     (inside(w.first) && inside(w.last) && w.last > w.first).then_some(w)
 }
 
-/// A person from a log of a stationary scanner with people walking past: per beam the
-/// background is the median range over the log; the person is the foreground (≥ 0.5 m in
-/// front of the background, within 5 m) spanning 0.2–0.8 m, in the front ±60°. Returns the
-/// scan index and window (person ±3°).
-pub fn find_person(scans: &[Scan]) -> Option<(usize, Window)> {
-    let first = scans.first()?;
-    let n = first.ranges.len();
-    if scans.iter().any(|s| s.ranges.len() != n) {
-        return None;
-    }
-    let bg: Vec<f64> = (0..n)
-        .map(|i| {
-            let v: Vec<f64> = scans.iter().map(|s| Beams { s }.r(i).unwrap_or(RANGE_M)).collect();
-            super::metrics::median(&v)
-        })
-        .collect();
-    for (si, s) in scans.iter().enumerate() {
-        let b = Beams { s };
-        let fg = |i: usize| b.r(i).is_some_and(|r| r < 5.0 && r < bg[i] - 0.5);
-        let pad = (Beams::deg(3.0) / s.angle_increment).round() as usize;
-        let mut i = 0;
-        while i < n {
-            if !fg(i) {
-                i += 1;
+/// A person from a scan with hand-labelled leg positions (the leg_tracker bags'
+/// `/leg_cluster_positions`, in the laser frame): two labelled legs 0.1–0.8 m apart, their
+/// midpoint 1–5 m away in the front ±60°, each leg seen by at least 3 beams (a return within
+/// 0.15 m of it: not occluded). Window: the beams on either leg and between them, ±3°.
+pub fn person_from_legs(s: &Scan, legs: &[[f64; 3]]) -> Option<Window> {
+    let b = Beams { s };
+    let on = |l: &[f64; 3]| -> Vec<usize> { (0..b.n()).filter(|&i| b.p(i).is_some_and(|p| (p.0 - l[0]).hypot(p.1 - l[1]) < 0.15)).collect() };
+    let pad = (Beams::deg(3.0) / s.angle_increment).round() as usize;
+    for (x, l1) in legs.iter().enumerate() {
+        for l2 in &legs[x + 1..] {
+            let (mx, my) = (0.5 * (l1[0] + l2[0]), 0.5 * (l1[1] + l2[1]));
+            let apart = (l1[0] - l2[0]).hypot(l1[1] - l2[1]);
+            if !(0.1..0.8).contains(&apart) || !(1.0..5.0).contains(&mx.hypot(my)) || my.atan2(mx).abs() >= Beams::deg(60.0) {
                 continue;
             }
-            // Legs: foreground runs with gaps of at most 4 beams between them.
-            let mut j = i;
-            let mut k = i + 1;
-            while k < n && k <= j + 5 {
-                if fg(k) {
-                    j = k;
+            let (b1, b2) = (on(l1), on(l2));
+            if b1.len() < 3 || b2.len() < 3 {
+                continue;
+            }
+            let (i, j) = (*b1.iter().chain(&b2).min()?, *b1.iter().chain(&b2).max()?);
+            if i >= pad && j + pad < b.n() {
+                let w = Window { first: i - pad, last: j + pad };
+                if b.bearing(w.first).abs() <= FRAC_PI_2 && b.bearing(w.last).abs() <= FRAC_PI_2 {
+                    return Some(w);
                 }
-                k += 1;
             }
-            let (pi, pj) = (b.p(i).unwrap(), b.p(j).unwrap());
-            let w = (pi.0 - pj.0).hypot(pi.1 - pj.1);
-            let mid = 0.5 * (b.bearing(i) + b.bearing(j));
-            if (0.2..0.8).contains(&w) && mid.abs() < Beams::deg(60.0) && i >= pad && j + pad < n {
-                return Some((si, Window { first: i - pad, last: j + pad }));
-            }
-            i = j + 1;
         }
     }
     None
@@ -391,19 +381,35 @@ mod tests {
         });
         let d = doorways(&Beams { s: &door });
         assert_eq!(d.len(), 1, "{d:?}");
+        assert!(find("two_doors", &door).is_none());
+        // The same wall with two 1 m doorways 0.8 m apart (y in ±[0.4, 1.4]).
+        let two = scan(|a| {
+            let y = (3.0 * a.tan()).abs();
+            if a.cos() > 0.05 && y < 3.0 && !(0.4..1.4).contains(&y) { (3.0 / a.cos()) as f32 } else { 30.0 }
+        });
+        assert_eq!(doorways(&Beams { s: &two }).len(), 2);
+        let w = find("two_doors", &two).expect("two doors");
+        let at = |deg: f64| (deg + 90.0) as usize;
+        assert!(w.first <= at(-25.0) && w.last >= at(25.0), "{w:?}");
         // A pillar: a 0.3 m object 2 m ahead in front of a far wall.
         let pillar = scan(|a| if (2.0 * a.tan()).abs() < 0.15 { 2.0 } else { 8.0 });
         assert!(find("small_object", &pillar).is_some());
     }
 
     #[test]
-    fn a_person_is_the_foreground() {
-        let bg = |a: f64| if a.abs() < 1.0 { 6.0 } else { 3.0 };
-        let mut scans: Vec<Scan> = (0..9).map(|_| scan(|a| bg(a) as f32)).collect();
-        // A 0.4 m wide person 2 m ahead in scan 5.
-        scans[5] = scan(|a| if (2.0 * a.tan()).abs() < 0.2 { 2.0 } else { bg(a) as f32 });
-        let (i, w) = find_person(&scans).expect("found");
-        assert_eq!(i, 5);
-        assert!(w.first < 90 && w.last > 90);
+    fn a_person_is_two_labelled_legs_in_view() {
+        // Two 0.12 m legs 2 m ahead, 0.3 m apart, in front of a wall at 6 m.
+        let leg = |a: f64, y0: f64| ((2.0 * a.tan()) - y0).abs() < 0.06;
+        let s = scan(|a| if leg(a, -0.15) || leg(a, 0.15) { 2.0 } else { (6.0 / a.cos().max(0.1)).min(20.0) as f32 });
+        let legs = [[2.0, -0.15, 0.0], [2.0, 0.15, 0.0]];
+        let w = person_from_legs(&s, &legs).expect("found");
+        // Legs span about ±6° (beams 84..=96), plus 3° either side.
+        assert!(w.first <= 82 && w.first >= 78 && w.last >= 98 && w.last <= 102, "{w:?}");
+        // A label whose legs the scan does not see (occluded) is no person.
+        assert!(person_from_legs(&s, &[[4.0, -0.15, 0.0], [4.0, 0.15, 0.0]]).is_none());
+        // One leg alone, or legs 1.5 m apart, are not a person either.
+        assert!(person_from_legs(&s, &legs[..1]).is_none());
+        assert!(person_from_legs(&s, &[[2.0, -0.75, 0.0], [2.0, 0.75, 0.0]]).is_none());
     }
 }
+
