@@ -133,20 +133,22 @@ fn body(c: &mut Cursor, stamp_sec: i64, stamp_nsec: u32, frame_id: String) -> Re
 /// Decodes a ROS 1 serialized LaserScan.
 pub fn decode_ros1(buf: &[u8]) -> Result<LaserScanMsg, String> {
     let mut c = Cursor { buf, pos: 0, origin: 0, little: true, align: false };
+    let (sec, nsec, frame) = ros1_header(&mut c)?;
+    body(&mut c, sec, nsec, frame)
+}
+
+/// A ROS 1 `std_msgs/Header`: (stamp sec, nsec, frame_id); the seq is dropped.
+fn ros1_header(c: &mut Cursor) -> Result<(i64, u32, String), String> {
     let _seq = c.u32("header.seq")?;
     let sec = c.u32("header.stamp")?;
     let nsec = c.u32("header.stamp")?;
-    let frame = c.string("header.frame_id", false)?;
-    body(&mut c, sec as i64, nsec, frame)
+    Ok((sec as i64, nsec, c.string("header.frame_id", false)?))
 }
 
 /// Decodes a ROS 1 serialized PoseArray.
 pub fn decode_pose_array_ros1(buf: &[u8]) -> Result<PoseArrayMsg, String> {
     let mut c = Cursor { buf, pos: 0, origin: 0, little: true, align: false };
-    let _seq = c.u32("header.seq")?;
-    let sec = c.u32("header.stamp")?;
-    let nsec = c.u32("header.stamp")?;
-    let frame_id = c.string("header.frame_id", false)?;
+    let (stamp_sec, stamp_nsec, frame_id) = ros1_header(&mut c)?;
     let n = c.u32("poses")? as usize;
     // 56 bytes a pose: refuse a count the message cannot hold before allocating for it.
     if n.checked_mul(56).is_none_or(|b| b > buf.len()) {
@@ -157,7 +159,7 @@ pub fn decode_pose_array_ros1(buf: &[u8]) -> Result<PoseArrayMsg, String> {
         positions.push([c.f64("pose.position")?, c.f64("pose.position")?, c.f64("pose.position")?]);
         orientations.push([c.f64("pose.orientation")?, c.f64("pose.orientation")?, c.f64("pose.orientation")?, c.f64("pose.orientation")?]);
     }
-    Ok(PoseArrayMsg { stamp_sec: sec as i64, stamp_nsec: nsec, frame_id, positions, orientations })
+    Ok(PoseArrayMsg { stamp_sec, stamp_nsec, frame_id, positions, orientations })
 }
 
 /// Decodes a CDR (ROS 2) serialized LaserScan.
@@ -222,14 +224,20 @@ pub(crate) mod tests {
         }
     }
 
+    /// A ROS 1 `std_msgs/Header`.
+    fn ros1_header(seq: u32, sec: i64, nsec: u32, frame_id: &str) -> Vec<u8> {
+        let mut b = Vec::new();
+        b.extend(seq.to_le_bytes());
+        b.extend((sec as u32).to_le_bytes());
+        b.extend(nsec.to_le_bytes());
+        b.extend((frame_id.len() as u32).to_le_bytes());
+        b.extend(frame_id.as_bytes());
+        b
+    }
+
     /// ROS 1 serialization, for building test bags.
     pub fn encode_ros1(m: &LaserScanMsg) -> Vec<u8> {
-        let mut b = Vec::new();
-        b.extend(7u32.to_le_bytes());
-        b.extend((m.stamp_sec as u32).to_le_bytes());
-        b.extend(m.stamp_nsec.to_le_bytes());
-        b.extend((m.frame_id.len() as u32).to_le_bytes());
-        b.extend(m.frame_id.as_bytes());
+        let mut b = ros1_header(7, m.stamp_sec, m.stamp_nsec, &m.frame_id);
         for f in [m.angle_min, m.angle_max, m.angle_increment, m.time_increment, m.scan_time, m.range_min, m.range_max] {
             b.extend(f.to_le_bytes());
         }
@@ -286,14 +294,8 @@ pub(crate) mod tests {
         assert!(decode_cdr(&[0, 9, 0, 0, 1, 2, 3, 4]).unwrap_err().contains("not plain CDR"));
     }
 
-    /// ROS 1 serialization of a PoseArray, for building test bags.
-    pub fn encode_pose_array_ros1(m: &PoseArrayMsg) -> Vec<u8> {
-        let mut b = Vec::new();
-        b.extend(3u32.to_le_bytes());
-        b.extend((m.stamp_sec as u32).to_le_bytes());
-        b.extend(m.stamp_nsec.to_le_bytes());
-        b.extend((m.frame_id.len() as u32).to_le_bytes());
-        b.extend(m.frame_id.as_bytes());
+    fn encode_pose_array_ros1(m: &PoseArrayMsg) -> Vec<u8> {
+        let mut b = ros1_header(3, m.stamp_sec, m.stamp_nsec, &m.frame_id);
         b.extend((m.positions.len() as u32).to_le_bytes());
         for (p, o) in m.positions.iter().zip(&m.orientations) {
             for v in p.iter().chain(o) {
@@ -303,7 +305,7 @@ pub(crate) mod tests {
         b
     }
 
-    pub fn sample_poses() -> PoseArrayMsg {
+    fn sample_poses() -> PoseArrayMsg {
         PoseArrayMsg {
             stamp_sec: 1_400_000_000,
             stamp_nsec: 7,
