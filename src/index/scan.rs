@@ -5,7 +5,7 @@
 //! bound of the similarity of its rows to `q` (IBP through the MLP over the leaf's box).
 //! Phase 1 runs Algorithm 1 with k = `l2v.search_k` (or the k of the `l2v_topk` call that
 //! opened the scan): random leaves, then the leaves of the ε-graph neighbours of the best
-//! rows, skipping leaves whose bound is below the k-th score. Phase 2 returns rows best
+//! `l2v.expansion` rows, skipping leaves whose bound is below the k-th score. Phase 2 returns rows best
 //! first, scoring further leaves best bound first whenever one could still hold a better
 //! row. So rows come out in non-increasing similarity, ties by TID, for any LIMIT and any
 //! filter on top (the executor just keeps pulling).
@@ -16,8 +16,7 @@
 use super::page::*;
 use crate::model;
 use l2v_core::embedding::{Embedding, DIM};
-use l2v_core::paged::{split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
-use ndarray::ArrayView2;
+use l2v_core::paged::{box_bound_fn, split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
 use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
@@ -28,6 +27,7 @@ pub static MAX_EVALUATIONS: GucSetting<i32> = GucSetting::<i32>::new(0);
 pub static MAX_TIME_MS: GucSetting<i32> = GucSetting::<i32>::new(0);
 pub static SEARCH_K: GucSetting<i32> = GucSetting::<i32>::new(200);
 pub static SAMPLING_PERIOD: GucSetting<i32> = GucSetting::<i32>::new(200);
+pub static EXPANSION: GucSetting<i32> = GucSetting::<i32>::new(0);
 
 pub fn init_gucs() {
     GucRegistry::define_int_guc(
@@ -57,6 +57,16 @@ pub fn init_gucs() {
         &SEARCH_K,
         1,
         1_000_000,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
+    GucRegistry::define_int_guc(
+        c"l2v.expansion",
+        c"Size of Algorithm 1's set K in l2v index scans, whose members' graph neighbours are scored first (0 = 50 x k).",
+        c"Larger finds the true top k sooner in anytime mode; exact answers do not depend on it.",
+        &EXPANSION,
+        0,
+        i32::MAX,
         GucContext::Userset,
         GucFlags::default(),
     );
@@ -93,7 +103,9 @@ thread_local! { static LAST: Cell<Option<SearchStats>> = const { Cell::new(None)
 
 /// Counts of the last `l2v` index scan of this backend, as JSON; NULL when none ran yet.
 /// Leaves are scored by random sampling, by ε-graph expansion (Algorithm 1) or while rows
-/// are returned; pruned ones were skipped on a certified bound.
+/// are returned; pruned ones were skipped on a certified bound; rescored ones were scored
+/// again to return rows first set aside as below the k-th score; bounds are abandoned when
+/// they do not prune enough to pay for themselves.
 #[pg_extern(volatile, parallel_unsafe)]
 fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
     let s = LAST.with(|l| l.get())?;
@@ -107,6 +119,9 @@ fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
         "leaves_expanded": s.leaves_expanded,
         "leaves_emission": s.leaves_emission,
         "leaves_pruned": s.leaves_total - scored,
+        "leaves_rescored": s.leaves_rescored,
+        "bounds_computed": s.bounds_computed,
+        "bounds_abandoned": s.bounds_abandoned,
         "exact": !s.budget_stopped,
     })))
 }
@@ -225,6 +240,7 @@ pub unsafe extern "C-unwind" fn amrescan(
         let ms = MAX_TIME_MS.get();
         st.params = SearchParams {
             k: TOPK_HINT.with(|h| h.get()).unwrap_or(SEARCH_K.get().max(1) as usize),
+            expansion: EXPANSION.get().max(0) as usize,
             sample_period: SAMPLING_PERIOD.get().max(1) as usize,
             max_evaluations: (budget > 0).then_some(budget as u64),
             deadline: (ms > 0).then(|| Instant::now() + Duration::from_millis(ms as u64)),
@@ -278,16 +294,9 @@ impl State {
             let q = self.query.unwrap_or(Embedding([0.0; DIM]));
             let m = model::current();
             let m = m.borrow();
-            let bounds: Vec<f32> = if self.query.is_some() {
-                m.bundle.similarity.box_bounds(&q).upper_bounds(
-                    ArrayView2::from_shape((n, DIM), &lo).expect("n×DIM"),
-                    ArrayView2::from_shape((n, DIM), &hi).expect("n×DIM"),
-                )
-            } else {
-                vec![1.0; n]
-            };
+            let bound = if self.query.is_some() { box_bound_fn(&m.bundle.similarity, &q, lo, hi) } else { Box::new(|_| 1.0f32) as _ };
             let mut store = PgLeaves { index, blknos, leaf_at };
-            let mut search = PagedSearch::new(bounds, self.params.clone());
+            let mut search = PagedSearch::new(n, bound, self.params.clone());
             if self.query.is_some() {
                 search.run(&mut store, &m.bundle.similarity.prepare(&q));
             }

@@ -8,138 +8,189 @@
 //! * layers 2 and 3 propagate the intervals the same way (`W·c' ± |W|·r'`), ReLU after 2;
 //! * the sigmoid is monotone, so the bound of the logit gives the bound of the score.
 //!
-//! The bound is computed in f64 and widened by a worst-case estimate of the f32 rounding of
-//! the scorer (`PreparedQuery::score_block`), so it holds for the f32 scores the database
-//! compares, not only for exact arithmetic.
+//! The bound is computed in f32 and every layer's interval is widened by a worst-case
+//! estimate of the f32 rounding of both the scorer (`PreparedQuery::score_block`) and the
+//! bound itself, so it holds for the f32 scores the database compares, not only for exact
+//! arithmetic; the sigmoid is taken in f64 and rounded up.
 
 use crate::embedding::{Embedding, DIM};
 use crate::similarity::SimilarityMlp;
-use ndarray::{Array1, Array2, ArrayView2, Axis};
+use ndarray::ArrayView2;
 
 /// Relative slack per layer for f32 rounding: an f32 dot product of n terms is off by at
-/// most about n·2⁻²⁴ of the sum of the absolute terms; 4e-5 covers n up to ~600 inputs.
-const EPS_REL: f64 = 4e-5;
+/// most about n·2⁻²⁴ of the sum of the absolute terms (n ≤ 128 here: 7.6e-6). The scorer
+/// and this bound, both in f32, each make such an error; 4e-5 covers both (and the few
+/// roundings of the interval ends) with a factor 2.5 to spare.
+const EPS_REL: f32 = 4e-5;
 /// Absolute slack for the f32 sigmoid (exp and the division, each within a few ulps of 1).
 const EPS_SIGMOID: f64 = 1e-6;
 
-/// A query prepared for bounding boxes of rows.
+/// A query prepared for bounding boxes of rows: plain f32 loops over row-major weights
+/// (inner loops over output units, which vectorise), about the cost of scoring two rows.
 pub struct BoxBounds {
-    base: Array1<f64>,
-    base_mag: Array1<f64>,
-    w1: Array2<f64>,
-    w1a: Array2<f64>,
-    w1a_colsum: Array1<f64>,
-    w2: Array2<f64>,
-    w2a: Array2<f64>,
-    w2a_colsum: Array1<f64>,
-    b2: Array1<f64>,
-    w3: Array1<f64>,
-    w3a: Array1<f64>,
-    b3: f64,
-}
-
-fn f64s2(a: &Array2<f32>) -> Array2<f64> {
-    a.mapv(|x| x as f64)
+    h1: usize,
+    h2: usize,
+    /// `W1q·q + b1` and its magnitude `|W1q|·|q| + |b1|`.
+    base: Vec<f32>,
+    base_mag: Vec<f32>,
+    /// `[DIM][h1]`, its absolute values, and their column sums.
+    w1: Vec<f32>,
+    w1a: Vec<f32>,
+    w1a_colsum: Vec<f32>,
+    /// `[h1][h2]`, likewise.
+    w2: Vec<f32>,
+    w2a: Vec<f32>,
+    w2a_colsum: Vec<f32>,
+    b2: Vec<f32>,
+    w3: Vec<f32>,
+    b3: f32,
 }
 
 impl SimilarityMlp {
     /// Prepares `q` for [`BoxBounds::upper_bounds`].
     pub fn box_bounds(&self, q: &Embedding) -> BoxBounds {
-        let qv: Array1<f64> = q.0.iter().map(|&x| x as f64).collect();
-        let w1q = f64s2(&self.w1q_t);
-        let b1 = self.b1.mapv(|x| x as f64);
-        let base = qv.dot(&w1q) + &b1;
-        let base_mag = qv.mapv(f64::abs).dot(&w1q.mapv(f64::abs)) + b1.mapv(f64::abs);
-        let w1 = f64s2(&self.w1v_t);
-        let w1a = w1.mapv(f64::abs);
-        let w2 = f64s2(&self.w2_t);
-        let w2a = w2.mapv(f64::abs);
-        let w3 = self.w3.mapv(|x| x as f64);
+        let w = self.weights();
+        let (h1, h2) = (w.h1, w.h2);
+        let w1q = self.w1q_t.as_slice().expect("standard layout");
+        let mut base = w.b1.to_vec();
+        let mut base_mag: Vec<f32> = w.b1.iter().map(|b| b.abs()).collect();
+        for d in 0..DIM {
+            for u in 0..h1 {
+                base[u] += q.0[d] * w1q[d * h1 + u];
+                base_mag[u] += (q.0[d] * w1q[d * h1 + u]).abs();
+            }
+        }
+        let colsum = |a: &[f32], rows: usize, cols: usize| -> Vec<f32> {
+            let mut s = vec![0f32; cols];
+            for r in 0..rows {
+                for c in 0..cols {
+                    s[c] += a[r * cols + c];
+                }
+            }
+            s
+        };
+        let w1a: Vec<f32> = w.w1v_t.iter().map(|x| x.abs()).collect();
+        let w2a: Vec<f32> = w.w2_t.iter().map(|x| x.abs()).collect();
         BoxBounds {
+            h1,
+            h2,
             base,
             base_mag,
-            w1a_colsum: w1a.sum_axis(Axis(0)),
-            w1,
+            w1a_colsum: colsum(&w1a, DIM, h1),
+            w1: w.w1v_t.to_vec(),
             w1a,
-            w2a_colsum: w2a.sum_axis(Axis(0)),
-            w2,
+            w2a_colsum: colsum(&w2a, h1, h2),
+            w2: w.w2_t.to_vec(),
             w2a,
-            b2: self.b2.mapv(|x| x as f64),
-            w3a: w3.mapv(f64::abs),
-            w3,
-            b3: self.b3 as f64,
+            b2: w.b2.to_vec(),
+            w3: w.w3.to_vec(),
+            b3: w.b3,
         }
     }
 }
 
-/// Interval `[mid − rad − slack, mid + rad + slack]` through ReLU, in place: `mid` becomes
-/// the lower end, `rad` the upper end.
-fn relu_interval(mid: &mut Array2<f64>, rad: &mut Array2<f64>, slack: &Array2<f64>) {
-    ndarray::Zip::from(mid).and(rad).and(slack).for_each(|m, r, s| {
-        let lo = (*m - *r - *s).max(0.0);
-        let hi = (*m + *r + *s).max(0.0);
-        *m = lo;
-        *r = hi;
-    });
+/// Centre and radius of `[lo, hi]`, the radius rounded up so that `[c − r, c + r] ⊇ [lo, hi]`
+/// despite the rounding of `c`. A zero radius stays zero (then `lo = c = hi` exactly): a
+/// subnormal one would make every later multiply-add slow.
+fn centre_radius(lo: f32, hi: f32) -> (f32, f32) {
+    let c = 0.5 * (lo + hi);
+    let r = (hi - c).max(c - lo);
+    (c, if r > 0.0 { r.next_up() } else { 0.0 })
+}
+
+/// `Σ_in c_in·W[in][out]` and `Σ_in r_in·|W|[in][out]` for every output unit.
+#[inline(always)]
+fn affine_interval(c: &[f32], r: &[f32], w: &[f32], wa: &[f32], outs: usize, mid: &mut [f32], rad: &mut [f32]) {
+    for i in 0..c.len() {
+        let (ci, ri) = (c[i], r[i]);
+        let (wr, war) = (&w[i * outs..(i + 1) * outs], &wa[i * outs..(i + 1) * outs]);
+        for o in 0..outs {
+            mid[o] += ci * wr[o];
+            rad[o] += ri * war[o];
+        }
+    }
 }
 
 impl BoxBounds {
     /// Upper bounds of the f32 similarity of any row in each box (`lo[i] ≤ v ≤ hi[i]`,
     /// both `n × DIM`).
     pub fn upper_bounds(&self, lo: ArrayView2<f32>, hi: ArrayView2<f32>) -> Vec<f32> {
-        let n = lo.nrows();
-        assert_eq!(lo.dim(), (n, DIM));
-        assert_eq!(hi.dim(), (n, DIM));
-        if n == 0 {
-            return Vec::new();
+        assert_eq!(lo.dim(), (lo.nrows(), DIM));
+        assert_eq!(hi.dim(), lo.dim());
+        // The same arithmetic in every case (no fused multiply-adds are formed), only wider
+        // vectors where the machine has them.
+        #[cfg(target_arch = "x86_64")]
+        {
+            if crate::similarity::has_avx512() {
+                // SAFETY: the features were just detected.
+                return unsafe { self.upper_bounds_avx512(lo, hi) };
+            }
+            if crate::similarity::has_avx2() {
+                // SAFETY: the features were just detected.
+                return unsafe { self.upper_bounds_avx2(lo, hi) };
+            }
         }
-        let lo = lo.mapv(|x| x as f64);
-        let hi = hi.mapv(|x| x as f64);
-        let c = (&lo + &hi) * 0.5;
-        let r = (&hi - &lo) * 0.5;
-        let maxabs: Array1<f64> = ndarray::Zip::from(lo.rows()).and(hi.rows()).map_collect(|l, h| {
-            l.iter().chain(h.iter()).fold(0.0f64, |m, &x| m.max(x.abs()))
-        });
+        self.upper_bounds_with(lo, hi)
+    }
 
-        // Layer 1: exact interval per neuron, plus rounding slack.
-        let mut mid = c.dot(&self.w1) + &self.base.view().insert_axis(Axis(0));
-        let mut rad = r.dot(&self.w1a);
-        let slack = (maxabs.view().insert_axis(Axis(1)).dot(&self.w1a_colsum.view().insert_axis(Axis(0)))
-            + &self.base_mag.view().insert_axis(Axis(0)))
-            * EPS_REL;
-        relu_interval(&mut mid, &mut rad, &slack);
-        let (l1, u1) = (mid, rad);
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn upper_bounds_avx512(&self, lo: ArrayView2<f32>, hi: ArrayView2<f32>) -> Vec<f32> {
+        self.upper_bounds_with(lo, hi)
+    }
 
-        // Layer 2.
-        let c2 = (&l1 + &u1) * 0.5;
-        let r2 = (&u1 - &l1) * 0.5;
-        let umax: Array1<f64> = u1.rows().into_iter().map(|row| row.fold(0.0f64, |m, &x| m.max(x))).collect();
-        let mut mid = c2.dot(&self.w2) + &self.b2.view().insert_axis(Axis(0));
-        let mut rad = r2.dot(&self.w2a);
-        let slack = (umax.view().insert_axis(Axis(1)).dot(&self.w2a_colsum.view().insert_axis(Axis(0)))
-            + &self.b2.mapv(f64::abs).view().insert_axis(Axis(0)))
-            * EPS_REL;
-        relu_interval(&mut mid, &mut rad, &slack);
-        let (l2, u2) = (mid, rad);
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn upper_bounds_avx2(&self, lo: ArrayView2<f32>, hi: ArrayView2<f32>) -> Vec<f32> {
+        self.upper_bounds_with(lo, hi)
+    }
 
-        // Layer 3 (one output): upper end of the logit, then the monotone sigmoid.
-        let c3 = (&l2 + &u2) * 0.5;
-        let r3 = (&u2 - &l2) * 0.5;
-        let z = c3.dot(&self.w3) + r3.dot(&self.w3a) + self.b3;
-        let mag = u2.dot(&self.w3a) + self.b3.abs();
-        z.iter()
-            .zip(mag.iter())
-            .map(|(&z, &m)| {
-                let z = z + EPS_REL * m;
-                let s = (1.0 / (1.0 + (-z).exp()) + EPS_SIGMOID).min(1.0);
-                let f = s as f32;
-                if (f as f64) < s {
-                    f.next_up()
-                } else {
-                    f
-                }
-            })
-            .collect()
+    #[inline(always)]
+    fn upper_bounds_with(&self, lo: ArrayView2<f32>, hi: ArrayView2<f32>) -> Vec<f32> {
+        let n = lo.nrows();
+        let (h1, h2) = (self.h1, self.h2);
+        let (mut c1, mut r1) = ([0f32; DIM], [0f32; DIM]);
+        let (mut mid1, mut rad1) = (vec![0f32; h1], vec![0f32; h1]);
+        let (mut c2, mut r2) = (vec![0f32; h1], vec![0f32; h1]);
+        let (mut mid2, mut rad2) = (vec![0f32; h2], vec![0f32; h2]);
+        let mut out = Vec::with_capacity(n);
+        for b in 0..n {
+            let (l, h) = (lo.row(b), hi.row(b));
+            let mut maxabs = 0f32;
+            for d in 0..DIM {
+                (c1[d], r1[d]) = centre_radius(l[d], h[d]);
+                maxabs = maxabs.max(l[d].abs()).max(h[d].abs());
+            }
+            // Layer 1: exact interval per unit, plus rounding slack, through ReLU.
+            mid1.copy_from_slice(&self.base);
+            rad1.iter_mut().for_each(|x| *x = 0.0);
+            affine_interval(&c1, &r1, &self.w1, &self.w1a, h1, &mut mid1, &mut rad1);
+            let mut umax = 0f32;
+            for u in 0..h1 {
+                let s = EPS_REL * (maxabs * self.w1a_colsum[u] + self.base_mag[u]);
+                let (a, z) = ((mid1[u] - rad1[u] - s).max(0.0), (mid1[u] + rad1[u] + s).max(0.0));
+                (c2[u], r2[u]) = centre_radius(a, z);
+                umax = umax.max(z);
+            }
+            // Layer 2.
+            mid2.copy_from_slice(&self.b2);
+            rad2.iter_mut().for_each(|x| *x = 0.0);
+            affine_interval(&c2, &r2, &self.w2, &self.w2a, h2, &mut mid2, &mut rad2);
+            // Layer 3 (one output): the upper end of the logit, then the monotone sigmoid.
+            let (mut z, mut mag) = (self.b3, self.b3.abs());
+            for j in 0..h2 {
+                let s = EPS_REL * (umax * self.w2a_colsum[j] + self.b2[j].abs());
+                let (a, u) = ((mid2[j] - rad2[j] - s).max(0.0), (mid2[j] + rad2[j] + s).max(0.0));
+                let w = self.w3[j];
+                z += if w >= 0.0 { w * u } else { w * a };
+                mag += w.abs() * u;
+            }
+            let z = (z + EPS_REL * mag) as f64;
+            let s = (1.0 / (1.0 + (-z).exp()) + EPS_SIGMOID).min(1.0);
+            let f = s as f32;
+            out.push(if (f as f64) < s { f.next_up() } else { f });
+        }
+        out
     }
 
     pub fn upper_bound(&self, lo: &Embedding, hi: &Embedding) -> f32 {

@@ -10,13 +10,17 @@
 //!
 //! [`PagedSearch`] has two phases:
 //!
-//! 1. **Algorithm 1** ([`PagedSearch::run`]), with `k` the size of the best set K:
-//!    sample random unscored leaves until `t` rows were scored (lines 5–9), then expand:
-//!    take the best row of K with an unvisited neighbour, score that neighbour's leaf, and
-//!    repeat while rows keep entering K (lines 12–20); then sample again (line 21). A leaf
-//!    whose certified bound is below the k-th score so far is never scored (it cannot hold
-//!    a row of the top k); the phase ends when every leaf is scored or pruned — or early, in
-//!    anytime mode, when `max_evaluations` or the deadline is reached.
+//! 1. **Algorithm 1** ([`PagedSearch::run`]): sample random unscored leaves until `t` rows
+//!    were scored (lines 5–9), then expand: take the best row of the set K with an
+//!    unvisited neighbour, score that neighbour's leaf, and repeat while rows keep entering
+//!    K (lines 12–20); then sample again (line 21). A leaf whose certified bound is below
+//!    the k-th score so far is never scored (it cannot hold a row of the top k); the phase
+//!    ends when every leaf is scored or pruned — or early, in anytime mode, when
+//!    `max_evaluations` or the deadline is reached. K holds the best `expansion` rows, by
+//!    default [`EXPANSION_FACTOR`]·k rather than the paper's k: with K = k expansion stops
+//!    as soon as K is good, which at leaf granularity leaves true top-k rows unvisited
+//!    (measured on 100K real embeddings, top-200, 10 % of the rows scored: recall 0.78 with
+//!    K = k, 0.94 with 5k, 0.97 with 50k; `examples/paged_recall.rs`).
 //! 2. **Ordered emission** ([`PagedSearch::next`]): scored rows leave best first; before a row
 //!    leaves, unscored leaves are scored best bound first while their bound is ≥ that row's
 //!    similarity. So rows come out in exact non-increasing similarity (ties: smaller key
@@ -34,6 +38,33 @@ use crate::topk::TopK;
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 use std::time::Instant;
+
+/// A leaf's bound costs about a fifth of scoring its rows (measured: 4 µs against 22 µs for
+/// 47 rows), so bounds pay only while they prune more than that share of the leaves they
+/// are computed for. After `GIVE_UP_AFTER` of the leaves were checked with a lower share
+/// pruned, phase 1 stops bounding and scores the rest: still exact, and about as fast as
+/// scoring everything on a model whose bounds are loose.
+const GIVE_UP_SHARE: f64 = 0.2;
+const GIVE_UP_AFTER: f64 = 0.05;
+const GIVE_UP_MIN_LEAVES: u64 = 128;
+
+/// Bound not computed yet.
+const UNKNOWN: f32 = f32::NAN;
+
+/// The certified bound of a leaf (see [`crate::box_bounds`]), computed on demand.
+pub type BoundFn = Box<dyn FnMut(usize) -> f32>;
+
+/// Bounds of leaves from their boxes (`lo`, `hi`: `DIM` values per leaf) for query `q`.
+pub fn box_bound_fn(mlp: &crate::similarity::SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f32>) -> BoundFn {
+    let bb = mlp.box_bounds(q);
+    Box::new(move |i| {
+        let (l, h) = (&lo[i * DIM..(i + 1) * DIM], &hi[i * DIM..(i + 1) * DIM]);
+        bb.upper_bounds(ndarray::ArrayView2::from_shape((1, DIM), l).expect("DIM"), ndarray::ArrayView2::from_shape((1, DIM), h).expect("DIM"))[0]
+    })
+}
+
+/// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
+pub const EXPANSION_FACTOR: usize = 50;
 
 /// Neighbours kept per row (the ε-graph's degree cap in the index).
 pub const MAX_DEGREE: usize = 8;
@@ -147,9 +178,11 @@ pub trait LeafStore {
 
 #[derive(Clone, Debug)]
 pub struct SearchParams {
-    /// k of Algorithm 1: the size of the best set whose neighbours are expanded, and the
-    /// rank whose score prunes leaves.
+    /// The rank whose score prunes leaves (the query's k).
     pub k: usize,
+    /// Size of Algorithm 1's set K, whose members' neighbours are expanded; 0 means
+    /// [`EXPANSION_FACTOR`]·k. Never below k.
+    pub expansion: usize,
     /// t: rows sampled per sampling period.
     pub sample_period: usize,
     /// Anytime mode: stop phase 1 and further scoring once this many rows were scored.
@@ -161,7 +194,7 @@ pub struct SearchParams {
 
 impl Default for SearchParams {
     fn default() -> Self {
-        SearchParams { k: 100, sample_period: 200, max_evaluations: None, deadline: None, seed: 0x5eed }
+        SearchParams { k: 100, expansion: 0, sample_period: 200, max_evaluations: None, deadline: None, seed: 0x5eed }
     }
 }
 
@@ -175,6 +208,11 @@ pub struct SearchStats {
     pub leaves_emission: u64,
     /// Leaves phase 1 skipped because their bound was below the k-th score.
     pub leaves_pruned: u64,
+    /// Deferred leaves scored again because emission went below their cut.
+    pub leaves_rescored: u64,
+    /// Leaf bounds computed, and whether phase 1 stopped computing them as not paying.
+    pub bounds_computed: u64,
+    pub bounds_abandoned: bool,
     pub rows_returned: u64,
     /// Whether a budget stopped the search (the order may then be approximate).
     pub budget_stopped: bool,
@@ -185,6 +223,10 @@ enum Leaf {
     Unscored,
     Pruned,
     Scored,
+    /// Scored, but its rows below the k-th score at the time were not kept (see
+    /// `score_leaf`); `bounds` then holds the best of those rows, `cut` the score they fell
+    /// below.
+    Deferred,
 }
 
 /// A scored row waiting to be returned: best first, ties by the smaller key.
@@ -235,14 +277,21 @@ impl Ord for Frontier {
 
 /// One query's search over a set of leaves (see the module notes).
 pub struct PagedSearch {
+    /// Per leaf: its certified bound once computed ([`UNKNOWN`] before), or for a deferred
+    /// leaf the best of its unreturned rows.
     bounds: Vec<f32>,
+    bound_fn: BoundFn,
+    bounding: bool,
     state: Vec<Leaf>,
     params: SearchParams,
+    /// The best k rows (pruning) and the best `expansion` rows (K of Algorithm 1).
     kset: TopK,
+    expand_set: TopK,
     frontier: BinaryHeap<Frontier>,
     waiting: BinaryHeap<Row>,
     /// Unscored leaves best bound first, built when emission starts.
     by_bound: Vec<u32>,
+    cut: Vec<f32>,
     cursor: usize,
     emitting: bool,
     stats: SearchStats,
@@ -251,17 +300,24 @@ pub struct PagedSearch {
 }
 
 impl PagedSearch {
-    /// `bounds[i]`: a certified upper bound of the similarity of every row of leaf `i`.
-    pub fn new(bounds: Vec<f32>, params: SearchParams) -> Self {
-        let n = bounds.len();
+    /// `n` leaves; `bound(i)`: a certified upper bound of the similarity of every row of leaf
+    /// `i` to the query.
+    pub fn new(n: usize, bound: BoundFn, params: SearchParams) -> Self {
+        let bounds = vec![UNKNOWN; n];
+        let k = params.k.max(1);
+        let e = if params.expansion == 0 { k.saturating_mul(EXPANSION_FACTOR) } else { params.expansion.max(k) };
         PagedSearch {
             state: vec![Leaf::Unscored; n],
-            kset: TopK::new(params.k.max(1)),
+            kset: TopK::new(k),
+            expand_set: TopK::new(e),
             params,
             bounds,
+            bound_fn: bound,
+            bounding: true,
             frontier: BinaryHeap::new(),
             waiting: BinaryHeap::new(),
             by_bound: Vec::new(),
+            cut: Vec::new(),
             cursor: 0,
             emitting: false,
             stats: SearchStats { leaves_total: n as u64, ..Default::default() },
@@ -283,26 +339,82 @@ impl PagedSearch {
         over
     }
 
-    /// Whether leaf `i` cannot hold a row of the top k (its bound is below the k-th score).
-    fn prunable(&self, i: usize) -> bool {
-        self.kset.threshold().is_some_and(|t| self.bounds[i] < t)
+    /// Leaf `i`'s bound, computed now if need be.
+    fn bound(&mut self, i: usize) -> f32 {
+        if self.bounds[i].is_nan() {
+            self.bounds[i] = (self.bound_fn)(i);
+            self.stats.bounds_computed += 1;
+        }
+        self.bounds[i]
     }
 
+    /// Whether leaf `i` cannot hold a row of the top k (its bound is below the k-th score);
+    /// also decides when bounding stops paying (see [`GIVE_UP_SHARE`]).
+    fn prunable(&mut self, i: usize) -> bool {
+        let Some(t) = self.kset.threshold() else { return false };
+        if !self.bounding {
+            return false;
+        }
+        let prune = self.bound(i) < t;
+        let checked = self.stats.bounds_computed;
+        if checked >= GIVE_UP_MIN_LEAVES.max((self.bounds.len() as f64 * GIVE_UP_AFTER) as u64)
+            && ((self.stats.leaves_pruned + prune as u64) as f64) < GIVE_UP_SHARE * checked as f64
+        {
+            self.bounding = false;
+            self.stats.bounds_abandoned = true;
+        }
+        prune
+    }
+
+    /// Scores leaf `i`. In phase 1 rows below the k-th score so far cannot be among the first
+    /// k returned, so they are not kept (a heap of every row would cost more than scoring
+    /// them): the leaf becomes `Deferred` with the best of them as its bound, and is scored
+    /// again if emission ever needs rows that low.
     fn score_leaf(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, i: usize) {
+        let rescore = self.state[i] == Leaf::Deferred;
+        let below = if rescore { Some(self.cut[i]) } else { None };
         self.state[i] = Leaf::Scored;
         self.rows.clear();
         store.read_leaf(i, &mut self.rows);
         let n = self.rows.embeddings.len();
         self.scores.resize(n, 0.0);
         pq.score_block(&self.rows.embeddings, &mut self.scores);
+        self.stats.rows_scored += n as u64;
+        if let Some(cut) = below {
+            // The rows kept the first time are out already or waiting.
+            for r in 0..n {
+                if self.scores[r] < cut {
+                    self.waiting.push(Row { sim: self.scores[r], key: self.rows.keys[r] });
+                }
+            }
+            self.stats.leaves_rescored += 1;
+            return;
+        }
+        let keep_from = if self.emitting { None } else { self.kset.threshold() };
+        let mut deferred_best = f32::NEG_INFINITY;
         for r in 0..n {
             let row = Row { sim: self.scores[r], key: self.rows.keys[r] };
-            self.waiting.push(row);
-            if !self.emitting && self.kset.offer(row.key, row.sim) && self.rows.neighbours[r][0] != NO_REF {
+            if keep_from.is_some_and(|t| row.sim < t) {
+                deferred_best = deferred_best.max(row.sim);
+            } else {
+                self.waiting.push(row);
+            }
+            if self.emitting {
+                continue;
+            }
+            self.kset.offer(row.key, row.sim);
+            if self.expand_set.offer(row.key, row.sim) && self.rows.neighbours[r][0] != NO_REF {
                 self.frontier.push(Frontier { row, neighbours: self.rows.neighbours[r], cursor: 0 });
             }
         }
-        self.stats.rows_scored += n as u64;
+        if let Some(t) = keep_from.filter(|_| deferred_best > f32::NEG_INFINITY) {
+            if self.cut.is_empty() {
+                self.cut = vec![0.0; self.bounds.len()];
+            }
+            self.state[i] = Leaf::Deferred;
+            self.bounds[i] = deferred_best;
+            self.cut[i] = t;
+        }
     }
 
     /// Lines 12–13: the unscored leaf of the nearest unvisited neighbour of the best member
@@ -310,7 +422,7 @@ impl PagedSearch {
     fn next_expansion(&mut self, store: &dyn LeafStore) -> Option<usize> {
         loop {
             let mut top = self.frontier.peek_mut()?;
-            if !self.kset.holds(top.row.key, top.row.sim) {
+            if !self.expand_set.holds(top.row.key, top.row.sim) {
                 std::collections::binary_heap::PeekMut::pop(top);
                 continue;
             }
@@ -404,6 +516,9 @@ impl PagedSearch {
             self.emitting = true;
             self.frontier.clear();
             let mut v: Vec<u32> = (0..self.bounds.len() as u32).filter(|&i| self.state[i as usize] != Leaf::Scored).collect();
+            for &i in &v {
+                self.bound(i as usize);
+            }
             v.sort_by(|&a, &b| self.bounds[b as usize].total_cmp(&self.bounds[a as usize]).then(a.cmp(&b)));
             self.by_bound = v;
         }
@@ -414,6 +529,7 @@ impl PagedSearch {
                 continue;
             }
             if let Some(best) = self.waiting.peek().map(|r| r.sim) {
+                // (A deferred leaf's bound is its best unreturned row.)
                 if self.bounds[leaf] < best {
                     break;
                 }
@@ -423,8 +539,10 @@ impl PagedSearch {
                 }
             }
             self.cursor += 1;
+            if self.state[leaf] != Leaf::Deferred {
+                self.stats.leaves_emission += 1;
+            }
             self.score_leaf(store, pq, leaf);
-            self.stats.leaves_emission += 1;
         }
         let r = self.waiting.pop()?;
         self.stats.rows_returned += 1;
@@ -478,7 +596,6 @@ impl LeafStore for MemoryLeaves {
 mod tests {
     use super::*;
     use crate::evaluator::{brute_force, synthetic};
-    use ndarray::ArrayView2;
 
     fn setup(n: usize, leaf: usize) -> (crate::similarity::SimilarityMlp, Vec<i64>, Vec<Embedding>, MemoryLeaves, Vec<(Embedding, Embedding)>) {
         let mlp = synthetic::random_mlp(3, 64, 32);
@@ -488,11 +605,10 @@ mod tests {
         (mlp, ids, rows, store, boxes)
     }
 
-    fn bounds_of(mlp: &crate::similarity::SimilarityMlp, q: &Embedding, boxes: &[(Embedding, Embedding)]) -> Vec<f32> {
+    fn search(mlp: &crate::similarity::SimilarityMlp, q: &Embedding, boxes: &[(Embedding, Embedding)], p: SearchParams) -> PagedSearch {
         let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
         let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
-        let n = boxes.len();
-        mlp.box_bounds(q).upper_bounds(ArrayView2::from_shape((n, DIM), &lo).unwrap(), ArrayView2::from_shape((n, DIM), &hi).unwrap())
+        PagedSearch::new(boxes.len(), box_bound_fn(mlp, q, lo, hi), p)
     }
 
     #[test]
@@ -509,7 +625,7 @@ mod tests {
             let q = Embedding(std::array::from_fn(|d| rows[qi].0[d] + 0.01 * d as f32));
             let pq = mlp.prepare(&q);
             let want = brute_force(&pq, &ids, &rows, rows.len());
-            let mut s = PagedSearch::new(bounds_of(&mlp, &q, &boxes), SearchParams { k, sample_period: 100, ..Default::default() });
+            let mut s = search(&mlp, &q, &boxes, SearchParams { k, sample_period: 100, ..Default::default() });
             s.run(&mut store, &pq);
             // Pull past k: the order stays exact (later rows come by best-first search).
             let pull = (k + 300).min(rows.len());
@@ -526,7 +642,7 @@ mod tests {
         let (mlp, _ids, rows, mut store, boxes) = setup(500, 20);
         let q = rows[17];
         let pq = mlp.prepare(&q);
-        let mut s = PagedSearch::new(bounds_of(&mlp, &q, &boxes), SearchParams { k: 10, ..Default::default() });
+        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 10, ..Default::default() });
         s.run(&mut store, &pq);
         let mut got = Vec::new();
         while let Some((key, _)) = s.next(&mut store, &pq) {
@@ -535,7 +651,10 @@ mod tests {
         got.sort();
         got.dedup();
         assert_eq!(got.len(), rows.len());
-        assert_eq!(s.stats().rows_scored, rows.len() as u64);
+        // Deferred leaves were scored again to return their low rows.
+        let st = s.stats();
+        assert!(st.leaves_rescored > 0, "{st:?}");
+        assert!(st.rows_scored >= rows.len() as u64);
     }
 
     #[test]
@@ -543,7 +662,7 @@ mod tests {
         let (mlp, _ids, rows, mut store, boxes) = setup(2000, 40);
         let q = rows[3];
         let pq = mlp.prepare(&q);
-        let mut s = PagedSearch::new(bounds_of(&mlp, &q, &boxes), SearchParams { k: 10, max_evaluations: Some(400), ..Default::default() });
+        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 10, max_evaluations: Some(400), ..Default::default() });
         s.run(&mut store, &pq);
         assert!(s.stats().budget_stopped);
         assert!(s.stats().rows_scored < 500, "scored {}", s.stats().rows_scored);
@@ -564,12 +683,29 @@ mod tests {
         let q = rows[1234];
         let pq = mlp.prepare(&q);
         let want = brute_force(&pq, &ids, &rows, 50);
-        let mut s = PagedSearch::new(bounds_of(&mlp, &q, &boxes), SearchParams { k: 50, ..Default::default() });
+        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 50, ..Default::default() });
         s.run(&mut store, &pq);
         let st = s.stats();
         assert!(st.leaves_expanded > 0, "{st:?}");
         assert!(st.leaves_pruned > 0, "{st:?}");
+        assert!(!st.bounds_abandoned, "{st:?}");
         for w in &want {
+            assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
+        }
+    }
+
+    #[test]
+    fn loose_bounds_are_abandoned_and_the_answer_stays_exact() {
+        // Bounds that never prune: bounding stops early, every leaf is scored.
+        let (mlp, ids, rows, mut store, _boxes) = setup(12000, 40);
+        let q = rows[99];
+        let pq = mlp.prepare(&q);
+        let mut s = PagedSearch::new(store.leaves.len(), Box::new(|_| 1.0), SearchParams { k: 20, ..Default::default() });
+        s.run(&mut store, &pq);
+        let st = s.stats();
+        assert!(st.bounds_abandoned, "{st:?}");
+        assert!(st.bounds_computed < store.leaves.len() as u64 / 2, "{st:?}");
+        for w in brute_force(&pq, &ids, &rows, 20) {
             assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
         }
     }

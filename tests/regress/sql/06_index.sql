@@ -93,7 +93,7 @@ SELECT * FROM index_ok('iscans_l2v');
 DELETE FROM iscans WHERE id % 7 = 0 OR id BETWEEN 300 AND 340;
 VACUUM iscans;
 SELECT count(*) AS index_rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 100000) s;
-SELECT (l2v_last_scan_stats()->>'rows_scored')::int = (SELECT count(*) FROM iscans WHERE embedding IS NOT NULL) AS dead_rows_gone;
+SELECT (l2v_last_scan_stats()->>'rows_returned')::int = (SELECT count(*) FROM iscans WHERE embedding IS NOT NULL) AS dead_rows_gone;
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact_after_vacuum FROM iqueries, ks;
 SELECT * FROM index_ok('iscans_l2v');
 -- new rows reuse the freed heap space; still exact
