@@ -72,3 +72,55 @@ psql_at() {
     shift 3
     "$PG_BIN/psql" -X -q -v ON_ERROR_STOP=1 -h "$dir" -p "$port" -U postgres -d "$db" "$@"
 }
+
+# --- helpers for the reliability tests (tests/replication, tests/crash, tests/load) ---
+
+# SQL defining rnd_emb(seed): a deterministic synthetic embedding per seed, for tests that
+# need many rows without the encoder (feed it to psql).
+sql_rnd_emb() {
+    cat <<'SQL'
+CREATE FUNCTION rnd_emb(seed bigint) RETURNS l2v_embedding LANGUAGE sql IMMUTABLE PARALLEL SAFE AS $$
+  SELECT array_agg((sin(seed * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding FROM generate_series(1, 32) d $$;
+SQL
+}
+
+# load_carmen_scans DIR PORT DB TABLE LOG [MAX]: TABLE(id bigint, ranges real[], angle_min,
+# angle_increment, range_max) from the FLASER lines of $L2V_DATA_DIR/carmen-corrected/LOG
+# (180 beams from -90°, 1° apart; readings from 40 m up are "no return"). Returns 1, creating
+# nothing, when the data is absent, so callers can fall back to rnd_emb.
+load_carmen_scans() {
+    local dir="$1" port="$2" db="$3" table="$4" f="$L2V_DATA_DIR/carmen-corrected/$5" max="${6:-100000}"
+    [ -r "$f" ] || return 1
+    psql_at "$dir" "$port" "$db" -c "CREATE TABLE $table (id bigserial, ranges real[], angle_min real DEFAULT -pi() / 2,
+        angle_increment real DEFAULT pi() / 180, range_max real DEFAULT 40)"
+    zcat "$f" | awk -v max="$max" '$1 == "FLASER" && $2 == 180 && n < max { n++; s = "{" $3; for (i = 4; i <= 182; i++) s = s "," $i; print s "}" }' \
+        | psql_at "$dir" "$port" "$db" -c "\\copy $table (ranges) FROM STDIN"
+}
+
+# crash_postmaster DATADIR: kill -9 the postmaster and its children (no shutdown checkpoint),
+# and wait until they are gone.
+crash_postmaster() {
+    local pm children c
+    pm=$(head -1 "$1/postmaster.pid")
+    children=$(pgrep -P "$pm" || true)
+    kill -9 "$pm"
+    for c in $children; do kill -9 "$c" 2>/dev/null || true; done
+    for c in $pm $children; do while kill -0 "$c" 2>/dev/null; do sleep 0.2; done; done
+}
+
+# restart_after_crash DATADIR: start the cluster again (crash recovery replays the WAL).
+restart_after_crash() {
+    if ! as_postgres "$PG_BIN/pg_ctl" -D "$1" -l "$1/server.log" -w -t 120 start >/dev/null; then
+        tail -20 "$1/server.log"; return 1
+    fi
+}
+
+# sql_index_check INDEX: SQL (for psql, uses \gexec) printing "l2v_index_check INDEX: ok"
+# when l2v_index_check(regclass) exists and accepts the index; prints nothing when the
+# function does not exist yet (it errors on a damaged index, which fails the caller).
+sql_index_check() {
+    cat <<SQL
+SELECT format('SELECT %L || (l2v_index_check(%L) IS NOT NULL)::text', 'l2v_index_check $1: ', '$1')
+ WHERE to_regprocedure('l2v_index_check(regclass)') IS NOT NULL \\gexec
+SQL
+}

@@ -29,6 +29,9 @@ bash tests/crash/index_crash.sh
 log "dump/restore: pg_dump + pg_restore give identical answers"
 bash tests/dump/dump_restore.sh
 
+log "replication: a streaming standby answers like the primary"
+bash tests/replication/standby.sh
+
 log "training tests (pytest)"
 python3 -m pytest -q training/tests tests/integration
 

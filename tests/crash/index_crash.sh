@@ -7,11 +7,10 @@ source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
 throwaway_cluster crash "${L2V_CRASH_PORT:-54352}"
 q() { psql_at "$DIR/data" "$PORT" crash -At "$@"; }
 psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE crash"
+q -c "CREATE EXTENSION laser2vec"
+sql_rnd_emb | q
 q <<'SQL'
-CREATE EXTENSION laser2vec;
 CREATE TABLE t (id bigint, embedding l2v_embedding);
-CREATE FUNCTION rnd_emb(seed bigint) RETURNS l2v_embedding LANGUAGE sql AS $$
-  SELECT array_agg((sin(seed * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding FROM generate_series(1, 32) d $$;
 INSERT INTO t SELECT i, rnd_emb(i) FROM generate_series(1, 3000) i;
 CREATE INDEX t_l2v ON t USING l2v (embedding);
 SQL
@@ -22,16 +21,10 @@ SQL
   done ) &
 LOADER=$!
 sleep "${L2V_CRASH_AFTER_S:-4}"
-PM=$(head -1 "$DIR/data/postmaster.pid")
-CHILDREN=$(pgrep -P "$PM" || true)
-log "kill -9 postmaster $PM (rows so far: the loader is mid-insert)"
-kill -9 "$PM"
-for c in $CHILDREN; do kill -9 "$c" 2>/dev/null || true; done
+log "kill -9 postmaster $(head -1 "$DIR/data/postmaster.pid") (the loader is mid-insert)"
+crash_postmaster "$DIR/data"
 wait "$LOADER" || true
-for c in $PM $CHILDREN; do while kill -0 "$c" 2>/dev/null; do sleep 0.2; done; done
-if ! as_postgres "$PG_BIN/pg_ctl" -D "$DIR/data" -l "$DIR/data/server.log" -w -t 120 start >/dev/null; then
-    tail -20 "$DIR/data/server.log"; exit 1
-fi
+restart_after_crash "$DIR/data"
 grep -q "redo done\|database system is ready" "$DIR/data/server.log" && log "recovered: $(grep -c 'redo' "$DIR/data/server.log") redo lines in the log"
 committed=$(wc -l <"$DIR/committed" 2>/dev/null || echo 0)
 log "$committed insert batches committed before the crash"
