@@ -124,3 +124,44 @@ SELECT format('SELECT %L || (l2v_index_check(%L) IS NOT NULL)::text', 'l2v_index
  WHERE to_regprocedure('l2v_index_check(regclass)') IS NOT NULL \\gexec
 SQL
 }
+
+# SQL defining answer(q, k) (ids of t by ORDER BY embedding <~> q LIMIT k, the l2v index's
+# order when it is chosen) and brute(q, k) (the same by a sort on the learned similarity,
+# ties by ctid as the index breaks them), for the crash tests' table t(id, embedding).
+sql_knn_check_functions() {
+    cat <<'SQL'
+CREATE FUNCTION answer(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS $f$
+  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY embedding <~> q LIMIT k) s $f$;
+CREATE FUNCTION brute(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS $f$
+  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY l2v_similarity(q, embedding) DESC, ctid LIMIT k) s $f$;
+SQL
+}
+
+# kill_postmaster_when DATADIR PORT DB CONDITION: in the background, poll CONDITION (SQL,
+# e.g. on pg_stat_progress_*) from a backend, and the moment it holds kill -9 the postmaster
+# and all its children from there (no time lost to a round trip). Sets KILLER (its pid); then
+# `wait_killed DATADIR` waits until every killed process is gone. Gives up after about 60 s
+# without killing anything (wait_killed then fails).
+kill_postmaster_when() {
+    local dir="$1" port="$2" db="$3" cond="$4" pm
+    pm=$(head -1 "$dir/postmaster.pid")
+    rm -f "$dir/../killed"
+    psql_at "$dir" "$port" "$db" >/dev/null 2>&1 <<SQL &
+DO \$\$ BEGIN
+  FOR i IN 1..600000 LOOP
+    PERFORM pg_stat_clear_snapshot();   -- progress views are otherwise read once per transaction
+    IF $cond THEN RETURN; END IF;
+    PERFORM pg_sleep(0.0001);
+  END LOOP;
+  RAISE EXCEPTION 'condition never held';   -- psql stops here: nothing is killed
+END \$\$;
+COPY (SELECT 1) TO PROGRAM 'pids="$pm \$(pgrep -P $pm | tr "\\n" " ")"; echo \$pids > $dir/../killed; kill -9 \$pids';
+SQL
+    KILLER=$!
+}
+wait_killed() {
+    local p
+    wait "$KILLER" || true
+    [ -s "$1/../killed" ] || { log "the condition never held: nothing was killed"; return 1; }
+    for p in $(cat "$1/../killed"); do while kill -0 "$p" 2>/dev/null; do sleep 0.1; done; done
+}

@@ -26,6 +26,9 @@ bash scripts/regress.sh
 log "crash test: kill -9 during bulk inserts into an indexed table"
 bash tests/crash/index_crash.sh
 
+log "crash test: kill -9 during CREATE INDEX, CREATE INDEX CONCURRENTLY and VACUUM"
+bash tests/crash/build_vacuum_crash.sh
+
 log "dump/restore: pg_dump + pg_restore give identical answers"
 bash tests/dump/dump_restore.sh
 

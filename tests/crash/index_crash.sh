@@ -29,12 +29,9 @@ grep -q "redo done\|database system is ready" "$DIR/data/server.log" && log "rec
 committed=$(wc -l <"$DIR/committed" 2>/dev/null || echo 0)
 log "$committed insert batches committed before the crash"
 OUT="$DIR/checks.txt"
+sql_knn_check_functions | q
 q >"$OUT" <<SQL
 SET enable_seqscan = off;
-CREATE FUNCTION answer(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS \$f\$
-  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY embedding <~> q LIMIT k) s \$f\$;
-CREATE FUNCTION brute(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS \$f\$
-  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY l2v_similarity(q, embedding) DESC, ctid LIMIT k) s \$f\$;
 CREATE TABLE qs AS SELECT i, rnd_emb(i * 7919) AS q, k FROM generate_series(1, 10) i, (VALUES (1), (10), (200)) ks(k);
 SELECT 'rows in table: ' || count(*) FROM t;
 SELECT 'index holds every row: ' || ((SELECT count(*) FROM (SELECT id FROM t ORDER BY embedding <~> rnd_emb(1) LIMIT 10000000) s) = (SELECT count(*) FROM t));
@@ -45,9 +42,11 @@ SELECT 'after crash, index = fresh REINDEX: ' || bool_and(b.a = answer(qs.q, qs.
 INSERT INTO t VALUES (-1, rnd_emb(-1));
 SELECT 'inserts still work: ' || ((SELECT count(*) FROM (SELECT id FROM t ORDER BY embedding <~> rnd_emb(1) LIMIT 10000000) s WHERE id = -1) = 1);
 SELECT 'no committed row lost: ' || ((SELECT count(*) FROM t WHERE id >= 10000 AND id < 10000 + $committed * 200) = $committed * 200);
+$(sql_index_check t_l2v)
 SQL
 cat "$OUT"
-if grep -q ': false' "$OUT" || [ "$(grep -c ': true' "$OUT")" -ne 5 ]; then
+expected=5; grep -q '^l2v_index_check' "$OUT" && expected=6
+if grep -q ': false' "$OUT" || [ "$(grep -c ': true' "$OUT")" -ne $expected ]; then
     log "crash test FAILED"; exit 1
 fi
 log "crash test passed"
