@@ -35,6 +35,9 @@ bash tests/dump/dump_restore.sh
 log "replication: a streaming standby answers like the primary"
 bash tests/replication/standby.sh
 
+log "load: pgbench writers and readers on one indexed table"
+bash tests/load/pgbench.sh
+
 log "training tests (pytest)"
 python3 -m pytest -q training/tests tests/integration
 
