@@ -43,17 +43,6 @@ pub fn log(format: LogFormat, data: &[u8]) -> bool {
     ok
 }
 
-/// The formats with a fuzz target, by target name.
-pub const TARGETS: [(&str, LogFormat); 7] = [
-    ("carmen", LogFormat::Carmen),
-    ("fullrate", LogFormat::FullRate),
-    ("breezyslam", LogFormat::Breezy),
-    ("dpslam", LogFormat::DpSlam),
-    ("rosbag1", LogFormat::RosBag1),
-    ("mcap", LogFormat::Mcap),
-    ("rosbag2_sqlite3", LogFormat::Rosbag2Sqlite),
-];
-
 fn scratch_file(format: LogFormat) -> PathBuf {
     let ext = match format {
         LogFormat::Mcap => "mcap",

@@ -137,7 +137,9 @@ fn embedding_text_parser_survives_hostile_input() {
 fn log_readers_survive_hostile_input() {
     use l2v_core::readers::LogFormat;
     let dir = data_dir();
-    for (name, format) in bodies::TARGETS {
+    // one fuzz target per format, named like it (fuzz/fuzz_targets/, with _ for -)
+    for format in LogFormat::ALL {
+        let name = format.name();
         if matches!(format, LogFormat::Mcap | LogFormat::Rosbag2Sqlite) && !cfg!(feature = "ros2") {
             eprintln!("{name}: skipped, this build of l2v-core has no ROS 2 readers (feature ros2)");
             continue;
