@@ -26,8 +26,17 @@ bash scripts/regress.sh
 log "crash test: kill -9 during bulk inserts into an indexed table"
 bash tests/crash/index_crash.sh
 
+log "crash test: kill -9 during CREATE INDEX, CREATE INDEX CONCURRENTLY and VACUUM"
+bash tests/crash/build_vacuum_crash.sh
+
 log "dump/restore: pg_dump + pg_restore give identical answers"
 bash tests/dump/dump_restore.sh
+
+log "replication: a streaming standby answers like the primary"
+bash tests/replication/standby.sh
+
+log "load: pgbench writers and readers on one indexed table"
+bash tests/load/pgbench.sh
 
 log "training tests (pytest)"
 python3 -m pytest -q training/tests tests/integration

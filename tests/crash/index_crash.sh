@@ -7,11 +7,10 @@ source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
 throwaway_cluster crash "${L2V_CRASH_PORT:-54352}"
 q() { psql_at "$DIR/data" "$PORT" crash -At "$@"; }
 psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE crash"
+q -c "CREATE EXTENSION laser2vec"
+sql_rnd_emb | q
 q <<'SQL'
-CREATE EXTENSION laser2vec;
 CREATE TABLE t (id bigint, embedding l2v_embedding);
-CREATE FUNCTION rnd_emb(seed bigint) RETURNS l2v_embedding LANGUAGE sql AS $$
-  SELECT array_agg((sin(seed * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding FROM generate_series(1, 32) d $$;
 INSERT INTO t SELECT i, rnd_emb(i) FROM generate_series(1, 3000) i;
 CREATE INDEX t_l2v ON t USING l2v (embedding);
 SQL
@@ -22,26 +21,17 @@ SQL
   done ) &
 LOADER=$!
 sleep "${L2V_CRASH_AFTER_S:-4}"
-PM=$(head -1 "$DIR/data/postmaster.pid")
-CHILDREN=$(pgrep -P "$PM" || true)
-log "kill -9 postmaster $PM (rows so far: the loader is mid-insert)"
-kill -9 "$PM"
-for c in $CHILDREN; do kill -9 "$c" 2>/dev/null || true; done
+log "kill -9 postmaster $(head -1 "$DIR/data/postmaster.pid") (the loader is mid-insert)"
+crash_postmaster "$DIR/data"
 wait "$LOADER" || true
-for c in $PM $CHILDREN; do while kill -0 "$c" 2>/dev/null; do sleep 0.2; done; done
-if ! as_postgres "$PG_BIN/pg_ctl" -D "$DIR/data" -l "$DIR/data/server.log" -w -t 120 start >/dev/null; then
-    tail -20 "$DIR/data/server.log"; exit 1
-fi
+restart_after_crash "$DIR/data"
 grep -q "redo done\|database system is ready" "$DIR/data/server.log" && log "recovered: $(grep -c 'redo' "$DIR/data/server.log") redo lines in the log"
 committed=$(wc -l <"$DIR/committed" 2>/dev/null || echo 0)
 log "$committed insert batches committed before the crash"
 OUT="$DIR/checks.txt"
+sql_knn_check_functions | q
 q >"$OUT" <<SQL
 SET enable_seqscan = off;
-CREATE FUNCTION answer(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS \$f\$
-  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY embedding <~> q LIMIT k) s \$f\$;
-CREATE FUNCTION brute(q l2v_embedding, k int) RETURNS bigint[] LANGUAGE sql AS \$f\$
-  SELECT array_agg(id) FROM (SELECT id FROM t ORDER BY l2v_similarity(q, embedding) DESC, ctid LIMIT k) s \$f\$;
 CREATE TABLE qs AS SELECT i, rnd_emb(i * 7919) AS q, k FROM generate_series(1, 10) i, (VALUES (1), (10), (200)) ks(k);
 SELECT 'rows in table: ' || count(*) FROM t;
 SELECT 'index holds every row: ' || ((SELECT count(*) FROM (SELECT id FROM t ORDER BY embedding <~> rnd_emb(1) LIMIT 10000000) s) = (SELECT count(*) FROM t));
@@ -52,9 +42,11 @@ SELECT 'after crash, index = fresh REINDEX: ' || bool_and(b.a = answer(qs.q, qs.
 INSERT INTO t VALUES (-1, rnd_emb(-1));
 SELECT 'inserts still work: ' || ((SELECT count(*) FROM (SELECT id FROM t ORDER BY embedding <~> rnd_emb(1) LIMIT 10000000) s WHERE id = -1) = 1);
 SELECT 'no committed row lost: ' || ((SELECT count(*) FROM t WHERE id >= 10000 AND id < 10000 + $committed * 200) = $committed * 200);
+$(sql_index_check t_l2v)
 SQL
 cat "$OUT"
-if grep -q ': false' "$OUT" || [ "$(grep -c ': true' "$OUT")" -ne 5 ]; then
+expected=5; grep -q '^l2v_index_check' "$OUT" && expected=6
+if grep -q ': false' "$OUT" || [ "$(grep -c ': true' "$OUT")" -ne $expected ]; then
     log "crash test FAILED"; exit 1
 fi
 log "crash test passed"
