@@ -63,22 +63,17 @@ fn resolve(collection: Option<Regclass>, schema: &str) -> Collection {
     let oid: Oid = match collection {
         Some(r) => r.0,
         None => match crate::gucs::get(&crate::gucs::COLLECTION) {
-            Some(name) => Spi::get_one_with_args::<Oid>("SELECT to_regclass($1)::oid", &[name.clone().into()])
-                .ok()
-                .flatten()
+            Some(name) => crate::spi::one::<Oid>("SELECT to_regclass($1)::oid", &[name.clone().into()])
                 .unwrap_or_else(|| raise_hint(PgSqlErrorCode::ERRCODE_UNDEFINED_TABLE, format!("l2v.collection = '{name}' is not a table"), "SET l2v.collection to a table registered with l2v_register_collection().")),
             None => {
-                let n = Spi::get_one::<i64>(&format!("SELECT count(*) FROM {schema}.l2v_collections"))
-                    .ok()
-                    .flatten()
-                    .unwrap_or(0);
+                let n = crate::spi::one::<i64>(&format!("SELECT count(*) FROM {schema}.l2v_collections"), &[]).unwrap_or(0);
                 match n {
                     0 => raise_hint(
                         PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT,
                         "no collection is registered",
                         "Register a table with SELECT l2v_register_collection('scans'); (columns id bigint, embedding l2v_embedding).",
                     ),
-                    1 => Spi::get_one::<Oid>(&format!("SELECT collection::oid FROM {schema}.l2v_collections")).ok().flatten().expect("one row"),
+                    1 => crate::spi::one::<Oid>(&format!("SELECT collection::oid FROM {schema}.l2v_collections"), &[]).expect("one row"),
                     _ => raise_hint(
                         PgSqlErrorCode::ERRCODE_AMBIGUOUS_PARAMETER,
                         format!("{n} collections are registered; say which one to search"),
@@ -94,7 +89,7 @@ fn resolve(collection: Option<Regclass>, schema: &str) -> Collection {
     Spi::connect(|client| {
         let t = client.select(&q, Some(1), &[oid.into()])?;
         if t.is_empty() {
-            let name = Spi::get_one_with_args::<String>("SELECT $1::regclass::text", &[oid.into()]).ok().flatten().unwrap_or_else(|| format!("{oid:?}"));
+            let name = crate::spi::one::<String>("SELECT $1::regclass::text", &[oid.into()]).unwrap_or_else(|| format!("{oid:?}"));
             raise_hint(
                 PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT,
                 format!("table {name} is not a registered collection"),
@@ -114,21 +109,17 @@ fn resolve(collection: Option<Regclass>, schema: &str) -> Collection {
 
 /// Does the collection's embedding column have a valid `l2v` index?
 fn has_l2v_index(c: &Collection) -> bool {
-    Spi::get_one_with_args::<bool>(
+    crate::spi::one::<bool>(
         "SELECT EXISTS (SELECT 1 FROM pg_index i JOIN pg_class ic ON ic.oid = i.indexrelid JOIN pg_am am ON am.oid = ic.relam \
            JOIN pg_attribute a ON a.attrelid = i.indrelid AND a.attnum = i.indkey[0] \
           WHERE i.indrelid = $1::regclass AND am.amname = 'l2v' AND a.attname = $2 AND i.indisvalid AND i.indpred IS NULL)",
         &[c.relation.clone().into(), c.embedding_column.clone().into()],
     )
-    .ok()
-    .flatten()
     .unwrap_or(false)
 }
 
 fn ext_schema() -> String {
-    Spi::get_one::<String>("SELECT quote_ident(n.nspname) FROM pg_extension e JOIN pg_namespace n ON n.oid = e.extnamespace WHERE e.extname = 'laser2vec'")
-        .ok()
-        .flatten()
+    crate::spi::one::<String>("SELECT quote_ident(n.nspname) FROM pg_extension e JOIN pg_namespace n ON n.oid = e.extnamespace WHERE e.extname = 'laser2vec'", &[])
         .unwrap_or_else(|| error!("the laser2vec extension is not installed in this database"))
 }
 

@@ -9,6 +9,7 @@ mod functions;
 mod gucs;
 mod index;
 mod model;
+mod spi;
 mod types;
 
 pgrx::pg_module_magic!();

@@ -60,10 +60,12 @@ impl Loaded {
     pub fn encoder(&mut self) -> &mut Encoder {
         if self.encoder.is_none() {
             let lib = runtime_library();
-            let enc = Encoder::load(&lib, &self.bundle.encoder_onnx).unwrap_or_else(|e| {
-                model_error(format!(
+            let enc = Encoder::load(&lib, &self.bundle.encoder_onnx).unwrap_or_else(|e| match e {
+                // Only a runtime that cannot be loaded is an installation problem.
+                l2v_core::Error::Runtime(_) => model_error(format!(
                     "{e}; install it with scripts/setup.sh or point the setting l2v.onnxruntime_library at {RUNTIME_FILE}"
-                ))
+                )),
+                e => model_error(e.to_string()),
             });
             self.encoder = Some(enc);
         }

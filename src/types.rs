@@ -65,12 +65,11 @@ pub fn embedding_type_oid() -> Oid {
     thread_local! { static OID: std::cell::Cell<Oid> = const { std::cell::Cell::new(Oid::INVALID) }; }
     OID.with(|c| {
         if c.get() == Oid::INVALID {
-            let oid = Spi::get_one::<Oid>(
+            let oid = crate::spi::one::<Oid>(
                 "SELECT t.oid FROM pg_type t JOIN pg_extension e ON e.extnamespace = t.typnamespace \
                  WHERE e.extname = 'laser2vec' AND t.typname = 'l2v_embedding'",
+                &[],
             )
-            .ok()
-            .flatten()
             .unwrap_or_else(|| error!("type l2v_embedding not found: is the laser2vec extension installed in this database?"));
             c.set(oid);
         }

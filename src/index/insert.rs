@@ -65,7 +65,7 @@ pub unsafe extern "C-unwind" fn aminsert(
             return false;
         }
         let emb = std::ptr::read_unaligned((*values).cast_mut_ptr::<[f32; DIM]>());
-        if emb.iter().any(|x| !x.is_finite()) {
+        if emb.iter().any(|x| !x.is_finite() || x.abs() > l2v_core::embedding::MAX_ABS) {
             error!("l2v: cannot index a non-finite embedding");
         }
         let mut item = LeafItem { tid: *heap_tid, _pad: 0, emb, neighbours: [NO_REF; MAX_DEGREE] };

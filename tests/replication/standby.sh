@@ -81,7 +81,7 @@ topk_answers() {
 # Spi::get_one*, which runs them as read-write SPI and so assigns a transaction id, which a
 # hot standby refuses ("cannot assign TransactionIds during recovery"). While this marker is
 # 1 the standby must fail exactly so (and the test says when the fix lands); set it to 0 then.
-TOPK_ON_STANDBY_KNOWN_BUG="${TOPK_ON_STANDBY_KNOWN_BUG:-1}"
+TOPK_ON_STANDBY_KNOWN_BUG="${TOPK_ON_STANDBY_KNOWN_BUG:-0}"  # fixed: read-only lookups (src/spi.rs)
 phase=0
 compare() {
     phase=$((phase + 1))

@@ -9,14 +9,22 @@ pub const BYTES: usize = DIM * 4;
 #[repr(C)]
 pub struct Embedding(pub [f32; DIM]);
 
+/// Largest magnitude of a component. A VAE mean is a few units; beyond ~1e30 the float4
+/// arithmetic of the similarity network overflows (inf − inf = NaN), so values are kept far
+/// below that, with room for any sane weights.
+pub const MAX_ABS: f32 = 1e9;
+
 impl Embedding {
-    /// A checked embedding: exactly 32 finite values.
+    /// A checked embedding: exactly 32 finite values of magnitude at most [`MAX_ABS`].
     pub fn from_slice(v: &[f32]) -> Result<Self> {
         if v.len() != DIM {
             return Err(Error::InvalidEmbedding(format!("expected {DIM} values, got {}", v.len())));
         }
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
             return Err(Error::InvalidEmbedding(format!("value {} is {}; NaN and infinity are not allowed", i + 1, v[i])));
+        }
+        if let Some(i) = v.iter().position(|x| x.abs() > MAX_ABS) {
+            return Err(Error::InvalidEmbedding(format!("value {} is {}; magnitudes above {MAX_ABS:e} are not allowed", i + 1, v[i])));
         }
         let mut a = [0f32; DIM];
         a.copy_from_slice(v);

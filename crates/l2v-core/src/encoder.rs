@@ -7,14 +7,41 @@ use crate::embedding::{Embedding, DIM};
 use crate::error::{Error, Result};
 use ort::session::Session;
 use ort::value::Tensor;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 /// The ONNX Runtime release the bundle is tested with (from the PyPI `onnxruntime` wheel).
 pub const RUNTIME_FILE: &str = "libonnxruntime.so.1.32.0";
 
 pub struct Encoder {
     session: Session,
-    _env: ort::environment::Environment,
+    _env: Arc<ort::environment::Environment>,
+}
+
+/// ONNX Runtime allows one environment per process: it is created once, from the first
+/// library loaded, and shared by every encoder after (another model, a reloaded bundle).
+static ENVIRONMENT: Mutex<Option<(PathBuf, Arc<ort::environment::Environment>)>> = Mutex::new(None);
+
+fn environment(runtime_library: &Path) -> Result<Arc<ort::environment::Environment>> {
+    let mut g = ENVIRONMENT.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some((path, env)) = g.as_ref() {
+        if path != runtime_library {
+            return Err(Error::Runtime(format!(
+                "ONNX Runtime was already loaded from {} in this process; {} can be used from a new connection",
+                path.display(),
+                runtime_library.display()
+            )));
+        }
+        return Ok(env.clone());
+    }
+    let env = ort::init_from(runtime_library)
+        .map_err(|e| Error::Runtime(format!("cannot load {}: {e}", runtime_library.display())))?
+        .with_name("laser2vec")
+        .build()
+        .map_err(|e| Error::Runtime(format!("cannot create an environment: {e}")))?;
+    let env = Arc::new(env);
+    *g = Some((runtime_library.to_path_buf(), env.clone()));
+    Ok(env)
 }
 
 impl Encoder {
@@ -25,11 +52,7 @@ impl Encoder {
         if !runtime_library.is_file() {
             return Err(Error::Runtime(format!("library {} does not exist", runtime_library.display())));
         }
-        let env = ort::init_from(runtime_library)
-            .map_err(|e| Error::Runtime(format!("cannot load {}: {e}", runtime_library.display())))?
-            .with_name("laser2vec")
-            .build()
-            .map_err(|e| Error::Runtime(format!("cannot create an environment: {e}")))?;
+        let env = environment(runtime_library)?;
         let rt = |e: ort::Error| Error::Runtime(e.to_string());
         let session = Session::builder(&env)
             .map_err(rt)?

@@ -29,9 +29,11 @@ SELECT '[1,2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20,21,22,23,24,25,26,27
 SELECT ''::l2v_embedding;
 SELECT ('[' || repeat('1,', 1000000) || '1]')::l2v_embedding;
 SELECT ('[' || repeat('9', 100000) || ',2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20,21,22,23,24,25,26,27,28,29,30,31,32]')::l2v_embedding;
--- accepted: underflow to zero, tabs and newlines as whitespace, the largest finite float4
+-- accepted: underflow to zero, tabs and newlines as whitespace, the largest magnitude (1e9);
+-- refused: the largest finite float4 (it would overflow the similarity network)
 SELECT '[1e-50,2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20,21,22,23,24,25,26,27,28,29,30,31,32]'::l2v_embedding IS NOT NULL AS underflow_ok,
-       E'[\t1,\n2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20,21,22,23,24,25,26,27,28,29,30,31,3.4028235e38]'::l2v_embedding IS NOT NULL AS whitespace_and_max_ok;
+       E'[\t1,\n2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20,21,22,23,24,25,26,27,28,29,30,31,1e9]'::l2v_embedding IS NOT NULL AS whitespace_and_max_ok;
+SELECT '[1,2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20,21,22,23,24,25,26,27,28,29,30,31,3.4028235e38]'::l2v_embedding;
 SELECT 1 AS alive;
 -- 2. casts from real[]: empty, NULL array, all NULL, infinity, multi-dimensional, other bounds
 SELECT '{}'::real[]::l2v_embedding;
@@ -92,16 +94,17 @@ SELECT l2v_encode(array_fill(1::real, ARRAY[100000]), 0, 0.00001) IS NOT NULL AS
        l2v_bitmap_pixels(ARRAY[1e30, 1e-30, -0.0]::real[], 0, 0.1, 'Infinity'::real) AS pixels_of_far_and_near;
 SELECT 1 AS alive;
 -- 5. similarity and the index at the edges of float4: no crash, index = brute force
-SELECT l2v_similarity(array_fill(3.4e38::real, ARRAY[32])::l2v_embedding, array_fill(-3.4e38::real, ARRAY[32])::l2v_embedding) BETWEEN 0 AND 1 AS extreme_in_unit_interval;
--- KNOWN BUG (crates/l2v-core/src/similarity.rs): opposite-signed huge values overflow the
--- MLP to inf - inf, and the similarity is NaN; this should print t once fixed.
-SELECT l2v_similarity((array_fill(3.4e38::real, ARRAY[16]) || array_fill(-3.4e38::real, ARRAY[16]))::l2v_embedding,
+SELECT l2v_similarity(array_fill(1e9::real, ARRAY[32])::l2v_embedding, array_fill(-1e9::real, ARRAY[32])::l2v_embedding) BETWEEN 0 AND 1 AS extreme_in_unit_interval;
+-- magnitudes that would overflow the network (inf - inf = NaN) are refused at input; the
+-- largest allowed (1e9) of both signs still scores inside (0, 1)
+SELECT (array_fill(3.4e38::real, ARRAY[16]) || array_fill(-3.4e38::real, ARRAY[16]))::l2v_embedding;
+SELECT l2v_similarity((array_fill(1e9::real, ARRAY[16]) || array_fill(-1e9::real, ARRAY[16]))::l2v_embedding,
                       array_fill(1::real, ARRAY[32])::l2v_embedding) BETWEEN 0 AND 1 AS mixed_extreme_in_unit_interval;
 CREATE TABLE hostile_idx (id bigint, embedding l2v_embedding);
 INSERT INTO hostile_idx SELECT i, ARRAY(SELECT (sin(i * 12.9898 + d * 78.233) * 0.8)::real FROM generate_series(1, 32) d)::l2v_embedding
   FROM generate_series(1, 300) i;
-INSERT INTO hostile_idx VALUES (-1, array_fill(3.4e38::real, ARRAY[32])), (-2, array_fill(-3.4e38::real, ARRAY[32])),
-  (-3, array_fill(3.4e38::real, ARRAY[16]) || array_fill(-3.4e38::real, ARRAY[16])), (-4, array_fill(1e-45::real, ARRAY[32])), (-5, NULL);
+INSERT INTO hostile_idx VALUES (-1, array_fill(1e9::real, ARRAY[32])), (-2, array_fill(-1e9::real, ARRAY[32])),
+  (-3, array_fill(1e9::real, ARRAY[16]) || array_fill(-1e9::real, ARRAY[16])), (-4, array_fill(1e-45::real, ARRAY[32])), (-5, NULL);
 CREATE INDEX hostile_idx_l2v ON hostile_idx USING l2v (embedding) WITH (leaf_size = 16);
 SET enable_seqscan = off;
 SELECT count(*) AS queries, bool_and((SELECT count(*) FROM (SELECT id FROM hostile_idx ORDER BY embedding <~> q.embedding LIMIT 1000) s) = 304) AS every_row_once
@@ -145,16 +148,14 @@ SELECT hostile_error('SELECT l2v_model_info()', :'bundles');
 \c
 SELECT set_config('l2v.model_dir', :'bundles' || '/truncated_encoder', false) IS NOT NULL AS set;
 SELECT hostile_error('SELECT l2v_encode(ARRAY[1, 2]::real[], 0, 0.1)', :'bundles');
--- KNOWN BUG (see below): the retry should fail as the first try did, not on the environment
+-- the retry fails as the first try did (not on ONNX Runtime's one environment per process)
 SELECT hostile_error('SELECT l2v_encode(ARRAY[1, 2]::real[], 0, 0.1)', :'bundles') AS again;
 \c
 SELECT set_config('l2v.model_dir', :'bundles' || '/garbled_encoder', false) IS NOT NULL AS set;
 SELECT hostile_error('SELECT l2v_encode(ARRAY[1, 2]::real[], 0, 0.1)', :'bundles');
 RESET l2v.model_dir;
--- KNOWN BUG (crates/l2v-core/src/encoder.rs, src/model.rs): every encoder load creates an
--- ONNX Runtime environment, and a process may have only one, so once a backend has loaded
--- (or tried to load) an encoder, another bundle's encoder, even the built-in one after
--- RESET, fails with "only one environment is allowed per process". Should be 'no error'.
+-- ONNX Runtime's environment is made once per process and shared, so after a damaged
+-- bundle the built-in encoder loads in the same backend
 SELECT hostile_error('SELECT l2v_encode(ARRAY[1, 2]::real[], 0, 0.1)', :'bundles') AS encodes_after_reset;
 \c
 SELECT l2v_encode(ARRAY[1, 2]::real[], 0, 0.1) IS NOT NULL AS encodes_in_a_fresh_backend,
