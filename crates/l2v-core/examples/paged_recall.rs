@@ -15,8 +15,12 @@ use std::path::Path;
 fn main() {
     let arg = |i: usize, d: usize| std::env::args().nth(i).map(|s| s.parse().expect("a number")).unwrap_or(d);
     let (n, nq, k) = (arg(1, 100_000), arg(2, 10), 200);
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    println!("Command: `cargo run --release -p l2v-core --example paged_recall -- {}`  \n", args.join(" "));
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
     let bundle = l2v_core::bundle::Bundle::from_dir(&models).expect("models/");
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    println!("Model {} (similarity.json sha256 {}); load average at start {}  \n", bundle.manifest.model_id, bundle.manifest.files.similarity.sha256, load.split(' ').take(3).collect::<Vec<_>>().join(" "));
     let cache = std::env::temp_dir().join("l2v-bench").join(format!("real-{}.f32", bundle.manifest.model_id));
     let Ok(b) = std::fs::read(&cache) else {
         eprintln!("SKIP: no cached real embeddings at {} (run cargo bench -p l2v-core --bench evaluators)", cache.display());
