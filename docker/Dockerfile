@@ -14,6 +14,7 @@ WORKDIR /src/laser2vec
 COPY Cargo.toml Cargo.lock laser2vec.control ./
 COPY crates crates
 COPY src src
+COPY sql sql
 COPY models models
 COPY docs docs
 COPY scripts scripts
