@@ -32,6 +32,9 @@ bash tests/crash/build_vacuum_crash.sh
 log "dump/restore: pg_dump + pg_restore give identical answers"
 bash tests/dump/dump_restore.sh
 
+log "upgrade: ALTER EXTENSION laser2vec UPDATE from 0.1.0 keeps answers and objects"
+bash tests/upgrade/upgrade.sh
+
 log "replication: a streaming standby answers like the primary"
 bash tests/replication/standby.sh
 

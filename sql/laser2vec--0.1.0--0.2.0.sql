@@ -17,7 +17,8 @@ AS 'MODULE_PATHNAME', 'l2v_index_check_wrapper';
 -- check ("has no valid meta page ... REINDEX it"), so rebuild every l2v index of this
 -- database now. An index already built by the 0.2.0 library (the library is replaced before
 -- the SQL is updated) is rebuilt too, which is harmless. Other sessions' temporary indexes
--- cannot be rebuilt from here; they are gone when those sessions end.
+-- cannot be rebuilt from here; they are gone when those sessions end. (No NOTICE: extension
+-- scripts run with client_min_messages = warning.)
 DO $$
 DECLARE
     ix record;
@@ -31,7 +32,6 @@ BEGIN
          WHERE a.amname = 'l2v' AND NOT pg_catalog.pg_is_other_temp_schema(c.relnamespace)
          ORDER BY c.oid
     LOOP
-        RAISE NOTICE 'laser2vec 0.2.0: rebuilding l2v index %.% (on-disk format 2)', ix.nspname, ix.relname;
         EXECUTE pg_catalog.format('REINDEX INDEX %I.%I', ix.nspname, ix.relname);
     END LOOP;
 END

@@ -1,0 +1,102 @@
+#!/usr/bin/env bash
+# ALTER EXTENSION laser2vec UPDATE from the previous release (0.1.0) to the current one keeps
+# every answer, rebuilds the l2v indexes in the new on-disk format, and leaves the same
+# extension objects as a fresh CREATE EXTENSION.
+#
+# The database starts from the 0.1.0 install script, but only the current library is
+# installed, so its l2v indexes are already built in format 2 and the upgrade's REINDEX would
+# be harmless and untested. To test it, the meta page of each index is set back to format 1
+# (the 0.1.0 library's) while the cluster is down: the library must then refuse the index
+# until the upgrade has rebuilt it.
+# Expects the extension installed (scripts/setup.sh). Usage: tests/upgrade/upgrade.sh
+source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
+throwaway_cluster upgrade "${L2V_UPGRADE_PORT:-54380}"
+q() { local db="$1"; shift; psql_at "$DIR/data" "$PORT" "$db" -At "$@"; }
+fail() { log "upgrade test FAILED: $*"; exit 1; }
+q postgres -c "CREATE DATABASE old" -c "CREATE DATABASE fresh" >/dev/null
+
+q old >/dev/null <<SQL
+CREATE EXTENSION laser2vec VERSION '0.1.0';
+$(sql_rnd_emb)
+CREATE TABLE scans (id bigint PRIMARY KEY, w float8, embedding l2v_embedding);
+-- synthetic rows through the array input, and some through the text input
+INSERT INTO scans SELECT i, i * 0.05, rnd_emb(i) FROM generate_series(1, 1500) i;
+INSERT INTO scans SELECT 2000 + i, i * 0.07, rnd_emb(i * 7919)::text::l2v_embedding
+  FROM generate_series(1, 200) i;
+CREATE SCHEMA "Other Schema";
+CREATE TABLE "Other Schema".t (id bigint, embedding l2v_embedding);
+INSERT INTO "Other Schema".t SELECT id, embedding FROM scans WHERE id % 3 = 0;
+CREATE INDEX "Mixed Case" ON "Other Schema".t USING l2v (embedding) WITH (leaf_size = 20);
+SQL
+if load_carmen_scans "$DIR/data" "$PORT" old raw intel-corrected.log.gz 300 >/dev/null; then
+    q old -c "INSERT INTO scans SELECT 10000 + id, id * 0.03, l2v_encode(ranges, angle_min, angle_increment, range_max) FROM raw" >/dev/null
+    log "real scans: $(q old -c 'SELECT count(*) FROM raw') (intel) encoded with l2v_encode"
+else
+    log "no real data at $L2V_DATA_DIR/carmen-corrected: synthetic embeddings only"
+fi
+q old >/dev/null <<'SQL'
+CREATE INDEX scans_l2v ON scans USING l2v (embedding);
+SELECT l2v_register_collection('scans');
+SQL
+
+answers() {
+    q old -c "SELECT string_agg(t.id || ':' || t.similarity, ',' ORDER BY t.similarity DESC, t.id)
+                FROM scans s, l2v_topk(s.embedding, 10) t WHERE s.id IN (3, 77, 1499, 2050, 10042)" \
+          -c "SET enable_seqscan = off" \
+          -c "SELECT string_agg(id::text, ',') FROM (SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 25) s" \
+          -c "SELECT string_agg(id::text, ',') FROM (SELECT id FROM scans WHERE w < 20 ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 900) LIMIT 10) s" \
+          -c "SELECT string_agg(id::text, ',') FROM (SELECT id FROM \"Other Schema\".t ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 5) LIMIT 10) s" \
+          -c "SELECT count(*), md5(string_agg(embedding::text, '|' ORDER BY id)) FROM scans"
+}
+answers >"$DIR/before.txt"
+[ "$(wc -l <"$DIR/before.txt")" = 5 ] || fail "expected 5 answers, got: $(cat "$DIR/before.txt")"
+! grep -qx '' "$DIR/before.txt" || fail "an empty answer: $(cat "$DIR/before.txt")"
+explain=$(q old -c "SET enable_seqscan = off" -c "EXPLAIN (COSTS OFF) SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 25")
+grep -q "Index Scan using scans_l2v" <<<"$explain" || fail "the ORDER BY query does not use the l2v index: $explain"
+
+# Set both indexes' meta pages back to format 1 (u32 version after the u32 magic, right
+# after the 24-byte page header; the cluster has no data checksums).
+l2v_indexes="FROM pg_class c JOIN pg_am a ON a.oid = c.relam WHERE a.amname = 'l2v'"
+files=$(q old -c "SELECT pg_relation_filepath(c.oid) $l2v_indexes")
+q old -c "CREATE TABLE filenodes AS SELECT c.oid, c.relfilenode $l2v_indexes" >/dev/null
+cluster_stop "$DIR/data"
+for f in $files; do printf '\001\000\000\000' | dd of="$DIR/data/$f" bs=1 seek=28 conv=notrunc status=none; done
+cluster_start "$DIR/data" "$PORT"
+if out=$(q old -c "SET enable_seqscan = off" -c "SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 1" 2>&1); then
+    fail "a format-1 index was not refused: $out"
+fi
+grep -q 'has no valid meta page' <<<"$out" || fail "unexpected error for a format-1 index: $out"
+
+q old -c "ALTER EXTENSION laser2vec UPDATE" 2>"$DIR/update.log" >/dev/null || fail "ALTER EXTENSION UPDATE: $(cat "$DIR/update.log")"
+rebuilt=$(q old -c "SELECT count(*) FROM filenodes f JOIN pg_class c ON c.oid = f.oid WHERE c.relfilenode <> f.relfilenode")
+version=$(q old -c "SELECT extversion FROM pg_extension WHERE extname = 'laser2vec'")
+answers >"$DIR/after.txt"
+checks=$(q old -c "SELECT count(*) FROM (SELECT l2v_index_check(c.oid) r $l2v_indexes) s
+                     WHERE (r->>'format_version')::int = 2 AND (r->>'index_rows')::bigint > 0 AND (r->>'heap_rows_missing')::bigint = 0")
+
+# The upgraded extension's objects = a fresh install's: each member object, its comment, and
+# the full definition of each function; plus the registry's grants and policies.
+objects() {
+    q "$1" <<'SQL'
+SELECT pg_describe_object(d.classid, d.objid, d.objsubid)
+       || coalesce(' -- ' || obj_description(d.objid, d.classid::regclass::text), '')
+       || CASE WHEN d.classid = 'pg_proc'::regclass THEN E'\n' || pg_get_functiondef(d.objid) ELSE '' END
+  FROM pg_depend d JOIN pg_extension e ON e.oid = d.refobjid
+ WHERE d.refclassid = 'pg_extension'::regclass AND e.extname = 'laser2vec' AND d.deptype = 'e'
+ ORDER BY 1;
+SELECT relacl FROM pg_class WHERE oid = 'l2v_collections'::regclass;
+SELECT policyname, cmd, roles, qual, with_check FROM pg_policies WHERE tablename = 'l2v_collections' ORDER BY 1;
+SQL
+}
+q fresh -c "CREATE EXTENSION laser2vec" >/dev/null
+objects old >"$DIR/objects-upgraded.txt"
+objects fresh >"$DIR/objects-fresh.txt"
+members=$(q fresh -c "SELECT count(*) FROM pg_depend WHERE refclassid = 'pg_extension'::regclass AND deptype = 'e'")
+
+[ "$version" = 0.2.0 ] || fail "extversion is '$version' after the update, not 0.2.0"
+[ "$rebuilt" = 2 ] || fail "the update rebuilt $rebuilt l2v indexes, not 2: $(cat "$DIR/update.log")"
+[ "$checks" = 2 ] || fail "l2v_index_check passed on $checks of 2 indexes"
+cmp -s "$DIR/before.txt" "$DIR/after.txt" || { diff "$DIR/before.txt" "$DIR/after.txt" | head || true; fail "answers changed"; }
+cmp -s "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" \
+    || { diff "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" | head -20 || true; fail "upgraded objects differ from a fresh install's"; }
+log "upgrade test passed: 0.1.0 → $version, $rebuilt l2v indexes rebuilt and checked, identical answers, the same $members extension objects as a fresh install"
