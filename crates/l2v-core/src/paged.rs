@@ -68,6 +68,8 @@ pub const EXPANSION_FACTOR: usize = 50;
 
 /// Neighbours kept per row (the ε-graph's degree cap in the index).
 pub const MAX_DEGREE: usize = 8;
+/// Nearest rows within ε considered for them (see [`graph_refs`]).
+const CANDIDATES: usize = 24;
 /// An empty neighbour slot.
 pub const NO_REF: u32 = u32::MAX;
 /// Bits of a ref that hold the slot within its leaf: leaves hold at most 64 rows.
@@ -122,15 +124,42 @@ pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DI
 
 /// The ε-graph of rows already in leaf order (runs of `leaf` rows), as refs: leaf `i` is
 /// unit `unit_of_leaf(i)`. Nearest neighbours first, [`NO_REF`]-padded.
+///
+/// Each row keeps [`MAX_DEGREE`] of its `CANDIDATES` nearest rows within ε, chosen for
+/// diversity (HNSW's neighbour heuristic): a candidate is skipped when it is nearer to a
+/// neighbour already kept than to the row. Without it the M nearest of a row that has many
+/// near-duplicates (a robot standing still, or a tiled benchmark) are all duplicates, the
+/// graph falls apart into cliques, and Algorithm 1 cannot walk from one place to the next.
 pub fn graph_refs(rows: &[Embedding], leaf: usize, params: &GraphParams, unit_of_leaf: impl Fn(usize) -> u32) -> Vec<[u32; MAX_DEGREE]> {
     assert!(leaf >= 1 && leaf <= MAX_LEAF_ROWS, "leaves hold 1 to {MAX_LEAF_ROWS} rows");
-    let p = GraphParams { max_degree: params.max_degree.min(MAX_DEGREE), ..params.clone() };
+    let p = GraphParams { max_degree: CANDIDATES, ..params.clone() };
     let g = EpsilonGraph::build(rows, &p);
+    let keep = params.max_degree.min(MAX_DEGREE);
     (0..rows.len())
         .map(|i| {
             let mut out = [NO_REF; MAX_DEGREE];
-            for (o, &j) in out.iter_mut().zip(g.neighbours(i)) {
+            let mut kept: Vec<usize> = Vec::with_capacity(keep);
+            let cands = g.neighbours(i);
+            for &j in cands {
                 let j = j as usize;
+                let d = squared_distance(&rows[i], &rows[j]);
+                if kept.iter().all(|&s| squared_distance(&rows[s], &rows[j]) > d) {
+                    kept.push(j);
+                    if kept.len() == keep {
+                        break;
+                    }
+                }
+            }
+            // Fill up with the nearest skipped ones: a full list is never worse.
+            for &j in cands {
+                if kept.len() == keep {
+                    break;
+                }
+                if !kept.contains(&(j as usize)) {
+                    kept.push(j as usize);
+                }
+            }
+            for (o, j) in out.iter_mut().zip(kept) {
                 *o = make_ref(unit_of_leaf(j / leaf), j % leaf);
             }
             out
