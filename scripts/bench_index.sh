@@ -51,6 +51,9 @@ URL="dbname=l2v_bench${PGHOST:+ host=$PGHOST}${PGPORT:+ port=$PGPORT}${PGUSER:+ 
 t0=$(date +%s.%N)
 "$L2V" ingest "$DATA"/fullrate/*.scans.txt.gz "$DATA"/carmen-corrected/*.log.gz --db "$URL" --jobs 1 >/dev/null
 REAL=$("${PSQL[@]}" "${DB[@]}" -c "SELECT count(*) FROM l2v_scans WHERE embedding IS NOT NULL")
+echo "# Index benchmark (issue 4)"
+echo
+echo "Command: \`PGHOST=… PGPORT=… L2V_BENCH_NS=\"$NS\" L2V_BENCH_QUERIES=$Q scripts/bench_index.sh\` ($(date -u +%F), laser2vec $("${PSQL[@]}" "${DB[@]}" -c "SELECT extversion FROM pg_extension WHERE extname = 'laser2vec'"), similarity.json sha256 $(sha256sum "$ROOT/models/similarity.json" | cut -c1-16)…)  "
 echo "# $REAL real scans ingested and encoded in $(printf '%.0f' "$(echo "$(date +%s.%N) - $t0" | bc)") s; model $("${PSQL[@]}" "${DB[@]}" -c "SELECT l2v_model_info()->>'model_id'")"
 echo "# $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs); load average at start: $(cut -d' ' -f1-3 /proc/loadavg)"
 
