@@ -132,6 +132,7 @@ INSERT INTO runs SELECT 'topk', * FROM bench_run('topk', $K, $Q);
 CREATE TABLE truth AS SELECT qid, ids FROM runs WHERE plan = 'index';
 SQL
   # anytime: budgets as fractions of N, smallest first, until mean recall ≥ 0.99
+  ladder=""
   for f in 0.005 0.01 0.02 0.05 0.1 0.2 0.4 0.7; do
     b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
     rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
@@ -140,6 +141,7 @@ SELECT round(avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(
   FROM runs r JOIN truth t USING (qid) WHERE r.plan = 'anytime' AND r.budget = $b;
 SQL
 )
+    ladder="$ladder $b rows: $rec;"
     if [ "$(echo "$rec >= 0.99" | bc)" = 1 ]; then break; fi
   done
   "${PSQL[@]}" "${DB[@]}" <<SQL
@@ -176,6 +178,8 @@ SELECT (l2v_index_check('bench_l2v')->>'heap_rows_missing') \\g /dev/null
 SELECT round(extract(epoch FROM clock_timestamp() - t)::numeric, 1) FROM t0;
 SQL
 )
+  echo
+  echo "Anytime mean recall by l2v.max_evaluations:$ladder"
   echo
   echo "N = $N: CREATE INDEX $(cut -d' ' -f1 <<<"$build") s, $(cut -d' ' -f2 <<<"$build") index bytes per row ($(echo "$(cut -d' ' -f2 <<<"$build") - 128" | bc) beyond the 128-byte embedding); INSERT into the indexed table (one statement, 10000 rows, l2v_embedding values): $ins rows/s; l2v_index_check: $chk s."
   # the same index under the distance-like model, checked against its own seq scan

@@ -5,33 +5,19 @@
 //!
 //! Reads the real embeddings the evaluator benchmark caches (run
 //! `cargo bench -p l2v-core --bench evaluators` once) and the bundle in models/.
-use l2v_core::embedding::{Embedding, DIM};
+use l2v_core::embedding::Embedding;
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
 use std::collections::HashSet;
-use std::path::Path;
+
+mod common;
 
 fn main() {
-    let arg = |i: usize, d: usize| std::env::args().nth(i).map(|s| s.parse().expect("a number")).unwrap_or(d);
-    let (n, nq, k) = (arg(1, 100_000), arg(2, 10), 200);
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    println!("Command: `cargo run --release -p l2v-core --example paged_recall -- {}`  \n", args.join(" "));
-    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
-    let bundle = l2v_core::bundle::Bundle::from_dir(&models).expect("models/");
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    println!("Model {} (similarity.json sha256 {}); load average at start {}  \n", bundle.manifest.model_id, bundle.manifest.files.similarity.sha256, load.split(' ').take(3).collect::<Vec<_>>().join(" "));
-    let cache = std::env::temp_dir().join("l2v-bench").join(format!("real-{}.f32", bundle.manifest.model_id));
-    let Ok(b) = std::fs::read(&cache) else {
-        eprintln!("SKIP: no cached real embeddings at {} (run cargo bench -p l2v-core --bench evaluators)", cache.display());
-        return;
-    };
-    let v: Vec<f32> = b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
-    let base: Vec<Embedding> = v.chunks_exact(DIM).map(|c| Embedding::from_slice(c).unwrap()).collect();
-    // Tiled with the jitter of the benchmarks (σ = 0.0228 per dimension).
+    let (n, nq, k) = (common::arg(1, 100_000), common::arg(2, 10), 200);
     let mut r = SplitMix64(1);
-    let mut jitter = |e: &Embedding, r: &mut SplitMix64| Embedding(std::array::from_fn(|d| e.0[d] + (r.normal() * 0.0228) as f32));
-    let rows: Vec<Embedding> = (0..n).map(|i| if i < base.len() { base[i] } else { jitter(&base[i % base.len()], &mut r) }).collect();
+    let Some((bundle, rows)) = common::setup("paged_recall", n, &mut r) else { return };
+    let jitter = common::jitter;
     let ids: Vec<i64> = (0..n as i64).collect();
     let mlp = &bundle.similarity;
     let eps = bundle.manifest.epsilon.map(|e| e as f32).unwrap_or(f32::INFINITY);
