@@ -47,8 +47,8 @@ mod tests {
     /// by the training code) within 1e-4.
     #[pg_test]
     fn reproduces_pytorch_outputs() {
-        let path = repo().join("models/reference.json");
-        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).expect("models/reference.json")).unwrap();
+        // Compiled in: the backend (another OS user) need not be able to read the checkout.
+        let r: serde_json::Value = serde_json::from_slice(include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/models/reference.json"))).unwrap();
         let scans = r["scans"].as_array().unwrap();
         let mut embs = Vec::new();
         for s in scans {

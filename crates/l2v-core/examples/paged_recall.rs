@@ -25,7 +25,8 @@ fn main() {
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
     let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
     let nl = boxes.len();
-    let qs: Vec<Embedding> = (0..nq).map(|i| jitter(&rows[(i * 7919) % n], &mut r)).collect();
+    // Queries: random rows (originals or tiled copies), jittered again.
+    let qs: Vec<Embedding> = (0..nq).map(|_| { let i = r.below(n); jitter(&rows[i], &mut r) }).collect();
     let truths: Vec<HashSet<i64>> = qs.iter().map(|q| brute_force(&mlp.prepare(q), &ids, &rows, k).iter().map(|s| s.id).collect()).collect();
     println!("N = {n}, top-{k}, {nq} queries: mean recall in anytime mode (l2v.max_evaluations = fraction × N)\n");
     println!("| K (expansion set) | 2 % | 5 % | 10 % | 20 % | 40 % |\n|---|---:|---:|---:|---:|---:|");

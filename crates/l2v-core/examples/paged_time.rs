@@ -24,8 +24,8 @@ fn main() {
     let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
     let nl = boxes.len();
     let (mut tb, mut trun, mut temit, mut scored, mut bounded) = (Vec::new(), Vec::new(), Vec::new(), 0u64, 0u64);
-    for i in 0..nq {
-        let q = jitter(&rows[(i * 7919) % n], &mut r);
+    for _ in 0..nq {
+        let q = { let j = r.below(n); jitter(&rows[j], &mut r) };
         let pq = mlp.prepare(&q);
         let t = Instant::now();
         let want = brute_force(&pq, &ids, &rows, k);

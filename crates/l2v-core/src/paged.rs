@@ -19,8 +19,8 @@
 //!    `max_evaluations` or the deadline is reached. K holds the best `expansion` rows, by
 //!    default [`EXPANSION_FACTOR`]·k rather than the paper's k: with K = k expansion stops
 //!    as soon as K is good, which at leaf granularity leaves true top-k rows unvisited
-//!    (measured on 100K real embeddings, top-200, 10 % of the rows scored: recall 0.78 with
-//!    K = k, 0.94 with 5k, 0.97 with 50k; `examples/paged_recall.rs`).
+//!    (measured on 100K real embeddings, top-200, 20 random queries, 20 % of the rows
+//!    scored: recall 0.84 with K = k, 0.92 with 5k, 0.98 with 50k; `examples/paged_recall.rs`).
 //! 2. **Ordered emission** ([`PagedSearch::next`]): scored rows leave best first; before a row
 //!    leaves, unscored leaves are scored best bound first while their bound is ≥ that row's
 //!    similarity. So rows come out in exact non-increasing similarity (ties: smaller key
