@@ -8,7 +8,7 @@ use pgrx::pg_sys;
 use pgrx::prelude::*;
 
 /// Rows per leaf and directory entries per page, for the estimate.
-const LEAF_ROWS: f64 = 47.0;
+const LEAF_ROWS: f64 = super::options::DEFAULT_LEAF_SIZE as f64;
 const DIR_PER_PAGE: f64 = 30.0;
 /// Cost of scoring a row (the MLP, ~12k multiply-adds) and of bounding a leaf box (~3×),
 /// in units of cpu_operator_cost.

@@ -30,11 +30,10 @@ unsafe fn rows_of(page: pg_sys::Page, blkno: pg_sys::BlockNumber) -> Vec<(Embedd
     }
 }
 
-/// Adds the new row (`new_ref`, at offset `at`) to the lists of its page's rows within ε
-/// that have a free slot.
-unsafe fn link_back(page: pg_sys::Page, at: u16, emb: &[f32; DIM], peers: &[(Embedding, u32)], new_ref: u32, epsilon: f32) {
+/// Adds the new row (`new_ref`, at offset `at`) to the lists of `near`, its neighbours on
+/// its own page, that have a free slot.
+unsafe fn link_back(page: pg_sys::Page, at: u16, near: &[u32; MAX_DEGREE], new_ref: u32) {
     unsafe {
-        let near = neighbours_among(&Embedding(*emb), peers, epsilon);
         for r in near.iter().take_while(|r| **r != NO_REF) {
             let off = split_ref(*r).1 as u16 + 1;
             if off == at || get_item::<LeafItem>(page, off).is_none() {
@@ -65,9 +64,8 @@ pub unsafe extern "C-unwind" fn aminsert(
             return false;
         }
         let emb = std::ptr::read_unaligned((*values).cast_mut_ptr::<[f32; DIM]>());
-        if emb.iter().any(|x| !x.is_finite() || x.abs() > l2v_core::embedding::MAX_ABS) {
-            error!("l2v: cannot index a non-finite embedding");
-        }
+        // The type's own check (finite, |x| ≤ MAX_ABS), for values that bypassed its input.
+        crate::errors::check(Embedding::from_slice(&emb));
         let mut item = LeafItem { tid: *heap_tid, _pad: 0, emb, neighbours: [NO_REF; MAX_DEGREE] };
         let meta_buf = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_EXCLUSIVE);
         let mut m = check_meta(index, meta_buf.page());
@@ -89,7 +87,7 @@ pub unsafe extern "C-unwind" fn aminsert(
                         let Some(at) = add_item(lp, &item) else {
                             error!("l2v: leaf page overflow");
                         };
-                        link_back(lp, at, &emb, &peers, make_ref(leaf.blkno(), at as usize - 1), m.epsilon);
+                        link_back(lp, at, &item.neighbours, make_ref(leaf.blkno(), at as usize - 1));
                         widen(&mut *item_ptr::<DirItem>(dp, off), &emb);
                         wal.commit();
                         return false;

@@ -525,7 +525,7 @@ fn intervals(nodes: &[Node], rows: &[Embedding], order: &[u32], w: &MlpWeights, 
             } else {
                 // Every node gets the IBP of its own bounding box (looser than the union of
                 // its children's intervals: that is the textbook bound being compared).
-                let (blo, bhi) = bounding_box(&buf);
+                let (blo, bhi) = crate::paged::bounding_box(buf.iter().map(|r| &r.0));
                 (lo, hi) = box_first_layer_with(w, abs_w1v_t, &blo, &bhi);
             }
         }
@@ -871,18 +871,6 @@ fn sigmoid_upper(z: f64) -> f32 {
     } else {
         f
     }
-}
-
-fn bounding_box(rows: &[Embedding]) -> ([f32; DIM], [f32; DIM]) {
-    let mut lo = [f32::INFINITY; DIM];
-    let mut hi = [f32::NEG_INFINITY; DIM];
-    for r in rows {
-        for d in 0..DIM {
-            lo[d] = lo[d].min(r.0[d]);
-            hi[d] = hi[d].max(r.0[d]);
-        }
-    }
-    (lo, hi)
 }
 
 /// `W1vᵀ W1v` (`DIM × DIM`): principal axes of `W1v · v` come from it (see [`principal_axis`]).
