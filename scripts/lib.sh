@@ -165,3 +165,66 @@ wait_killed() {
     [ -s "$1/../killed" ] || { log "the condition never held: nothing was killed"; return 1; }
     for p in $(cat "$1/../killed"); do while kill -0 "$p" 2>/dev/null; do sleep 0.1; done; done
 }
+
+# --- installing the extension without disturbing running clusters ---
+
+# install_extension: build the release extension (`cargo pgrx package`) and install its
+# files into the PostgreSQL of $PG_CONFIG, each by writing a temporary file next to its
+# target and renaming it over the target. A running cluster keeps the library it mapped
+# (the old inode) and new backends load the new one; overwriting a mapped .so in place
+# kills the backends using it (SIGBUS), which is why `cargo pgrx install` is not used.
+install_extension() {
+    local sudo="" pkg f dest
+    [ "$(id -u)" = 0 ] || sudo=sudo
+    cargo pgrx package --pg-config "$PG_CONFIG" >/dev/null
+    pkg="$L2V_ROOT/target/release/laser2vec-pg$("$PG_CONFIG" --version | sed -E 's/[^0-9]*([0-9]+).*/\1/')"
+    [ -d "$pkg" ] || { log "cargo pgrx package wrote no $pkg"; return 1; }
+    (cd "$pkg" && find . -type f) | while read -r f; do
+        dest="/${f#./}"
+        $sudo install -D -m 0644 "$pkg/$f" "$dest.l2v-new"
+        $sudo mv -f "$dest.l2v-new" "$dest"
+    done
+    # cargo pgrx writes the current version's script and the upgrade scripts, not the
+    # install scripts of earlier releases: copy those, so CREATE EXTENSION ... VERSION works.
+    for f in sql/laser2vec--[0-9]*.[0-9]*.[0-9]*.sql; do
+        case "$f" in *--*--*) continue ;; esac
+        dest="$("$PG_CONFIG" --sharedir)/extension/$(basename "$f")"
+        $sudo install -m 0644 "$f" "$dest.l2v-new" && $sudo mv -f "$dest.l2v-new" "$dest"
+    done
+}
+
+# private_pg: a private copy of the system PostgreSQL ($PG_CONFIG's installation) under
+# target/pg-private, with its own $libdir and extension directory, for `cargo pgrx test`:
+# PostgreSQL finds its libdir and sharedir relative to its own binary, so a test build
+# installed there is never loaded by a cluster of the system installation. Sets
+# PRIVATE_PG_CONFIG and PGRX_HOME (a pgrx configuration naming it). Refreshed when the
+# system's postgres binary changes.
+private_pg() {
+    local bindir libdir sharedir incdir root stamp want
+    bindir="$("$PG_CONFIG" --bindir)"; libdir="$("$PG_CONFIG" --pkglibdir)"
+    sharedir="$("$PG_CONFIG" --sharedir)"; incdir="$("$PG_CONFIG" --includedir)"
+    root="$L2V_ROOT/target/pg-private"
+    want="$(md5sum "$bindir/postgres" | cut -d' ' -f1) $ORT_FILE"
+    stamp="$root/.stamp"
+    if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+        log "making a private copy of PostgreSQL for the in-database tests ($root)"
+        rm -rf "$root"
+        local d
+        for d in "$bindir" "$libdir" "$sharedir" "$incdir"; do
+            mkdir -p "$root$(dirname "$d")"
+            cp -a "$d" "$root$d"
+        done
+        # the shipped extension files of the system install are not the test build's
+        rm -rf "$root$libdir/laser2vec.so" "$root$sharedir/extension/laser2vec"*
+        install -D -m 0644 "$L2V_ROOT/.ort/$ORT_FILE" "$root$libdir/laser2vec/$ORT_FILE"
+        chmod -R a+rX "$root"
+        echo "$want" >"$stamp"
+    fi
+    PRIVATE_PG_CONFIG="$root$bindir/pg_config"
+    [ "$("$PRIVATE_PG_CONFIG" --pkglibdir)" = "$root$libdir" ] || { log "the private PostgreSQL copy does not relocate"; return 1; }
+    export PGRX_HOME="$L2V_ROOT/target/pgrx-home"
+    if ! grep -qs "$PRIVATE_PG_CONFIG" "$PGRX_HOME/config.toml"; then
+        mkdir -p "$PGRX_HOME"
+        cargo pgrx init --pg15 "$PRIVATE_PG_CONFIG" >/dev/null
+    fi
+}

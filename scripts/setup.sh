@@ -46,10 +46,6 @@ if [ -z "${L2V_SKIP_PYTHON:-}" ] && ! python3 -c "import torch, onnx, onnxruntim
 fi
 
 log "building and installing the extension (release)"
-cargo pgrx install --release --pg-config "$PG_CONFIG" >/dev/null
-# cargo pgrx install writes the current version's script and the upgrade scripts
-# (sql/laser2vec--A--B.sql), not the install scripts of earlier releases: copy those, so
-# CREATE EXTENSION laser2vec VERSION '0.1.0' works (tests/upgrade starts from it).
-$SUDO install -m 0644 sql/laser2vec--0.1.0.sql "$("$PG_CONFIG" --sharedir)/extension/"
+install_extension
 cargo build --release -p l2v-cli --quiet
 log "setup done"

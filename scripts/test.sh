@@ -12,13 +12,15 @@ export L2V_TEST_DB_URL="host=$DIR/data port=$PORT user=postgres dbname=postgres"
 log "cargo test: l2v-core, l2v-cli"
 cargo test --release -p l2v-core -p l2v-cli
 
-log "cargo pgrx test pg15 (in-database tests)"
+log "cargo pgrx test pg15 (in-database tests, in a private copy of PostgreSQL)"
+# The test build (debug, with test functions) is installed only into target/pg-private:
+# no cluster of the system installation (a demo, a user's) ever loads or loses it.
+private_pg
 PGRX_DATA="$(mktemp -d /tmp/l2v-pgrx-test.XXXXXX)"
 chown postgres:postgres "$PGRX_DATA" 2>/dev/null || true
 cargo pgrx test pg15 --runas postgres --pgdata "$PGRX_DATA"
 rm -rf "$PGRX_DATA"
-# cargo pgrx test installed a debug build with test functions: put the release one back.
-cargo pgrx install --release --pg-config "$PG_CONFIG" >/dev/null 2>&1
+unset PGRX_HOME
 
 log "pg_regress suites (tests/regress)"
 bash scripts/regress.sh

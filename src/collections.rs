@@ -13,6 +13,7 @@ use l2v_core::topk::TopK;
 use pgrx::callconv::{Arg, ArgAbi};
 use pgrx::nullable::Nullable;
 use pgrx::pg_sys::{Datum, Oid};
+use crate::catalog::quote_ident;
 use crate::errors::{raise, raise_hint};
 use pgrx::prelude::*;
 use pgrx::FromDatum;
@@ -47,80 +48,115 @@ unsafe impl<'fcx> ArgAbi<'fcx> for Regclass {
 }
 
 struct Collection {
+    /// `"schema"."table"`, for splicing into the read.
     relation: String,
+    /// How messages name it (`regclass` text under the pinned search path: qualified).
+    display: String,
     id_column: String,
     embedding_column: String,
     model_id: String,
+    oid: Oid,
 }
 
-fn quote_ident(s: &str) -> String {
-    format!("\"{}\"", s.replace('"', "\"\""))
+/// Relation kinds a collection may be: tables (plain, partitioned, foreign) and
+/// materialized views. Not views: reading one runs its owner's code with the reader's rights.
+const COLLECTION_RELKINDS: &str = "rpmf";
+
+/// The default collection, when no name is given and `l2v.collection` is empty: the only
+/// registered collection whose table exists and that the caller may SELECT. Another role's
+/// registration the caller cannot read never changes the caller's default.
+fn default_collection(schema: &str) -> Oid {
+    let sql = format!(
+        "SELECT r.oid, r.oid::pg_catalog.regclass::pg_catalog.text FROM {schema}.l2v_collections c \
+           JOIN pg_catalog.pg_class r ON r.oid OPERATOR(pg_catalog.=) c.collection::pg_catalog.oid \
+          WHERE pg_catalog.has_table_privilege(r.oid, 'SELECT'::pg_catalog.text) \
+          ORDER BY 2 LIMIT 11"
+    );
+    let found: Vec<(Oid, String)> = crate::spi::connect(|c| {
+        let mut out = Vec::new();
+        for row in c.select(&sql, None, &[])? {
+            out.push((row.get::<Oid>(1)?.unwrap_or(Oid::INVALID), row.get::<String>(2)?.unwrap_or_default()));
+        }
+        Ok::<_, pgrx::spi::Error>(out)
+    })
+    .unwrap_or_else(|e| error!("l2v_topk: {e}"));
+    match found.as_slice() {
+        [] => raise_hint(
+            PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT,
+            "no collection you may read is registered",
+            "Register a table with SELECT l2v_register_collection('scans'); (columns id bigint, embedding l2v_embedding).",
+        ),
+        [(oid, _)] => *oid,
+        many => {
+            let names: Vec<&str> = many.iter().take(10).map(|(_, n)| n.as_str()).collect();
+            let more = if many.len() > 10 { ", ..." } else { "" };
+            raise_hint(
+                PgSqlErrorCode::ERRCODE_AMBIGUOUS_PARAMETER,
+                format!("several collections you may read are registered ({}{more}); say which one to search", names.join(", ")),
+                "Pass it as the third argument, l2v_topk(q, k, 'scans'), or SET l2v.collection = 'scans'.",
+            )
+        }
+    }
 }
 
-/// Which collection a call means: the one named, else `l2v.collection`, else the only
-/// registered one.
+/// Which collection a call means: the one named, else `l2v.collection` (resolved through
+/// the caller's search_path, like a table name in their query), else the default.
 fn resolve(collection: Option<Regclass>, schema: &str) -> Collection {
     let oid: Oid = match collection {
         Some(r) => r.0,
         None => match crate::gucs::get(&crate::gucs::COLLECTION) {
-            Some(name) => crate::spi::one::<Oid>("SELECT to_regclass($1)::oid", &[name.clone().into()])
+            Some(name) => crate::catalog::relation_named(&name)
                 .unwrap_or_else(|| raise_hint(PgSqlErrorCode::ERRCODE_UNDEFINED_TABLE, format!("l2v.collection = '{name}' is not a table"), "SET l2v.collection to a table registered with l2v_register_collection().")),
-            None => {
-                let n = crate::spi::one::<i64>(&format!("SELECT count(*) FROM {schema}.l2v_collections"), &[]).unwrap_or(0);
-                match n {
-                    0 => raise_hint(
-                        PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT,
-                        "no collection is registered",
-                        "Register a table with SELECT l2v_register_collection('scans'); (columns id bigint, embedding l2v_embedding).",
-                    ),
-                    1 => crate::spi::one::<Oid>(&format!("SELECT collection::oid FROM {schema}.l2v_collections"), &[]).expect("one row"),
-                    _ => raise_hint(
-                        PgSqlErrorCode::ERRCODE_AMBIGUOUS_PARAMETER,
-                        format!("{n} collections are registered; say which one to search"),
-                        "Pass it as the third argument, l2v_topk(q, k, 'scans'), or SET l2v.collection = 'scans'.",
-                    ),
-                }
-            }
+            None => default_collection(schema),
         },
     };
+    // Joined with pg_class: a registry row left by a dropped table (before 0.3.0 removed
+    // them on DROP) is ignored, never followed to whatever now has its OID.
     let q = format!(
-        "SELECT collection::text, id_column::text, embedding_column::text, model_id FROM {schema}.l2v_collections WHERE collection::oid = $1"
+        "SELECT r.oid::pg_catalog.regclass::pg_catalog.text, c.id_column::pg_catalog.text, c.embedding_column::pg_catalog.text, \
+                c.model_id, r.relkind::pg_catalog.text \
+           FROM {schema}.l2v_collections c JOIN pg_catalog.pg_class r ON r.oid OPERATOR(pg_catalog.=) c.collection::pg_catalog.oid \
+          WHERE r.oid OPERATOR(pg_catalog.=) $1"
     );
-    Spi::connect(|client| {
+    let row = crate::spi::connect(|client| {
         let t = client.select(&q, Some(1), &[oid.into()])?;
         if t.is_empty() {
-            let name = crate::spi::one::<String>("SELECT $1::regclass::text", &[oid.into()]).unwrap_or_else(|| format!("{oid:?}"));
-            raise_hint(
-                PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT,
-                format!("table {name} is not a registered collection"),
-                &format!("SELECT l2v_register_collection('{name}'); registers it (columns id bigint, embedding l2v_embedding)."),
-            );
+            return Ok(None);
         }
         let row = t.first();
-        Ok::<_, pgrx::spi::Error>(Collection {
-            relation: row.get::<String>(1)?.unwrap_or_default(),
-            id_column: row.get::<String>(2)?.unwrap_or_default(),
-            embedding_column: row.get::<String>(3)?.unwrap_or_default(),
-            model_id: row.get::<String>(4)?.unwrap_or_default(),
-        })
+        let text = |i| row.get::<String>(i).map(|v| v.unwrap_or_default());
+        Ok::<_, pgrx::spi::Error>(Some((text(1)?, text(2)?, text(3)?, text(4)?, text(5)?)))
     })
-    .unwrap_or_else(|e| error!("l2v_topk: {e}"))
+    .unwrap_or_else(|e| error!("l2v_topk: {e}"));
+    let Some((display, id_column, embedding_column, model_id, relkind)) = row else {
+        let Some(name) = crate::catalog::qualified_name(oid) else {
+            raise(PgSqlErrorCode::ERRCODE_UNDEFINED_TABLE, format!("no table has OID {}", oid.to_u32()));
+        };
+        raise_hint(
+            PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT,
+            format!("table {name} is not a registered collection"),
+            &format!("Register it with SELECT l2v_register_collection('{name}'); (columns id bigint, embedding l2v_embedding)."),
+        );
+    };
+    if !COLLECTION_RELKINDS.contains(relkind.as_str()) {
+        raise(PgSqlErrorCode::ERRCODE_WRONG_OBJECT_TYPE, format!("collection {display} is not a table or materialized view"));
+    }
+    let relation = crate::catalog::qualified_name(oid).unwrap_or_else(|| error!("collection {display} vanished"));
+    Collection { relation, display, id_column, embedding_column, model_id, oid }
 }
 
 /// Does the collection's embedding column have a valid `l2v` index?
 fn has_l2v_index(c: &Collection) -> bool {
     crate::spi::one::<bool>(
-        "SELECT EXISTS (SELECT 1 FROM pg_index i JOIN pg_class ic ON ic.oid = i.indexrelid JOIN pg_am am ON am.oid = ic.relam \
-           JOIN pg_attribute a ON a.attrelid = i.indrelid AND a.attnum = i.indkey[0] \
-          WHERE i.indrelid = $1::regclass AND am.amname = 'l2v' AND a.attname = $2 AND i.indisvalid AND i.indpred IS NULL)",
-        &[c.relation.clone().into(), c.embedding_column.clone().into()],
+        "SELECT EXISTS (SELECT 1 FROM pg_catalog.pg_index i \
+           JOIN pg_catalog.pg_class ic ON ic.oid OPERATOR(pg_catalog.=) i.indexrelid \
+           JOIN pg_catalog.pg_am am ON am.oid OPERATOR(pg_catalog.=) ic.relam \
+           JOIN pg_catalog.pg_attribute a ON a.attrelid OPERATOR(pg_catalog.=) i.indrelid AND a.attnum OPERATOR(pg_catalog.=) i.indkey[0] \
+          WHERE i.indrelid OPERATOR(pg_catalog.=) $1 AND am.amname OPERATOR(pg_catalog.=) 'l2v'::pg_catalog.name \
+            AND a.attname OPERATOR(pg_catalog.=) $2 AND i.indisvalid AND i.indpred IS NULL)",
+        &[c.oid.into(), c.embedding_column.clone().into()],
     )
     .unwrap_or(false)
-}
-
-fn ext_schema() -> String {
-    crate::spi::one::<String>("SELECT quote_ident(n.nspname) FROM pg_extension e JOIN pg_namespace n ON n.oid = e.extnamespace WHERE e.extname = 'laser2vec'", &[])
-        .unwrap_or_else(|| error!("the laser2vec extension is not installed in this database"))
 }
 
 /// Exact top-k of a collection by learned similarity to `query`, best first.
@@ -136,19 +172,21 @@ fn l2v_topk(
     if k <= 0 || k > MAX_K {
         raise(PgSqlErrorCode::ERRCODE_INVALID_PARAMETER_VALUE, format!("k must be between 1 and {MAX_K}, got {k}"));
     }
-    let schema = ext_schema();
+    let schema = crate::catalog::extension_schema();
     let c = resolve(collection, &schema);
     let m = model::current();
     let m = m.borrow();
     if c.model_id != m.bundle.model_id() {
         raise_hint(
             PgSqlErrorCode::ERRCODE_DATA_EXCEPTION,
-            format!("collection {} was embedded with model {}, but the model in force is {}", c.relation, c.model_id, m.bundle.model_id()),
+            format!("collection {} was embedded with model {}, but the model in force is {}", c.display, c.model_id, m.bundle.model_id()),
             "Re-encode its embeddings with this model and register it again, or set l2v.model_dir to the bundle it was made with.",
         );
     }
     let prepared = m.bundle.similarity.prepare(&query.0);
     let (id, emb) = (quote_ident(&c.id_column), quote_ident(&c.embedding_column));
+    // The read runs with the caller's rights (permission and row-level security as for their
+    // own SELECT); every name in it is quoted or schema-qualified, under the pinned path.
     // No WHERE clause: NULL ids and embeddings are skipped below, and a filter on them would
     // keep the planner from the index's ordered scan.
     let from = format!("FROM {}", c.relation);
@@ -158,13 +196,13 @@ fn l2v_topk(
     // bounds), so reading stops once k rows are in and the next is strictly worse; without
     // one every row is scored (the paper's naive evaluator), in blocks.
     let sql = if indexed {
-        format!("SELECT {id}::bigint, {emb} {from} ORDER BY {emb} OPERATOR({schema}.<~>) $1")
+        format!("SELECT {id}::pg_catalog.int8, {emb} {from} ORDER BY {emb} OPERATOR({schema}.<~>) $1")
     } else {
-        format!("SELECT {id}::bigint, {emb} {from}")
+        format!("SELECT {id}::pg_catalog.int8, {emb} {from}")
     };
     let fetch = if indexed { (k as i64 + 1).min(10_000) } else { 10_000 };
     let _hint = indexed.then(|| crate::index::KHint::set(k as usize));
-    Spi::connect(|client| {
+    crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };
         let mut cursor = client.open_cursor(&sql, &args);
         let mut ids = Vec::with_capacity(BLOCK);
@@ -221,11 +259,15 @@ CREATE TABLE l2v_collections (
 COMMENT ON TABLE l2v_collections IS 'Tables l2v_topk searches, with the model their embeddings were made with';
 SELECT pg_catalog.pg_extension_config_dump('l2v_collections', '');
 -- Everyone may read the registry; a row may be written only by roles that own its table.
+-- A row whose table no longer exists (left by a version before 0.3.0, which did not remove
+-- rows on DROP) may be deleted by anyone: it names nothing.
 ALTER TABLE l2v_collections ENABLE ROW LEVEL SECURITY;
 CREATE POLICY l2v_collections_read ON l2v_collections FOR SELECT USING (true);
 CREATE POLICY l2v_collections_owner ON l2v_collections FOR ALL
-    USING (pg_catalog.pg_has_role((SELECT c.relowner FROM pg_catalog.pg_class c WHERE c.oid = collection), 'USAGE'))
-    WITH CHECK (pg_catalog.pg_has_role((SELECT c.relowner FROM pg_catalog.pg_class c WHERE c.oid = collection), 'USAGE'));
+    USING (pg_catalog.pg_has_role((SELECT c.relowner FROM pg_catalog.pg_class c WHERE c.oid OPERATOR(pg_catalog.=) collection::pg_catalog.oid), 'USAGE'::pg_catalog.text))
+    WITH CHECK (pg_catalog.pg_has_role((SELECT c.relowner FROM pg_catalog.pg_class c WHERE c.oid OPERATOR(pg_catalog.=) collection::pg_catalog.oid), 'USAGE'::pg_catalog.text));
+CREATE POLICY l2v_collections_dangling ON l2v_collections FOR DELETE
+    USING (NOT EXISTS (SELECT 1 FROM pg_catalog.pg_class c WHERE c.oid OPERATOR(pg_catalog.=) collection::pg_catalog.oid));
 GRANT SELECT, INSERT, UPDATE, DELETE ON l2v_collections TO PUBLIC;
 "#,
     name = "l2v_collections_table",
@@ -238,30 +280,46 @@ CREATE FUNCTION l2v_register_collection(
     collection regclass, id_column name DEFAULT 'id', embedding_column name DEFAULT 'embedding'
 ) RETURNS void LANGUAGE plpgsql SET search_path = pg_catalog, pg_temp AS $fn$
 DECLARE
-    schema_name text := (SELECT n.nspname FROM pg_extension e JOIN pg_namespace n ON n.oid = e.extnamespace WHERE e.extname = 'laser2vec');
-    id_type regtype;
-    emb_type text;
+    schema_name text := (SELECT n.nspname FROM pg_catalog.pg_extension e JOIN pg_catalog.pg_namespace n ON n.oid OPERATOR(pg_catalog.=) e.extnamespace
+                          WHERE e.extname OPERATOR(pg_catalog.=) 'laser2vec'::pg_catalog.name);
+    embedding_type pg_catalog.oid;
+    kind pg_catalog."char";
+    id_type pg_catalog.oid;
+    emb_type pg_catalog.oid;
 BEGIN
-    SELECT a.atttypid::regtype INTO id_type FROM pg_attribute a
-     WHERE a.attrelid = collection AND a.attname = id_column AND a.attnum > 0 AND NOT a.attisdropped;
+    SELECT t.oid INTO embedding_type FROM pg_catalog.pg_type t JOIN pg_catalog.pg_namespace n ON n.oid OPERATOR(pg_catalog.=) t.typnamespace
+     WHERE n.nspname OPERATOR(pg_catalog.=) schema_name::pg_catalog.name AND t.typname OPERATOR(pg_catalog.=) 'l2v_embedding'::pg_catalog.name;
+    SELECT c.relkind INTO kind FROM pg_catalog.pg_class c WHERE c.oid OPERATOR(pg_catalog.=) collection::pg_catalog.oid;
+    IF kind IS NULL OR kind OPERATOR(pg_catalog.<>) ALL (ARRAY['r', 'p', 'm', 'f']::pg_catalog."char"[]) THEN
+        RAISE EXCEPTION '% is not a table or materialized view', collection
+            USING ERRCODE = 'wrong_object_type', HINT = 'A collection is a table (plain, partitioned or foreign) or a materialized view; not a view.';
+    END IF;
+    SELECT a.atttypid INTO id_type FROM pg_catalog.pg_attribute a
+     WHERE a.attrelid OPERATOR(pg_catalog.=) collection::pg_catalog.oid AND a.attname OPERATOR(pg_catalog.=) id_column
+       AND a.attnum OPERATOR(pg_catalog.>) 0::pg_catalog.int2 AND NOT a.attisdropped;
     IF id_type IS NULL THEN
-        RAISE EXCEPTION 'table % has no column "%"', collection, id_column;
+        RAISE EXCEPTION 'table % has no column "%"', collection, id_column USING ERRCODE = 'undefined_column';
     END IF;
-    IF id_type NOT IN ('bigint'::regtype, 'integer'::regtype, 'smallint'::regtype) THEN
-        RAISE EXCEPTION 'column %.% is %, but the id column must be bigint (or integer)', collection, id_column, id_type;
+    -- By OID, not by name: a domain or a type of another schema called l2v_embedding (or
+    -- bigint) is not the type.
+    IF id_type OPERATOR(pg_catalog.<>) ALL (ARRAY[20, 23, 21]::pg_catalog.oid[]) THEN
+        RAISE EXCEPTION 'column %.% is %, but the id column must be bigint (or integer)', collection, id_column, id_type::pg_catalog.regtype
+            USING ERRCODE = 'datatype_mismatch';
     END IF;
-    SELECT t.typname INTO emb_type FROM pg_attribute a JOIN pg_type t ON t.oid = a.atttypid
-     WHERE a.attrelid = collection AND a.attname = embedding_column AND a.attnum > 0 AND NOT a.attisdropped;
+    SELECT a.atttypid INTO emb_type FROM pg_catalog.pg_attribute a
+     WHERE a.attrelid OPERATOR(pg_catalog.=) collection::pg_catalog.oid AND a.attname OPERATOR(pg_catalog.=) embedding_column
+       AND a.attnum OPERATOR(pg_catalog.>) 0::pg_catalog.int2 AND NOT a.attisdropped;
     IF emb_type IS NULL THEN
-        RAISE EXCEPTION 'table % has no column "%"', collection, embedding_column;
+        RAISE EXCEPTION 'table % has no column "%"', collection, embedding_column USING ERRCODE = 'undefined_column';
     END IF;
-    IF emb_type <> 'l2v_embedding' THEN
-        RAISE EXCEPTION 'column %.% is %, but the embedding column must be l2v_embedding', collection, embedding_column, emb_type;
+    IF emb_type OPERATOR(pg_catalog.<>) embedding_type THEN
+        RAISE EXCEPTION 'column %.% is %, but the embedding column must be %.l2v_embedding', collection, embedding_column,
+            emb_type::pg_catalog.regtype, pg_catalog.quote_ident(schema_name) USING ERRCODE = 'datatype_mismatch';
     END IF;
-    EXECUTE format(
-        'INSERT INTO %I.l2v_collections (collection, id_column, embedding_column, model_id) VALUES ($1, $2, $3, %I.l2v_model_info()->>''model_id'')
+    EXECUTE pg_catalog.format(
+        'INSERT INTO %I.l2v_collections (collection, id_column, embedding_column, model_id) VALUES ($1, $2, $3, %I.l2v_model_info() OPERATOR(pg_catalog.->>) ''model_id''::pg_catalog.text)
          ON CONFLICT (collection) DO UPDATE SET id_column = EXCLUDED.id_column, embedding_column = EXCLUDED.embedding_column,
-             model_id = EXCLUDED.model_id, registered_at = now()', schema_name, schema_name)
+             model_id = EXCLUDED.model_id, registered_at = pg_catalog.now()', schema_name, schema_name)
     USING collection, id_column, embedding_column;
 END
 $fn$;
@@ -270,14 +328,41 @@ COMMENT ON FUNCTION l2v_register_collection(regclass, name, name) IS 'Makes a ta
 CREATE FUNCTION l2v_unregister_collection(collection regclass) RETURNS boolean
 LANGUAGE plpgsql SET search_path = pg_catalog, pg_temp AS $fn$
 DECLARE
-    schema_name text := (SELECT n.nspname FROM pg_extension e JOIN pg_namespace n ON n.oid = e.extnamespace WHERE e.extname = 'laser2vec');
+    schema_name text := (SELECT n.nspname FROM pg_catalog.pg_extension e JOIN pg_catalog.pg_namespace n ON n.oid OPERATOR(pg_catalog.=) e.extnamespace
+                          WHERE e.extname OPERATOR(pg_catalog.=) 'laser2vec'::pg_catalog.name);
     n int;
 BEGIN
-    EXECUTE format('DELETE FROM %I.l2v_collections WHERE collection = $1', schema_name) USING collection;
+    EXECUTE pg_catalog.format('DELETE FROM %I.l2v_collections WHERE collection::pg_catalog.oid OPERATOR(pg_catalog.=) $1::pg_catalog.oid', schema_name)
+    USING collection;
     GET DIAGNOSTICS n = ROW_COUNT;
-    RETURN n > 0;
+    RETURN n OPERATOR(pg_catalog.>) 0;
 END
 $fn$;
+
+-- A dropped table leaves the registry with it (DROP TABLE, DROP SCHEMA ... CASCADE, DROP
+-- OWNED). SECURITY DEFINER (owned by the superuser who created the extension, which owns
+-- l2v_collections and so is not bound by its row-level security): the dropping role may not
+-- be the one that registered the table, and a failing event trigger would make its DROP
+-- fail. It takes no input but PostgreSQL's own list of the objects this command dropped,
+-- can only run as an event trigger, and pins search_path.
+CREATE FUNCTION l2v_forget_dropped_collections() RETURNS event_trigger
+LANGUAGE plpgsql SECURITY DEFINER SET search_path = pg_catalog, pg_temp AS $fn$
+DECLARE
+    schema_name text := (SELECT n.nspname FROM pg_catalog.pg_extension e JOIN pg_catalog.pg_namespace n ON n.oid OPERATOR(pg_catalog.=) e.extnamespace
+                          WHERE e.extname OPERATOR(pg_catalog.=) 'laser2vec'::pg_catalog.name);
+BEGIN
+    IF schema_name IS NULL THEN
+        RETURN;  -- the extension itself is being dropped
+    END IF;
+    EXECUTE pg_catalog.format(
+        'DELETE FROM %I.l2v_collections WHERE collection::pg_catalog.oid OPERATOR(pg_catalog.=) ANY (
+             SELECT d.objid FROM pg_catalog.pg_event_trigger_dropped_objects() d
+              WHERE d.classid OPERATOR(pg_catalog.=) ''pg_catalog.pg_class''::pg_catalog.regclass::pg_catalog.oid
+                AND d.objsubid OPERATOR(pg_catalog.=) 0)', schema_name);
+END
+$fn$;
+REVOKE ALL ON FUNCTION l2v_forget_dropped_collections() FROM PUBLIC;
+CREATE EVENT TRIGGER l2v_forget_dropped_collections ON sql_drop EXECUTE FUNCTION l2v_forget_dropped_collections();
 "#,
     name = "l2v_collection_functions",
     requires = ["l2v_collections_table", l2v_model_info]

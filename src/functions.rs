@@ -13,9 +13,9 @@ fn required<T>(v: Option<T>, name: &str) -> T {
     v.unwrap_or_else(|| raise(PgSqlErrorCode::ERRCODE_NULL_VALUE_NOT_ALLOWED, format!("invalid scan: {name} must not be NULL")))
 }
 
-fn scan_of(ranges: Option<Vec<Option<f32>>>, angle_min: Option<f32>, angle_increment: Option<f32>, range_max: Option<f32>) -> Scan {
+fn scan_of(ranges: Option<pgrx::datum::Array<'_, f32>>, angle_min: Option<f32>, angle_increment: Option<f32>, range_max: Option<f32>) -> Scan {
     // NULL elements are "no return", like NaN.
-    let r: Vec<f32> = required(ranges, "ranges").into_iter().map(|x| x.unwrap_or(f32::NAN)).collect();
+    let r: Vec<f32> = crate::types::vector_of(required(ranges, "ranges"), "ranges").into_iter().map(|x| x.unwrap_or(f32::NAN)).collect();
     check(Scan::new(
         r,
         required(angle_min, "angle_min") as f64,
@@ -35,7 +35,7 @@ fn encode(scan: &Scan, window: Option<Window>) -> L2vEmbedding {
 /// Embeds a whole scan. Ranges that are NULL, NaN, ±inf, ≤ 0 or ≥ range_max are "no return".
 #[pg_extern(immutable, parallel_safe, requires = ["l2v_embedding_type"])]
 fn l2v_encode(
-    ranges: Option<Vec<Option<f32>>>,
+    ranges: Option<pgrx::datum::Array<'_, f32>>,
     angle_min: Option<f32>,
     angle_increment: Option<f32>,
     range_max: default!(Option<f32>, 10),
@@ -47,7 +47,7 @@ fn l2v_encode(
 /// the paper's subset query.
 #[pg_extern(immutable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
 fn l2v_encode_window(
-    ranges: Option<Vec<Option<f32>>>,
+    ranges: Option<pgrx::datum::Array<'_, f32>>,
     angle_min: Option<f32>,
     angle_increment: Option<f32>,
     first_beam: Option<i32>,
@@ -76,7 +76,7 @@ fn l2v_similarity_distance(row: L2vEmbedding, query: L2vEmbedding) -> f32 {
 /// The 256×256 bitmap the encoder sees, as PNG.
 #[pg_extern(immutable, parallel_safe)]
 fn l2v_render(
-    ranges: Option<Vec<Option<f32>>>,
+    ranges: Option<pgrx::datum::Array<'_, f32>>,
     angle_min: Option<f32>,
     angle_increment: Option<f32>,
     range_max: default!(Option<f32>, 10),
@@ -87,7 +87,7 @@ fn l2v_render(
 /// Number of occupied pixels of a scan's bitmap (what the encoder sees, as a number).
 #[pg_extern(immutable, parallel_safe)]
 fn l2v_bitmap_pixels(
-    ranges: Option<Vec<Option<f32>>>,
+    ranges: Option<pgrx::datum::Array<'_, f32>>,
     angle_min: Option<f32>,
     angle_increment: Option<f32>,
     range_max: default!(Option<f32>, 10),

@@ -3,12 +3,14 @@
 
 use pgrx::prelude::*;
 
+mod catalog;
 mod collections;
 mod errors;
 mod functions;
 mod gucs;
 mod index;
 mod model;
+mod security;
 mod spi;
 mod types;
 
@@ -17,6 +19,7 @@ pgrx::pg_module_magic!();
 #[pg_guard]
 pub extern "C-unwind" fn _PG_init() {
     gucs::init();
+    catalog::init();
     index::init();
 }
 

@@ -37,7 +37,7 @@ impl IntoDatum for L2vEmbedding {
         }
     }
     fn type_oid() -> Oid {
-        embedding_type_oid()
+        crate::catalog::embedding_type_oid()
     }
 }
 
@@ -58,23 +58,6 @@ unsafe impl BoxRet for L2vEmbedding {
             None => fcinfo.return_null(),
         }
     }
-}
-
-/// OID of `l2v_embedding`, looked up in the extension's schema (cached per backend).
-pub fn embedding_type_oid() -> Oid {
-    thread_local! { static OID: std::cell::Cell<Oid> = const { std::cell::Cell::new(Oid::INVALID) }; }
-    OID.with(|c| {
-        if c.get() == Oid::INVALID {
-            let oid = crate::spi::one::<Oid>(
-                "SELECT t.oid FROM pg_type t JOIN pg_extension e ON e.extnamespace = t.typnamespace \
-                 WHERE e.extname = 'laser2vec' AND t.typname = 'l2v_embedding'",
-                &[],
-            )
-            .unwrap_or_else(|| error!("type l2v_embedding not found: is the laser2vec extension installed in this database?"));
-            c.set(oid);
-        }
-        c.get()
-    })
 }
 
 #[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_shell"])]
@@ -111,9 +94,31 @@ fn l2v_embedding_send(e: L2vEmbedding) -> Vec<u8> {
     out
 }
 
+/// The elements of a one-dimensional array whose subscripts start at 1 (what `'{…}'` and
+/// `ARRAY[…]` make). A 2-D array or one with other subscripts is an ERROR naming `what`:
+/// reading it flat would silently reorder or misplace its elements.
+pub fn vector_of(a: pgrx::datum::Array<'_, f32>, what: &str) -> Vec<Option<f32>> {
+    let v: Vec<Option<f32>> = a.iter().collect();
+    let p = a.into_array_type();
+    // SAFETY: `p` is the detoasted ArrayType the Array wrapped; its header is followed by
+    // `ndim` dimensions and then `ndim` lower bounds (ARR_DIMS, ARR_LBOUND).
+    let (ndim, lbound) = unsafe {
+        let ndim = (*p).ndim;
+        let dims = (p as *const u8).add(std::mem::size_of::<pg_sys::ArrayType>()) as *const i32;
+        (ndim, if ndim > 0 { std::ptr::read_unaligned(dims.add(ndim as usize)) } else { 1 })
+    };
+    if ndim > 1 {
+        raise(PgSqlErrorCode::ERRCODE_ARRAY_ELEMENT_ERROR, format!("{what} must be a one-dimensional array, not one of {ndim} dimensions"));
+    }
+    if lbound != 1 {
+        raise(PgSqlErrorCode::ERRCODE_ARRAY_ELEMENT_ERROR, format!("{what} must be an array whose subscripts start at 1, not at {lbound}"));
+    }
+    v
+}
+
 #[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
-fn l2v_embedding_from_array(a: Vec<Option<f32>>) -> L2vEmbedding {
-    let v: Vec<f32> = a
+fn l2v_embedding_from_array(a: pgrx::datum::Array<'_, f32>) -> L2vEmbedding {
+    let v: Vec<f32> = vector_of(a, "an embedding")
         .into_iter()
         .enumerate()
         .map(|(i, x)| x.unwrap_or_else(|| error!("invalid embedding: element {} is NULL", i + 1)))

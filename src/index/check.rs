@@ -4,12 +4,19 @@
 //! outside it could be pruned wrongly), that the graph's refs name leaf pages, and that
 //! every live heap row is in the index with the same embedding.
 //!
-//! The heap is read first (through SPI, so the caller needs SELECT on the table), then the
-//! index: a row visible to that read was committed before it, so its index entry already
-//! exists, and the statement's snapshot keeps VACUUM from removing it meanwhile.
+//! The heap is read first, by the table AM's index-build scan under an MVCC snapshot (as
+//! amcheck's heapallindexed does), so the index's own predicate and expression decide which
+//! rows and values it must hold; then the index. A row visible to that snapshot was
+//! committed before it, so its index entry already exists, and the snapshot keeps VACUUM
+//! from removing it meanwhile. The scan evaluates the index's predicate and expressions,
+//! which are the table owner's code: it runs as the owner, in a security-restricted
+//! operation with a pinned search_path ([`AsTableOwner`]), never with the caller's rights.
+//! The caller needs SELECT on the table, as a query of it would.
 
 use super::page::*;
-use crate::errors::{raise, raise_detail};
+use crate::errors::{raise, raise_detail, raise_hint};
+use crate::security::AsTableOwner;
+use l2v_core::embedding::DIM;
 use l2v_core::paged::{split_ref, NO_REF};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
@@ -29,67 +36,90 @@ fn emb_hash(e: &[f32]) -> u64 {
     h
 }
 
-fn parse_tid(t: &str) -> Option<i64> {
-    let (b, o) = t.trim().strip_prefix('(')?.strip_suffix(')')?.split_once(',')?;
-    Some(((b.trim().parse::<u32>().ok()? as i64) << 16) | o.trim().parse::<u16>().ok()? as i64)
-}
-
-struct Target {
-    heap: String,
-    column: String,
-    predicate: Option<String>,
-}
-
-fn target(index: pg_sys::Oid) -> Target {
-    let row = Spi::connect(|c| {
-        let t = c.select(
-            "SELECT am.amname::text, i.indrelid::regclass::text, a.attname::text, pg_get_expr(i.indpred, i.indrelid) \
-               FROM pg_class ic JOIN pg_am am ON am.oid = ic.relam JOIN pg_index i ON i.indexrelid = ic.oid \
-               LEFT JOIN pg_attribute a ON a.attrelid = i.indrelid AND a.attnum = i.indkey[0] \
-              WHERE ic.oid = $1",
-            Some(1),
-            &[index.into()],
-        )?;
-        if t.is_empty() {
-            return Ok(None);
+/// The heap of an `l2v` index, after the checks a caller must pass: it is a plain index
+/// of this access method, and the caller may read its table in full.
+fn heap_of(index: pg_sys::Oid) -> pg_sys::Oid {
+    // SAFETY: syscache look-ups by OID (no locks needed to read them; the relations are
+    // locked by the caller right after, and a concurrent drop then fails cleanly there).
+    unsafe {
+        match pg_sys::get_rel_relkind(index) as u8 {
+            0 => raise(PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT, "l2v_index_check: no such relation"),
+            pg_sys::RELKIND_PARTITIONED_INDEX => raise_hint(
+                PgSqlErrorCode::ERRCODE_WRONG_OBJECT_TYPE,
+                "l2v_index_check: this is a partitioned index, which holds no rows itself",
+                "Check each partition's index: SELECT l2v_index_check(inhrelid::regclass) FROM pg_inherits WHERE inhparent = 'the_index'::regclass;",
+            ),
+            pg_sys::RELKIND_INDEX => {}
+            _ => raise(PgSqlErrorCode::ERRCODE_WRONG_OBJECT_TYPE, "l2v_index_check: not an index"),
         }
-        let r = t.first();
-        Ok::<_, pgrx::spi::Error>(Some((r.get::<String>(1)?, r.get::<String>(2)?, r.get::<String>(3)?, r.get::<String>(4)?)))
-    })
-    .unwrap_or_else(|e| error!("l2v_index_check: {e}"));
-    match row {
-        None => raise(PgSqlErrorCode::ERRCODE_WRONG_OBJECT_TYPE, "l2v_index_check: not an index"),
-        Some((am, _, _, _)) if am.as_deref() != Some("l2v") => {
-            raise(PgSqlErrorCode::ERRCODE_WRONG_OBJECT_TYPE, format!("l2v_index_check: the index uses access method {}, not l2v", am.unwrap_or_default()))
+        let heap = pg_sys::IndexGetRelation(index, false);
+        if pg_sys::pg_class_aclcheck(heap, pg_sys::GetUserId(), pg_sys::ACL_SELECT as pg_sys::AclMode) != pg_sys::AclResult::ACLCHECK_OK {
+            let name = crate::catalog::qualified_name(heap).unwrap_or_default();
+            raise(PgSqlErrorCode::ERRCODE_INSUFFICIENT_PRIVILEGE, format!("permission denied for table {name}"));
         }
-        Some((_, _, None, _)) => raise(PgSqlErrorCode::ERRCODE_FEATURE_NOT_SUPPORTED, "l2v_index_check: only indexes on a column can be checked"),
-        Some((_, heap, Some(column), predicate)) => Target { heap: heap.unwrap_or_default(), column, predicate },
+        // The check sees every row; under row-level security the caller may see fewer.
+        if pg_sys::check_enable_rls(heap, pg_sys::InvalidOid, false) == pg_sys::CheckEnableRlsResult::RLS_ENABLED as i32 {
+            raise_hint(
+                PgSqlErrorCode::ERRCODE_INSUFFICIENT_PRIVILEGE,
+                "l2v_index_check: row-level security hides rows of this table from you",
+                "Run it as the table's owner or a role with BYPASSRLS.",
+            );
+        }
+        heap
     }
 }
 
-/// Live heap rows (TID key → embedding hash) the index must hold.
-fn heap_rows(t: &Target) -> HashMap<i64, u64> {
-    let col = format!("\"{}\"", t.column.replace('"', "\"\""));
-    let pred = t.predicate.as_ref().map(|p| format!(" AND ({p})")).unwrap_or_default();
-    let sql = format!("SELECT ctid::text, {col} FROM ONLY {} WHERE {col} IS NOT NULL{pred}", t.heap);
-    let mut out = HashMap::new();
-    Spi::connect(|c| {
-        let mut cur = c.open_cursor(&sql, &[]);
-        loop {
-            let batch = cur.fetch(10_000)?;
-            if batch.is_empty() {
-                break;
-            }
-            for row in batch {
-                let (Some(tid), Some(e)) = (row.get::<String>(1)?, row.get::<crate::types::L2vEmbedding>(2)?) else {
-                    continue;
-                };
-                out.insert(parse_tid(&tid).unwrap_or(-1), emb_hash(&e.0 .0));
-            }
+#[pg_guard]
+unsafe extern "C-unwind" fn heap_row_callback(
+    _index: pg_sys::Relation,
+    tid: pg_sys::ItemPointer,
+    values: *mut pg_sys::Datum,
+    isnull: *mut bool,
+    _alive: bool,
+    state: *mut std::ffi::c_void,
+) {
+    // SAFETY: called by the table AM's build scan with one index column: `values[0]` is an
+    // l2v_embedding datum (a pointer to 128 bytes) unless `isnull[0]`, and `state` is the
+    // map passed to the scan.
+    unsafe {
+        let rows = &mut *(state as *mut HashMap<i64, u64>);
+        if *isnull {
+            return; // NULL embeddings are not indexed
         }
-        Ok::<_, pgrx::spi::Error>(())
-    })
-    .unwrap_or_else(|e| error!("l2v_index_check: {e}"));
+        let emb = std::ptr::read_unaligned((*values).cast_mut_ptr::<[f32; DIM]>());
+        rows.insert(tid_key(&*tid), emb_hash(&emb));
+        if rows.len() % 1024 == 0 {
+            pg_sys::check_for_interrupts!();
+        }
+    }
+}
+
+/// Live heap rows (TID key → embedding hash) the index must hold: the rows its predicate
+/// accepts, with the values its expression gives, visible to a fresh MVCC snapshot. HOT
+/// chains are reported at their root TID, which is what the index stores.
+unsafe fn heap_rows(heap: pg_sys::Relation, index: pg_sys::Relation) -> HashMap<i64, u64> {
+    let mut out: HashMap<i64, u64> = HashMap::new();
+    // SAFETY: both relations are open and locked; `ii_Concurrent` makes the scan take and
+    // register its own MVCC snapshot (live rows only) instead of SnapshotAny.
+    unsafe {
+        let _owner = AsTableOwner::enter((*(*heap).rd_rel).relowner);
+        let info = pg_sys::BuildIndexInfo(index);
+        (*info).ii_Concurrent = true;
+        let am = (*heap).rd_tableam.as_ref().expect("a table has a table AM");
+        am.index_build_range_scan.expect("table AMs implement index_build_range_scan")(
+            heap,
+            index,
+            info,
+            true,  // allow_sync
+            false, // anyvisible
+            false, // progress: not a CREATE INDEX
+            0,
+            pg_sys::InvalidBlockNumber,
+            Some(heap_row_callback),
+            (&mut out as *mut HashMap<i64, u64>).cast(),
+            std::ptr::null_mut(),
+        );
+    }
     out
 }
 
@@ -98,8 +128,7 @@ fn heap_rows(t: &Target) -> HashMap<i64, u64> {
 #[pg_extern(volatile, parallel_restricted, requires = ["l2v_index_am"])]
 fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
     let oid = index.0;
-    let t = target(oid);
-    let heap = heap_rows(&t);
+    let heap_oid = heap_of(oid);
     let mut problems: Vec<String> = Vec::new();
     let mut note = |p: String| {
         if problems.len() < MAX_PROBLEMS {
@@ -109,8 +138,16 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
     let (mut leaves, mut dir_pages, mut rows, mut edges, mut stale, mut unused_pages) = (0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
     let mut in_index: HashMap<i64, u64> = HashMap::new();
     let epsilon: f32;
+    let heap;
     unsafe {
+        // The table first, then the index, as every other path locks them.
+        let heap_rel = pg_sys::table_open(heap_oid, pg_sys::AccessShareLock as pg_sys::LOCKMODE);
         let rel = pg_sys::index_open(oid, pg_sys::AccessShareLock as pg_sys::LOCKMODE);
+        if (*(*rel).rd_rel).relam != pg_sys::get_index_am_oid(c"l2v".as_ptr(), false) {
+            let am = std::ffi::CStr::from_ptr(pg_sys::get_am_name((*(*rel).rd_rel).relam)).to_string_lossy().into_owned();
+            raise(PgSqlErrorCode::ERRCODE_WRONG_OBJECT_TYPE, format!("l2v_index_check: the index uses access method {am}, not l2v"));
+        }
+        heap = heap_rows(heap_rel, rel);
         let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(rel, pg_sys::ForkNumber::MAIN_FORKNUM);
         let meta = {
             let mb = Buf::read(rel, META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
@@ -230,6 +267,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
             }
         }
         pg_sys::index_close(rel, pg_sys::AccessShareLock as pg_sys::LOCKMODE);
+        pg_sys::table_close(heap_rel, pg_sys::AccessShareLock as pg_sys::LOCKMODE);
     }
     let mut missing = 0u64;
     for (key, h) in &heap {

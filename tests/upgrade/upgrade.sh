@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# ALTER EXTENSION laser2vec UPDATE from the previous release (0.1.0) to the current one keeps
+# ALTER EXTENSION laser2vec UPDATE from the first release (0.1.0) to the current one (through
+# every upgrade script: 0.1.0 → 0.2.0 → 0.3.0) keeps
 # every answer, rebuilds the l2v indexes in the new on-disk format, and leaves the same
 # extension objects as a fresh CREATE EXTENSION.
 #
@@ -67,6 +68,12 @@ if out=$(q old -c "SET enable_seqscan = off" -c "SELECT id FROM scans ORDER BY e
 fi
 grep -q 'has no valid meta page' <<<"$out" || fail "unexpected error for a format-1 index: $out"
 
+# 0.1.0 and 0.2.0 left a registry row behind when a registered table was dropped; the update
+# to 0.3.0 deletes such rows.
+q old -c "CREATE TABLE gone (id bigint, embedding l2v_embedding)" -c "SELECT l2v_register_collection('gone')" -c "DROP TABLE gone" >/dev/null
+dangling_sql="SELECT count(*) FROM l2v_collections c WHERE NOT EXISTS (SELECT 1 FROM pg_class r WHERE r.oid = c.collection)"
+[ "$(q old -c "$dangling_sql")" = 1 ] || fail "the old version did not leave the dangling registry row this test expects"
+
 q old -c "ALTER EXTENSION laser2vec UPDATE" 2>"$DIR/update.log" >/dev/null || fail "ALTER EXTENSION UPDATE: $(cat "$DIR/update.log")"
 rebuilt=$(q old -c "SELECT count(*) FROM filenodes f JOIN pg_class c ON c.oid = f.oid WHERE c.relfilenode <> f.relfilenode")
 version=$(q old -c "SELECT extversion FROM pg_extension WHERE extname = 'laser2vec'")
@@ -93,9 +100,11 @@ objects old >"$DIR/objects-upgraded.txt"
 objects fresh >"$DIR/objects-fresh.txt"
 members=$(q fresh -c "SELECT count(*) FROM pg_depend WHERE refclassid = 'pg_extension'::regclass AND deptype = 'e'")
 
-[ "$version" = 0.2.0 ] || fail "extversion is '$version' after the update, not 0.2.0"
+want_version=$(sed -n 's/^version = "\(.*\)"/\1/p' "$L2V_ROOT/Cargo.toml" | head -1)
+[ "$version" = "$want_version" ] || fail "extversion is '$version' after the update, not $want_version"
 [ "$rebuilt" = 2 ] || fail "the update rebuilt $rebuilt l2v indexes, not 2: $(cat "$DIR/update.log")"
 [ "$checks" = 2 ] || fail "l2v_index_check passed on $checks of 2 indexes"
+[ "$(q old -c "$dangling_sql")" = 0 ] || fail "the update left a registry row of a dropped table"
 cmp -s "$DIR/before.txt" "$DIR/after.txt" || { diff "$DIR/before.txt" "$DIR/after.txt" | head || true; fail "answers changed"; }
 cmp -s "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" \
     || { diff "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" | head -20 || true; fail "upgraded objects differ from a fresh install's"; }

@@ -41,11 +41,9 @@ SELECT NULL::real[]::l2v_embedding IS NULL AS null_stays_null;
 SELECT array_fill(NULL::real, ARRAY[32])::l2v_embedding;
 SELECT (array_fill(1::real, ARRAY[31]) || '-Infinity'::real)::l2v_embedding;
 SELECT array_fill(1::real, ARRAY[1000000])::l2v_embedding;
--- a 2×16 array and one indexed from 5 hold 32 values: read in storage order
-SELECT ARRAY[array_fill(1::real, ARRAY[16]), array_fill(2::real, ARRAY[16])]::l2v_embedding::real[]
-     = array_fill(1::real, ARRAY[16]) || array_fill(2::real, ARRAY[16]) AS two_d_flattened,
-       ('[5:36]={' || array_to_string(array_fill(3::real, ARRAY[32]), ',') || '}')::real[]::l2v_embedding
-     = array_fill(3::real, ARRAY[32])::l2v_embedding AS lower_bound_ignored;
+-- a 2×16 array and one indexed from 5 hold 32 values, but are not a vector: refused
+SELECT ARRAY[array_fill(1::real, ARRAY[16]), array_fill(2::real, ARRAY[16])]::l2v_embedding;
+SELECT ('[5:36]={' || array_to_string(array_fill(3::real, ARRAY[32]), ',') || '}')::real[]::l2v_embedding;
 SELECT 1 AS alive;
 -- 3. binary input (COPY FROM ... FORMAT binary): fields of 4 and 132 bytes, NaN and inf bits
 CREATE TABLE hostile_bin (e l2v_embedding);

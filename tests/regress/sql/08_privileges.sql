@@ -46,8 +46,9 @@ RESET l2v.collection;
 RESET search_path;
 RESET ROLE;
 SELECT model_id <> 'forged' AS registry_unchanged FROM l2v_collections WHERE collection = 'l2v_priv_owned'::regclass;
--- no function of the extension is SECURITY DEFINER; the plpgsql ones pin search_path
-SELECT count(*) AS security_definer FROM pg_proc p JOIN pg_depend d ON d.objid = p.oid AND d.deptype = 'e'
+-- the only SECURITY DEFINER function is the event trigger that forgets dropped tables (it
+-- cannot be called directly, nor by PUBLIC); the plpgsql ones pin search_path
+SELECT p.proname AS security_definer, p.prorettype::regtype, p.proacl FROM pg_proc p JOIN pg_depend d ON d.objid = p.oid AND d.deptype = 'e'
   JOIN pg_extension e ON e.oid = d.refobjid WHERE e.extname = 'laser2vec' AND p.prosecdef;
 SELECT p.proname, p.proconfig FROM pg_proc p JOIN pg_depend d ON d.objid = p.oid AND d.deptype = 'e'
   JOIN pg_extension e ON e.oid = d.refobjid WHERE e.extname = 'laser2vec' AND p.prolang = (SELECT oid FROM pg_language WHERE lanname = 'plpgsql')
