@@ -27,6 +27,8 @@ make_bundle wrong_shape_similarity similarity.json sha-ok "python3 -c 'import js
 make_bundle truncated_encoder encoder.onnx sha-ok 'head -c 5000 encoder.onnx >x && mv x encoder.onnx'
 make_bundle garbled_encoder encoder.onnx sha-ok 'head -c 100000 /dev/zero | tr "\\0" "\\377" | dd of=encoder.onnx bs=100 seek=2 conv=notrunc status=none'
 make_bundle empty_manifest manifest.json sha-stale 'echo "{}" >manifest.json'
+# A second model for 10_models, installed side by side (l2v.model_path = bundles/installed).
+python3 tests/models/derive_bundle.py models "$OUT/bundles/installed/derived" >/dev/null
 chmod -R a+rX "$OUT/bundles"
 PG_REGRESS="$("$PG_CONFIG" --pkglibdir)/pgxs/src/test/regress/pg_regress"
 tests=$(cd tests/regress/sql && ls *.sql | sed 's/\.sql$//')

@@ -16,11 +16,16 @@ log "cargo pgrx test pg15 (in-database tests, in a private copy of PostgreSQL)"
 # The test build (debug, with test functions) is installed only into target/pg-private:
 # no cluster of the system installation (a demo, a user's) ever loads or loses it.
 private_pg
+live_so="$("$PG_CONFIG" --pkglibdir)/laser2vec.so"
+live_before="$(stat -c '%i %Y %s' "$live_so" 2>/dev/null || echo none)"
 PGRX_DATA="$(mktemp -d /tmp/l2v-pgrx-test.XXXXXX)"
 chown postgres:postgres "$PGRX_DATA" 2>/dev/null || true
 cargo pgrx test pg15 --runas postgres --pgdata "$PGRX_DATA"
 rm -rf "$PGRX_DATA"
 unset PGRX_HOME
+live_after="$(stat -c '%i %Y %s' "$live_so" 2>/dev/null || echo none)"
+[ "$live_before" = "$live_after" ] || { log "cargo pgrx test changed the installed $live_so ($live_before -> $live_after)"; exit 1; }
+log "the installed $live_so was not touched by the in-database tests"
 
 log "pg_regress suites (tests/regress)"
 bash scripts/regress.sh
@@ -36,6 +41,9 @@ bash tests/dump/dump_restore.sh
 
 log "upgrade: ALTER EXTENSION laser2vec UPDATE from 0.1.0 keeps answers and objects"
 bash tests/upgrade/upgrade.sh
+
+log "models side by side: a collection keeps its model's answers; l2v reencode migrates it under a reader"
+bash tests/models/reencode.sh
 
 log "replication: a streaming standby answers like the primary"
 bash tests/replication/standby.sh

@@ -1,6 +1,7 @@
 //! Collections and `l2v_topk`: a collection is a table with a `bigint` id column and an
 //! `l2v_embedding` column, registered in `l2v_collections` together with the model its
-//! embeddings were made with, so a query under another model is refused.
+//! embeddings were made with, and searched with that model whatever the session's is
+//! (`src/model.rs`).
 //!
 //! `l2v_topk` reads the collection through its `l2v` index when it has one (Algorithm 1 with
 //! certified pruning, `src/index/scan.rs`, told this call's k), else scores every row (the
@@ -145,18 +146,22 @@ fn resolve(collection: Option<Regclass>, schema: &str) -> Collection {
     Collection { relation, display, id_column, embedding_column, model_id, oid }
 }
 
-/// Does the collection's embedding column have a valid `l2v` index?
-fn has_l2v_index(c: &Collection) -> bool {
-    crate::spi::one::<bool>(
-        "SELECT EXISTS (SELECT 1 FROM pg_catalog.pg_index i \
+/// The collection's valid `l2v` index on its embedding column, if it has one that was built
+/// with the collection's model (an index built with another model — or rebuilt by an
+/// `l2v reencode` that commits while this statement's snapshot still sees the old model —
+/// is not used: every row is scored instead, still exactly).
+fn usable_l2v_index(c: &Collection) -> bool {
+    let index = crate::spi::one::<Oid>(
+        "SELECT i.indexrelid FROM pg_catalog.pg_index i \
            JOIN pg_catalog.pg_class ic ON ic.oid OPERATOR(pg_catalog.=) i.indexrelid \
            JOIN pg_catalog.pg_am am ON am.oid OPERATOR(pg_catalog.=) ic.relam \
            JOIN pg_catalog.pg_attribute a ON a.attrelid OPERATOR(pg_catalog.=) i.indrelid AND a.attnum OPERATOR(pg_catalog.=) i.indkey[0] \
           WHERE i.indrelid OPERATOR(pg_catalog.=) $1 AND am.amname OPERATOR(pg_catalog.=) 'l2v'::pg_catalog.name \
-            AND a.attname OPERATOR(pg_catalog.=) $2 AND i.indisvalid AND i.indpred IS NULL)",
+            AND a.attname OPERATOR(pg_catalog.=) $2 AND i.indisvalid AND i.indpred IS NULL \
+          ORDER BY i.indexrelid LIMIT 1",
         &[c.oid.into(), c.embedding_column.clone().into()],
-    )
-    .unwrap_or(false)
+    );
+    index.is_some_and(|ix| crate::index::index_model(ix).is_none_or(|m| m == c.model_id))
 }
 
 /// Exact top-k of a collection by learned similarity to `query`, best first.
@@ -174,15 +179,11 @@ fn l2v_topk(
     }
     let schema = crate::catalog::extension_schema();
     let c = resolve(collection, &schema);
-    let m = model::current();
+    // Scored with the model the collection's embeddings were made with, whatever the
+    // session's model is: after a new model is installed and made the default, existing
+    // collections answer exactly as before until they are re-encoded.
+    let m = model::get(&c.model_id);
     let m = m.borrow();
-    if c.model_id != m.bundle.model_id() {
-        raise_hint(
-            PgSqlErrorCode::ERRCODE_DATA_EXCEPTION,
-            format!("collection {} was embedded with model {}, but the model in force is {}", c.display, c.model_id, m.bundle.model_id()),
-            "Re-encode its embeddings with this model and register it again, or set l2v.model_dir to the bundle it was made with.",
-        );
-    }
     let prepared = m.bundle.similarity.prepare(&query.0);
     let (id, emb) = (quote_ident(&c.id_column), quote_ident(&c.embedding_column));
     // The read runs with the caller's rights (permission and row-level security as for their
@@ -191,7 +192,7 @@ fn l2v_topk(
     // keep the planner from the index's ordered scan.
     let from = format!("FROM {}", c.relation);
     let mut top = TopK::new(k as usize);
-    let indexed = has_l2v_index(&c);
+    let indexed = usable_l2v_index(&c);
     // With an l2v index the rows arrive best first (exact best-first search over certified
     // bounds), so reading stops once k rows are in and the next is strictly worse; without
     // one every row is scored (the paper's naive evaluator), in blocks.
@@ -202,6 +203,9 @@ fn l2v_topk(
     };
     let fetch = if indexed { (k as i64 + 1).min(10_000) } else { 10_000 };
     let _hint = indexed.then(|| crate::index::KHint::set(k as usize));
+    // The internal query's `<~>` and index scan use the collection's model too.
+    let model_id = std::ffi::CString::new(c.model_id.clone()).unwrap_or_else(|_| error!("model_id holds NUL"));
+    let _model = crate::security::GucScope::set(&[(c"l2v.model", model_id.as_c_str())]);
     crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };
         let mut cursor = client.open_cursor(&sql, &args);

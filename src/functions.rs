@@ -24,28 +24,49 @@ fn scan_of(ranges: Option<pgrx::datum::Array<'_, f32>>, angle_min: Option<f32>, 
     ))
 }
 
-fn encode(scan: &Scan, window: Option<Window>) -> L2vEmbedding {
+fn encode(scan: &Scan, window: Option<Window>, model: Option<&str>) -> L2vEmbedding {
     let bm = rasterize(scan, window);
-    let m = model::current();
+    let m = model::named(model);
     let mut m = m.borrow_mut();
     let e = m.encoder().encode(&[&bm]).unwrap_or_else(|e| error!("l2v_encode: {e}"));
     L2vEmbedding(e[0])
 }
 
-/// Embeds a whole scan. Ranges that are NULL, NaN, ±inf, ≤ 0 or ≥ range_max are "no return".
-#[pg_extern(immutable, parallel_safe, requires = ["l2v_embedding_type"])]
+/// Embeds a whole scan with the session's model (`l2v.model`). Ranges that are NULL, NaN,
+/// ±inf, ≤ 0 or ≥ range_max are "no return". STABLE: the result depends on the model in
+/// force; name the model (the next form) for generated columns and expression indexes.
+#[pg_extern(stable, parallel_safe, requires = ["l2v_embedding_type"])]
 fn l2v_encode(
     ranges: Option<pgrx::datum::Array<'_, f32>>,
     angle_min: Option<f32>,
     angle_increment: Option<f32>,
     range_max: default!(Option<f32>, 10),
 ) -> L2vEmbedding {
-    encode(&scan_of(ranges, angle_min, angle_increment, range_max), None)
+    encode(&scan_of(ranges, angle_min, angle_increment, range_max), None, None)
+}
+
+/// The model of the call, required when it is named: a NULL model is an ERROR, not the
+/// session's (that would make an IMMUTABLE function depend on a setting).
+fn model_arg(model: Option<&str>) -> &str {
+    model.unwrap_or_else(|| raise(PgSqlErrorCode::ERRCODE_NULL_VALUE_NOT_ALLOWED, "model must not be NULL (omit it to use l2v.model)"))
+}
+
+/// Embeds a whole scan with the named model (`l2v_models()` lists them). IMMUTABLE: the
+/// model is an argument, and a bundle's model_id names its exact files.
+#[pg_extern(immutable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+fn l2v_encode_with_model(
+    ranges: Option<pgrx::datum::Array<'_, f32>>,
+    angle_min: Option<f32>,
+    angle_increment: Option<f32>,
+    range_max: Option<f32>,
+    model: Option<&str>,
+) -> L2vEmbedding {
+    encode(&scan_of(ranges, angle_min, angle_increment, range_max), None, Some(model_arg(model)))
 }
 
 /// Embeds the contiguous beams `first_beam..=last_beam` only (0-based): a partial scan,
 /// the paper's subset query.
-#[pg_extern(immutable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+#[pg_extern(stable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
 fn l2v_encode_window(
     ranges: Option<pgrx::datum::Array<'_, f32>>,
     angle_min: Option<f32>,
@@ -54,21 +75,53 @@ fn l2v_encode_window(
     last_beam: Option<i32>,
     range_max: default!(Option<f32>, 10),
 ) -> L2vEmbedding {
-    let s = scan_of(ranges, angle_min, angle_increment, range_max);
-    let w = check(s.window(required(first_beam, "first_beam") as i64, required(last_beam, "last_beam") as i64));
-    encode(&s, Some(w))
+    encode_window(ranges, angle_min, angle_increment, first_beam, last_beam, range_max, None)
 }
 
-/// The learned similarity of `b` to the query `a`, in (0, 1).
-#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+/// The partial scan with the named model.
+#[pg_extern(immutable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+fn l2v_encode_window_with_model(
+    ranges: Option<pgrx::datum::Array<'_, f32>>,
+    angle_min: Option<f32>,
+    angle_increment: Option<f32>,
+    first_beam: Option<i32>,
+    last_beam: Option<i32>,
+    range_max: Option<f32>,
+    model: Option<&str>,
+) -> L2vEmbedding {
+    encode_window(ranges, angle_min, angle_increment, first_beam, last_beam, range_max, Some(model_arg(model)))
+}
+
+fn encode_window(
+    ranges: Option<pgrx::datum::Array<'_, f32>>,
+    angle_min: Option<f32>,
+    angle_increment: Option<f32>,
+    first_beam: Option<i32>,
+    last_beam: Option<i32>,
+    range_max: Option<f32>,
+    model: Option<&str>,
+) -> L2vEmbedding {
+    let s = scan_of(ranges, angle_min, angle_increment, range_max);
+    let w = check(s.window(required(first_beam, "first_beam") as i64, required(last_beam, "last_beam") as i64));
+    encode(&s, Some(w), model)
+}
+
+/// The learned similarity of `b` to the query `a`, in (0, 1), under the session's model.
+#[pg_extern(stable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
 fn l2v_similarity(a: L2vEmbedding, b: L2vEmbedding) -> f32 {
     model::current().borrow().bundle.similarity.similarity(&a.0, &b.0)
+}
+
+/// The learned similarity under the named model.
+#[pg_extern(immutable, strict, parallel_safe, name = "l2v_similarity", requires = ["l2v_embedding_type"])]
+fn l2v_similarity_with_model(a: L2vEmbedding, b: L2vEmbedding, model: &str) -> f32 {
+    model::get(model).borrow().bundle.similarity.similarity(&a.0, &b.0)
 }
 
 /// `row <~> query` = 1 − l2v_similarity(query, row): a distance for
 /// `ORDER BY embedding <~> q`. The network is not symmetric, so the right operand is the
 /// query, as the `l2v` index reads it.
-#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+#[pg_extern(stable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
 fn l2v_similarity_distance(row: L2vEmbedding, query: L2vEmbedding) -> f32 {
     1.0 - l2v_similarity(query, row)
 }
@@ -95,7 +148,23 @@ fn l2v_bitmap_pixels(
     rasterize(&scan_of(ranges, angle_min, angle_increment, range_max), None).occupied() as i32
 }
 
-/// Identity of the model in force: its manifest, where it came from, the ONNX Runtime path.
+/// The models this backend can use: the built-in bundle, `l2v.model_dir`'s, and those
+/// installed under `l2v.model_path`; `in_use` marks the session's model (`l2v.model`).
+#[pg_extern(volatile, parallel_safe)]
+fn l2v_models() -> TableIterator<'static, (name!(model_id, String), name!(source, String), name!(in_use, bool), name!(manifest, pgrx::JsonB))> {
+    let current = model::current_id();
+    let current_source = model::current().borrow().bundle.source.clone();
+    let rows: Vec<_> = model::catalog()
+        .into_iter()
+        .map(|(id, source, manifest)| {
+            let in_use = id == current && source == current_source;
+            (id, source, in_use, pgrx::JsonB(manifest))
+        })
+        .collect();
+    TableIterator::new(rows)
+}
+
+/// Identity of the session's model: its manifest, where it came from, the ONNX Runtime path.
 #[pg_extern(stable, parallel_safe)]
 fn l2v_model_info() -> pgrx::JsonB {
     let m = model::current();

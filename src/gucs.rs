@@ -6,6 +6,8 @@ use std::ffi::CString;
 
 pub static MODEL_DIR: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static ONNXRUNTIME_LIBRARY: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
+pub static MODEL: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
+pub static MODEL_PATH: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static COLLECTION: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 
 pub fn init() {
@@ -22,6 +24,22 @@ pub fn init() {
         c"Path of the ONNX Runtime shared library used by l2v_encode.",
         c"Empty (the default) means $libdir/laser2vec/libonnxruntime.so.1.32.0, where scripts/setup.sh installs it.",
         &ONNXRUNTIME_LIBRARY,
+        GucContext::Suset,
+        GucFlags::default(),
+    );
+    GucRegistry::define_string_guc(
+        c"l2v.model",
+        c"model_id of the model this session encodes and scores with when none is named.",
+        c"Empty (the default) means the bundle of l2v.model_dir if set, else the built-in one. SELECT * FROM l2v_models() lists the installed models. Collections and l2v indexes are searched with the model they were made with.",
+        &MODEL,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
+    GucRegistry::define_string_guc(
+        c"l2v.model_path",
+        c"Directories (separated by ':') holding installed model bundles, one bundle per subdirectory.",
+        c"Empty (the default) means $libdir/laser2vec/models.",
+        &MODEL_PATH,
         GucContext::Suset,
         GucFlags::default(),
     );

@@ -19,41 +19,52 @@ use pgrx::pg_sys;
 
 const SAFE_SEARCH_PATH: &std::ffi::CStr = c"pg_catalog, pg_temp";
 
-/// `search_path = pg_catalog, pg_temp` until dropped (a GUC nest level, as a function's
-/// `SET search_path` clause makes one).
-pub struct PinnedSearchPath {
+/// Settings changed until dropped, in a GUC nest level of their own (as a function's `SET`
+/// clause makes one).
+pub struct GucScope {
     level: i32,
 }
 
-impl PinnedSearchPath {
-    pub fn new() -> Self {
+impl GucScope {
+    pub fn set(settings: &[(&std::ffi::CStr, &std::ffi::CStr)]) -> Self {
         // SAFETY: NewGUCNestLevel and set_config_option are plain calls of the GUC machinery
         // inside a transaction (every SQL-callable function and index AM callback runs in
-        // one); GUC_ACTION_SAVE makes the value local to the nest level popped in Drop.
+        // one); GUC_ACTION_SAVE makes each value local to the nest level popped in Drop.
         unsafe {
             let level = pg_sys::NewGUCNestLevel();
-            pg_sys::set_config_option(
-                c"search_path".as_ptr(),
-                SAFE_SEARCH_PATH.as_ptr(),
-                pg_sys::GucContext::PGC_USERSET,
-                pg_sys::GucSource::PGC_S_SESSION,
-                pg_sys::GucAction::GUC_ACTION_SAVE,
-                true,
-                0,
-                false,
-            );
-            PinnedSearchPath { level }
+            for (name, value) in settings {
+                pg_sys::set_config_option(
+                    name.as_ptr(),
+                    value.as_ptr(),
+                    pg_sys::GucContext::PGC_USERSET,
+                    pg_sys::GucSource::PGC_S_SESSION,
+                    pg_sys::GucAction::GUC_ACTION_SAVE,
+                    true,
+                    0,
+                    false,
+                );
+            }
+            GucScope { level }
         }
     }
 }
 
-impl Drop for PinnedSearchPath {
+impl Drop for GucScope {
     fn drop(&mut self) {
         if std::thread::panicking() {
             return; // an ERROR is unwinding: the transaction abort pops the level
         }
         // SAFETY: pops exactly the level this guard pushed (guards nest lexically).
         unsafe { pg_sys::AtEOXact_GUC(true, self.level) }
+    }
+}
+
+/// `search_path = pg_catalog, pg_temp` until dropped.
+pub struct PinnedSearchPath(#[allow(dead_code)] GucScope);
+
+impl PinnedSearchPath {
+    pub fn new() -> Self {
+        PinnedSearchPath(GucScope::set(&[(c"search_path", SAFE_SEARCH_PATH)]))
     }
 }
 

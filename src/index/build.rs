@@ -41,8 +41,10 @@ unsafe extern "C-unwind" fn build_callback(
     }
 }
 
+/// A fresh meta page's contents; the index records the session's model, which its rows'
+/// embeddings are taken to be made with (scans refuse another session model).
 fn new_meta(leaf: usize, epsilon: f32) -> Meta {
-    Meta {
+    let mut m = Meta {
         magic: MAGIC,
         version: VERSION,
         dim: DIM as u32,
@@ -53,7 +55,10 @@ fn new_meta(leaf: usize, epsilon: f32) -> Meta {
         n_leaves: 0,
         epsilon,
         _reserved: 0,
-    }
+        model_id: [0; MODEL_ID_BYTES],
+    };
+    m.set_model_id(&model::current_id());
+    m
 }
 
 /// Writes a fresh meta page into `fork` (block 0 of an empty fork).

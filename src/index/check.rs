@@ -138,6 +138,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
     let (mut leaves, mut dir_pages, mut rows, mut edges, mut stale, mut unused_pages) = (0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
     let mut in_index: HashMap<i64, u64> = HashMap::new();
     let epsilon: f32;
+    let model_id: Option<String>;
     let heap;
     unsafe {
         // The table first, then the index, as every other path locks them.
@@ -154,6 +155,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
             check_meta(rel, mb.page())
         };
         epsilon = meta.epsilon;
+        model_id = meta.model_id();
         // The directory chain.
         let mut dir: Vec<DirItem> = Vec::new();
         let mut kind_of = vec![0u16; nblocks as usize];
@@ -294,5 +296,6 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
         "edges": edges,
         "stale_edges": stale,
         "epsilon": epsilon.is_finite().then_some(epsilon),
+        "model_id": model_id,
     }))
 }

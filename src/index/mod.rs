@@ -23,6 +23,22 @@ mod vacuum;
 
 pub use scan::KHint;
 
+/// The model an `l2v` index was built with (its meta page), None if it predates recording
+/// models. Takes AccessShareLock on the index: waits for a REINDEX in progress to commit.
+pub fn index_model(index: pg_sys::Oid) -> Option<String> {
+    // SAFETY: the index is opened and locked for the read and closed after; the meta page
+    // is read under a share lock by the buffer guard.
+    unsafe {
+        let rel = pg_sys::index_open(index, pg_sys::AccessShareLock as pg_sys::LOCKMODE);
+        let m = {
+            let b = page::Buf::read(rel, page::META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
+            page::check_meta(rel, b.page())
+        };
+        pg_sys::index_close(rel, pg_sys::AccessShareLock as pg_sys::LOCKMODE);
+        m.model_id()
+    }
+}
+
 /// Reloptions and settings (from `_PG_init`).
 pub fn init() {
     options::init();

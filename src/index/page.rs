@@ -53,6 +53,26 @@ pub struct Meta {
     /// ε of the graph (from the model manifest at build; inserts link within it).
     pub epsilon: f32,
     pub _reserved: u32,
+    /// model_id (ASCII) of the model the index was built under, NUL-padded; all zeros in
+    /// indexes built before 0.3.0 (the page's unused space is zero), read as "unknown".
+    pub model_id: [u8; MODEL_ID_BYTES],
+}
+
+pub const MODEL_ID_BYTES: usize = 32;
+
+impl Meta {
+    pub fn set_model_id(&mut self, id: &str) {
+        self.model_id = [0; MODEL_ID_BYTES];
+        let b = id.as_bytes();
+        let n = b.len().min(MODEL_ID_BYTES);
+        self.model_id[..n].copy_from_slice(&b[..n]);
+    }
+
+    /// The recorded model_id; None for an index built before models were recorded.
+    pub fn model_id(&self) -> Option<String> {
+        let end = self.model_id.iter().position(|&c| c == 0).unwrap_or(MODEL_ID_BYTES);
+        (end > 0).then(|| String::from_utf8_lossy(&self.model_id[..end]).into_owned())
+    }
 }
 
 /// One indexed row. 168 bytes, a multiple of MAXALIGN.

@@ -253,10 +253,23 @@ impl State {
     /// Reads the directory, bounds every leaf and runs phase 1 (Algorithm 1).
     unsafe fn start(&mut self, index: pg_sys::Relation) {
         unsafe {
-            let first = {
+            let meta = {
                 let mb = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
-                check_meta(index, mb.page()).first_dir
+                check_meta(index, mb.page())
             };
+            let first = meta.first_dir;
+            // The rows were embedded with the index's model: ordering them by another would
+            // be silently wrong, so the session must be using that model.
+            if let Some(built) = meta.model_id() {
+                let session = model::current_id();
+                if built != session {
+                    crate::errors::raise_hint(
+                        PgSqlErrorCode::ERRCODE_OBJECT_NOT_IN_PREREQUISITE_STATE,
+                        format!("l2v index \"{}\" was built with model {built}, but this session's model (l2v.model) is {session}", rel_name(index)),
+                        &format!("SET l2v.model = '{built}' to search it (l2v_topk does this for a registered collection), or re-encode the table with the new model (l2v reencode) and REINDEX."),
+                    );
+                }
+            }
             let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
             let mut blknos = Vec::new();
             let mut lo: Vec<f32> = Vec::new();

@@ -26,6 +26,8 @@ pub struct Settings {
     pub topics: Vec<String>,
     pub format: Option<LogFormat>,
     pub robot: Option<String>,
+    /// Store each scan's ranges (the default; `--no-ranges` leaves them out): what
+    /// `l2v reencode` re-encodes from when the model changes.
     pub keep_ranges: bool,
     pub embed: bool,
     pub jobs: usize,
@@ -76,15 +78,22 @@ const STAGING_TYPES: [Type; 14] = [
 
 /// Staging → l2v_scans; `embedding` is `l2v_encode(...)`, or NULL with --no-embed (the
 /// extension refuses NULL arguments, so the call is left out rather than fed NULL).
-fn insert_sql(embed: bool) -> String {
+/// With ranges kept, a scan already there without ranges (ingested with --no-ranges, or by
+/// an l2v before 0.3) gets them, so it can be re-encoded; nothing else of it changes.
+fn insert_sql(embed: bool, keep_ranges: bool) -> String {
     let embedding = if embed { "l2v_encode(encode_ranges, angle_min, angle_increment, range_max)" } else { "NULL::l2v_embedding" };
+    let conflict = if keep_ranges {
+        "ON CONFLICT (log_id, seq) DO UPDATE SET ranges = EXCLUDED.ranges WHERE l2v_scans.ranges IS NULL"
+    } else {
+        "ON CONFLICT (log_id, seq) DO NOTHING"
+    };
     format!(
         "INSERT INTO l2v_scans (log_id, seq, stamp, topic, frame, x, y, theta,
             angle_min, angle_increment, range_min, range_max, beams, ranges, embedding)
          SELECT $1, seq, stamp, topic, frame, x, y, theta, angle_min, angle_increment, range_min, range_max, beams,
             ranges, {embedding}
          FROM pg_temp.l2v_staging ORDER BY seq
-         ON CONFLICT (log_id, seq) DO NOTHING"
+         {conflict}"
     )
 }
 
@@ -151,7 +160,7 @@ fn copy_batch(c: &mut Client, log_id: i64, batch: &[&LoggedScan], s: &Settings) 
         w.write(&row).map_err(err("COPY"))?;
     }
     w.finish().map_err(err("COPY"))?;
-    let n = tx.execute(&insert_sql(s.embed), &[&log_id]).map_err(err("inserting scans (l2v_encode)"))? as usize;
+    let n = tx.execute(&insert_sql(s.embed, s.keep_ranges), &[&log_id]).map_err(err("inserting scans (l2v_encode)"))? as usize;
     tx.execute("UPDATE l2v_logs SET scan_count = scan_count + $2 WHERE id = $1", &[&log_id, &(n as i32)]).map_err(err("updating l2v_logs"))?;
     tx.commit().map_err(err("committing"))?;
     Ok(n)
@@ -166,7 +175,11 @@ fn ingest_one(c: &mut Client, path: &Path, s: &Settings, bars: &MultiProgress, c
         .query_opt("SELECT id, status, topic_filter, scan_count, format FROM l2v_logs WHERE sha256 = $1", &[&sha])
         .map_err(err("looking up l2v_logs"))?;
     if let Some(row) = &known {
-        if row.get::<_, String>(1) == "complete" && row.get::<_, String>(2) == filter {
+        let lacks_ranges = s.keep_ranges
+            && c.query_one("SELECT EXISTS (SELECT 1 FROM l2v_scans WHERE log_id = $1 AND ranges IS NULL)", &[&row.get::<_, i64>(0)])
+                .map_err(err("looking for scans without ranges"))?
+                .get::<_, bool>(0);
+        if row.get::<_, String>(1) == "complete" && row.get::<_, String>(2) == filter && !lacks_ranges {
             r.log_id = row.get(0);
             r.already = row.get::<_, i32>(3) as usize;
             r.in_file = r.already;
@@ -190,7 +203,7 @@ fn ingest_one(c: &mut Client, path: &Path, s: &Settings, bars: &MultiProgress, c
         .map_err(err("registering the log in l2v_logs"))?;
     r.log_id = row.get(0);
     let present: HashSet<i32> = c
-        .query("SELECT seq FROM l2v_scans WHERE log_id = $1", &[&r.log_id])
+        .query("SELECT seq FROM l2v_scans WHERE log_id = $1 AND (ranges IS NOT NULL OR NOT $2)", &[&r.log_id, &s.keep_ranges])
         .map_err(err("reading the scans already there"))?
         .iter()
         .map(|row| row.get(0))
@@ -269,7 +282,7 @@ pub fn run(files: &[PathBuf], s: &Settings) -> Result<(), String> {
     });
     let mut reports = reports.into_inner().expect("lock");
     reports.sort_by_key(|(i, _)| *i);
-    summary(&reports.iter().map(|(_, r)| r).collect::<Vec<_>>(), started.elapsed().as_secs_f64());
+    summary(&reports.iter().map(|(_, r)| r).collect::<Vec<_>>(), started.elapsed().as_secs_f64(), s.keep_ranges);
     let failed = reports.iter().filter(|(_, r)| r.error.is_some()).count();
     if failed > 0 {
         return Err(format!("{failed} of {} logs failed; nothing of a failed log's unfinished batch was written, run again to resume", reports.len()));
@@ -277,7 +290,7 @@ pub fn run(files: &[PathBuf], s: &Settings) -> Result<(), String> {
     Ok(())
 }
 
-fn summary(reports: &[&Report], wall: f64) {
+fn summary(reports: &[&Report], wall: f64, keep_ranges: bool) {
     println!("{:<44} {:>6} {:>15} {:>8} {:>8} {:>8} {:>9}  status", "log", "log_id", "format", "in file", "added", "already", "scans/s");
     let (mut added, mut file) = (0, 0);
     for r in reports {
@@ -293,4 +306,7 @@ fn summary(reports: &[&Report], wall: f64) {
         file += r.in_file;
     }
     println!("{} logs, {file} scans, {added} added in {wall:.1} s ({:.0} scans/s)", reports.len(), if wall > 0.0 { added as f64 / wall } else { 0.0 });
+    if !keep_ranges && added > 0 {
+        println!("warning: --no-ranges: the ranges were not stored, so these scans cannot be re-encoded when the model changes (l2v reencode) without the log files");
+    }
 }

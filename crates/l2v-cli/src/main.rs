@@ -7,6 +7,7 @@ mod db;
 mod eval;
 mod ingest;
 mod query;
+mod reencode;
 mod simulate;
 
 use args::Spec;
@@ -21,11 +22,18 @@ const USAGE: &str = "\
 usage:
   l2v info FILE... [--format F] [--topic T]...
       what a log holds: format, topics, scans, beams, time span
-  l2v ingest FILE... --db URL [--topic T]... [--robot NAME] [--keep-ranges] [--no-embed]
+  l2v ingest FILE... --db URL [--topic T]... [--robot NAME] [--no-ranges] [--no-embed]
                      [--jobs N] [--batch N] [--format F]
       logs into l2v_logs / l2v_scans (sql/schema.sql, created on first use), embedding each
-      scan with l2v_encode; idempotent: a log already ingested adds nothing, an interrupted
-      run resumes
+      scan with l2v_encode and keeping its ranges (--no-ranges: not, and then the scans
+      cannot be re-encoded for a new model); idempotent: a log already ingested adds nothing
+      (but the ranges its scans lack), an interrupted run resumes
+  l2v reencode --db URL --collection T [--model ID] [--batch N]
+               [--ranges COL] [--angle-min COL] [--angle-increment COL] [--range-max COL]
+      re-encodes a collection with another installed model (default: the server's l2v.model)
+      from its stored ranges: batched and resumable, then one transaction writes the new
+      embeddings, rebuilds its l2v indexes and records the model, so readers never see a
+      half-migrated collection (columns default to l2v_scans': ranges, angle_min, ...)
   l2v query --db URL --like LOG:SEQ [--k 20]
       the k scans most like scan SEQ of LOG (a log id or part of its path), by l2v_topk
   l2v render --db URL --like LOG:SEQ [--k 5] --out FILE.png
@@ -230,14 +238,15 @@ fn run(argv: Vec<String>) -> Result<(), Fail> {
         "ingest" => {
             let a = args::parse(
                 rest,
-                &[db_flag, ("--topic", 1), ("--robot", 1), ("--keep-ranges", 0), ("--no-embed", 0), ("--jobs", 1), ("--batch", 1), ("--format", 1), ("--fail-after", 1)],
+                &[db_flag, ("--topic", 1), ("--robot", 1), ("--keep-ranges", 0), ("--no-ranges", 0), ("--no-embed", 0), ("--jobs", 1), ("--batch", 1), ("--format", 1), ("--fail-after", 1)],
             ).usage()?;
             let s = ingest::Settings {
                 db: a.require("--db").usage()?.to_string(),
                 topics: a.all("--topic"),
                 format: format_arg(&a).usage()?,
                 robot: a.get("--robot").map(str::to_string),
-                keep_ranges: a.has("--keep-ranges"),
+                // --keep-ranges (the default since 0.3) is still accepted.
+                keep_ranges: !a.has("--no-ranges"),
                 embed: !a.has("--no-embed"),
                 jobs: a.num("--jobs", 1usize).usage()?.max(1),
                 batch: a.num("--batch", 500usize).usage()?.max(1),
@@ -249,6 +258,26 @@ fn run(argv: Vec<String>) -> Result<(), Fail> {
                 return Err(Fail::Usage("ingest needs at least one FILE".into()));
             }
             return Ok(ingest::run(&files, &s)?);
+        }
+        "reencode" => {
+            let a = args::parse(
+                rest,
+                &[db_flag, ("--collection", 1), ("--model", 1), ("--batch", 1), ("--ranges", 1), ("--angle-min", 1), ("--angle-increment", 1), ("--range-max", 1), ("--fail-after", 1)],
+            ).usage()?;
+            let col = |flag: &str, default: &str| a.get(flag).unwrap_or(default).to_string();
+            let s = reencode::Settings {
+                db: a.require("--db").usage()?.to_string(),
+                collection: a.require("--collection").usage()?.to_string(),
+                model: a.get("--model").map(str::to_string),
+                batch: a.num("--batch", 2000usize).usage()?.max(1),
+                ranges: col("--ranges", "ranges"),
+                angle_min: col("--angle-min", "angle_min"),
+                angle_increment: col("--angle-increment", "angle_increment"),
+                range_max: col("--range-max", "range_max"),
+                fail_after: a.get("--fail-after").map(|v| v.parse().map_err(|_| Fail::Usage("--fail-after needs a number".into()))).transpose()?,
+            };
+            drop(out);
+            return Ok(reencode::run(&s)?);
         }
         "query" => {
             let a = args::parse(rest, &[db_flag, ("--like", 1), ("--k", 1)]).usage()?;

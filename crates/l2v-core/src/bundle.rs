@@ -105,6 +105,17 @@ impl Bundle {
     pub fn model_id(&self) -> &str {
         &self.manifest.model_id
     }
+
+    /// `model_id` of the built-in bundle from its manifest alone (no file is hashed), for
+    /// finding a bundle by id cheaply; None without a built-in bundle or if it is damaged.
+    pub fn built_in_model_id() -> Option<String> {
+        static ID: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
+        ID.get_or_init(|| {
+            let (m, _, _) = built_in::parts()?;
+            serde_json::from_slice::<Manifest>(m).ok().map(|m| m.model_id)
+        })
+        .clone()
+    }
 }
 
 #[cfg(l2v_built_in_bundle)]
