@@ -1,4 +1,5 @@
--- laser2vec 0.2.0 → 0.3.0 (ALTER EXTENSION laser2vec UPDATE): security fixes.
+-- laser2vec 0.2.0 → 0.3.0 (ALTER EXTENSION laser2vec UPDATE): security fixes, and models
+-- side by side.
 --
 -- - The registry's owner policy is re-created with schema-qualified operators, and a new
 --   policy lets anyone delete a row whose table no longer exists.
@@ -7,8 +8,15 @@
 --   function and operator schema-qualified.
 -- - An event trigger removes a table's registry row when the table is dropped, and the rows
 --   earlier versions left behind are deleted now.
--- The C functions keep their names and signatures (the 0.3.0 library runs l2v_index_check
--- as the table's owner and l2v_topk's queries under a pinned search_path).
+-- - Models side by side: l2v_models(), l2v_encode and l2v_similarity with a named model
+--   (IMMUTABLE); the forms that use the session's model (l2v.model) become STABLE, which
+--   they are: their result depends on the model in force. Expression indexes and generated
+--   columns made on them before stay as they are (PostgreSQL does not re-check them); new
+--   ones must name the model. Registered collections keep the model they recorded, and
+--   l2v_topk now searches each with its own model.
+-- The existing C functions keep their names and signatures (the 0.3.0 library runs
+-- l2v_index_check as the table's owner and l2v_topk's queries under a pinned search_path;
+-- l2v indexes built by it record their model in the meta page, older ones read as unknown).
 
 DROP POLICY l2v_collections_owner ON l2v_collections;
 CREATE POLICY l2v_collections_owner ON l2v_collections FOR ALL
@@ -106,3 +114,70 @@ CREATE EVENT TRIGGER l2v_forget_dropped_collections ON sql_drop EXECUTE FUNCTION
 
 DELETE FROM l2v_collections c
  WHERE NOT EXISTS (SELECT 1 FROM pg_catalog.pg_class r WHERE r.oid OPERATOR(pg_catalog.=) c.collection::pg_catalog.oid);
+
+-- Models side by side (the 0.3.0 library: src/model.rs).
+-- src/functions.rs:82
+-- laser2vec::functions::l2v_encode
+-- requires:
+--   l2v_embedding_type
+CREATE  FUNCTION "l2v_encode"(
+	"ranges" real[], /* :: std :: option :: Option < pgrx :: datum :: Array < '_, f32 > > */
+	"angle_min" real, /* Option < f32 > */
+	"angle_increment" real, /* Option < f32 > */
+	"first_beam" INT, /* Option < i32 > */
+	"last_beam" INT, /* Option < i32 > */
+	"range_max" real, /* Option < f32 > */
+	"model" TEXT /* Option < & str > */
+) RETURNS l2v_embedding /* L2vEmbedding */
+IMMUTABLE PARALLEL SAFE  
+LANGUAGE c /* Rust */
+AS 'MODULE_PATHNAME', 'l2v_encode_window_with_model_wrapper';
+
+
+-- src/functions.rs:56
+-- laser2vec::functions::l2v_encode
+-- requires:
+--   l2v_embedding_type
+CREATE  FUNCTION "l2v_encode"(
+	"ranges" real[], /* :: std :: option :: Option < pgrx :: datum :: Array < '_, f32 > > */
+	"angle_min" real, /* Option < f32 > */
+	"angle_increment" real, /* Option < f32 > */
+	"range_max" real, /* Option < f32 > */
+	"model" TEXT /* Option < & str > */
+) RETURNS l2v_embedding /* L2vEmbedding */
+IMMUTABLE PARALLEL SAFE  
+LANGUAGE c /* Rust */
+AS 'MODULE_PATHNAME', 'l2v_encode_with_model_wrapper';
+
+
+-- src/functions.rs:153
+-- laser2vec::functions::l2v_models
+CREATE  FUNCTION "l2v_models"() RETURNS TABLE (
+	"model_id" TEXT,  /* String */
+	"source" TEXT,  /* String */
+	"in_use" bool,  /* bool */
+	"manifest" jsonb  /* pgrx :: JsonB */
+)
+STRICT VOLATILE PARALLEL SAFE
+LANGUAGE c /* Rust */
+AS 'MODULE_PATHNAME', 'l2v_models_wrapper';
+
+
+-- src/functions.rs:116
+-- laser2vec::functions::l2v_similarity
+-- requires:
+--   l2v_embedding_type
+CREATE  FUNCTION "l2v_similarity"(
+	"a" l2v_embedding, /* L2vEmbedding */
+	"b" l2v_embedding, /* L2vEmbedding */
+	"model" TEXT /* & str */
+) RETURNS real /* f32 */
+IMMUTABLE STRICT PARALLEL SAFE  
+LANGUAGE c /* Rust */
+AS 'MODULE_PATHNAME', 'l2v_similarity_with_model_wrapper';
+
+
+ALTER FUNCTION l2v_encode(real[], real, real, real) STABLE;
+ALTER FUNCTION l2v_encode(real[], real, real, integer, integer, real) STABLE;
+ALTER FUNCTION l2v_similarity(l2v_embedding, l2v_embedding) STABLE;
+ALTER FUNCTION l2v_similarity_distance(l2v_embedding, l2v_embedding) STABLE;

@@ -182,7 +182,13 @@ fn l2v_topk(
     // Scored with the model the collection's embeddings were made with, whatever the
     // session's model is: after a new model is installed and made the default, existing
     // collections answer exactly as before until they are re-encoded.
-    let m = model::get(&c.model_id);
+    let m = model::try_get(&c.model_id).unwrap_or_else(|| {
+        raise_hint(
+            PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT,
+            format!("collection {} was embedded with model {}, which is not installed", c.display, c.model_id),
+            &model::install_hint(&c.model_id),
+        )
+    });
     let m = m.borrow();
     let prepared = m.bundle.similarity.prepare(&query.0);
     let (id, emb) = (quote_ident(&c.id_column), quote_ident(&c.embedding_column));

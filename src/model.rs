@@ -69,8 +69,10 @@ fn load(source: &Source) -> Model {
     }
     let bundle = match source {
         Source::Dir(d) => Bundle::from_dir(d).unwrap_or_else(|e| {
-            let setting = if gucs::get(&gucs::MODEL_DIR).as_deref() == Some(&k) { "l2v.model_dir" } else { "l2v.model_path" };
-            model_error(format!("{e} (check the setting {setting}: bundle directory {k})"))
+            if gucs::get(&gucs::MODEL_DIR).as_deref() == Some(&k) {
+                model_error(format!("{e} (check the setting l2v.model_dir = '{k}')"))
+            }
+            model_error(format!("{e} (an installed bundle, {k}: check the setting l2v.model_path)"))
         }),
         Source::BuiltIn => match Bundle::built_in() {
             Some(Ok(b)) => b,
@@ -156,31 +158,34 @@ fn check_settings(c: &mut Cache) {
     }
 }
 
-/// The bundle with this `model_id`; an ERROR naming what to do when it is not installed.
-pub fn get(model_id: &str) -> Model {
+/// The bundle with this `model_id`, None if it is not installed.
+pub fn try_get(model_id: &str) -> Option<Model> {
     let hit = CACHE.with(|c| {
         let mut c = c.borrow_mut();
         check_settings(&mut c);
         c.by_id.get(model_id).cloned()
     });
-    if let Some(m) = hit {
-        return m;
+    if hit.is_some() {
+        return hit;
     }
-    match find(model_id) {
-        Some(s) => {
-            let m = load(&s);
-            CACHE.with(|c| c.borrow_mut().by_id.insert(model_id.to_owned(), m.clone()));
-            m
-        }
-        None => crate::errors::raise_hint(
-            PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT,
-            format!("model {model_id} is not installed"),
-            &format!(
-                "SELECT model_id FROM l2v_models() lists the installed ones. Install the bundle {model_id} under {} (l2v.model_path), or re-encode the data with an installed model (l2v reencode).",
-                model_path().1.first().map(|p| p.display().to_string()).unwrap_or_default()
-            ),
-        ),
-    }
+    let m = load(&find(model_id)?);
+    CACHE.with(|c| c.borrow_mut().by_id.insert(model_id.to_owned(), m.clone()));
+    Some(m)
+}
+
+/// How to get a model that is not installed.
+pub fn install_hint(model_id: &str) -> String {
+    format!(
+        "See the installed models with SELECT model_id FROM l2v_models(). Install the bundle {model_id} under {} (l2v.model_path), or re-encode the data with an installed model (l2v reencode).",
+        model_path().1.first().map(|p| p.display().to_string()).unwrap_or_default()
+    )
+}
+
+/// The bundle with this `model_id`; an ERROR naming what to do when it is not installed.
+pub fn get(model_id: &str) -> Model {
+    try_get(model_id).unwrap_or_else(|| {
+        crate::errors::raise_hint(PgSqlErrorCode::ERRCODE_UNDEFINED_OBJECT, format!("model {model_id} is not installed"), &install_hint(model_id))
+    })
 }
 
 /// The session's model: `l2v.model`, else `l2v.model_dir`'s bundle, else the built-in one.

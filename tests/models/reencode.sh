@@ -82,7 +82,7 @@ log "$(cat "$DIR/re2.out")"
 [ "$(q -c "SELECT model_id FROM l2v_collections WHERE collection = 'l2v_scans'::regclass")" = "$B" ] || fail "the registry does not record B"
 [ "$(q -c "SELECT l2v_index_check('l2v_scans_l2v')->>'model_id'")" = "$B" ] || fail "the index does not record B"
 [ "$(q -c "SELECT count(*) FROM pg_class WHERE relname LIKE 'l2v_reencode_%'")" = 0 ] || fail "the side table was left behind"
-stale=$(q -c "SELECT count(*) FROM l2v_scans WHERE embedding IS DISTINCT FROM l2v_encode(ranges, angle_min, angle_increment, range_max, '$B')")
+stale=$(q -c "SELECT count(*) FROM l2v_scans WHERE embedding IS DISTINCT FROM l2v_encode(ranges, angle_min, angle_increment, range_max, model => '$B')")
 [ "$stale" = 0 ] || fail "$stale embeddings differ from a fresh encode with B"
 q -c "$(topk_sql)" >"$DIR/b.txt"
 q -c "SELECT s.id || ' ' || (SELECT string_agg(x.id || ':' || x.sim, ',' ORDER BY x.sim DESC, x.id) FROM

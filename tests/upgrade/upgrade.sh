@@ -40,9 +40,10 @@ CREATE INDEX scans_l2v ON scans USING l2v (embedding);
 SELECT l2v_register_collection('scans');
 SQL
 
+TOPK_SQL="SELECT string_agg(t.id || ':' || t.similarity, ',' ORDER BY t.similarity DESC, t.id)
+            FROM scans s, l2v_topk(s.embedding, 10) t WHERE s.id IN (3, 77, 1499, 2050, 10042)"
 answers() {
-    q old -c "SELECT string_agg(t.id || ':' || t.similarity, ',' ORDER BY t.similarity DESC, t.id)
-                FROM scans s, l2v_topk(s.embedding, 10) t WHERE s.id IN (3, 77, 1499, 2050, 10042)" \
+    q old -c "$TOPK_SQL" \
           -c "SET enable_seqscan = off" \
           -c "SELECT string_agg(id::text, ',') FROM (SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 25) s" \
           -c "SELECT string_agg(id::text, ',') FROM (SELECT id FROM scans WHERE w < 20 ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 900) LIMIT 10) s" \
@@ -81,6 +82,20 @@ answers >"$DIR/after.txt"
 checks=$(q old -c "SELECT count(*) FROM (SELECT l2v_index_check(c.oid) r $l2v_indexes) s
                      WHERE (r->>'format_version')::int = 2 AND (r->>'index_rows')::bigint > 0 AND (r->>'heap_rows_missing')::bigint = 0")
 
+# A release that ships another model: with a second bundle installed and made the
+# database's default, the upgraded collection still answers exactly as before (it is
+# searched with the model it recorded) until it is re-encoded (tests/models/reencode.sh).
+mkdir -p "$DIR/models"
+B=$(python3 "$L2V_ROOT/tests/models/derive_bundle.py" "$L2V_ROOT/models" "$DIR/models/derived")
+chmod -R a+rX "$DIR/models"
+echo "l2v.model_path = '$DIR/models'" >>"$DIR/data/postgresql.conf"
+as_postgres "$PG_BIN/pg_ctl" -D "$DIR/data" reload >/dev/null
+q postgres -c "ALTER DATABASE old SET l2v.model = '$B'" >/dev/null
+[ "$(q old -c "SELECT model_id FROM l2v_models() WHERE in_use")" = "$B" ] || fail "the second model is not the database's default"
+q old -c "$TOPK_SQL" >"$DIR/after_b.txt"
+head -1 "$DIR/before.txt" | cmp -s - "$DIR/after_b.txt" || fail "l2v_topk changed once another model became the default: $(cat "$DIR/after_b.txt")"
+q postgres -c "ALTER DATABASE old RESET l2v.model" >/dev/null
+
 # The upgraded extension's objects = a fresh install's: each member object, its comment, and
 # the full definition of each function; plus the registry's grants and policies.
 objects() {
@@ -108,4 +123,4 @@ want_version=$(sed -n 's/^version = "\(.*\)"/\1/p' "$L2V_ROOT/Cargo.toml" | head
 cmp -s "$DIR/before.txt" "$DIR/after.txt" || { diff "$DIR/before.txt" "$DIR/after.txt" | head || true; fail "answers changed"; }
 cmp -s "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" \
     || { diff "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" | head -20 || true; fail "upgraded objects differ from a fresh install's"; }
-log "upgrade test passed: 0.1.0 → $version, $rebuilt l2v indexes rebuilt and checked, identical answers, the same $members extension objects as a fresh install"
+log "upgrade test passed: 0.1.0 → $version, $rebuilt l2v indexes rebuilt and checked, identical answers (also with a second model $B made the default), the same $members extension objects as a fresh install"

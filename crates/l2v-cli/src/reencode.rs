@@ -121,16 +121,18 @@ pub fn run(s: &Settings) -> Result<(), String> {
         ));
     }
     // A side table left by a run for another model is stale.
-    c.batch_execute(&format!(
-        "DO $$ BEGIN
-           IF to_regclass('{side}') IS NOT NULL AND NOT EXISTS (SELECT 1 FROM {side} WHERE model_id = {m} LIMIT 1)
-              AND EXISTS (SELECT 1 FROM {side} LIMIT 1) THEN DROP TABLE {side}; END IF;
-         END $$;
-         CREATE TABLE IF NOT EXISTS {side} (id bigint PRIMARY KEY, embedding l2v_embedding NOT NULL, model_id text NOT NULL)",
-        side = t.side.replace('\'', "''"),
-        m = pg_literal(&model)
-    ))
-    .map_err(err("creating the side table"))?;
+    let exists: bool = c.query_one("SELECT to_regclass($1::text) IS NOT NULL", &[&t.side]).map_err(err("looking for a side table"))?.get(0);
+    if exists {
+        let other: bool = c
+            .query_one(&format!("SELECT EXISTS (SELECT 1 FROM {} WHERE model_id <> $1)", t.side), &[&model])
+            .map_err(err("reading the side table"))?
+            .get(0);
+        if other {
+            c.batch_execute(&format!("DROP TABLE {}", t.side)).map_err(err("dropping a side table of another model"))?;
+        }
+    }
+    c.batch_execute(&format!("CREATE TABLE IF NOT EXISTS {} (id bigint PRIMARY KEY, embedding l2v_embedding NOT NULL, model_id text NOT NULL)", t.side))
+        .map_err(err("creating the side table"))?;
     let total: i64 = c
         .query_one(&format!("SELECT count(*) FROM {} WHERE {} IS NOT NULL AND {r} IS NOT NULL", t.table, t.id), &[])
         .map_err(err("counting rows"))?
@@ -139,10 +141,11 @@ pub fn run(s: &Settings) -> Result<(), String> {
     if done > 0 {
         eprintln!("reencode: resuming, {done} of {total} rows already encoded with {model}");
     }
+    let resumed_from = done;
     let started = Instant::now();
     let batch_sql = format!(
         "INSERT INTO {side} (id, embedding, model_id)
-         SELECT c.{id}, l2v_encode(c.{r}, c.{amin}, c.{ainc}, c.{rmax}, $1), $1 FROM {table} c
+         SELECT c.{id}, l2v_encode(c.{r}, c.{amin}, c.{ainc}, c.{rmax}, model => $1::text), $1 FROM {table} c
           WHERE c.{id} > coalesce((SELECT max(id) FROM {side}), -9223372036854775808) AND c.{id} IS NOT NULL AND c.{r} IS NOT NULL
           ORDER BY c.{id} LIMIT $2",
         side = t.side,
@@ -172,7 +175,7 @@ pub fn run(s: &Settings) -> Result<(), String> {
         .execute(
             &format!(
                 "INSERT INTO {side} (id, embedding, model_id)
-                 SELECT c.{id}, l2v_encode(c.{r}, c.{amin}, c.{ainc}, c.{rmax}, $1), $1 FROM {table} c
+                 SELECT c.{id}, l2v_encode(c.{r}, c.{amin}, c.{ainc}, c.{rmax}, model => $1::text), $1 FROM {table} c
                   WHERE c.{id} IS NOT NULL AND c.{r} IS NOT NULL AND NOT EXISTS (SELECT 1 FROM {side} s WHERE s.id = c.{id})",
                 side = t.side,
                 id = t.id,
@@ -205,19 +208,17 @@ pub fn run(s: &Settings) -> Result<(), String> {
         .map_err(err("recording the collection's model"))?;
     tx.batch_execute(&format!("DROP TABLE {}", t.side)).map_err(err("dropping the side table"))?;
     tx.commit().map_err(err("committing the swap"))?;
-    let secs = started.elapsed().as_secs_f64();
+    let (swap_s, encode_s) = (swap.elapsed().as_secs_f64(), (started.elapsed() - swap.elapsed()).as_secs_f64());
     println!(
-        "{}: {updated} rows re-encoded from model {} to {model} ({late} added during the run), {} l2v index(es) rebuilt; {:.1} s encoding ({:.0} rows/s), {:.1} s swap",
+        "{}: {updated} rows re-encoded from model {} to {model} ({late} added during the run), {} l2v index(es) rebuilt; \
+         {:.1} s encoding {} rows in this run ({:.0} rows/s), {:.1} s swap",
         s.collection,
         t.model_from,
         indexes.len(),
-        secs - swap.elapsed().as_secs_f64(),
-        done as f64 / (secs - swap.elapsed().as_secs_f64()).max(1e-3),
-        swap.elapsed().as_secs_f64()
+        encode_s,
+        done - resumed_from,
+        (done - resumed_from) as f64 / encode_s.max(1e-3),
+        swap_s
     );
     Ok(())
-}
-
-fn pg_literal(s: &str) -> String {
-    format!("'{}'", s.replace('\'', "''"))
 }

@@ -46,12 +46,13 @@ SELECT count(*) FROM l2v_topk(NULL, 5);
 SELECT l2v_register_collection('scans', 'nope');
 SELECT l2v_register_collection('scans', 'log');
 SELECT l2v_register_collection('scans', 'id', 'w');
--- embeddings made under another model are refused
+-- a collection embedded with a model that is not installed is refused (10_models: with one
+-- that is, it is searched with that model)
 UPDATE l2v_collections SET model_id = 'another-model' WHERE collection = 'scans'::regclass;
 DO $$ BEGIN
   PERFORM * FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
-EXCEPTION WHEN data_exception THEN
-  RAISE NOTICE 'refused: %', regexp_replace(SQLERRM, 'in force is [0-9a-f]{16}', 'in force is <model_id>');
+EXCEPTION WHEN undefined_object THEN
+  RAISE NOTICE 'refused: %', SQLERRM;
 END $$;
 SELECT l2v_register_collection('scans');
 SELECT count(*) AS after_reregister FROM l2v_topk((SELECT embedding FROM scans WHERE id = 5), 5);
