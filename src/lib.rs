@@ -10,6 +10,7 @@ mod functions;
 mod gucs;
 mod index;
 mod model;
+mod model_check;
 mod security;
 mod spi;
 mod types;
@@ -21,6 +22,7 @@ pub extern "C-unwind" fn _PG_init() {
     gucs::init();
     catalog::init();
     index::init();
+    model_check::init();
 }
 
 #[cfg(any(test, feature = "pg_test"))]

@@ -49,9 +49,20 @@ SELECT l2v_model_info()->>'model_id' = :'b' AS info_is_b, (SELECT model_id FROM 
 SELECT b.q, b.topk = t.topk AND b.scores = t.scores AS same_answers
   FROM m_before b, LATERAL (SELECT array_agg(x.id ORDER BY x.similarity DESC, x.id) AS topk, array_agg(x.similarity ORDER BY x.similarity DESC, x.id) AS scores
                               FROM l2v_topk((SELECT embedding FROM m_scans WHERE id = b.q), 8, 'm_scans') x) t ORDER BY 1;
--- ORDER BY <~> through the A index under B: refused, naming the fix
-SET enable_seqscan = off;
+-- scoring the A collection with B is refused before it runs, whatever the plan: ORDER BY <~>
+-- (sequential or index scan) and l2v_similarity on its embedding column
 SELECT m_error('SELECT id FROM m_scans ORDER BY embedding <~> (SELECT embedding FROM m_scans WHERE id = 3) LIMIT 3');
+SELECT m_error('SELECT max(l2v_similarity((SELECT embedding FROM m_scans WHERE id = 3), s.embedding)) FROM m_scans s');
+SELECT m_error('SELECT id FROM (SELECT id, embedding FROM m_scans) s WHERE EXISTS (SELECT 1 FROM m_scans t WHERE t.embedding <~> s.embedding < 0.5 AND t.id = s.id + 1)');
+-- with the model named, or through l2v_topk, it runs
+SELECT count(*) AS named_model_runs FROM m_scans WHERE l2v_similarity((SELECT embedding FROM m_scans WHERE id = 3), embedding, :'a') > 0;
+-- a table that is not registered: its l2v index (built under A) refuses a scan under B
+CREATE TABLE m_plain AS SELECT id, embedding FROM m_scans;
+SET l2v.model = :'a';
+CREATE INDEX m_plain_idx ON m_plain USING l2v (embedding);
+SET l2v.model = :'b';
+SET enable_seqscan = off;
+SELECT m_error('SELECT id FROM m_plain ORDER BY embedding <~> (SELECT embedding FROM m_plain WHERE id = 3) LIMIT 3');
 SET l2v.model = :'a';
 SELECT array_agg(id) = (SELECT topk[1:3] FROM m_before WHERE q = 3) AS index_under_a
   FROM (SELECT id FROM m_scans ORDER BY embedding <~> (SELECT embedding FROM m_scans WHERE id = 3) LIMIT 3) s;
@@ -92,5 +103,5 @@ RESET ROLE;
 DROP ROLE l2v_models_user;
 RESET l2v.model;
 RESET l2v.model_path;
-DROP TABLE m_scans, m_before, m_b;
+DROP TABLE m_scans, m_before, m_b, m_plain;
 DROP FUNCTION m_error(text);
