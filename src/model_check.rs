@@ -45,11 +45,12 @@ pub fn init() {
     }
 }
 
-/// Restores `BUSY` however the block ends (an ERROR unwinds through it).
+/// Restores `BUSY` however the block ends (an ERROR unwinds through it). Made lazily: a
+/// `Busy` made and dropped would clear the flag it did not set.
 struct Busy;
 impl Busy {
     fn enter() -> Option<Busy> {
-        BUSY.with(|b| (!b.replace(true)).then_some(Busy))
+        BUSY.with(|b| (!b.replace(true)).then(|| Busy))
     }
 }
 impl Drop for Busy {
