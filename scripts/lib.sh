@@ -228,3 +228,17 @@ private_pg() {
         cargo pgrx init --pg15 "$PRIVATE_PG_CONFIG" >/dev/null
     fi
 }
+
+# install_derived_model DATADIR PORT: a second model bundle (tests/models/derive_bundle.py
+# from models/) installed for the cluster in DATADIR: under DATADIR/../models, named by
+# l2v.model_path in its postgresql.conf, reloaded. Prints the new model_id.
+install_derived_model() {
+    local dir="$1" models id
+    models="$(dirname "$1")/models"
+    mkdir -p "$models"
+    id=$(python3 "$L2V_ROOT/tests/models/derive_bundle.py" "$L2V_ROOT/models" "$models/derived")
+    chmod -R a+rX "$models"
+    echo "l2v.model_path = '$models'" >>"$dir/postgresql.conf"
+    as_postgres "$PG_BIN/pg_ctl" -D "$dir" reload >/dev/null
+    echo "$id"
+}

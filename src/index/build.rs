@@ -13,36 +13,54 @@ use l2v_core::paged::{bounding_box, graph_refs, order_into_leaves, MAX_DEGREE, N
 use pgrx::pg_sys;
 use pgrx::prelude::*;
 
-struct Collect {
-    rows: Vec<LeafItem>,
-    heap_tuples: f64,
-}
-
-#[pg_guard]
-unsafe extern "C-unwind" fn build_callback(
-    _index: pg_sys::Relation,
-    tid: pg_sys::ItemPointer,
-    values: *mut pg_sys::Datum,
-    isnull: *mut bool,
-    _alive: bool,
-    state: *mut std::ffi::c_void,
+/// Visits every row the table AM's index-build scan yields for `index` — the rows its
+/// predicate accepts, with the value its column or expression gives (NULL: not indexed) —
+/// calling `f(tid, embedding)`. The one heap scan of CREATE INDEX and `l2v_index_check`.
+pub(super) unsafe fn for_each_heap_row<F: FnMut(pg_sys::ItemPointerData, Option<[f32; DIM]>)>(
+    heap: pg_sys::Relation,
+    index: pg_sys::Relation,
+    info: *mut pg_sys::IndexInfo,
+    progress: bool,
+    mut f: F,
 ) {
+    #[pg_guard]
+    unsafe extern "C-unwind" fn trampoline<F: FnMut(pg_sys::ItemPointerData, Option<[f32; DIM]>)>(
+        _index: pg_sys::Relation,
+        tid: pg_sys::ItemPointer,
+        values: *mut pg_sys::Datum,
+        isnull: *mut bool,
+        _alive: bool,
+        state: *mut std::ffi::c_void,
+    ) {
+        // SAFETY: called by the table AM with this index's one column: `values[0]` is an
+        // l2v_embedding datum (a pointer to 128 bytes) unless `isnull[0]`; `state` is the
+        // closure passed below, alive for the whole scan.
+        unsafe {
+            let f = &mut *(state as *mut F);
+            let emb = (!*isnull).then(|| std::ptr::read_unaligned((*values).cast_mut_ptr::<[f32; DIM]>()));
+            f(*tid, emb);
+        }
+    }
+    // SAFETY: both relations are open and locked by the caller; the callback state outlives
+    // the scan, which runs to completion (or raises) before this returns.
     unsafe {
-        let st = &mut *(state as *mut Collect);
-        st.heap_tuples += 1.0;
-        if *isnull {
-            return; // NULL embeddings are not indexed
-        }
-        let emb = std::ptr::read_unaligned((*values).cast_mut_ptr::<[f32; DIM]>());
-        st.rows.push(LeafItem { tid: *tid, _pad: 0, emb, neighbours: [NO_REF; MAX_DEGREE] });
-        if st.rows.len() % 1024 == 0 {
-            pg_sys::check_for_interrupts!();
-        }
+        let am = (*heap).rd_tableam.as_ref().expect("a table has a table AM");
+        am.index_build_range_scan.expect("table AMs implement index_build_range_scan")(
+            heap,
+            index,
+            info,
+            true,  // allow_sync
+            false, // anyvisible
+            progress,
+            0,
+            pg_sys::InvalidBlockNumber,
+            Some(trampoline::<F>),
+            (&mut f as *mut F).cast(),
+            std::ptr::null_mut(),
+        );
     }
 }
 
-/// A fresh meta page's contents; the index records the session's model, which its rows'
-/// embeddings are taken to be made with (scans refuse another session model).
 fn new_meta(leaf: usize, epsilon: f32) -> Meta {
     let mut m = Meta {
         magic: MAGIC,
@@ -151,14 +169,22 @@ pub unsafe extern "C-unwind" fn ambuild(
         let leaf = leaf_size(index);
         let epsilon = graph_epsilon();
         write_new_meta(index, pg_sys::ForkNumber::MAIN_FORKNUM, &new_meta(leaf, epsilon));
-        let mut st = Collect { rows: Vec::new(), heap_tuples: 0.0 };
-        pg_sys::IndexBuildHeapScan(heap, index, index_info, Some(build_callback), &mut st);
-        order_into_leaves(&mut st.rows, leaf, |r| &r.emb);
-        link_rows(&mut st.rows, leaf, epsilon);
-        write_index(index, &st.rows, leaf, epsilon);
+        let (mut rows, mut heap_tuples) = (Vec::<LeafItem>::new(), 0f64);
+        for_each_heap_row(heap, index, index_info, true, |tid, emb| {
+            heap_tuples += 1.0;
+            if let Some(emb) = emb {
+                rows.push(LeafItem { tid, _pad: 0, emb, neighbours: [NO_REF; MAX_DEGREE] });
+                if rows.len() % 1024 == 0 {
+                    pg_sys::check_for_interrupts!();
+                }
+            }
+        });
+        order_into_leaves(&mut rows, leaf, |r| &r.emb);
+        link_rows(&mut rows, leaf, epsilon);
+        write_index(index, &rows, leaf, epsilon);
         let res = pg_sys::palloc0(std::mem::size_of::<pg_sys::IndexBuildResult>()) as *mut pg_sys::IndexBuildResult;
-        (*res).heap_tuples = st.heap_tuples;
-        (*res).index_tuples = st.rows.len() as f64;
+        (*res).heap_tuples = heap_tuples;
+        (*res).index_tuples = rows.len() as f64;
         res
     }
 }

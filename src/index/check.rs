@@ -16,7 +16,6 @@
 use super::page::*;
 use crate::errors::{raise, raise_detail, raise_hint};
 use crate::security::AsTableOwner;
-use l2v_core::embedding::DIM;
 use l2v_core::paged::{split_ref, NO_REF};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
@@ -69,31 +68,6 @@ fn heap_of(index: pg_sys::Oid) -> pg_sys::Oid {
     }
 }
 
-#[pg_guard]
-unsafe extern "C-unwind" fn heap_row_callback(
-    _index: pg_sys::Relation,
-    tid: pg_sys::ItemPointer,
-    values: *mut pg_sys::Datum,
-    isnull: *mut bool,
-    _alive: bool,
-    state: *mut std::ffi::c_void,
-) {
-    // SAFETY: called by the table AM's build scan with one index column: `values[0]` is an
-    // l2v_embedding datum (a pointer to 128 bytes) unless `isnull[0]`, and `state` is the
-    // map passed to the scan.
-    unsafe {
-        let rows = &mut *(state as *mut HashMap<i64, u64>);
-        if *isnull {
-            return; // NULL embeddings are not indexed
-        }
-        let emb = std::ptr::read_unaligned((*values).cast_mut_ptr::<[f32; DIM]>());
-        rows.insert(tid_key(&*tid), emb_hash(&emb));
-        if rows.len() % 1024 == 0 {
-            pg_sys::check_for_interrupts!();
-        }
-    }
-}
-
 /// Live heap rows (TID key → embedding hash) the index must hold: the rows its predicate
 /// accepts, with the values its expression gives, visible to a fresh MVCC snapshot. HOT
 /// chains are reported at their root TID, which is what the index stores.
@@ -105,20 +79,14 @@ unsafe fn heap_rows(heap: pg_sys::Relation, index: pg_sys::Relation) -> HashMap<
         let _owner = AsTableOwner::enter((*(*heap).rd_rel).relowner);
         let info = pg_sys::BuildIndexInfo(index);
         (*info).ii_Concurrent = true;
-        let am = (*heap).rd_tableam.as_ref().expect("a table has a table AM");
-        am.index_build_range_scan.expect("table AMs implement index_build_range_scan")(
-            heap,
-            index,
-            info,
-            true,  // allow_sync
-            false, // anyvisible
-            false, // progress: not a CREATE INDEX
-            0,
-            pg_sys::InvalidBlockNumber,
-            Some(heap_row_callback),
-            (&mut out as *mut HashMap<i64, u64>).cast(),
-            std::ptr::null_mut(),
-        );
+        super::build::for_each_heap_row(heap, index, info, false, |tid, emb| {
+            if let Some(e) = emb {
+                out.insert(tid_key(&tid), emb_hash(&e));
+                if out.len() % 1024 == 0 {
+                    pg_sys::check_for_interrupts!();
+                }
+            }
+        });
     }
     out
 }

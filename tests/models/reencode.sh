@@ -20,11 +20,7 @@ fail() { log "reencode test FAILED: $*"; exit 1; }
 q() { psql_at "$DIR/data" "$PORT" l2v -At "$@"; }
 URL="host=$DIR/data port=$PORT user=postgres dbname=l2v"
 
-mkdir -p "$DIR/models"
-B=$(python3 tests/models/derive_bundle.py models "$DIR/models/derived")
-chmod -R a+rX "$DIR/models"
-echo "l2v.model_path = '$DIR/models'" >>"$DIR/data/postgresql.conf"
-as_postgres "$PG_BIN/pg_ctl" -D "$DIR/data" reload >/dev/null
+B=$(install_derived_model "$DIR/data" "$PORT")
 psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE l2v" >/dev/null
 
 log_file="$L2V_DATA_DIR/carmen-corrected/intel-corrected.log.gz"

@@ -85,11 +85,7 @@ checks=$(q old -c "SELECT count(*) FROM (SELECT l2v_index_check(c.oid) r $l2v_in
 # A release that ships another model: with a second bundle installed and made the
 # database's default, the upgraded collection still answers exactly as before (it is
 # searched with the model it recorded) until it is re-encoded (tests/models/reencode.sh).
-mkdir -p "$DIR/models"
-B=$(python3 "$L2V_ROOT/tests/models/derive_bundle.py" "$L2V_ROOT/models" "$DIR/models/derived")
-chmod -R a+rX "$DIR/models"
-echo "l2v.model_path = '$DIR/models'" >>"$DIR/data/postgresql.conf"
-as_postgres "$PG_BIN/pg_ctl" -D "$DIR/data" reload >/dev/null
+B=$(install_derived_model "$DIR/data" "$PORT")
 q postgres -c "ALTER DATABASE old SET l2v.model = '$B'" >/dev/null
 [ "$(q old -c "SELECT model_id FROM l2v_models() WHERE in_use")" = "$B" ] || fail "the second model is not the database's default"
 q old -c "$TOPK_SQL" >"$DIR/after_b.txt"

@@ -12,11 +12,7 @@ LOG="${1:-$L2V_DATA_DIR/fullrate/intel.scans.txt.gz}"
 L2V="$L2V_ROOT/target/release/l2v"
 [ -x "$L2V" ] || cargo build --release -p l2v-cli --quiet
 throwaway_cluster reencode-bench "${L2V_BENCH_PORT:-54395}"
-mkdir -p "$DIR/models"
-B=$(python3 tests/models/derive_bundle.py models "$DIR/models/derived")
-chmod -R a+rX "$DIR/models"
-echo "l2v.model_path = '$DIR/models'" >>"$DIR/data/postgresql.conf"
-as_postgres "$PG_BIN/pg_ctl" -D "$DIR/data" reload >/dev/null
+B=$(install_derived_model "$DIR/data" "$PORT")
 psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE bench" >/dev/null
 URL="host=$DIR/data port=$PORT user=postgres dbname=bench"
 "$L2V" ingest "$LOG" --db "$URL" >/dev/null
