@@ -181,3 +181,10 @@ ALTER FUNCTION l2v_encode(real[], real, real, real) STABLE;
 ALTER FUNCTION l2v_encode(real[], real, real, integer, integer, real) STABLE;
 ALTER FUNCTION l2v_similarity(l2v_embedding, l2v_embedding) STABLE;
 ALTER FUNCTION l2v_similarity_distance(l2v_embedding, l2v_embedding) STABLE;
+
+-- The planner support function that refuses scoring a collection with another model than
+-- its own (src/model_check.rs).
+CREATE FUNCTION l2v_similarity_support(internal) RETURNS internal
+    LANGUAGE c STRICT AS 'MODULE_PATHNAME', 'l2v_similarity_support';
+ALTER FUNCTION l2v_similarity_distance(l2v_embedding, l2v_embedding) SUPPORT l2v_similarity_support;
+ALTER FUNCTION l2v_similarity(l2v_embedding, l2v_embedding) SUPPORT l2v_similarity_support;

@@ -189,3 +189,16 @@ COMMENT ON OPERATOR <~> (l2v_embedding, l2v_embedding) IS 'row <~> query = 1 - l
     name = "l2v_similarity_operator",
     requires = [l2v_similarity_distance]
 );
+
+extension_sql!(
+    r#"
+-- The planner support function that refuses scoring a collection with another model than
+-- its own (src/model_check.rs).
+CREATE FUNCTION l2v_similarity_support(internal) RETURNS internal
+    LANGUAGE c STRICT AS 'MODULE_PATHNAME', 'l2v_similarity_support';
+ALTER FUNCTION l2v_similarity_distance(l2v_embedding, l2v_embedding) SUPPORT l2v_similarity_support;
+ALTER FUNCTION l2v_similarity(l2v_embedding, l2v_embedding) SUPPORT l2v_similarity_support;
+"#,
+    name = "l2v_similarity_support",
+    requires = [l2v_similarity_distance, l2v_similarity]
+);

@@ -22,7 +22,6 @@ pub extern "C-unwind" fn _PG_init() {
     gucs::init();
     catalog::init();
     index::init();
-    model_check::init();
 }
 
 #[cfg(any(test, feature = "pg_test"))]

@@ -4,7 +4,7 @@
 #     with model A (the built-in one);
 #  2. a second bundle B is installed (l2v.model_path) and made the database's default
 #     (ALTER DATABASE ... SET l2v.model): l2v_topk still returns exactly A's answers, and
-#     ORDER BY <~> through the A index is a clear ERROR, never B's scores on A's embeddings;
+#     ORDER BY <~> on the A collection is a clear ERROR, never B's scores on A's embeddings;
 #  3. l2v reencode migrates the collection to B, interrupted once (--fail-after) and resumed,
 #     while a reader runs l2v_topk throughout;
 #  4. afterwards every embedding equals a fresh encode with B, l2v_topk equals a brute force
@@ -49,11 +49,27 @@ q -c "ALTER DATABASE l2v SET l2v.model = '$B'" >/dev/null
 [ "$(q -c "SHOW l2v.model")" = "$B" ] || fail "B is not the database's model"
 q -c "$(topk_sql)" >"$DIR/a_under_b.txt"
 cmp -s "$DIR/a.txt" "$DIR/a_under_b.txt" || fail "l2v_topk changed when B became the default: $(diff "$DIR/a.txt" "$DIR/a_under_b.txt" | head -4)"
-if out=$(q -c "SET enable_seqscan = off" -c "SELECT id FROM l2v_scans ORDER BY embedding <~> (SELECT embedding FROM l2v_scans WHERE id = 3) LIMIT 5" 2>&1); then
-    fail "ORDER BY <~> through the A index under model B was not refused: $out"
-fi
-grep -q "was built with model $A" <<<"$out" || fail "unexpected error: $out"
-log "B is the database's model: l2v_topk gives A's answers, ORDER BY <~> through the A index is refused"
+# Scoring A's embeddings with B is refused when the query is planned, whatever the plan
+# (also as a session's first statement, before the library is loaded).
+for plan in "SET enable_seqscan = off" "SET enable_indexscan = off"; do
+    if out=$(q -c "$plan" -c "SELECT id FROM l2v_scans ORDER BY embedding <~> (SELECT embedding FROM l2v_scans WHERE id = 3) LIMIT 5" 2>&1); then
+        fail "ORDER BY <~> on the A collection under model B was not refused ($plan): $out"
+    fi
+    grep -q "was embedded with model $A, but this query would score it with this session's model (l2v.model) $B" <<<"$out" || fail "unexpected error: $out"
+done
+log "B is the database's model: l2v_topk gives A's answers, ORDER BY <~> on the A collection is refused (index or sequential plan)"
+
+# Without ranges there is nothing to re-encode from: a clear error saying how to get them,
+# and ingesting the same log again fills them in (embeddings and ids unchanged).
+q -c "CREATE TABLE kept AS SELECT id, ranges FROM l2v_scans WHERE id % 100 = 5" -c "UPDATE l2v_scans SET ranges = NULL WHERE id % 100 = 5" >/dev/null
+if "$L2V" reencode --db "$URL" --collection l2v_scans >"$DIR/re0.out" 2>"$DIR/re0.err"; then fail "reencode ran without ranges"; fi
+grep -q "have an embedding but no ranges" "$DIR/re0.err" && grep -q "Ingest their logs again" "$DIR/re0.err" || fail "unexpected error without ranges: $(cat "$DIR/re0.err")"
+"$L2V" ingest "$log_file" --db "$URL" >"$DIR/ingest2.txt" || fail "second ingest: $(cat "$DIR/ingest2.txt")"
+[ "$(q -c "SELECT count(*) FROM l2v_scans s JOIN kept k USING (id) WHERE s.ranges = k.ranges")" = "$(q -c "SELECT count(*) FROM kept")" ] \
+    || fail "ingesting again did not fill in the ranges"
+[ "$(q -c "SELECT count(*) FROM l2v_scans")" = "$N" ] || fail "ingesting again changed the row count"
+q -c "$(topk_sql)" | cmp -s - "$DIR/a.txt" || fail "ingesting again changed the answers"
+log "without ranges reencode says how to get them; ingesting the log again filled in $(q -c "SELECT count(*) FROM kept") scans' ranges"
 
 # A reader throughout the migration: each line is one l2v_topk answer (or an ERROR).
 touch "$DIR/reading"
