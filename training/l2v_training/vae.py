@@ -5,49 +5,65 @@ Encoder: 4 conv layers (ReLU) + 2 fully connected layers; the last one outputs 6
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 import torch.nn.functional as F
 
 LATENT = 32
-# channel widths of the 4 conv layers (decoder mirrors them).  Half of the widths first
-# suggested (16/32/64/64): ~1/4 of the FLOPs; on the 2 shared CPU cores a training batch of
-# 128 took 0.9-1.35 s instead of 1.75 s (measured back to back).
-C1, C2, C3, C4 = 8, 16, 32, 32
-FLAT = C4 * 8 * 8
+# channel widths of the 4 conv layers (decoder mirrors them); ``--widths`` picks others (the
+# manifest records them).  8/16/32/32 was v1's choice on fp32 (a quarter of the FLOPs of
+# 16/32/64/64); with bf16 autocast the wider model costs about what the narrow one did.
+WIDTHS = (8, 16, 32, 32)
 
-ARCH = {
-    "input": [1, 256, 256],
-    "encoder": [
-        {"op": "conv", "in": 1, "out": C1, "kernel": 4, "stride": 4, "padding": 0},   # 64x64
-        {"op": "conv", "in": C1, "out": C2, "kernel": 4, "stride": 2, "padding": 1},  # 32x32
-        {"op": "conv", "in": C2, "out": C3, "kernel": 4, "stride": 2, "padding": 1},  # 16x16
-        {"op": "conv", "in": C3, "out": C4, "kernel": 4, "stride": 2, "padding": 1},  # 8x8
-        {"op": "fc", "in": FLAT, "out": 256},
-        {"op": "fc", "in": 256, "out": 2 * LATENT, "note": "mean | logvar"},
-    ],
-    "decoder": [
-        {"op": "fc", "in": LATENT, "out": 256},
-        {"op": "fc", "in": 256, "out": FLAT},
-        {"op": "convT", "in": C4, "out": C3, "kernel": 4, "stride": 2, "padding": 1},
-        {"op": "convT", "in": C3, "out": C2, "kernel": 4, "stride": 2, "padding": 1},
-        {"op": "convT", "in": C2, "out": C1, "kernel": 4, "stride": 2, "padding": 1},
-        {"op": "convT", "in": C1, "out": 1, "kernel": 4, "stride": 4, "padding": 0},
-        {"op": "hardtanh"},
-    ],
-    "activation": "relu",
-    "latent_dim": LATENT,
-}
+
+def arch(widths=WIDTHS) -> dict:
+    c1, c2, c3, c4 = widths
+    flat = c4 * 8 * 8
+    return {
+        "input": [1, 256, 256],
+        "encoder": [
+            {"op": "conv", "in": 1, "out": c1, "kernel": 4, "stride": 4, "padding": 0},   # 64x64
+            {"op": "conv", "in": c1, "out": c2, "kernel": 4, "stride": 2, "padding": 1},  # 32x32
+            {"op": "conv", "in": c2, "out": c3, "kernel": 4, "stride": 2, "padding": 1},  # 16x16
+            {"op": "conv", "in": c3, "out": c4, "kernel": 4, "stride": 2, "padding": 1},  # 8x8
+            {"op": "fc", "in": flat, "out": 256},
+            {"op": "fc", "in": 256, "out": 2 * LATENT, "note": "mean | logvar"},
+        ],
+        "decoder": [
+            {"op": "fc", "in": LATENT, "out": 256},
+            {"op": "fc", "in": 256, "out": flat},
+            {"op": "convT", "in": c4, "out": c3, "kernel": 4, "stride": 2, "padding": 1},
+            {"op": "convT", "in": c3, "out": c2, "kernel": 4, "stride": 2, "padding": 1},
+            {"op": "convT", "in": c2, "out": c1, "kernel": 4, "stride": 2, "padding": 1},
+            {"op": "convT", "in": c1, "out": 1, "kernel": 4, "stride": 4, "padding": 0},
+            {"op": "hardtanh"},
+        ],
+        "activation": "relu",
+        "latent_dim": LATENT,
+        "widths": list(widths),
+    }
+
+
+ARCH = arch()
+
+
+def widths_of(state_dict) -> tuple:
+    """Conv widths of a saved VAE/encoder state dict (keys ``[encoder.]c1.weight`` ...)."""
+    pre = "encoder." if "encoder.c1.weight" in state_dict else ""
+    return tuple(int(state_dict[f"{pre}c{k}.weight"].shape[0]) for k in (1, 2, 3, 4))
 
 
 class Encoder(nn.Module):
-    def __init__(self):
+    def __init__(self, widths=WIDTHS):
         super().__init__()
-        self.c1 = nn.Conv2d(1, C1, 4, 4, 0)
-        self.c2 = nn.Conv2d(C1, C2, 4, 2, 1)
-        self.c3 = nn.Conv2d(C2, C3, 4, 2, 1)
-        self.c4 = nn.Conv2d(C3, C4, 4, 2, 1)
-        self.f1 = nn.Linear(FLAT, 256)
+        c1, c2, c3, c4 = widths
+        self.c1 = nn.Conv2d(1, c1, 4, 4, 0)
+        self.c2 = nn.Conv2d(c1, c2, 4, 2, 1)
+        self.c3 = nn.Conv2d(c2, c3, 4, 2, 1)
+        self.c4 = nn.Conv2d(c3, c4, 4, 2, 1)
+        self.f1 = nn.Linear(c4 * 8 * 8, 256)
         self.f2 = nn.Linear(256, 2 * LATENT)
 
     def forward(self, x):
@@ -55,28 +71,37 @@ class Encoder(nn.Module):
         x = F.relu(self.c2(x))
         x = F.relu(self.c3(x))
         x = F.relu(self.c4(x))
-        x = F.relu(self.f1(torch.flatten(x, 1)))
-        h = self.f2(x)
+        # flatten in NCHW order whatever the memory format (the ONNX graph flattens NCHW)
+        x = F.relu(self.f1(torch.flatten(x.contiguous(), 1)))
+        h = self.f2(x).float()
         return h[:, :LATENT], h[:, LATENT:]
 
 
 class Decoder(nn.Module):
-    def __init__(self):
+    def __init__(self, widths=WIDTHS):
         super().__init__()
+        c1, c2, c3, c4 = widths
+        self.c4 = c4
         self.f1 = nn.Linear(LATENT, 256)
-        self.f2 = nn.Linear(256, FLAT)
-        self.d1 = nn.ConvTranspose2d(C4, C3, 4, 2, 1)
-        self.d2 = nn.ConvTranspose2d(C3, C2, 4, 2, 1)
-        self.d3 = nn.ConvTranspose2d(C2, C1, 4, 2, 1)
-        self.d4 = nn.ConvTranspose2d(C1, 1, 4, 4, 0)
+        self.f2 = nn.Linear(256, c4 * 8 * 8)
+        self.d1 = nn.ConvTranspose2d(c4, c3, 4, 2, 1)
+        self.d2 = nn.ConvTranspose2d(c3, c2, 4, 2, 1)
+        self.d3 = nn.ConvTranspose2d(c2, c1, 4, 2, 1)
+        self.d4 = nn.ConvTranspose2d(c1, 1, 4, 4, 0)
+        # True: forward returns the pre-HardTanh output (for ``fused_vae_loss``)
+        self.raw_output = False
 
     def forward(self, z):
         x = F.relu(self.f1(z))
-        x = F.relu(self.f2(x)).view(-1, C4, 8, 8)
+        x = F.relu(self.f2(x)).view(-1, self.c4, 8, 8)
+        if self.d1.weight.is_contiguous(memory_format=torch.channels_last):
+            x = x.contiguous(memory_format=torch.channels_last)
         x = F.relu(self.d1(x))
         x = F.relu(self.d2(x))
         x = F.relu(self.d3(x))
-        z = self.d4(x)
+        z = self.d4(x).float()
+        if self.raw_output:
+            return z
         if self.training and torch.is_grad_enabled():
             # HardTanh in the forward pass, straight-through (identity) gradient in the
             # backward pass, so that saturated pixels on the wrong side still learn.
@@ -85,10 +110,11 @@ class Decoder(nn.Module):
 
 
 class VAE(nn.Module):
-    def __init__(self):
+    def __init__(self, widths=WIDTHS):
         super().__init__()
-        self.encoder = Encoder()
-        self.decoder = Decoder()
+        self.widths = tuple(widths)
+        self.encoder = Encoder(widths)
+        self.decoder = Decoder(widths)
 
     def forward(self, x):
         mu, logvar = self.encoder(x)
@@ -134,3 +160,83 @@ def vae_loss(out, target, mu, logvar, kl_weight: float = 1.0):
     rec = (w * (p - target) ** 2).flatten(1).sum(1).mean()
     kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(1)).mean()
     return rec + kl_weight * kl, rec, kl
+
+
+class _FusedRecLoss(torch.autograd.Function):
+    """Per-sample reconstruction loss of ``vae_loss`` from the decoder's pre-HardTanh output
+    z, in a few passes over the [B, 65536] pixels instead of ~15 (the elementwise loss was a
+    third of a bf16 training step).  Same values; gradient dL/dz = w (p - t), i.e. HardTanh
+    passed straight through as in ``Decoder.forward``."""
+
+    @staticmethod
+    def forward(ctx, z, target):
+        d = torch.clamp(z, -1.0, 1.0)
+        d.add_(1.0).mul_(0.5).sub_(target)                     # p - t
+        wd = torch.addcmul(d, d, target, value=MISS_WEIGHT - FALSE_WEIGHT)  # w (p - t), FALSE_WEIGHT = 1
+        B = z.shape[0]
+        per = torch.bmm(wd.reshape(B, 1, -1), d.reshape(B, -1, 1)).reshape(B)
+        ctx.save_for_backward(wd)
+        return per
+
+    @staticmethod
+    def backward(ctx, g):
+        (wd,) = ctx.saved_tensors
+        return wd * g.reshape(-1, *([1] * (wd.dim() - 1))), None
+
+
+assert FALSE_WEIGHT == 1.0  # _FusedRecLoss writes w = 1 + (MISS - 1) t
+
+
+def fused_vae_loss(zraw, target, mu, logvar, kl_weight: float = 1.0):
+    """``vae_loss`` from the raw decoder output (``Decoder.raw_output = True``); also returns
+    the per-sample reconstruction loss."""
+    per = _FusedRecLoss.apply(zraw, target.to(zraw.dtype))
+    rec = per.mean()
+    kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(1)).mean()
+    return rec + kl_weight * kl, rec, kl
+
+
+class MetricHead(nn.Module):
+    """The learnable temperature of the pair loss: logits = -||mu_a - mu_b||^2 / (tau * m),
+    m = the batch's mean squared distance (no gradient).  Squared Euclidean distance, not
+    cosine: the extension's epsilon-graph and the MLP see the raw mean, so L2 on it is what
+    should carry "same place".  Dividing by m makes the loss independent of the scale of the
+    embedding (which the KL term sets; at the start all means are ~0 and an absolute
+    temperature gives no gradient)."""
+
+    def __init__(self, tau: float = 0.1):
+        super().__init__()
+        self.log_tau = nn.Parameter(torch.tensor(math.log(tau)))
+
+    def tau(self):
+        return self.log_tau.clamp(math.log(0.005), math.log(10.0)).exp()
+
+
+def pair_nce_loss(mu, partner, neg_ok, head: MetricHead):
+    """InfoNCE over a batch: row r's positive is column partner[r] (rows with partner < 0,
+    the hard negatives, only serve as negatives); columns with neg_ok[r, c] False (the row
+    itself, scans of the same place or the same scan) are left out of the softmax.
+    Returns (loss, accuracy of the positive being the row's nearest allowed column)."""
+    mu = mu.float()
+    d2 = ((mu[:, None, :] - mu[None, :, :]) ** 2).sum(-1)
+    B = mu.shape[0]
+    scale = d2.detach().sum() / max(B * (B - 1), 1) + 1e-12
+    logits = -d2 / (head.tau() * scale)
+    rows = partner >= 0
+    pos = torch.zeros(B, B, dtype=torch.bool)
+    pos[torch.arange(B)[rows], partner[rows]] = True
+    logits = logits.masked_fill(~(neg_ok | pos), float("-inf"))
+    lr, tgt = logits[rows], partner[rows]
+    loss = F.cross_entropy(lr, tgt)
+    acc = (lr.argmax(1) == tgt).float().mean()
+    return loss, acc
+
+
+def autocast(enabled: bool):
+    """bf16 autocast on CPU for the training forward pass (convolutions and matmuls in
+    bfloat16 on AVX512-BF16/AMX, master weights, losses and the exported model fp32)."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+
+def to_channels_last(x: torch.Tensor) -> torch.Tensor:
+    return x.contiguous(memory_format=torch.channels_last)
