@@ -1,0 +1,60 @@
+"""A training run killed in the middle of the VAE stage resumes from its last checkpoint."""
+import json
+import subprocess
+import sys
+import time
+
+import torch
+
+from conftest import REPO
+from test_bundle import check_bundle
+
+STEPS = 400
+
+
+def _ckpt_step(path):
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)["step"]
+    except Exception:       # not written yet
+        return -1
+
+
+def test_kill_and_resume(data_dir, tmp_path):
+    run, out = tmp_path / "run", tmp_path / "bundle"
+    # tiny batches and a checkpoint after every step, so the kill lands mid-stage
+    cmd = [sys.executable, "-m", "training", "train", "--smoke", "--out", str(out), "--run-dir", str(run),
+           "--threads", "1", "--vae-max-steps", str(STEPS), "--vae-batch", "4",
+           "--checkpoint-minutes", "0", "--log-every", "50"]
+    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ck = run / "vae_ckpt.pt"
+    t0 = time.time()
+    try:
+        while _ckpt_step(ck) < 3:
+            assert p.poll() is None, "training ended before it could be interrupted"
+            assert time.time() - t0 < 300, "no checkpoint after 300 s"
+            time.sleep(0.2)
+    finally:
+        p.kill()            # SIGKILL: nothing gets written on the way out
+        p.wait()
+    k = _ckpt_step(ck)      # the checkpoint left behind is complete (atomic rename)
+    assert 3 <= k < STEPS
+    state = json.loads((run / "state.json").read_text())
+    assert len(state["sittings"]) == 1 and "vae" not in state["stages"]
+    assert state["sittings"][0]["seconds"] > 0       # counted up to its last checkpoint
+
+    # an option given with --resume overrides the run's own (fewer checkpoints: faster)
+    subprocess.run([sys.executable, "-m", "training", "train", "--resume", str(run),
+                    "--checkpoint-minutes", "5"], cwd=REPO, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = (run / "log.txt").read_text()
+    assert f"resumed VAE at step {k} ({4 * k} samples" in log
+    man = check_bundle(out)
+    tr = man["training"]
+    assert tr["epochs"]["vae_steps"] == STEPS and tr["vae"]["samples"] == 4 * STEPS
+    assert len(tr["sittings"]) == 2 and tr["sittings"][1]["command"].endswith(f"--resume {run} --checkpoint-minutes 5")
+    assert tr["sittings"][1]["status"] == "done"
+    # the total counts both sittings; the VAE's time continues from the checkpoint
+    assert tr["seconds"]["total"] > tr["seconds"]["this_sitting"]
+    assert tr["seconds"]["total"] >= tr["seconds"]["this_sitting"] + state["sittings"][0]["seconds"] - 1e-6
+    assert tr["seconds"]["vae"] >= torch.load(ck, weights_only=False)["elapsed"] - 1e-6
+    assert tr["command"] == "python3 -m training " + " ".join(cmd[3:])
