@@ -49,8 +49,10 @@ def cmd_reference(args):
     from .vae import VAE
     out, run = Path(args.bundle), Path(args.run_dir)
     man = json.loads((out / "manifest.json").read_text())
-    vae = VAE()
-    vae.load_state_dict(torch.load(run / "vae.pt", map_location="cpu"))
+    from .vae import widths_of
+    sd = torch.load(run / "vae.pt", map_location="cpu")
+    vae = VAE(widths_of(sd))
+    vae.load_state_dict(sd)
     vae.eval()
     sim = simmod.from_json(json.loads((out / "similarity.json").read_text())).eval()
     split = trainmod.load_split(False)
@@ -72,6 +74,37 @@ def cmd_report(args):
     man = json.loads((out / "manifest.json").read_text())
     report.write_readme(out / "README.md", man)
     print(f"{out / 'README.md'} rewritten from {out / 'manifest.json'}")
+
+
+def cmd_evaluate(args):
+    """Revisit recall@1/@10 and self-match of a bundle on the VALIDATION building(s) (or the
+    logs given with --log), computed with the bundle's own encoder.onnx and similarity.json."""
+    from pathlib import Path
+    from . import data as datamod
+    from . import evaluate as ev
+    from . import train as trainmod
+    if args.log:
+        logs = [datamod.read_log(p, args.limit) for p in args.log]
+    else:
+        split = trainmod.load_split(False)
+        logs = [datamod.read_log(datamod.data_dir() / p, args.limit) for p in split["validation"]]
+    import torch
+    torch.set_num_threads(args.threads)
+    res = ev.evaluate_bundle(Path(args.bundle), logs, args.queries, args.seed, log=lambda *a: None)
+    man = json.loads((Path(args.bundle) / "manifest.json").read_text())
+    print(f"bundle {args.bundle} (model_id {man['model_id']}); same place = within {ev.REVISIT_M} m, "
+          f"heading within {ev.REVISIT_DEG:.0f} deg, > {ev.REVISIT_S:.0f} s apart")
+    for name, r in res.items():
+        l2, mlp = r["embedding_l2"], r["laser2vec"]
+        print(f"{name}: {mlp['queries']} revisit queries / {mlp['database']} scans")
+        print(f"  laser2vec (MLP)  recall@1 {mlp['recall@1']:.3f}  recall@10 {mlp['recall@10']:.3f}")
+        print(f"  embedding L2     recall@1 {l2['recall@1']:.3f}  recall@10 {l2['recall@10']:.3f}")
+        print(f"  self-match rate {mlp['self_match_rate']:.3f} ({mlp['queries']} random scans); median "
+              f"s(q,q) {mlp['median_self']:.3f}, best revisit {mlp['median_best_revisit']:.3f}, "
+              f"scans > 10 m away {mlp['median_far10m']:.3f}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(res, fh, indent=1)
 
 
 def cmd_verify(args):
@@ -98,6 +131,17 @@ def main(argv=None):
     pr.add_argument("--run-dir", required=True)
     pp = sub.add_parser("report", help="rewrite a bundle's README.md from its manifest.json")
     pp.add_argument("--bundle", default="models")
+    pbe = sub.add_parser("bench", help="time a VAE / MLP training step, fp32 vs bf16 autocast")
+    from . import bench as benchmod
+    benchmod.add_args(pbe)
+    pe = sub.add_parser("evaluate", help="revisit recall / self-match of a bundle on the validation building")
+    pe.add_argument("--bundle", default="models")
+    pe.add_argument("--log", nargs="*", default=None, help="log files instead of the validation split")
+    pe.add_argument("--queries", type=int, default=500)
+    pe.add_argument("--limit", type=int, default=None)
+    pe.add_argument("--seed", type=int, default=0)
+    pe.add_argument("--threads", type=int, default=1)
+    pe.add_argument("--json", default=None, help="also write the numbers to this file")
     pv = sub.add_parser("verify", help="check manifest sha256s / model_id of a bundle")
     pv.add_argument("--bundle", default="models")
     args = p.parse_args(argv)
@@ -110,6 +154,10 @@ def main(argv=None):
         cmd_reference(args)
     elif args.cmd == "report":
         cmd_report(args)
+    elif args.cmd == "bench":
+        benchmod.run(args)
+    elif args.cmd == "evaluate":
+        cmd_evaluate(args)
     elif args.cmd == "verify":
         cmd_verify(args)
 

@@ -337,3 +337,123 @@ def evaluate_all(vae, sim, test_logs: List[Log], test_pools: dict, cfg: dict, se
     m["snms"] = snms(vae, sim, test_logs, cfg["rho_queries"], cfg["snms_db"], seed)
     m["eval_seconds"] = time.time() - t0
     return m
+
+
+# ------------------------------------------------------------------ v2: revisits, self-match
+
+REVISIT_M, REVISIT_DEG, REVISIT_S = 1.5, 45.0, 30.0
+
+
+def l2_scorer(emb: torch.Tensor):
+    def f(i):
+        return -(emb - emb[i]).norm(dim=1).numpy()
+    return f
+
+
+def mlp_scorer(sim, emb: torch.Tensor):
+    def f(i):
+        with torch.no_grad():
+            return sim(emb[i][None].expand(emb.shape[0], -1), emb).numpy()
+    return f
+
+
+def revisit_queries(log: Log, queries: int, seed: int):
+    """Random scans that have a revisit: a scan within REVISIT_M and REVISIT_DEG taken more
+    than REVISIT_S apart (``Log.separated``)."""
+    rng = np.random.default_rng(seed)
+    N = len(log)
+    P = log.poses
+    allidx = np.arange(N)
+    out = []
+    for i in rng.permutation(N):
+        sep = log.separated(np.full(N, i), allidx, seconds=REVISIT_S)
+        d = np.hypot(P[:, 0] - P[i, 0], P[:, 1] - P[i, 1])
+        dh = np.abs(_wrap(P[:, 2] - P[i, 2]))
+        if (sep & (d < REVISIT_M) & (dh < np.radians(REVISIT_DEG))).any():
+            out.append(int(i))
+            if len(out) >= queries:
+                break
+    return out
+
+
+def revisit_recall(log: Log, scorer, qidx) -> dict:
+    """recall@1/@10: a query is a hit if a revisit (same place: within 1.5 m, heading within
+    45 deg, > 30 s apart) is in its top k; scans within 30 s of the query are not candidates."""
+    N = len(log)
+    P = log.poses
+    allidx = np.arange(N)
+    hits = {1: 0, 10: 0}
+    for i in qidx:
+        sep = log.separated(np.full(N, i), allidx, seconds=REVISIT_S)
+        d = np.hypot(P[:, 0] - P[i, 0], P[:, 1] - P[i, 1])
+        dh = np.abs(_wrap(P[:, 2] - P[i, 2]))
+        pos = sep & (d < REVISIT_M) & (dh < np.radians(REVISIT_DEG))
+        s = np.where(sep, scorer(i), -np.inf)
+        top = np.argsort(-s, kind="stable")[:10]
+        for k in hits:
+            hits[k] += int(pos[top[:k]].any())
+    n = max(len(qidx), 1)
+    return {"queries": len(qidx), "database": N, "recall@1": hits[1] / n, "recall@10": hits[10] / n}
+
+
+def self_match(log: Log, scorer, queries: int, seed: int) -> dict:
+    """Is a scan its own best match?  For random scans i of the log: s(q_i, v_i) >= s(q_i, v_j)
+    for every scan j of the log (a tie counts as a match: a robot standing still writes the
+    same bitmap again); and the score levels: median s(q, q), median over queries of the
+    median s(q, .) of scans > 10 m away, and of the best revisit (as in ``revisit_recall``)."""
+    rng = np.random.default_rng(seed)
+    N = len(log)
+    P = log.poses
+    allidx = np.arange(N)
+    qs = rng.choice(N, size=min(queries, N), replace=False)
+    ok, self_s, far_s, rev_s = 0, [], [], []
+    for i in qs:
+        s = scorer(int(i))
+        ok += int(s[i] >= s.max())
+        self_s.append(float(s[i]))
+        d = np.hypot(P[:, 0] - P[i, 0], P[:, 1] - P[i, 1])
+        if (d > 10).any():
+            far_s.append(float(np.median(s[d > 10])))
+        sep = log.separated(np.full(N, i), allidx, seconds=REVISIT_S)
+        dh = np.abs(_wrap(P[:, 2] - P[i, 2]))
+        pos = sep & (d < REVISIT_M) & (dh < np.radians(REVISIT_DEG))
+        if pos.any():
+            rev_s.append(float(s[pos].max()))
+    med = lambda v: float(np.median(v)) if v else None
+    return {"queries": int(len(qs)), "self_match_rate": ok / max(len(qs), 1),
+            "median_self": med(self_s), "median_far10m": med(far_s), "median_best_revisit": med(rev_s)}
+
+
+def validation_report(log: Log, emb: torch.Tensor, sim=None, queries: int = 500, seed: int = 0) -> dict:
+    """Revisit recall (L2 on the embeddings and, with ``sim``, the MLP) and the MLP's
+    self-match on one log."""
+    qidx = revisit_queries(log, queries, seed)
+    out = {"log": log.name, "embedding_l2": revisit_recall(log, l2_scorer(emb), qidx)}
+    if sim is not None:
+        sc = mlp_scorer(sim, emb)
+        out["laser2vec"] = revisit_recall(log, sc, qidx)
+        out["laser2vec"].update(self_match(log, sc, queries, seed + 1))
+    return out
+
+
+def evaluate_bundle(bundle, logs: List[Log], queries: int = 500, seed: int = 0, log=print) -> dict:
+    """The bundle as the extension uses it: encoder.onnx (onnxruntime, 1 thread) on the
+    contract bitmaps, similarity.json (its float32 weights)."""
+    import json
+    from pathlib import Path
+    from . import export as ex
+    bundle = Path(bundle)
+    ex.verify_bundle(bundle)
+    sess = ex.ort_session(bundle / "encoder.onnx")
+    sim = simmod.from_json(json.loads((bundle / "similarity.json").read_text())).eval()
+    res = {}
+    for lg in logs:
+        t = time.time()
+        embs = []
+        for s in range(0, len(lg), 256):
+            x = raster_log(lg, np.arange(s, min(len(lg), s + 256)))
+            embs.append(sess.run(["embedding"], {"bitmap": x})[0])
+        emb = torch.from_numpy(np.concatenate(embs))
+        res[lg.name] = validation_report(lg, emb, sim, queries, seed)
+        log(f"{lg.name}: {json.dumps(res[lg.name])} ({time.time() - t:.0f}s)")
+    return res

@@ -25,6 +25,23 @@ mixed / injected / rotated, then rasterized with the contract rasterizer) by:
 
 A common random rotation (and mirror) is applied to all three scans of a triple of the
 first three methods, which keeps the label.
+
+v2 methods (pose ground truth of the log via ``places.PlaceIndex``; hard negatives = far
+scans that are close in the frozen VAE's embedding):
+
+* ``identical`` q = scan i (half of the time with <= 3 cm range noise), A = scan i, B = a
+  pose neighbour, a revisit, a hard negative or a random scan; A is preferred (s(q, q) must
+  be the max of s(q, .)).
+* ``subset``    q = a contiguous window of scan i (5-50 % of the beams, log-uniform: the
+  paper's Table III template widths) with range noise sigma ~ U(0, 0.1) m, A = scan i (half
+  of the time turned by U(-30, 30) deg), B = a hard negative or a random scan.
+* ``revisit``   q = scan i, A = a revisit (within 1.5 m and 45 deg, separated in time),
+  B = a hard negative (> 8 m) or a random scan > 8 m away.
+
+Besides the ranking label y, these triples carry absolute targets for the pairs (q, A) and
+(q, B) (``la``/``lb``, NaN where there is none): IDENTICAL for q = A, SAME for a subset of A or
+a revisit, DIFFERENT for a scan > 8 m away; a binary cross-entropy on them (plus q against
+a scan of another log, DIFFERENT) calibrates the scores: identical ~1, unrelated ~0.
 """
 from __future__ import annotations
 
@@ -39,7 +56,11 @@ from torch import nn
 from . import bitmap as bmp
 
 H1, H2 = 128, 64
-METHODS = ["mixing", "rotation", "injection", "real"]
+METHODS = ["mixing", "rotation", "injection", "real", "identical", "subset", "revisit"]
+PAPER_METHODS = ["mixing", "rotation", "injection"]
+V2_METHODS = ["mixing", "rotation", "injection", "identical", "subset", "revisit"]
+# absolute targets of the calibration loss (not 1/0: a saturated float32 sigmoid ties)
+IDENTICAL, SAME, DIFFERENT = 0.98, 0.9, 0.02
 
 
 class SimilarityMLP(nn.Module):
@@ -168,7 +189,7 @@ def _far_index(rng, log, i, min_dist=2.0, tries=20):
     return int(rng.integers(N))
 
 
-def triple_mixing(rng, log):
+def triple_mixing(rng, log, ctx=None):
     n = log.n_beams
     i = int(rng.integers(len(log)))
     j = _far_index(rng, log, i)
@@ -188,7 +209,7 @@ def triple_mixing(rng, log):
     return _common_aug(rng, [Q, A, B]), y, 1.0 - abs(2 * m / n - 1)
 
 
-def triple_rotation(rng, log):
+def triple_rotation(rng, log, ctx=None):
     i = int(rng.integers(len(log)))
     t = sorted([0.0, rng.uniform(-math.pi / 2, math.pi / 2), rng.uniform(-math.pi / 2, math.pi / 2)])
     lo, mid, hi = t
@@ -216,7 +237,7 @@ def _inject(rng, log, target_i, src_i, frac, shift):
     return r, s0 + shift, s0 + shift + m - 1
 
 
-def triple_injection(rng, log):
+def triple_injection(rng, log, ctx=None):
     n = log.n_beams
     N = len(log)
     a = int(rng.integers(N))
@@ -241,7 +262,7 @@ def _wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def triple_real(rng, log, tries=50):
+def triple_real(rng, log, ctx=None, tries=50):
     """None if no revisit pair is found for a few random queries."""
     P = log.poses
     N = len(log)
@@ -265,49 +286,141 @@ def triple_real(rng, log, tries=50):
     return None
 
 
+def _other(rng, log, ctx, i, p_hard=0.5):
+    """A negative for scan i: a hard negative (far, close in embedding) with p_hard, else a
+    random scan more than FAR_M away (any other scan if the log has no pose ground truth).
+    Returns (j, is_far)."""
+    from . import places
+    ix = ctx.get("index") if ctx else None
+    bank = ctx.get("bank") if ctx else None
+    if ix is not None and ix.ok:
+        j = places.hard_negative(rng, ix, i, bank if rng.random() < p_hard else None, 10)
+        if j is not None:
+            return j, True
+    j = int(rng.integers(len(log)))
+    while j == i and len(log) > 1:
+        j = int(rng.integers(len(log)))
+    return j, False
+
+
+def _swap(rng, Q, A, B, la, lb, diff):
+    if rng.random() < 0.5:
+        return [Q, A, B], 1.0, diff, la, lb
+    return [Q, B, A], -1.0, diff, lb, la
+
+
+def triple_identical(rng, log, ctx=None):
+    from . import places
+    N = len(log)
+    i = int(rng.integers(N))
+    ix = ctx.get("index") if ctx else None
+    r = rng.random()
+    j, lb = None, float("nan")
+    if ix is not None and ix.ok and r < 2 / 3:
+        cand = ix.near(i) if r < 1 / 3 else ix.revisits(i)
+        if cand.size:
+            j = int(rng.choice(cand))
+    if j is None:
+        j, far = _other(rng, log, ctx, i)
+        lb = DIFFERENT if far else float("nan")
+    A = _spec(log, i)
+    Q = places.noisy(A, rng, float(rng.uniform(0, 0.03))) if rng.random() < 0.5 else A
+    Q, A, B = _common_aug(rng, [Q, A, _spec(log, j)])
+    return _swap(rng, Q, A, B, IDENTICAL, lb, 0.5)
+
+
+def triple_subset(rng, log, ctx=None):
+    from . import places
+    i = int(rng.integers(len(log)))
+    A = _spec(log, i)
+    Q = places.noisy(places.window(A, rng, *places.SUBSET_FRAC, log_uniform=True), rng,
+                     float(rng.uniform(0, 0.1)))
+    if rng.random() < 0.5:
+        A = A.rotated(float(rng.uniform(-math.pi / 6, math.pi / 6)))
+    j, _ = _other(rng, log, ctx, i)
+    frac = (Q.last - Q.first + 1) / log.n_beams
+    Q, A, B = _common_aug(rng, [Q, A, _spec(log, j)])
+    # a far scan may well contain a small window's structure: no absolute target for (q, B)
+    return _swap(rng, Q, A, B, SAME, float("nan"), 1.0 - frac)
+
+
+def triple_revisit(rng, log, ctx=None, tries=50):
+    ix = ctx.get("index") if ctx else None
+    if ix is None or not ix.ok or not ix.has_revisit.any():
+        return None
+    cand = np.flatnonzero(ix.has_revisit)
+    i = int(rng.choice(cand))
+    j = int(rng.choice(ix.revisits(i)))
+    k, far = _other(rng, log, ctx, i)
+    if not far:
+        return None
+    hard = 1.0 - min(1.0, float(np.hypot(*(ix.xy[k] - ix.xy[i]))) / 50.0)
+    Q, A, B = _common_aug(rng, [_spec(log, i), _spec(log, j), _spec(log, k)])
+    return _swap(rng, Q, A, B, SAME, DIFFERENT, hard)
+
+
 GENERATORS = {"mixing": triple_mixing, "rotation": triple_rotation,
-              "injection": triple_injection, "real": triple_real}
+              "injection": triple_injection, "real": triple_real,
+              "identical": triple_identical, "subset": triple_subset, "revisit": triple_revisit}
 
 
 def build_pool(logs, method: str, count: int, seed: int, embed_fn, batch: int = 256,
-               log=print):
+               log=print, ctxs=None):
     """Generate ``count`` triples of one method from ``logs`` (log chosen proportionally
-    to its size), rasterize and embed them.  Returns dict of tensors q, a, b [count, 32],
-    y, diff [count]."""
+    to its size), rasterize and embed them.  ``ctxs``: per log {"index": PlaceIndex,
+    "bank": embeddings of its scans} for the v2 methods.  Returns dict of tensors q, a, b
+    [count, 32], y, diff, la, lb [count], log [count] (index into ``logs``); None if the
+    method finds no triple in these logs (e.g. no revisits)."""
     rng = np.random.default_rng(seed)
     gen = GENERATORS[method]
+    ctxs = ctxs or [None] * len(logs)
     sizes = np.array([len(l) for l in logs], dtype=np.float64)
-    if method == "real":
-        # only logs where revisits exist
-        ok = [k for k, l in enumerate(logs) if triple_real(np.random.default_rng(0), l, 20) is not None]
-        sizes = np.array([sizes[k] if k in ok else 0.0 for k in range(len(logs))])
-        if sizes.sum() == 0:
-            return None
+    probe = np.random.default_rng(0)
+    ok = [k for k, l in enumerate(logs) if any(_as6(gen(probe, l, ctxs[k])) is not None for _ in range(3))]
+    sizes = np.array([sizes[k] if k in ok else 0.0 for k in range(len(logs))])
+    if sizes.sum() == 0:
+        return None
     p = sizes / sizes.sum()
-    Q, A, B, Y, D = [], [], [], [], []
+    Q, A, B, Y, D, LA, LB, LG = [], [], [], [], [], [], [], []
     buf = np.zeros((batch * 3, 1, bmp.SIZE, bmp.SIZE), dtype=np.float32)
     done = 0
+    fails = 0
     while done < count:
         nb = min(batch, count - done)
         k = 0
-        ys, ds = [], []
+        rows = []
         while k < nb:
-            lg = logs[int(rng.choice(len(logs), p=p))]
-            t = gen(rng, lg)
+            li = int(rng.choice(len(logs), p=p))
+            t = _as6(gen(rng, logs[li], ctxs[li]))
             if t is None:
+                fails += 1
+                if fails > 100 * count + 1000:
+                    raise RuntimeError(f"{method}: cannot generate triples")
                 continue
-            specs, y, d = t
-            for s_i, s in enumerate(specs):
-                s.raster(buf[3 * k + s_i, 0])
-            ys.append(y)
-            ds.append(d)
+            specs, y, d, la, lb = t
+            for s_i, sp in enumerate(specs):
+                sp.raster(buf[3 * k + s_i, 0])
+            if np.array_equal(buf[3 * k + 1], buf[3 * k + 2]):
+                continue        # A and B draw the same bitmap: no ranking to learn
+            rows.append((y, d, la, lb, li))
             k += 1
         e = embed_fn(buf[:3 * nb]).reshape(nb, 3, -1)
         Q.append(e[:, 0]); A.append(e[:, 1]); B.append(e[:, 2])
-        Y.extend(ys); D.extend(ds)
+        for y, d, la, lb, li in rows:
+            Y.append(y); D.append(d); LA.append(la); LB.append(lb); LG.append(li)
         done += nb
-    return {"q": torch.cat(Q), "a": torch.cat(A), "b": torch.cat(B),
-            "y": torch.tensor(Y, dtype=torch.float32), "diff": torch.tensor(D, dtype=torch.float32)}
+    f = lambda v: torch.tensor(v, dtype=torch.float32)
+    return {"q": torch.cat(Q), "a": torch.cat(A), "b": torch.cat(B), "y": f(Y), "diff": f(D),
+            "la": f(LA), "lb": f(LB), "log": torch.tensor(LG, dtype=torch.int64)}
+
+
+def _as6(t):
+    """Generators return (specs, y, diff) or (specs, y, diff, la, lb); -> the 5-tuple."""
+    if t is None:
+        return None
+    if len(t) == 3:
+        return t[0], t[1], t[2], float("nan"), float("nan")
+    return t
 
 
 def merge_pools(pools: List[dict]) -> dict:
@@ -324,19 +437,88 @@ def ranking_accuracy(model, pool) -> float:
     return float((pred == pool["y"]).float().mean())
 
 
+def _std_floor(allv: torch.Tensor) -> float:
+    """Smallest input scale: 5 % of the embeddings' RMS norm.  Only a collapsed encoder (all
+    means nearly equal, e.g. smoke runs) reaches it; without it the folded first layer gets
+    weights ~1/std and float32 evaluation cancels catastrophically."""
+    return max(1e-6, 0.05 * float(allv.pow(2).sum(1).mean().sqrt()))
+
+
+def init_distance_like(model: SimilarityMLP, pool: dict, seed: int) -> dict:
+    """Start the MLP as a decreasing function of the distance between q and v, which the
+    contrastive loss made meaningful, instead of at random: the input is centred and scaled
+    by one global std (per-dimension scaling would distort the L2 geometry); the first layer
+    is 64 pairs of units relu(w.(q-v)), relu(-w.(q-v)) (so h1 holds |w_k.(q-v)| for 64 random
+    unit directions w_k), unit 0 of the second layer sums them (mean |w.(q-v)| is
+    proportional to ||q-v||), and the output is sigmoid(alpha - beta * h2_0) with
+    s(d=0) = IDENTICAL and s(median random pair) = DIFFERENT.  The other units of layer 2 start
+    random with zero output weight.  Returns the constants."""
+    g = torch.Generator().manual_seed(seed)
+    allv = torch.cat([pool["q"], pool["a"], pool["b"]])
+    dim = allv.shape[1]
+    h1, h2 = model.l1.out_features, model.l2.out_features
+    K = h1 // 2
+    with torch.no_grad():
+        model.mean.copy_(allv.mean(0))
+        model.std.fill_(max(float(allv.std(0).pow(2).mean().sqrt()), _std_floor(allv)))
+        W = torch.randn(K, dim, generator=g)
+        W /= W.norm(dim=1, keepdim=True)
+        model.l1.weight.copy_(torch.cat([torch.cat([W, -W], 1), torch.cat([-W, W], 1)], 0))
+        model.l1.bias.zero_()
+        model.l2.weight[0].fill_(1.0 / K)
+        model.l2.bias[0] = 0.0
+        model.l3.weight.zero_()
+        # distance feature of random pairs (q against a shuffled row)
+        n = allv.shape[0]
+        perm = torch.randperm(n, generator=g)
+        zq = (allv - model.mean) / model.std
+        zv = zq[perm]
+        feat = (torch.relu(torch.cat([zq, zv], 1) @ model.l1.weight.T) @ model.l2.weight[0])
+        # random pairs of healthy embeddings give ~1.1 (E|N(0, 2)|); the floor only binds for a
+        # collapsed encoder (smoke runs), where a huge beta would make float32 evaluation noisy
+        med = max(float(feat.median()), 0.5)
+        alpha = math.log(IDENTICAL / (1 - IDENTICAL))
+        beta = (alpha - math.log(DIFFERENT / (1 - DIFFERENT))) / med
+        model.l3.weight[0, 0] = -beta
+        model.l3.bias.fill_(alpha)
+    return {"directions": K, "alpha": alpha, "beta": beta, "median_random_feature": med}
+
+
+def _calibration_pairs(pool, idx, g):
+    """(q, v, target) of the batch's triples with an absolute target, plus each q against
+    the A of a triple from another log (DIFFERENT)."""
+    q, a, b = pool["q"][idx], pool["a"][idx], pool["b"][idx]
+    la, lb, lg = pool["la"][idx], pool["lb"][idx], pool["log"][idx]
+    perm = torch.randperm(idx.numel(), generator=g)
+    other = lg[perm] != lg
+    qs = [q[~torch.isnan(la)], q[~torch.isnan(lb)], q[other]]
+    vs = [a[~torch.isnan(la)], b[~torch.isnan(lb)], a[perm][other]]
+    ts = [la[~torch.isnan(la)], lb[~torch.isnan(lb)], torch.full((int(other.sum()),), DIFFERENT)]
+    return torch.cat(qs), torch.cat(vs), torch.cat(ts)
+
+
 def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
                      batch: int = 256, max_epochs: int = 200, log=print,
-                     val_fn=None):
+                     val_fn=None, bce_weight: float = 0.0, distance_init: bool = False,
+                     stop=None):
     """Siamese training with MarginRankingLoss(0.01) and a difficulty curriculum: in
     epoch e (of E planned) only triples whose difficulty is below the q(e) quantile are
-    used, q rising linearly from 0.4 to 1.0 over the first half of training."""
+    used, q rising linearly from 0.4 to 1.0 over the first half of training.  With
+    ``bce_weight`` > 0 a binary cross-entropy on the pairs with an absolute target is added
+    (``_calibration_pairs``); ``distance_init`` starts from ``init_distance_like``.
+    ``stop``: a flag object polled between epochs (``checkpoint.StopFlag``)."""
     import time
+    from .checkpoint import Interrupted
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     model = SimilarityMLP()
-    allv = torch.cat([pool["q"], pool["a"], pool["b"]])
-    model.mean.copy_(allv.mean(0))
-    model.std.copy_(allv.std(0).clamp(min=1e-6))
+    init = None
+    if distance_init:
+        init = init_distance_like(model, pool, seed)
+    else:
+        allv = torch.cat([pool["q"], pool["a"], pool["b"]])
+        model.mean.copy_(allv.mean(0))
+        model.std.copy_(allv.std(0).clamp(min=_std_floor(allv)))
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     loss_fn = nn.MarginRankingLoss(margin=0.01)
     N = pool["y"].shape[0]
@@ -347,16 +529,24 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
     planned = max_epochs
     hist = []
     while epoch < planned:
+        if stop is not None and stop.set:
+            raise Interrupted("similarity")
         frac = min(1.0, 0.4 + 0.6 * epoch / max(1, planned // 2))
         allowed = order[: max(batch, int(frac * N))]
         perm = allowed[torch.randperm(allowed.numel(), generator=g)]
         model.train()
-        tot, nb = 0.0, 0
+        tot, tot_bce, nb = 0.0, 0.0, 0
         for s in range(0, perm.numel(), batch):
             idx = perm[s:s + batch]
             sa = model(pool["q"][idx], pool["a"][idx])
             sb = model(pool["q"][idx], pool["b"][idx])
             loss = loss_fn(sa, sb, pool["y"][idx])
+            if bce_weight > 0:
+                cq, cv, ct = _calibration_pairs(pool, idx, g)
+                if ct.numel():
+                    bce = nn.functional.binary_cross_entropy(model(cq, cv).clamp(1e-6, 1 - 1e-6), ct)
+                    loss = loss + bce_weight * bce
+                    tot_bce += float(bce)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -368,14 +558,15 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
         hist.append(tot / nb)
         if epoch % max(1, planned // 10) == 0 or epoch == planned:
             msg = f"  sim epoch {epoch}/{planned} curriculum {frac:.2f} loss {tot / nb:.5f} " \
-                  f"({perm.numel() * epoch / el:.0f} triples/s)"
+                  f"(bce {tot_bce / nb:.4f}; {perm.numel() * epoch / el:.0f} triples/s)"
             if val_fn is not None:
                 msg += " " + val_fn(model)
             log(msg)
         if el > seconds:
             break
     model.eval()
-    return model, {"epochs": epoch, "seconds": time.time() - t0, "final_loss": hist[-1]}
+    return model, {"epochs": epoch, "seconds": time.time() - t0, "final_loss": hist[-1],
+                   "bce_weight": bce_weight, "distance_init": init}
 
 
 def save_json(model, path):

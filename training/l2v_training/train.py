@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from . import bitmap as bmp
+from . import checkpoint as ckpt
 from . import data as datamod
 from . import epsilon as epsmod
 from . import evaluate as ev
@@ -55,25 +56,79 @@ def load_split(smoke: bool):
     return split
 
 
-def augment_spec(rng, log, i):
-    s = simmod.ScanSpec(log.ranges[i], log.angle_min, log.angle_increment, log.range_max)
-    if rng.random() < 0.5:
-        s = s.rotated(float(rng.uniform(-math.pi, math.pi)))
-    if rng.random() < 0.5:
-        s = s.mirrored()
-    if rng.random() < 0.3:
-        n = log.n_beams
-        L = int(rng.integers(max(2, int(0.15 * n)), n + 1))
-        f = int(rng.integers(0, n - L + 1))
-        s.first, s.last = f, f + L - 1
-    return s
+def _rng_state(rng):
+    return rng.bit_generator.state
 
 
-def train_vae(train_logs, val_logs, args, dev, run_dir, log):
+def _set_rng_state(rng, st):
+    rng.bit_generator.state = st
+
+
+class Bank:
+    """Memory bank for hard negatives: the current VAE mean of every (unaugmented) train
+    scan, recomputed every ``--bank-minutes`` (bf16 autocast, like training)."""
+
+    def __init__(self, logs, caches):
+        self.logs, self.caches = logs, caches
+        self.embs = None
+
+    @torch.no_grad()
+    def refresh(self, model, dev, bf16, batch=256):
+        was = model.training
+        model.eval()
+        out = []
+        buf = np.zeros((batch, 1, bmp.SIZE, bmp.SIZE), np.float32)
+        for lg, c in zip(self.logs, self.caches):
+            parts = []
+            for s in range(0, len(lg), batch):
+                idx = np.arange(s, min(len(lg), s + batch))
+                c.fill(buf[:len(idx)], idx)
+                x = torch.from_numpy(buf[:len(idx)]).to(dev)
+                with vaemod.autocast(bf16 and dev.type == "cpu"):
+                    parts.append(model.encoder(x)[0].float().cpu().numpy())
+            out.append(np.concatenate(parts))
+        model.train(was)
+        self.embs = out
+        return out
+
+
+@torch.no_grad()
+def embed_cached(model, cache, n, dev, batch=256):
+    """fp32 VAE means of the unaugmented scans 0..n-1 (what the exported encoder computes)."""
+    was = model.training
+    model.eval()
+    buf = np.zeros((batch, 1, bmp.SIZE, bmp.SIZE), np.float32)
+    out = []
+    for s in range(0, n, batch):
+        idx = np.arange(s, min(n, s + batch))
+        cache.fill(buf[:len(idx)], idx)
+        out.append(model.encoder(torch.from_numpy(buf[:len(idx)]).to(dev))[0].float().cpu())
+    model.train(was)
+    return torch.cat(out)
+
+
+def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lambda: None):
+    """The VAE of the paper (reconstruction 50:1 + KL) plus, with ``--metric-weight`` > 0, an
+    InfoNCE loss on the mean over pose-based pairs (``places.PairSampler``).  Resumes from
+    ``run_dir/vae_ckpt.pt`` if it exists."""
+    from . import places
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    items = np.concatenate([np.stack([np.full(len(l), k), np.arange(len(l))], 1)
-                            for k, l in enumerate(train_logs)])
+    widths = tuple(int(v) for v in args.widths.split("/"))
+    bf16 = args.precision == "bf16"
+    cl = args.channels_last
+    B = args.vae_batch
+    budget = args.vae_minutes * 60.0
+    t_setup = time.time()
+    indexes = [places.PlaceIndex(l) for l in train_logs]
+    log(f"pose pairs (within {places.RADIUS_M} m and {places.HEADING_DEG:.0f} deg; revisit = separated "
+        f"in time; hard negatives > {places.FAR_M} m):")
+    sampler = places.PairSampler(train_logs, indexes, weight_power=args.log_weight_power,
+                                 p_subset=args.p_subset, p_revisit=args.p_revisit, log=log)
+    caches = [places.PixelCache(l) for l in train_logs]
+    val_caches = [places.PixelCache(l) for l in val_logs]
+    bank = Bank(train_logs, caches)
+    n_items = int(sum(len(l) for l in train_logs))
     vrng = np.random.default_rng(args.seed + 1)
     vitems = [(k, int(vrng.integers(len(val_logs[k])))) for k in
               vrng.integers(0, len(val_logs), size=args.vae_val_scans)]
@@ -82,20 +137,40 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log):
         lg = val_logs[k]
         bmp.rasterize_into(xv[t, 0], lg.ranges[i], lg.angle_min, lg.angle_increment, lg.range_max)
     xv = torch.from_numpy(xv)
-    model = vaemod.VAE().to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=args.vae_lr)
-    B = args.vae_batch
-    budget = args.vae_minutes * 60.0
-    buf = np.zeros((B, 1, 256, 256), np.float32)
-    t0 = time.time()
-    step, seen, epoch = 0, 0, 0
-    perm = rng.permutation(len(items))
-    pos = 0
-    last_ck = t0
-    hist = []
+    val_q = [ev.revisit_queries(lg, args.val_queries, args.seed + 3) for lg in val_logs]
+    log(f"vae setup {time.time() - t_setup:.0f}s; validation: {len(vitems)} scans for the loss, "
+        f"{sum(len(q) for q in val_q)} revisit queries")
+
+    model = vaemod.VAE(widths).to(dev)
+    head = vaemod.MetricHead(args.metric_tau).to(dev)
+    if cl:
+        model = model.to(memory_format=torch.channels_last)
+    model.decoder.raw_output = True
+    opt = torch.optim.Adam(list(model.parameters()) + list(head.parameters()), lr=args.vae_lr)
+    step, seen, elapsed0 = 0, 0, 0.0
+    hist, best = [], None
+    ck_path = run_dir / "vae_ckpt.pt"
+    if ck_path.exists():
+        ck = ckpt.load_torch(ck_path)
+        model.load_state_dict(ck["model"])
+        head.load_state_dict(ck["head"])
+        opt.load_state_dict(ck["opt"])
+        step, seen, elapsed0 = ck["step"], ck["seen"], ck["elapsed"]
+        hist, best = ck["hist"], ck["best"]
+        _set_rng_state(rng, ck["numpy_rng"])
+        torch.set_rng_state(ck["torch_rng"])
+        log(f"resumed VAE at step {step} ({seen} samples, {elapsed0 / 60:.1f} of {budget / 60:.1f} min done)")
+
+    def save_ck(reason):
+        ckpt.save_torch({"model": model.state_dict(), "head": head.state_dict(), "opt": opt.state_dict(),
+                         "step": step, "seen": seen, "elapsed": elapsed(), "hist": hist, "best": best,
+                         "numpy_rng": _rng_state(rng), "torch_rng": torch.get_rng_state(),
+                         "widths": widths, "saved_at": time.time(), "reason": reason}, ck_path)
+        heartbeat()
 
     def val_loss():
         model.eval()
+        model.decoder.raw_output = False
         tot = rec = kl = 0.0
         with torch.no_grad():
             for s in range(0, xv.shape[0], 128):
@@ -105,54 +180,115 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log):
                 l, r, k = vaemod.vae_loss(out, x, mu, lv)
                 w = x.shape[0]
                 tot += float(l) * w; rec += float(r) * w; kl += float(k) * w
+        model.decoder.raw_output = True
         model.train()
         n = xv.shape[0]
         return tot / n, rec / n, kl / n
 
+    def val_recall():
+        rs = []
+        for lg, c, q in zip(val_logs, val_caches, val_q):
+            emb = embed_cached(model, c, len(lg), dev)
+            rs.append(ev.revisit_recall(lg, ev.l2_scorer(emb), q))
+        return {"recall@1": float(np.mean([r["recall@1"] for r in rs])),
+                "recall@10": float(np.mean([r["recall@10"] for r in rs]))}
+
+    t_sit = time.time()
+
+    def elapsed():
+        return elapsed0 + (time.time() - t_sit)
+
+    if args.metric_weight > 0 and args.p_hard_bank:
+        tb = time.time()
+        sampler.banks = bank.refresh(model, dev, bf16)
+        log(f"memory bank of {n_items} train embeddings in {time.time() - tb:.0f}s")
+    last_ck = last_bank = last_val = time.time()
+    kinds_tot = {}
+    buf = np.zeros((B, 1, 256, 256), np.float32)
     while True:
-        el = time.time() - t0
+        el = elapsed()
         if (el >= budget and step > 0) or (args.vae_max_steps and step >= args.vae_max_steps):
             break
+        if stop.set:
+            save_ck("signal")
+            log(f"interrupted at VAE step {step}: checkpoint written to {ck_path}")
+            raise ckpt.Interrupted("vae")
         # cosine learning-rate decay over the time budget, to 10 %
         frac = min(1.0, el / budget)
         for g in opt.param_groups:
             g["lr"] = args.vae_lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
-        if pos + B > len(perm):
-            perm = rng.permutation(len(items)); pos = 0; epoch += 1
-        idx = perm[pos:pos + B]; pos += B
-        for t, j in enumerate(idx):
-            k, i = items[j]
-            augment_spec(rng, train_logs[k], i).raster(buf[t, 0])
+        specs, logk, scan, partner, kinds = sampler.sample(rng, B)
+        for k, v in kinds.items():
+            kinds_tot[k] = kinds_tot.get(k, 0) + v
+        for t, sp in enumerate(specs):
+            sp.raster(buf[t, 0])
         x = torch.from_numpy(buf).to(dev)
-        out, mu, lv = model(x)
+        if cl:
+            x = vaemod.to_channels_last(x)
         beta = min(1.0, el / max(args.kl_warmup * budget, 1e-9)) if args.kl_warmup > 0 else 1.0
-        loss, rec, kl = vaemod.vae_loss(out, x, mu, lv, kl_weight=beta)
+        with vaemod.autocast(bf16 and dev.type == "cpu"):
+            zraw, mu, lv = model(x)
+            loss, rec, kl = vaemod.fused_vae_loss(zraw, x, mu, lv, kl_weight=beta)
+            if args.metric_weight > 0:
+                ok = torch.from_numpy(sampler.negative_mask(logk, scan, partner))
+                nce, acc = vaemod.pair_nce_loss(mu, torch.from_numpy(partner), ok.to(dev), head)
+                loss = loss + args.metric_weight * nce
+            else:
+                nce = acc = torch.zeros(())
         opt.zero_grad()
         loss.backward()
         opt.step()
         step += 1
         seen += B
         if step % args.log_every == 0 or step == 1:
-            el = time.time() - t0
-            log(f"vae step {step} epoch {seen / len(items):.2f} loss {float(loss.detach()):.1f} "
-                f"(rec {float(rec.detach()):.1f} kl {float(kl.detach()):.1f}) {seen / el:.0f} samples/s "
-                f"lr {opt.param_groups[0]['lr']:.2e} beta {beta:.2f}")
+            el = elapsed()
+            log(f"vae step {step} epoch {seen / n_items:.2f} loss {float(loss.detach()):.1f} "
+                f"(rec {float(rec.detach()):.1f} kl {float(kl.detach()):.1f} nce {float(nce.detach()):.3f} "
+                f"acc {float(acc):.2f} tau {float(head.tau().detach()):.3f}) {B * step / max(el, 1e-9):.0f} samples/s "
+                f"lr {opt.param_groups[0]['lr']:.2e} beta {beta:.2f} [{el / 60:.1f}/{budget / 60:.1f} min]")
         if step % (args.log_every * 5) == 0:
             vl = val_loss()
-            hist.append([step, time.time() - t0, vl[0]])
-            log(f"  val loss {vl[0]:.1f} (rec {vl[1]:.1f} kl {vl[2]:.1f})")
-        if time.time() - last_ck > 300:
-            torch.save(model.state_dict(), run_dir / "vae.pt")
+            hist.append({"step": step, "seconds": elapsed(), "val_loss": vl[0]})
+            log(f"  val loss {vl[0]:.1f} (rec {vl[1]:.1f} kl {vl[2]:.1f}); pairs so far {kinds_tot}")
+        if args.val_minutes > 0 and time.time() - last_val > args.val_minutes * 60:
+            vr = val_recall()
+            hist.append({"step": step, "seconds": elapsed(), **{f"val_{k}": v for k, v in vr.items()}})
+            log(f"  validation revisit recall (L2 on embeddings) @1 {vr['recall@1']:.3f} @10 {vr['recall@10']:.3f}")
+            # model selection on the VALIDATION building, once the KL weight has reached 1
+            if beta >= 1.0 and (best is None or vr["recall@10"] >= best["recall@10"]):
+                best = {"step": step, **vr}
+                ckpt.save_torch(model.state_dict(), run_dir / "vae_best.pt")
+            last_val = time.time()
+        if args.metric_weight > 0 and args.p_hard_bank and time.time() - last_bank > args.bank_minutes * 60:
+            sampler.banks = bank.refresh(model, dev, bf16)
+            last_bank = time.time()
+        if time.time() - last_ck > args.checkpoint_minutes * 60:
+            save_ck("periodic")
             last_ck = time.time()
     vl = val_loss()
-    hist.append([step, time.time() - t0, vl[0]])
-    log(f"vae done: {step} steps, {seen / len(items):.2f} epochs, {time.time() - t0:.0f}s, "
-        f"val loss {vl[0]:.1f} (rec {vl[1]:.1f} kl {vl[2]:.1f})")
-    torch.save(model.state_dict(), run_dir / "vae.pt")
-    model = model.cpu().eval()
-    return model, {"steps": step, "epochs": seen / len(items), "samples": seen,
-                   "seconds": time.time() - t0, "val_loss": vl[0], "val_rec": vl[1],
-                   "val_kl": vl[2], "val_history": hist, "train_scans": int(len(items))}
+    vr = val_recall()
+    hist.append({"step": step, "seconds": elapsed(), "val_loss": vl[0], **{f"val_{k}": v for k, v in vr.items()}})
+    chosen = "final"
+    if best is not None and best["recall@10"] > vr["recall@10"] and (run_dir / "vae_best.pt").exists():
+        model.load_state_dict(ckpt.load_torch(run_dir / "vae_best.pt"))
+        chosen = f"step {best['step']}"
+        vl = val_loss()
+        vr = {"recall@1": best["recall@1"], "recall@10": best["recall@10"]}
+    save_ck("done")
+    log(f"vae done: {step} steps, {seen / n_items:.2f} epochs, {elapsed():.0f}s, val loss {vl[0]:.1f} "
+        f"(rec {vl[1]:.1f} kl {vl[2]:.1f}), validation revisit recall (L2) @1 {vr['recall@1']:.3f} "
+        f"@10 {vr['recall@10']:.3f}; using the {chosen} model; pairs {kinds_tot}")
+    model = model.cpu().to(memory_format=torch.contiguous_format).eval()
+    model.decoder.raw_output = False
+    for p_ in model.parameters():       # plain NCHW weights for export / evaluation
+        p_.data = p_.data.contiguous()
+    info = {"steps": step, "epochs": seen / n_items, "samples": seen,
+            "seconds": elapsed(), "val_loss": vl[0], "val_rec": vl[1], "val_kl": vl[2],
+            "val_revisit_l2": vr, "selected": chosen, "best": best, "val_history": hist,
+            "train_scans": n_items, "widths": list(widths), "precision": args.precision,
+            "channels_last": cl, "metric_weight": args.metric_weight, "tau": float(head.tau().detach()),
+            "pairs": kinds_tot, "places": {l.name: ix.summary() for l, ix in zip(train_logs, indexes)}}
+    return model, info
 
 
 def make_embed_fn(vae):
@@ -204,21 +340,186 @@ def pick_reference(test_logs, vae, sim, seed):
                     "similarity = PyTorch MLP(query=a, row=b) on those embeddings"}, x
 
 
+def _arm_methods(arm):
+    return {"paper": simmod.PAPER_METHODS, "v2": simmod.V2_METHODS}[arm]
+
+
+def similarity_stage(logs, vae, args, run_dir, state, log, stop):
+    """Triple pools (frozen VAE, fp32 embeddings as exported), then one MLP per arm:
+    ``paper`` = the paper's three synthetic methods, margin ranking, random init;
+    ``v2`` = those + identical / subset / revisit triples with hard negatives, margin ranking
+    + calibration BCE, distance-like init.  Pools and finished arms are saved in the run
+    directory (a resumed run reuses them).  The arm with the best validation score is
+    shipped: score = mean(revisit recall@1, recall@10, self-match rate) of the MLP on the
+    VALIDATION building."""
+    from . import places
+    t = time.time()
+    embed_fn = make_embed_fn(vae)
+    arms = [a.strip() for a in args.sim_arms.split(",") if a.strip()]
+    pools_path = run_dir / "pools.pt"
+    if pools_path.exists():
+        saved = ckpt.load_torch(pools_path)
+        pools, val_pools = saved["train"], saved["validation"]
+        log(f"similarity: pools loaded from {pools_path}")
+    else:
+        def contexts(ls):
+            ctxs = []
+            for lg in ls:
+                ix = places.PlaceIndex(lg)
+                bank = ev.embed_np(vae, ev.raster_log(lg, np.arange(len(lg)))).numpy() if ix.ok else None
+                ctxs.append({"index": ix, "bank": bank})
+                if not ix.ok:
+                    log(f"  {lg.name}: no pose ground truth -> no revisit triples, random negatives")
+            return ctxs
+        tctx = contexts(logs["train"])
+        need = sorted({m for a in arms for m in _arm_methods(a)}, key=simmod.METHODS.index)
+        pools = {}
+        for m in need:
+            if stop.set:
+                raise ckpt.Interrupted("pools")
+            tp = time.time()
+            pools[m] = simmod.build_pool(logs["train"], m, args.triples, args.seed + 10 + simmod.METHODS.index(m),
+                                         embed_fn, ctxs=tctx)
+            log(f"train pool {m}: {0 if pools[m] is None else len(pools[m]['y'])} triples in {time.time() - tp:.0f}s")
+        vctx = contexts(logs["validation"])
+        val_pools = {m: simmod.build_pool(logs["validation"], m, args.val_triples, args.seed + 20 + k, embed_fn,
+                                          ctxs=vctx)
+                     for k, m in enumerate(simmod.METHODS)}
+        ckpt.save_torch({"train": pools, "validation": val_pools}, pools_path)
+        state["stages"]["pools"] = {"seconds": time.time() - t}
+        getattr(args, "_heartbeat", lambda: None)()
+    log("validation pools: " + ", ".join(f"{m}={0 if p is None else len(p['y'])}" for m, p in val_pools.items()))
+    val_emb = {lg.name: ev.embed_np(vae, ev.raster_log(lg, np.arange(len(lg)))) for lg in logs["validation"]}
+    pool_seconds = state["stages"].get("pools", {}).get("seconds", time.time() - t)
+    sim_budget = args.sim_minutes * 60.0
+    arm_seconds = max(1.0, (sim_budget - pool_seconds - 30.0 * len(arms)) / len(arms)) if not args.smoke else 1.0
+
+    def val_summary(model):
+        acc = {m: simmod.ranking_accuracy(model, p) for m, p in val_pools.items() if p is not None}
+        reps = [ev.validation_report(lg, val_emb[lg.name], model, args.val_queries, args.seed + 3)
+                for lg in logs["validation"]]
+        mean = lambda f: float(np.mean([f(r) for r in reps]))
+        r1 = mean(lambda r: r["laser2vec"]["recall@1"])
+        r10 = mean(lambda r: r["laser2vec"]["recall@10"])
+        sm = mean(lambda r: r["laser2vec"]["self_match_rate"])
+        synth = float(np.mean([acc[m] for m in simmod.PAPER_METHODS if m in acc]))
+        return {"accuracy": acc, "retrieval_recall@1": r1, "retrieval_recall@10": r10,
+                "self_match_rate": sm, "synthetic_mean": synth, "reports": reps,
+                "score": (r1 + r10 + sm) / 3.0}
+
+    results, models = {}, {}
+    for arm in arms:
+        ms = _arm_methods(arm)
+        arm_path = run_dir / f"sim_{arm}.pt"
+        if arm_path.exists():
+            saved = ckpt.load_torch(arm_path)
+            model = simmod.SimilarityMLP()
+            model.load_state_dict(saved["model"])
+            results[arm], models[arm] = saved["info"], model.eval()
+            log(f"arm {arm}: loaded from {arm_path}")
+            continue
+        missing = [m for m in ms if pools.get(m) is None]
+        if len(missing) == len(ms):
+            log(f"arm {arm}: skipped (no triples)")
+            continue
+        if missing:
+            log(f"arm {arm}: no triples for {missing} in these logs, trained without them")
+        pool = simmod.merge_pools([pools[m] for m in ms if pools.get(m) is not None])
+        v2 = arm == "v2"
+        log(f"similarity arm '{arm}': {len(pool['y'])} triples, {arm_seconds:.0f}s, "
+            f"bce {args.sim_bce_weight if v2 else 0}, distance init {v2}")
+        model, info = simmod.train_similarity(
+            pool, arm_seconds, args.seed, batch=256, log=log,
+            bce_weight=args.sim_bce_weight if v2 else 0.0, distance_init=v2, stop=stop,
+            val_fn=lambda mdl: " ".join(f"{k}={v:.3f}" for k, v in
+                                        {m: simmod.ranking_accuracy(mdl, p) for m, p in val_pools.items()
+                                         if p is not None}.items()))
+        info["methods"] = [m for m in ms if pools.get(m) is not None]
+        info["validation"] = val_summary(model)
+        results[arm], models[arm] = info, model
+        ckpt.save_torch({"model": model.state_dict(), "info": info}, arm_path)
+        getattr(args, "_heartbeat", lambda: None)()
+        log(f"arm {arm}: validation " + json.dumps({k: v for k, v in info["validation"].items() if k != "reports"}))
+    chosen = max(results, key=lambda a: results[a]["validation"]["score"])
+    log(f"shipping similarity arm: {chosen}")
+    torch.save(models[chosen].state_dict(), run_dir / "similarity.pt")
+    return models[chosen], chosen, results, val_pools, pool_seconds
+
+
+def _merge_resume_args(args, argv):
+    """Options of the run being resumed, overridden by the ones given with --resume."""
+    saved = ckpt.read_json(Path(args.resume) / "args.json")
+    given = {a.split("=")[0].lstrip("-").replace("-", "_") for a in argv if a.startswith("--")}
+    for k, v in saved.items():
+        if k not in given and k != "resume":
+            setattr(args, k, v)
+    args.run_dir = str(Path(args.resume))
+    return args
+
+
 def run_train(args, argv):
     T0 = time.time()
+    stop = ckpt.StopFlag().install()
+    command = "python3 -m training " + " ".join(shlex.quote(a) for a in argv)
+    if args.resume:
+        _merge_resume_args(args, argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     smoke = args.smoke
-    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="l2v-smoke-"))
+    if not args.out:
+        args.out = tempfile.mkdtemp(prefix="l2v-smoke-")
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     run_dir = Path(args.run_dir) if args.run_dir else TRAINING_DIR / "runs" / (
         ("smoke-" if smoke else "") + time.strftime("%Y%m%d-%H%M%S"))
     run_dir.mkdir(parents=True, exist_ok=True)
     log = Logger(run_dir / "log.txt")
+    state_path = run_dir / "state.json"
+    if args.resume:
+        if not state_path.exists():
+            raise SystemExit(f"{run_dir}: no state.json, not a run directory")
+        state = ckpt.read_json(state_path)
+        log(f"=== resuming {run_dir} (sitting {len(state['sittings']) + 1}; stages done: "
+            f"{[k for k, v in state['stages'].items() if v.get('done')]})")
+    else:
+        if state_path.exists():
+            raise SystemExit(f"{run_dir} already holds a run: use --resume {run_dir}")
+        state = {"stages": {}, "sittings": []}
+        ckpt.write_json({k: v for k, v in vars(args).items() if not k.startswith("_")}, run_dir / "args.json")
+    state["sittings"].append({"started": time.strftime("%Y-%m-%d %H:%M:%S"), "command": command,
+                              "pid": os.getpid(), "seconds": 0.0})
+    ckpt.write_json(state, state_path)
+
+    def end_sitting(status):
+        state["sittings"][-1]["seconds"] = time.time() - T0
+        state["sittings"][-1]["status"] = status
+        ckpt.write_json(state, state_path)
+
+    def heartbeat():
+        # with every checkpoint: a sitting killed later still counts up to its last checkpoint
+        state["sittings"][-1]["seconds"] = time.time() - T0
+        ckpt.write_json(state, state_path)
+    args._heartbeat = heartbeat
+
+    try:
+        res = _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0)
+    except ckpt.Interrupted as e:
+        end_sitting(f"interrupted in {e}")
+        log(f"interrupted (signal {stop.signal}); resume with: python3 -m training train --resume {run_dir}")
+        raise SystemExit(130)
+    except BaseException as e:
+        end_sitting(f"failed: {type(e).__name__}: {e}")
+        raise
+    end_sitting("done")
+    return res
+
+
+def _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0):
     dev = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     log(f"laser2vec training; out={out} run={run_dir} device={dev} torch={torch.__version__} "
-        f"threads={torch.get_num_threads()} smoke={smoke}")
+        f"threads={torch.get_num_threads()} smoke={smoke} precision={args.precision} "
+        f"channels_last={args.channels_last} widths={args.widths}")
     secs = {}
 
     # ---------------------------------------------------------------- data
@@ -234,60 +535,26 @@ def run_train(args, argv):
     secs["data"] = time.time() - t
 
     # ---------------------------------------------------------------- VAE
-    vae, vae_info = train_vae(logs["train"], logs["validation"], args, dev, run_dir, log)
+    st = state["stages"]
+    if st.get("vae", {}).get("done") and (run_dir / "vae.pt").exists():
+        vae_info = st["vae"]["info"]
+        vae = vaemod.VAE(tuple(vae_info["widths"]))
+        vae.load_state_dict(ckpt.load_torch(run_dir / "vae.pt"))
+        vae.eval()
+        log(f"VAE: done in an earlier sitting ({vae_info['steps']} steps), loaded {run_dir / 'vae.pt'}")
+    else:
+        vae, vae_info = train_vae(logs["train"], logs["validation"], args, dev, run_dir, log, stop,
+                                  heartbeat=args._heartbeat)
+        ckpt.save_torch(vae.state_dict(), run_dir / "vae.pt")
+        st["vae"] = {"done": True, "info": vae_info}
+        ckpt.write_json(state, run_dir / "state.json")
     secs["vae"] = vae_info["seconds"]
     embed_fn = make_embed_fn(vae)
 
     # ---------------------------------------------------------------- similarity
     t = time.time()
-    sim_budget = args.sim_minutes * 60.0
-    pools = {}
-    for m in simmod.METHODS:
-        tp = time.time()
-        pools[m] = simmod.build_pool(logs["train"], m, args.triples, args.seed + 10 + simmod.METHODS.index(m), embed_fn)
-        log(f"train pool {m}: {0 if pools[m] is None else len(pools[m]['y'])} triples in {time.time() - tp:.0f}s")
-    val_pools = {m: simmod.build_pool(logs["validation"], m, args.val_triples, args.seed + 20 + k, embed_fn)
-                 for k, m in enumerate(simmod.METHODS)}
-    log("validation pools: " + ", ".join(f"{m}={0 if p is None else len(p['y'])}" for m, p in val_pools.items()))
-    val_emb = {lg.name: ev.embed_np(vae, ev.raster_log(lg, np.arange(len(lg)))) for lg in logs["validation"]}
-    pool_seconds = time.time() - t
-    arm_seconds = max(1.0, (sim_budget - pool_seconds - 30.0) / 2.0) if not smoke else 1.0
-
-    def val_summary(model):
-        acc = {m: simmod.ranking_accuracy(model, p) for m, p in val_pools.items() if p is not None}
-        rr = [ev.place_retrieval(vae, model, lg, args.val_queries, args.seed + 3, emb=val_emb[lg.name])
-              for lg in logs["validation"]]
-        r10 = float(np.mean([r["laser2vec"]["recall@10"] for r in rr]))
-        r1 = float(np.mean([r["laser2vec"]["recall@1"] for r in rr]))
-        synth = float(np.mean([acc[m] for m in ("mixing", "rotation", "injection") if m in acc]))
-        return {"accuracy": acc, "retrieval_recall@1": r1, "retrieval_recall@10": r10,
-                "synthetic_mean": synth, "score": (3 * synth + r10) / 4.0}
-
-    arms = {"synthetic": ["mixing", "rotation", "injection"],
-            "synthetic+real": ["mixing", "rotation", "injection", "real"]}
-    results = {}
-    models = {}
-    for arm, ms in arms.items():
-        if any(pools[m] is None for m in ms):
-            log(f"arm {arm}: skipped (no triples for {[m for m in ms if pools[m] is None]})")
-            continue
-        pool = simmod.merge_pools([pools[m] for m in ms])
-        log(f"similarity arm '{arm}': {len(pool['y'])} triples, {arm_seconds:.0f}s")
-        model, info = simmod.train_similarity(
-            pool, arm_seconds, args.seed, batch=256, log=log,
-            val_fn=lambda mdl: " ".join(f"{k}={v:.3f}" for k, v in
-                                        {m: simmod.ranking_accuracy(mdl, p) for m, p in val_pools.items()
-                                         if p is not None}.items()))
-        vs = val_summary(model)
-        info["validation"] = vs
-        results[arm] = info
-        models[arm] = model
-        log(f"arm {arm}: validation {json.dumps(vs)}")
-    chosen = max(results, key=lambda a: results[a]["validation"]["score"])
-    sim = models[chosen]
-    log(f"shipping similarity arm: {chosen}")
-    secs["similarity"] = time.time() - t
-    torch.save(sim.state_dict(), run_dir / "similarity.pt")
+    sim, chosen, results, val_pools, pool_seconds = similarity_stage(logs, vae, args, run_dir, state, log, stop)
+    secs["similarity"] = pool_seconds + sum(r["seconds"] for r in results.values())
 
     # ---------------------------------------------------------------- epsilon
     t = time.time()
@@ -329,7 +596,14 @@ def run_train(args, argv):
 
     # ---------------------------------------------------------------- evaluation
     t = time.time()
-    test_pools = {m: simmod.build_pool(logs["test"], m, args.test_triples, args.seed + 30 + k, embed_fn)
+    from . import places
+    test_ctx = []
+    for lg in logs["test"]:
+        ix = places.PlaceIndex(lg)
+        test_ctx.append({"index": ix, "bank": ev.embed_np(vae, ev.raster_log(lg, np.arange(len(lg)))).numpy()
+                         if ix.ok else None})
+    test_pools = {m: simmod.build_pool(logs["test"], m, args.test_triples, args.seed + 30 + k, embed_fn,
+                                       ctxs=test_ctx)
                   for k, m in enumerate(simmod.METHODS)}
     cfg = {"recon_scans": args.recon_scans, "retrieval_queries": args.test_queries,
            "rho_queries": args.rho_queries, "mnss_db": args.rho_db, "snms_db": args.rho_db}
@@ -338,19 +612,22 @@ def run_train(args, argv):
     metrics["encoder_onnx"] = {"bytes": size, **lat, "onnx_vs_torch_max_abs_diff": onnx_err}
     metrics["similarity_selection"] = {"chosen": chosen,
                                        "arms": {a: r["validation"] for a, r in results.items()},
-                                       "rule": "score = (3 * mean synthetic validation accuracy "
-                                               "+ validation place-retrieval recall@10) / 4"}
+                                       "rule": "score = mean of the MLP's revisit recall@1, recall@10 "
+                                               "and self-match rate on the validation building"}
     metrics["vae_validation_loss"] = vae_info["val_loss"]
     secs["evaluation"] = time.time() - t
     log("metrics: " + json.dumps(metrics))
 
     # ---------------------------------------------------------------- manifest + README
-    secs["total"] = time.time() - T0
+    this_sitting = time.time() - T0
+    earlier = [s_ for s_ in state["sittings"][:-1]]
+    secs["total"] = this_sitting + sum(float(s_.get("seconds", 0.0)) for s_ in earlier)
+    secs["this_sitting"] = this_sitting
     files = {"encoder": {"path": "encoder.onnx", "sha256": ex.sha256_file(enc_path)},
              "similarity": {"path": "similarity.json", "sha256": ex.sha256_file(out / "similarity.json")},
              "reference": {"path": "reference.json", "sha256": ex.sha256_file(out / "reference.json")}}
     mid = ex.model_id(files["encoder"]["sha256"], files["similarity"]["sha256"])
-    command = "python3 -m training " + " ".join(shlex.quote(a) for a in argv)
+    first_command = state["sittings"][0]["command"]
     manifest = {
         "format_version": 1,
         "model_id": mid,
@@ -359,11 +636,14 @@ def run_train(args, argv):
         "files": files,
         "epsilon": eps_info["epsilon"],
         "epsilon_estimation": eps_info,
-        "architecture": {"encoder": vaemod.ARCH, "similarity": simmod.ARCH,
+        "architecture": {"encoder": vaemod.arch(tuple(vae_info["widths"])), "similarity": simmod.ARCH,
                          "encoder_onnx": {"opset": ex.OPSET, "input": "bitmap [N,1,256,256] float32",
                                           "output": "embedding [N,32] float32 (VAE mean head)"}},
         "training": {
-            "command": command,
+            "command": first_command,
+            "sittings": [{k: v for k, v in s_.items() if k != "pid"} for s_ in state["sittings"][:-1]] +
+                        [{"started": state["sittings"][-1]["started"], "command": command,
+                          "seconds": this_sitting, "status": "done"}],
             "data": [{"log": l.name, "file": f"{Path(l.path).parent.name}/{Path(l.path).name}",
                       "building": l.building, "scans": len(l), "beams": l.n_beams,
                       "angle_min": l.angle_min, "angle_increment": l.angle_increment,
@@ -385,8 +665,19 @@ def run_train(args, argv):
             "vae": {k: v for k, v in vae_info.items() if k != "val_history"},
             "vae_loss": "sum over pixels of w*(p-t)^2, p=(hardtanh+1)/2, w=50 (t=1) / 1 (t=0); + KL",
             "vae_batch": args.vae_batch, "vae_lr": args.vae_lr, "kl_warmup": args.kl_warmup,
-            "augmentation": "rotation U(-pi,pi) p=.5, mirror p=.5, beam window 15-100% p=.3",
+            "augmentation": "per pair: one rotation U(-pi,pi) p=.5 and mirror p=.5 (the hard negative "
+                            "gets its anchor's); beam window 15-100% p=.15; subset pairs: window "
+                            "5-50% log-uniform + range noise U(0,0.1) m, positive turned U(-30,30) deg p=.5",
+            "metric": {"weight": args.metric_weight, "tau_init": args.metric_tau,
+                       "loss": "InfoNCE on -||mu_a - mu_b||^2 / (tau * batch mean squared distance) (learnable tau); positives within "
+                               "1.5 m and 45 deg (revisit p=.7 when there is one) or subset pairs "
+                               f"(p={args.p_subset}); 3/8 of the batch pairs, 1/4 hard negatives (> 8 m, "
+                               "among the 10 nearest in the memory bank)",
+                       "log_weight_power": args.log_weight_power},
             "similarity": {"batch": 256, "margin": 0.01, "optimizer": "Adam 1e-3",
+                           "bce_weight": args.sim_bce_weight,
+                           "targets": {"identical": simmod.IDENTICAL, "same_place": simmod.SAME,
+                                       "different": simmod.DIFFERENT},
                            "triples_per_method": args.triples, "arms": {a: {k: v for k, v in r.items() if k != "validation"}
                                                                         for a, r in results.items()},
                            "shipped_arm": chosen},
@@ -406,20 +697,45 @@ def add_args(p):
     p.add_argument("--run-dir", default=None, help="checkpoints/log (default training/runs/<time>)")
     p.add_argument("--smoke", action="store_true", help="a few steps on a handful of real scans")
     p.add_argument("--seed", type=int, default=1234)
+    p.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="continue an interrupted run from its last checkpoint (its args.json; options "
+                        "given here override it, e.g. a longer --vae-minutes)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--cpu", action="store_true", help="ignore CUDA")
     p.add_argument("--vae-minutes", type=float, default=30.0)
     p.add_argument("--vae-max-steps", type=int, default=0)
     p.add_argument("--vae-batch", type=int, default=128)
+    p.add_argument("--widths", default="16/32/64/64", help="conv widths of the VAE (decoder mirrors them)")
+    p.add_argument("--precision", choices=["bf16", "fp32"], default="bf16",
+                   help="VAE training forward/backward under bf16 autocast on CPU (export stays fp32)")
+    p.add_argument("--no-channels-last", dest="channels_last", action="store_false",
+                   help="keep NCHW (channels_last is faster with bf16 on CPU)")
+    p.add_argument("--metric-weight", type=float, default=50.0,
+                   help="weight of the InfoNCE pair loss on the VAE mean (0: the paper's VAE only)")
+    p.add_argument("--metric-tau", type=float, default=0.1,
+                   help="initial temperature of the pair loss, relative to the batch's mean squared distance")
+    p.add_argument("--p-subset", type=float, default=0.2, help="fraction of subset (beam window) pairs")
+    p.add_argument("--p-revisit", type=float, default=0.7,
+                   help="probability of a revisit positive (else a nearby scan) when one exists")
+    p.add_argument("--log-weight-power", type=float, default=0.5,
+                   help="a train log is drawn with probability ~ scans^power (intel is 2/3 of the scans)")
+    p.add_argument("--no-hard-bank", dest="p_hard_bank", action="store_false",
+                   help="hard negatives are random far scans (no memory bank)")
+    p.add_argument("--bank-minutes", type=float, default=10.0, help="memory bank refresh interval")
+    p.add_argument("--val-minutes", type=float, default=10.0,
+                   help="validation revisit recall (L2) every this many minutes (model selection)")
+    p.add_argument("--checkpoint-minutes", type=float, default=5.0)
     p.add_argument("--vae-lr", type=float, default=1e-3)
     p.add_argument("--vae-val-scans", type=int, default=512)
     p.add_argument("--kl-warmup", type=float, default=0.25,
                    help="KL weight rises linearly 0 -> 1 over this fraction of the VAE budget")
     p.add_argument("--sim-minutes", type=float, default=15.0)
-    p.add_argument("--triples", type=int, default=20000, help="training triples per method")
+    p.add_argument("--sim-arms", default="paper,v2", help="similarity MLPs to train and compare")
+    p.add_argument("--sim-bce-weight", type=float, default=1.0, help="calibration loss weight (v2 arm)")
+    p.add_argument("--triples", type=int, default=15000, help="training triples per method")
     p.add_argument("--val-triples", type=int, default=1000)
     p.add_argument("--test-triples", type=int, default=1000)
-    p.add_argument("--val-queries", type=int, default=300)
+    p.add_argument("--val-queries", type=int, default=500)
     p.add_argument("--test-queries", type=int, default=300)
     p.add_argument("--recon-scans", type=int, default=1000)
     p.add_argument("--rho-queries", type=int, default=10)
@@ -429,7 +745,7 @@ def add_args(p):
     p.add_argument("--log-every", type=int, default=20)
 
 
-SMOKE_OVERRIDES = dict(vae_minutes=1.0, vae_max_steps=3, vae_batch=8, vae_val_scans=16,
+SMOKE_OVERRIDES = dict(vae_minutes=1.0, vae_max_steps=3, vae_batch=8, vae_val_scans=16, val_minutes=0.0,
                        sim_minutes=0.1, triples=48, val_triples=32, test_triples=32,
                        val_queries=5, test_queries=5, recon_scans=16, rho_queries=2,
                        rho_db=210, eps_scans=8, eps_dirs=1, log_every=1)
