@@ -36,12 +36,17 @@ def write_readme(path, man: dict) -> None:
     sel = m["similarity_selection"]
     w(f"- similarity: two arms trained on {tr['similarity']['triples_per_method']} triples per method; "
       f"shipped **{sel['chosen']}** ({sel['rule']}):\n")
-    w("| arm | val mixing | val rotation | val injection | val real | val recall@1 | val recall@10 | score |")
-    w("|---|---|---|---|---|---|---|---|")
+    w("| arm | val mixing | val rotation | val injection | val real | val identical | val subset | "
+      "val recall@1 | val recall@10 | val self-match | score |")
+    w("|---|---|---|---|---|---|---|---|---|---|---|")
     for arm, r in sel["arms"].items():
         a = r["accuracy"]
         w(f"| {arm} | {_f(a.get('mixing'))} | {_f(a.get('rotation'))} | {_f(a.get('injection'))} | "
-          f"{_f(a.get('real'))} | {_f(r['retrieval_recall@1'])} | {_f(r['retrieval_recall@10'])} | {_f(r['score'])} |")
+          f"{_f(a.get('real'))} | {_f(a.get('identical'))} | {_f(a.get('subset'))} | "
+          f"{_f(r['retrieval_recall@1'])} | {_f(r['retrieval_recall@10'])} | "
+          f"{_f(r.get('self_match_rate'))} | {_f(r['score'])} |")
+    w("\n(validation recall: same place = within 1.5 m, heading within 45°, > 30 s apart; "
+      "self-match: a scan scores itself at least as high as every other scan of the log)")
     secs = tr["seconds"]
     w("\n- wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in secs.items()))
     e = man["epsilon_estimation"]

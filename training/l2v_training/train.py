@@ -142,11 +142,11 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         f"{sum(len(q) for q in val_q)} revisit queries")
 
     model = vaemod.VAE(widths).to(dev)
-    head = vaemod.MetricHead(args.metric_tau).to(dev)
+    head = vaemod.MetricHead(args.metric_tau, args.metric_floor).to(dev)
     if cl:
         model = model.to(memory_format=torch.channels_last)
     model.decoder.raw_output = True
-    opt = torch.optim.Adam(list(model.parameters()) + list(head.parameters()), lr=args.vae_lr)
+    opt = torch.optim.Adam(model.parameters(), lr=args.vae_lr)
     step, seen, elapsed0 = 0, 0, 0.0
     hist, best = [], None
     ck_path = run_dir / "vae_ckpt.pt"
@@ -244,7 +244,8 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
             el = elapsed()
             log(f"vae step {step} epoch {seen / n_items:.2f} loss {float(loss.detach()):.1f} "
                 f"(rec {float(rec.detach()):.1f} kl {float(kl.detach()):.1f} nce {float(nce.detach()):.3f} "
-                f"acc {float(acc):.2f} tau {float(head.tau().detach()):.3f}) {B * step / max(el, 1e-9):.0f} samples/s "
+                f"acc {float(acc):.2f} mean d2 {float(((mu.detach()[:, None] - mu.detach()[None]) ** 2).sum(-1).mean()):.2f}) "
+                f"{B * step / max(el, 1e-9):.0f} samples/s "
                 f"lr {opt.param_groups[0]['lr']:.2e} beta {beta:.2f} [{el / 60:.1f}/{budget / 60:.1f} min]")
         if step % (args.log_every * 5) == 0:
             vl = val_loss()
@@ -668,8 +669,8 @@ def _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0):
             "augmentation": "per pair: one rotation U(-pi,pi) p=.5 and mirror p=.5 (the hard negative "
                             "gets its anchor's); beam window 15-100% p=.15; subset pairs: window "
                             "5-50% log-uniform + range noise U(0,0.1) m, positive turned U(-30,30) deg p=.5",
-            "metric": {"weight": args.metric_weight, "tau_init": args.metric_tau,
-                       "loss": "InfoNCE on -||mu_a - mu_b||^2 / (tau * batch mean squared distance) (learnable tau); positives within "
+            "metric": {"weight": args.metric_weight, "tau": args.metric_tau, "floor": args.metric_floor,
+                       "loss": "InfoNCE on -||mu_a - mu_b||^2 / (tau * max(batch mean squared distance, floor)); positives within "
                                "1.5 m and 45 deg (revisit p=.7 when there is one) or subset pairs "
                                f"(p={args.p_subset}); 3/8 of the batch pairs, 1/4 hard negatives (> 8 m, "
                                "among the 10 nearest in the memory bank)",
@@ -713,7 +714,10 @@ def add_args(p):
     p.add_argument("--metric-weight", type=float, default=50.0,
                    help="weight of the InfoNCE pair loss on the VAE mean (0: the paper's VAE only)")
     p.add_argument("--metric-tau", type=float, default=0.1,
-                   help="initial temperature of the pair loss, relative to the batch's mean squared distance")
+                   help="temperature of the pair loss, relative to the batch's mean squared distance")
+    p.add_argument("--metric-floor", type=float, default=8.0,
+                   help="the temperature's scale is at least this mean squared distance (keeps the "
+                        "posterior from collapsing into a tiny embedding space)")
     p.add_argument("--p-subset", type=float, default=0.2, help="fraction of subset (beam window) pairs")
     p.add_argument("--p-revisit", type=float, default=0.7,
                    help="probability of a revisit positive (else a nearby scan) when one exists")

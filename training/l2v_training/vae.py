@@ -55,6 +55,11 @@ def widths_of(state_dict) -> tuple:
     return tuple(int(state_dict[f"{pre}c{k}.weight"].shape[0]) for k in (1, 2, 3, 4))
 
 
+def _full(t: torch.Tensor) -> torch.Tensor:
+    """bf16 autocast outputs back to float32 (losses and the embedding are fp32)."""
+    return t.float() if t.dtype in (torch.bfloat16, torch.float16) else t
+
+
 class Encoder(nn.Module):
     def __init__(self, widths=WIDTHS):
         super().__init__()
@@ -73,7 +78,10 @@ class Encoder(nn.Module):
         x = F.relu(self.c4(x))
         # flatten in NCHW order whatever the memory format (the ONNX graph flattens NCHW)
         x = F.relu(self.f1(torch.flatten(x.contiguous(), 1)))
-        h = self.f2(x).float()
+        # the mean head in fp32 even under bf16 autocast (3 significant digits are too few
+        # for distances between embeddings; the layer is tiny)
+        with torch.autocast("cpu", enabled=False):
+            h = self.f2(_full(x))
         return h[:, :LATENT], h[:, LATENT:]
 
 
@@ -99,7 +107,7 @@ class Decoder(nn.Module):
         x = F.relu(self.d1(x))
         x = F.relu(self.d2(x))
         x = F.relu(self.d3(x))
-        z = self.d4(x).float()
+        z = _full(self.d4(x))
         if self.raw_output:
             return z
         if self.training and torch.is_grad_enabled():
@@ -197,19 +205,24 @@ def fused_vae_loss(zraw, target, mu, logvar, kl_weight: float = 1.0):
 
 
 class MetricHead(nn.Module):
-    """The learnable temperature of the pair loss: logits = -||mu_a - mu_b||^2 / (tau * m),
+    """Temperature of the pair loss: logits = -||mu_a - mu_b||^2 / (tau * max(m, floor)),
     m = the batch's mean squared distance (no gradient).  Squared Euclidean distance, not
     cosine: the extension's epsilon-graph and the MLP see the raw mean, so L2 on it is what
-    should carry "same place".  Dividing by m makes the loss independent of the scale of the
-    embedding (which the KL term sets; at the start all means are ~0 and an absolute
-    temperature gives no gradient)."""
+    should carry "same place".  Relative to m, the loss does not depend on the scale of the
+    embedding, which the VAE (KL against reconstruction) sets; but below ``floor`` it does:
+    early in training the KL term collapses the posterior (all means equal, the decoder
+    ignores z: measured, per-dimension std 1e-6 after 150 steps), and a purely relative loss
+    would follow it into a space too small for bf16 and for the epsilon estimate.  The floor
+    keeps mean squared distances >= ``floor`` (v1's embeddings: ~50).  tau is fixed (a
+    learnable one could shrink instead of the embedding spreading)."""
 
-    def __init__(self, tau: float = 0.1):
+    def __init__(self, tau: float = 0.1, floor: float = 8.0):
         super().__init__()
-        self.log_tau = nn.Parameter(torch.tensor(math.log(tau)))
+        self.register_buffer("tau_", torch.tensor(float(tau)))
+        self.register_buffer("floor", torch.tensor(float(floor)))
 
     def tau(self):
-        return self.log_tau.clamp(math.log(0.005), math.log(10.0)).exp()
+        return self.tau_
 
 
 def pair_nce_loss(mu, partner, neg_ok, head: MetricHead):
@@ -217,10 +230,10 @@ def pair_nce_loss(mu, partner, neg_ok, head: MetricHead):
     the hard negatives, only serve as negatives); columns with neg_ok[r, c] False (the row
     itself, scans of the same place or the same scan) are left out of the softmax.
     Returns (loss, accuracy of the positive being the row's nearest allowed column)."""
-    mu = mu.float()
+    mu = _full(mu)
     d2 = ((mu[:, None, :] - mu[None, :, :]) ** 2).sum(-1)
     B = mu.shape[0]
-    scale = d2.detach().sum() / max(B * (B - 1), 1) + 1e-12
+    scale = torch.clamp(d2.detach().sum() / max(B * (B - 1), 1), min=float(head.floor))
     logits = -d2 / (head.tau() * scale)
     rows = partner >= 0
     pos = torch.zeros(B, B, dtype=torch.bool)
