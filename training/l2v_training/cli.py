@@ -99,9 +99,10 @@ def cmd_evaluate(args):
         print(f"{name}: {mlp['queries']} revisit queries / {mlp['database']} scans")
         print(f"  laser2vec (MLP)  recall@1 {mlp['recall@1']:.3f}  recall@10 {mlp['recall@10']:.3f}")
         print(f"  embedding L2     recall@1 {l2['recall@1']:.3f}  recall@10 {l2['recall@10']:.3f}")
-        print(f"  self-match rate {mlp['self_match_rate']:.3f} ({mlp['queries']} random scans); median "
-              f"s(q,q) {mlp['median_self']:.3f}, best revisit {mlp['median_best_revisit']:.3f}, "
-              f"scans > 10 m away {mlp['median_far10m']:.3f}")
+        f = lambda v: "-" if v is None else f"{v:.3f}"
+        print(f"  self-match rate {mlp['self_match_rate']:.3f} ({mlp['self_match_queries']} random scans); "
+              f"median s(q,q) {f(mlp['median_self'])}, best revisit {f(mlp['median_best_revisit'])}, "
+              f"scans > 10 m away {f(mlp['median_far10m'])}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(res, fh, indent=1)

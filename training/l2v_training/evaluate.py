@@ -420,7 +420,7 @@ def self_match(log: Log, scorer, queries: int, seed: int) -> dict:
         if pos.any():
             rev_s.append(float(s[pos].max()))
     med = lambda v: float(np.median(v)) if v else None
-    return {"queries": int(len(qs)), "self_match_rate": ok / max(len(qs), 1),
+    return {"self_match_queries": int(len(qs)), "self_match_rate": ok / max(len(qs), 1),
             "median_self": med(self_s), "median_far10m": med(far_s), "median_best_revisit": med(rev_s)}
 
 

@@ -484,6 +484,25 @@ def init_distance_like(model: SimilarityMLP, pool: dict, seed: int) -> dict:
     return {"directions": K, "alpha": alpha, "beta": beta, "median_random_feature": med}
 
 
+@torch.no_grad()
+def project_monotone(model: SimilarityMLP) -> None:
+    """Keep the MLP a non-increasing function of the projected differences of its inputs:
+    layer 1 = pairs of units relu(w.(x_q - x_v)), relu(-w.(x_q - x_v)) without bias (as set by
+    ``init_distance_like``), layer 2 weights >= 0, layer 3 weights <= 0.  Then h1 = 0 exactly
+    when q = v and every other v gives h1 >= 0 componentwise, so s(q, q) >= s(q, v) for all v:
+    a scan is always its own best match (measured on v1: 0.405 vs 0.350 median for pairs
+    > 10 m apart; unconstrained v2 MLPs lost it too).  Called after every optimizer step
+    (projected gradient descent); the exported file is the same plain 3-layer MLP."""
+    K = model.l1.out_features // 2
+    D = model.l1.in_features // 2
+    W1 = model.l1.weight
+    w = 0.25 * (W1[:K, :D] - W1[:K, D:] - W1[K:, :D] + W1[K:, D:])    # nearest such layer
+    W1[:K, :D] = w; W1[:K, D:] = -w; W1[K:, :D] = -w; W1[K:, D:] = w
+    model.l1.bias.zero_()
+    model.l2.weight.clamp_(min=0.0)
+    model.l3.weight.clamp_(max=0.0)
+
+
 def _calibration_pairs(pool, idx, g):
     """(q, v, target) of the batch's triples with an absolute target, plus each q against
     the A of a triple from another log (DIFFERENT)."""
@@ -500,12 +519,13 @@ def _calibration_pairs(pool, idx, g):
 def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
                      batch: int = 256, max_epochs: int = 200, log=print,
                      val_fn=None, bce_weight: float = 0.0, distance_init: bool = False,
-                     stop=None):
+                     monotone: bool = False, stop=None):
     """Siamese training with MarginRankingLoss(0.01) and a difficulty curriculum: in
     epoch e (of E planned) only triples whose difficulty is below the q(e) quantile are
     used, q rising linearly from 0.4 to 1.0 over the first half of training.  With
     ``bce_weight`` > 0 a binary cross-entropy on the pairs with an absolute target is added
-    (``_calibration_pairs``); ``distance_init`` starts from ``init_distance_like``.
+    (``_calibration_pairs``); ``distance_init`` starts from ``init_distance_like``;
+    ``monotone`` (needs ``distance_init``) keeps ``project_monotone`` after every step.
     ``stop``: a flag object polled between epochs (``checkpoint.StopFlag``)."""
     import time
     from .checkpoint import Interrupted
@@ -515,6 +535,8 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
     init = None
     if distance_init:
         init = init_distance_like(model, pool, seed)
+        if monotone:
+            project_monotone(model)
     else:
         allv = torch.cat([pool["q"], pool["a"], pool["b"]])
         model.mean.copy_(allv.mean(0))
@@ -550,6 +572,8 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
             opt.zero_grad()
             loss.backward()
             opt.step()
+            if monotone:
+                project_monotone(model)
             tot += float(loss); nb += 1
         epoch += 1
         el = time.time() - t0
@@ -566,7 +590,7 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
             break
     model.eval()
     return model, {"epochs": epoch, "seconds": time.time() - t0, "final_loss": hist[-1],
-                   "bce_weight": bce_weight, "distance_init": init}
+                   "bce_weight": bce_weight, "distance_init": init, "monotone": monotone}
 
 
 def save_json(model, path):

@@ -393,7 +393,9 @@ def similarity_stage(logs, vae, args, run_dir, state, log, stop):
     val_emb = {lg.name: ev.embed_np(vae, ev.raster_log(lg, np.arange(len(lg)))) for lg in logs["validation"]}
     pool_seconds = state["stages"].get("pools", {}).get("seconds", time.time() - t)
     sim_budget = args.sim_minutes * 60.0
-    arm_seconds = max(1.0, (sim_budget - pool_seconds - 30.0 * len(arms)) / len(arms)) if not args.smoke else 1.0
+    # the pools' time depends on the machine's load: each arm gets at least --sim-arm-minutes
+    arm_seconds = max(args.sim_arm_minutes * 60.0, (sim_budget - pool_seconds - 30.0 * len(arms)) / len(arms)) \
+        if not args.smoke else 1.0
 
     def val_summary(model):
         acc = {m: simmod.ranking_accuracy(model, p) for m, p in val_pools.items() if p is not None}
@@ -428,10 +430,10 @@ def similarity_stage(logs, vae, args, run_dir, state, log, stop):
         pool = simmod.merge_pools([pools[m] for m in ms if pools.get(m) is not None])
         v2 = arm == "v2"
         log(f"similarity arm '{arm}': {len(pool['y'])} triples, {arm_seconds:.0f}s, "
-            f"bce {args.sim_bce_weight if v2 else 0}, distance init {v2}")
+            f"bce {args.sim_bce_weight if v2 else 0}, distance init and monotone {v2}")
         model, info = simmod.train_similarity(
             pool, arm_seconds, args.seed, batch=256, log=log,
-            bce_weight=args.sim_bce_weight if v2 else 0.0, distance_init=v2, stop=stop,
+            bce_weight=args.sim_bce_weight if v2 else 0.0, distance_init=v2, monotone=v2, stop=stop,
             val_fn=lambda mdl: " ".join(f"{k}={v:.3f}" for k, v in
                                         {m: simmod.ranking_accuracy(mdl, p) for m, p in val_pools.items()
                                          if p is not None}.items()))
@@ -736,7 +738,9 @@ def add_args(p):
     p.add_argument("--sim-minutes", type=float, default=15.0)
     p.add_argument("--sim-arms", default="paper,v2", help="similarity MLPs to train and compare")
     p.add_argument("--sim-bce-weight", type=float, default=1.0, help="calibration loss weight (v2 arm)")
-    p.add_argument("--triples", type=int, default=15000, help="training triples per method")
+    p.add_argument("--sim-arm-minutes", type=float, default=4.0,
+                   help="training time of each similarity arm at least (whatever the pools took)")
+    p.add_argument("--triples", type=int, default=10000, help="training triples per method")
     p.add_argument("--val-triples", type=int, default=1000)
     p.add_argument("--test-triples", type=int, default=1000)
     p.add_argument("--val-queries", type=int, default=500)

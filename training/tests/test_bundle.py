@@ -70,6 +70,13 @@ def test_smoke_training_end_to_end(data_dir, tmp_path):
     man = check_bundle(out)
     assert man["training"]["smoke"]
     assert man["training"]["command"].startswith("python3 -m training train --smoke")
+    # the validation report of the bundle (onnxruntime + similarity.json) on the first scans of aces
+    res = subprocess.run([sys.executable, "-m", "training", "evaluate", "--bundle", str(out), "--limit", "150",
+                          "--queries", "20", "--json", str(tmp_path / "eval.json")], cwd=REPO, check=True,
+                         capture_output=True, text=True).stdout
+    assert "fullrate/aces" in res and "self-match rate" in res
+    ev = json.loads((tmp_path / "eval.json").read_text())["fullrate/aces"]
+    assert ev["laser2vec"]["database"] == 150 and 0.0 <= ev["laser2vec"]["self_match_rate"] <= 1.0
     # ... and loads from Rust, reproducing PyTorch within 1e-4
     got = _rust_check_bundle(out)
     assert got["scans"] == 8 and got["pairs"] == 10 and got["model_id"] == man["model_id"]

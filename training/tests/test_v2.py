@@ -168,3 +168,31 @@ def test_revisit_recall_and_self_match():
     # a scorer that prefers the next scan over the scan itself fails self-match
     bad = lambda i: -np.abs(np.arange(len(lg)) - (i + 1)).astype(float)
     assert ev.self_match(lg, bad, 40, 0)["self_match_rate"] < 0.1
+
+
+def test_monotone_mlp_scores_self_highest_after_training():
+    g = torch.Generator().manual_seed(0)
+    emb = torch.randn(900, 32, generator=g)
+    # triples that reward an asymmetric, non-metric preference: the projection must still
+    # leave s(q, q) the maximum
+    pool = {"q": emb[:300], "a": emb[300:600] + 3.0, "b": emb[600:], "y": torch.ones(300),
+            "diff": torch.rand(300, generator=g), "la": torch.full((300,), float("nan")),
+            "lb": torch.full((300,), float("nan")), "log": torch.zeros(300, dtype=torch.int64)}
+    m, info = simmod.train_similarity(pool, 2.0, 0, max_epochs=20, log=lambda *a: None,
+                                      distance_init=True, monotone=True)
+    assert info["monotone"]
+    W = m.l1.weight
+    assert torch.equal(W[:64, :32], -W[:64, 32:]) and torch.equal(W[:64, :32], -W[64:, :32])
+    assert float(m.l2.weight.min()) >= 0 and float(m.l3.weight.max()) <= 0
+    with torch.no_grad():
+        q = emb[:50]
+        s_self = m(q, q)
+        for k in range(50):
+            s_all = m(q[k:k + 1].expand(900, -1), emb)
+            assert float(s_self[k]) >= float(s_all.max()) - 1e-6
+    # the exported JSON keeps it (float32, standardisation folded)
+    j = simmod.to_json(m)
+    sq = simmod.numpy_forward(j, q[:5].numpy(), q[:5].numpy())
+    for k in range(5):
+        sv = simmod.numpy_forward(j, np.repeat(q[k:k + 1].numpy(), 900, 0), emb.numpy())
+        assert sq[k] >= sv.max() - 1e-6
