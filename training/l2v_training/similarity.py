@@ -568,13 +568,13 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
                 if ct.numel():
                     bce = nn.functional.binary_cross_entropy(model(cq, cv).clamp(1e-6, 1 - 1e-6), ct)
                     loss = loss + bce_weight * bce
-                    tot_bce += float(bce)
+                    tot_bce += float(bce.detach())
             opt.zero_grad()
             loss.backward()
             opt.step()
             if monotone:
                 project_monotone(model)
-            tot += float(loss); nb += 1
+            tot += float(loss.detach()); nb += 1
         epoch += 1
         el = time.time() - t0
         if epoch == 1:
