@@ -21,9 +21,10 @@ def _ckpt_step(path):
 
 def test_kill_and_resume(data_dir, tmp_path):
     run, out = tmp_path / "run", tmp_path / "bundle"
-    # tiny batches and a checkpoint after every step, so the kill lands mid-stage
+    # tiny batches and a checkpoint after every step, so the kill lands mid-stage; the step
+    # limit, not the time budget, ends the stage (however loaded the machine is)
     cmd = [sys.executable, "-m", "training", "train", "--smoke", "--out", str(out), "--run-dir", str(run),
-           "--threads", "1", "--vae-max-steps", str(STEPS), "--vae-batch", "4",
+           "--threads", "1", "--vae-max-steps", str(STEPS), "--vae-batch", "4", "--vae-minutes", "30",
            "--checkpoint-minutes", "0", "--log-every", "50"]
     p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ck = run / "vae_ckpt.pt"
