@@ -451,12 +451,17 @@ def similarity_stage(logs, vae, args, run_dir, state, log, stop):
 
 def _merge_resume_args(args, argv):
     """Options of the run being resumed, overridden by the ones given with --resume."""
-    saved = ckpt.read_json(Path(args.resume) / "args.json")
+    path = Path(args.resume) / "args.json"
+    saved = ckpt.read_json(path)
     given = {a.split("=")[0].lstrip("-").replace("-", "_") for a in argv if a.startswith("--")}
     for k, v in saved.items():
         if k not in given and k != "resume":
             setattr(args, k, v)
     args.run_dir = str(Path(args.resume))
+    # the overrides stay in force for later sittings too
+    merged = {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "resume"}
+    if merged != {k: v for k, v in saved.items() if k != "resume"}:
+        ckpt.write_json(merged, path)
     return args
 
 

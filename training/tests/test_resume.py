@@ -47,6 +47,7 @@ def test_kill_and_resume(data_dir, tmp_path):
     subprocess.run([sys.executable, "-m", "training", "train", "--resume", str(run),
                     "--checkpoint-minutes", "5"], cwd=REPO, check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    assert json.loads((run / "args.json").read_text())["checkpoint_minutes"] == 5   # override kept
     log = (run / "log.txt").read_text()
     assert f"resumed VAE at step {k} ({4 * k} samples" in log
     man = check_bundle(out)
