@@ -13,6 +13,7 @@ pub mod error;
 pub mod eval;
 pub mod evaluator;
 pub mod graph;
+pub mod kernel;
 pub mod paged;
 pub mod readers;
 pub mod scan;

@@ -7,8 +7,11 @@
 
 use crate::embedding::{Embedding, DIM};
 use crate::error::{Error, Result};
+use crate::kernel::{self, ExactKernel, FastWeights, KernelPath};
+use crate::topk::TopK;
 use ndarray::{Array1, Array2};
 use serde::Deserialize;
+use std::sync::Arc;
 
 pub const FORMAT: &str = "l2v-similarity-mlp/1";
 
@@ -35,12 +38,18 @@ pub struct SimilarityMlp {
     pub(crate) b2: Array1<f32>,
     pub(crate) w3: Array1<f32>,
     pub(crate) b3: f32,
+    /// bf16 weights and bound coefficients of the fast kernels ([`crate::kernel`]); `None`
+    /// for a model they do not suit (its rows are then always scored in fp32).
+    pub(crate) fast: Option<Arc<FastWeights>>,
 }
 
 /// A query prepared once: `W1q · q + b1`.
 pub struct PreparedQuery<'m> {
     mlp: &'m SimilarityMlp,
     base: Array1<f32>,
+    /// The query's constants of the fast kernels' error bounds, single and split (`+∞`:
+    /// no fast path).
+    fast_constant: [f32; 2],
 }
 
 fn matrix(name: &str, rows: &[Vec<f32>], n_out: usize, n_in: usize) -> Result<Array2<f32>> {
@@ -79,7 +88,7 @@ impl SimilarityMlp {
         if j.layers[2].bias.len() != 1 {
             return Err(Error::Model("similarity layer 3: bias must have one value".into()));
         }
-        Ok(SimilarityMlp {
+        let mut mlp = SimilarityMlp {
             w1q_t: w1.slice(ndarray::s![.., ..DIM]).t().to_owned(),
             w1v_t: w1.slice(ndarray::s![.., DIM..]).t().as_standard_layout().to_owned(),
             b1: Array1::from(j.layers[0].bias.clone()),
@@ -87,7 +96,16 @@ impl SimilarityMlp {
             b2: Array1::from(j.layers[1].bias.clone()),
             w3: w3.row(0).to_owned(),
             b3: j.layers[2].bias[0],
-        })
+            fast: None,
+        };
+        let w = mlp.weights();
+        mlp.fast = FastWeights::new(w.h1, w.h2, w.w1v_t, w.b1, w.w2_t, w.b2, w.w3, w.b3).map(Arc::new);
+        Ok(mlp)
+    }
+
+    /// Whether the fast kernels can score this model (see [`crate::kernel`]).
+    pub fn has_fast_kernels(&self) -> bool {
+        self.fast.is_some()
     }
 
     pub fn hidden(&self) -> (usize, usize) {
@@ -96,7 +114,12 @@ impl SimilarityMlp {
 
     pub fn prepare(&self, q: &Embedding) -> PreparedQuery<'_> {
         let qv = ndarray::ArrayView1::from(&q.0[..]);
-        PreparedQuery { mlp: self, base: qv.dot(&self.w1q_t) + &self.b1 }
+        let base = qv.dot(&self.w1q_t) + &self.b1;
+        let fast_constant = match &self.fast {
+            Some(f) => f.query_constants(base.as_slice().expect("contiguous")),
+            None => [f32::INFINITY; 2],
+        };
+        PreparedQuery { mlp: self, base, fast_constant }
     }
 
     /// Similarity of one pair (query first: the network is not symmetric).
@@ -179,24 +202,28 @@ impl<'m> PreparedQuery<'m> {
     }
 
     /// Scores `rows` into `out[..rows.len()]` with the block kernel (see above). Any block
-    /// size works; a few hundred rows keep the hidden activations in cache.
+    /// size works; a few hundred rows keep the hidden activations in cache. The fp32 kernel
+    /// is the process-wide path's ([`kernel::set_kernel_path`]); all give the same bits.
     pub fn score_block(&self, rows: &[Embedding], out: &mut [f32]) {
+        self.score_block_with(kernel::kernel_path().resolve(), rows, out)
+    }
+
+    /// [`Self::score_block`] with the fp32 kernel of `path` (resolved if need be).
+    pub fn score_block_with(&self, path: KernelPath, rows: &[Embedding], out: &mut [f32]) {
         assert!(out.len() >= rows.len(), "score_block: output shorter than input");
         let w = self.mlp.weights();
         let base = self.first_layer_base();
         let x = embeddings_as_f32(rows);
-        #[cfg(target_arch = "x86_64")]
-        {
-            if has_avx512() {
-                // SAFETY: the features were just detected.
-                return unsafe { score_avx512(&w, base, x, rows.len(), out) };
-            }
-            if has_avx2() {
-                // SAFETY: the features were just detected.
-                return unsafe { score_avx2(&w, base, x, rows.len(), out) };
-            }
+        let path = if path == KernelPath::Auto || !path.available() { path.resolve() } else { path };
+        match path.exact() {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `exact()` picks AVX-512 only where it was detected.
+            ExactKernel::Avx512 => unsafe { score_avx512(&w, base, x, rows.len(), out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `exact()` picks AVX2 only where it was detected.
+            ExactKernel::Avx2 => unsafe { score_avx2(&w, base, x, rows.len(), out) },
+            _ => score_rows_with::<8>(&w, base, x, rows.len(), out),
         }
-        score_rows_with::<8>(&w, base, x, rows.len(), out)
     }
 }
 
@@ -245,7 +272,8 @@ fn score_rows_with<const C: usize>(w: &MlpWeights, base: &[f32], x: &[f32], n: u
 
 /// A slice of embeddings as the contiguous `n × DIM` matrix it is.
 pub fn embeddings_as_f32(rows: &[Embedding]) -> &[f32] {
-    // Embedding is repr(C) [f32; DIM], so a slice of them is a contiguous n × DIM matrix.
+    // SAFETY: Embedding is repr(C) [f32; DIM], so a slice of them is a contiguous n × DIM
+    // matrix of initialised f32, borrowed for as long as the slice.
     unsafe { std::slice::from_raw_parts(rows.as_ptr() as *const f32, rows.len() * DIM) }
 }
 
@@ -366,6 +394,180 @@ pub(crate) fn dot_lanes(h: &[f32], w: &[f32]) -> f32 {
         width /= 2;
     }
     lanes[0]
+}
+
+// ---------------------------------------------------------------------------------------
+// Exact top-k with a fast kernel in front: the one place where a fast score, its certified
+// bound and the fp32 rescoring meet (see crate::kernel for the bound).
+// ---------------------------------------------------------------------------------------
+
+/// Counts of a [`BlockScorer`]'s work since it was made.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ScorerStats {
+    /// Rows given to it.
+    pub rows: u64,
+    /// Rows that went through the fast kernel.
+    pub fast: u64,
+    /// Rows scored exactly in fp32 (all rows on an fp32 path; on a fast path those whose
+    /// bound reached the cut, plus every row while the top k was not full).
+    pub exact: u64,
+}
+
+/// Scores blocks of rows for a top-k search, exactly as the fp32 kernel would: with a fast
+/// path ([`KernelPath::Bf16Amx`], [`KernelPath::Bf16Avx512`]) each block first goes through
+/// the bf16 kernel, which gives every row a certified upper bound of its fp32 score, and
+/// only the rows whose bound reaches the running k-th score are scored in fp32. Rows are
+/// offered with their fp32 scores only, so the answer (ties included: score desc, id asc)
+/// is the fp32 network's on every path.
+///
+/// Query-independent: keep one per search (or thread) and pass each block's query.
+pub struct BlockScorer {
+    path: KernelPath,
+    scratch: kernel::Scratch,
+    approx: Vec<f32>,
+    upper: Vec<f32>,
+    picked: Vec<u32>,
+    rows: Vec<Embedding>,
+    exact: Vec<f32>,
+    stats: ScorerStats,
+}
+
+impl Default for BlockScorer {
+    fn default() -> Self {
+        BlockScorer::new()
+    }
+}
+
+impl BlockScorer {
+    /// With the process-wide path ([`kernel::set_kernel_path`], `Auto` unless set).
+    pub fn new() -> Self {
+        BlockScorer::with_path(kernel::kernel_path())
+    }
+
+    /// With `path`, resolved to what this CPU runs ([`KernelPath::resolve`]).
+    pub fn with_path(path: KernelPath) -> Self {
+        BlockScorer {
+            path: path.resolve(),
+            scratch: kernel::Scratch::default(),
+            approx: Vec::new(),
+            upper: Vec::new(),
+            picked: Vec::new(),
+            rows: Vec::new(),
+            exact: Vec::new(),
+            stats: ScorerStats::default(),
+        }
+    }
+
+    /// The path that runs.
+    pub fn path(&self) -> KernelPath {
+        self.path
+    }
+
+    pub fn stats(&self) -> ScorerStats {
+        self.stats
+    }
+
+    /// Exact fp32 scores, with this path's fp32 kernel (the same bits on every path).
+    pub fn score_exact(&mut self, pq: &PreparedQuery, rows: &[Embedding], out: &mut [f32]) {
+        pq.score_block_with(self.path, rows, out);
+        self.stats.rows += rows.len() as u64;
+        self.stats.exact += rows.len() as u64;
+    }
+
+    /// Whether blocks for `pq` go through a fast kernel (the path has one, the model suits
+    /// it, and the query is within its guard).
+    pub fn is_fast_for(&self, pq: &PreparedQuery) -> bool {
+        self.path.is_fast() && pq.mlp.fast.is_some() && self.query_constant(pq).is_finite()
+    }
+
+    fn query_constant(&self, pq: &PreparedQuery) -> f32 {
+        match kernel::split_of(self.path) {
+            kernel::Split::Single => pq.fast_constant[0],
+            kernel::Split::Triple => pq.fast_constant[1],
+        }
+    }
+
+    /// The fast kernel alone: `approx[i]` the fast logit of row `i`, `upper[i]` a certified
+    /// upper bound of its fp32 logit (compare with [`kernel::logit_cut`], or turn into a
+    /// score bound with [`kernel::score_upper_bound`]). Returns false, writing nothing, when
+    /// there is no fast kernel for `pq` ([`Self::is_fast_for`]).
+    pub fn fast_bounds(&mut self, pq: &PreparedQuery, rows: &[Embedding], approx: &mut [f32], upper: &mut [f32]) -> bool {
+        if !self.is_fast_for(pq) {
+            return false;
+        }
+        let fw = pq.mlp.fast.as_deref().expect("checked");
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the path is resolved, so available on this CPU; the slices are checked by
+        // `fast_block` (base is the model's h1 long).
+        unsafe {
+            kernel::fast_block(self.path, fw, pq.first_layer_base(), self.query_constant(pq), embeddings_as_f32(rows), rows.len(), approx, upper, &mut self.scratch)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        unreachable!("fast paths resolve only on x86_64 {fw:p}");
+        self.stats.fast += rows.len() as u64;
+        true
+    }
+
+    /// Every row of `rows` that may score `≥ t` (all rows if `t` is `None` or there is no
+    /// fast kernel), with its exact fp32 score: `each(i, score)` in row order. Returns a
+    /// certified upper bound of the scores of the rows left out (`−∞` if none).
+    pub fn score_reaching(&mut self, pq: &PreparedQuery, rows: &[Embedding], t: Option<f32>, mut each: impl FnMut(usize, f32)) -> f32 {
+        let n = rows.len();
+        let cut = t.map(kernel::logit_cut).filter(|c| *c > f32::NEG_INFINITY);
+        let fast = cut.is_some() && n > 0 && self.is_fast_for(pq);
+        if !fast {
+            self.exact.resize(n, 0.0);
+            let mut out = std::mem::take(&mut self.exact);
+            self.score_exact(pq, rows, &mut out);
+            for (i, s) in out.iter().enumerate() {
+                each(i, *s);
+            }
+            self.exact = out;
+            return f32::NEG_INFINITY;
+        }
+        let cut = cut.expect("fast");
+        self.stats.rows += n as u64;
+        let (mut approx, mut upper) = (std::mem::take(&mut self.approx), std::mem::take(&mut self.upper));
+        approx.resize(n, 0.0);
+        upper.resize(n, 0.0);
+        self.fast_bounds(pq, rows, &mut approx, &mut upper);
+        self.picked.clear();
+        self.rows.clear();
+        let mut left_out = f32::NEG_INFINITY;
+        for (i, u) in upper.iter().enumerate() {
+            // `!(u < cut)`: a NaN bound (never produced, but cheap to refuse) is rescored.
+            if !(*u < cut) {
+                self.picked.push(i as u32);
+                self.rows.push(rows[i]);
+            } else {
+                left_out = left_out.max(*u);
+            }
+        }
+        self.approx = approx;
+        self.upper = upper;
+        self.exact.resize(self.rows.len(), 0.0);
+        pq.score_block_with(self.path, &self.rows, &mut self.exact);
+        self.stats.exact += self.rows.len() as u64;
+        for (i, s) in self.picked.iter().zip(&self.exact) {
+            each(*i as usize, *s);
+        }
+        if left_out == f32::NEG_INFINITY {
+            f32::NEG_INFINITY
+        } else {
+            kernel::score_upper_bound(left_out)
+        }
+    }
+
+    /// The top-k step of a scan: offers to `top`, with its exact fp32 score, every row of the
+    /// block that can enter it (rows whose certified bound is below the k-th score cannot,
+    /// ties included, so skipping them changes nothing).
+    pub fn offer_block(&mut self, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], top: &mut TopK) {
+        assert_eq!(ids.len(), rows.len(), "offer_block: one id per row");
+        let t = top.threshold();
+        self.score_reaching(pq, rows, t, |i, s| {
+            top.offer(ids[i], s);
+        });
+    }
 }
 
 #[cfg(test)]
