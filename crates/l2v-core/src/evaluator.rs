@@ -22,7 +22,7 @@ use crate::bounds::{BestFirst, BoundsTree, TreeParams};
 use crate::embedding::Embedding;
 use crate::error::{Error, Result};
 use crate::graph::{EpsilonGraph, GraphParams, SplitMix64};
-use crate::similarity::{PreparedQuery, SimilarityMlp};
+use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Scored, TopK};
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
@@ -30,16 +30,19 @@ use std::collections::BinaryHeap;
 /// Rows scored per call of the kernel when the evaluator is free to choose.
 pub const BLOCK: usize = 256;
 
-/// The exact top-k by scoring every row, best first.
+/// The exact top-k of every row, best first: each block through
+/// [`BlockScorer::offer_block`] with the process-wide kernel path, so with a fast kernel
+/// only the rows that can enter the top k are scored in fp32 (same answer, bit for bit).
 pub fn brute_force(pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], k: usize) -> Vec<Scored> {
+    brute_force_with(&mut BlockScorer::new(), pq, ids, rows, k)
+}
+
+/// [`brute_force`] with a given scorer (its kernel path; its stats count the work).
+pub fn brute_force_with(scorer: &mut BlockScorer, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], k: usize) -> Vec<Scored> {
     assert_eq!(ids.len(), rows.len());
     let mut top = TopK::new(k);
-    let mut scores = [0f32; BLOCK];
     for (c, chunk) in rows.chunks(BLOCK).enumerate() {
-        pq.score_block(chunk, &mut scores);
-        for (i, s) in scores[..chunk.len()].iter().enumerate() {
-            top.offer(ids[c * BLOCK + i], *s);
-        }
+        scorer.offer_block(pq, &ids[c * BLOCK..c * BLOCK + chunk.len()], chunk, &mut top);
     }
     top.into_sorted()
 }

@@ -425,6 +425,7 @@ pub struct FastWeights {
     pub(crate) triple: BoundCoefficients,
 }
 
+#[allow(clippy::too_many_arguments)]
 fn coefficients(h1: usize, h2: usize, l1: &LayerSplit, l2: &LayerSplit, b2: &[f32], w3: &[f32], b3: f32, split: Split) -> BoundCoefficients {
     let g3 = gamma(h2 + 2, U_REF);
     // z̃ = fl(h̃2·w3 + b3) and ẑ likewise, both fp32 RNE: |z̃ − ẑ| ≤ 2γ₃(|b3| + Σ h̃2|w3|) + Σ g2·d2.
@@ -432,18 +433,18 @@ fn coefficients(h1: usize, h2: usize, l1: &LayerSplit, l2: &LayerSplit, b2: &[f3
     let mut g1 = vec![0f64; h1];
     let mut beta = vec![0f64; h1];
     let mut flush = 0f64;
-    for j in 0..h1 {
-        for k in 0..h2 {
-            g1[j] += l2.n[j * h2 + k] * g2[k];
-            beta[j] += l2.m[j * h2 + k] * g2[k];
-            flush += l2.mag[j * h2 + k] * g2[k];
+    for (j, (g1, beta)) in g1.iter_mut().zip(beta.iter_mut()).enumerate() {
+        for (k, g2) in g2.iter().enumerate() {
+            *g1 += l2.n[j * h2 + k] * g2;
+            *beta += l2.m[j * h2 + k] * g2;
+            flush += l2.mag[j * h2 + k] * g2;
         }
     }
     let mut alpha = vec![0f64; DIM];
     for (i, a) in alpha.iter_mut().enumerate() {
-        for j in 0..h1 {
-            *a += l1.m[i * h1 + j] * g1[j];
-            flush += l1.mag[i * h1 + j] * g1[j];
+        for (j, g1) in g1.iter().enumerate() {
+            *a += l1.m[i * h1 + j] * g1;
+            flush += l1.mag[i * h1 + j] * g1;
         }
     }
     // Subnormals read as zero (inputs, both halves of a split) and flushed results (every
@@ -465,7 +466,7 @@ impl BoundCoefficients {
     /// `C_q` for a query's base, rounded up; `+∞` if the base is beyond [`BASE_LIMIT`] (then
     /// every row's bound is `+∞` and every row is rescored).
     pub(crate) fn query_constant(&self, base: &[f32]) -> f32 {
-        if base.iter().any(|b| !(b.abs() <= BASE_LIMIT)) {
+        if base.iter().any(|b| b.is_nan() || b.abs() > BASE_LIMIT) {
             return f32::INFINITY;
         }
         f32_up(self.c_model + self.base_coef.iter().zip(base).map(|(c, b)| c * b.abs() as f64).sum::<f64>())
@@ -477,7 +478,7 @@ impl FastWeights {
     /// `w2_t` `[h1][h2]`. `None` if the model does not suit the fast kernels.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn new(h1: usize, h2: usize, w1v_t: &[f32], b1: &[f32], w2_t: &[f32], b2: &[f32], w3: &[f32], b3: f32) -> Option<FastWeights> {
-        if h1 == 0 || h2 == 0 || h1 % 64 != 0 || h2 % 64 != 0 || h1 > 4096 || h2 > 4096 {
+        if h1 == 0 || h2 == 0 || !h1.is_multiple_of(64) || !h2.is_multiple_of(64) || h1 > 4096 || h2 > 4096 {
             return None;
         }
         // Worst case in range: |h1| ≤ A1, |h2| ≤ A2, |z| ≤ A3 for rows and bases within the
@@ -532,7 +533,7 @@ pub(crate) fn split_of(path: KernelPath) -> Split {
 /// bound is `< logit_cut(t)` has an exact score `< t`. `−∞` (nothing skipped) if `t ≤ 0` or
 /// NaN.
 pub fn logit_cut(t: f32) -> f32 {
-    if !(t > 0.0) {
+    if t.is_nan() || t <= 0.0 {
         return f32::NEG_INFINITY;
     }
     // fl(sigmoid(z)) ≤ sigmoid(z)·(1 + SIGMOID_REL) < t  ⇐  z < logit(t / (1 + SIGMOID_REL)).
@@ -614,7 +615,7 @@ pub(crate) unsafe fn fast_block(
     // by h1, h2, DIM and n only).
     assert!(base.len() == fw.h1 && x.len() >= n * DIM && approx.len() >= n && upper.len() >= n);
     assert!(fw.w1h.bytes() >= DIM * fw.h1 * 2 && fw.w1l.bytes() >= DIM * fw.h1 * 2 && fw.w2h.bytes() >= fw.h1 * fw.h2 * 2 && fw.w2l.bytes() >= fw.h1 * fw.h2 * 2);
-    assert!(fw.b2.len() == fw.h2 && fw.w3.len() == fw.h2 && fw.h1 % 64 == 0 && fw.h2 % 64 == 0);
+    assert!(fw.b2.len() == fw.h2 && fw.w3.len() == fw.h2 && fw.h1.is_multiple_of(64) && fw.h2.is_multiple_of(64));
     s.fit(fw);
     match path {
         KernelPath::Bf16Amx => x86::amx_block(fw, base, c_q, x, n, approx, upper, s),
@@ -699,7 +700,8 @@ mod x86 {
 
     /// The single-product kernel ([`super::Split::Single`]) with `vdpbf16ps`.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,fma")]
-    #[allow(clippy::too_many_arguments)]
+    // Register tiles read best as indexed arrays (the compiler keeps them in zmm).
+    #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
     pub(super) unsafe fn avx512_block(fw: &FastWeights, base: &[f32], c_q: f32, x: &[f32], n: usize, approx: &mut [f32], upper: &mut [f32], s: &mut Scratch) {
         let (h1, h2) = (fw.h1, fw.h2);
         let b = &fw.single;
@@ -1057,40 +1059,6 @@ mod x86 {
 
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,fma")]
-    pub(super) unsafe fn stage_times(fw: &FastWeights, base: &[f32], x: &[f32], s: &mut Scratch) -> [f64; 6] {
-        let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
-        cfg.colsb[..8].fill(64);
-        cfg.rows[..8].fill(16);
-        asm!("ldtilecfg [{}]", in(reg) &cfg as *const TileConfig, options(nostack, readonly, preserves_flags));
-        let n = x.len() / DIM;
-        let mut p = Amx { fw, base, c_q: 0.0, x, n, first: 0, h1: 128, h2: 64, ok: [0; BATCH] };
-        let mut approx = vec![0f32; n];
-        let mut upper = vec![0f32; n];
-        let mut out = [0f64; 6];
-        let reps = 2000;
-        for (i, out) in out.iter_mut().enumerate() {
-            let mut best = f64::MAX;
-            for _ in 0..20 {
-                let t = std::time::Instant::now();
-                for k in 0..reps {
-                    let g = k % 2;
-                    match i {
-                        0 => p.convert(g, s),
-                        1 => p.layer1(g, s),
-                        2 => p.epi1(g, s),
-                        3 => p.layer2(g, s),
-                        4 => p.epi2(g, s, &mut approx, &mut upper),
-                        _ => { p.convert(g, s); p.layer1(g, s); p.epi1(g, s); p.layer2(g, s); p.epi2(g, s, &mut approx, &mut upper); }
-                    }
-                }
-                best = best.min(t.elapsed().as_secs_f64() * 1e9 / (reps * 16) as f64);
-            }
-            *out = best;
-        }
-        asm!("tilerelease", options(nostack, nomem, preserves_flags));
-        out
-    }
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn amx_block(fw: &FastWeights, base: &[f32], c_q: f32, x: &[f32], n: usize, approx: &mut [f32], upper: &mut [f32], s: &mut Scratch) {
         if n == 0 {
@@ -1145,6 +1113,247 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::embedding::Embedding;
+    use crate::evaluator::{brute_force_with, synthetic};
+    use crate::graph::SplitMix64;
+    use crate::similarity::{affine, dot_lanes, embeddings_as_f32, sigmoid, BlockScorer, PreparedQuery, SimilarityMlp};
+    use crate::topk::Scored;
+
+    /// The shipped model (the crate's tests may read models/), else a random one of its shape.
+    fn real_mlp() -> SimilarityMlp {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json");
+        match std::fs::read(&p) {
+            Ok(b) => SimilarityMlp::from_json(&b).expect("models/similarity.json"),
+            Err(_) => {
+                eprintln!("note: no {}; a random model of its shape instead", p.display());
+                synthetic::random_mlp(11, 128, 64)
+            }
+        }
+    }
+
+    type Named = (&'static str, SimilarityMlp);
+
+    fn models() -> Vec<Named> {
+        vec![("real", real_mlp()), ("random-128-64", synthetic::random_mlp(3, 128, 64)), ("random-64-128", synthetic::random_mlp(5, 64, 128))]
+    }
+
+    /// The fp32 kernel's logits, as it computes them (the same chains: `affine`, `dot_lanes`).
+    fn exact_logits(pq: &PreparedQuery, rows: &[Embedding]) -> Vec<f32> {
+        let w = pq.mlp().weights();
+        let (x, n) = (embeddings_as_f32(rows), rows.len());
+        let mut h1 = vec![0f32; n * w.h1];
+        affine(x, n, w.w1v_t, DIM, w.h1, pq.first_layer_base(), &mut h1, true);
+        let mut h2 = vec![0f32; n * w.h2];
+        affine(&h1, n, w.w2_t, w.h1, w.h2, w.b2, &mut h2, true);
+        (0..n).map(|i| dot_lanes(&h2[i * w.h2..(i + 1) * w.h2], w.w3) + w.b3).collect()
+    }
+
+    fn fast_paths() -> Vec<KernelPath> {
+        [KernelPath::Bf16Avx512, KernelPath::Bf16Amx].into_iter().filter(|p| p.available()).collect()
+    }
+
+    /// Real-like rows with near-ties: the synthetic robot log, exact duplicates (other ids,
+    /// the same score), rows one ulp away in one or every coordinate, rows at extremes.
+    fn near_tie_rows(n: usize, seed: u64) -> Vec<Embedding> {
+        let base = synthetic::robot_log(n, seed);
+        let mut rows = base.clone();
+        let mut r = SplitMix64(seed ^ 0xabc);
+        for i in 0..n / 3 {
+            let e = base[(r.next_u64() % n as u64) as usize];
+            rows.push(e); // duplicate
+            let d = (r.next_u64() % DIM as u64) as usize;
+            let mut one = e;
+            one.0[d] = if i % 2 == 0 { one.0[d].next_up() } else { one.0[d].next_down() };
+            rows.push(one);
+            rows.push(Embedding(std::array::from_fn(|k| e.0[k].next_up())));
+        }
+        rows.push(Embedding([0.0; DIM]));
+        rows.push(Embedding([1e-39; DIM])); // subnormal
+        rows.push(Embedding(std::array::from_fn(|k| if k % 2 == 0 { 30.0 } else { -30.0 })));
+        rows
+    }
+
+    fn query_near(rows: &[Embedding], r: &mut SplitMix64) -> Embedding {
+        let e = rows[(r.next_u64() % rows.len() as u64) as usize];
+        Embedding(std::array::from_fn(|d| e.0[d] + (r.normal() * 0.05) as f32))
+    }
+
+    #[test]
+    fn the_test_logits_are_the_kernels() {
+        let mlp = real_mlp();
+        let rows = near_tie_rows(300, 1);
+        let pq = mlp.prepare(&rows[3]);
+        let z = exact_logits(&pq, &rows);
+        for (s, z) in pq.score_many(&rows).iter().zip(&z) {
+            assert_eq!(s.to_bits(), sigmoid(*z).to_bits());
+        }
+    }
+
+    #[test]
+    fn fast_bounds_contain_the_fp32_logit() {
+        let paths = fast_paths();
+        if paths.is_empty() {
+            eprintln!("note: no fast kernel on this CPU; nothing to test");
+            return;
+        }
+        for (name, mlp) in models() {
+            assert!(mlp.has_fast_kernels(), "{name}");
+            let rows = near_tie_rows(1500, 2);
+            let mut r = SplitMix64(77);
+            for qi in 0..12 {
+                let q = query_near(&rows, &mut r);
+                let pq = mlp.prepare(&q);
+                let z = exact_logits(&pq, &rows);
+                for &path in &paths {
+                    let mut bs = BlockScorer::with_path(path);
+                    let (mut a, mut u) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);
+                    assert!(bs.fast_bounds(&pq, &rows, &mut a, &mut u));
+                    let mut worst = 0f64;
+                    for i in 0..rows.len() {
+                        // upper ≥ ẑ, and ẑ ≥ approx − E (E = upper − approx).
+                        let e = u[i] as f64 - a[i] as f64;
+                        assert!(u[i] >= z[i] && z[i] as f64 >= a[i] as f64 - e, "{name} {path:?} q{qi} row {i}: approx {} upper {} exact {}", a[i], u[i], z[i]);
+                        assert!(score_upper_bound(u[i]) >= sigmoid(z[i]));
+                        worst = worst.max((a[i] as f64 - z[i] as f64).abs() / e);
+                    }
+                    if qi == 0 {
+                        let mean_e = a.iter().zip(&u).map(|(a, u)| (u - a) as f64).sum::<f64>() / rows.len() as f64;
+                        eprintln!("{name} {path:?}: mean bound {mean_e:.2e}, largest error / bound {worst:.3}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn guarded_rows_and_queries_get_infinite_bounds() {
+        let mlp = real_mlp();
+        let mut rows = near_tie_rows(40, 3);
+        rows[5].0[7] = f32::NAN;
+        rows[6].0[0] = X_LIMIT * 2.0;
+        rows[7].0[31] = f32::INFINITY;
+        rows[8].0[3] = -1e30;
+        for path in fast_paths() {
+            let pq = mlp.prepare(&rows[0]);
+            let mut bs = BlockScorer::with_path(path);
+            let (mut a, mut u) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);
+            assert!(bs.fast_bounds(&pq, &rows, &mut a, &mut u));
+            assert!(u[5..9].iter().all(|u| *u == f32::INFINITY), "{path:?}: {:?}", &u[5..9]);
+            assert!(u[..5].iter().all(|u| u.is_finite()));
+            // A query beyond the base guard: no fast kernel for it, every row exact.
+            let huge = mlp.prepare(&Embedding([1e20; DIM]));
+            assert!(!bs.is_fast_for(&huge) && !bs.fast_bounds(&huge, &rows, &mut a, &mut u));
+        }
+    }
+
+    #[test]
+    fn fast_results_do_not_depend_on_the_block() {
+        let mlp = real_mlp();
+        let rows = near_tie_rows(400, 4);
+        let pq = mlp.prepare(&rows[9]);
+        for path in fast_paths() {
+            let mut bs = BlockScorer::with_path(path);
+            let (mut a, mut u) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);
+            bs.fast_bounds(&pq, &rows, &mut a, &mut u);
+            for (start, len) in [(0usize, 1usize), (1, 15), (3, 16), (17, 17), (5, 255), (40, 257), (0, 0), (rows.len() - 33, 33)] {
+                let (mut b, mut v) = (vec![0f32; len], vec![0f32; len]);
+                bs.fast_bounds(&pq, &rows[start..start + len], &mut b, &mut v);
+                for i in 0..len {
+                    assert_eq!((b[i].to_bits(), v[i].to_bits()), (a[start + i].to_bits(), u[start + i].to_bits()), "{path:?} block {start}+{len} row {i}");
+                }
+            }
+        }
+    }
+
+    /// Best first, ties to the smaller id: the top-k rule.
+    fn top_of(ids: &[i64], scores: &[f32], k: usize) -> Vec<Scored> {
+        let mut v: Vec<Scored> = ids.iter().zip(scores).map(|(&id, &similarity)| Scored { id, similarity }).collect();
+        v.sort_by(|a, b| b.similarity.total_cmp(&a.similarity).then(a.id.cmp(&b.id)));
+        v.truncate(k);
+        v
+    }
+
+    #[test]
+    fn every_path_gives_the_scalar_fp32_top_k() {
+        let rows = near_tie_rows(450, 5);
+        let n = rows.len();
+        // Ids out of row order, so ties are not settled by position.
+        let ids: Vec<i64> = (0..n as i64).map(|i| (i * 7919) % n as i64).collect();
+        let mut r = SplitMix64(2024);
+        let paths: Vec<KernelPath> = KernelPath::ALL.into_iter().filter(|p| p.available()).collect();
+        for (name, mlp) in [("real", real_mlp()), ("random-128-64", synthetic::random_mlp(3, 128, 64))] {
+            let mut skipped = vec![0u64; paths.len()];
+            for qi in 0..100 {
+                let q = query_near(&rows, &mut r);
+                let pq = mlp.prepare(&q);
+                let mut scalar = vec![0f32; n];
+                pq.score_block_with(KernelPath::F32Scalar, &rows, &mut scalar);
+                let k = [1usize, 10, 37, 200][qi % 4];
+                let want = top_of(&ids, &scalar, k);
+                for (pi, &path) in paths.iter().enumerate() {
+                    if path == KernelPath::F32Scalar {
+                        continue; // the reference itself
+                    }
+                    let mut s = vec![0f32; n];
+                    pq.score_block_with(path, &rows, &mut s);
+                    assert!(s.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits()), "{name} {path:?}: fp32 scores differ from scalar");
+                    let mut bs = BlockScorer::with_path(path);
+                    let got = brute_force_with(&mut bs, &pq, &ids, &rows, k);
+                    assert_eq!(got.len(), want.len());
+                    for (g, w) in got.iter().zip(&want) {
+                        assert_eq!((g.id, g.similarity.to_bits()), (w.id, w.similarity.to_bits()), "{name} {path:?} query {qi} k {k}");
+                    }
+                    skipped[pi] += bs.stats().rows - bs.stats().exact;
+                }
+            }
+            for (p, s) in paths.iter().zip(&skipped) {
+                eprintln!("{name} {p:?}: {:.1} % of rows not rescored", 100.0 * *s as f64 / (100 * n) as f64);
+                if p.is_fast() && name == "random-128-64" {
+                    assert!(*s > 0, "{p:?} never skipped a row");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn score_reaching_returns_every_row_that_reaches_t() {
+        let mlp = synthetic::random_mlp(3, 128, 64);
+        let rows = near_tie_rows(600, 6);
+        let mut r = SplitMix64(5);
+        for path in KernelPath::ALL.into_iter().filter(|p| p.available() && *p != KernelPath::F32Scalar) {
+            let mut bs = BlockScorer::with_path(path);
+            for _ in 0..10 {
+                let pq = mlp.prepare(&query_near(&rows, &mut r));
+                let exact = pq.score_many(&rows);
+                let mut sorted = exact.clone();
+                sorted.sort_by(|a, b| b.total_cmp(a));
+                for t in [None, Some(sorted[0]), Some(sorted[7]), Some(sorted[200]), Some(0.0), Some(1.0)] {
+                    let mut got = Vec::new();
+                    let left = bs.score_reaching(&pq, &rows, t, |i, s| got.push((i, s)));
+                    let mut seen = vec![false; rows.len()];
+                    for (i, s) in got {
+                        assert_eq!(s.to_bits(), exact[i].to_bits());
+                        seen[i] = true;
+                    }
+                    for i in 0..rows.len() {
+                        if !seen[i] {
+                            assert!(t.is_some_and(|t| exact[i] < t) && exact[i] <= left, "{path:?} row {i} left out");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_process_wide_path_can_be_set() {
+        // Every path gives the same answers, so flipping it under other tests is harmless.
+        let before = kernel_path();
+        set_kernel_path(KernelPath::F32Scalar);
+        assert_eq!(kernel_path(), KernelPath::F32Scalar);
+        assert_eq!(BlockScorer::new().path(), KernelPath::F32Scalar);
+        set_kernel_path(before);
+    }
 
     #[test]
     fn bf16_rounding_is_to_nearest_even() {
@@ -1194,11 +1403,3 @@ mod tests {
     }
 }
 
-#[doc(hidden)]
-pub fn debug_stage_times(mlp: &crate::similarity::SimilarityMlp, base: &[f32], x: &[f32]) -> [f64; 6] {
-    assert!(amx_enabled());
-    let fw = mlp.fast.as_deref().unwrap();
-    let mut s = Scratch::default();
-    s.fit(fw);
-    unsafe { x86::stage_times(fw, base, x, &mut s) }
-}

@@ -33,7 +33,8 @@
 use crate::embedding::{Embedding, DIM};
 use crate::evaluator::RandomOrder;
 use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
-use crate::similarity::PreparedQuery;
+use crate::kernel::KernelPath;
+use crate::similarity::{BlockScorer, PreparedQuery};
 use crate::topk::TopK;
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
@@ -230,6 +231,10 @@ impl Default for SearchParams {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SearchStats {
     pub rows_scored: u64,
+    /// Of those, rows whose exact (fp32) score was computed: all of them on an fp32 kernel
+    /// path; with a fast kernel ([`crate::kernel`]) phase 1 skips rows whose certified
+    /// bound is below the K set's threshold.
+    pub rows_exact: u64,
     pub leaves_total: u64,
     /// Leaves scored by sampling (lines 5–9), by expansion (12–20), and while emitting.
     pub leaves_sampled: u64,
@@ -326,6 +331,8 @@ pub struct PagedSearch {
     stats: SearchStats,
     rows: LeafRows,
     scores: Vec<f32>,
+    scorer: BlockScorer,
+    picked: Vec<(u32, f32)>,
 }
 
 impl PagedSearch {
@@ -352,7 +359,15 @@ impl PagedSearch {
             stats: SearchStats { leaves_total: n as u64, ..Default::default() },
             rows: LeafRows::default(),
             scores: Vec::new(),
+            scorer: BlockScorer::new(),
+            picked: Vec::new(),
         }
+    }
+
+    /// Scores with `path` instead of the process-wide kernel path (same answers; tests and
+    /// benchmarks).
+    pub fn set_kernel_path(&mut self, path: KernelPath) {
+        self.scorer = BlockScorer::with_path(path);
     }
 
     pub fn stats(&self) -> SearchStats {
@@ -406,10 +421,11 @@ impl PagedSearch {
         self.rows.clear();
         store.read_leaf(i, &mut self.rows);
         let n = self.rows.embeddings.len();
-        self.scores.resize(n, 0.0);
-        pq.score_block(&self.rows.embeddings, &mut self.scores);
         self.stats.rows_scored += n as u64;
         if let Some(cut) = below {
+            self.scores.resize(n, 0.0);
+            self.scorer.score_exact(pq, &self.rows.embeddings, &mut self.scores);
+            self.stats.rows_exact += n as u64;
             // The rows kept the first time are out already or waiting.
             for r in 0..n {
                 if self.scores[r] < cut {
@@ -420,9 +436,19 @@ impl PagedSearch {
             return;
         }
         let keep_from = if self.emitting { None } else { self.kset.threshold() };
-        let mut deferred_best = f32::NEG_INFINITY;
-        for r in 0..n {
-            let row = Row { sim: self.scores[r], key: self.rows.keys[r] };
+        // In phase 1 a row below K's threshold (at most the k-th score: K holds more rows)
+        // enters neither set and is deferred, so its exact score is not needed now: with a
+        // fast kernel, rows whose certified bound is below it are skipped, and their bound
+        // goes into the leaf's (the set of deferred rows is the same: exact < cut either way).
+        let reach = if self.emitting { None } else { self.expand_set.threshold() };
+        let mut picked = std::mem::take(&mut self.picked);
+        picked.clear();
+        let skipped_best = self.scorer.score_reaching(pq, &self.rows.embeddings, reach, |r, s| picked.push((r as u32, s)));
+        self.stats.rows_exact += picked.len() as u64;
+        let mut deferred_best = skipped_best;
+        for &(r, sim) in &picked {
+            let r = r as usize;
+            let row = Row { sim, key: self.rows.keys[r] };
             if keep_from.is_some_and(|t| row.sim < t) {
                 deferred_best = deferred_best.max(row.sim);
             } else {
@@ -444,6 +470,7 @@ impl PagedSearch {
             self.bounds[i] = deferred_best;
             self.cut[i] = t;
         }
+        self.picked = picked;
     }
 
     /// Lines 12–13: the unscored leaf of the nearest unvisited neighbour of the best member
@@ -663,6 +690,35 @@ mod tests {
                 assert_eq!((key, sim.to_bits()), (w.id, w.similarity.to_bits()), "k = {k}");
             }
             assert!(!s.stats().budget_stopped);
+        }
+    }
+
+    #[test]
+    fn emission_is_exact_on_every_kernel_path() {
+        // The shape the fast kernels serve; near-duplicate rows make ties.
+        let mlp = synthetic::random_mlp(3, 128, 64);
+        let mut rows = synthetic::robot_log(2000, 9);
+        rows.extend_from_within(100..400);
+        let ids: Vec<i64> = (0..rows.len() as i64).map(|i| (i * 7919) % 4001).collect();
+        let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: f32::INFINITY, max_degree: MAX_DEGREE, ..Default::default() });
+        for path in KernelPath::ALL.into_iter().filter(|p| p.available() && *p != KernelPath::F32Scalar) {
+            for (qi, k) in [(5usize, 1usize), (700, 10), (150, 50)] {
+                let q = Embedding(std::array::from_fn(|d| rows[qi].0[d] + 0.01 * d as f32));
+                let pq = mlp.prepare(&q);
+                let want = brute_force(&pq, &ids, &rows, rows.len());
+                let mut s = search(&mlp, &q, &boxes, SearchParams { k, expansion: 2 * k, sample_period: 100, ..Default::default() });
+                s.set_kernel_path(path);
+                s.run(&mut store, &pq);
+                for w in want.iter().take(k + 100) {
+                    let (key, sim) = s.next(&mut store, &pq).expect("a row");
+                    assert_eq!((key, sim.to_bits()), (w.id, w.similarity.to_bits()), "{path:?} k = {k}");
+                }
+                let st = s.stats();
+                assert!(st.rows_exact <= st.rows_scored);
+                if path.resolve().is_fast() && k == 1 {
+                    assert!(st.rows_exact < st.rows_scored, "{path:?}: no row skipped");
+                }
+            }
         }
     }
 

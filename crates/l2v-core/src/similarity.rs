@@ -63,7 +63,7 @@ fn matrix(name: &str, rows: &[Vec<f32>], n_out: usize, n_in: usize) -> Result<Ar
     Ok(Array2::from_shape_vec((n_out, n_in), flat).expect("shape checked"))
 }
 
-fn sigmoid(x: f32) -> f32 {
+pub(crate) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
@@ -535,8 +535,8 @@ impl BlockScorer {
         self.rows.clear();
         let mut left_out = f32::NEG_INFINITY;
         for (i, u) in upper.iter().enumerate() {
-            // `!(u < cut)`: a NaN bound (never produced, but cheap to refuse) is rescored.
-            if !(*u < cut) {
+            // A NaN bound (never produced, but cheap to refuse) is rescored too.
+            if *u >= cut || u.is_nan() {
                 self.picked.push(i as u32);
                 self.rows.push(rows[i]);
             } else {
