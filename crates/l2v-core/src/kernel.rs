@@ -579,12 +579,12 @@ const BATCH: usize = 16;
 
 impl Scratch {
     fn fit(&mut self, fw: &FastWeights) {
-        // Two slots of the inputs and of h̃2 (neighbouring groups), a batch of h̃1 halves
+        // Two slots of the inputs, h̃1 and h̃2 (neighbouring groups), a batch of h̃1 halves
         // and bound partials (see the AMX kernel).
         self.xh.fit(2 * TILE * DIM * 2);
         self.xl.fit(2 * TILE * DIM * 2);
         self.pad.resize(TILE * DIM, 0.0);
-        self.h1f.fit(TILE * fw.h1 * 4);
+        self.h1f.fit(2 * TILE * fw.h1 * 4);
         self.hh.fit(BATCH * TILE * fw.h1 * 2);
         self.hl.fit(BATCH * TILE * fw.h1 * 2);
         self.h2f.fit(2 * TILE * fw.h2 * 4);
@@ -816,8 +816,9 @@ mod x86 {
     // group ran at a third of the products' speed. So a batch of up to 16 groups goes
     // through convert/L1/epi1 first (W1 stays in L1; h̃1's halves go to a batch buffer),
     // then through L2/epi2 (W2 stays in L1). Within a sweep, the stages of neighbouring
-    // groups are interleaved, since a tile load just after vector stores to the same lines
-    // (or vector loads after a tile store) waits for them. Each C tile takes all its K
+    // groups are interleaved (double buffers): a tile load just after vector stores to the
+    // same lines (or vector loads after a tile store) waits for them, and the tile products
+    // of one group can run while the vector unit works on another. Each C tile takes all its K
     // products before it is stored: tile stores cost ≈ 8 ns per KiB (measured).
 
     #[repr(C, align(64))]
@@ -927,6 +928,13 @@ mod x86 {
                 s.pad[..m * DIM].copy_from_slice(&self.x[row0 * DIM..(row0 + m) * DIM]);
                 s.pad.as_ptr()
             };
+            // The rows two groups on, into L1 before their turn (the block is one stream).
+            let ahead = (row0 + 2 * TILE) * DIM;
+            if ahead + TILE * DIM <= self.x.len() {
+                for line in (0..TILE * DIM).step_by(16) {
+                    _mm_prefetch::<_MM_HINT_T0>(self.x.as_ptr().add(ahead + line) as *const i8);
+                }
+            }
             let slot = (g % 2) * TILE * DIM;
             let mut ok = 0u16;
             for r in 0..TILE {
@@ -943,7 +951,7 @@ mod x86 {
             let slot = (g % 2) * TILE * DIM * 2;
             let (xh, xl) = (s.xh.ptr::<u8>().add(slot), s.xl.ptr::<u8>().add(slot));
             let (w1h, w1l) = (fw.w1h.ptr::<u8>(), fw.w1l.ptr::<u8>());
-            let h1f = s.h1f.mut_ptr::<f32>();
+            let h1f = s.h1f.mut_ptr::<f32>().add((g % 2) * TILE * h1);
             // A: 16 rows × 32 bf16, stride 64 bytes; B rows: h1 pairs = 4·h1 bytes.
             for p in (0..h1).step_by(64) {
                 amx_pass(1, |_| (xh, xl), DIM * 2, w1h, w1l, |_, c| (p + 16 * c) * 4, h1 * 4, h1f.add(p), h1 * 4);
@@ -954,7 +962,7 @@ mod x86 {
         unsafe fn epi1(&self, g: usize, s: &mut Scratch) {
             let h1 = self.h1;
             let (beta, base) = (self.fw.triple.beta.as_ptr(), self.base.as_ptr());
-            let h1f = s.h1f.ptr::<f32>();
+            let h1f = s.h1f.ptr::<f32>().add((g % 2) * TILE * h1);
             let (hh, hl) = (s.hh.mut_ptr::<u16>().add(g * TILE * h1), s.hl.mut_ptr::<u16>().add(g * TILE * h1));
             for r in 0..TILE {
                 let ep = self.eb(s, g, r);
@@ -1086,14 +1094,21 @@ mod x86 {
         while first < n {
             let mut p = Amx { fw, base, c_q, x, n, first, h1, h2, ok: [0; BATCH] };
             let groups = (n - first).div_ceil(TILE).min(BATCH);
-            // Sweep 1: L1(g), convert(g+1), epi1(g).
+            // Sweep 1: L1(g+1), epi1(g), convert(g+2): the tile products of the next group
+            // run while the vector unit finishes this one.
             p.convert(0, s);
+            if groups > 1 {
+                p.convert(1, s);
+            }
+            p.layer1(0, s);
             for g in 0..groups {
-                p.layer1(g, s);
                 if g + 1 < groups {
-                    p.convert(g + 1, s);
+                    p.layer1(g + 1, s);
                 }
                 p.epi1(g, s);
+                if g + 2 < groups {
+                    p.convert(g + 2, s);
+                }
             }
             // Sweep 2: L2(g), epi2(g−1).
             for g in 0..groups {
