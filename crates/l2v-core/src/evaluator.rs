@@ -14,6 +14,8 @@
 //! All of them score with [`PreparedQuery::score_block`], whose result for a row does not
 //! depend on the block it is in, so every complete evaluator returns exactly (bit for bit)
 //! what [`brute_force`] returns. Ties in similarity go to the smaller id, as in [`TopK`].
+//! ([`brute_force`] goes through [`BlockScorer`]: with a fast kernel it computes the fp32
+//! score only of rows that can enter the top k, and returns the same.)
 //!
 //! An [`Index`] holds the rows in the tree's storage order (leaves contiguous) with their
 //! ids, the graph and the tree, and the similarity model the tree's bounds were built for.

@@ -2,69 +2,89 @@
 //! error bounds.
 //!
 //! The exact score of a row is what the fp32 block kernel of [`crate::similarity`] computes
-//! (the same bits on every fp32 path). A top-k search need not compute it for every row: a
-//! fast kernel in bf16 (AVX512-BF16 `vdpbf16ps`, or AMX `tdpbf16ps`) gives each row an
-//! approximate logit `z̃` *and* a certified bound `E` with `|z̃ − ẑ| ≤ E`, `ẑ` being the
-//! fp32 kernel's logit. A row whose upper bound `z̃ + E` is below the logit of the running
-//! k-th score cannot enter the top k, so only the rest are rescored in fp32 — and the answer
-//! is exactly the fp32 network's, ties included. [`crate::similarity::BlockScorer`] does
-//! that; this module holds the arithmetic.
+//! (the same bits on every fp32 path: scalar, AVX2, AVX-512). A top-k search need not
+//! compute it for every row: a fast kernel in bf16 gives each row an approximate logit `z̃`
+//! *and* a certified bound `E` with `|z̃ − ẑ| ≤ E`, `ẑ` being the fp32 kernel's logit. A row
+//! whose upper bound `z̃ + E` is below the logit of the running k-th score cannot enter the
+//! top k, so only the others are rescored in fp32 — and the answer is exactly the fp32
+//! network's, ties included. [`crate::similarity::BlockScorer`] does that; this module holds
+//! the arithmetic and the choice of path ([`KernelPath`], [`set_kernel_path`]).
+//!
+//! Two fast kernels:
+//!
+//! * **AMX** (`tdpbf16ps`, [`KernelPath::Bf16Amx`]), "bf16x3": every multiply-add becomes
+//!   three bf16 products `x_hi·W_hi + x_lo·W_hi + x_hi·W_lo` with fp32 accumulation, which
+//!   keeps about 16 bits of each operand, so the bound is a few thousandths of a logit and
+//!   a top-200 of 1M rows rescores ~0.3 % of them. 3× the products, but a tile product does
+//!   8,192 multiply-adds. ≈ 60–80 ns a row against ≈ 340 for fp32 AVX-512.
+//! * **AVX512-BF16** (`vdpbf16ps`, [`KernelPath::Bf16Avx512`]): one bf16 product per
+//!   multiply-add. On this CPU `vdpbf16ps` does no more multiply-adds per cycle than fp32
+//!   FMA (measured), so it is only a little faster than fp32, and its bound (8 bits per
+//!   operand) is about a third of a logit, which on the shipped model is wider than the
+//!   spread of the scores: most rows are rescored. Kept as a forced path (and for CPUs where
+//!   it is faster); [`KernelPath::Auto`] does not choose it.
 //!
 //! # The bound (why it is certified)
 //!
 //! Notation: `x` a row, `W1` (row half, `DIM × h1`), `b` = `W1q·q + b1` (the query's fp32
-//! base, the same in both paths), `W2` (`h1 × h2`), `b2`, `w3`, `b3`. `~` marks a bf16-rounded
-//! value (`x̃ = bf16(x)`), `ΔW = |W − W̃|` (exact, per weight), `u_b = 2⁻⁸` (bf16's unit
-//! roundoff: `|bf16(y) − y| ≤ u_b·|y|` for normal `y`), `u = 2⁻²³` (twice fp32's, so the
-//! bound holds for any rounding the hardware may use in its fp32 accumulations, RNE or
-//! directed), `γ_n = n·u / (1 − n·u)`: a sum of `n` terms computed in any order with `n`
-//! roundings has error `≤ γ_n · Σ|terms|`. The fp32 path computes `â1 = fl(b + x·W1)`
-//! (32 FMAs), `ĥ1 = relu(â1)`, `â2 = fl(b2 + ĥ1·W2)`, `ĥ2 = relu(â2)`, `ẑ = fl(ĥ2·w3 + b3)`;
-//! the fast path `ã1 = fl(b + x̃·W̃1)`, `h̃1 = relu(ã1)`, `ã2 = fl(b2 + bf16(h̃1)·W̃2)`,
-//! `h̃2 = relu(ã2)`, `z̃ = fl(h̃2·w3 + b3)` (the last layer in fp32).
+//! base, the same in both paths), `W2` (`h1 × h2`), `b2`, `w3`, `b3`. The fp32 path computes
+//! `â1 = fl(b + x·W1)` (a chain of FMAs), `ĥ1 = relu(â1)`, `â2 = fl(b2 + ĥ1·W2)`,
+//! `ĥ2 = relu(â2)`, `ẑ = fl(ĥ2·w3 + b3)`. The fast path computes the same with each input `y`
+//! of a layer represented as `x' = x_hi + x_lo` and each weight as `W' = W_hi + W_lo` (bf16
+//! values; `x_lo = W_lo = 0` for the single-product kernel), the product `x_lo·W_lo` left out,
+//! fp32 accumulation, the last layer in fp32. `γ_n = n·u/(1 − n·u)` bounds the relative error
+//! of a sum with `n` roundings of unit `u` in any order: `u = 2⁻²⁴` for the fp32 kernel (IEEE
+//! FMA), `u = 2⁻²³` for the bf16 instructions (twice RNE's, so any internal rounding of their
+//! fp32 adds is covered). Per element: `|y − x'| ≤ u_in·|y|`, `|x_hi| ≤ κ|y|`,
+//! `|x_lo| ≤ ρ|y|`, with (`u_in`, `κ`, `ρ`) = (2⁻⁸, 1+2⁻⁸, 0) for one RNE bf16 and
+//! (2⁻¹⁵, 1, 2⁻⁷(1+2⁻⁸)) for the split (`x_hi` = `x` truncated to bf16, `x_lo` = RNE of the
+//! exact remainder); `ΔW = |W − W'|` is computed exactly per weight at load.
 //!
-//! Layer 1, with `x̃ W̃ − x W = (x̃ − x) W̃ + x (W̃ − W)`, `|x̃| ≤ (1+u_b)|x|`:
+//! For one layer with fast input `ỹ`, fp32 input `ŷ` and `|ỹ − ŷ| ≤ d` (d = 0 for layer 1),
+//! `x'W' − ŷW = (x' − ŷ)W' + ŷ(W' − W) − x_lo·W_lo` and `|ŷ| ≤ |ỹ| + d` give the error of the
+//! output pre-activations
 //!
-//! `d1_j := |ã1_j − â1_j| ≤ 2γ₃₄|b_j| + Σ_i |x_i| M1_ij`,
-//! `M1 = (γ₃₄(1+u_b) + u_b)|W̃1| + γ₃₄|W1| + ΔW1`
-//! (fast rounding, fp32 rounding, input rounding, weight rounding).
+//! `d_out ≤ (γ_f + γ_r)|bias| + Σ |ỹ|·M + Σ d·N`, with
+//! `M = u_in|W'| + ΔW + ρ|W_lo| + γ_f(κ|W_hi| + ρ|W_hi| + κ|W_lo|) + γ_r|W|`,
+//! `N = |W'| + ΔW + γ_r|W|`
 //!
-//! ReLU is 1-Lipschitz, so `|h̃1_j − ĥ1_j| ≤ d1_j`, and `|ĥ1_j| ≤ h̃1_j + d1_j`. Layer 2, the
-//! same way with `|bf16(h̃1) − ĥ1| ≤ u_b·h̃1 + d1`:
+//! (`γ_f` over the fast products and the bias, `γ_r` over the fp32 chain). ReLU is
+//! 1-Lipschitz, so the same `d` bounds the activations. The last layer, fp32 in both paths:
+//! `|z̃ − ẑ| ≤ 2γ₃(|b3| + Σ h̃2|w3|) + Σ (1+γ₃)|w3|·d2`. Every coefficient is non-negative,
+//! so substituting layer into layer gives one linear form
 //!
-//! `d2_k ≤ 2γ₁₃₀|b2_k| + Σ_j h̃1_j M2_jk + Σ_j d1_j N2_jk`,
-//! `M2 = (γ₁₃₀(1+u_b) + u_b)|W̃2| + γ₁₃₀|W2| + ΔW2`, `N2 = |W̃2| + ΔW2 + γ₁₃₀|W2|`.
+//! `E = C_q + Σ_i α_i|x_i| + Σ_j β_j h̃1_j + Σ_k γ_k h̃2_k`, with `g2 = (1+γ₃)|w3|`,
+//! `g1 = N2·g2`, `α = M1·g1`, `β = M2·g2`, `γ = 2γ₃|w3|`,
+//! `C_q = 2γ₃|b3| + (γ_f+γ_r)₂ Σ g2|b2| + (γ_f+γ_r)₁ Σ g1|b| + τ`,
 //!
-//! Layer 3: `|z̃ − ẑ| ≤ 2γ₆₅(|b3| + Σ_k h̃2_k|w3_k|) + Σ_k (1+γ₆₅)|w3_k| d2_k`.
-//!
-//! Every coefficient is non-negative, so substituting gives one linear form:
-//!
-//! `E = C_q + Σ_i α_i|x_i| + Σ_j β_j h̃1_j + Σ_k γ_k h̃2_k`, with `g2 = (1+γ₆₅)|w3|`,
-//! `g1 = N2·g2`, `α = M1·g1`, `β = M2·g2`, `γ = 2γ₆₅|w3|`,
-//! `C_q = 2γ₆₅|b3| + 2γ₁₃₀ Σ g2_k|b2_k| + 2γ₃₄ Σ g1_j|b_j| + τ`,
-//!
-//! where `τ` covers the flush of subnormals to zero (bf16 conversion and the dot-product
-//! instructions treat them as zero: at most `2⁻¹²⁶` per flushed value or step). The
-//! coefficients are computed in f64 and rounded up to f32; the kernel evaluates `E` with
+//! where `τ` covers subnormals read or written as zero (bf16 conversion and the tile and
+//! dot-product instructions flush them: at most `2⁻¹²⁶` per value or step). The
+//! coefficients are computed in f64 and rounded up to f32; the kernels evaluate `E` with
 //! every operation rounded toward +∞ (AVX-512 embedded rounding), and `z̃ + E` likewise, so
-//! the computed upper bound is `≥ ẑ` as a real number, not merely approximately.
-//!
-//! The bound costs `DIM + h1 + h2` multiply-adds per row (224 of 12,352), as the products
-//! of absolute values fold into the three vectors at model load. It is the worst case of
-//! rounding (every error aligned), so a few per mille of the logit range: enough to skip
-//! nearly all rows of a top-k search, see `docs/results/kernels.md`.
+//! the computed upper bound is `≥ ẑ` as a real number, not merely approximately. The bound
+//! costs `DIM + h1 + h2` multiply-adds per row (224 of 12,352): the products of absolute
+//! values fold into the three vectors at model load. It assumes every rounding error at its
+//! worst, so it is 100–1000× the error actually seen (the tests print both).
 //!
 //! From logit to score: the fp32 sigmoid `1/(1 + exp(−z))` is within a relative `2⁻²⁰` of
 //! the real one (libm's `expf` within 2 ulp, two roundings), so [`logit_cut`] turns the k-th
-//! score `t` into a logit `L` with `z < L ⇒ fl(sigmoid(z)) < t`; [`score_upper_bound`] turns
-//! a logit bound into a score bound the same way.
+//! score `t` into a logit `L` with `z < L ⇒ fl(sigmoid(z)) < t`, and [`score_upper_bound`]
+//! turns a logit bound into a score bound the same way.
 //!
 //! # Guards
 //!
 //! A row with a value of magnitude above [`X_LIMIT`] (or NaN), or a query whose base is
-//! above [`BASE_LIMIT`], gets bound `+∞` (always rescored); a model whose worst case at
-//! those limits could overflow f32 has no fast path. So the fast arithmetic never overflows
-//! and the analysis above applies to every row it clears.
+//! above [`BASE_LIMIT`], gets bound `+∞` (always rescored); a model whose worst case at those
+//! limits could overflow f32, or whose hidden sizes are not multiples of 64, has no fast
+//! path. So the fast arithmetic never overflows and the analysis applies to every row it
+//! clears.
+//!
+//! # AMX and the process
+//!
+//! Linux lends the AMX tile state only on request (`arch_prctl(ARCH_REQ_XCOMP_PERM)`, done
+//! once by [`amx_enabled`]; without it the first tile instruction kills the process). Each
+//! call loads the tile configuration and releases the tiles when done, so a context switch
+//! between calls saves no tile data.
 
 use crate::embedding::DIM;
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -74,7 +94,10 @@ use std::sync::OnceLock;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum KernelPath {
-    /// The fastest available (AMX, then AVX512-BF16, then the fp32 kernels).
+    /// The fastest available: AMX where it runs, else the best fp32 kernel. (Not
+    /// AVX512-BF16: its single-product bound is a third of a logit on the shipped model,
+    /// wider than the scores' spread, so most rows are rescored and a top-k takes longer
+    /// than fp32 alone; see docs/results/kernels.md.)
     Auto = 0,
     /// fp32, portable (`mul_add`): every row exact, slowest.
     F32Scalar = 1,
@@ -128,15 +151,22 @@ impl KernelPath {
         }
     }
 
-    /// The path that runs: `Auto` becomes the fastest available; an unavailable path falls
-    /// back to the next slower one (AMX → AVX512-BF16 → fp32 AVX-512 → AVX2 → scalar).
+    /// The path that runs: `Auto` becomes the fastest available (see [`KernelPath::Auto`]);
+    /// an unavailable path falls back to the best fp32 kernel that runs (AVX-512, AVX2,
+    /// scalar), never to a slower one than asked for.
     pub fn resolve(self) -> KernelPath {
-        let order = [KernelPath::Bf16Amx, KernelPath::Bf16Avx512, KernelPath::F32Avx512, KernelPath::F32Avx2, KernelPath::F32Scalar];
-        let start = match self {
-            KernelPath::Auto => 0,
-            p => order.iter().position(|&o| o == p).expect("listed"),
+        if self.available() && self != KernelPath::Auto {
+            return self;
+        }
+        if self == KernelPath::Auto && KernelPath::Bf16Amx.available() {
+            return KernelPath::Bf16Amx;
+        }
+        let f32_from = match self {
+            KernelPath::F32Avx2 => 1,
+            KernelPath::F32Scalar => 2,
+            _ => 0,
         };
-        order[start..].iter().copied().find(|p| p.available()).unwrap_or(KernelPath::F32Scalar)
+        [KernelPath::F32Avx512, KernelPath::F32Avx2, KernelPath::F32Scalar][f32_from..].iter().copied().find(|p| p.available()).unwrap_or(KernelPath::F32Scalar)
     }
 
     /// Whether the path has a fast approximate kernel (with bounds) in front of fp32.
@@ -158,9 +188,9 @@ impl KernelPath {
 
 static PATH: AtomicU8 = AtomicU8::new(KernelPath::Auto as u8);
 
-/// Sets the process-wide default path (what [`KernelPath::Auto`] callers and
-/// `PreparedQuery::score_block` use). Every path gives the same answers; this only picks
-/// the speed, and lets tests and benchmarks force one.
+/// Sets the process-wide path: what [`crate::similarity::BlockScorer::new`],
+/// `PreparedQuery::score_block` and the evaluators use. Every path gives the same answers;
+/// this only picks the speed (an extension setting, or tests and benchmarks forcing one).
 pub fn set_kernel_path(p: KernelPath) {
     PATH.store(p as u8, Ordering::Relaxed);
 }

@@ -4,6 +4,10 @@
 //! Hand-written so the database evaluates it without a model runtime. The first layer is
 //! split: `W1 · [q; v] = W1q · q + W1v · v`, and `W1q · q + b1` is computed once per query,
 //! so each row costs only `W1v · v` and the two small layers after it.
+//!
+//! Exact scores are always this module's fp32 block kernel. For a top-k search,
+//! [`BlockScorer`] puts a fast bf16 kernel with a certified error bound in front of it
+//! ([`crate::kernel`]) and rescores in fp32 only the rows that can still enter the top k.
 
 use crate::embedding::{Embedding, DIM};
 use crate::error::{Error, Result};
