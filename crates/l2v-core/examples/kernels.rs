@@ -192,7 +192,13 @@ fn main() {
         certified bound only, no rescoring; median of 3 passes). *exact top-k* — the whole search, median over the queries: \
         fast kernel, then fp32 rescoring of every row whose bound reaches the running k-th score (and of every row until k are \
         in). *rows rescored* — the share of all rows scored in fp32. *speed-up* — against the reference. *answers* — the top k \
-        against the reference's, ids and score bits, every query (the benchmark stops otherwise).\n";
+        against the reference's, ids and score bits, every query (the benchmark stops otherwise).\n\n\
+        Why: `bf16-amx` computes each multiply-add as three bf16 tile products (hi·hi + lo·hi + hi·lo, fp32 accumulation), \
+        so its certified bound is a few thousandths of a logit and only the rows near the k-th score are rescored; \
+        `vdpbf16ps` does no more multiply-adds per cycle than fp32 FMA on this CPU, and its one-product bound (about a \
+        third of a logit) is wider than the spread of the shipped model's scores, so most rows are rescored and it loses \
+        to fp32 — `auto` does not choose it. The bound and its derivation: crates/l2v-core/src/kernel.rs. Timings on a \
+        machine shared with other work vary by ±20 % from run to run (the load average is printed above).\n";
     out.push_str(notes);
     println!("{notes}");
     if write {

@@ -660,9 +660,12 @@ mod x86 {
     use std::arch::asm;
     use std::arch::x86_64::*;
 
-    // Every function here is `unsafe` and compiled for AVX-512 (+BF16); the single caller,
-    // `fast_block`, runs them only where the path is available and after checking the
-    // lengths every pointer offset below relies on.
+    // SAFETY (of everything in this module): every function is `unsafe` and compiled for
+    // AVX-512 (+BF16); the single caller, `fast_block`, runs them only where the path is
+    // available (CPUID, and for AMX the kernel's permission) and after checking the lengths
+    // every pointer offset below relies on: rows `< n` of `x`, `approx`, `upper`; weights
+    // and scratch sized for `h1`, `h2` (FastWeights::new, Scratch::fit). Pointers into
+    // `Aligned` buffers are 64-byte aligned; unaligned loads and stores are used anyway.
 
     const UP: i32 = _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC;
 
@@ -729,6 +732,9 @@ mod x86 {
     const R: usize = 4;
 
     /// The single-product kernel ([`super::Split::Single`]) with `vdpbf16ps`.
+    ///
+    /// # Safety
+    /// AVX512-BF16 available; the lengths `fast_block` checks.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,fma")]
     // Register tiles read best as indexed arrays (the compiler keeps them in zmm).
     #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
@@ -860,6 +866,10 @@ mod x86 {
         rows: [u8; 16],
     }
 
+    // The tile instructions touch only the tile registers and the memory their operands
+    // name (16 rows of 64 bytes from `ptr`, `stride` apart), which the callers keep inside
+    // the buffers; the compiler never uses tile registers itself, so they hold their values
+    // from one `asm!` to the next.
     macro_rules! tileload {
         ($t:literal, $ptr:expr, $stride:expr) => {
             asm!(concat!("tileloadd tmm", $t, ", [{p} + {s}*1]"), p = in(reg) $ptr, s = in(reg) $stride, options(nostack, readonly, preserves_flags))
@@ -1096,6 +1106,8 @@ mod x86 {
     }
 
 
+    /// # Safety
+    /// AMX and AVX512-BF16 available and granted; the lengths `fast_block` checks.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn amx_block(fw: &FastWeights, base: &[f32], c_q: f32, x: &[f32], n: usize, approx: &mut [f32], upper: &mut [f32], s: &mut Scratch) {
