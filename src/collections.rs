@@ -212,6 +212,10 @@ fn l2v_topk(
     // The internal query's `<~>` and index scan use the collection's model too.
     let model_id = std::ffi::CString::new(c.model_id.clone()).unwrap_or_else(|_| error!("model_id holds NUL"));
     let _model = crate::security::GucScope::set(&[(c"l2v.model", model_id.as_c_str())]);
+    // Without an index every row is scored in blocks: the fastest exact kernel the CPU has
+    // (l2v.kernel), fp32 rescoring wherever a fast score's certified bound reaches the k-th.
+    crate::gucs::apply_kernel();
+    let mut scorer = l2v_core::similarity::BlockScorer::new();
     crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };
         let mut cursor = client.open_cursor(&sql, &args);
@@ -241,16 +245,13 @@ fn l2v_topk(
                 ids.push(id);
                 rows.push(e.0);
                 if rows.len() == BLOCK {
-                    for (id, s) in ids.drain(..).zip(prepared.score_many(&rows)) {
-                        top.offer(id, s);
-                    }
+                    scorer.offer_block(&prepared, &ids, &rows, &mut top);
+                    ids.clear();
                     rows.clear();
                 }
             }
         }
-        for (id, s) in ids.drain(..).zip(prepared.score_many(&rows)) {
-            top.offer(id, s);
-        }
+        scorer.offer_block(&prepared, &ids, &rows, &mut top);
         Ok::<_, pgrx::spi::Error>(())
     })
     .unwrap_or_else(|e| error!("l2v_topk: {e}"));

@@ -8,6 +8,7 @@ pub static MODEL_DIR: GucSetting<Option<CString>> = GucSetting::<Option<CString>
 pub static ONNXRUNTIME_LIBRARY: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static MODEL: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static MODEL_PATH: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
+pub static KERNEL: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static COLLECTION: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 
 pub fn init() {
@@ -44,6 +45,14 @@ pub fn init() {
         GucFlags::default(),
     );
     GucRegistry::define_string_guc(
+        c"l2v.kernel",
+        c"Scoring kernel: auto, f32-scalar, f32-avx2, f32-avx512, bf16-avx512 or bf16-amx.",
+        c"Every path gives the same exact answers (fast paths rescore in fp32 where their certified error bound could change the top k); auto (the default) picks the fastest this CPU has. A path the CPU lacks falls back to the best fp32 one.",
+        &KERNEL,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
+    GucRegistry::define_string_guc(
         c"l2v.collection",
         c"Collection table l2v_topk searches when none is named.",
         c"A table registered with l2v_register_collection(); empty means the only registered one.",
@@ -55,4 +64,20 @@ pub fn init() {
 
 pub fn get(s: &GucSetting<Option<CString>>) -> Option<String> {
     s.get().map(|c| c.to_string_lossy().into_owned()).filter(|v| !v.trim().is_empty())
+}
+
+/// Makes `l2v.kernel` the process-wide scoring path (called where scoring starts: l2v_topk
+/// and each l2v index scan); an unknown name is an ERROR listing the known ones.
+pub fn apply_kernel() {
+    use l2v_core::kernel::{set_kernel_path, KernelPath};
+    let path = match get(&KERNEL) {
+        None => KernelPath::Auto,
+        Some(name) => KernelPath::from_name(name.trim()).unwrap_or_else(|| {
+            crate::errors::raise(
+                pgrx::PgSqlErrorCode::ERRCODE_INVALID_PARAMETER_VALUE,
+                format!("l2v.kernel = '{name}' is not a kernel: use auto, f32-scalar, f32-avx2, f32-avx512, bf16-avx512 or bf16-amx"),
+            )
+        }),
+    };
+    set_kernel_path(path);
 }

@@ -253,6 +253,7 @@ impl State {
     /// Reads the directory, bounds every leaf and runs phase 1 (Algorithm 1).
     unsafe fn start(&mut self, index: pg_sys::Relation) {
         unsafe {
+            crate::gucs::apply_kernel();
             let meta = {
                 let mb = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
                 check_meta(index, mb.page())

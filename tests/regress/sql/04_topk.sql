@@ -68,4 +68,26 @@ SELECT (l2v_last_scan_stats()->>'leaves_total')::int > 0 AS used_the_index,
        (l2v_last_scan_stats()->>'rows_returned')::int <= 100 AS stopped_early;
 RESET enable_seqscan;
 DROP INDEX scans_l2v;
+-- every scoring kernel (l2v.kernel) gives the same exact answers, bit for bit; paths the CPU
+-- lacks fall back to fp32, an unknown name is an ERROR
+CREATE TABLE kernel_answers AS
+  SELECT 'auto'::text AS kernel, q.id, array_agg(t.id ORDER BY t.similarity DESC, t.id) AS ids, array_agg(t.similarity ORDER BY t.similarity DESC, t.id) AS sims
+    FROM scans q, l2v_topk(q.embedding, 20) t WHERE q.id IN (1, 17, 60) GROUP BY q.id;
+DO $$
+DECLARE k text;
+BEGIN
+  FOREACH k IN ARRAY ARRAY['f32-scalar', 'f32-avx2', 'f32-avx512', 'bf16-avx512', 'bf16-amx'] LOOP
+    PERFORM set_config('l2v.kernel', k, false);
+    INSERT INTO kernel_answers
+      SELECT k, q.id, array_agg(t.id ORDER BY t.similarity DESC, t.id), array_agg(t.similarity ORDER BY t.similarity DESC, t.id)
+        FROM scans q, l2v_topk(q.embedding, 20) t WHERE q.id IN (1, 17, 60) GROUP BY q.id;
+  END LOOP;
+END $$;
+RESET l2v.kernel;
+SELECT count(DISTINCT a.kernel) AS kernels, bool_and(a.ids = b.ids AND a.sims = b.sims) AS identical
+  FROM kernel_answers a JOIN kernel_answers b ON b.id = a.id AND b.kernel = 'f32-scalar';
+SET l2v.kernel = 'int4-abacus';
+SELECT count(*) FROM l2v_topk((SELECT embedding FROM scans WHERE id = 1), 3);
+RESET l2v.kernel;
+DROP TABLE kernel_answers;
 SELECT 'alive' AS backend;
