@@ -193,8 +193,10 @@ install_extension() {
     done
 }
 
-# private_pg: a private copy of the system PostgreSQL ($PG_CONFIG's installation) under
-# target/pg-private, with its own $libdir and extension directory, for `cargo pgrx test`:
+# private_pg: a private copy of the system PostgreSQL ($PG_CONFIG's installation) in
+# /var/tmp/l2v-pg-private-<hash of the checkout's path> (outside the checkout, which may sit
+# in a directory the postgres user cannot enter, such as a mktemp -d), with its own $libdir
+# and extension directory, for `cargo pgrx test`:
 # PostgreSQL finds its libdir and sharedir relative to its own binary, so a test build
 # installed there is never loaded by a cluster of the system installation. Sets
 # PRIVATE_PG_CONFIG and PGRX_HOME (a pgrx configuration naming it). Refreshed when the
@@ -203,12 +205,13 @@ private_pg() {
     local bindir libdir sharedir incdir root stamp want
     bindir="$("$PG_CONFIG" --bindir)"; libdir="$("$PG_CONFIG" --pkglibdir)"
     sharedir="$("$PG_CONFIG" --sharedir)"; incdir="$("$PG_CONFIG" --includedir)"
-    root="$L2V_ROOT/target/pg-private"
+    root="/var/tmp/l2v-pg-private-$(printf '%s' "$L2V_ROOT" | md5sum | cut -c1-12)"
     want="$(md5sum "$bindir/postgres" | cut -d' ' -f1) $ORT_FILE"
     stamp="$root/.stamp"
     if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
         log "making a private copy of PostgreSQL for the in-database tests ($root)"
         rm -rf "$root"
+        mkdir -p "$root" && chmod 755 "$root"
         local d
         for d in "$bindir" "$libdir" "$sharedir" "$incdir"; do
             mkdir -p "$root$(dirname "$d")"

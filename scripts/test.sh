@@ -13,7 +13,7 @@ log "cargo test: l2v-core, l2v-cli"
 cargo test --release -p l2v-core -p l2v-cli
 
 log "cargo pgrx test pg15 (in-database tests, in a private copy of PostgreSQL)"
-# The test build (debug, with test functions) is installed only into target/pg-private:
+# The test build (debug, with test functions) is installed only into a private PostgreSQL copy (lib.sh private_pg):
 # no cluster of the system installation (a demo, a user's) ever loads or loses it.
 private_pg
 live_so="$("$PG_CONFIG" --pkglibdir)/laser2vec.so"
