@@ -31,6 +31,7 @@ pub struct Settings {
 struct Sizes {
     buildings: &'static [&'static str],
     revisit_queries: usize,
+    calibration_queries: usize,
     episode_trials: usize,
     sim_scans: usize,
     rho_queries: usize,
@@ -44,8 +45,8 @@ const ALL_BUILDINGS: &[&str] = &[
     "acapulco", "aces", "belgioioso", "csail", "edmonton", "fhw", "freiburg-079", "freiburg-101", "freiburg-campus", "infinite-corridor", "intel", "orebro", "seattle",
 ];
 
-const FULL: Sizes = Sizes { buildings: ALL_BUILDINGS, revisit_queries: 300, episode_trials: 11, sim_scans: 4000, rho_queries: 10, rho_db: 400, subset_db: 10_000, subset_injected: 500, subset_k: 200 };
-const QUICK: Sizes = Sizes { buildings: &["csail", "orebro", "seattle"], revisit_queries: 40, episode_trials: 3, sim_scans: 1000, rho_queries: 2, rho_db: 200, subset_db: 800, subset_injected: 40, subset_k: 16 };
+const FULL: Sizes = Sizes { buildings: ALL_BUILDINGS, revisit_queries: 300, calibration_queries: 1000, episode_trials: 11, sim_scans: 4000, rho_queries: 10, rho_db: 400, subset_db: 10_000, subset_injected: 500, subset_k: 200 };
+const QUICK: Sizes = Sizes { buildings: &["csail", "orebro", "seattle"], revisit_queries: 40, calibration_queries: 60, episode_trials: 3, sim_scans: 1000, rho_queries: 2, rho_db: 200, subset_db: 800, subset_injected: 40, subset_k: 16 };
 
 /// training/split.json, for which buildings the learned methods never saw.
 const SPLIT: &str = include_str!("../../../training/split.json");
@@ -255,23 +256,29 @@ pub fn run(s: &Settings) -> Result<(), String> {
 
     // ---- 2. revisit retrieval per building ----
     let ks = [1usize, 10, 50];
-    let mut t2 = Table::new("revisits", "2. Revisit retrieval on real data, per building", &["building", "split", "scans", "queries", "method", "recall@1", "recall@10", "recall@50"]);
+    let mut t2 = Table::new("revisits", "2. Revisit retrieval on real data, per building", &["building", "split", "scans", "same place", "queries", "method", "recall@1", "recall@10", "recall@50"]);
     let mut groups = Vec::new();
+    let plain = ex::Place { radius: 1.5, heading: None };
+    let heading = ex::Place { radius: 1.5, heading: Some(45f64.to_radians()) };
     for log in &logs {
-        let (nq, r) = ex::revisits(&methods, log, sizes.revisit_queries, 1.5, &ks, &mut rng);
-        if nq == 0 {
-            continue;
+        for (what, place) in [("within 1.5 m", plain), ("within 1.5 m, heading < 45°", heading)] {
+            let (nq, r) = ex::revisits(&methods, log, sizes.revisit_queries, place, &ks, &mut rng);
+            if nq == 0 {
+                continue;
+            }
+            for (mi, v) in r.iter().enumerate() {
+                t2.rows.push(vec![log.name.clone(), log.split.clone(), log.items.len().to_string(), what.into(), nq.to_string(), names[mi].into(), f(v[0]), f(v[1]), f(v[2])]);
+            }
+            if place.heading.is_none() {
+                groups.push(r.iter().map(|v| v[1]).collect::<Vec<_>>());
+            }
         }
-        for (mi, v) in r.iter().enumerate() {
-            t2.rows.push(vec![log.name.clone(), log.split.clone(), log.items.len().to_string(), nq.to_string(), names[mi].into(), f(v[0]), f(v[1]), f(v[2])]);
-        }
-        groups.push(r.iter().map(|v| v[1]).collect::<Vec<_>>());
         progress(&format!("revisits {}", log.name));
     }
     t2.note = format!(
-        "A query is a random scan that has a revisit: a scan within 1.5 m (corrected poses) taken more than 30 s apart (logs without a usable clock: more than 150 scans apart); candidates exclude every scan within 30 s of the query; recall@k = fraction of queries with a revisit among the top k. \
+        "A query is a random scan that has a revisit: a scan at the same place (within 1.5 m by the corrected poses; heading-aware rows: and facing within 45°) taken more than 30 s apart (logs without a usable clock: more than 150 scans apart); candidates exclude every scan within 30 s of the query; recall@k = fraction of queries with a revisit among the top k. \
          Split = the building's place in training/split.json: the learned methods (embedding_l2, laser2vec) were trained on `train` buildings, selected on `validation`; only `test` buildings are held out. \
-         The paper has no such table. Plot: `eval-revisits.png`, recall@10 per building in table order ({}).",
+         The paper has no such table. Plot: `eval-revisits.png`, recall@10 per building in table order, plain rows ({}).",
         legend(&methods)
     );
     pngs.push(("eval-revisits.png".into(), bars(&groups, &COLOURS)));
@@ -393,6 +400,39 @@ pub fn run(s: &Settings) -> Result<(), String> {
     }
     t6.note = format!("Mean over the {} scans of the real logs above.", all_items.len());
     tables.push(t6);
+
+    // ---- 7. calibration: is a scan its own best match, what do the scores mean ----
+    const BINS: usize = 10;
+    let mut header: Vec<String> = ["building", "split", "queries", "method", "self best", "worst self rank", "median s(q, q)", "median best revisit", "median > 10 m"].map(String::from).to_vec();
+    header.extend((0..BINS).map(|b| format!("s ∈ [{:.1}, {:.1})", b as f64 / BINS as f64, (b + 1) as f64 / BINS as f64)));
+    let mut t7 = Table::new("calibration", "7. Calibration: a scan is its own best match; what a score means", &header.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut pairs_note = Vec::new();
+    for log in logs.iter().filter(|l| l.split != "train") {
+        for m in &methods {
+            let c = ex::calibration(m.as_ref(), log, sizes.calibration_queries, heading, 10.0, BINS, &mut rng);
+            let mut row = vec![log.name.clone(), log.split.clone(), c.queries.to_string(), m.name().into(), f(c.self_best), c.worst_self_rank.to_string()];
+            if m.name() == "laser2vec" {
+                row.extend([f(c.median_self), f(c.median_best_revisit), f(c.median_far)]);
+                row.extend(c.bins.iter().map(|&(_, x)| if x.is_nan() { "—".into() } else { f(x) }));
+                pairs_note.push(format!("{}: {}", log.name, c.bins.iter().map(|b| b.0.to_string()).collect::<Vec<_>>().join("/")));
+            } else {
+                // Other methods' scores are not in (0, 1): only the self-match columns mean something.
+                row.extend(std::iter::repeat_n("—".to_string(), 3 + BINS));
+            }
+            t7.rows.push(row);
+        }
+        progress(&format!("calibration {}", log.name));
+    }
+    t7.note = format!(
+        "Buildings the learned methods did not train on (validation: model selection; test: held out). Queries: up to {} random scans, each against every other scan of its log. \
+         self best: fraction of queries scoring themselves at least as high as every other scan (ties count: an exact copy scores the same); worst self rank: 1 + the most scans scoring above a query's own score. \
+         laser2vec only (its scores are in (0, 1)): medians of s(q, q), of a query's best revisit (same place, > 30 s apart) and of every pair > 10 m apart; \
+         then a reliability curve: per score bin (columns s ∈ [a, b)), the fraction of (query, scan) pairs at the same place (within 1.5 m and facing within 45°, any time apart). Pairs per bin: {}. \
+         Issue 11's targets: self best ≥ 0.999, median s(q, q) ≥ 0.95, median > 10 m ≤ 0.05.",
+        sizes.calibration_queries,
+        pairs_note.join("; ")
+    );
+    tables.push(t7);
 
     // ---- write ----
     std::fs::create_dir_all(&s.out).map_err(|e| format!("{}: {e}", s.out.display()))?;

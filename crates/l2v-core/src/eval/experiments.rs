@@ -6,7 +6,7 @@
 //! the database.
 
 use super::episodes::{self, Clock};
-use super::metrics::{episode_recall, hit_at, mean, precision_at, spearman, top_k};
+use super::metrics::{episode_recall, hit_at, mean, median, precision_at, spearman, top_k};
 use super::templates::{inject, Template};
 use super::{items, par_map, Baseline, Embedder, Item};
 use crate::graph::SplitMix64;
@@ -63,13 +63,32 @@ pub fn place_queries(log: &EvalLog, trials: usize, r: f64, rng: &mut SplitMix64)
     out
 }
 
+/// "The same place" by corrected poses: within `radius` m and, when `heading` is set, facing
+/// within that many radians (a 180° scan turned around sees other things).
+#[derive(Clone, Copy, Debug)]
+pub struct Place {
+    pub radius: f64,
+    pub heading: Option<f64>,
+}
+
+impl Place {
+    pub fn same(&self, a: &Pose, b: &Pose) -> bool {
+        (a.x - b.x).hypot(a.y - b.y) < self.radius && self.heading.is_none_or(|h| heading_gap(a, b) < h)
+    }
+}
+
+/// The absolute difference of two headings, in [0, π].
+pub fn heading_gap(a: &Pose, b: &Pose) -> f64 {
+    let d = (a.theta - b.theta).rem_euclid(std::f64::consts::TAU);
+    d.min(std::f64::consts::TAU - d)
+}
+
 /// Revisit retrieval: per method recall@k for each k in `ks`, over queries that have a
-/// revisit (a scan within `radius` m taken far apart, by the log's clock); candidates
+/// revisit (a scan at the same `place` taken far apart, by the log's clock); candidates
 /// exclude every scan not far apart in time from the query. Returns (queries, recalls).
-pub fn revisits(methods: &[Box<dyn Baseline>], log: &EvalLog, queries: usize, radius: f64, ks: &[usize], rng: &mut SplitMix64) -> (usize, Vec<Vec<f64>>) {
+pub fn revisits(methods: &[Box<dyn Baseline>], log: &EvalLog, queries: usize, place: Place, ks: &[usize], rng: &mut SplitMix64) -> (usize, Vec<Vec<f64>>) {
     let n = log.items.len();
-    let near = |i: usize, j: usize| (log.poses[i].x - log.poses[j].x).hypot(log.poses[i].y - log.poses[j].y) < radius;
-    let positive = |q: usize, j: usize| log.clock.separated(q, j) && near(q, j);
+    let positive = |q: usize, j: usize| log.clock.separated(q, j) && place.same(&log.poses[q], &log.poses[j]);
     let mut qs = Vec::new();
     for i in sample(n, n, rng) {
         if (0..n).any(|j| positive(i, j)) {
@@ -237,6 +256,84 @@ pub fn bytes_per_scan(methods: &[Box<dyn Baseline>], db: &[Item]) -> Vec<f64> {
         .collect()
 }
 
+/// How one method's scores read as absolute numbers (issue 11): is a scan its own best
+/// match, what do identical / same-place / far-away pairs score, and a reliability curve
+/// (score bin → fraction of pairs at the same place).
+#[derive(Clone, Debug)]
+pub struct Calibration {
+    pub queries: usize,
+    /// Fraction of queries scoring themselves at least as high as every other scan (ties
+    /// count: an exact copy of the query scores the same).
+    pub self_best: f64,
+    /// The worst rank of a query among its own scores (1 = first), ties counted in its favour.
+    pub worst_self_rank: usize,
+    pub median_self: f64,
+    /// Median over queries of the best score among its revisits (queries that have one).
+    pub median_best_revisit: f64,
+    /// Median over all (query, scan) pairs more than `far` m apart.
+    pub median_far: f64,
+    /// `bins` equal score bins on [0, 1]: (pairs, fraction at the same place).
+    pub bins: Vec<(usize, f64)>,
+}
+
+/// [`Calibration`] of `method` on `log`: `queries` random scans against every other scan of
+/// the log; same place = `place` (no time separation: what a user filtering on the score
+/// sees), revisits = same place and separated by the log's clock.
+pub fn calibration(method: &dyn Baseline, log: &EvalLog, queries: usize, place: Place, far: f64, bins: usize, rng: &mut SplitMix64) -> Calibration {
+    let n = log.items.len();
+    let idx = method.index(&log.items);
+    let qs = sample(n, queries, rng);
+    let bin = |s: f32| ((s.clamp(0.0, 1.0) as f64 * bins as f64) as usize).min(bins - 1);
+    struct One {
+        rank: usize,
+        own: f64,
+        best_revisit: Option<f64>,
+        far: Vec<f64>,
+        pairs: Vec<(usize, usize)>,
+    }
+    let per: Vec<One> = par_map(&qs, |&q| {
+        let sc = idx.scores(&log.items[q]);
+        let own = sc[q];
+        let mut one = One { rank: 1, own: own as f64, best_revisit: None, far: Vec::new(), pairs: vec![(0, 0); bins] };
+        for (j, &s) in sc.iter().enumerate() {
+            if j == q {
+                continue;
+            }
+            if s > own {
+                one.rank += 1;
+            }
+            let (a, b) = (&log.poses[q], &log.poses[j]);
+            let same = place.same(a, b);
+            if same && log.clock.separated(q, j) {
+                one.best_revisit = Some(one.best_revisit.map_or(s as f64, |r: f64| r.max(s as f64)));
+            }
+            if (a.x - b.x).hypot(a.y - b.y) > far {
+                one.far.push(s as f64);
+            }
+            let c = &mut one.pairs[bin(s)];
+            c.0 += 1;
+            c.1 += same as usize;
+        }
+        one
+    });
+    let mut counts = vec![(0usize, 0usize); bins];
+    for o in &per {
+        for (c, p) in counts.iter_mut().zip(&o.pairs) {
+            c.0 += p.0;
+            c.1 += p.1;
+        }
+    }
+    Calibration {
+        queries: qs.len(),
+        self_best: mean(&per.iter().map(|o| (o.rank == 1) as u8 as f64).collect::<Vec<_>>()),
+        worst_self_rank: per.iter().map(|o| o.rank).max().unwrap_or(0),
+        median_self: median(&per.iter().map(|o| o.own).collect::<Vec<_>>()),
+        median_best_revisit: median(&per.iter().filter_map(|o| o.best_revisit).collect::<Vec<_>>()),
+        median_far: median(&per.iter().flat_map(|o| o.far.iter().copied()).collect::<Vec<_>>()),
+        bins: counts.iter().map(|&(p, s)| (p, if p == 0 { f64::NAN } else { s as f64 / p as f64 })).collect(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -282,10 +379,38 @@ mod tests {
     }
 
     #[test]
+    fn place_needs_radius_and_heading() {
+        let a = Pose { x: 0.0, y: 0.0, theta: 3.1 };
+        let b = Pose { x: 1.0, y: 0.0, theta: -3.1 };
+        assert!((heading_gap(&a, &b) - (std::f64::consts::TAU - 6.2)).abs() < 1e-12);
+        assert!(Place { radius: 1.5, heading: Some(0.5) }.same(&a, &b));
+        assert!(!Place { radius: 0.5, heading: None }.same(&a, &b));
+        let c = Pose { theta: 0.0, ..b };
+        assert!(Place { radius: 1.5, heading: None }.same(&a, &c));
+        assert!(!Place { radius: 1.5, heading: Some(0.5) }.same(&a, &c));
+    }
+
+    #[test]
+    fn calibration_counts_self_matches_and_bins_every_pair() {
+        let log = corridor_log();
+        let m = methods();
+        // laser2vec (the test MLP) is the last method; its scores are in (0, 1).
+        let c = calibration(m.last().unwrap().as_ref(), &log, 15, Place { radius: 0.3, heading: None }, 5.0, 10, &mut SplitMix64(4));
+        assert_eq!(c.queries, 15);
+        assert_eq!(c.bins.iter().map(|b| b.0).sum::<usize>(), 15 * 39);
+        assert!(c.worst_self_rank >= 1 && c.worst_self_rank <= 40);
+        assert!((0.0..=1.0).contains(&c.self_best));
+        // raw_scan (negated distance): the scan itself is always first (distance 0).
+        let r = calibration(m[0].as_ref(), &log, 15, Place { radius: 0.3, heading: None }, 5.0, 10, &mut SplitMix64(4));
+        assert_eq!((r.self_best, r.worst_self_rank), (1.0, 1));
+        assert!(r.median_far < r.median_self);
+    }
+
+    #[test]
     fn revisits_and_episodes_run_every_method_on_the_same_queries() {
         let log = corridor_log();
         let m = methods();
-        let (nq, r) = revisits(&m, &log, 10, 0.3, &[1, 10], &mut SplitMix64(1));
+        let (nq, r) = revisits(&m, &log, 10, Place { radius: 0.3, heading: None }, &[1, 10], &mut SplitMix64(1));
         assert_eq!(nq, 10);
         assert_eq!(r.len(), m.len());
         // Raw scan finds the exact revisit (the same scan geometry) first every time.
