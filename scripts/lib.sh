@@ -184,6 +184,21 @@ install_extension() {
         $sudo install -D -m 0644 "$pkg/$f" "$dest.l2v-new"
         $sudo mv -f "$dest.l2v-new" "$dest"
     done
+    # Bundles of earlier releases (models/installed/<name>/), so that collections encoded
+    # with them keep answering after an upgrade: $libdir/laser2vec/models/<name>/, where the
+    # default l2v.model_path finds them. Each is written beside the directory and renamed
+    # into place, so a backend listing bundles never sees half a bundle.
+    local models tmp name
+    models="$("$PG_CONFIG" --pkglibdir)/laser2vec/models"
+    for d in models/installed/*/; do
+        [ -f "$d/manifest.json" ] || continue
+        name="$(basename "$d")"; tmp="$models/../.l2v-new-$name"
+        $sudo rm -rf "$tmp" && $sudo mkdir -p "$tmp" "$models"
+        $sudo install -m 0644 "$d"/manifest.json "$d"/encoder.onnx "$d"/similarity.json "$d"/reference.json "$tmp/"
+        [ -d "$models/$name" ] && $sudo mv "$models/$name" "$models/../.l2v-old-$name"
+        $sudo mv "$tmp" "$models/$name"
+        $sudo rm -rf "$models/../.l2v-old-$name"
+    done
     # cargo pgrx writes the current version's script and the upgrade scripts, not the
     # install scripts of earlier releases: copy those, so CREATE EXTENSION ... VERSION works.
     for f in sql/laser2vec--[0-9]*.[0-9]*.[0-9]*.sql; do

@@ -408,7 +408,9 @@ pub fn run(s: &Settings) -> Result<(), String> {
     let mut t7 = Table::new("calibration", "7. Calibration: a scan is its own best match; what a score means", &header.iter().map(String::as_str).collect::<Vec<_>>());
     let mut pairs_note = Vec::new();
     for log in logs.iter().filter(|l| l.split != "train") {
-        for m in &methods {
+        // The learned methods only: the hand-written ones score a scan by a distance that is 0
+        // to itself (keypoints' matching alone would take minutes here).
+        for m in methods.iter().filter(|m| matches!(m.name(), "embedding_l2" | "laser2vec")) {
             let c = ex::calibration(m.as_ref(), log, sizes.calibration_queries, heading, 10.0, BINS, &mut rng);
             let mut row = vec![log.name.clone(), log.split.clone(), c.queries.to_string(), m.name().into(), f(c.self_best), c.worst_self_rank.to_string()];
             if m.name() == "laser2vec" {
@@ -424,7 +426,7 @@ pub fn run(s: &Settings) -> Result<(), String> {
         progress(&format!("calibration {}", log.name));
     }
     t7.note = format!(
-        "Buildings the learned methods did not train on (validation: model selection; test: held out). Queries: up to {} random scans, each against every other scan of its log. \
+        "Buildings the learned methods did not train on (validation: model selection; test: held out). Queries: up to {} random scans, each against every other scan of its log; the learned methods only (the others score a scan by a distance, 0 to itself). \
          self best: fraction of queries scoring themselves at least as high as every other scan (ties count: an exact copy scores the same); worst self rank: 1 + the most scans scoring above a query's own score. \
          laser2vec only (its scores are in (0, 1)): medians of s(q, q), of a query's best revisit (same place, > 30 s apart) and of every pair > 10 m apart; \
          then a reliability curve: per score bin (columns s ∈ [a, b)), the fraction of (query, scan) pairs at the same place (within 1.5 m and facing within 45°, any time apart). Pairs per bin: {}. \
