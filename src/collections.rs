@@ -74,11 +74,13 @@ fn default_collection(schema: &str) -> Oid {
           ORDER BY 2 LIMIT 11"
     );
     let found: Vec<(Oid, String)> = crate::spi::connect(|c| {
-        let mut out = Vec::new();
-        for row in c.select(&sql, None, &[])? {
-            out.push((row.get::<Oid>(1)?.unwrap_or(Oid::INVALID), row.get::<String>(2)?.unwrap_or_default()));
-        }
-        Ok::<_, pgrx::spi::Error>(out)
+        c.select(&sql, None, &[], |t| {
+            let mut out = Vec::new();
+            for row in t {
+                out.push((row.get::<Oid>(1)?.unwrap_or(Oid::INVALID), row.get::<String>(2)?.unwrap_or_default()));
+            }
+            Ok(out)
+        })
     })
     .unwrap_or_else(|e| error!("l2v_topk: {e}"));
     match found.as_slice() {
@@ -120,13 +122,14 @@ fn resolve(collection: Option<Regclass>, schema: &str) -> Collection {
           WHERE r.oid OPERATOR(pg_catalog.=) $1"
     );
     let row = crate::spi::connect(|client| {
-        let t = client.select(&q, Some(1), &[oid.into()])?;
-        if t.is_empty() {
-            return Ok(None);
-        }
-        let row = t.first();
-        let text = |i| row.get::<String>(i).map(|v| v.unwrap_or_default());
-        Ok::<_, pgrx::spi::Error>(Some((text(1)?, text(2)?, text(3)?, text(4)?, text(5)?)))
+        client.select(&q, Some(1), &[oid.into()], |t| {
+            if t.is_empty() {
+                return Ok(None);
+            }
+            let row = t.first();
+            let text = |i| row.get::<String>(i).map(|v| v.unwrap_or_default());
+            Ok(Some((text(1)?, text(2)?, text(3)?, text(4)?, text(5)?)))
+        })
     })
     .unwrap_or_else(|e| error!("l2v_topk: {e}"));
     let Some((display, id_column, embedding_column, model_id, relkind)) = row else {
@@ -218,7 +221,7 @@ fn l2v_topk(
     let mut scorer = l2v_core::similarity::BlockScorer::new();
     crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };
-        let mut cursor = client.open_cursor(&sql, &args);
+        let mut cursor = client.open_cursor(&sql, &args)?;
         let mut ids = Vec::with_capacity(BLOCK);
         let mut rows: Vec<Embedding> = Vec::with_capacity(BLOCK);
         'fetching: loop {

@@ -4,24 +4,85 @@
 //! test `tests/integration/test_internal_sql.py` keeps that rule for every SQL string in
 //! `src/`, and that no other file opens SPI.
 //!
-//! Read-only because pgrx's `Spi::get_one*` run their query as a read-write statement, which
-//! takes a transaction id: an ERROR on a hot standby ("cannot assign TransactionIds during
+//! Read-only means SPI's `read_only = true`, always, like PL/pgSQL in a STABLE function:
+//! the query runs on the calling statement's snapshot, with no `CommandCounterIncrement`.
+//! pgrx's own `select` / `open_cursor` pass `read_only` only while the transaction has no
+//! transaction id; once it has one (a `CREATE TABLE AS`, or any earlier write in the
+//! transaction) they run the query read-write, and a read-write SPI statement increments the
+//! command counter, which PostgreSQL refuses in a parallel-mode leader ("cannot start commands
+//! during a parallel operation"): `CREATE TEMP TABLE a AS SELECT * FROM l2v_topk((SELECT
+//! embedding FROM t WHERE id = 1), 200)` failed whenever the subquery got a parallel plan.
+//! Also, pgrx's `Spi::get_one*` run their query as a read-write statement, which takes a
+//! transaction id: an ERROR on a hot standby ("cannot assign TransactionIds during
 //! recovery") and a wasted xid on a primary.
 
 use crate::security::PinnedSearchPath;
 use pgrx::datum::{DatumWithOid, FromDatum, IntoDatum};
+use pgrx::pg_sys;
 use pgrx::prelude::*;
-use pgrx::spi::SpiClient;
+use pgrx::spi::{SpiClient, SpiCursor, SpiResult, SpiTupleTable};
+use std::ffi::{CStr, CString};
+
+/// An SPI connection whose every statement is read-only (SPI `read_only = true`).
+pub struct Reader<'a, 'conn>(&'a SpiClient<'conn>);
+
+impl<'conn> Reader<'_, 'conn> {
+    /// A cursor over a read-only query (`$1`, `$2`, ... bound to `args`).
+    pub fn open_cursor(&self, sql: &str, args: &[DatumWithOid<'_>]) -> SpiResult<SpiCursor<'conn>> {
+        let cmd = CString::new(sql).unwrap_or_else(|_| error!("internal query holds NUL"));
+        let mut types: Vec<pg_sys::Oid> = args.iter().map(|a| a.oid()).collect();
+        let mut values: Vec<pg_sys::Datum> =
+            args.iter().map(|a| a.datum().map_or(pg_sys::Datum::from(0usize), |d| d.sans_lifetime())).collect();
+        let nulls: Vec<std::os::raw::c_char> =
+            args.iter().map(|a| if a.datum().is_some() { b' ' } else { b'n' } as std::os::raw::c_char).collect();
+        // SAFETY: SPI is connected (a Reader exists only inside `connect`); the three arrays
+        // have `args.len()` entries and outlive the call (SPI copies the values into the
+        // portal); a NULL name lets PostgreSQL name the portal. SPI_cursor_open_with_args
+        // raises an ERROR rather than return NULL.
+        let portal = unsafe {
+            pg_sys::SPI_cursor_open_with_args(
+                std::ptr::null(),
+                cmd.as_ptr(),
+                args.len() as i32,
+                types.as_mut_ptr(),
+                values.as_mut_ptr(),
+                nulls.as_ptr(),
+                true, // read_only: never CommandCounterIncrement (refused in parallel mode)
+                0,
+            )
+        };
+        // SAFETY: `portal` is the live portal just opened; its name is a NUL-terminated string
+        // PostgreSQL allocated with it.
+        let name = unsafe { CStr::from_ptr((*portal).name) }.to_string_lossy().into_owned();
+        self.0.find_cursor(&name)
+    }
+
+    /// Up to `limit` rows (all when None) of a read-only query, handed to `f`.
+    pub fn select<R>(
+        &self,
+        sql: &str,
+        limit: Option<i64>,
+        args: &[DatumWithOid<'_>],
+        f: impl FnOnce(SpiTupleTable<'_>) -> SpiResult<R>,
+    ) -> SpiResult<R> {
+        let mut cursor = self.open_cursor(sql, args)?;
+        let table = cursor.fetch(limit.unwrap_or(i64::MAX) as _)?;
+        f(table)
+    }
+}
 
 /// The first column of the first row of a read-only query, or None (no row, NULL, error).
 pub fn one<T: FromDatum + IntoDatum>(sql: &str, args: &[DatumWithOid<'_>]) -> Option<T> {
     let _path = PinnedSearchPath::new();
-    Spi::connect(|c| c.select(sql, Some(1), args)?.first().get_one::<T>()).ok().flatten()
+    Spi::connect(|c| Reader(&c).select(sql, Some(1), args, |t| if t.is_empty() { Ok(None) } else { t.first().get_one::<T>() }))
+        .ok()
+        .flatten()
 }
 
-/// `Spi::connect` with the pinned search path, for queries that read several rows or open a
-/// cursor (parsing and planning, where names are resolved, happen inside `f`).
-pub fn connect<R>(f: impl FnOnce(&SpiClient<'_>) -> R) -> R {
+/// `Spi::connect` with the pinned search path and read-only statements, for queries that
+/// read several rows or open a cursor (parsing and planning, where names are resolved, happen
+/// inside `f`).
+pub fn connect<R>(f: impl FnOnce(&Reader<'_, '_>) -> R) -> R {
     let _path = PinnedSearchPath::new();
-    Spi::connect(|c| f(&c))
+    Spi::connect(|c| f(&Reader(&c)))
 }

@@ -103,4 +103,40 @@ mod tests {
         let n = a.len() as f64;
         assert!(same / n > other / n, "mean self-similarity {} <= mean cross-building similarity {}", same / n, other / n);
     }
+
+    /// `l2v_topk` in the leader of a parallel plan, in a transaction that has a transaction
+    /// id (here the CREATE TABLE; in the field a `CREATE TABLE AS`): its internal queries
+    /// must run read-only, since a read-write SPI statement increments the command counter,
+    /// which parallel mode refuses ("cannot start commands during a parallel operation").
+    /// With and without an `l2v` index; the answers equal those of a serial plan.
+    #[pg_test]
+    fn topk_in_parallel_mode_with_a_transaction_id() {
+        Spi::run(
+            "CREATE TABLE par_scans (id bigint, embedding l2v_embedding); \
+             INSERT INTO par_scans SELECT i, array_fill(((i % 17) / 17.0)::real, ARRAY[32])::l2v_embedding \
+               FROM generate_series(1, 300) i; \
+             ANALYZE par_scans; \
+             SELECT l2v_register_collection('par_scans')",
+        )
+        .unwrap();
+        let q = "SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) \
+                   FROM l2v_topk((SELECT embedding FROM par_scans WHERE id = 5), 20, 'par_scans')";
+        let serial = Spi::get_one::<String>(q).unwrap().unwrap();
+        Spi::run(
+            "SET LOCAL max_parallel_workers_per_gather = 2; SET LOCAL parallel_setup_cost = 0; \
+             SET LOCAL parallel_tuple_cost = 0; SET LOCAL min_parallel_table_scan_size = 0",
+        )
+        .unwrap();
+        let plan_text: Vec<String> = Spi::connect(|c| {
+            c.select(&format!("EXPLAIN (COSTS OFF) {q}"), None, &[]).unwrap().map(|r| r.get::<String>(1).unwrap().unwrap()).collect()
+        });
+        assert!(plan_text.iter().any(|l| l.contains("Gather")), "the test needs a parallel plan: {plan_text:?}");
+        assert_eq!(Spi::get_one::<String>(q).unwrap().unwrap(), serial, "no index");
+        Spi::run("CREATE TEMP TABLE par_a AS SELECT * FROM l2v_topk((SELECT embedding FROM par_scans WHERE id = 5), 20, 'par_scans')").unwrap();
+        assert_eq!(Spi::get_one::<i64>("SELECT count(*) FROM par_a").unwrap(), Some(20));
+        Spi::run("CREATE INDEX ON par_scans USING l2v (embedding)").unwrap();
+        assert_eq!(Spi::get_one::<String>(q).unwrap().unwrap(), serial, "through the index");
+        Spi::run("CREATE TEMP TABLE par_b AS SELECT * FROM l2v_topk((SELECT embedding FROM par_scans WHERE id = 5), 20, 'par_scans')").unwrap();
+        assert_eq!(Spi::get_one::<i64>("SELECT count(*) FROM par_b").unwrap(), Some(20));
+    }
 }
