@@ -9,7 +9,8 @@ use super::page::*;
 use crate::model;
 use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::graph::GraphParams;
-use l2v_core::paged::{bounding_box, graph_refs, order_into_leaves, MAX_DEGREE, NO_REF};
+use l2v_core::geometry::{bounding_box, order_into_leaves};
+use l2v_core::paged::{graph_refs, MAX_DEGREE, NO_REF};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
 

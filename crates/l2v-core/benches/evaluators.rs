@@ -24,9 +24,13 @@
 //! Timings are per query on one thread: wall time and this thread's CPU time
 //! (CLOCK_THREAD_CPUTIME_ID), which is the better number on a shared machine.
 
+#[path = "../fixtures/synthetic.rs"]
+mod synthetic;
+
 use l2v_core::bounds::{BoundsTree, TreeParams};
 use l2v_core::embedding::{Embedding, DIM};
-use l2v_core::evaluator::{reorder, residual_distance, synthetic, Algorithm1Params, Anytime, Index};
+use l2v_core::eval::metrics::residual_distance;
+use l2v_core::evaluator::{reorder, Algorithm1Params, Anytime, Index};
 use l2v_core::graph::{EpsilonGraph, GraphParams, SplitMix64};
 use l2v_core::similarity::SimilarityMlp;
 use l2v_core::topk::Scored;
@@ -258,7 +262,7 @@ fn scenarios(o: &Options) -> Vec<Scenario> {
     if want("distance") {
         v.push(Scenario {
             name: "distance",
-            describe: "synthetic robot log (evaluator::synthetic::robot_log), similarity-shaped model of the real shape (synthetic::distance_mlp)".into(),
+            describe: "synthetic robot log (fixtures/synthetic.rs robot_log), similarity-shaped model of the real shape (synthetic::distance_mlp)".into(),
             mlp: synthetic::distance_mlp(7),
             epsilon: f32::INFINITY,
             base: vec![],

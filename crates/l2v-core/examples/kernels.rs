@@ -5,7 +5,7 @@
 //!
 //! Defaults: 1,000,000 rows, 20 queries, k = 200. The model is the shipped
 //! `models/similarity.json`. Two data sets: the synthetic robot log of
-//! `evaluator::synthetic` (unit-variance dimensions, like the encoder's means; reproducible
+//! `fixtures/synthetic.rs` (unit-variance dimensions, like the encoder's means; reproducible
 //! anywhere), and, when the evaluator benchmark has cached them, the real scans embedded by
 //! the shipped encoder, tiled to ROWS with the benchmarks' jitter (σ = 0.0228 per dimension).
 //! Queries are jittered copies of random rows. Times are this thread's CPU time
@@ -13,8 +13,10 @@
 //! is timed on a slice of the rows only (it is slow). `--write` writes the tables to
 //! docs/results/kernels.md.
 
+#[path = "../fixtures/synthetic.rs"]
+mod synthetic;
+
 use l2v_core::embedding::{Embedding, DIM};
-use l2v_core::evaluator::synthetic;
 use l2v_core::graph::SplitMix64;
 use l2v_core::kernel::KernelPath;
 use l2v_core::similarity::{BlockScorer, SimilarityMlp};

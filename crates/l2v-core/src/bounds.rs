@@ -525,7 +525,7 @@ fn intervals(nodes: &[Node], rows: &[Embedding], order: &[u32], w: &MlpWeights, 
             } else {
                 // Every node gets the IBP of its own bounding box (looser than the union of
                 // its children's intervals: that is the textbook bound being compared).
-                let (blo, bhi) = crate::paged::bounding_box(buf.iter().map(|r| &r.0));
+                let (blo, bhi) = crate::geometry::bounding_box(buf.iter().map(|r| &r.0));
                 (lo, hi) = box_first_layer_with(w, abs_w1v_t, &blo, &bhi);
             }
         }
@@ -957,7 +957,7 @@ fn fingerprint(w: &MlpWeights) -> u64 {
 mod tests {
     use super::*;
     use crate::graph::SplitMix64;
-    use crate::evaluator::synthetic::random_mlp;
+    use crate::synthetic::random_mlp;
     use crate::evaluator::tests::scaled;
     use crate::similarity::tests::test_mlp;
 

@@ -23,7 +23,8 @@
 use crate::bounds::{BestFirst, BoundsTree, TreeParams};
 use crate::embedding::Embedding;
 use crate::error::{Error, Result};
-use crate::graph::{EpsilonGraph, GraphParams, SplitMix64};
+use crate::graph::{EpsilonGraph, GraphParams};
+use crate::sampling::RandomOrder;
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Scored, TopK};
 use std::cmp::Ordering;
@@ -47,11 +48,6 @@ pub fn brute_force_with(scorer: &mut BlockScorer, pq: &PreparedQuery, ids: &[i64
         scorer.offer_block(pq, &ids[c * BLOCK..c * BLOCK + chunk.len()], chunk, &mut top);
     }
     top.into_sorted()
-}
-
-/// The paper's NARD numerator and denominator terms: `d = Σ_{v ∈ S} (1 − δ(q, v))`.
-pub fn residual_distance(top: &[Scored]) -> f64 {
-    top.iter().map(|s| 1.0 - s.similarity as f64).sum()
 }
 
 #[derive(Clone, Debug, Default)]
@@ -339,50 +335,6 @@ impl KSet {
     }
 }
 
-/// Every position in `0..n` once, in an order fixed by the seed, without storing it: a
-/// keyed bijection on `b`-bit integers (`2^b ≥ n`; odd multiplies, xor-shifts and adds
-/// modulo `2^b` are each invertible), skipping values `≥ n` (cycle walking, < 2× overhead).
-#[derive(Clone, Debug)]
-pub struct RandomOrder {
-    n: u64,
-    bits: u32,
-    mask: u64,
-    keys: [u64; 6],
-    next: u64,
-}
-
-impl RandomOrder {
-    pub fn new(n: usize, seed: u64) -> Self {
-        let bits = (64 - (n.max(2) as u64 - 1).leading_zeros()).max(1);
-        let mut r = SplitMix64(seed);
-        let keys = std::array::from_fn(|i| if i % 2 == 0 { r.next_u64() | 1 } else { r.next_u64() });
-        RandomOrder { n: n as u64, bits, mask: if bits == 64 { u64::MAX } else { (1 << bits) - 1 }, keys, next: 0 }
-    }
-
-    fn permute(&self, mut x: u64) -> u64 {
-        let half = self.bits.div_ceil(2);
-        for r in 0..3 {
-            x = x.wrapping_mul(self.keys[2 * r]).wrapping_add(self.keys[2 * r + 1]) & self.mask;
-            x ^= x >> half;
-        }
-        x
-    }
-}
-
-impl Iterator for RandomOrder {
-    type Item = u32;
-    fn next(&mut self) -> Option<u32> {
-        while self.next <= self.mask {
-            let x = self.permute(self.next);
-            self.next += 1;
-            if x < self.n {
-                return Some(x as u32);
-            }
-        }
-        None
-    }
-}
-
 /// The paper's naive evaluator: every row once, in a random order, anytime.
 pub struct LinearScan<'a> {
     index: &'a Index,
@@ -638,102 +590,12 @@ impl Anytime for Algorithm1<'_> {
     }
 }
 
-/// Synthetic embeddings shaped like a robot's log, for tests and benchmarks when no real
-/// embeddings are at hand: runs of a robot walking (smooth heading, bouncing off walls) in
-/// one of a few environments, its pose `(x, y, cos θ, sin θ)` mapped into ℝ³² by a smooth
-/// random map per environment (random Fourier features), plus a little noise. So nearby
-/// poses give nearby embeddings, runs revisit places, and the data lie near 3-d manifolds,
-/// as a VAE's means of consecutive scans do — the local continuity Algorithm 1 relies on.
-pub mod synthetic {
-    use crate::embedding::{Embedding, DIM};
-    use crate::graph::SplitMix64;
-    use crate::similarity::{SimilarityMlp, FORMAT};
-
-    fn mlp(layers: [(Vec<Vec<f32>>, Vec<f32>); 3]) -> SimilarityMlp {
-        let layers: Vec<serde_json::Value> = layers.into_iter().map(|(w, b)| serde_json::json!({"weight": w, "bias": b})).collect();
-        let j = serde_json::json!({"format": FORMAT, "embedding_dim": DIM, "layers": layers});
-        SimilarityMlp::from_json(j.to_string().as_bytes()).expect("well-formed")
-    }
-
-    /// A random similarity network of the given hidden sizes (the real one is 128, 64),
-    /// He-initialised: the shape and cost of the trained model, none of its structure.
-    pub fn random_mlp(seed: u64, h1: usize, h2: usize) -> SimilarityMlp {
-        let mut r = SplitMix64(seed);
-        let mut w = |o: usize, i: usize| -> Vec<Vec<f32>> { (0..o).map(|_| (0..i).map(|_| (r.normal() * (2.0 / i as f64).sqrt()) as f32).collect()).collect() };
-        let (l1, l2, l3) = (w(h1, 2 * DIM), w(h2, h1), w(1, h2));
-        let mut r = SplitMix64(seed ^ 0x77);
-        let mut b = |n: usize| -> Vec<f32> { (0..n).map(|_| (r.normal() * 0.1) as f32).collect() };
-        let (b1, b2, b3) = (b(h1), b(h2), b(1));
-        mlp([(l1, b1), (l2, b2), (l3, b3)])
-    }
-
-    /// A similarity-shaped network of the real shape (64 → 128 → 64 → 1): 64 random
-    /// directions `a_u`, each through a ReLU pair giving `|a_u · (v − q)|`, summed, so
-    /// `s = sigmoid(2 − Σ_u |a_u · (v − q)| / 16)` ≈ `sigmoid(2 − ‖v − q‖)`: falls with
-    /// distance, as a trained model's score roughly does.
-    pub fn distance_mlp(seed: u64) -> SimilarityMlp {
-        let mut r = SplitMix64(seed);
-        let dirs: Vec<Vec<f32>> = (0..64).map(|_| (0..DIM).map(|_| (r.normal() * 0.3) as f32).collect()).collect();
-        let mut l1 = Vec::new();
-        for a in &dirs {
-            for sign in [1f32, -1.0] {
-                let mut row: Vec<f32> = a.iter().map(|x| -sign * x).collect(); // the q half
-                row.extend(a.iter().map(|x| sign * x)); // the v half
-                l1.push(row);
-            }
-        }
-        // Second layer: unit o adds the ReLU pair of direction o, giving |a_o · (v − q)|.
-        let l2: Vec<Vec<f32>> = (0..64).map(|o| (0..128).map(|i| if i / 2 % 64 == o { 1.0 } else { 0.0 }).collect()).collect();
-        mlp([(l1, vec![0.0; 128]), (l2, vec![0.0; 64]), (vec![vec![-1.0 / 16.0; 64]], vec![2.0])])
-    }
-
-    const ENVIRONMENTS: usize = 8;
-    const FEATURES: usize = 48;
-    const RUN: usize = 2000;
-    const ROOM_M: f64 = 10.0;
-    const STEP_M: f64 = 0.05;
-
-    pub fn robot_log(n: usize, seed: u64) -> Vec<Embedding> {
-        let mut r = SplitMix64(seed);
-        // Per environment: frequencies ω (FEATURES × 4), phases, and mixing weights (DIM × FEATURES).
-        type Environment = (Vec<[f64; 4]>, Vec<f64>, Vec<f64>);
-        let envs: Vec<Environment> = (0..ENVIRONMENTS)
-            .map(|_| {
-                let omega = (0..FEATURES).map(|_| std::array::from_fn(|_| r.normal() * 0.8)).collect();
-                let phase = (0..FEATURES).map(|_| r.unit() * std::f64::consts::TAU).collect();
-                // Scaled so each dimension has unit variance, like a VAE's means.
-                let mix = (0..DIM * FEATURES).map(|_| r.normal() * (2.0 / FEATURES as f64).sqrt()).collect();
-                (omega, phase, mix)
-            })
-            .collect();
-        let mut out = Vec::with_capacity(n);
-        while out.len() < n {
-            let (omega, phase, mix) = &envs[r.below(ENVIRONMENTS)];
-            let (mut x, mut y, mut h) = (r.unit() * ROOM_M, r.unit() * ROOM_M, r.unit() * std::f64::consts::TAU);
-            for _ in 0..RUN.min(n - out.len()) {
-                h += r.normal() * 0.08;
-                x += STEP_M * h.cos();
-                y += STEP_M * h.sin();
-                if !(0.0..=ROOM_M).contains(&x) || !(0.0..=ROOM_M).contains(&y) {
-                    x = x.clamp(0.0, ROOM_M);
-                    y = y.clamp(0.0, ROOM_M);
-                    h += std::f64::consts::PI;
-                }
-                let pose = [0.35 * x, 0.35 * y, h.cos(), h.sin()];
-                let f: Vec<f64> = (0..FEATURES).map(|j| (omega[j].iter().zip(&pose).map(|(a, b)| a * b).sum::<f64>() + phase[j]).sin()).collect();
-                out.push(Embedding(std::array::from_fn(|d| {
-                    let v: f64 = (0..FEATURES).map(|j| mix[d * FEATURES + j] * f[j]).sum();
-                    (v + r.normal() * 0.03) as f32
-                })));
-            }
-        }
-        out
-    }
-}
-
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::synthetic;
+    use crate::eval::metrics::residual_distance;
+    use crate::util::SplitMix64;
         use crate::bounds::{FirstLayer, Split};
     use crate::embedding::DIM;
     use crate::similarity::tests::test_mlp;

@@ -1171,7 +1171,8 @@ mod x86 {
 mod tests {
     use super::*;
     use crate::embedding::Embedding;
-    use crate::evaluator::{brute_force_with, synthetic};
+    use crate::evaluator::brute_force_with;
+    use crate::synthetic;
     use crate::graph::SplitMix64;
     use crate::similarity::{affine, dot_lanes, embeddings_as_f32, sigmoid, BlockScorer, PreparedQuery, SimilarityMlp};
     use crate::topk::Scored;

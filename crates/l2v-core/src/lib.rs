@@ -12,13 +12,23 @@ pub mod encoder;
 pub mod error;
 pub mod eval;
 pub mod evaluator;
+pub mod geometry;
 pub mod graph;
 pub mod kernel;
 pub mod paged;
 pub mod readers;
+pub mod sampling;
 pub mod scan;
 pub mod similarity;
 pub mod topk;
 pub mod util;
 
 pub use error::{Error, Result};
+
+// Test fixtures live outside the library (`fixtures/`); the unit tests include them by
+// path, with `l2v_core` naming this crate as it does in benches and examples.
+#[cfg(test)]
+extern crate self as l2v_core;
+#[cfg(test)]
+#[path = "../fixtures/synthetic.rs"]
+pub(crate) mod synthetic;

@@ -31,7 +31,8 @@
 //! the graph and the sampling decide the order of work, never the answer.
 
 use crate::embedding::{Embedding, DIM};
-use crate::evaluator::RandomOrder;
+use crate::geometry::{bounding_box, order_into_leaves};
+use crate::sampling::RandomOrder;
 use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
 use crate::kernel::KernelPath;
 use crate::similarity::{BlockScorer, PreparedQuery};
@@ -92,35 +93,6 @@ pub fn make_ref(unit: u32, slot: usize) -> u32 {
 /// `(unit, slot)` of a ref.
 pub fn split_ref(r: u32) -> (u32, usize) {
     (r >> SLOT_BITS, (r & (MAX_LEAF_ROWS as u32 - 1)) as usize)
-}
-
-/// Orders `rows` so that consecutive runs of `leaf` rows have tight boxes: split on the
-/// widest dimension at a multiple of `leaf` rows near the median, recursively.
-pub fn order_into_leaves<T>(rows: &mut [T], leaf: usize, emb: fn(&T) -> &[f32; DIM]) {
-    let leaf = leaf.max(1);
-    if rows.len() <= leaf {
-        return;
-    }
-    let (lo, hi) = bounding_box(rows.iter().map(emb));
-    let dim = (0..DIM).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
-    let split = (rows.len().div_ceil(leaf) / 2) * leaf;
-    rows.select_nth_unstable_by(split, |a, b| emb(a)[dim].total_cmp(&emb(b)[dim]));
-    let (left, right) = rows.split_at_mut(split);
-    order_into_leaves(left, leaf, emb);
-    order_into_leaves(right, leaf, emb);
-}
-
-/// Box of a set of embeddings.
-pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DIM], [f32; DIM]) {
-    let mut lo = [f32::INFINITY; DIM];
-    let mut hi = [f32::NEG_INFINITY; DIM];
-    for r in rows {
-        for d in 0..DIM {
-            lo[d] = lo[d].min(r[d]);
-            hi[d] = hi[d].max(r[d]);
-        }
-    }
-    (lo, hi)
 }
 
 /// The ε-graph of rows already in leaf order (runs of `leaf` rows), as refs: leaf `i` is
@@ -651,7 +623,8 @@ impl LeafStore for MemoryLeaves {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::evaluator::{brute_force, synthetic};
+    use crate::evaluator::brute_force;
+    use crate::synthetic;
 
     fn setup(n: usize, leaf: usize) -> (crate::similarity::SimilarityMlp, Vec<i64>, Vec<Embedding>, MemoryLeaves, Vec<(Embedding, Embedding)>) {
         let mlp = synthetic::random_mlp(3, 64, 32);

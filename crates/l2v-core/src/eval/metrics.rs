@@ -1,7 +1,7 @@
 //! The metrics of the paper's tables: Spearman's ρ, recall and precision of a top-k,
 //! episode recall, and the median/mean that aggregate trials.
 
-use crate::topk::TopK;
+use crate::topk::{Scored, TopK};
 
 /// Average ranks, 1-based (ties share the mean of their positions, as scipy's `rankdata`).
 pub fn ranks(x: &[f64]) -> Vec<f64> {
@@ -107,6 +107,11 @@ pub fn mean(v: &[f64]) -> f64 {
     } else {
         s.iter().sum::<f64>() / s.len() as f64
     }
+}
+
+/// The paper's NARD numerator and denominator terms: `d = Σ_{v ∈ S} (1 − δ(q, v))`.
+pub fn residual_distance(top: &[Scored]) -> f64 {
+    top.iter().map(|s| 1.0 - s.similarity as f64).sum()
 }
 
 #[cfg(test)]
