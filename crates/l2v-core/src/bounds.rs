@@ -50,6 +50,7 @@
 
 use crate::embedding::{Embedding, DIM};
 use crate::similarity::{affine, MlpWeights, PreparedQuery, SimilarityMlp};
+use crate::topk::Ranked;
 
 /// Widening factor over the textbook error bound: the bound itself is computed in f32 too,
 /// and a tighter accounting would save nothing measurable (the widening is ~1e-5 relative).
@@ -336,30 +337,18 @@ pub struct BestFirst<'t, 'q> {
 /// threshold, which changes only when a leaf is scored, and batches end at leaves.
 const BATCH: usize = 4;
 
-/// A node waiting in the heap: larger bound first, then larger index, i.e. deeper (nodes
-/// are numbered breadth first): where bounds tie, as when they all saturate at 1 for a
-/// model they cannot bound, the walk dives to a leaf instead of bounding a whole level.
-struct ByBound {
-    bound: f32,
-    node: u32,
-    slot: u32,
+/// A node waiting in the heap is ranked by its bound, its id being minus its index (the
+/// item is its arena slot): larger bound first, then larger index, i.e. deeper (nodes are
+/// numbered breadth first): where bounds tie, as when they all saturate at 1 for a model
+/// they cannot bound, the walk dives to a leaf instead of bounding a whole level.
+type ByBound = Ranked<u32>;
+
+fn by_bound(bound: f32, node: u32, slot: u32) -> ByBound {
+    Ranked::new(-(node as i64), bound, slot)
 }
 
-impl PartialEq for ByBound {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == std::cmp::Ordering::Equal
-    }
-}
-impl Eq for ByBound {}
-impl Ord for ByBound {
-    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
-        self.bound.total_cmp(&o.bound).then(self.node.cmp(&o.node))
-    }
-}
-impl PartialOrd for ByBound {
-    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
-        Some(self.cmp(o))
-    }
+fn node_of(e: &ByBound) -> u32 {
+    (-e.id) as u32
 }
 
 impl<'t, 'q> BestFirst<'t, 'q> {
@@ -382,7 +371,7 @@ impl<'t, 'q> BestFirst<'t, 'q> {
         };
         let slot = bf.alloc();
         bf.arena[..w].copy_from_slice(&tree.root);
-        bf.heap.push(ByBound { bound: b[0], node: BoundsTree::ROOT, slot });
+        bf.heap.push(by_bound(b[0], BoundsTree::ROOT, slot));
         bf
     }
 
@@ -401,27 +390,27 @@ impl<'t, 'q> BestFirst<'t, 'q> {
         let below = |b: f32| threshold.is_some_and(|th| b < th);
         let w = 2 * self.tree.h1;
         while let Some(top) = self.heap.pop() {
-            if below(top.bound) {
+            if below(top.similarity) {
                 // Every node left has a bound ≤ this one.
                 self.heap.clear();
                 self.waiting = 0;
                 return None;
             }
-            let n = self.tree.node(top.node);
+            let n = self.tree.node(node_of(&top));
             self.waiting -= n.end - n.start;
             if n.is_leaf {
-                self.free.push(top.slot);
-                return Some((n, top.bound));
+                self.free.push(top.item);
+                return Some((n, top.similarity));
             }
             self.batch.clear();
-            self.batch.push((top.node, top.slot));
+            self.batch.push((node_of(&top), top.item));
             while self.batch.len() < BATCH {
                 match self.heap.peek() {
-                    Some(next) if !below(next.bound) && !self.tree.node(next.node).is_leaf => {
+                    Some(next) if !below(next.similarity) && !self.tree.node(node_of(next)).is_leaf => {
                         let next = self.heap.pop().expect("peeked");
-                        let nn = self.tree.node(next.node);
+                        let nn = self.tree.node(node_of(&next));
                         self.waiting -= nn.end - nn.start;
-                        self.batch.push((next.node, next.slot));
+                        self.batch.push((node_of(&next), next.item));
                     }
                     _ => break,
                 }
@@ -455,7 +444,7 @@ impl<'t, 'q> BestFirst<'t, 'q> {
                 } else {
                     let cn = self.tree.node(c);
                     self.waiting += cn.end - cn.start;
-                    self.heap.push(ByBound { bound, node: c, slot: s });
+                    self.heap.push(by_bound(bound, c, s));
                 }
             }
         }
@@ -475,14 +464,14 @@ impl<'t, 'q> BestFirst<'t, 'q> {
     /// Rows under the waiting nodes whose bound is not below `threshold`: those a walk
     /// would still have to refine or score (`O(waiting nodes)`).
     pub fn rows_live(&self, threshold: Option<f32>) -> usize {
-        self.heap.iter().filter(|e| !threshold.is_some_and(|th| e.bound < th)).map(|e| self.tree.node(e.node)).map(|n| n.end - n.start).sum()
+        self.heap.iter().filter(|e| !threshold.is_some_and(|th| e.similarity < th)).map(|e| self.tree.node(node_of(e))).map(|n| n.end - n.start).sum()
     }
 
     /// Ends the walk: every waiting node whose bound is not below `threshold`, in storage
     /// order (for a caller that stops refining and scores them whole).
     pub fn drain(&mut self, threshold: Option<f32>) -> Vec<NodeRef> {
         self.waiting = 0;
-        let mut v: Vec<NodeRef> = self.heap.drain().filter(|e| !threshold.is_some_and(|th| e.bound < th)).map(|e| self.tree.node(e.node)).collect();
+        let mut v: Vec<NodeRef> = self.heap.drain().filter(|e| !threshold.is_some_and(|th| e.similarity < th)).map(|e| self.tree.node(node_of(&e))).collect();
         v.sort_by_key(|n| n.start);
         v
     }

@@ -26,8 +26,7 @@ use crate::error::{Error, Result};
 use crate::graph::{EpsilonGraph, GraphParams};
 use crate::sampling::RandomOrder;
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
-use crate::topk::{Scored, TopK};
-use std::cmp::Ordering;
+use crate::topk::{Offer, Ranked, Scored, TopK};
 use std::collections::BinaryHeap;
 
 /// Rows scored per call of the kernel when the evaluator is free to choose.
@@ -261,85 +260,12 @@ pub trait Anytime {
     }
 }
 
-/// The current top k with membership: the paper's `K`, which Algorithm 1 also needs to know
-/// what an entry pushed out. Same order as [`TopK`] (tested).
-struct KSet {
-    k: usize,
-    heap: BinaryHeap<Worst>,
-}
-
-#[derive(Clone, Copy)]
-struct Entry {
-    similarity: f32,
-    id: i64,
-    slot: u32,
-}
-
-impl Entry {
-    /// Better: higher similarity, then smaller id (as [`TopK`]).
-    fn order(&self, o: &Entry) -> Ordering {
-        o.similarity.total_cmp(&self.similarity).then(self.id.cmp(&o.id))
-    }
-}
-
-/// Heap order with the worst entry on top.
-struct Worst(Entry);
-impl PartialEq for Worst {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
-    }
-}
-impl Eq for Worst {}
-impl Ord for Worst {
-    fn cmp(&self, o: &Self) -> Ordering {
-        self.0.order(&o.0)
-    }
-}
-impl PartialOrd for Worst {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-
-enum Offer {
-    Rejected,
-    Entered { evicted: Option<u32> },
-}
-
-impl KSet {
-    fn new(k: usize) -> Self {
-        KSet { k, heap: BinaryHeap::with_capacity(k.min(1 << 16) + 1) }
-    }
-
-    fn offer(&mut self, e: Entry) -> Offer {
-        if self.k == 0 {
-            return Offer::Rejected;
-        }
-        if self.heap.len() < self.k {
-            self.heap.push(Worst(e));
-            return Offer::Entered { evicted: None };
-        }
-        let mut worst = self.heap.peek_mut().expect("full and k > 0");
-        if e.order(&worst.0) != Ordering::Less {
-            return Offer::Rejected;
-        }
-        let evicted = worst.0.slot;
-        *worst = Worst(e);
-        Offer::Entered { evicted: Some(evicted) }
-    }
-
-    fn sorted(&self) -> Vec<Scored> {
-        let mut v: Vec<Entry> = self.heap.iter().map(|w| w.0).collect();
-        v.sort_by(|a, b| a.order(b));
-        v.into_iter().map(|e| Scored { id: e.id, similarity: e.similarity }).collect()
-    }
-}
-
 /// The paper's naive evaluator: every row once, in a random order, anytime.
 pub struct LinearScan<'a> {
     index: &'a Index,
     pq: &'a PreparedQuery<'a>,
-    top: KSet,
+    /// The top k, each with its row's slot.
+    top: TopK<u32>,
     order: RandomOrder,
     evaluated: usize,
     rows: Vec<Embedding>,
@@ -349,7 +275,7 @@ pub struct LinearScan<'a> {
 
 impl<'a> LinearScan<'a> {
     pub fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, seed: u64) -> Self {
-        LinearScan { index, pq, top: KSet::new(k), order: RandomOrder::new(index.len(), seed), evaluated: 0, rows: Vec::new(), slots: Vec::new(), scores: vec![0.0; BLOCK] }
+        LinearScan { index, pq, top: TopK::new(k), order: RandomOrder::new(index.len(), seed), evaluated: 0, rows: Vec::new(), slots: Vec::new(), scores: vec![0.0; BLOCK] }
     }
 }
 
@@ -366,7 +292,7 @@ impl Anytime for LinearScan<'_> {
             self.rows.extend(self.slots.iter().map(|&s| self.index.rows[s as usize]));
             self.pq.score_block(&self.rows, &mut self.scores);
             for (i, &slot) in self.slots.iter().enumerate() {
-                self.top.offer(Entry { similarity: self.scores[i], id: self.index.ids[slot as usize], slot });
+                self.top.offer_with(self.index.ids[slot as usize], self.scores[i], slot);
             }
             done += self.slots.len();
         }
@@ -408,27 +334,11 @@ enum State {
     InE,
 }
 
-/// A member of `K` that may still have unexpanded neighbours, best first; `cursor` is how
-/// far its neighbour list (nearest first) has been walked.
-struct Frontier {
-    e: Entry,
+/// A member of `K` that may still have unexpanded neighbours (in the frontier, ranked by its
+/// score, best first); `cursor` is how far its neighbour list (nearest first) has been walked.
+struct Expansion {
+    slot: u32,
     cursor: u8,
-}
-impl PartialEq for Frontier {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
-    }
-}
-impl Eq for Frontier {}
-impl Ord for Frontier {
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.e.order(&self.e)
-    }
-}
-impl PartialOrd for Frontier {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
 }
 
 /// The paper's Algorithm 1 (Laser2Vec Query Evaluator), anytime.
@@ -459,10 +369,11 @@ pub struct Algorithm1<'a> {
     index: &'a Index,
     pq: &'a PreparedQuery<'a>,
     t: usize,
-    kset: KSet,
+    /// K, each member with its row's slot.
+    kset: TopK<u32>,
     state: Vec<State>,
     order: RandomOrder,
-    frontier: BinaryHeap<Frontier>,
+    frontier: BinaryHeap<Ranked<Expansion>>,
     /// Rows still to draw in the current sampling period; 0 while expanding.
     sampling_left: usize,
     evaluated: usize,
@@ -480,7 +391,7 @@ impl<'a> Algorithm1<'a> {
             index,
             pq,
             t,
-            kset: KSet::new(k),
+            kset: TopK::new(k),
             state: vec![State::Unseen; index.len()],
             order: RandomOrder::new(index.len(), p.seed),
             frontier: BinaryHeap::new(),
@@ -495,9 +406,9 @@ impl<'a> Algorithm1<'a> {
 
     /// Records a scored row in K or E; a row entering K joins the frontier.
     fn record(&mut self, slot: u32, similarity: f32) {
-        let e = Entry { similarity, id: self.index.ids[slot as usize], slot };
+        let id = self.index.ids[slot as usize];
         self.evaluated += 1;
-        match self.kset.offer(e) {
+        match self.kset.offer_with(id, similarity, slot) {
             Offer::Rejected => self.state[slot as usize] = State::InE,
             Offer::Entered { evicted } => {
                 self.state[slot as usize] = State::InK;
@@ -505,7 +416,7 @@ impl<'a> Algorithm1<'a> {
                     self.state[x as usize] = State::InE;
                 }
                 if !self.index.graph.neighbours(slot as usize).is_empty() {
-                    self.frontier.push(Frontier { e, cursor: 0 });
+                    self.frontier.push(Ranked::new(id, similarity, Expansion { slot, cursor: 0 }));
                 }
             }
         }
@@ -514,13 +425,13 @@ impl<'a> Algorithm1<'a> {
     /// Lines 12–13: the nearest unscored neighbour of the best member of K that has one.
     fn next_expansion(&mut self) -> Option<u32> {
         while let Some(mut top) = self.frontier.peek_mut() {
-            let slot = top.e.slot as usize;
+            let slot = top.item.slot as usize;
             if self.state[slot] != State::InK {
                 std::collections::binary_heap::PeekMut::pop(top);
                 continue;
             }
             let nb = self.index.graph.neighbours(slot);
-            let mut c = top.cursor as usize;
+            let mut c = top.item.cursor as usize;
             while c < nb.len() && self.state[nb[c] as usize] != State::Unseen {
                 c += 1;
             }
@@ -529,7 +440,7 @@ impl<'a> Algorithm1<'a> {
                 continue;
             }
             // The order key (similarity, id) is unchanged, so the heap stays valid.
-            top.cursor = (c + 1) as u8;
+            top.item.cursor = (c + 1) as u8;
             return Some(nb[c]);
         }
         None
@@ -645,13 +556,13 @@ pub(crate) mod tests {
     fn kset_agrees_with_topk() {
         let mut r = SplitMix64(1);
         for k in [0usize, 1, 3, 10] {
-            let mut a = KSet::new(k);
+            let mut a = TopK::<u32>::new(k);
             let mut b = TopK::new(k);
             for slot in 0..300u32 {
                 // Coarse scores so that ties are frequent.
                 let s = (r.below(20) as f32) / 20.0;
                 let id = r.below(50) as i64;
-                a.offer(Entry { similarity: s, id, slot });
+                a.offer_with(id, s, slot);
                 b.offer(id, s);
             }
             assert_eq!(bits(&a.sorted()), bits(&b.into_sorted()));

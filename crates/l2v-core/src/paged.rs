@@ -36,8 +36,7 @@ use crate::sampling::RandomOrder;
 use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
 use crate::kernel::KernelPath;
 use crate::similarity::{BlockScorer, PreparedQuery};
-use crate::topk::TopK;
-use std::cmp::Ordering;
+use crate::topk::{Ranked, TopK};
 use std::collections::BinaryHeap;
 use std::time::Instant;
 
@@ -235,50 +234,11 @@ enum Leaf {
     Deferred,
 }
 
-/// A scored row waiting to be returned: best first, ties by the smaller key.
-#[derive(Clone, Copy)]
-struct Row {
-    sim: f32,
-    key: i64,
-}
-impl PartialEq for Row {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
-    }
-}
-impl Eq for Row {}
-impl PartialOrd for Row {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for Row {
-    fn cmp(&self, o: &Self) -> Ordering {
-        self.sim.total_cmp(&o.sim).then_with(|| o.key.cmp(&self.key))
-    }
-}
-
-/// A member of K whose neighbours may still be unvisited.
-struct Frontier {
-    row: Row,
+/// A member of K whose neighbours may still be unvisited (in the frontier, ranked by its
+/// score, best first).
+struct Expansion {
     neighbours: [u32; MAX_DEGREE],
     cursor: u8,
-}
-impl PartialEq for Frontier {
-    fn eq(&self, o: &Self) -> bool {
-        self.row == o.row
-    }
-}
-impl Eq for Frontier {}
-impl PartialOrd for Frontier {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for Frontier {
-    fn cmp(&self, o: &Self) -> Ordering {
-        self.row.cmp(&o.row)
-    }
 }
 
 /// One query's search over a set of leaves (see the module notes).
@@ -293,8 +253,9 @@ pub struct PagedSearch {
     /// The best k rows (pruning) and the best `expansion` rows (K of Algorithm 1).
     kset: TopK,
     expand_set: TopK,
-    frontier: BinaryHeap<Frontier>,
-    waiting: BinaryHeap<Row>,
+    frontier: BinaryHeap<Ranked<Expansion>>,
+    /// Scored rows waiting to be returned, best first (ties: the smaller key).
+    waiting: BinaryHeap<Ranked>,
     /// Unscored leaves best bound first, built when emission starts.
     by_bound: Vec<u32>,
     cut: Vec<f32>,
@@ -401,7 +362,7 @@ impl PagedSearch {
             // The rows kept the first time are out already or waiting.
             for r in 0..n {
                 if self.scores[r] < cut {
-                    self.waiting.push(Row { sim: self.scores[r], key: self.rows.keys[r] });
+                    self.waiting.push(Ranked::new(self.rows.keys[r], self.scores[r], ()));
                 }
             }
             self.stats.leaves_rescored += 1;
@@ -420,18 +381,18 @@ impl PagedSearch {
         let mut deferred_best = skipped_best;
         for &(r, sim) in &picked {
             let r = r as usize;
-            let row = Row { sim, key: self.rows.keys[r] };
-            if keep_from.is_some_and(|t| row.sim < t) {
-                deferred_best = deferred_best.max(row.sim);
+            let key = self.rows.keys[r];
+            if keep_from.is_some_and(|t| sim < t) {
+                deferred_best = deferred_best.max(sim);
             } else {
-                self.waiting.push(row);
+                self.waiting.push(Ranked::new(key, sim, ()));
             }
             if self.emitting {
                 continue;
             }
-            self.kset.offer(row.key, row.sim);
-            if self.expand_set.offer(row.key, row.sim) && self.rows.neighbours[r][0] != NO_REF {
-                self.frontier.push(Frontier { row, neighbours: self.rows.neighbours[r], cursor: 0 });
+            self.kset.offer(key, sim);
+            if self.expand_set.offer(key, sim) && self.rows.neighbours[r][0] != NO_REF {
+                self.frontier.push(Ranked::new(key, sim, Expansion { neighbours: self.rows.neighbours[r], cursor: 0 }));
             }
         }
         if let Some(t) = keep_from.filter(|_| deferred_best > f32::NEG_INFINITY) {
@@ -450,16 +411,16 @@ impl PagedSearch {
     fn next_expansion(&mut self, store: &dyn LeafStore) -> Option<usize> {
         loop {
             let mut top = self.frontier.peek_mut()?;
-            if !self.expand_set.holds(top.row.key, top.row.sim) {
+            if !self.expand_set.holds(top.id, top.similarity) {
                 std::collections::binary_heap::PeekMut::pop(top);
                 continue;
             }
             let mut found = None;
-            while (top.cursor as usize) < MAX_DEGREE {
-                let r = top.neighbours[top.cursor as usize];
-                top.cursor += 1;
+            while (top.item.cursor as usize) < MAX_DEGREE {
+                let r = top.item.neighbours[top.item.cursor as usize];
+                top.item.cursor += 1;
                 if r == NO_REF {
-                    top.cursor = MAX_DEGREE as u8;
+                    top.item.cursor = MAX_DEGREE as u8;
                     break;
                 }
                 if let Some(leaf) = store.leaf_of(r) {
@@ -469,7 +430,7 @@ impl PagedSearch {
                     }
                 }
             }
-            if (top.cursor as usize) >= MAX_DEGREE {
+            if (top.item.cursor as usize) >= MAX_DEGREE {
                 std::collections::binary_heap::PeekMut::pop(top);
             } else {
                 drop(top);
@@ -556,7 +517,7 @@ impl PagedSearch {
                 self.cursor += 1;
                 continue;
             }
-            if let Some(best) = self.waiting.peek().map(|r| r.sim) {
+            if let Some(best) = self.waiting.peek().map(|r| r.similarity) {
                 // (A deferred leaf's bound is its best unreturned row.)
                 if self.bounds[leaf] < best {
                     break;
@@ -574,7 +535,7 @@ impl PagedSearch {
         }
         let r = self.waiting.pop()?;
         self.stats.rows_returned += 1;
-        Some((r.key, r.sim))
+        Some((r.id, r.similarity))
     }
 }
 

@@ -1,6 +1,12 @@
-//! Keeping the k best (id, similarity) pairs seen so far: the state every evaluator shares.
+//! The one order of results and the one top-k set every evaluator shares.
+//!
+//! [`Ranked`] is the key: higher similarity first, ties to the smaller id, so every answer
+//! is deterministic whatever order rows arrive in. Its `Ord` says *greater is better*, so a
+//! `BinaryHeap<Ranked<T>>` pops the best first (the index's rows waiting to be returned,
+//! Algorithm 1's frontier, the bounds' best-first walk) and [`TopK`] keeps the worst on top
+//! through `Reverse`.
 
-use std::cmp::Ordering;
+use std::cmp::{Ordering, Reverse};
 use std::collections::BinaryHeap;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -9,67 +15,95 @@ pub struct Scored {
     pub similarity: f32,
 }
 
-/// Heap order: the *worst* entry on top. Ties in similarity prefer the smaller id, so the
-/// answer is deterministic whatever order rows arrive in.
-#[derive(PartialEq)]
-struct Worst(Scored);
-impl Eq for Worst {}
-impl Ord for Worst {
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.0.similarity.total_cmp(&self.0.similarity).then(self.0.id.cmp(&o.0.id))
+/// `(similarity, id)` with an item carried along: ordered by similarity (`total_cmp`), then
+/// the *smaller* id, never by the item. Greater is better.
+#[derive(Clone, Copy, Debug)]
+pub struct Ranked<T = ()> {
+    pub similarity: f32,
+    pub id: i64,
+    pub item: T,
+}
+
+impl<T> Ranked<T> {
+    pub fn new(id: i64, similarity: f32, item: T) -> Self {
+        Ranked { similarity, id, item }
+    }
+
+    pub fn scored(&self) -> Scored {
+        Scored { id: self.id, similarity: self.similarity }
     }
 }
-impl PartialOrd for Worst {
+
+impl<T> PartialEq for Ranked<T> {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp(o) == Ordering::Equal
+    }
+}
+impl<T> Eq for Ranked<T> {}
+impl<T> PartialOrd for Ranked<T> {
     fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
         Some(self.cmp(o))
     }
 }
-
-pub struct TopK {
-    k: usize,
-    heap: BinaryHeap<Worst>,
+impl<T> Ord for Ranked<T> {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.similarity.total_cmp(&o.similarity).then_with(|| o.id.cmp(&self.id))
+    }
 }
 
-impl TopK {
+/// What [`TopK::offer_with`] did: a candidate enters only if it ranks strictly above the
+/// worst member of a full set, which then leaves.
+pub enum Offer<T> {
+    Rejected,
+    Entered { evicted: Option<T> },
+}
+
+/// The k best candidates so far (the paper's set K), each with an item (Algorithm 1 keeps
+/// the row's slot, to know which row an entry pushed out).
+pub struct TopK<T = ()> {
+    k: usize,
+    heap: BinaryHeap<Reverse<Ranked<T>>>,
+}
+
+impl<T> TopK<T> {
     pub fn new(k: usize) -> Self {
         TopK { k, heap: BinaryHeap::with_capacity(k.min(1 << 16) + 1) }
     }
 
-    /// Offers a candidate; returns whether it entered the top k.
-    pub fn offer(&mut self, id: i64, similarity: f32) -> bool {
+    /// Offers a candidate; says whether it entered, and what it pushed out.
+    pub fn offer_with(&mut self, id: i64, similarity: f32, item: T) -> Offer<T> {
         if self.k == 0 {
-            return false;
+            return Offer::Rejected;
         }
-        let c = Worst(Scored { id, similarity });
+        let c = Ranked::new(id, similarity, item);
         if self.heap.len() < self.k {
-            self.heap.push(c);
-            return true;
+            self.heap.push(Reverse(c));
+            return Offer::Entered { evicted: None };
         }
-        let worst = self.heap.peek().expect("k > 0 and heap full");
-        if c >= *worst {
-            return false;
+        let mut worst = self.heap.peek_mut().expect("k > 0 and heap full");
+        if c <= worst.0 {
+            return Offer::Rejected;
         }
-        self.heap.pop();
-        self.heap.push(c);
-        true
+        let out = std::mem::replace(&mut worst.0, c);
+        Offer::Entered { evicted: Some(out.item) }
     }
 
     /// The k-th best similarity so far, once k rows are in.
     pub fn threshold(&self) -> Option<f32> {
-        (self.heap.len() == self.k).then(|| self.heap.peek().map(|w| w.0.similarity)).flatten()
+        self.worst().map(|w| w.similarity)
     }
 
     /// The worst member once k rows are in: a row belongs to the top k iff it ranks at least
     /// as high as this one (similarity, then the smaller id).
     pub fn worst(&self) -> Option<Scored> {
-        (self.heap.len() == self.k).then(|| self.heap.peek().map(|w| w.0)).flatten()
+        (self.heap.len() == self.k).then(|| self.heap.peek().map(|w| w.0.scored())).flatten()
     }
 
     /// Whether `(id, similarity)`, once offered, is (still) among the top k.
     pub fn holds(&self, id: i64, similarity: f32) -> bool {
         match self.worst() {
             None => self.k > 0,
-            Some(w) => Worst(Scored { id, similarity }) <= Worst(w),
+            Some(w) => Ranked::new(id, similarity, ()) >= Ranked::new(w.id, w.similarity, ()),
         }
     }
 
@@ -81,11 +115,23 @@ impl TopK {
         self.heap.is_empty()
     }
 
+    /// Best first, without consuming the set.
+    pub fn sorted(&self) -> Vec<Scored> {
+        let mut v: Vec<Ranked<()>> = self.heap.iter().map(|w| Ranked::new(w.0.id, w.0.similarity, ())).collect();
+        v.sort_by(|a, b| b.cmp(a));
+        v.into_iter().map(|r| r.scored()).collect()
+    }
+
     /// Best first.
     pub fn into_sorted(self) -> Vec<Scored> {
-        let mut v: Vec<Scored> = self.heap.into_iter().map(|w| w.0).collect();
-        v.sort_by(|a, b| b.similarity.total_cmp(&a.similarity).then(a.id.cmp(&b.id)));
-        v
+        self.sorted()
+    }
+}
+
+impl TopK<()> {
+    /// Offers a candidate; returns whether it entered the top k.
+    pub fn offer(&mut self, id: i64, similarity: f32) -> bool {
+        matches!(self.offer_with(id, similarity, ()), Offer::Entered { .. })
     }
 }
 
