@@ -2,8 +2,8 @@
 //! bounding box is tight, every row linked to its ε-graph neighbours, a directory of leaf
 //! boxes, and for `ORDER BY embedding <~> q` the paper's Algorithm 1 over the leaves with
 //! certified pruning by an upper bound of the similarity over each box (interval bound
-//! propagation through the MLP, `l2v_core::box_bounds`), then exact ordered emission
-//! (`l2v_core::paged`).
+//! propagation and CROWN through the MLP, `l2v_core::bounds::BoxBounds`), then exact
+//! ordered emission (`l2v_core::paged`).
 //!
 //! Phases: [`build`] (CREATE INDEX), [`insert`], [`scan`], [`vacuum`], [`cost`], and
 //! [`check`] (`l2v_index_check`); the page layout and RAII buffer / Generic WAL guards are

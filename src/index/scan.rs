@@ -2,7 +2,8 @@
 //! pruning, then exact ordered emission (`l2v_core::paged`, where the method is described).
 //!
 //! On the first `amgettuple` the directory is read and every leaf gets a certified upper
-//! bound of the similarity of its rows to `q` (IBP through the MLP over the leaf's box).
+//! bound of the similarity of its rows to `q` (IBP and CROWN through the MLP over the leaf's
+//! box, `l2v_core::bounds::BoxBounds`), computed when first needed.
 //! Phase 1 runs Algorithm 1 with k = `l2v.search_k` (or the k of the `l2v_topk` call that
 //! opened the scan): random leaves, then the leaves of the ε-graph neighbours of the best
 //! `l2v.expansion` rows, skipping leaves whose bound is below the k-th score. Phase 2 returns rows best

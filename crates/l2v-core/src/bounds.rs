@@ -646,38 +646,83 @@ pub fn box_first_layer(mlp: &SimilarityMlp, lo: &Embedding, hi: &Embedding) -> (
 }
 
 fn box_first_layer_with(w: &MlpWeights, abs_w1v_t: &[f32], lo: &[f32; DIM], hi: &[f32; DIM]) -> (Vec<f32>, Vec<f32>) {
+    let (mut cw, mut rw) = (vec![0f32; w.h1], vec![0f32; w.h1]);
+    box_centre_radius(w, abs_w1v_t, lo, hi, &vec![0f32; w.h1], &mut cw, &mut rw);
+    (cw.iter().zip(&rw).map(|(c, r)| c - r).collect(), cw.iter().zip(&rw).map(|(c, r)| c + r).collect())
+}
+
+/// `W1v · c` and `|W1v| · r` (`h1` each) for the box's centre `c` and radius `r`; `zero`:
+/// `h1` zeros.
+fn box_centre_radius(w: &MlpWeights, abs_w1v_t: &[f32], lo: &[f32; DIM], hi: &[f32; DIM], zero: &[f32], cw: &mut [f32], rw: &mut [f32]) {
     let c: [f32; DIM] = std::array::from_fn(|d| 0.5 * (lo[d] + hi[d]));
     // The radius is rounded up so [c − r, c + r] ⊇ [lo, hi] despite the rounding of c.
     let r: [f32; DIM] = std::array::from_fn(|d| (hi[d] - c[d]).max(c[d] - lo[d]).next_up().max(0.0));
-    let zero = vec![0f32; w.h1];
-    let mut cw = vec![0f32; w.h1];
-    let mut rw = vec![0f32; w.h1];
-    affine(&c, 1, w.w1v_t, DIM, w.h1, &zero, &mut cw, false);
-    affine(&r, 1, abs_w1v_t, DIM, w.h1, &zero, &mut rw, false);
-    (cw.iter().zip(&rw).map(|(c, r)| c - r).collect(), cw.iter().zip(&rw).map(|(c, r)| c + r).collect())
+    affine(&c, 1, w.w1v_t, DIM, w.h1, zero, cw, false);
+    affine(&r, 1, abs_w1v_t, DIM, w.h1, zero, rw, false);
 }
 
 /// A certified upper bound on `pq`'s similarity to every embedding in the box `[lo, hi]`.
 pub fn box_upper_bound(pq: &PreparedQuery, lo: &Embedding, hi: &Embedding) -> f32 {
-    let w = pq.mlp().weights();
-    let abs_w1v_t: Vec<f32> = w.w1v_t.iter().map(|x| x.abs()).collect();
-    let abs_w2_t: Vec<f32> = w.w2_t.iter().map(|x| x.abs()).collect();
-    let (l1, h1) = box_first_layer_with(&w, &abs_w1v_t, &lo.0, &hi.0);
-    let abs_max: [f32; DIM] = std::array::from_fn(|d| lo.0[d].abs().max(hi.0[d].abs()));
-    let base = pq.first_layer_base();
-    let slack = Slack::new(&w, &abs_w1v_t, &abs_w2_t, base, &abs_max, &h1);
-    let mut s = Scratch::default();
-    for u in 0..w.h1 {
-        let (pl, pu) = (l1[u] + base[u] - slack.s1[u], h1[u] + base[u] + slack.s1[u]);
-        let (la, ua) = (pl.max(0.0), pu.max(0.0));
-        s.pre_lo.push(pl);
-        s.pre_hi.push(pu);
-        s.centre.push(0.5 * (la + ua));
-        s.radius.push(0.5 * (ua - la));
+    BoxBounds::new(pq, &lo.0, &hi.0).upper_bound(&lo.0, &hi.0)
+}
+
+/// One query's certified bounds over axis-aligned boxes of embeddings (the `l2v` index's
+/// leaves): a box's first-layer interval by IBP ([`box_first_layer`]), widened for rounding,
+/// then IBP and CROWN through the rest of the network as for tree nodes (the smaller bound).
+/// The rounding slack is taken for every row inside `all_lo ≤ v ≤ all_hi` (a box around
+/// all rows), with `γ(n)` of each layer's actual width, so it holds for any layer sizes.
+pub struct BoxBounds {
+    mlp: SimilarityMlp,
+    base: Vec<f32>,
+    abs_w1v_t: Vec<f32>,
+    abs_w2_t: Vec<f32>,
+    /// `W2` itself (`[h2][h1]`), for CROWN.
+    w2: Vec<f32>,
+    slack: Slack,
+    scratch: Scratch,
+    cw: Vec<f32>,
+    rw: Vec<f32>,
+    zero: Vec<f32>,
+}
+
+impl BoxBounds {
+    /// Prepares `pq` for boxes inside `[all_lo, all_hi]`.
+    pub fn new(pq: &PreparedQuery, all_lo: &[f32; DIM], all_hi: &[f32; DIM]) -> BoxBounds {
+        let mlp = pq.mlp().clone();
+        let base = pq.first_layer_base().to_vec();
+        let (abs_w1v_t, abs_w2_t, w2, slack, h1) = {
+            let w = mlp.weights();
+            let abs_w1v_t: Vec<f32> = w.w1v_t.iter().map(|x| x.abs()).collect();
+            let abs_w2_t: Vec<f32> = w.w2_t.iter().map(|x| x.abs()).collect();
+            let (_, hi1) = box_first_layer_with(&w, &abs_w1v_t, all_lo, all_hi);
+            let abs_max: [f32; DIM] = std::array::from_fn(|d| all_lo[d].abs().max(all_hi[d].abs()));
+            let slack = Slack::new(&w, &abs_w1v_t, &abs_w2_t, &base, &abs_max, &hi1);
+            (abs_w1v_t, abs_w2_t, transpose(w.w2_t, w.h1, w.h2), slack, w.h1)
+        };
+        BoxBounds { mlp, base, abs_w1v_t, abs_w2_t, w2, slack, scratch: Scratch::default(), cw: vec![0.0; h1], rw: vec![0.0; h1], zero: vec![0.0; h1] }
     }
-    let mut out = [0f32];
-    propagate(&w, &abs_w2_t, &transpose(w.w2_t, w.h1, w.h2), &slack, 1, &mut s, &mut out, None);
-    out[0]
+
+    /// A certified upper bound on the similarity of every embedding in `[lo, hi]` (a box
+    /// inside the one given to [`BoxBounds::new`]).
+    pub fn upper_bound(&mut self, lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
+        let w = self.mlp.weights();
+        box_centre_radius(&w, &self.abs_w1v_t, lo, hi, &self.zero, &mut self.cw, &mut self.rw);
+        let s = &mut self.scratch;
+        for v in [&mut s.pre_lo, &mut s.pre_hi, &mut s.centre, &mut s.radius] {
+            v.resize(w.h1, 0.0);
+        }
+        for u in 0..w.h1 {
+            let (pl, pu) = (self.cw[u] - self.rw[u] + self.base[u] - self.slack.s1[u], self.cw[u] + self.rw[u] + self.base[u] + self.slack.s1[u]);
+            let (la, ua) = (pl.max(0.0), pu.max(0.0));
+            s.pre_lo[u] = pl;
+            s.pre_hi[u] = pu;
+            s.centre[u] = 0.5 * (la + ua);
+            s.radius[u] = 0.5 * (ua - la);
+        }
+        let mut out = [0f32];
+        propagate(&w, &self.abs_w2_t, &self.w2, &self.slack, 1, s, &mut out, None);
+        out[0]
+    }
 }
 
 /// Per-layer widening for rounding (see the module notes), one vector per query.
@@ -1102,5 +1147,162 @@ mod tests {
         let same = vec![Embedding([0.25; DIM]); 500];
         let (t, _) = BoundsTree::build(&same, &mlp, &TreeParams { leaf_size: 16, ..Default::default() });
         assert!(t.node_count() > 1, "equal rows still split (median by index)");
+    }
+}
+
+#[cfg(test)]
+mod box_tests {
+    //! Boxes of rows (the index's leaves): the bound holds for every f32 score inside, for
+    //! the shipped shape and for layers wider than 128 units.
+    use super::*;
+    use crate::similarity::tests::test_mlp;
+    use crate::similarity::FORMAT;
+
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0
+        }
+        /// Uniform in [-1, 1).
+        fn unit(&mut self) -> f32 {
+            (self.next() >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next() % n as u64) as usize
+        }
+    }
+
+    /// A random network the size of the shipped one (128, 64 hidden units).
+    fn random_mlp(seed: u64, scale: f32) -> SimilarityMlp {
+        random_mlp_of(seed, scale, 128, 64)
+    }
+
+    fn random_mlp_of(seed: u64, scale: f32, h1: usize, h2: usize) -> SimilarityMlp {
+        let mut rng = Rng(seed);
+        let mut w = |o: usize, i: usize| -> Vec<Vec<f32>> { (0..o).map(|_| (0..i).map(|_| rng.unit() * scale).collect()).collect() };
+        let (l1, l2, l3) = (w(h1, 2 * DIM), w(h2, h1), w(1, h2));
+        let j = serde_json::json!({
+            "format": FORMAT, "embedding_dim": DIM,
+            "layers": [
+                {"weight": l1, "bias": vec![0.05f32; h1]},
+                {"weight": l2, "bias": vec![-0.02f32; h2]},
+                {"weight": l3, "bias": vec![0.3f32]},
+            ]
+        });
+        SimilarityMlp::from_json(j.to_string().as_bytes()).unwrap()
+    }
+
+    fn random_emb(rng: &mut Rng, scale: f32) -> Embedding {
+        let mut v = [0f32; DIM];
+        v.iter_mut().for_each(|x| *x = rng.unit() * scale);
+        Embedding(v)
+    }
+
+    fn check_boxes(mlp: &SimilarityMlp, seed: u64, point_tol: f32) {
+        let mut rng = Rng(seed);
+        for _ in 0..15 {
+            let q = random_emb(&mut rng, 2.0);
+            let p = mlp.prepare(&q);
+            for _ in 0..15 {
+                let centre = random_emb(&mut rng, 2.0);
+                let width = [0.0f32, 0.01, 0.3, 1.0, 3.0][rng.below(5)];
+                let mut lo = centre;
+                let mut hi = centre;
+                for d in 0..DIM {
+                    let a = rng.unit().abs() * width;
+                    let b = rng.unit().abs() * width;
+                    lo.0[d] -= a;
+                    hi.0[d] += b;
+                }
+                let bound = box_upper_bound(&p, &lo, &hi);
+                // Random points inside, plus the corners' extremes per coordinate.
+                let mut pts: Vec<Embedding> = (0..60)
+                    .map(|_| {
+                        let mut v = lo;
+                        for d in 0..DIM {
+                            let t = (rng.unit() + 1.0) / 2.0;
+                            v.0[d] = (lo.0[d] + t * (hi.0[d] - lo.0[d])).clamp(lo.0[d], hi.0[d]);
+                        }
+                        v
+                    })
+                    .collect();
+                for _ in 0..20 {
+                    let mut v = lo;
+                    for d in 0..DIM {
+                        if rng.next() & 1 == 1 {
+                            v.0[d] = hi.0[d];
+                        }
+                    }
+                    pts.push(v);
+                }
+                pts.push(lo);
+                pts.push(hi);
+                let scores = p.score_many(&pts);
+                for (s, v) in scores.iter().zip(pts.iter()) {
+                    assert!(*s <= bound, "score {s} above bound {bound} (width {width})");
+                    assert!(mlp.similarity(&q, v) <= bound);
+                }
+                if width == 0.0 {
+                    assert!(bound - scores[0] < point_tol, "a point box bounds tightly: {bound} vs {}", scores[0]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bound_holds_for_random_points_in_random_boxes() {
+        // The rounding slack grows with the weights: a point box is tight up to it.
+        check_boxes(&test_mlp(), 7, 3e-3);
+        check_boxes(&random_mlp(11, 0.3), 13, 2e-2);
+        check_boxes(&random_mlp(17, 1.0), 19, 1.0); // soundness only: logits in the hundreds
+        // Layers wider than 128 units: the slack is γ(n) of the actual width.
+        check_boxes(&random_mlp_of(29, 0.3, 512, 256), 31, 1.0);
+    }
+
+    #[test]
+    fn leaf_bounds_equal_single_box_bounds_inside_their_slack() {
+        // BoxBounds over many leaves (slack for the box of all of them) bounds every row of
+        // each leaf, as the leaf's own box_upper_bound (slack for that leaf alone) does.
+        let mlp = random_mlp(5, 0.3);
+        let mut rng = Rng(99);
+        let q = random_emb(&mut rng, 1.0);
+        let p = mlp.prepare(&q);
+        let boxes: Vec<(Embedding, Embedding)> = (0..50)
+            .map(|_| {
+                let a = random_emb(&mut rng, 1.0);
+                let mut b = a;
+                b.0.iter_mut().for_each(|x| *x += 0.2);
+                (a, b)
+            })
+            .collect();
+        let (all_lo, all_hi) = crate::geometry::bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0]));
+        let mut bb = BoxBounds::new(&p, &all_lo, &all_hi);
+        for (l, h) in &boxes {
+            let (all, own) = (bb.upper_bound(&l.0, &h.0), box_upper_bound(&p, l, h));
+            let mid = Embedding(std::array::from_fn(|d| 0.5 * (l.0[d] + h.0[d])));
+            let scores = p.score_many(&[*l, *h, mid]);
+            assert!(scores.iter().all(|s| *s <= all && *s <= own), "{scores:?} vs {all}, {own}");
+        }
+    }
+
+    /// The index scores rows a leaf at a time (`score_many`); `l2v_similarity` scores one
+    /// pair. They must agree to the bit, or the index order would differ from a brute-force
+    /// ORDER BY on near-ties.
+    #[test]
+    fn blocked_scores_equal_single_scores_bitwise() {
+        for mlp in [random_mlp(23, 0.3), test_mlp()] {
+            let mut rng = Rng(31);
+            for _ in 0..10 {
+                let q = random_emb(&mut rng, 1.5);
+                let rows: Vec<Embedding> = (0..(1 + rng.below(300))).map(|_| random_emb(&mut rng, 1.5)).collect();
+                let block = mlp.prepare(&q).score_many(&rows);
+                for (r, s) in rows.iter().zip(block.iter()) {
+                    assert_eq!(s.to_bits(), mlp.similarity(&q, r).to_bits());
+                }
+            }
+        }
     }
 }

@@ -5,7 +5,6 @@
 
 pub mod bitmap;
 pub mod bounds;
-pub mod box_bounds;
 pub mod bundle;
 pub mod embedding;
 pub mod encoder;

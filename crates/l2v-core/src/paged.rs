@@ -27,15 +27,16 @@
 //!    first) for *any* number of rows pulled, whatever `k` phase 1 used: the first k without
 //!    further work, later ones (a filter above the scan rejected some) by best-first search.
 //!
-//! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::box_bounds`]);
+//! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::bounds`]);
 //! the graph and the sampling decide the order of work, never the answer.
 
+use crate::bounds::BoxBounds;
 use crate::embedding::{Embedding, DIM};
 use crate::geometry::{bounding_box, order_into_leaves};
 use crate::sampling::RandomOrder;
 use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
 use crate::kernel::KernelPath;
-use crate::similarity::{BlockScorer, PreparedQuery};
+use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Ranked, TopK};
 use std::collections::BinaryHeap;
 use std::time::Instant;
@@ -52,16 +53,19 @@ const GIVE_UP_MIN_LEAVES: u64 = 128;
 /// Bound not computed yet.
 const UNKNOWN: f32 = f32::NAN;
 
-/// The certified bound of a leaf (see [`crate::box_bounds`]), computed on demand.
+/// The certified bound of a leaf (see [`BoxBounds`]), computed on demand.
 pub type BoundFn = Box<dyn FnMut(usize) -> f32>;
 
-/// Bounds of leaves from their boxes (`lo`, `hi`: `DIM` values per leaf) for query `q`.
-pub fn box_bound_fn(mlp: &crate::similarity::SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f32>) -> BoundFn {
-    let bb = mlp.box_bounds(q);
-    Box::new(move |i| {
-        let (l, h) = (&lo[i * DIM..(i + 1) * DIM], &hi[i * DIM..(i + 1) * DIM]);
-        bb.upper_bounds(ndarray::ArrayView2::from_shape((1, DIM), l).expect("DIM"), ndarray::ArrayView2::from_shape((1, DIM), h).expect("DIM"))[0]
-    })
+/// Bounds of leaves from their boxes (`lo`, `hi`: `DIM` values per leaf) for query `q`:
+/// IBP and CROWN over each box ([`BoxBounds`], the one bound module), with the rounding
+/// slack taken over the box of all leaves.
+pub fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f32>) -> BoundFn {
+    fn as_dim(c: &[f32]) -> &[f32; DIM] {
+        c.try_into().expect("DIM values per leaf")
+    }
+    let (all_lo, all_hi) = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
+    let mut bb = BoxBounds::new(&mlp.prepare(q), &all_lo, &all_hi);
+    Box::new(move |i| bb.upper_bound(as_dim(&lo[i * DIM..(i + 1) * DIM]), as_dim(&hi[i * DIM..(i + 1) * DIM])))
 }
 
 /// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
