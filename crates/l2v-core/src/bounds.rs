@@ -62,6 +62,25 @@ fn gamma(n: usize) -> f64 {
     nu / (1.0 - nu)
 }
 
+/// When certified bounds stop paying, for every search that bounds units (the index's
+/// leaves, the tree's nodes) before scoring them: a bound costs a fraction of scoring what
+/// it covers (a leaf's: about a fifth of scoring its rows, measured 4 µs against 22 µs for
+/// 47 rows with IBP alone), so bounds pay only while they prune more than `GIVE_UP_SHARE` of
+/// those computed against a threshold. Once `GIVE_UP_AFTER` of the units (at least
+/// `GIVE_UP_MIN`) were checked with a lower share pruned, the search stops bounding and
+/// scores the rest: still exact, and about as fast as scoring everything on a model whose
+/// bounds are loose.
+const GIVE_UP_SHARE: f64 = 0.2;
+const GIVE_UP_AFTER: f64 = 0.05;
+const GIVE_UP_MIN: u64 = 128;
+
+/// The one "give up bounding" rule (see [`GIVE_UP_SHARE`]): whether bounding still pays
+/// after `checked` of `total` units were bounded against a threshold and `pruned` of them
+/// fell below it.
+pub fn bounding_pays(total: u64, checked: u64, pruned: u64) -> bool {
+    checked < GIVE_UP_MIN.max((total as f64 * GIVE_UP_AFTER) as u64) || pruned as f64 >= GIVE_UP_SHARE * checked as f64
+}
+
 /// How the tree chooses a node's split axis.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Split {
@@ -327,6 +346,9 @@ pub struct BestFirst<'t, 'q> {
     children: Vec<(u32, u32)>,
     bounds_out: Vec<f32>,
     computed: usize,
+    /// Bounds computed against a threshold, and of those the ones below it (pruned).
+    checked: usize,
+    pruned: usize,
     /// Rows under the nodes in the heap.
     waiting: usize,
 }
@@ -367,6 +389,8 @@ impl<'t, 'q> BestFirst<'t, 'q> {
             children: Vec::new(),
             bounds_out: Vec::new(),
             computed: 1,
+            checked: 0,
+            pruned: 0,
             waiting: tree.len(),
         };
         let slot = bf.alloc();
@@ -438,8 +462,12 @@ impl<'t, 'q> BestFirst<'t, 'q> {
             self.bounds_out.resize(ivs.len(), 0.0);
             self.bounds.upper_bounds_against(&ivs, &mut self.bounds_out, threshold);
             self.computed += ivs.len();
+            if threshold.is_some() {
+                self.checked += ivs.len();
+            }
             for (&(c, s), &bound) in self.children.iter().zip(&self.bounds_out) {
                 if below(bound) {
+                    self.pruned += 1;
                     self.free.push(s);
                 } else {
                     let cn = self.tree.node(c);
@@ -454,6 +482,11 @@ impl<'t, 'q> BestFirst<'t, 'q> {
     /// Node bounds computed so far.
     pub fn bounds_computed(&self) -> usize {
         self.computed
+    }
+
+    /// Whether bounding still pays ([`bounding_pays`] over the tree's nodes).
+    pub fn pays(&self) -> bool {
+        bounding_pays(self.tree.node_count() as u64, self.checked as u64, self.pruned as u64)
     }
 
     /// Rows under the nodes still waiting (neither scored nor pruned yet).

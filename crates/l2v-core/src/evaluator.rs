@@ -153,7 +153,6 @@ impl Index {
         let mut top = TopK::new(k);
         let mut leaves = BestFirst::new(&self.tree, pq);
         let mut scores = vec![0f32; BLOCK];
-        let n = self.len();
         let mut score = |range: std::ops::Range<usize>, top: &mut TopK, stats: &mut BoundedStats| -> bool {
             if stats.evaluated + range.len() > budget {
                 stats.complete = false;
@@ -174,12 +173,10 @@ impl Index {
                 break;
             }
             stats.leaves += 1;
-            // When the bounds are not paying (the walk has cost a quarter of a full scan, yet
-            // half the rows are still under nodes bounded above the k-th score), stop refining
-            // and score those whole: still exact, and not much slower than brute force on a
-            // model whose bounds are loose. Checked every few leaves (it scans the heap).
-            let work = stats.evaluated + leaves.bounds_computed() * BOUND_COST_IN_ROWS;
-            if stats.leaves.is_multiple_of(16) && work >= (n / GIVE_UP_WORK).max(GIVE_UP_MIN_WORK) && leaves.rows_waiting() * 2 >= n && leaves.rows_live(top.threshold()) * 2 >= n {
+            // When the bounds are not paying (the one rule, [`crate::bounds::bounding_pays`],
+            // over the tree's nodes), stop refining and score what is left whole: still exact,
+            // and not much slower than brute force on a model whose bounds are loose.
+            if !leaves.pays() {
                 stats.gave_up = true;
                 for node in leaves.drain(top.threshold()) {
                     if !score(node.start..node.end, &mut top, &mut stats) {
@@ -228,12 +225,8 @@ pub struct BoundedStats {
 
 /// A node bound (IBP and CROWN) costs about as much as scoring this many rows (measured:
 /// ~2.5 µs against ~0.35 µs per row).
+#[cfg(test)]
 const BOUND_COST_IN_ROWS: usize = 7;
-/// The bounded evaluator gives up refining once its work (rows scored plus bounds, in rows)
-/// reaches `1/GIVE_UP_WORK` of a full scan, and at least `GIVE_UP_MIN_WORK` rows' worth,
-/// while half the rows still wait.
-const GIVE_UP_WORK: usize = 4;
-const GIVE_UP_MIN_WORK: usize = 4096;
 
 /// An evaluator that can stop at any time with its best answer so far.
 pub trait Anytime {
@@ -619,7 +612,7 @@ pub(crate) mod tests {
     #[test]
     fn bounded_gives_up_exactly_when_bounds_do_not_pay() {
         // A random model's bounds are loose: the walk must stop refining and still be exact.
-        // Large enough for the give-up rule's minimum work (4 × 4096 rows).
+        // Large enough for the give-up rule's minimum (128 node bounds against a threshold).
         let rows = synthetic::robot_log(if cfg!(debug_assertions) { 17_000 } else { 30_000 }, 17);
         let idx = index(rows.clone(), synthetic::random_mlp(18, 128, 64), 32);
         for qi in 0..scaled(3).max(1) {

@@ -30,7 +30,7 @@
 //! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::bounds`]);
 //! the graph and the sampling decide the order of work, never the answer.
 
-use crate::bounds::BoxBounds;
+use crate::bounds::{bounding_pays, BoxBounds};
 use crate::embedding::{Embedding, DIM};
 use crate::geometry::{bounding_box, order_into_leaves};
 use crate::sampling::RandomOrder;
@@ -40,15 +40,6 @@ use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Ranked, TopK};
 use std::collections::BinaryHeap;
 use std::time::Instant;
-
-/// A leaf's bound costs about a fifth of scoring its rows (measured: 4 µs against 22 µs for
-/// 47 rows), so bounds pay only while they prune more than that share of the leaves they
-/// are computed for. After `GIVE_UP_AFTER` of the leaves were checked with a lower share
-/// pruned, phase 1 stops bounding and scores the rest: still exact, and about as fast as
-/// scoring everything on a model whose bounds are loose.
-const GIVE_UP_SHARE: f64 = 0.2;
-const GIVE_UP_AFTER: f64 = 0.05;
-const GIVE_UP_MIN_LEAVES: u64 = 128;
 
 /// Bound not computed yet.
 const UNKNOWN: f32 = f32::NAN;
@@ -330,17 +321,14 @@ impl PagedSearch {
     }
 
     /// Whether leaf `i` cannot hold a row of the top k (its bound is below the k-th score);
-    /// also decides when bounding stops paying (see [`GIVE_UP_SHARE`]).
+    /// also decides when bounding stops paying ([`bounding_pays`]).
     fn prunable(&mut self, i: usize) -> bool {
         let Some(t) = self.kset.threshold() else { return false };
         if !self.bounding {
             return false;
         }
         let prune = self.bound(i) < t;
-        let checked = self.stats.bounds_computed;
-        if checked >= GIVE_UP_MIN_LEAVES.max((self.bounds.len() as f64 * GIVE_UP_AFTER) as u64)
-            && ((self.stats.leaves_pruned + prune as u64) as f64) < GIVE_UP_SHARE * checked as f64
-        {
+        if !bounding_pays(self.bounds.len() as u64, self.stats.bounds_computed, self.stats.leaves_pruned + prune as u64) {
             self.bounding = false;
             self.stats.bounds_abandoned = true;
         }
