@@ -1296,7 +1296,7 @@ mod box_tests {
     }
 
     #[test]
-    fn leaf_bounds_equal_single_box_bounds_inside_their_slack() {
+    fn leaf_bounds_hold_with_the_slack_of_all_leaves() {
         // BoxBounds over many leaves (slack for the box of all of them) bounds every row of
         // each leaf, as the leaf's own box_upper_bound (slack for that leaf alone) does.
         let mlp = random_mlp(5, 0.3);
