@@ -357,8 +357,8 @@ fn run_size(s: &Scenario, n: usize, o: &Options, report: &mut String) {
         brute.push(t, n);
         let ((got, st), t) = timed(|| idx.bounded(&pq, o.k, None));
         assert!(same(&got, &truth), "bounded evaluator differs from brute force");
-        bounded.push(t, st.evaluated);
-        bounded.extra.push(st.bounds as f64);
+        bounded.push(t, st.rows_scored as usize);
+        bounded.extra.push(st.bounds_computed as f64);
         let p = Algorithm1Params { seed: qi as u64, ..p1.clone() };
         let (got, t) = timed(|| idx.algorithm1(&pq, o.k, &p).run(None));
         assert!(same(&got, &truth), "Algorithm 1 differs from brute force");

@@ -24,6 +24,7 @@ use crate::bounds::{BestFirst, BoundsTree, TreeParams};
 use crate::embedding::Embedding;
 use crate::error::{Error, Result};
 use crate::graph::{EpsilonGraph, GraphParams};
+use crate::paged::SearchStats;
 use crate::sampling::RandomOrder;
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Offer, Ranked, Scored, TopK};
@@ -143,9 +144,11 @@ impl Index {
     }
 
     /// Top-k with exact pruning (see [`BoundsTree`]): exact (equal to [`brute_force`]) unless
-    /// `max_evaluations` stops it first, which `stats.complete` reports.
-    pub fn bounded(&self, pq: &PreparedQuery, k: usize, max_evaluations: Option<usize>) -> (Vec<Scored>, BoundedStats) {
-        let mut stats = BoundedStats { complete: true, ..Default::default() };
+    /// `max_evaluations` stops it first, which `stats.budget_stopped` reports. The stats are
+    /// the index's ([`SearchStats`]): leaves are scored best bound first, as the index's
+    /// emission does (`leaves_emission`); a walk that gives up scores the rest whole.
+    pub fn bounded(&self, pq: &PreparedQuery, k: usize, max_evaluations: Option<usize>) -> (Vec<Scored>, SearchStats) {
+        let mut stats = SearchStats { leaves_total: self.tree.node_count().div_ceil(2) as u64, ..Default::default() };
         if k == 0 || self.is_empty() {
             return (Vec::new(), stats);
         }
@@ -153,9 +156,9 @@ impl Index {
         let mut top = TopK::new(k);
         let mut leaves = BestFirst::new(&self.tree, pq);
         let mut scores = vec![0f32; BLOCK];
-        let mut score = |range: std::ops::Range<usize>, top: &mut TopK, stats: &mut BoundedStats| -> bool {
-            if stats.evaluated + range.len() > budget {
-                stats.complete = false;
+        let mut score = |range: std::ops::Range<usize>, top: &mut TopK, stats: &mut SearchStats| -> bool {
+            if stats.rows_scored as usize + range.len() > budget {
+                stats.budget_stopped = true;
                 return false;
             }
             for chunk in range.clone().step_by(BLOCK) {
@@ -165,19 +168,20 @@ impl Index {
                     top.offer(self.ids[chunk + i], *s);
                 }
             }
-            stats.evaluated += range.len();
+            stats.rows_scored += range.len() as u64;
+            stats.rows_exact += range.len() as u64;
             true
         };
         while let Some((leaf, _bound)) = leaves.next_leaf(top.threshold()) {
             if !score(leaf.start..leaf.end, &mut top, &mut stats) {
                 break;
             }
-            stats.leaves += 1;
+            stats.leaves_emission += 1;
             // When the bounds are not paying (the one rule, [`crate::bounds::bounding_pays`],
             // over the tree's nodes), stop refining and score what is left whole: still exact,
             // and not much slower than brute force on a model whose bounds are loose.
             if !leaves.pays() {
-                stats.gave_up = true;
+                stats.bounds_abandoned = true;
                 for node in leaves.drain(top.threshold()) {
                     if !score(node.start..node.end, &mut top, &mut stats) {
                         break;
@@ -186,8 +190,10 @@ impl Index {
                 break;
             }
         }
-        stats.bounds = leaves.bounds_computed();
-        (top.into_sorted(), stats)
+        stats.bounds_computed = leaves.bounds_computed() as u64;
+        let top = top.into_sorted();
+        stats.rows_returned = top.len() as u64;
+        (top, stats)
     }
 }
 
@@ -207,20 +213,6 @@ fn check_rows(ids: &[i64], rows: &[Embedding]) -> Result<()> {
 /// Puts ids and rows in storage order: position `p` gets input `order[p]`.
 pub fn reorder(order: &[u32], ids: Vec<i64>, rows: Vec<Embedding>) -> (Vec<i64>, Vec<Embedding>) {
     (order.iter().map(|&i| ids[i as usize]).collect(), order.iter().map(|&i| rows[i as usize]).collect())
-}
-
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct BoundedStats {
-    /// Rows scored.
-    pub evaluated: usize,
-    /// Leaves scored.
-    pub leaves: usize,
-    /// Node bounds computed.
-    pub bounds: usize,
-    /// Whether the answer is certified exact (false only when `max_evaluations` stopped it).
-    pub complete: bool,
-    /// Whether the bounds were abandoned as not paying (see [`Index::bounded`]).
-    pub gave_up: bool,
 }
 
 /// A node bound (IBP and CROWN) costs about as much as scoring this many rows (measured:
@@ -598,7 +590,7 @@ pub(crate) mod tests {
                 let want = idx.brute_force(&pq, k);
                 assert_eq!(want.len(), k.min(rows.len()));
                 let (got, stats) = idx.bounded(&pq, k, None);
-                assert!(stats.complete);
+                assert!(!stats.budget_stopped);
                 assert_eq!(bits(&got), bits(&want), "bounded, model {mi} query {qi} k {k}");
                 let mut a1 = idx.algorithm1(&pq, k, &Algorithm1Params { sample_period: 100, seed: qi as u64 });
                 assert_eq!(bits(&a1.run(None)), bits(&want), "Algorithm 1");
@@ -618,9 +610,9 @@ pub(crate) mod tests {
         for qi in 0..scaled(3).max(1) {
             let pq = idx.prepare(&rows[qi * 7777]);
             let (got, st) = idx.bounded(&pq, 200, None);
-            assert!(st.gave_up && st.complete, "{st:?}");
+            assert!(st.bounds_abandoned && !st.budget_stopped, "{st:?}");
             assert_eq!(bits(&got), bits(&idx.brute_force(&pq, 200)));
-            assert!(st.bounds * BOUND_COST_IN_ROWS < rows.len() / 2, "gave up early: {st:?}");
+            assert!(st.bounds_computed as usize * BOUND_COST_IN_ROWS < rows.len() / 2, "gave up early: {st:?}");
         }
     }
 
@@ -705,7 +697,7 @@ pub(crate) mod tests {
         assert_eq!(bits(&b.top_k()), bits(&first), "same state whatever the step sizes");
         assert!(a.expanded > 0, "the graph was used");
         let (_, st) = idx.bounded(&pq, 20, Some(100));
-        assert!(!st.complete && st.evaluated <= 100);
+        assert!(st.budget_stopped && st.rows_scored <= 100);
         let mut ls = idx.linear_scan(&pq, 20, 1);
         ls.run(Some(999));
         assert_eq!(ls.evaluated(), 999);
