@@ -23,10 +23,11 @@
 use crate::bounds::{BestFirst, BoundsTree, TreeParams};
 use crate::embedding::Embedding;
 use crate::error::{Error, Result};
-use crate::graph::{EpsilonGraph, GraphParams, SplitMix64};
+use crate::graph::{EpsilonGraph, GraphParams};
+use crate::paged::SearchStats;
+use crate::sampling::RandomOrder;
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
-use crate::topk::{Scored, TopK};
-use std::cmp::Ordering;
+use crate::topk::{Offer, Ranked, Scored, TopK};
 use std::collections::BinaryHeap;
 
 /// Rows scored per call of the kernel when the evaluator is free to choose.
@@ -47,11 +48,6 @@ pub fn brute_force_with(scorer: &mut BlockScorer, pq: &PreparedQuery, ids: &[i64
         scorer.offer_block(pq, &ids[c * BLOCK..c * BLOCK + chunk.len()], chunk, &mut top);
     }
     top.into_sorted()
-}
-
-/// The paper's NARD numerator and denominator terms: `d = Σ_{v ∈ S} (1 − δ(q, v))`.
-pub fn residual_distance(top: &[Scored]) -> f64 {
-    top.iter().map(|s| 1.0 - s.similarity as f64).sum()
 }
 
 #[derive(Clone, Debug, Default)]
@@ -148,9 +144,11 @@ impl Index {
     }
 
     /// Top-k with exact pruning (see [`BoundsTree`]): exact (equal to [`brute_force`]) unless
-    /// `max_evaluations` stops it first, which `stats.complete` reports.
-    pub fn bounded(&self, pq: &PreparedQuery, k: usize, max_evaluations: Option<usize>) -> (Vec<Scored>, BoundedStats) {
-        let mut stats = BoundedStats { complete: true, ..Default::default() };
+    /// `max_evaluations` stops it first, which `stats.budget_stopped` reports. The stats are
+    /// the index's ([`SearchStats`]): leaves are scored best bound first, as the index's
+    /// emission does (`leaves_emission`); a walk that gives up scores the rest whole.
+    pub fn bounded(&self, pq: &PreparedQuery, k: usize, max_evaluations: Option<usize>) -> (Vec<Scored>, SearchStats) {
+        let mut stats = SearchStats { leaves_total: self.tree.node_count().div_ceil(2) as u64, ..Default::default() };
         if k == 0 || self.is_empty() {
             return (Vec::new(), stats);
         }
@@ -158,10 +156,9 @@ impl Index {
         let mut top = TopK::new(k);
         let mut leaves = BestFirst::new(&self.tree, pq);
         let mut scores = vec![0f32; BLOCK];
-        let n = self.len();
-        let mut score = |range: std::ops::Range<usize>, top: &mut TopK, stats: &mut BoundedStats| -> bool {
-            if stats.evaluated + range.len() > budget {
-                stats.complete = false;
+        let mut score = |range: std::ops::Range<usize>, top: &mut TopK, stats: &mut SearchStats| -> bool {
+            if stats.rows_scored as usize + range.len() > budget {
+                stats.budget_stopped = true;
                 return false;
             }
             for chunk in range.clone().step_by(BLOCK) {
@@ -171,21 +168,20 @@ impl Index {
                     top.offer(self.ids[chunk + i], *s);
                 }
             }
-            stats.evaluated += range.len();
+            stats.rows_scored += range.len() as u64;
+            stats.rows_exact += range.len() as u64;
             true
         };
         while let Some((leaf, _bound)) = leaves.next_leaf(top.threshold()) {
             if !score(leaf.start..leaf.end, &mut top, &mut stats) {
                 break;
             }
-            stats.leaves += 1;
-            // When the bounds are not paying (the walk has cost a quarter of a full scan, yet
-            // half the rows are still under nodes bounded above the k-th score), stop refining
-            // and score those whole: still exact, and not much slower than brute force on a
-            // model whose bounds are loose. Checked every few leaves (it scans the heap).
-            let work = stats.evaluated + leaves.bounds_computed() * BOUND_COST_IN_ROWS;
-            if stats.leaves.is_multiple_of(16) && work >= (n / GIVE_UP_WORK).max(GIVE_UP_MIN_WORK) && leaves.rows_waiting() * 2 >= n && leaves.rows_live(top.threshold()) * 2 >= n {
-                stats.gave_up = true;
+            stats.leaves_emission += 1;
+            // When the bounds are not paying (the one rule, [`crate::bounds::bounding_pays`],
+            // over the tree's nodes), stop refining and score what is left whole: still exact,
+            // and not much slower than brute force on a model whose bounds are loose.
+            if !leaves.pays() {
+                stats.bounds_abandoned = true;
                 for node in leaves.drain(top.threshold()) {
                     if !score(node.start..node.end, &mut top, &mut stats) {
                         break;
@@ -194,8 +190,10 @@ impl Index {
                 break;
             }
         }
-        stats.bounds = leaves.bounds_computed();
-        (top.into_sorted(), stats)
+        stats.bounds_computed = leaves.bounds_computed() as u64;
+        let top = top.into_sorted();
+        stats.rows_returned = top.len() as u64;
+        (top, stats)
     }
 }
 
@@ -217,28 +215,10 @@ pub fn reorder(order: &[u32], ids: Vec<i64>, rows: Vec<Embedding>) -> (Vec<i64>,
     (order.iter().map(|&i| ids[i as usize]).collect(), order.iter().map(|&i| rows[i as usize]).collect())
 }
 
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct BoundedStats {
-    /// Rows scored.
-    pub evaluated: usize,
-    /// Leaves scored.
-    pub leaves: usize,
-    /// Node bounds computed.
-    pub bounds: usize,
-    /// Whether the answer is certified exact (false only when `max_evaluations` stopped it).
-    pub complete: bool,
-    /// Whether the bounds were abandoned as not paying (see [`Index::bounded`]).
-    pub gave_up: bool,
-}
-
 /// A node bound (IBP and CROWN) costs about as much as scoring this many rows (measured:
 /// ~2.5 µs against ~0.35 µs per row).
+#[cfg(test)]
 const BOUND_COST_IN_ROWS: usize = 7;
-/// The bounded evaluator gives up refining once its work (rows scored plus bounds, in rows)
-/// reaches `1/GIVE_UP_WORK` of a full scan, and at least `GIVE_UP_MIN_WORK` rows' worth,
-/// while half the rows still wait.
-const GIVE_UP_WORK: usize = 4;
-const GIVE_UP_MIN_WORK: usize = 4096;
 
 /// An evaluator that can stop at any time with its best answer so far.
 pub trait Anytime {
@@ -265,129 +245,12 @@ pub trait Anytime {
     }
 }
 
-/// The current top k with membership: the paper's `K`, which Algorithm 1 also needs to know
-/// what an entry pushed out. Same order as [`TopK`] (tested).
-struct KSet {
-    k: usize,
-    heap: BinaryHeap<Worst>,
-}
-
-#[derive(Clone, Copy)]
-struct Entry {
-    similarity: f32,
-    id: i64,
-    slot: u32,
-}
-
-impl Entry {
-    /// Better: higher similarity, then smaller id (as [`TopK`]).
-    fn order(&self, o: &Entry) -> Ordering {
-        o.similarity.total_cmp(&self.similarity).then(self.id.cmp(&o.id))
-    }
-}
-
-/// Heap order with the worst entry on top.
-struct Worst(Entry);
-impl PartialEq for Worst {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
-    }
-}
-impl Eq for Worst {}
-impl Ord for Worst {
-    fn cmp(&self, o: &Self) -> Ordering {
-        self.0.order(&o.0)
-    }
-}
-impl PartialOrd for Worst {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-
-enum Offer {
-    Rejected,
-    Entered { evicted: Option<u32> },
-}
-
-impl KSet {
-    fn new(k: usize) -> Self {
-        KSet { k, heap: BinaryHeap::with_capacity(k.min(1 << 16) + 1) }
-    }
-
-    fn offer(&mut self, e: Entry) -> Offer {
-        if self.k == 0 {
-            return Offer::Rejected;
-        }
-        if self.heap.len() < self.k {
-            self.heap.push(Worst(e));
-            return Offer::Entered { evicted: None };
-        }
-        let mut worst = self.heap.peek_mut().expect("full and k > 0");
-        if e.order(&worst.0) != Ordering::Less {
-            return Offer::Rejected;
-        }
-        let evicted = worst.0.slot;
-        *worst = Worst(e);
-        Offer::Entered { evicted: Some(evicted) }
-    }
-
-    fn sorted(&self) -> Vec<Scored> {
-        let mut v: Vec<Entry> = self.heap.iter().map(|w| w.0).collect();
-        v.sort_by(|a, b| a.order(b));
-        v.into_iter().map(|e| Scored { id: e.id, similarity: e.similarity }).collect()
-    }
-}
-
-/// Every position in `0..n` once, in an order fixed by the seed, without storing it: a
-/// keyed bijection on `b`-bit integers (`2^b ≥ n`; odd multiplies, xor-shifts and adds
-/// modulo `2^b` are each invertible), skipping values `≥ n` (cycle walking, < 2× overhead).
-#[derive(Clone, Debug)]
-pub struct RandomOrder {
-    n: u64,
-    bits: u32,
-    mask: u64,
-    keys: [u64; 6],
-    next: u64,
-}
-
-impl RandomOrder {
-    pub fn new(n: usize, seed: u64) -> Self {
-        let bits = (64 - (n.max(2) as u64 - 1).leading_zeros()).max(1);
-        let mut r = SplitMix64(seed);
-        let keys = std::array::from_fn(|i| if i % 2 == 0 { r.next_u64() | 1 } else { r.next_u64() });
-        RandomOrder { n: n as u64, bits, mask: if bits == 64 { u64::MAX } else { (1 << bits) - 1 }, keys, next: 0 }
-    }
-
-    fn permute(&self, mut x: u64) -> u64 {
-        let half = self.bits.div_ceil(2);
-        for r in 0..3 {
-            x = x.wrapping_mul(self.keys[2 * r]).wrapping_add(self.keys[2 * r + 1]) & self.mask;
-            x ^= x >> half;
-        }
-        x
-    }
-}
-
-impl Iterator for RandomOrder {
-    type Item = u32;
-    fn next(&mut self) -> Option<u32> {
-        while self.next <= self.mask {
-            let x = self.permute(self.next);
-            self.next += 1;
-            if x < self.n {
-                return Some(x as u32);
-            }
-        }
-        None
-    }
-}
-
 /// The paper's naive evaluator: every row once, in a random order, anytime.
 pub struct LinearScan<'a> {
     index: &'a Index,
     pq: &'a PreparedQuery<'a>,
-    top: KSet,
+    /// The top k, each with its row's slot.
+    top: TopK<u32>,
     order: RandomOrder,
     evaluated: usize,
     rows: Vec<Embedding>,
@@ -397,7 +260,7 @@ pub struct LinearScan<'a> {
 
 impl<'a> LinearScan<'a> {
     pub fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, seed: u64) -> Self {
-        LinearScan { index, pq, top: KSet::new(k), order: RandomOrder::new(index.len(), seed), evaluated: 0, rows: Vec::new(), slots: Vec::new(), scores: vec![0.0; BLOCK] }
+        LinearScan { index, pq, top: TopK::new(k), order: RandomOrder::new(index.len(), seed), evaluated: 0, rows: Vec::new(), slots: Vec::new(), scores: vec![0.0; BLOCK] }
     }
 }
 
@@ -414,7 +277,7 @@ impl Anytime for LinearScan<'_> {
             self.rows.extend(self.slots.iter().map(|&s| self.index.rows[s as usize]));
             self.pq.score_block(&self.rows, &mut self.scores);
             for (i, &slot) in self.slots.iter().enumerate() {
-                self.top.offer(Entry { similarity: self.scores[i], id: self.index.ids[slot as usize], slot });
+                self.top.offer_with(self.index.ids[slot as usize], self.scores[i], slot);
             }
             done += self.slots.len();
         }
@@ -456,27 +319,11 @@ enum State {
     InE,
 }
 
-/// A member of `K` that may still have unexpanded neighbours, best first; `cursor` is how
-/// far its neighbour list (nearest first) has been walked.
-struct Frontier {
-    e: Entry,
+/// A member of `K` that may still have unexpanded neighbours (in the frontier, ranked by its
+/// score, best first); `cursor` is how far its neighbour list (nearest first) has been walked.
+struct Expansion {
+    slot: u32,
     cursor: u8,
-}
-impl PartialEq for Frontier {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
-    }
-}
-impl Eq for Frontier {}
-impl Ord for Frontier {
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.e.order(&self.e)
-    }
-}
-impl PartialOrd for Frontier {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
 }
 
 /// The paper's Algorithm 1 (Laser2Vec Query Evaluator), anytime.
@@ -507,10 +354,11 @@ pub struct Algorithm1<'a> {
     index: &'a Index,
     pq: &'a PreparedQuery<'a>,
     t: usize,
-    kset: KSet,
+    /// K, each member with its row's slot.
+    kset: TopK<u32>,
     state: Vec<State>,
     order: RandomOrder,
-    frontier: BinaryHeap<Frontier>,
+    frontier: BinaryHeap<Ranked<Expansion>>,
     /// Rows still to draw in the current sampling period; 0 while expanding.
     sampling_left: usize,
     evaluated: usize,
@@ -528,7 +376,7 @@ impl<'a> Algorithm1<'a> {
             index,
             pq,
             t,
-            kset: KSet::new(k),
+            kset: TopK::new(k),
             state: vec![State::Unseen; index.len()],
             order: RandomOrder::new(index.len(), p.seed),
             frontier: BinaryHeap::new(),
@@ -543,9 +391,9 @@ impl<'a> Algorithm1<'a> {
 
     /// Records a scored row in K or E; a row entering K joins the frontier.
     fn record(&mut self, slot: u32, similarity: f32) {
-        let e = Entry { similarity, id: self.index.ids[slot as usize], slot };
+        let id = self.index.ids[slot as usize];
         self.evaluated += 1;
-        match self.kset.offer(e) {
+        match self.kset.offer_with(id, similarity, slot) {
             Offer::Rejected => self.state[slot as usize] = State::InE,
             Offer::Entered { evicted } => {
                 self.state[slot as usize] = State::InK;
@@ -553,7 +401,7 @@ impl<'a> Algorithm1<'a> {
                     self.state[x as usize] = State::InE;
                 }
                 if !self.index.graph.neighbours(slot as usize).is_empty() {
-                    self.frontier.push(Frontier { e, cursor: 0 });
+                    self.frontier.push(Ranked::new(id, similarity, Expansion { slot, cursor: 0 }));
                 }
             }
         }
@@ -562,13 +410,13 @@ impl<'a> Algorithm1<'a> {
     /// Lines 12–13: the nearest unscored neighbour of the best member of K that has one.
     fn next_expansion(&mut self) -> Option<u32> {
         while let Some(mut top) = self.frontier.peek_mut() {
-            let slot = top.e.slot as usize;
+            let slot = top.item.slot as usize;
             if self.state[slot] != State::InK {
                 std::collections::binary_heap::PeekMut::pop(top);
                 continue;
             }
             let nb = self.index.graph.neighbours(slot);
-            let mut c = top.cursor as usize;
+            let mut c = top.item.cursor as usize;
             while c < nb.len() && self.state[nb[c] as usize] != State::Unseen {
                 c += 1;
             }
@@ -577,7 +425,7 @@ impl<'a> Algorithm1<'a> {
                 continue;
             }
             // The order key (similarity, id) is unchanged, so the heap stays valid.
-            top.cursor = (c + 1) as u8;
+            top.item.cursor = (c + 1) as u8;
             return Some(nb[c]);
         }
         None
@@ -638,102 +486,12 @@ impl Anytime for Algorithm1<'_> {
     }
 }
 
-/// Synthetic embeddings shaped like a robot's log, for tests and benchmarks when no real
-/// embeddings are at hand: runs of a robot walking (smooth heading, bouncing off walls) in
-/// one of a few environments, its pose `(x, y, cos θ, sin θ)` mapped into ℝ³² by a smooth
-/// random map per environment (random Fourier features), plus a little noise. So nearby
-/// poses give nearby embeddings, runs revisit places, and the data lie near 3-d manifolds,
-/// as a VAE's means of consecutive scans do — the local continuity Algorithm 1 relies on.
-pub mod synthetic {
-    use crate::embedding::{Embedding, DIM};
-    use crate::graph::SplitMix64;
-    use crate::similarity::{SimilarityMlp, FORMAT};
-
-    fn mlp(layers: [(Vec<Vec<f32>>, Vec<f32>); 3]) -> SimilarityMlp {
-        let layers: Vec<serde_json::Value> = layers.into_iter().map(|(w, b)| serde_json::json!({"weight": w, "bias": b})).collect();
-        let j = serde_json::json!({"format": FORMAT, "embedding_dim": DIM, "layers": layers});
-        SimilarityMlp::from_json(j.to_string().as_bytes()).expect("well-formed")
-    }
-
-    /// A random similarity network of the given hidden sizes (the real one is 128, 64),
-    /// He-initialised: the shape and cost of the trained model, none of its structure.
-    pub fn random_mlp(seed: u64, h1: usize, h2: usize) -> SimilarityMlp {
-        let mut r = SplitMix64(seed);
-        let mut w = |o: usize, i: usize| -> Vec<Vec<f32>> { (0..o).map(|_| (0..i).map(|_| (r.normal() * (2.0 / i as f64).sqrt()) as f32).collect()).collect() };
-        let (l1, l2, l3) = (w(h1, 2 * DIM), w(h2, h1), w(1, h2));
-        let mut r = SplitMix64(seed ^ 0x77);
-        let mut b = |n: usize| -> Vec<f32> { (0..n).map(|_| (r.normal() * 0.1) as f32).collect() };
-        let (b1, b2, b3) = (b(h1), b(h2), b(1));
-        mlp([(l1, b1), (l2, b2), (l3, b3)])
-    }
-
-    /// A similarity-shaped network of the real shape (64 → 128 → 64 → 1): 64 random
-    /// directions `a_u`, each through a ReLU pair giving `|a_u · (v − q)|`, summed, so
-    /// `s = sigmoid(2 − Σ_u |a_u · (v − q)| / 16)` ≈ `sigmoid(2 − ‖v − q‖)`: falls with
-    /// distance, as a trained model's score roughly does.
-    pub fn distance_mlp(seed: u64) -> SimilarityMlp {
-        let mut r = SplitMix64(seed);
-        let dirs: Vec<Vec<f32>> = (0..64).map(|_| (0..DIM).map(|_| (r.normal() * 0.3) as f32).collect()).collect();
-        let mut l1 = Vec::new();
-        for a in &dirs {
-            for sign in [1f32, -1.0] {
-                let mut row: Vec<f32> = a.iter().map(|x| -sign * x).collect(); // the q half
-                row.extend(a.iter().map(|x| sign * x)); // the v half
-                l1.push(row);
-            }
-        }
-        // Second layer: unit o adds the ReLU pair of direction o, giving |a_o · (v − q)|.
-        let l2: Vec<Vec<f32>> = (0..64).map(|o| (0..128).map(|i| if i / 2 % 64 == o { 1.0 } else { 0.0 }).collect()).collect();
-        mlp([(l1, vec![0.0; 128]), (l2, vec![0.0; 64]), (vec![vec![-1.0 / 16.0; 64]], vec![2.0])])
-    }
-
-    const ENVIRONMENTS: usize = 8;
-    const FEATURES: usize = 48;
-    const RUN: usize = 2000;
-    const ROOM_M: f64 = 10.0;
-    const STEP_M: f64 = 0.05;
-
-    pub fn robot_log(n: usize, seed: u64) -> Vec<Embedding> {
-        let mut r = SplitMix64(seed);
-        // Per environment: frequencies ω (FEATURES × 4), phases, and mixing weights (DIM × FEATURES).
-        type Environment = (Vec<[f64; 4]>, Vec<f64>, Vec<f64>);
-        let envs: Vec<Environment> = (0..ENVIRONMENTS)
-            .map(|_| {
-                let omega = (0..FEATURES).map(|_| std::array::from_fn(|_| r.normal() * 0.8)).collect();
-                let phase = (0..FEATURES).map(|_| r.unit() * std::f64::consts::TAU).collect();
-                // Scaled so each dimension has unit variance, like a VAE's means.
-                let mix = (0..DIM * FEATURES).map(|_| r.normal() * (2.0 / FEATURES as f64).sqrt()).collect();
-                (omega, phase, mix)
-            })
-            .collect();
-        let mut out = Vec::with_capacity(n);
-        while out.len() < n {
-            let (omega, phase, mix) = &envs[r.below(ENVIRONMENTS)];
-            let (mut x, mut y, mut h) = (r.unit() * ROOM_M, r.unit() * ROOM_M, r.unit() * std::f64::consts::TAU);
-            for _ in 0..RUN.min(n - out.len()) {
-                h += r.normal() * 0.08;
-                x += STEP_M * h.cos();
-                y += STEP_M * h.sin();
-                if !(0.0..=ROOM_M).contains(&x) || !(0.0..=ROOM_M).contains(&y) {
-                    x = x.clamp(0.0, ROOM_M);
-                    y = y.clamp(0.0, ROOM_M);
-                    h += std::f64::consts::PI;
-                }
-                let pose = [0.35 * x, 0.35 * y, h.cos(), h.sin()];
-                let f: Vec<f64> = (0..FEATURES).map(|j| (omega[j].iter().zip(&pose).map(|(a, b)| a * b).sum::<f64>() + phase[j]).sin()).collect();
-                out.push(Embedding(std::array::from_fn(|d| {
-                    let v: f64 = (0..FEATURES).map(|j| mix[d * FEATURES + j] * f[j]).sum();
-                    (v + r.normal() * 0.03) as f32
-                })));
-            }
-        }
-        out
-    }
-}
-
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::synthetic;
+    use crate::eval::metrics::residual_distance;
+    use crate::util::SplitMix64;
         use crate::bounds::{FirstLayer, Split};
     use crate::embedding::DIM;
     use crate::similarity::tests::test_mlp;
@@ -783,13 +541,13 @@ pub(crate) mod tests {
     fn kset_agrees_with_topk() {
         let mut r = SplitMix64(1);
         for k in [0usize, 1, 3, 10] {
-            let mut a = KSet::new(k);
+            let mut a = TopK::<u32>::new(k);
             let mut b = TopK::new(k);
             for slot in 0..300u32 {
                 // Coarse scores so that ties are frequent.
                 let s = (r.below(20) as f32) / 20.0;
                 let id = r.below(50) as i64;
-                a.offer(Entry { similarity: s, id, slot });
+                a.offer_with(id, s, slot);
                 b.offer(id, s);
             }
             assert_eq!(bits(&a.sorted()), bits(&b.into_sorted()));
@@ -832,7 +590,7 @@ pub(crate) mod tests {
                 let want = idx.brute_force(&pq, k);
                 assert_eq!(want.len(), k.min(rows.len()));
                 let (got, stats) = idx.bounded(&pq, k, None);
-                assert!(stats.complete);
+                assert!(!stats.budget_stopped);
                 assert_eq!(bits(&got), bits(&want), "bounded, model {mi} query {qi} k {k}");
                 let mut a1 = idx.algorithm1(&pq, k, &Algorithm1Params { sample_period: 100, seed: qi as u64 });
                 assert_eq!(bits(&a1.run(None)), bits(&want), "Algorithm 1");
@@ -846,15 +604,15 @@ pub(crate) mod tests {
     #[test]
     fn bounded_gives_up_exactly_when_bounds_do_not_pay() {
         // A random model's bounds are loose: the walk must stop refining and still be exact.
-        // Large enough for the give-up rule's minimum work (4 × 4096 rows).
+        // Large enough for the give-up rule's minimum (128 node bounds against a threshold).
         let rows = synthetic::robot_log(if cfg!(debug_assertions) { 17_000 } else { 30_000 }, 17);
         let idx = index(rows.clone(), synthetic::random_mlp(18, 128, 64), 32);
         for qi in 0..scaled(3).max(1) {
             let pq = idx.prepare(&rows[qi * 7777]);
             let (got, st) = idx.bounded(&pq, 200, None);
-            assert!(st.gave_up && st.complete, "{st:?}");
+            assert!(st.bounds_abandoned && !st.budget_stopped, "{st:?}");
             assert_eq!(bits(&got), bits(&idx.brute_force(&pq, 200)));
-            assert!(st.bounds * BOUND_COST_IN_ROWS < rows.len() / 2, "gave up early: {st:?}");
+            assert!(st.bounds_computed as usize * BOUND_COST_IN_ROWS < rows.len() / 2, "gave up early: {st:?}");
         }
     }
 
@@ -939,7 +697,7 @@ pub(crate) mod tests {
         assert_eq!(bits(&b.top_k()), bits(&first), "same state whatever the step sizes");
         assert!(a.expanded > 0, "the graph was used");
         let (_, st) = idx.bounded(&pq, 20, Some(100));
-        assert!(!st.complete && st.evaluated <= 100);
+        assert!(st.budget_stopped && st.rows_scored <= 100);
         let mut ls = idx.linear_scan(&pq, 20, 1);
         ls.run(Some(999));
         assert_eq!(ls.evaluated(), 999);

@@ -27,41 +27,36 @@
 //!    first) for *any* number of rows pulled, whatever `k` phase 1 used: the first k without
 //!    further work, later ones (a filter above the scan rejected some) by best-first search.
 //!
-//! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::box_bounds`]);
+//! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::bounds`]);
 //! the graph and the sampling decide the order of work, never the answer.
 
+use crate::bounds::{bounding_pays, BoxBounds};
 use crate::embedding::{Embedding, DIM};
-use crate::evaluator::RandomOrder;
+use crate::geometry::{bounding_box, order_into_leaves};
+use crate::sampling::RandomOrder;
 use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
 use crate::kernel::KernelPath;
-use crate::similarity::{BlockScorer, PreparedQuery};
-use crate::topk::TopK;
-use std::cmp::Ordering;
+use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
+use crate::topk::{Ranked, TopK};
 use std::collections::BinaryHeap;
 use std::time::Instant;
-
-/// A leaf's bound costs about a fifth of scoring its rows (measured: 4 µs against 22 µs for
-/// 47 rows), so bounds pay only while they prune more than that share of the leaves they
-/// are computed for. After `GIVE_UP_AFTER` of the leaves were checked with a lower share
-/// pruned, phase 1 stops bounding and scores the rest: still exact, and about as fast as
-/// scoring everything on a model whose bounds are loose.
-const GIVE_UP_SHARE: f64 = 0.2;
-const GIVE_UP_AFTER: f64 = 0.05;
-const GIVE_UP_MIN_LEAVES: u64 = 128;
 
 /// Bound not computed yet.
 const UNKNOWN: f32 = f32::NAN;
 
-/// The certified bound of a leaf (see [`crate::box_bounds`]), computed on demand.
+/// The certified bound of a leaf (see [`BoxBounds`]), computed on demand.
 pub type BoundFn = Box<dyn FnMut(usize) -> f32>;
 
-/// Bounds of leaves from their boxes (`lo`, `hi`: `DIM` values per leaf) for query `q`.
-pub fn box_bound_fn(mlp: &crate::similarity::SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f32>) -> BoundFn {
-    let bb = mlp.box_bounds(q);
-    Box::new(move |i| {
-        let (l, h) = (&lo[i * DIM..(i + 1) * DIM], &hi[i * DIM..(i + 1) * DIM]);
-        bb.upper_bounds(ndarray::ArrayView2::from_shape((1, DIM), l).expect("DIM"), ndarray::ArrayView2::from_shape((1, DIM), h).expect("DIM"))[0]
-    })
+/// Bounds of leaves from their boxes (`lo`, `hi`: `DIM` values per leaf) for query `q`:
+/// IBP and CROWN over each box ([`BoxBounds`], the one bound module), with the rounding
+/// slack taken over the box of all leaves.
+pub fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f32>) -> BoundFn {
+    fn as_dim(c: &[f32]) -> &[f32; DIM] {
+        c.try_into().expect("DIM values per leaf")
+    }
+    let (all_lo, all_hi) = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
+    let mut bb = BoxBounds::new(&mlp.prepare(q), &all_lo, &all_hi);
+    Box::new(move |i| bb.upper_bound(as_dim(&lo[i * DIM..(i + 1) * DIM]), as_dim(&hi[i * DIM..(i + 1) * DIM])))
 }
 
 /// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
@@ -92,35 +87,6 @@ pub fn make_ref(unit: u32, slot: usize) -> u32 {
 /// `(unit, slot)` of a ref.
 pub fn split_ref(r: u32) -> (u32, usize) {
     (r >> SLOT_BITS, (r & (MAX_LEAF_ROWS as u32 - 1)) as usize)
-}
-
-/// Orders `rows` so that consecutive runs of `leaf` rows have tight boxes: split on the
-/// widest dimension at a multiple of `leaf` rows near the median, recursively.
-pub fn order_into_leaves<T>(rows: &mut [T], leaf: usize, emb: fn(&T) -> &[f32; DIM]) {
-    let leaf = leaf.max(1);
-    if rows.len() <= leaf {
-        return;
-    }
-    let (lo, hi) = bounding_box(rows.iter().map(emb));
-    let dim = (0..DIM).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
-    let split = (rows.len().div_ceil(leaf) / 2) * leaf;
-    rows.select_nth_unstable_by(split, |a, b| emb(a)[dim].total_cmp(&emb(b)[dim]));
-    let (left, right) = rows.split_at_mut(split);
-    order_into_leaves(left, leaf, emb);
-    order_into_leaves(right, leaf, emb);
-}
-
-/// Box of a set of embeddings.
-pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DIM], [f32; DIM]) {
-    let mut lo = [f32::INFINITY; DIM];
-    let mut hi = [f32::NEG_INFINITY; DIM];
-    for r in rows {
-        for d in 0..DIM {
-            lo[d] = lo[d].min(r[d]);
-            hi[d] = hi[d].max(r[d]);
-        }
-    }
-    (lo, hi)
 }
 
 /// The ε-graph of rows already in leaf order (runs of `leaf` rows), as refs: leaf `i` is
@@ -263,50 +229,11 @@ enum Leaf {
     Deferred,
 }
 
-/// A scored row waiting to be returned: best first, ties by the smaller key.
-#[derive(Clone, Copy)]
-struct Row {
-    sim: f32,
-    key: i64,
-}
-impl PartialEq for Row {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
-    }
-}
-impl Eq for Row {}
-impl PartialOrd for Row {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for Row {
-    fn cmp(&self, o: &Self) -> Ordering {
-        self.sim.total_cmp(&o.sim).then_with(|| o.key.cmp(&self.key))
-    }
-}
-
-/// A member of K whose neighbours may still be unvisited.
-struct Frontier {
-    row: Row,
+/// A member of K whose neighbours may still be unvisited (in the frontier, ranked by its
+/// score, best first).
+struct Expansion {
     neighbours: [u32; MAX_DEGREE],
     cursor: u8,
-}
-impl PartialEq for Frontier {
-    fn eq(&self, o: &Self) -> bool {
-        self.row == o.row
-    }
-}
-impl Eq for Frontier {}
-impl PartialOrd for Frontier {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for Frontier {
-    fn cmp(&self, o: &Self) -> Ordering {
-        self.row.cmp(&o.row)
-    }
 }
 
 /// One query's search over a set of leaves (see the module notes).
@@ -321,8 +248,9 @@ pub struct PagedSearch {
     /// The best k rows (pruning) and the best `expansion` rows (K of Algorithm 1).
     kset: TopK,
     expand_set: TopK,
-    frontier: BinaryHeap<Frontier>,
-    waiting: BinaryHeap<Row>,
+    frontier: BinaryHeap<Ranked<Expansion>>,
+    /// Scored rows waiting to be returned, best first (ties: the smaller key).
+    waiting: BinaryHeap<Ranked>,
     /// Unscored leaves best bound first, built when emission starts.
     by_bound: Vec<u32>,
     cut: Vec<f32>,
@@ -393,17 +321,14 @@ impl PagedSearch {
     }
 
     /// Whether leaf `i` cannot hold a row of the top k (its bound is below the k-th score);
-    /// also decides when bounding stops paying (see [`GIVE_UP_SHARE`]).
+    /// also decides when bounding stops paying ([`bounding_pays`]).
     fn prunable(&mut self, i: usize) -> bool {
         let Some(t) = self.kset.threshold() else { return false };
         if !self.bounding {
             return false;
         }
         let prune = self.bound(i) < t;
-        let checked = self.stats.bounds_computed;
-        if checked >= GIVE_UP_MIN_LEAVES.max((self.bounds.len() as f64 * GIVE_UP_AFTER) as u64)
-            && ((self.stats.leaves_pruned + prune as u64) as f64) < GIVE_UP_SHARE * checked as f64
-        {
+        if !bounding_pays(self.bounds.len() as u64, self.stats.bounds_computed, self.stats.leaves_pruned + prune as u64) {
             self.bounding = false;
             self.stats.bounds_abandoned = true;
         }
@@ -429,7 +354,7 @@ impl PagedSearch {
             // The rows kept the first time are out already or waiting.
             for r in 0..n {
                 if self.scores[r] < cut {
-                    self.waiting.push(Row { sim: self.scores[r], key: self.rows.keys[r] });
+                    self.waiting.push(Ranked::new(self.rows.keys[r], self.scores[r], ()));
                 }
             }
             self.stats.leaves_rescored += 1;
@@ -448,18 +373,18 @@ impl PagedSearch {
         let mut deferred_best = skipped_best;
         for &(r, sim) in &picked {
             let r = r as usize;
-            let row = Row { sim, key: self.rows.keys[r] };
-            if keep_from.is_some_and(|t| row.sim < t) {
-                deferred_best = deferred_best.max(row.sim);
+            let key = self.rows.keys[r];
+            if keep_from.is_some_and(|t| sim < t) {
+                deferred_best = deferred_best.max(sim);
             } else {
-                self.waiting.push(row);
+                self.waiting.push(Ranked::new(key, sim, ()));
             }
             if self.emitting {
                 continue;
             }
-            self.kset.offer(row.key, row.sim);
-            if self.expand_set.offer(row.key, row.sim) && self.rows.neighbours[r][0] != NO_REF {
-                self.frontier.push(Frontier { row, neighbours: self.rows.neighbours[r], cursor: 0 });
+            self.kset.offer(key, sim);
+            if self.expand_set.offer(key, sim) && self.rows.neighbours[r][0] != NO_REF {
+                self.frontier.push(Ranked::new(key, sim, Expansion { neighbours: self.rows.neighbours[r], cursor: 0 }));
             }
         }
         if let Some(t) = keep_from.filter(|_| deferred_best > f32::NEG_INFINITY) {
@@ -478,16 +403,16 @@ impl PagedSearch {
     fn next_expansion(&mut self, store: &dyn LeafStore) -> Option<usize> {
         loop {
             let mut top = self.frontier.peek_mut()?;
-            if !self.expand_set.holds(top.row.key, top.row.sim) {
+            if !self.expand_set.holds(top.id, top.similarity) {
                 std::collections::binary_heap::PeekMut::pop(top);
                 continue;
             }
             let mut found = None;
-            while (top.cursor as usize) < MAX_DEGREE {
-                let r = top.neighbours[top.cursor as usize];
-                top.cursor += 1;
+            while (top.item.cursor as usize) < MAX_DEGREE {
+                let r = top.item.neighbours[top.item.cursor as usize];
+                top.item.cursor += 1;
                 if r == NO_REF {
-                    top.cursor = MAX_DEGREE as u8;
+                    top.item.cursor = MAX_DEGREE as u8;
                     break;
                 }
                 if let Some(leaf) = store.leaf_of(r) {
@@ -497,7 +422,7 @@ impl PagedSearch {
                     }
                 }
             }
-            if (top.cursor as usize) >= MAX_DEGREE {
+            if (top.item.cursor as usize) >= MAX_DEGREE {
                 std::collections::binary_heap::PeekMut::pop(top);
             } else {
                 drop(top);
@@ -584,7 +509,7 @@ impl PagedSearch {
                 self.cursor += 1;
                 continue;
             }
-            if let Some(best) = self.waiting.peek().map(|r| r.sim) {
+            if let Some(best) = self.waiting.peek().map(|r| r.similarity) {
                 // (A deferred leaf's bound is its best unreturned row.)
                 if self.bounds[leaf] < best {
                     break;
@@ -602,7 +527,7 @@ impl PagedSearch {
         }
         let r = self.waiting.pop()?;
         self.stats.rows_returned += 1;
-        Some((r.key, r.sim))
+        Some((r.id, r.similarity))
     }
 }
 
@@ -651,7 +576,8 @@ impl LeafStore for MemoryLeaves {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::evaluator::{brute_force, synthetic};
+    use crate::evaluator::brute_force;
+    use crate::synthetic;
 
     fn setup(n: usize, leaf: usize) -> (crate::similarity::SimilarityMlp, Vec<i64>, Vec<Embedding>, MemoryLeaves, Vec<(Embedding, Embedding)>) {
         let mlp = synthetic::random_mlp(3, 64, 32);
