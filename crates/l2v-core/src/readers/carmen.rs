@@ -319,7 +319,7 @@ pub fn read_log(path: &Path, format: Format) -> Result<Log> {
         })
         .collect::<Result<Vec<_>>>()?;
     let format = if format == Format::Carmen { LogFormat::Carmen } else { LogFormat::FullRate };
-    Ok(Log { format, scans, topics: topics.into_vec(), host })
+    Ok(Log { format, scans, topics: topics.into_vec(), host, pose_source: None })
 }
 
 #[cfg(test)]

@@ -12,6 +12,7 @@
 pub mod breezy;
 pub mod carmen;
 pub mod dpslam;
+pub mod poses;
 pub mod rosbag1;
 #[cfg(feature = "ros2")]
 pub mod rosbag2;
@@ -108,6 +109,10 @@ pub struct Log {
     pub topics: Vec<TopicInfo>,
     /// The recording machine, where the log says (CARMEN's `ipc_hostname`).
     pub host: Option<String>,
+    /// ROS bags: where the scans' poses came from (`/odom`, `/tf`: how many scans, which
+    /// frames, see [`poses`]); None when the bag has no pose messages (and for text logs,
+    /// whose poses are in their lines).
+    pub pose_source: Option<String>,
 }
 
 /// What to read.

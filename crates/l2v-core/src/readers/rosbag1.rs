@@ -19,7 +19,8 @@
 //! labelled bags, e.g. leg positions); [`read`] leaves them alone, so a bad label message
 //! never stops the scans from being read.
 
-use super::rosmsg::{self, decode_pose_array_ros1, decode_ros1, PoseArrayMsg};
+use super::poses::PoseTracker;
+use super::rosmsg::{self, decode_pose_array_ros1, decode_ros1, PoseArrayMsg, PoseMsgKind};
 use super::{read_error, Log, LogFormat, LoggedScan, TopicCounter};
 use crate::error::Result;
 use std::collections::HashMap;
@@ -86,6 +87,7 @@ struct Connection {
     topic: String,
     kind: String,
     laser: bool,
+    pose: Option<PoseMsgKind>,
 }
 
 /// A `geometry_msgs/PoseArray` message of a bag, with its topic and bag receive time.
@@ -111,6 +113,8 @@ struct Bag<'p> {
     pose_arrays: Option<Vec<LoggedPoseArray>>,
     /// Bag receive time of each scan (kept when decoding PoseArrays).
     scan_times: Vec<Option<f64>>,
+    /// `/odom` and `/tf` transforms, for the scans' poses.
+    poses: PoseTracker,
 }
 
 impl Bag<'_> {
@@ -121,13 +125,24 @@ impl Bag<'_> {
         let ch = Header::parse(data).map_err(|e| read_error(self.path, format!("{at}: connection {conn} ({topic}): {e}")))?;
         let kind = ch.string("type").unwrap_or_default();
         let laser = kind == rosmsg::ROS1_TYPE || ch.get("md5sum") == Some(rosmsg::ROS1_MD5.as_bytes());
+        let pose = rosmsg::pose_msg_kind(&kind, ch.get("md5sum"));
         self.topics.declare(&topic, &kind, laser);
-        self.connections.insert(conn, Connection { topic, kind, laser });
+        self.connections.insert(conn, Connection { topic, kind, laser, pose });
         Ok(())
     }
 
-    fn message(&mut self, topic: &str, kind: &str, laser: bool, time: Option<f64>, data: &[u8], at: &str) -> Result<()> {
+    #[allow(clippy::too_many_arguments)]
+    fn message(&mut self, topic: &str, kind: &str, laser: bool, pose: Option<PoseMsgKind>, time: Option<f64>, data: &[u8], at: &str) -> Result<()> {
         self.topics.add(topic, kind, laser);
+        if let Some(pk) = pose {
+            let msgs = match pk {
+                PoseMsgKind::Odometry => rosmsg::decode_odometry(data, true).map(|m| vec![m]),
+                PoseMsgKind::Tf => rosmsg::decode_tf(data, true),
+            }
+            .map_err(|e| read_error(self.path, format!("{at}: {kind} on {topic}: {e}")))?;
+            self.poses.add(topic, pk, msgs, time);
+            return Ok(());
+        }
         if let Some(out) = self.pose_arrays.as_mut().filter(|_| kind == rosmsg::POSE_ARRAY_TYPE) {
             let msg = decode_pose_array_ros1(data).map_err(|e| read_error(self.path, format!("{at}: PoseArray on {topic}: {e}")))?;
             out.push(LoggedPoseArray { topic: topic.to_string(), time, msg, nearest_scan: None });
@@ -140,6 +155,7 @@ impl Bag<'_> {
             .and_then(|m| m.into_logged(seq, topic, time))
             .map_err(|e| read_error(self.path, format!("{at}: LaserScan on {topic}: {e}")))?;
         self.scans.push(s);
+        self.poses.scan(time);
         if self.pose_arrays.is_some() {
             self.scan_times.push(time);
         }
@@ -176,7 +192,7 @@ impl Bag<'_> {
             .get(&conn)
             .cloned()
             .ok_or_else(|| read_error(self.path, format!("{at}: message on connection {conn}, which no connection record declared")))?;
-        self.message(&c.topic, &c.kind, c.laser, h.time("time"), data, at)
+        self.message(&c.topic, &c.kind, c.laser, c.pose, h.time("time"), data, at)
     }
 }
 
@@ -314,7 +330,7 @@ fn read_bag(path: &Path, pose_arrays: bool) -> Result<(Log, Vec<LoggedPoseArray>
         }
     };
     let mut recs = Records { r, pos: magic.len() as u64, len };
-    let mut bag = Bag { path, connections: HashMap::new(), scans: Vec::new(), topics: TopicCounter::default(), pose_arrays: pose_arrays.then(Vec::new), scan_times: Vec::new() };
+    let mut bag = Bag { path, connections: HashMap::new(), scans: Vec::new(), topics: TopicCounter::default(), pose_arrays: pose_arrays.then(Vec::new), scan_times: Vec::new(), poses: PoseTracker::default() };
     while let Some(rec) = recs.next(path)? {
         let at = format!("record at byte {}", rec.at);
         let op = rec.header.op().map_err(|e| read_error(path, format!("{at}: {e}")))?;
@@ -363,8 +379,9 @@ fn read_bag(path: &Path, pose_arrays: bool) -> Result<(Log, Vec<LoggedPoseArray>
                     (Ok(s), Ok(n)) => Some(s as f64 + n as f64 * 1e-9),
                     _ => None,
                 };
+                let pose = rosmsg::pose_msg_kind(&kind, h.get("md5"));
                 let data = recs.data(rec.data_len, path)?;
-                bag.message(&topic, &kind, laser, time, &data, &at)?;
+                bag.message(&topic, &kind, laser, pose, time, &data, &at)?;
             }
             _ => recs.skip(rec.data_len, path)?,
         }
@@ -374,7 +391,9 @@ fn read_bag(path: &Path, pose_arrays: bool) -> Result<(Log, Vec<LoggedPoseArray>
         let Some(t) = l.time else { continue };
         l.nearest_scan = bag.scan_times.iter().enumerate().filter_map(|(i, s)| s.map(|s| (i, (s - t).abs()))).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(i, _)| i);
     }
-    let log = Log { format: LogFormat::RosBag1, scans: bag.scans, topics: bag.topics.into_vec(), host: None };
+    let mut scans = bag.scans;
+    let pose_source = bag.poses.apply(&mut scans);
+    let log = Log { format: LogFormat::RosBag1, scans, topics: bag.topics.into_vec(), host: None, pose_source };
     Ok((log, labels))
 }
 
@@ -397,6 +416,48 @@ pub(crate) mod write {
         out.extend(h);
         out.extend((data.len() as u32).to_le_bytes());
         out.extend(data);
+    }
+
+    /// A v2.0 bag of one uncompressed chunk: connections `(topic, type, md5sum)` numbered
+    /// in order, and messages `(connection, receive time, data)`.
+    pub fn bag_of(conns: &[(&str, &str, &str)], msgs: &[(u32, f64, Vec<u8>)]) -> Vec<u8> {
+        let mut chunk = Vec::new();
+        for (i, (topic, kind, md5)) in conns.iter().enumerate() {
+            let mut conn = Vec::new();
+            field(&mut conn, "topic", topic.as_bytes());
+            field(&mut conn, "type", kind.as_bytes());
+            field(&mut conn, "md5sum", md5.as_bytes());
+            record(&mut chunk, &[("op", &[7]), ("conn", &(i as u32).to_le_bytes()), ("topic", topic.as_bytes())], &conn);
+        }
+        for (c, t, m) in msgs {
+            let time = [(t.floor() as u32).to_le_bytes(), (((t - t.floor()) * 1e9).round() as u32).to_le_bytes()].concat();
+            record(&mut chunk, &[("op", &[2]), ("conn", &c.to_le_bytes()), ("time", &time)], m);
+        }
+        let mut bag = b"#ROSBAG V2.0\n".to_vec();
+        record(&mut bag, &[("op", &[3]), ("index_pos", &0u64.to_le_bytes()), ("conn_count", &(conns.len() as u32).to_le_bytes()), ("chunk_count", &1u32.to_le_bytes())], &[b' '; 16]);
+        let size = chunk.len() as u32;
+        record(&mut bag, &[("op", &[5]), ("compression", b"none"), ("size", &size.to_le_bytes())], &chunk);
+        bag
+    }
+
+    /// A legacy `#ROSRECORD V1.2` bag: messages `(topic, type, md5sum, receive time, data)`.
+    pub fn bag_v12(msgs: &[(&str, &str, &str, f64, Vec<u8>)]) -> Vec<u8> {
+        let mut bag = b"#ROSRECORD V1.2\n".to_vec();
+        record(&mut bag, &[("op", &[3]), ("index_pos", &0u64.to_le_bytes())], &[b' '; 16]);
+        let mut defined: Vec<&str> = Vec::new();
+        for (topic, kind, md5, t, m) in msgs {
+            if !defined.contains(topic) {
+                record(&mut bag, &[("op", &[1]), ("topic", topic.as_bytes()), ("md5", md5.as_bytes()), ("type", kind.as_bytes()), ("def", b"")], &[]);
+                defined.push(topic);
+            }
+            let (sec, nsec) = (t.floor() as u32, ((t - t.floor()) * 1e9).round() as u32);
+            record(
+                &mut bag,
+                &[("op", &[2]), ("topic", topic.as_bytes()), ("md5", md5.as_bytes()), ("type", kind.as_bytes()), ("sec", &sec.to_le_bytes()), ("nsec", &nsec.to_le_bytes())],
+                m,
+            );
+        }
+        bag
     }
 
     /// A bag of one chunk with `msgs` on `/scan` (LaserScan) and one `/chatter` message.

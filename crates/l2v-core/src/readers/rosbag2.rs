@@ -3,7 +3,8 @@
 //! LaserScan messages are CDR (the ROS 2 serialization); MCAP files converted from ROS 1
 //! may hold `ros1`-encoded ones, which are read too.
 
-use super::rosmsg::{self, decode_cdr, decode_ros1};
+use super::poses::PoseTracker;
+use super::rosmsg::{self, decode_cdr, decode_ros1, PoseMsgKind, TransformMsg};
 use super::{read_error, Log, LogFormat, TopicCounter};
 use crate::error::Result;
 use std::path::{Path, PathBuf};
@@ -56,15 +57,17 @@ pub fn storage_files(dir: &Path) -> Result<(LogFormat, Vec<PathBuf>)> {
 /// Reads a rosbag2 folder or storage file; the scans of several files are numbered on.
 pub fn read(path: &Path, format: LogFormat) -> Result<Log> {
     let (format, files) = if path.is_dir() { storage_files(path)? } else { (format, vec![path.to_path_buf()]) };
-    let mut log = Log { format, scans: Vec::new(), topics: Vec::new(), host: None };
+    let mut log = Log { format, scans: Vec::new(), topics: Vec::new(), host: None, pose_source: None };
     let mut topics = TopicCounter::default();
+    let mut poses = PoseTracker::default();
     for f in &files {
         match format {
-            LogFormat::Mcap => read_mcap(f, &mut log, &mut topics)?,
-            _ => read_sqlite(f, &mut log, &mut topics)?,
+            LogFormat::Mcap => read_mcap(f, &mut log, &mut topics, &mut poses)?,
+            _ => read_sqlite(f, &mut log, &mut topics, &mut poses)?,
         }
     }
     log.topics = topics.into_vec();
+    log.pose_source = poses.apply(&mut log.scans);
     Ok(log)
 }
 
@@ -76,7 +79,20 @@ fn decode(encoding: &str, data: &[u8]) -> std::result::Result<rosmsg::LaserScanM
     }
 }
 
-fn read_mcap(path: &Path, log: &mut Log, topics: &mut TopicCounter) -> Result<()> {
+/// An Odometry or TFMessage, in either encoding, as transforms.
+fn decode_pose(kind: PoseMsgKind, encoding: &str, data: &[u8]) -> std::result::Result<Vec<TransformMsg>, String> {
+    let ros1 = match encoding {
+        "cdr" => false,
+        "ros1" => true,
+        other => return Err(format!("message encoding \"{other}\" is neither cdr nor ros1")),
+    };
+    match kind {
+        PoseMsgKind::Odometry => rosmsg::decode_odometry(data, ros1).map(|m| vec![m]),
+        PoseMsgKind::Tf => rosmsg::decode_tf(data, ros1),
+    }
+}
+
+fn read_mcap(path: &Path, log: &mut Log, topics: &mut TopicCounter, poses: &mut PoseTracker) -> Result<()> {
     let buf = std::fs::read(path).map_err(|e| read_error(path, e.to_string()))?;
     let stream = mcap::MessageStream::new(&buf).map_err(|e| read_error(path, format!("MCAP: {e}")))?;
     for (i, msg) in stream.enumerate() {
@@ -85,9 +101,17 @@ fn read_mcap(path: &Path, log: &mut Log, topics: &mut TopicCounter) -> Result<()
         let kind = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
         let laser = rosmsg::is_ros2_type(kind);
         topics.add(&ch.topic, kind, laser);
+        let recv = Some(msg.log_time as f64 * 1e-9);
+        if let Some(pk) = rosmsg::pose_msg_kind(kind, None) {
+            let m = decode_pose(pk, &ch.message_encoding, &msg.data)
+                .map_err(|e| read_error(path, format!("MCAP message {i} (sequence {}) on {}: {kind}: {e}", msg.sequence, ch.topic)))?;
+            poses.add(&ch.topic, pk, m, recv);
+            continue;
+        }
         if !laser {
             continue;
         }
+        poses.scan(recv);
         let seq = log.scans.len();
         let s = decode(&ch.message_encoding, &msg.data)
             .and_then(|m| m.into_logged(seq, &ch.topic, Some(msg.log_time as f64 * 1e-9)))
@@ -97,7 +121,7 @@ fn read_mcap(path: &Path, log: &mut Log, topics: &mut TopicCounter) -> Result<()
     Ok(())
 }
 
-fn read_sqlite(path: &Path, log: &mut Log, topics: &mut TopicCounter) -> Result<()> {
+fn read_sqlite(path: &Path, log: &mut Log, topics: &mut TopicCounter, poses: &mut PoseTracker) -> Result<()> {
     use rusqlite::{Connection, OpenFlags};
     let e = |e: rusqlite::Error| read_error(path, format!("sqlite3: {e}"));
     // immutable=1: read-only media (the shared data) cannot hold SQLite's lock files.
@@ -121,10 +145,18 @@ fn read_sqlite(path: &Path, log: &mut Log, topics: &mut TopicCounter) -> Result<
         let (name, kind, ser, laser) =
             by_id.get(&topic_id).ok_or_else(|| read_error(path, format!("sqlite3: message id {id} names topic id {topic_id}, which is not in the topics table")))?;
         topics.add(name, kind, *laser);
-        if !*laser {
+        let pose = rosmsg::pose_msg_kind(kind, None);
+        if !*laser && pose.is_none() {
             continue;
         }
         let data = r.get_ref(3).map_err(e)?.as_blob().map_err(|x| read_error(path, format!("sqlite3: message id {id}: {x}")))?;
+        let recv = Some(stamp as f64 * 1e-9);
+        if let Some(pk) = pose {
+            let m = decode_pose(pk, ser, data).map_err(|x| read_error(path, format!("sqlite3 message id {id} on {name}: {kind}: {x}")))?;
+            poses.add(name, pk, m, recv);
+            continue;
+        }
+        poses.scan(recv);
         let seq = log.scans.len();
         let s = decode(ser, data)
             .and_then(|m| m.into_logged(seq, name, Some(stamp as f64 * 1e-9)))

@@ -179,6 +179,117 @@ pub fn decode_cdr(buf: &[u8]) -> Result<LaserScanMsg, String> {
     body(&mut c, sec as i64, nsec, frame)
 }
 
+/// Messages that carry poses: `nav_msgs/Odometry` (the robot's pose in the odometry
+/// frame) and `tf2_msgs/TFMessage` (`/tf`, `/tf_static`; ROS 1's `tf/tfMessage` is the
+/// same layout). Only what a 2D pose needs is decoded: header, child frame, position and
+/// orientation (the Odometry's covariance and twist are left unread).
+///
+/// ```text
+/// nav_msgs/Odometry:   Header header, string child_frame_id,
+///                      geometry_msgs/PoseWithCovariance pose (Point position: float64 x y z;
+///                      Quaternion orientation: float64 x y z w; float64[36] covariance), ...
+/// tf2_msgs/TFMessage:  TransformStamped[] transforms (Header header, string child_frame_id,
+///                      Transform transform: Vector3 translation, Quaternion rotation)
+/// ```
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PoseMsgKind {
+    Odometry,
+    Tf,
+}
+
+pub const ODOMETRY_MD5: &str = "cd5e73d190d741a2f92e81eda573aca7";
+pub const TF_MD5: &str = "94810edda583a504dfda3829e70d7eec";
+
+/// Which pose message a type name (ROS 1 or ROS 2 spelling) or ROS 1 md5sum is.
+pub fn pose_msg_kind(kind: &str, md5: Option<&[u8]>) -> Option<PoseMsgKind> {
+    match kind {
+        "nav_msgs/Odometry" | "nav_msgs/msg/Odometry" => Some(PoseMsgKind::Odometry),
+        "tf2_msgs/TFMessage" | "tf2_msgs/msg/TFMessage" | "tf/tfMessage" => Some(PoseMsgKind::Tf),
+        _ => match md5 {
+            Some(m) if m == ODOMETRY_MD5.as_bytes() => Some(PoseMsgKind::Odometry),
+            Some(m) if m == TF_MD5.as_bytes() => Some(PoseMsgKind::Tf),
+            _ => None,
+        },
+    }
+}
+
+/// One stamped transform: `child` in `parent` (an Odometry message: the robot's
+/// `child_frame_id` in its `header.frame_id`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TransformMsg {
+    pub stamp_sec: i64,
+    pub stamp_nsec: u32,
+    pub parent: String,
+    pub child: String,
+    pub translation: [f64; 3],
+    /// Quaternion x, y, z, w.
+    pub rotation: [f64; 4],
+}
+
+impl TransformMsg {
+    /// Seconds, None for a zero stamp.
+    pub fn stamp(&self) -> Option<f64> {
+        (self.stamp_sec != 0 || self.stamp_nsec != 0).then(|| self.stamp_sec as f64 + self.stamp_nsec as f64 * 1e-9)
+    }
+}
+
+/// A std_msgs/Header in either serialization: (sec, nsec, frame_id).
+fn any_header(c: &mut Cursor, ros1: bool) -> Result<(i64, u32, String), String> {
+    if ros1 {
+        ros1_header(c)
+    } else {
+        let sec = c.u32("header.stamp.sec")? as i32;
+        let nsec = c.u32("header.stamp.nanosec")?;
+        Ok((sec as i64, nsec, c.string("header.frame_id", true)?))
+    }
+}
+
+fn cursor(buf: &[u8], ros1: bool) -> Result<Cursor<'_>, String> {
+    if ros1 {
+        return Ok(Cursor { buf, pos: 0, origin: 0, little: true, align: false });
+    }
+    if buf.len() < 4 {
+        return Err(format!("{} bytes: shorter than the CDR encapsulation header", buf.len()));
+    }
+    let little = match (buf[0], buf[1]) {
+        (0, 1) => true,
+        (0, 0) => false,
+        (a, b) => return Err(format!("CDR encapsulation {a:#04x}{b:02x} is not plain CDR (0x0000 or 0x0001)")),
+    };
+    Ok(Cursor { buf, pos: 4, origin: 4, little, align: true })
+}
+
+fn transform_body(c: &mut Cursor, ros1: bool, what: &str) -> Result<TransformMsg, String> {
+    let (stamp_sec, stamp_nsec, parent) = any_header(c, ros1)?;
+    let child = c.string(&format!("{what}.child_frame_id"), !ros1)?;
+    let mut t = [0.0; 3];
+    for v in &mut t {
+        *v = c.f64(&format!("{what} position"))?;
+    }
+    let mut q = [0.0; 4];
+    for v in &mut q {
+        *v = c.f64(&format!("{what} orientation"))?;
+    }
+    Ok(TransformMsg { stamp_sec, stamp_nsec, parent, child, translation: t, rotation: q })
+}
+
+/// Decodes a `nav_msgs/Odometry` (ROS 1 serialization when `ros1`, else CDR) as one transform.
+pub fn decode_odometry(buf: &[u8], ros1: bool) -> Result<TransformMsg, String> {
+    let mut c = cursor(buf, ros1)?;
+    transform_body(&mut c, ros1, "pose")
+}
+
+/// Decodes a `tf2_msgs/TFMessage` (ROS 1 serialization when `ros1`, else CDR).
+pub fn decode_tf(buf: &[u8], ros1: bool) -> Result<Vec<TransformMsg>, String> {
+    let mut c = cursor(buf, ros1)?;
+    let n = c.u32("transforms")? as usize;
+    // At least 76 bytes a transform (ROS 1: 16 header + 4 child + 56 numbers).
+    if n.checked_mul(76).is_none_or(|b| b > buf.len()) {
+        return Err(format!("transforms has {n} elements, more than the message ({} bytes) holds", buf.len()));
+    }
+    (0..n).map(|_| transform_body(&mut c, ros1, "transform")).collect()
+}
+
 impl LaserScanMsg {
     /// The scan as a [`LoggedScan`]. A negative angle_increment (an upside-down laser) is
     /// turned into the same beams in increasing-angle order, which is what [`Scan`] holds.
@@ -247,6 +358,102 @@ pub(crate) mod tests {
         }
         b.extend(0u32.to_le_bytes());
         b
+    }
+
+    /// Writes ROS 1 (no padding) or little-endian CDR (aligned, NUL-ended strings).
+    struct W {
+        b: Vec<u8>,
+        cdr: bool,
+    }
+
+    impl W {
+        fn new(cdr: bool) -> Self {
+            W { b: if cdr { vec![0, 1, 0, 0] } else { Vec::new() }, cdr }
+        }
+        fn align(&mut self, n: usize) {
+            if self.cdr {
+                while (self.b.len() - 4) % n != 0 {
+                    self.b.push(0);
+                }
+            }
+        }
+        fn u32(&mut self, v: u32) {
+            self.align(4);
+            self.b.extend(v.to_le_bytes());
+        }
+        fn f64(&mut self, v: f64) {
+            self.align(8);
+            self.b.extend(v.to_le_bytes());
+        }
+        fn string(&mut self, s: &str) {
+            self.u32(s.len() as u32 + self.cdr as u32);
+            self.b.extend(s.as_bytes());
+            if self.cdr {
+                self.b.push(0);
+            }
+        }
+        fn transform(&mut self, m: &TransformMsg) {
+            if !self.cdr {
+                self.u32(1); // header.seq
+            }
+            self.u32(m.stamp_sec as u32);
+            self.u32(m.stamp_nsec);
+            self.string(&m.parent);
+            self.string(&m.child);
+            for v in m.translation.iter().chain(&m.rotation) {
+                self.f64(*v);
+            }
+        }
+    }
+
+    /// A `nav_msgs/Odometry` (covariance and twist zero), ROS 1 or CDR.
+    pub fn encode_odometry(m: &TransformMsg, cdr: bool) -> Vec<u8> {
+        let mut w = W::new(cdr);
+        w.transform(m);
+        for _ in 0..36 + 6 + 36 {
+            w.f64(0.0);
+        }
+        w.b
+    }
+
+    /// A `tf2_msgs/TFMessage`, ROS 1 or CDR.
+    pub fn encode_tf(ms: &[TransformMsg], cdr: bool) -> Vec<u8> {
+        let mut w = W::new(cdr);
+        w.u32(ms.len() as u32);
+        for m in ms {
+            w.transform(m);
+        }
+        w.b
+    }
+
+    pub fn transform(t: f64, parent: &str, child: &str, x: f64, y: f64, yaw: f64) -> TransformMsg {
+        TransformMsg {
+            stamp_sec: t.floor() as i64,
+            stamp_nsec: ((t - t.floor()) * 1e9).round() as u32,
+            parent: parent.into(),
+            child: child.into(),
+            translation: [x, y, 0.25],
+            rotation: [0.0, 0.0, (yaw / 2.0).sin(), (yaw / 2.0).cos()],
+        }
+    }
+
+    #[test]
+    fn pose_messages_round_trip_and_truncation_is_an_error() {
+        let a = transform(12.5, "odom", "base_link", 1.0, -2.0, 0.3);
+        let b = transform(12.5, "map", "odom", 0.5, 0.25, -1.0);
+        for cdr in [false, true] {
+            assert_eq!(decode_odometry(&encode_odometry(&a, cdr), !cdr).unwrap(), a);
+            let tf = encode_tf(&[a.clone(), b.clone()], cdr);
+            assert_eq!(decode_tf(&tf, !cdr).unwrap(), [a.clone(), b.clone()]);
+            for cut in [0, 9, 30, tf.len() - 1] {
+                let e = decode_tf(&tf[..cut], !cdr).unwrap_err();
+                assert!(e.contains("message ends at byte") || e.contains("shorter than") || e.contains("more than the message"), "{cut}: {e}");
+            }
+        }
+        assert_eq!(pose_msg_kind("nav_msgs/msg/Odometry", None), Some(PoseMsgKind::Odometry));
+        assert_eq!(pose_msg_kind("tf/tfMessage", None), Some(PoseMsgKind::Tf));
+        assert_eq!(pose_msg_kind("x", Some(TF_MD5.as_bytes())), Some(PoseMsgKind::Tf));
+        assert_eq!(pose_msg_kind("sensor_msgs/LaserScan", None), None);
     }
 
     fn encode_cdr(m: &LaserScanMsg, little: bool) -> Vec<u8> {

@@ -466,3 +466,196 @@ fn leg_labels_of_the_positive_bags() {
     // Scans alone: the labels are not decoded, the scans are the same.
     assert_eq!(rosbag1::read(&dir.join("rosbag1/positive_2_extracted.bag")).unwrap().scans.len(), log.scans.len());
 }
+
+// ------------------------------------------------------------------ poses from /odom, /tf
+
+mod poses_from_bags {
+    use super::*;
+    use crate::readers::rosmsg::tests::{encode_odometry, encode_ros1, encode_tf, sample, transform};
+    use crate::readers::rosmsg::{self, ODOMETRY_MD5, TF_MD5};
+    use std::f64::consts::FRAC_PI_2;
+
+    /// A LaserScan in frame `laser` stamped `t` (ROS 1 serialization).
+    fn scan_at(t: f64, frame: &str) -> Vec<u8> {
+        let mut m = sample();
+        m.stamp_sec = t.floor() as i64;
+        m.stamp_nsec = ((t - t.floor()) * 1e9).round() as u32;
+        m.frame_id = frame.into();
+        encode_ros1(&m)
+    }
+
+    fn close_pose(p: Option<&crate::scan::Pose>, want: (f64, f64, f64), what: &str) {
+        let p = p.unwrap_or_else(|| panic!("{what}: no pose"));
+        assert!((p.x - want.0).abs() < 1e-6 && (p.y - want.1).abs() < 1e-6 && (p.theta - want.2).abs() < 1e-6, "{what}: {p:?}, want {want:?}");
+    }
+
+    /// The robot drives along x at 1 m/s from t = 100 (odometry at 10 Hz), its laser 0.2 m
+    /// ahead of base_link; map → odom a fixed turn of 90° and (5, 0).
+    #[test]
+    fn ros1_v2_bag_with_odom_tf_and_tf_static() {
+        let conns = [
+            ("/scan", rosmsg::ROS1_TYPE, rosmsg::ROS1_MD5),
+            ("/odom", "nav_msgs/Odometry", ODOMETRY_MD5),
+            ("/tf", "tf2_msgs/TFMessage", TF_MD5),
+            ("/tf_static", "tf2_msgs/TFMessage", TF_MD5),
+        ];
+        let mut msgs = vec![(3, 99.0, encode_tf(&[transform(99.0, "base_link", "laser", 0.2, 0.0, 0.0)], false))];
+        for k in 0..=20 {
+            let t = 100.0 + k as f64 * 0.1;
+            msgs.push((1, t, encode_odometry(&transform(t, "odom", "base_link", t - 100.0, 0.0, 0.0), false)));
+            if k % 10 == 0 {
+                msgs.push((2, t, encode_tf(&[transform(t, "map", "odom", 5.0, 0.0, FRAC_PI_2)], false)));
+            }
+            if k % 4 == 1 {
+                msgs.push((0, t + 0.05, scan_at(t + 0.05, "laser")));
+            }
+        }
+        msgs.push((0, 200.0, scan_at(200.0, "laser")));
+        let p = tmp("poses-v2.bag", &rosbag1::write::bag_of(&conns, &msgs));
+        let log = read(&p, &Options::default()).unwrap();
+        assert_eq!(log.scans.len(), 6);
+        // scan at t = 100.15: base at x = 0.15 in odom, laser at 0.35; in map (5, 0.35), 90°
+        close_pose(log.scans[0].pose.as_ref(), (5.0, 0.35, FRAC_PI_2), "first scan");
+        close_pose(log.scans[4].pose.as_ref(), (5.0, 1.95, FRAC_PI_2), "scan at 101.75");
+        assert!(log.scans[5].pose.is_none(), "a scan 98 s after the last odometry has no pose");
+        let src = log.pose_source.as_deref().unwrap();
+        assert!(src.contains("/odom") && src.contains("/tf") && src.contains("5 of 6 scans posed as laser in map (3 transforms)"), "{src}");
+        // the pose topics are listed, not read as lasers
+        assert!(log.topics.iter().any(|t| t.name == "/odom" && t.count == 21 && !t.laser));
+    }
+
+    #[test]
+    fn ros1_v12_bag_with_odom_only() {
+        let mut msgs = Vec::new();
+        for k in 0..10 {
+            let t = 50.0 + k as f64 * 0.2;
+            msgs.push(("odom", "nav_msgs/Odometry", ODOMETRY_MD5, t, encode_odometry(&transform(t, "/odom", "/base_footprint", 1.0, k as f64, 0.5), false)));
+            msgs.push(("scan", rosmsg::ROS1_TYPE, rosmsg::ROS1_MD5, t + 0.1, scan_at(t + 0.1, "/laser")));
+        }
+        let p = tmp("poses-v12.bag", &rosbag1::write::bag_v12(&msgs));
+        let log = read(&p, &Options::default()).unwrap();
+        assert_eq!(log.scans.len(), 10);
+        // no /tf: the laser's frame is unknown, the robot's (base_footprint) pose is used
+        close_pose(log.scans[3].pose.as_ref(), (1.0, 3.5, 0.5), "scan 3");
+        assert!(log.scans[9].pose.is_some(), "the last scan, 0.1 s after the last odometry: nearest");
+        let src = log.pose_source.as_deref().unwrap();
+        assert!(src.starts_with("odom: 10 of 10 scans posed as base_footprint in odom"), "{src}");
+    }
+
+    #[test]
+    fn a_cut_odometry_message_is_an_error_with_the_byte() {
+        let conns = [("/scan", rosmsg::ROS1_TYPE, rosmsg::ROS1_MD5), ("/odom", "nav_msgs/Odometry", ODOMETRY_MD5)];
+        let odo = encode_odometry(&transform(1.0, "odom", "base_link", 0.0, 0.0, 0.0), false);
+        let msgs = vec![(0, 1.0, scan_at(1.0, "laser")), (1, 1.0, odo[..40].to_vec())];
+        let p = tmp("poses-cut.bag", &rosbag1::write::bag_of(&conns, &msgs));
+        let e = read(&p, &Options::default()).unwrap_err().to_string();
+        assert!(e.contains("poses-cut.bag") && e.contains("of the chunk at byte") && e.contains("nav_msgs/Odometry on /odom") && e.contains("message ends at byte"), "{e}");
+    }
+
+    #[cfg(feature = "ros2")]
+    fn cdr_scan(t: f64, frame: &str) -> Vec<u8> {
+        // the LaserScan as CDR: header, then the ROS 1 body's bytes (7 floats, ranges, intensities)
+        let ros1 = scan_at(t, frame);
+        let body = &ros1[4 + 8 + 4 + frame.len()..];
+        let mut b = vec![0u8, 1, 0, 0];
+        b.extend((t.floor() as u32).to_le_bytes());
+        b.extend((((t - t.floor()) * 1e9).round() as u32).to_le_bytes());
+        b.extend((frame.len() as u32 + 1).to_le_bytes());
+        b.extend(frame.as_bytes());
+        b.push(0);
+        while (b.len() - 4) % 4 != 0 {
+            b.push(0);
+        }
+        b.extend(body);
+        b
+    }
+
+    /// Messages of a ROS 2 test bag: (topic, type, receive time, CDR data), tf only: the
+    /// robot turns in place at 1 rad/s at (2, 3) in odom; laser mounted on base_link.
+    #[cfg(feature = "ros2")]
+    fn ros2_messages() -> Vec<(&'static str, &'static str, f64, Vec<u8>)> {
+        let mut m = vec![("/tf_static", "tf2_msgs/msg/TFMessage", 9.0, encode_tf(&[transform(9.0, "base_link", "laser", 0.0, 0.0, 0.0)], true))];
+        for k in 0..=10 {
+            let t = 10.0 + k as f64 * 0.1;
+            m.push(("/tf", "tf2_msgs/msg/TFMessage", t, encode_tf(&[transform(t, "odom", "base_link", 2.0, 3.0, t - 10.0)], true)));
+            if k < 10 {
+                m.push(("/scan", "sensor_msgs/msg/LaserScan", t + 0.05, cdr_scan(t + 0.05, "laser")));
+            }
+        }
+        m
+    }
+
+    #[cfg(feature = "ros2")]
+    fn check_ros2(log: &Log, what: &str) {
+        assert_eq!(log.scans.len(), 10, "{what}");
+        for (k, s) in log.scans.iter().enumerate() {
+            close_pose(s.pose.as_ref(), (2.0, 3.0, k as f64 * 0.1 + 0.05), &format!("{what} scan {k}"));
+        }
+        let src = log.pose_source.as_deref().unwrap();
+        assert!(src.contains("10 of 10 scans posed as laser in odom (2 transforms)"), "{what}: {src}");
+    }
+
+    #[cfg(feature = "ros2")]
+    #[test]
+    fn mcap_bag_with_tf() {
+        let path = std::env::temp_dir().join(format!("l2v-readers-{}-poses.mcap", std::process::id()));
+        {
+            let f = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+            let mut w = mcap::Writer::new(f).unwrap();
+            let mut chans = std::collections::HashMap::new();
+            for (seq, (topic, kind, t, data)) in ros2_messages().into_iter().enumerate() {
+                let ch = *chans.entry(topic).or_insert_with(|| {
+                    let s = w.add_schema(kind, "ros2msg", b"").unwrap();
+                    w.add_channel(s, topic, "cdr", &Default::default()).unwrap()
+                });
+                let ns = (t * 1e9).round() as u64;
+                w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: ch, sequence: seq as u32, log_time: ns, publish_time: ns }, &data).unwrap();
+            }
+            w.finish().unwrap();
+        }
+        check_ros2(&read(&path, &Options::default()).unwrap(), "mcap");
+    }
+
+    #[cfg(feature = "ros2")]
+    #[test]
+    fn sqlite3_bag_with_tf() {
+        let path = std::env::temp_dir().join(format!("l2v-readers-{}-poses.db3", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        {
+            let db = rusqlite::Connection::open(&path).unwrap();
+            db.execute_batch(
+                "CREATE TABLE topics (id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL);
+                 CREATE TABLE messages (id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL, data BLOB NOT NULL);",
+            )
+            .unwrap();
+            let mut ids: Vec<&str> = Vec::new();
+            for (topic, kind, t, data) in ros2_messages() {
+                let id = match ids.iter().position(|x| *x == topic) {
+                    Some(i) => i + 1,
+                    None => {
+                        ids.push(topic);
+                        db.execute("INSERT INTO topics VALUES (?1, ?2, ?3, 'cdr', '')", rusqlite::params![ids.len() as i64, topic, kind]).unwrap();
+                        ids.len()
+                    }
+                };
+                db.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (?1, ?2, ?3)", rusqlite::params![id as i64, (t * 1e9).round() as i64, data]).unwrap();
+            }
+        }
+        check_ros2(&read(&path, &Options::default()).unwrap(), "sqlite3");
+    }
+
+    /// The shared bags hold no /odom or /tf (the data README lists their topics): their
+    /// scans have no pose and the log says nothing about poses.
+    #[test]
+    fn shared_bags_have_no_pose_topics() {
+        let Some(dir) = data_dir() else { return };
+        for b in BAGS {
+            if needs_ros2(b.file) {
+                continue;
+            }
+            let log = read(&dir.join(b.file), &Options::default()).unwrap();
+            assert!(log.pose_source.is_none() && log.scans.iter().all(|s| s.pose.is_none()), "{}", b.file);
+            eprintln!("{}: {} scans, no /odom or /tf: poses NULL", b.file, log.scans.len());
+        }
+    }
+}
