@@ -50,6 +50,8 @@ struct Report {
     seconds: f64,
     error: Option<String>,
     skipped: bool,
+    /// Where a bag's poses came from (`/odom`, `/tf`), see `readers::poses`.
+    poses: Option<String>,
 }
 
 const STAGING: &str = "CREATE TEMP TABLE IF NOT EXISTS l2v_staging (
@@ -192,6 +194,7 @@ fn ingest_one(c: &mut Client, path: &Path, s: &Settings, bars: &MultiProgress, c
     let log = readers::read(path, &Options { topics: s.topics.clone(), format: s.format }).map_err(|e| e.to_string())?;
     r.format = log.format.name();
     r.in_file = log.scans.len();
+    r.poses = log.pose_source.clone();
     let abs = path.canonicalize().unwrap_or_else(|_| path.to_path_buf()).display().to_string();
     let row = c
         .query_one(
@@ -304,6 +307,10 @@ fn summary(reports: &[&Report], wall: f64, keep_ranges: bool) {
         println!("{:<44} {:>6} {:>15} {:>8} {:>8} {:>8} {:>9}  {status}", name, r.log_id, r.format, r.in_file, r.added, r.already, rate);
         added += r.added;
         file += r.in_file;
+    }
+    for r in reports.iter().filter(|r| r.poses.is_some()) {
+        let name = Path::new(&r.path).file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_else(|| r.path.clone());
+        println!("poses of {name}: {}", r.poses.as_deref().unwrap_or_default());
     }
     println!("{} logs, {file} scans, {added} added in {wall:.1} s ({:.0} scans/s)", reports.len(), if wall > 0.0 { added as f64 / wall } else { 0.0 });
     if !keep_ranges && added > 0 {

@@ -44,8 +44,14 @@ usage:
       FILE.places.csv
   l2v bitmaps --log FILE [--format carmen|fullrate] [--limit N] [--window FIRST LAST]
       one JSON line per scan: {\"index\", \"pixels\", \"sha256\"} of its 256x256 bitmap
-  l2v copy --log FILE [--format carmen|fullrate] [--limit N] [--every N]
+  l2v copy --log FILE [--format F] [--topic T]... [--limit N] [--every N]
       COPY text rows: seq, stamp, x, y, theta, angle_min, angle_increment, range_max, ranges
+  l2v export --log FILE [--format F] [--topic T]... [--limit N] [--every N]
+      JSON lines, what training reads (python3 -m training train --logs): first
+      {\"file\", \"format\", \"pose_source\", \"topics\", \"scans\"}, then one line a scan:
+      {\"seq\", \"topic\", \"frame\", \"stamp\", \"pose\": [x, y, theta] or null, \"angle_min\",
+      \"angle_increment\", \"range_min\", \"range_max\", \"ranges\"} (null: a NaN or infinite
+      reading); ROS bags' poses from /odom or /tf
   l2v eval [--quick] [--out DIR] [--data DIR] [--onnxruntime LIB] [--models DIR] [--seed S]
       the paper's experiments on the shared real data (episode recall, revisits, MNSS/SNMS,
       subset retrieval, bytes per scan) for Laser2Vec and four baselines: Markdown, CSV and
@@ -169,6 +175,65 @@ fn copy(a: args::Args, out: &mut impl Write) -> Result<(), Fail> {
     Ok(())
 }
 
+fn json_f64(v: Option<f64>) -> String {
+    match v {
+        Some(x) if x.is_finite() => format!("{x}"),
+        _ => "null".into(),
+    }
+}
+
+fn json_str(s: Option<&str>) -> String {
+    s.map(|s| serde_json::Value::from(s).to_string()).unwrap_or_else(|| "null".into())
+}
+
+/// `export`: every format, every laser topic asked for, as JSON lines (see the usage).
+fn export(a: args::Args, out: &mut impl Write) -> Result<(), Fail> {
+    let path = PathBuf::from(a.require("--log").usage()?);
+    let limit = a.num::<i64>("--limit", i64::MAX).usage()?.max(0) as usize;
+    let every = a.num::<i64>("--every", 1).usage()?.max(1) as usize;
+    let log = readers::read(&path, &read_opts(&a)?).map_err(|e| e.to_string())?;
+    let w = |e: std::io::Error| e.to_string();
+    let topics: Vec<serde_json::Value> = log
+        .topics
+        .iter()
+        .map(|t| serde_json::json!({"name": t.name, "kind": t.kind, "count": t.count, "laser": t.laser}))
+        .collect();
+    let head = serde_json::json!({
+        "file": path.display().to_string(), "format": log.format.name(), "pose_source": log.pose_source,
+        "topics": topics, "scans": log.scans.len(),
+        "posed": log.scans.iter().filter(|s| s.pose.is_some()).count(),
+    });
+    writeln!(out, "{head}").map_err(w)?;
+    for s in log.scans.iter().step_by(every).take(limit) {
+        let pose = s.pose.as_ref().map(|p| format!("[{},{},{}]", json_f64(Some(p.x)), json_f64(Some(p.y)), json_f64(Some(p.theta)))).unwrap_or_else(|| "null".into());
+        let mut ranges = String::with_capacity(s.scan.ranges.len() * 6);
+        for (i, r) in s.scan.ranges.iter().enumerate() {
+            if i > 0 {
+                ranges.push(',');
+            }
+            if r.is_finite() {
+                ranges += &format!("{r}");
+            } else {
+                ranges += "null";
+            }
+        }
+        writeln!(
+            out,
+            "{{\"seq\":{},\"topic\":{},\"frame\":{},\"stamp\":{},\"pose\":{pose},\"angle_min\":{},\"angle_increment\":{},\"range_min\":{},\"range_max\":{},\"ranges\":[{ranges}]}}",
+            s.seq,
+            json_str(s.topic.as_deref()),
+            json_str(s.frame.as_deref()),
+            json_f64(s.stamp),
+            json_f64(Some(s.scan.angle_min)),
+            json_f64(Some(s.scan.angle_increment)),
+            json_f64(s.range_min),
+            json_f64(Some(s.scan.range_max)),
+        )
+        .map_err(w)?;
+    }
+    Ok(())
+}
+
 fn info(a: args::Args, out: &mut impl Write) -> Result<(), Fail> {
     if a.positional.is_empty() {
         return Err(Fail::Usage("info needs a FILE".into()));
@@ -196,6 +261,14 @@ fn info(a: args::Args, out: &mut impl Write) -> Result<(), Fail> {
         if log.topics.is_empty() {
             writeln!(out, "  {} scans", log.scans.len()).map_err(w)?;
         }
+        let posed = log.scans.iter().filter(|s| s.pose.is_some()).count();
+        match (&log.pose_source, log.format) {
+            (Some(src), _) => writeln!(out, "  poses: {src}").map_err(w)?,
+            (None, LogFormat::RosBag1 | LogFormat::Mcap | LogFormat::Rosbag2Sqlite) => {
+                writeln!(out, "  poses: none (no /odom or /tf messages)").map_err(w)?
+            }
+            (None, _) => writeln!(out, "  poses: {posed} of {} scans, from the log's lines", log.scans.len()).map_err(w)?,
+        }
     }
     Ok(())
 }
@@ -210,6 +283,7 @@ fn run(argv: Vec<String>) -> Result<(), Fail> {
     match cmd.as_str() {
         "bitmaps" => bitmaps(args::parse(rest, &LOG_FLAGS).usage()?, &mut out)?,
         "copy" => copy(args::parse(rest, &LOG_FLAGS).usage()?, &mut out)?,
+        "export" => export(args::parse(rest, &LOG_FLAGS).usage()?, &mut out)?,
         "check-bundle" => {
             let a = args::parse(rest, &[("--onnxruntime", 1)]).usage()?;
             let [dir] = a.positional.as_slice() else {

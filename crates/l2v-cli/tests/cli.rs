@@ -115,3 +115,40 @@ fn info_reads_every_kind_of_shared_log() {
     assert_eq!(out.status.code(), Some(1));
     assert!(text(&out.stderr).contains("no topic /nope; it has /rear_scan (330 × sensor_msgs/LaserScan), /front_scan (331 × sensor_msgs/LaserScan)"), "{}", text(&out.stderr));
 }
+
+/// `export`: JSON lines of any log, a header then one line a scan; a cut bag is an error
+/// naming the file and the byte.
+#[test]
+fn export_writes_json_lines_and_names_the_byte_of_a_cut_bag() {
+    let log = tmp("export.log");
+    assert!(l2v(&["simulate", "--out", log.to_str().unwrap(), "--scans", "12"]).status.success());
+    let out = l2v(&["export", "--log", log.to_str().unwrap(), "--every", "3"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let lines: Vec<serde_json::Value> = text(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 1 + 4);
+    assert_eq!(lines[0]["format"], "carmen");
+    assert_eq!(lines[0]["scans"], 12);
+    assert_eq!(lines[2]["seq"], 3);
+    assert!(lines[1]["pose"].as_array().is_some_and(|p| p.len() == 3), "{}", lines[1]);
+    assert!(lines[1]["ranges"].as_array().is_some_and(|r| !r.is_empty()));
+
+    let dir = std::env::var_os("L2V_DATA_DIR").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+    if !dir.join("README.md").is_file() {
+        eprintln!("SKIP: no shared data at {} (set L2V_DATA_DIR)", dir.display());
+        return;
+    }
+    let bag = dir.join("rosbag1/scans_demo.bag");
+    let out = l2v(&["export", "--log", bag.to_str().unwrap(), "--topic", "/front_scan", "--limit", "2"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let lines: Vec<serde_json::Value> = text(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!((lines.len(), &lines[0]["format"], &lines[0]["pose_source"], &lines[0]["posed"]), (3, &"rosbag1".into(), &serde_json::Value::Null, &0.into()));
+    assert_eq!(lines[1]["topic"], "/front_scan");
+    assert_eq!(lines[1]["ranges"].as_array().unwrap().len(), 726);
+    let bytes = std::fs::read(&bag).unwrap();
+    let cut = tmp("cut.bag");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let out = l2v(&["export", "--log", cut.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    let e = text(&out.stderr);
+    assert!(e.contains("cut.bag") && e.contains("byte") && e.contains("truncated"), "{e}");
+}
