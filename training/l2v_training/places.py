@@ -52,6 +52,9 @@ def pose_ground_truth(log: Log) -> bool:
         return False
     if np.ptp(P[:, 0]) + np.ptp(P[:, 1]) < 1e-6:       # constant / missing poses
         return False
+    truth = getattr(log, "pose_truth", None)
+    if truth is not None:                              # train --logs: logs.read_logs decided
+        return bool(truth)
     src = getattr(log, "pose_source", None)
     if src is not None:                                # full-rate: the file's pose is odometry
         return "derived_corrected" in src

@@ -142,6 +142,16 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         f"{sum(len(q) for q in val_q)} revisit queries")
 
     model = vaemod.VAE(widths).to(dev)
+    freeze_s = 0.0
+    init = getattr(args, "_init", None)
+    if init is not None:                # --from: the bundle's weights (logs.bundle_weights)
+        sd, decoder_ok, what = init
+        model.load_state_dict({k: v.to(dev) for k, v in sd.items()}, strict=decoder_ok)
+        if not decoder_ok:
+            # an untrained decoder's gradients would wreck the encoder: it learns alone first
+            freeze_s = args.from_freeze * budget
+        log(f"fine-tuning from {what}" + (f"; encoder frozen for the first {freeze_s:.0f}s "
+                                          f"(--from-freeze {args.from_freeze}) while the decoder learns" if freeze_s else ""))
     head = vaemod.MetricHead(args.metric_tau, args.metric_floor).to(dev)
     if cl:
         model = model.to(memory_format=torch.channels_last)
@@ -217,6 +227,9 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         frac = min(1.0, el / budget)
         for g in opt.param_groups:
             g["lr"] = args.vae_lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+        frozen = el < freeze_s
+        for p_ in model.encoder.parameters():
+            p_.requires_grad_(not frozen)
         specs, logk, scan, partner, kinds = sampler.sample(rng, B)
         for k, v in kinds.items():
             kinds_tot[k] = kinds_tot.get(k, 0) + v
@@ -475,6 +488,11 @@ def run_train(args, argv):
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     smoke = args.smoke
+    if args.from_bundle:
+        from . import logs as logsmod
+        widths, sd, decoder_ok, what = logsmod.bundle_weights(args.from_bundle)
+        args.widths = "/".join(str(w) for w in widths)
+        args._init = (sd, decoder_ok, what)
     if not args.out:
         args.out = tempfile.mkdtemp(prefix="l2v-smoke-")
     out = Path(args.out)
@@ -532,10 +550,17 @@ def _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0):
 
     # ---------------------------------------------------------------- data
     t = time.time()
-    split = load_split(smoke)
-    limit = split.get("limit")
-    logs = {name: [datamod.read_log(datamod.data_dir() / p, limit) for p in split[name]]
-            for name in ("train", "validation", "test")}
+    if args.logs:
+        from . import logs as logsmod
+        limit = args.logs_limit or (load_split(True).get("limit") if smoke else None)
+        log(f"training on {len(args.logs)} log(s) given with --logs" + (f", {limit} scans each at most" if limit else "")
+            + "; each split in time: first 80 % train, next 10 % validation, last 10 % test")
+        logs = logsmod.split_in_time(logsmod.read_logs(args.logs, args.topic, limit, log=log))
+    else:
+        split = load_split(smoke)
+        limit = split.get("limit")
+        logs = {name: [datamod.read_log(datamod.data_dir() / p, limit) for p in split[name]]
+                for name in ("train", "validation", "test")}
     for name, ls in logs.items():
         log(f"{name}: " + ", ".join(f"{l.name} ({len(l)} scans, {l.n_beams} beams, "
                                     f"range_max {l.range_max})" for l in ls))
@@ -581,6 +606,8 @@ def _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0):
     t = time.time()
     enc_path = out / "encoder.onnx"
     ex.write_encoder(vae.encoder, enc_path)
+    # the whole VAE (the ONNX keeps only the encoder's mean head): what train --from loads
+    ckpt.save_torch({"format": "l2v-weights/1", "vae": vae.state_dict()}, out / "weights.pt")
     simmod.save_json(sim, out / "similarity.json")
     # the JSON must reproduce the PyTorch model exactly
     # the shipped model is the JSON (standardisation folded into layer 1, float32); from
@@ -657,11 +684,19 @@ def _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0):
                       "angle_min": l.angle_min, "angle_increment": l.angle_increment,
                       "range_max": l.range_max, "time": l.time_source, "split": s}
                      for s, ls in logs.items() for l in ls],
-            "data_dir": "${L2V_DATA_DIR:-<repo>/../shared/data}",
+            "data_dir": "${L2V_DATA_DIR:-<repo>/../shared/data}" if not args.logs else None,
+            "logs": None if not args.logs else {
+                "files": list(args.logs), "topics": args.topic or None,
+                "split": "each log in time: first 80 % train, next 10 % validation, last 10 % test",
+                "pose_pairs": {l.name: places.pose_ground_truth(l) for l in logs["train"]},
+                "pose_source": {l.name: getattr(l, "pose_source", None) for l in logs["train"]}},
+            "fine_tuned_from": getattr(args, "_init", (None, None, None))[2],
+            "weights": {"path": "weights.pt", "sha256": ex.sha256_file(out / "weights.pt"),
+                        "what": "PyTorch state dict of the whole VAE (encoder and decoder), for train --from"},
             "split": {"train": [l.building for l in logs["train"]],
                       "validation": [l.building for l in logs["validation"]],
                       "test": [l.building for l in logs["test"]],
-                      "scans": counts, "file": "training/split.json"},
+                      "scans": counts, "file": "training/split.json" if not args.logs else None},
             "epochs": {"vae": vae_info["epochs"], "vae_steps": vae_info["steps"],
                        "similarity": {a: r["epochs"] for a, r in results.items()}},
             "seconds": secs,
@@ -705,6 +740,17 @@ def add_args(p):
     p.add_argument("--run-dir", default=None, help="checkpoints/log (default training/runs/<time>)")
     p.add_argument("--smoke", action="store_true", help="a few steps on a handful of real scans")
     p.add_argument("--seed", type=int, default=1234)
+    p.add_argument("--logs", nargs="+", default=None, metavar="FILE",
+                   help="train on these logs (any format l2v reads: CARMEN, full-rate, ROS 1/2 bags, ...) "
+                        "instead of the shared split; each is split in time 80/10/10 into train/validation/test")
+    p.add_argument("--topic", action="append", default=None, help="with --logs: the laser topic(s) to read")
+    p.add_argument("--logs-limit", type=int, default=0, help="with --logs: at most this many scans a log")
+    p.add_argument("--from", dest="from_bundle", default=None, metavar="DIR",
+                   help="fine-tune the VAE of this bundle (its weights.pt, else encoder.onnx's weights) "
+                        "instead of starting from random weights; the similarity MLP is trained anew")
+    p.add_argument("--from-freeze", type=float, default=0.2,
+                   help="with --from a bundle without weights.pt: the encoder stays frozen for this "
+                        "fraction of the VAE budget while the (untrained) decoder learns")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue an interrupted run from its last checkpoint (its args.json; options "
                         "given here override it, e.g. a longer --vae-minutes)")
