@@ -52,7 +52,9 @@ log "load: pgbench writers and readers on one indexed table"
 bash tests/load/pgbench.sh
 
 log "training tests (pytest)"
-python3 -m pytest -q training/tests tests/integration
+# training/tests/test_logs.py fine-tunes a few steps on a shared bag (train --logs --from models/)
+# with the target/release/l2v that cargo test built above
+L2V_CLI="$L2V_ROOT/target/release/l2v" python3 -m pytest -q training/tests tests/integration
 
 log "l2v eval --quick"; cargo run --release -q -p l2v-cli -- eval --quick --out "$(mktemp -d)"
 
