@@ -94,7 +94,10 @@ def _from_rows(path: Path, head: dict, rows, log) -> List[datamod.Log]:
         if head["format"] in NATIVE or not np.isfinite(rmax) or rmax <= 0:
             rmax = datamod.detect_range_max(ranges)
         ros = head["format"] in ("rosbag1", "mcap", "rosbag2-sqlite3")
-        truth = ros and posed.mean() >= 0.5
+        # a CARMEN log read by the CLI (another kind than FLASER, or --topic): its poses are
+        # corrected ones by the same name rule as data.py's
+        corrected = head["format"] == "carmen" and "-corrected" in path.name and posed.all()
+        truth = (ros and posed.mean() >= 0.5) or corrected
         keep = posed if truth else np.ones(len(rs), bool)
         poses = np.array([r["pose"] if r["pose"] is not None else [0.0, 0.0, 0.0] for r in rs], dtype=np.float64)
         lg = datamod.Log(name=name, building=name, path=str(path), ranges=ranges[keep], angle_min=amin,
@@ -104,13 +107,15 @@ def _from_rows(path: Path, head: dict, rows, log) -> List[datamod.Log]:
         if not lg.time_valid:
             lg.time_source = "none"
         lg.pose_truth = bool(truth)
-        if truth:
+        if truth and ros:
             lg.pose_source = head.get("pose_source") or "the bag's poses"
             if (~posed).any():
                 log(f"  {name}: {int((~posed).sum())} scans without a pose (no /odom or /tf near their time) left out")
+        elif corrected:
+            lg.pose_source = "corrected poses (a *-corrected CARMEN log)"
         elif ros:
-            lg.pose_source = "none: the bag has no /odom or /tf" if not posed.any() else \
-                f"too few posed scans ({int(posed.sum())} of {len(rs)})"
+            lg.pose_source = "none: the bag has no /odom or /tf" if not head.get("pose_source") else \
+                f"too few of these scans posed ({int(posed.sum())} of {len(rs)}; {head['pose_source']})"
         else:
             lg.pose_source = f"{head['format']} poses are odometry, not corrected"
         out.append(lg)
