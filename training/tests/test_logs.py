@@ -154,3 +154,43 @@ def test_an_unreadable_log_names_the_file_and_the_byte(data_dir, cli, tmp_path):
     r = subprocess.run([sys.executable, "-m", "training", "train", "--smoke", "--threads", "1", "--logs", str(cut),
                         "--run-dir", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 1 and f"cannot read log {cut}: " in r.stderr and "byte" in r.stderr, r.stderr[-2000:]
+
+
+def test_an_interrupted_logs_run_resumes(data_dir, cli, tmp_path):
+    """Killed (SIGKILL) mid-VAE, a --logs --from run resumes from its checkpoint with the
+    logs and the bundle of its args.json."""
+    import time
+    import torch
+    bag = data_dir / "rosbag1" / "laser_scan_matcher_demo.bag"
+    run, out = tmp_path / "run", tmp_path / "bundle"
+    cmd = [sys.executable, "-m", "training", "train", "--smoke", "--threads", "1", "--out", str(out),
+           "--run-dir", str(run), "--logs", str(bag), "--from", str(REPO / "models"), "--vae-max-steps", "40",
+           "--vae-batch", "4", "--vae-minutes", "30", "--checkpoint-minutes", "0", "--log-every", "50"]
+    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ck = run / "vae_ckpt.pt"
+
+    def step():
+        try:
+            return torch.load(ck, map_location="cpu", weights_only=False)["step"]
+        except Exception:
+            return -1
+    t0 = time.time()
+    try:
+        while step() < 3:
+            assert p.poll() is None, "training ended before it could be interrupted"
+            assert time.time() - t0 < 300, "no checkpoint after 300 s"
+            time.sleep(0.2)
+    finally:
+        p.kill()
+        p.wait()
+    k = step()
+    assert 3 <= k < 40
+    r = subprocess.run([sys.executable, "-m", "training", "train", "--resume", str(run), "--checkpoint-minutes", "5"],
+                       cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    log = (run / "log.txt").read_text()
+    assert f"resumed VAE at step {k} ({4 * k} samples" in log
+    assert log.count("log rosbag1/laser_scan_matcher_demo/scan: 150 scans") == 2     # read again
+    man = ex.verify_bundle(out)
+    assert man["training"]["epochs"]["vae_steps"] == 40 and len(man["training"]["sittings"]) == 2
+    assert man["training"]["logs"]["files"] == [str(bag)]
