@@ -26,7 +26,10 @@ struct TestDb {
 
 impl TestDb {
     fn create(admin_url: &str) -> TestDb {
-        let name = format!("l2v_e2e_{}_{}", std::process::id(), std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis() % 1_000_000);
+        // tests run in parallel threads: a counter keeps their databases apart
+        static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let name = format!("l2v_e2e_{}_{}_{n}", std::process::id(), std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis() % 1_000_000);
         let mut c = Client::connect(admin_url, NoTls).unwrap_or_else(|e| panic!("L2V_TEST_DB_URL {admin_url:?}: {e}"));
         c.batch_execute(&format!("CREATE DATABASE {name}")).expect("CREATE DATABASE (the test role needs CREATEDB)");
         // A later dbname overrides the first: appended as a key=value pair, or as a query
@@ -179,4 +182,98 @@ fn ingest_interrupt_resume_reingest() {
     let out = l2v(&["render", "--db", url, "--like", &like, "--k", "3", "--out", png.to_str().unwrap()]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+}
+
+/// A ROS 1 record: header fields, then data.
+fn bag_record(out: &mut Vec<u8>, fields: &[(&str, &[u8])], data: &[u8]) {
+    let mut h = Vec::new();
+    for (k, v) in fields {
+        h.extend(((k.len() + 1 + v.len()) as u32).to_le_bytes());
+        h.extend(k.as_bytes());
+        h.push(b'=');
+        h.extend(*v);
+    }
+    out.extend((h.len() as u32).to_le_bytes());
+    out.extend(h);
+    out.extend((data.len() as u32).to_le_bytes());
+    out.extend(data);
+}
+
+fn ros1_header(seq: u32, t: f64, frame: &str) -> Vec<u8> {
+    let mut b = Vec::new();
+    b.extend(seq.to_le_bytes());
+    b.extend((t.floor() as u32).to_le_bytes());
+    b.extend((((t - t.floor()) * 1e9).round() as u32).to_le_bytes());
+    b.extend((frame.len() as u32).to_le_bytes());
+    b.extend(frame.as_bytes());
+    b
+}
+
+/// A ROS 1 v2.0 bag (no chunks, no index): 20 scans on /scan (frame laser) and /odom
+/// (base_link in odom) 0.05 s before each, the robot at (k, 2k) heading 0.1 k.
+fn odom_bag() -> Vec<u8> {
+    let mut bag = b"#ROSBAG V2.0\n".to_vec();
+    bag_record(&mut bag, &[("op", &[3]), ("index_pos", &[0; 8]), ("conn_count", &2u32.to_le_bytes()), ("chunk_count", &[0; 4])], &[b' '; 16]);
+    for (c, topic, kind, md5) in [(0u32, "/scan", "sensor_msgs/LaserScan", "90c7ef2dc6895d81024acba2ac42f369"), (1, "/odom", "nav_msgs/Odometry", "cd5e73d190d741a2f92e81eda573aca7")] {
+        let mut d = Vec::new();
+        for (k, v) in [("topic", topic), ("type", kind), ("md5sum", md5)] {
+            d.extend(((k.len() + 1 + v.len()) as u32).to_le_bytes());
+            d.extend(k.as_bytes());
+            d.push(b'=');
+            d.extend(v.as_bytes());
+        }
+        bag_record(&mut bag, &[("op", &[7]), ("conn", &c.to_le_bytes()), ("topic", topic.as_bytes())], &d);
+    }
+    for k in 0..20u32 {
+        let t = 100.0 + k as f64 * 0.5;
+        let th = 0.1 * k as f64;
+        let mut odo = ros1_header(k, t - 0.05, "odom");
+        odo.extend(9u32.to_le_bytes());
+        odo.extend(b"base_link");
+        for v in [k as f64, 2.0 * k as f64, 0.0, 0.0, 0.0, (th / 2.0).sin(), (th / 2.0).cos()] {
+            odo.extend(v.to_le_bytes());
+        }
+        odo.extend(vec![0u8; 8 * (36 + 6 + 36)]);
+        let time = [((t - 0.05).floor() as u32).to_le_bytes(), ((((t - 0.05) - (t - 0.05).floor()) * 1e9).round() as u32).to_le_bytes()].concat();
+        bag_record(&mut bag, &[("op", &[2]), ("conn", &1u32.to_le_bytes()), ("time", &time)], &odo);
+        let mut scan = ros1_header(k, t, "laser");
+        for f in [-1.5f32, 1.5, 0.01, 0.0, 0.1, 0.02, 30.0] {
+            scan.extend(f.to_le_bytes());
+        }
+        scan.extend(301u32.to_le_bytes());
+        for i in 0..301 {
+            scan.extend((2.0f32 + (i as f32 * 0.05 + k as f32).sin()).to_le_bytes());
+        }
+        scan.extend(0u32.to_le_bytes());
+        let time = [(t.floor() as u32).to_le_bytes(), (((t - t.floor()) * 1e9).round() as u32).to_le_bytes()].concat();
+        bag_record(&mut bag, &[("op", &[2]), ("conn", &0u32.to_le_bytes()), ("time", &time)], &scan);
+    }
+    bag
+}
+
+/// Issue 14: the poses of a bag's scans (here from /odom) land in l2v_scans.x, y, theta.
+#[test]
+fn ingest_stores_the_poses_of_a_bag_with_odom() {
+    let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
+        eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
+        return;
+    };
+    let db = TestDb::create(&admin);
+    let bag = std::env::temp_dir().join(format!("l2v-e2e-{}-odom.bag", std::process::id()));
+    std::fs::write(&bag, odom_bag()).unwrap();
+    let out = l2v(&["ingest", bag.to_str().unwrap(), "--db", &db.url]);
+    assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+    assert!(text(&out.stdout).contains("poses of l2v-e2e-"), "{}", text(&out.stdout));
+    assert!(text(&out.stdout).contains("/odom: 20 of 20 scans posed as base_link in odom"), "{}", text(&out.stdout));
+    let mut c = db.client();
+    let rows = c.query("SELECT seq, x, y, theta FROM l2v_scans ORDER BY seq", &[]).unwrap();
+    assert_eq!(rows.len(), 20);
+    for r in &rows {
+        let (k, x, y, th): (i32, Option<f64>, Option<f64>, Option<f64>) = (r.get(0), r.get(1), r.get(2), r.get(3));
+        let (x, y, th) = (x.expect("x"), y.expect("y"), th.expect("theta"));
+        // 0.05 s after an odometry sample, 0.45 s before the next: interpolated (the last: nearest)
+        let f = if k < 19 { 0.1 } else { 0.0 };
+        let k = k as f64;
+        assert!((x - (k + f)).abs() < 1e-4 && (y - 2.0 * (k + f)).abs() < 1e-4 && (th - 0.1 * (k + f)).abs() < 1e-4, "scan {k}: {x} {y} {th}");
+    }
 }
