@@ -40,7 +40,7 @@ if ! cmp -s "$ORT_DIR/$ORT_FILE" "$PKGLIB/laser2vec/$ORT_FILE"; then
 fi
 export L2V_ONNXRUNTIME="$ORT_DIR/$ORT_FILE"
 
-if [ -z "${L2V_SKIP_PYTHON:-}" ] && ! python3 -c "import torch, onnx, onnxruntime, numpy, pytest, PIL" 2>/dev/null; then
+if [ -z "${L2V_SKIP_PYTHON:-}" ] && ! python3 -c "import torch, onnx, onnxruntime, numpy, pytest, PIL, sqlglot" 2>/dev/null; then
     log "installing Python training dependencies (PyTorch is large)"
     python3 -m pip install --quiet -r training/requirements.txt
 fi

@@ -48,15 +48,15 @@ unsafe impl<'fcx> ArgAbi<'fcx> for Regclass {
     }
 }
 
-struct Collection {
+pub(crate) struct Collection {
     /// `"schema"."table"`, for splicing into the read.
-    relation: String,
+    pub(crate) relation: String,
     /// How messages name it (`regclass` text under the pinned search path: qualified).
-    display: String,
-    id_column: String,
-    embedding_column: String,
-    model_id: String,
-    oid: Oid,
+    pub(crate) display: String,
+    pub(crate) id_column: String,
+    pub(crate) embedding_column: String,
+    pub(crate) model_id: String,
+    pub(crate) oid: Oid,
 }
 
 /// Relation kinds a collection may be: tables (plain, partitioned, foreign) and
@@ -172,6 +172,13 @@ fn l2v_topk(
     k: Option<i32>,
     collection: default!(Option<Regclass>, "NULL"),
 ) -> TableIterator<'static, (name!(id, i64), name!(similarity, f32))> {
+    let (_, top) = topk(query, k, collection);
+    TableIterator::new(top)
+}
+
+/// The evaluator behind `l2v_topk` (and `l2v_topk_episodes`): the collection searched and
+/// its exact top k, best first (ties: smaller id first).
+pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Option<Regclass>) -> (Collection, Vec<(i64, f32)>) {
     let query = query.unwrap_or_else(|| raise(PgSqlErrorCode::ERRCODE_NULL_VALUE_NOT_ALLOWED, "l2v_topk: query must not be NULL"));
     let k = k.unwrap_or_else(|| raise(PgSqlErrorCode::ERRCODE_NULL_VALUE_NOT_ALLOWED, "l2v_topk: k must not be NULL"));
     if k <= 0 || k > MAX_K {
@@ -255,7 +262,8 @@ fn l2v_topk(
         Ok::<_, pgrx::spi::Error>(())
     })
     .unwrap_or_else(|e| error!("l2v_topk: {e}"));
-    TableIterator::new(top.into_sorted().into_iter().map(|s| (s.id, s.similarity)))
+    let top = top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect();
+    (c, top)
 }
 
 extension_sql!(

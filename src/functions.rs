@@ -13,15 +13,17 @@ fn required<T>(v: Option<T>, name: &str) -> T {
     v.unwrap_or_else(|| raise(PgSqlErrorCode::ERRCODE_NULL_VALUE_NOT_ALLOWED, format!("invalid scan: {name} must not be NULL")))
 }
 
-fn scan_of(ranges: Option<pgrx::datum::Array<'_, f32>>, angle_min: Option<f32>, angle_increment: Option<f32>, range_max: Option<f32>) -> Scan {
+/// One implementation for every argument type: the `real` forms and the `double precision`
+/// forms (what `pi()`, `radians()` and drivers' floats and lists are) both come here.
+fn scan_of<T: crate::types::Element>(ranges: Option<pgrx::datum::Array<'_, T>>, angle_min: Option<f64>, angle_increment: Option<f64>, range_max: Option<f64>) -> Scan {
     // NULL elements are "no return", like NaN.
-    let r: Vec<f32> = crate::types::vector_of(required(ranges, "ranges"), "ranges").into_iter().map(|x| x.unwrap_or(f32::NAN)).collect();
-    check(Scan::new(
-        r,
-        required(angle_min, "angle_min") as f64,
-        required(angle_increment, "angle_increment") as f64,
-        required(range_max, "range_max") as f64,
-    ))
+    let r: Vec<f32> = crate::types::vector_of(required(ranges, "ranges"), "ranges").into_iter().map(|x| x.map_or(f32::NAN, |v| v as f32)).collect();
+    check(Scan::new(r, required(angle_min, "angle_min"), required(angle_increment, "angle_increment"), required(range_max, "range_max")))
+}
+
+/// A `real` argument as the float8 the scan is made with.
+fn f8(x: Option<f32>) -> Option<f64> {
+    x.map(f64::from)
 }
 
 fn encode(scan: &Scan, window: Option<Window>, model: Option<&str>) -> L2vEmbedding {
@@ -42,7 +44,7 @@ fn l2v_encode(
     angle_increment: Option<f32>,
     range_max: default!(Option<f32>, 10),
 ) -> L2vEmbedding {
-    encode(&scan_of(ranges, angle_min, angle_increment, range_max), None, None)
+    encode(&scan_of(ranges, f8(angle_min), f8(angle_increment), f8(range_max)), None, None)
 }
 
 /// The model of the call, required when it is named: a NULL model is an ERROR, not the
@@ -61,7 +63,7 @@ fn l2v_encode_with_model(
     range_max: Option<f32>,
     model: Option<&str>,
 ) -> L2vEmbedding {
-    encode(&scan_of(ranges, angle_min, angle_increment, range_max), None, Some(model_arg(model)))
+    encode(&scan_of(ranges, f8(angle_min), f8(angle_increment), f8(range_max)), None, Some(model_arg(model)))
 }
 
 /// Embeds the contiguous beams `first_beam..=last_beam` only (0-based): a partial scan,
@@ -75,7 +77,7 @@ fn l2v_encode_window(
     last_beam: Option<i32>,
     range_max: default!(Option<f32>, 10),
 ) -> L2vEmbedding {
-    encode_window(ranges, angle_min, angle_increment, first_beam, last_beam, range_max, None)
+    encode_window(ranges, f8(angle_min), f8(angle_increment), first_beam, last_beam, f8(range_max), None)
 }
 
 /// The partial scan with the named model.
@@ -89,21 +91,71 @@ fn l2v_encode_window_with_model(
     range_max: Option<f32>,
     model: Option<&str>,
 ) -> L2vEmbedding {
-    encode_window(ranges, angle_min, angle_increment, first_beam, last_beam, range_max, Some(model_arg(model)))
+    encode_window(ranges, f8(angle_min), f8(angle_increment), first_beam, last_beam, f8(range_max), Some(model_arg(model)))
 }
 
-fn encode_window(
-    ranges: Option<pgrx::datum::Array<'_, f32>>,
-    angle_min: Option<f32>,
-    angle_increment: Option<f32>,
+fn encode_window<T: crate::types::Element>(
+    ranges: Option<pgrx::datum::Array<'_, T>>,
+    angle_min: Option<f64>,
+    angle_increment: Option<f64>,
     first_beam: Option<i32>,
     last_beam: Option<i32>,
-    range_max: Option<f32>,
+    range_max: Option<f64>,
     model: Option<&str>,
 ) -> L2vEmbedding {
     let s = scan_of(ranges, angle_min, angle_increment, range_max);
     let w = check(s.window(required(first_beam, "first_beam") as i64, required(last_beam, "last_beam") as i64));
     encode(&s, Some(w), model)
+}
+
+// The same four forms with `double precision` angles, ranges and range_max: `pi() / 180`,
+// `radians(1)` and a driver's Python floats and lists resolve to these (a `real` argument
+// is accepted too: PostgreSQL widens it implicitly). Same implementation as above.
+
+#[pg_extern(stable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+fn l2v_encode_float8(
+    ranges: Option<pgrx::datum::Array<'_, f64>>,
+    angle_min: Option<f64>,
+    angle_increment: Option<f64>,
+    range_max: default!(Option<f64>, 10),
+) -> L2vEmbedding {
+    encode(&scan_of(ranges, angle_min, angle_increment, range_max), None, None)
+}
+
+#[pg_extern(immutable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+fn l2v_encode_float8_with_model(
+    ranges: Option<pgrx::datum::Array<'_, f64>>,
+    angle_min: Option<f64>,
+    angle_increment: Option<f64>,
+    range_max: Option<f64>,
+    model: Option<&str>,
+) -> L2vEmbedding {
+    encode(&scan_of(ranges, angle_min, angle_increment, range_max), None, Some(model_arg(model)))
+}
+
+#[pg_extern(stable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+fn l2v_encode_float8_window(
+    ranges: Option<pgrx::datum::Array<'_, f64>>,
+    angle_min: Option<f64>,
+    angle_increment: Option<f64>,
+    first_beam: Option<i32>,
+    last_beam: Option<i32>,
+    range_max: default!(Option<f64>, 10),
+) -> L2vEmbedding {
+    encode_window(ranges, angle_min, angle_increment, first_beam, last_beam, range_max, None)
+}
+
+#[pg_extern(immutable, parallel_safe, name = "l2v_encode", requires = ["l2v_embedding_type"])]
+fn l2v_encode_float8_window_with_model(
+    ranges: Option<pgrx::datum::Array<'_, f64>>,
+    angle_min: Option<f64>,
+    angle_increment: Option<f64>,
+    first_beam: Option<i32>,
+    last_beam: Option<i32>,
+    range_max: Option<f64>,
+    model: Option<&str>,
+) -> L2vEmbedding {
+    encode_window(ranges, angle_min, angle_increment, first_beam, last_beam, range_max, Some(model_arg(model)))
 }
 
 /// The learned similarity of `b` to the query `a`, in (0, 1), under the session's model.
@@ -134,6 +186,17 @@ fn l2v_render(
     angle_increment: Option<f32>,
     range_max: default!(Option<f32>, 10),
 ) -> Vec<u8> {
+    to_png(&rasterize(&scan_of(ranges, f8(angle_min), f8(angle_increment), f8(range_max)), None))
+}
+
+/// `l2v_render` with `double precision` arguments.
+#[pg_extern(immutable, parallel_safe, name = "l2v_render")]
+fn l2v_render_float8(
+    ranges: Option<pgrx::datum::Array<'_, f64>>,
+    angle_min: Option<f64>,
+    angle_increment: Option<f64>,
+    range_max: default!(Option<f64>, 10),
+) -> Vec<u8> {
     to_png(&rasterize(&scan_of(ranges, angle_min, angle_increment, range_max), None))
 }
 
@@ -144,6 +207,17 @@ fn l2v_bitmap_pixels(
     angle_min: Option<f32>,
     angle_increment: Option<f32>,
     range_max: default!(Option<f32>, 10),
+) -> i32 {
+    rasterize(&scan_of(ranges, f8(angle_min), f8(angle_increment), f8(range_max)), None).occupied() as i32
+}
+
+/// `l2v_bitmap_pixels` with `double precision` arguments.
+#[pg_extern(immutable, parallel_safe, name = "l2v_bitmap_pixels")]
+fn l2v_bitmap_pixels_float8(
+    ranges: Option<pgrx::datum::Array<'_, f64>>,
+    angle_min: Option<f64>,
+    angle_increment: Option<f64>,
+    range_max: default!(Option<f64>, 10),
 ) -> i32 {
     rasterize(&scan_of(ranges, angle_min, angle_increment, range_max), None).occupied() as i32
 }
@@ -188,6 +262,22 @@ COMMENT ON OPERATOR <~> (l2v_embedding, l2v_embedding) IS 'row <~> query = 1 - l
 "#,
     name = "l2v_similarity_operator",
     requires = [l2v_similarity_distance]
+);
+
+// `<=>`: the same distance under the spelling SQL parsers of BI tools accept (Superset's
+// sqlglot rejects `<~>`), and pgvector's operator for its similarity-based (cosine)
+// distance; `<->` stays the Euclidean distance, as in pgvector. In the l2v index's
+// operator family, so `ORDER BY embedding <=> q LIMIT k` is served by the index.
+extension_sql!(
+    r#"
+CREATE OPERATOR <=> (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_similarity_distance
+);
+ALTER OPERATOR FAMILY l2v_similarity_ops USING l2v ADD
+    OPERATOR 2 <=> (l2v_embedding, l2v_embedding) FOR ORDER BY float_ops;
+"#,
+    name = "l2v_similarity_operator_alias",
+    requires = ["l2v_index_am"]
 );
 
 extension_sql!(

@@ -4,7 +4,9 @@
 use pgrx::prelude::*;
 
 mod catalog;
+mod comments;
 mod collections;
+mod episodes;
 mod errors;
 mod functions;
 mod gucs;

@@ -94,11 +94,38 @@ fn l2v_embedding_send(e: L2vEmbedding) -> Vec<u8> {
     out
 }
 
+/// An array element type the extension reads as numbers: `real`, `double precision`,
+/// `integer`, `numeric` (one implementation for every array a scan or an embedding comes in).
+pub trait Element: pgrx::datum::UnboxDatum {
+    fn number(x: Self::As<'_>) -> f64;
+}
+impl Element for f32 {
+    fn number(x: f32) -> f64 {
+        x as f64
+    }
+}
+impl Element for f64 {
+    fn number(x: f64) -> f64 {
+        x
+    }
+}
+impl Element for i32 {
+    fn number(x: i32) -> f64 {
+        x as f64
+    }
+}
+impl Element for pgrx::AnyNumeric {
+    fn number(x: pgrx::AnyNumeric) -> f64 {
+        // NaN stays NaN (refused by the caller); beyond float8's range is an ERROR.
+        f64::try_from(x).unwrap_or_else(|e| raise(PgSqlErrorCode::ERRCODE_NUMERIC_VALUE_OUT_OF_RANGE, format!("invalid number: {e}")))
+    }
+}
+
 /// The elements of a one-dimensional array whose subscripts start at 1 (what `'{…}'` and
-/// `ARRAY[…]` make). A 2-D array or one with other subscripts is an ERROR naming `what`:
-/// reading it flat would silently reorder or misplace its elements.
-pub fn vector_of(a: pgrx::datum::Array<'_, f32>, what: &str) -> Vec<Option<f32>> {
-    let v: Vec<Option<f32>> = a.iter().collect();
+/// `ARRAY[…]` make), as float8. A 2-D array or one with other subscripts is an ERROR naming
+/// `what`: reading it flat would silently reorder or misplace its elements.
+pub fn vector_of<T: Element>(a: pgrx::datum::Array<'_, T>, what: &str) -> Vec<Option<f64>> {
+    let v: Vec<Option<f64>> = a.iter().map(|x| x.map(T::number)).collect();
     let p = a.into_array_type();
     // SAFETY: `p` is the detoasted ArrayType the Array wrapped; its header is followed by
     // `ndim` dimensions and then `ndim` lower bounds (ARR_DIMS, ARR_LBOUND).
@@ -116,14 +143,35 @@ pub fn vector_of(a: pgrx::datum::Array<'_, f32>, what: &str) -> Vec<Option<f32>>
     v
 }
 
-#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
-fn l2v_embedding_from_array(a: pgrx::datum::Array<'_, f32>) -> L2vEmbedding {
+/// An embedding from an array of numbers, whatever their SQL type (the casts below).
+fn embedding_of<T: Element>(a: pgrx::datum::Array<'_, T>) -> L2vEmbedding {
     let v: Vec<f32> = vector_of(a, "an embedding")
         .into_iter()
         .enumerate()
-        .map(|(i, x)| x.unwrap_or_else(|| error!("invalid embedding: element {} is NULL", i + 1)))
+        .map(|(i, x)| x.unwrap_or_else(|| error!("invalid embedding: element {} is NULL", i + 1)) as f32)
         .collect();
     L2vEmbedding(check(Embedding::from_slice(&v)))
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_from_array(a: pgrx::datum::Array<'_, f32>) -> L2vEmbedding {
+    embedding_of(a)
+}
+
+/// `double precision[]` (what drivers send for a list of floats) → embedding.
+#[pg_extern(immutable, strict, parallel_safe, name = "l2v_embedding_from_array", requires = ["l2v_embedding_type"])]
+fn l2v_embedding_from_float8_array(a: pgrx::datum::Array<'_, f64>) -> L2vEmbedding {
+    embedding_of(a)
+}
+
+#[pg_extern(immutable, strict, parallel_safe, name = "l2v_embedding_from_array", requires = ["l2v_embedding_type"])]
+fn l2v_embedding_from_numeric_array(a: pgrx::datum::Array<'_, pgrx::AnyNumeric>) -> L2vEmbedding {
+    embedding_of(a)
+}
+
+#[pg_extern(immutable, strict, parallel_safe, name = "l2v_embedding_from_array", requires = ["l2v_embedding_type"])]
+fn l2v_embedding_from_int4_array(a: pgrx::datum::Array<'_, i32>) -> L2vEmbedding {
+    embedding_of(a)
 }
 
 #[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
@@ -139,6 +187,62 @@ fn l2v_embedding_eq(a: L2vEmbedding, b: L2vEmbedding) -> bool {
 #[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
 fn l2v_embedding_ne(a: L2vEmbedding, b: L2vEmbedding) -> bool {
     a.0 .0 != b.0 .0
+}
+
+/// A total order of embeddings (component by component), for btree: sorting, DISTINCT,
+/// GROUP BY, UNIQUE. It says nothing about similarity. Components are finite (checked at
+/// input), and -0 equals 0 as under `=`.
+fn order(a: &L2vEmbedding, b: &L2vEmbedding) -> std::cmp::Ordering {
+    for (x, y) in a.0 .0.iter().zip(b.0 .0.iter()) {
+        match x.partial_cmp(y) {
+            Some(std::cmp::Ordering::Equal) | None => continue,
+            Some(o) => return o,
+        }
+    }
+    std::cmp::Ordering::Equal
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_cmp(a: L2vEmbedding, b: L2vEmbedding) -> i32 {
+    order(&a, &b) as i32
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_lt(a: L2vEmbedding, b: L2vEmbedding) -> bool {
+    order(&a, &b).is_lt()
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_le(a: L2vEmbedding, b: L2vEmbedding) -> bool {
+    order(&a, &b).is_le()
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_gt(a: L2vEmbedding, b: L2vEmbedding) -> bool {
+    order(&a, &b).is_gt()
+}
+
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_ge(a: L2vEmbedding, b: L2vEmbedding) -> bool {
+    order(&a, &b).is_ge()
+}
+
+/// Hash consistent with `=` (-0 and 0 hash alike), for hash aggregation, DISTINCT and hash
+/// indexes: FNV-1a over the components' bits, then a final mix.
+#[pg_extern(immutable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
+fn l2v_embedding_hash(e: L2vEmbedding) -> i32 {
+    let mut h: u32 = 0x811c_9dc5;
+    for x in e.0 .0 {
+        let bits = if x == 0.0 { 0u32 } else { x.to_bits() };
+        for b in bits.to_le_bytes() {
+            h ^= b as u32;
+            h = h.wrapping_mul(0x0100_0193);
+        }
+    }
+    h ^= h >> 16;
+    h = h.wrapping_mul(0x85eb_ca6b);
+    h ^= h >> 13;
+    h as i32
 }
 
 /// Euclidean distance between embeddings: what a generic vector index would rank by
@@ -189,4 +293,47 @@ CREATE OPERATOR <-> (
 "#,
     name = "l2v_embedding_operators",
     requires = [l2v_embedding_from_array, l2v_embedding_to_array, l2v_embedding_eq, l2v_embedding_ne, l2v_l2_distance]
+);
+
+extension_sql!(
+    r#"
+CREATE CAST (double precision[] AS l2v_embedding) WITH FUNCTION l2v_embedding_from_array(double precision[]) AS ASSIGNMENT;
+CREATE CAST (numeric[] AS l2v_embedding) WITH FUNCTION l2v_embedding_from_array(numeric[]) AS ASSIGNMENT;
+CREATE CAST (integer[] AS l2v_embedding) WITH FUNCTION l2v_embedding_from_array(integer[]) AS ASSIGNMENT;
+CREATE OPERATOR < (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_embedding_lt,
+    COMMUTATOR = >, NEGATOR = >=, RESTRICT = scalarltsel, JOIN = scalarltjoinsel
+);
+CREATE OPERATOR <= (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_embedding_le,
+    COMMUTATOR = >=, NEGATOR = >, RESTRICT = scalarlesel, JOIN = scalarlejoinsel
+);
+CREATE OPERATOR > (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_embedding_gt,
+    COMMUTATOR = <, NEGATOR = <=, RESTRICT = scalargtsel, JOIN = scalargtjoinsel
+);
+CREATE OPERATOR >= (
+    LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_embedding_ge,
+    COMMUTATOR = <=, NEGATOR = <, RESTRICT = scalargesel, JOIN = scalargejoinsel
+);
+CREATE OPERATOR CLASS l2v_embedding_btree_ops DEFAULT FOR TYPE l2v_embedding USING btree AS
+    OPERATOR 1 <, OPERATOR 2 <=, OPERATOR 3 =, OPERATOR 4 >=, OPERATOR 5 >,
+    FUNCTION 1 l2v_embedding_cmp(l2v_embedding, l2v_embedding);
+CREATE OPERATOR CLASS l2v_embedding_hash_ops DEFAULT FOR TYPE l2v_embedding USING hash AS
+    OPERATOR 1 =,
+    FUNCTION 1 l2v_embedding_hash(l2v_embedding);
+"#,
+    name = "l2v_embedding_order",
+    requires = [
+        "l2v_embedding_operators",
+        l2v_embedding_from_float8_array,
+        l2v_embedding_from_numeric_array,
+        l2v_embedding_from_int4_array,
+        l2v_embedding_cmp,
+        l2v_embedding_lt,
+        l2v_embedding_le,
+        l2v_embedding_gt,
+        l2v_embedding_ge,
+        l2v_embedding_hash
+    ]
 );

@@ -73,7 +73,7 @@ pub fn init_gucs() {
     GucRegistry::define_int_guc(
         c"l2v.sampling_period",
         c"t of Algorithm 1: rows scored at random before each round of graph expansion.",
-        c"",
+        c"Any value gives exact answers; it changes how soon an anytime scan (l2v.max_evaluations, l2v.max_time_ms) finds the best rows.",
         &SAMPLING_PERIOD,
         1,
         i32::MAX,
