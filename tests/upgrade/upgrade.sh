@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # ALTER EXTENSION laser2vec UPDATE from the first release (0.1.0) to the current one (through
-# every upgrade script: 0.1.0 → 0.2.0 → 0.3.0) keeps
+# every upgrade script: 0.1.0 → 0.2.0 → 0.3.0 → 0.4.0) keeps
 # every answer, rebuilds the l2v indexes in the new on-disk format, and leaves the same
 # extension objects as a fresh CREATE EXTENSION.
 #
@@ -79,6 +79,13 @@ q old -c "ALTER EXTENSION laser2vec UPDATE" 2>"$DIR/update.log" >/dev/null || fa
 rebuilt=$(q old -c "SELECT count(*) FROM filenodes f JOIN pg_class c ON c.oid = f.oid WHERE c.relfilenode <> f.relfilenode")
 version=$(q old -c "SELECT extversion FROM pg_extension WHERE extname = 'laser2vec'")
 answers >"$DIR/after.txt"
+# 0.4.0: <=> (the Superset-safe spelling of <~>) is served by the index built before the
+# update, with the same answer; DISTINCT works on the upgraded type.
+explain_alias=$(q old -c "SET enable_seqscan = off" -c "EXPLAIN (COSTS OFF) SELECT id FROM scans ORDER BY embedding <=> (SELECT embedding FROM scans WHERE id = 42) LIMIT 25")
+grep -q "Index Scan using scans_l2v" <<<"$explain_alias" || fail "ORDER BY <=> does not use the l2v index after the update: $explain_alias"
+alias_answer=$(q old -c "SET enable_seqscan = off" -c "SELECT string_agg(id::text, ',') FROM (SELECT id FROM scans ORDER BY embedding <=> (SELECT embedding FROM scans WHERE id = 42) LIMIT 25) s")
+[ "$alias_answer" = "$(sed -n 2p "$DIR/before.txt")" ] || fail "ORDER BY <=> answers $alias_answer, ORDER BY <~> answered $(sed -n 2p "$DIR/before.txt")"
+[ "$(q old -c "SELECT count(DISTINCT embedding) > 1000 FROM scans")" = t ] || fail "count(DISTINCT embedding) after the update"
 checks=$(q old -c "SELECT count(*) FROM (SELECT l2v_index_check(c.oid) r $l2v_indexes) s
                      WHERE (r->>'format_version')::int = 2 AND (r->>'index_rows')::bigint > 0 AND (r->>'heap_rows_missing')::bigint = 0")
 
