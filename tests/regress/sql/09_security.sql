@@ -124,14 +124,14 @@ RESET ROLE;
 -- l2v_topk_episodes' own queries (the column look-up, the times of the ranked ids) under
 -- bob's path, as the superuser and as alice
 SET search_path = l2v_bob, public;
-SELECT count(*) AS episodes_named FROM public.l2v_topk_episodes(public.l2v_sec_q(), 3, 'public.l2v_sec_shared', time_column => 'id', log_column => NULL);
+SELECT count(*) AS episodes_named FROM public.l2v_topk_episodes(public.l2v_sec_q(), 3, 'public.l2v_sec_shared', gap => 0, time_column => 'id', log_column => NULL);
 SET l2v.collection = 'public.l2v_sec_shared';
-SELECT count(*) AS episodes_setting FROM public.l2v_topk_episodes(public.l2v_sec_q(), 3, time_column => 'id', log_column => NULL);
+SELECT count(*) AS episodes_setting FROM public.l2v_topk_episodes(public.l2v_sec_q(), 3, gap => 0, time_column => 'id', log_column => NULL);
 RESET l2v.collection;
 RESET search_path;
 SET ROLE l2v_alice;
 SET search_path = l2v_bob, public;
-SELECT count(*) AS alice_episodes FROM public.l2v_topk_episodes(public.l2v_sec_q(), 3, 'public.l2v_sec_shared', time_column => 'id', log_column => NULL);
+SELECT count(*) AS alice_episodes FROM public.l2v_topk_episodes(public.l2v_sec_q(), 3, 'public.l2v_sec_shared', gap => 0, time_column => 'id', log_column => NULL);
 RESET search_path;
 RESET ROLE;
 SELECT count(*) AS trap_calls FROM l2v_trap_log;

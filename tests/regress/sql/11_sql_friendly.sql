@@ -67,7 +67,7 @@ SET enable_sort = off;
 EXPLAIN (COSTS OFF) SELECT embedding, count(*) FROM f_emb GROUP BY embedding;
 RESET enable_sort;
 -- -0 = 0, and they hash alike
-SELECT l2v_embedding_hash(array_fill('-0'::real, ARRAY[32])) = l2v_embedding_hash(array_fill(0::real, ARRAY[32])) AS same_hash;
+SELECT l2v_embedding_hash(array_fill('-0'::real, ARRAY[32])::l2v_embedding) = l2v_embedding_hash(array_fill(0::real, ARRAY[32])::l2v_embedding) AS same_hash;
 SELECT array_agg(id ORDER BY embedding, id) AS by_embedding FROM f_emb;
 SELECT array_fill(1::real, ARRAY[32])::l2v_embedding < array_fill(2::real, ARRAY[32])::l2v_embedding AS lt,
        array_fill(1::real, ARRAY[32])::l2v_embedding >= array_fill(1::real, ARRAY[32])::l2v_embedding AS ge;
