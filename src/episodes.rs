@@ -120,13 +120,15 @@ fn l2v_topk_episodes(
         );
         let ids: Vec<i64> = ranked.iter().map(|r| r.0).collect();
         let when: HashMap<i64, (Option<String>, Option<f64>)> = crate::spi::connect(|client| {
-            let mut m = HashMap::with_capacity(ids.len());
-            for row in client.select(&sql, None, &[ids.clone().into()])? {
-                if let Some(id) = row.get::<i64>(1)? {
-                    m.entry(id).or_insert((row.get::<String>(2)?, row.get::<f64>(3)?));
+            client.select(&sql, None, &[ids.clone().into()], |rows| {
+                let mut m = HashMap::with_capacity(ids.len());
+                for row in rows {
+                    if let Some(id) = row.get::<i64>(1)? {
+                        m.entry(id).or_insert((row.get::<String>(2)?, row.get::<f64>(3)?));
+                    }
                 }
-            }
-            Ok::<_, pgrx::spi::Error>(m)
+                Ok(m)
+            })
         })
         .unwrap_or_else(|e| error!("l2v_topk_episodes: {e}"));
         let mut seen: HashMap<Option<String>, BTreeSet<u64>> = HashMap::new();
