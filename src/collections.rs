@@ -198,7 +198,8 @@ fn l2v_topk(
     // keep the planner from the index's ordered scan.
     let from = format!("FROM {}", c.relation);
     let mut top = TopK::new(k as usize);
-    let indexed = usable_l2v_index(&c);
+    // A partitioned or foreign collection: the planner's ordered fan-out (src/shards.rs).
+    let indexed = crate::shards::planner_ordered(c.oid) || usable_l2v_index(&c);
     // With an l2v index the rows arrive best first (exact best-first search over certified
     // bounds), so reading stops once k rows are in and the next is strictly worse; without
     // one every row is scored (the paper's naive evaluator), in blocks.

@@ -12,6 +12,7 @@ mod index;
 mod model;
 mod model_check;
 mod security;
+mod shards;
 mod spi;
 mod types;
 
