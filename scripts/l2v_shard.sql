@@ -112,6 +112,7 @@ DECLARE
     session_model text;
     registered text;
     installed boolean;
+    detail text;
 BEGIN
     r := l2v_shard.registration(collection);
     EXECUTE pg_catalog.format('SELECT pg_catalog.count(*) OPERATOR(pg_catalog.>) 0 FROM %I.l2v_models() m WHERE m.model_id OPERATOR(pg_catalog.=) $1', r.ext_schema)
@@ -141,7 +142,8 @@ BEGIN
                    '(SELECT c.model_id FROM %I.l2v_collections c WHERE c.collection::pg_catalog.oid OPERATOR(pg_catalog.=) pg_catalog.to_regclass(%L)::pg_catalog.oid)',
                    r.ext_schema, r.ext_schema, remote_table)) AS d(session_model text, registered text);
         EXCEPTION WHEN OTHERS THEN
-            RAISE EXCEPTION 'shard "%" (%) failed the model check: %', p.srvname, node, SQLERRM USING ERRCODE = 'connection_exception';
+            GET STACKED DIAGNOSTICS detail = PG_EXCEPTION_DETAIL;
+            RAISE EXCEPTION 'shard "%" (%) failed the model check: %', p.srvname, node, SQLERRM USING ERRCODE = 'connection_exception', DETAIL = detail;
         END;
         IF registered IS NULL THEN
             RAISE EXCEPTION 'shard "%" (%): table % is not a registered collection there', p.srvname, node, remote_table USING ERRCODE = 'undefined_object',

@@ -48,6 +48,9 @@ bash tests/models/reencode.sh
 log "replication: a streaming standby answers like the primary"
 bash tests/replication/standby.sh
 
+log "shards: a coordinator over 2 postgres_fdw shards answers like one node; a stopped shard and a model mismatch are ERRORs naming it"
+bash tests/shard/shards.sh
+
 log "load: pgbench writers and readers on one indexed table"
 bash tests/load/pgbench.sh
 

@@ -19,6 +19,10 @@ COORD="$DIR/data"; S1="$DIR/s1"; S2="$DIR/s2"
 trap 'cluster_stop "$S1"; cluster_stop "$S2"; cluster_stop "$COORD"; [ -n "${L2V_KEEP:-}" ] || rm -rf "$DIR"' EXIT
 P1="$(free_port $((PORT + 1)))"; cluster_start "$S1" "$P1"
 P2="$(free_port $((P1 + 1)))"; cluster_start "$S2" "$P2"
+for sd in "$S1" "$S2"; do   # each shard logs the plans it runs (checked below: its l2v index scans)
+    printf "session_preload_libraries = 'auto_explain'\nauto_explain.log_min_duration = 0\n" >>"$sd/postgresql.conf"
+    as_postgres "$PG_BIN/pg_ctl" -D "$sd" reload >/dev/null
+done
 c() { psql_at "$COORD" "$PORT" coord -At "$@"; }
 s1() { psql_at "$S1" "$P1" shard -At "$@"; }
 s2() { psql_at "$S2" "$P2" shard -At "$@"; }
@@ -92,15 +96,20 @@ SELECT 'topk ' || q.id || ': ' || string_agg(k.id || '=' || k.similarity, ',' OR
   FROM pool q, l2v_topk(q.embedding, 20, '$1') k WHERE q.id IN ($QIDS) GROUP BY q.id ORDER BY q.id;
 SQL
 }
+idx_scans() { cat "$S1/server.log" "$S2/server.log" | grep -c "Index Scan using scans_l2v on public.scans\|Index Scan using scans_l2v on scans" || true; }
 answers single >"$DIR/single.txt"
+before=$(idx_scans)
 answers scans >"$DIR/sharded.txt"
+used=$(( $(idx_scans) - before ))
 nq=$(grep -c '^knn ' "$DIR/single.txt" || true)
 lines=$(wc -l <"$DIR/single.txt")
 [ "$nq" -ge 20 ] && [ "$lines" = $((3 * nq)) ] || { log "expected >= 20 queries of 3 kinds, got $nq queries, $lines lines"; exit 1; }
 if ! cmp -s "$DIR/single.txt" "$DIR/sharded.txt"; then
     log "the coordinator's answers differ from the single node's"; diff "$DIR/single.txt" "$DIR/sharded.txt" | head -20; exit 1
 fi
-log "answers: $nq queries x (ORDER BY <~> LIMIT 20, filtered LIMIT 10, l2v_topk k=20): coordinator = single node"
+# Each of the 3 x nq answers ran an l2v index scan on each shard (l2v_topk: the ordered fan-out, not a full read).
+[ "$used" -ge $((6 * nq)) ] || { log "the shards ran $used l2v index scans for $((3 * nq)) answers, expected >= $((6 * nq))"; exit 1; }
+log "answers: $nq queries x (ORDER BY <~> LIMIT 20, filtered LIMIT 10, l2v_topk k=20): coordinator = single node ($used l2v index scans on the shards)"
 
 # A stopped shard: an ERROR naming it, for ORDER BY and for l2v_topk; never a partial answer.
 cluster_stop "$S2"
@@ -128,7 +137,7 @@ SELECT l2v_register_collection('scans');
 REINDEX INDEX scans_l2v;
 SQL
 if out=$(c -c "SELECT * FROM l2v_shard.check_models('scans')" 2>&1); then log "check_models passed with shard2 on model $B"; exit 1; fi
-grep -q "shard \"shard2\" (127.0.0.1:$P2, database shard) runs model $A (its table public.scans is registered with $B), but collection scans was registered with model $A" <<<"$out" \
+grep -q "shard \"shard2\" (127.0.0.1:$P2, database shard) runs model $A (its table public.scans is registered with $B), but collection public.scans was registered with model $A" <<<"$out" \
     || { log "check_models does not name shard2's mismatch: $out"; exit 1; }
 log "model mismatch: $(grep -m1 ERROR <<<"$out")"
 for q in "SELECT id FROM scans ORDER BY embedding <~> $Q1 LIMIT 10" "SELECT id FROM l2v_topk($Q1, 10, 'scans')"; do
