@@ -16,7 +16,9 @@ P1="$(free_port $((PORT + 1)))"; cluster_start "$S1" "$P1"
 P2="$(free_port $((P1 + 1)))"; cluster_start "$S2" "$P2"
 c() { psql_at "$COORD" "$PORT" coord -At "$@"; }
 sh() { if [ "$1" = 1 ]; then shift; psql_at "$S1" "$P1" shard -At "$@"; else shift; psql_at "$S2" "$P2" shard -At "$@"; fi; }
-psql_at "$COORD" "$PORT" postgres -c "CREATE DATABASE coord" >/dev/null
+psql_at "$COORD" "$PORT" postgres -c "CREATE DATABASE coord" -c "CREATE DATABASE single" >/dev/null
+one() { psql_at "$COORD" "$PORT" single -At "$@"; }   # the single node: a database of its own (no helper there)
+one -c "CREATE EXTENSION laser2vec" >/dev/null
 for i in 1 2; do sh "$i" -d postgres -c "CREATE DATABASE shard" >/dev/null; done
 c -c "CREATE EXTENSION laser2vec" >/dev/null
 load_carmen_scans "$COORD" "$PORT" coord raw intel-corrected.log.gz 3000 >/dev/null || { log "no real data at $L2V_DATA_DIR/carmen-corrected: benchmark skipped"; exit 0; }
@@ -33,9 +35,6 @@ CREATE TABLE single (id bigint PRIMARY KEY, grp int, embedding l2v_embedding);
 INSERT INTO single SELECT i, i % 5, CASE WHEN i < (SELECT count(*) FROM real_emb) THEN r.v::l2v_embedding
                                  ELSE plus(r.v, (SELECT e FROM noise WHERE n = (i * 2654435761) % 4096)) END
   FROM generate_series(0, $N - 1) i JOIN real_emb r ON r.rid = i % (SELECT count(*) FROM real_emb);
-CREATE INDEX single_l2v ON single USING l2v (embedding);
-VACUUM ANALYZE single;
-SELECT l2v_register_collection('single');
 CREATE TABLE queries AS SELECT row_number() OVER ()::int AS qid, plus(embedding::real[], (SELECT e FROM noise WHERE n = 7)) AS q
   FROM (SELECT embedding FROM single ORDER BY random() LIMIT $Q) s;
 \i $L2V_ROOT/scripts/l2v_shard.sql
@@ -45,6 +44,10 @@ SELECT l2v_shard.add_shard('scans', 'shard1', '127.0.0.1', $P1, 'shard', 'FOR VA
 SELECT l2v_shard.add_shard('scans', 'shard2', '127.0.0.1', $P2, 'shard', 'FOR VALUES WITH (MODULUS 2, REMAINDER 1)', 'postgres');
 SQL
 log "$N rows generated at the coordinator ($(( $(date +%s) - t0 )) s); loading the shards"
+one -c "CREATE TABLE single (id bigint PRIMARY KEY, grp int, embedding l2v_embedding)" -c "CREATE TABLE queries (qid int, q l2v_embedding)"
+c -c "COPY single TO STDOUT" | one -c "COPY single FROM STDIN"
+c -c "COPY queries TO STDOUT" | one -c "COPY queries FROM STDIN"
+one -c "CREATE INDEX single_l2v ON single USING l2v (embedding)" -c "VACUUM ANALYZE single" -c "SELECT l2v_register_collection('single')" >/dev/null
 for i in 1 2; do sh "$i" -c "DROP INDEX scans_l2v"; done
 c -c "ALTER SERVER shard1 OPTIONS (ADD batch_size '1000')" -c "ALTER SERVER shard2 OPTIONS (ADD batch_size '1000')" \
   -c "INSERT INTO scans SELECT * FROM single" -c "ANALYZE scans" >/dev/null
@@ -72,20 +75,31 @@ BEGIN
 END \$f\$;"
 SUMMARY="SELECT plan, round(percentile_cont(0.5) WITHIN GROUP (ORDER BY ms)::numeric, 1), round(percentile_cont(0.95) WITHIN GROUP (ORDER BY ms)::numeric, 1),
                coalesce(round(avg(scored))::text, '') FROM runs GROUP BY plan ORDER BY plan"
+one -c "$TIMER" -c "CREATE TABLE runs (plan text, qid int, ms float8, scored bigint, ids bigint[])" >/dev/null
 c -c "$TIMER" -c "CREATE TABLE runs (plan text, qid int, ms float8, scored bigint, ids bigint[])" >/dev/null
 for i in 1 2; do sh "$i" -c "$TIMER" -c "CREATE TABLE runs (plan text, qid int, ms float8, scored bigint, ids bigint[])" >/dev/null; done
 for rep in warm timed; do   # a warm-up round (caches, connections), then the timed one
-    c -c "TRUNCATE runs" \
+    one -c "TRUNCATE runs" \
       -c "INSERT INTO runs SELECT '1 node: ORDER BY <~> LIMIT $K', * FROM bench_run('order', 'single', $K)" \
-      -c "INSERT INTO runs SELECT '1 node: l2v_topk', * FROM bench_run('topk', 'single', $K)" \
+      -c "INSERT INTO runs SELECT '1 node: l2v_topk', * FROM bench_run('topk', 'single', $K)" >/dev/null
+    c -c "TRUNCATE runs" \
       -c "INSERT INTO runs SELECT '2 shards: coordinator ORDER BY <~> LIMIT $K', * FROM bench_run('order', 'scans', $K)" \
       -c "INSERT INTO runs SELECT '2 shards: coordinator l2v_topk', * FROM bench_run('topk', 'scans', $K)" >/dev/null
     for i in 1 2; do sh "$i" -c "TRUNCATE runs" -c "INSERT INTO runs SELECT 'shard$i alone: ORDER BY <~> LIMIT $K', * FROM bench_run('order', 'scans', $K)" >/dev/null; done
 done
-wrong=$(c -c "SELECT count(*) FROM runs a JOIN runs b USING (qid) WHERE a.plan LIKE '1 node: ORDER%' AND b.plan LIKE '2 shards%' AND a.ids IS DISTINCT FROM b.ids")
+# Answers compared: the same kind of query, by ids in order, else by the similarities in order
+# (rows whose float4 <~> ties may come in another order, or swap at the LIMIT).
+one -c "COPY runs TO STDOUT" | c -c "COPY runs FROM STDIN"
+c -c "CREATE FUNCTION sims(q l2v_embedding, ids bigint[]) RETURNS real[] LANGUAGE sql AS
+      \$\$ SELECT array_agg(l2v_similarity(q, b.embedding) ORDER BY o) FROM unnest(ids) WITH ORDINALITY u(id, o) JOIN scans b USING (id) \$\$" >/dev/null
+cmp_sql="FROM runs a JOIN runs b USING (qid) JOIN queries USING (qid) WHERE a.plan LIKE '1 node: %' AND b.plan LIKE '2 shards: coordinator %'
+           AND substr(a.plan, 9) = substr(b.plan, 23)"
+ids_differ=$(c -c "SELECT count(*) $cmp_sql AND a.ids IS DISTINCT FROM b.ids")
+wrong=$(c -c "SELECT count(*) $cmp_sql AND sims(q, a.ids) IS DISTINCT FROM sims(q, b.ids)")
+
 n1=$(sh 1 -c "SELECT count(*) FROM scans"); n2=$(sh 2 -c "SELECT count(*) FROM scans")
 echo "Command: \`tests/shard/bench.sh\` (L2V_SHARD_BENCH_N=$N, Q=$Q, K=$K), $(date -u +%F), $(nproc) cores, load average at end: $(cut -d' ' -f1-3 /proc/loadavg)"
-echo "Rows: $N (shard1 $n1, shard2 $n2). Answers differing from the single node's: $wrong of $((2 * Q))."
+echo "Rows: $N (shard1 $n1, shard2 $n2). Coordinator answers whose ids differ from the single node's: $ids_differ of $((2 * Q)); whose similarities differ: $wrong."
 echo
 echo "| plan | p50 ms | p95 ms | rows scored (mean) |"
 echo "|---|---:|---:|---:|"

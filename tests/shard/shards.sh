@@ -79,7 +79,13 @@ for sp in s1 s2; do
     $sp -c "EXPLAIN (COSTS OFF) SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans LIMIT 1) LIMIT 10" | grep -q "Index Scan using scans_l2v" \
         || { log "$sp does not plan its l2v index scan"; exit 1; }
 done
-log "plan: Merge Append over the 2 shards' Foreign Scans, remote ORDER BY embedding OPERATOR(public.<~>) (filter shipped too)"
+# The concurrent form (docs/scale-out.md; what l2v_topk runs): one ordered, limited branch per shard, an Append of Async Foreign Scans.
+aplan=$(c -c "EXPLAIN (VERBOSE, COSTS OFF) (SELECT id, embedding <~> $Q1 AS d FROM scans_shard1 ORDER BY 2, 1 LIMIT 10)
+                UNION ALL (SELECT id, embedding <~> $Q1 AS d FROM scans_shard2 ORDER BY 2, 1 LIMIT 10)")
+if [ "$(grep -c "Async Foreign Scan" <<<"$aplan")" != 2 ] || [ "$(grep -c "Remote SQL: .*ORDER BY .*OPERATOR(public.<~>).* LIMIT 10" <<<"$aplan")" != 2 ]; then
+    log "expected an Append of 2 Async Foreign Scans with a remote ORDER BY <~> LIMIT:"; echo "$aplan"; exit 1
+fi
+log "plan: Merge Append over the 2 shards' Foreign Scans, remote ORDER BY embedding OPERATOR(public.<~>) (filter shipped too); the concurrent form: Async Foreign Scans, remote ORDER BY ... LIMIT"
 echo "$plan" | sed 's/^/    /' >&2
 
 # The answers: ids and similarities of each query, at the coordinator and on the single node.
