@@ -216,6 +216,10 @@ fn l2v_topk(
     // Without an index every row is scored in blocks: the fastest exact kernel the CPU has
     // (l2v.kernel), fp32 rescoring wherever a fast score's certified bound reaches the k-th.
     crate::gucs::apply_kernel();
+    // A partitioned collection: every leaf's ordered scan at once, shards concurrently (src/shards.rs).
+    if let Some(top) = crate::shards::fan_out(c.oid, &schema, &id, &emb, &query, k, &|e| prepared.score(e)) {
+        return TableIterator::new(top.into_sorted().into_iter().map(|s| (s.id, s.similarity)));
+    }
     let mut scorer = l2v_core::similarity::BlockScorer::new();
     crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };

@@ -9,6 +9,7 @@
 //! (partitioned, storage-less) `l2v` index directly: each partition's scan does.
 
 use pgrx::pg_sys::Oid;
+use pgrx::prelude::*;
 
 /// Whether `l2v_topk` reads this relation through the planner's ordered query: a partitioned
 /// table ('p') or a foreign table ('f'). Exact whatever each partition's plan is (an `l2v`
@@ -19,4 +20,167 @@ pub fn planner_ordered(rel: Oid) -> bool {
         &[rel.into()],
     );
     matches!(kind.as_deref(), Some("p") | Some("f"))
+}
+
+/// Bound on how much a later row of `ORDER BY embedding <~> q` can out-score an earlier one
+/// (two float4 roundings of `1 − similarity`), as in `collections.rs`.
+const SORT_SLACK: f32 = 1e-6;
+
+/// The leaf partitions of a partitioned collection the caller may read directly, quoted
+/// (`"schema"."table"`), or None: not partitioned, no leaves, row-level security on the
+/// collection or a leaf (reading a leaf directly would skip or add policies), or a leaf the
+/// caller may not SELECT (read through the parent, its privileges are not checked).
+fn leaves(rel: Oid) -> Option<Vec<String>> {
+    let sql = "SELECT pg_catalog.quote_ident(n.nspname::pg_catalog.text) OPERATOR(pg_catalog.||) '.'::pg_catalog.text OPERATOR(pg_catalog.||) pg_catalog.quote_ident(c.relname::pg_catalog.text), \
+                      c.relrowsecurity, pg_catalog.has_table_privilege(c.oid, 'SELECT'::pg_catalog.text), t.isleaf, c.relkind::pg_catalog.text \
+                 FROM pg_catalog.pg_partition_tree($1::pg_catalog.oid::pg_catalog.regclass) t \
+                 JOIN pg_catalog.pg_class c ON c.oid OPERATOR(pg_catalog.=) t.relid::pg_catalog.oid \
+                 JOIN pg_catalog.pg_namespace n ON n.oid OPERATOR(pg_catalog.=) c.relnamespace \
+                ORDER BY t.level, 1";
+    let rows: Vec<(String, bool, bool, bool, String)> = crate::spi::connect(|c| {
+        let mut out = Vec::new();
+        for row in c.select(sql, None, &[rel.into()])? {
+            out.push((
+                row.get::<String>(1)?.unwrap_or_default(),
+                row.get::<bool>(2)?.unwrap_or(true),
+                row.get::<bool>(3)?.unwrap_or(false),
+                row.get::<bool>(4)?.unwrap_or(false),
+                row.get::<String>(5)?.unwrap_or_default(),
+            ));
+        }
+        Ok::<_, pgrx::spi::Error>(out)
+    })
+    .ok()?;
+    let parent_partitioned = rows.first().is_some_and(|r| r.4 == "p");
+    if !parent_partitioned || rows.iter().any(|r| r.1 || !r.2) {
+        return None;
+    }
+    let out: Vec<String> = rows.into_iter().filter(|r| r.3).map(|r| r.0).collect();
+    (!out.is_empty()).then_some(out)
+}
+
+/// Exact top-k of a partitioned collection by one query that runs every leaf's ordered scan
+/// at once: a UNION ALL of `(SELECT id, e, e <~> q FROM leaf ORDER BY 4 LIMIT k)`, which the
+/// planner makes an Append whose foreign leaves are Async Foreign Scans, each with the ORDER
+/// BY and LIMIT shipped to its shard and served by the shard's l2v index (shards run
+/// concurrently; PostgreSQL 15's Merge Append would run them one after another). Every row
+/// returned is a candidate. A leaf that returned its whole LIMIT could hold more: when its
+/// last row's score is within SORT_SLACK of the k-th score (rows ordered by float4
+/// `1 − similarity` may out-score an earlier one by that much, and ties go by id), that leaf
+/// alone is read again with four times the LIMIT, its candidates replaced, until none can
+/// enter. None where `leaves` says the leaves cannot be read directly.
+pub fn fan_out(
+    rel: Oid,
+    schema: &str,
+    id: &str,
+    emb: &str,
+    query: &crate::types::L2vEmbedding,
+    k: i32,
+    score: &dyn Fn(&l2v_core::embedding::Embedding) -> f32,
+) -> Option<l2v_core::topk::TopK> {
+    let leaves = leaves(rel)?;
+    // per leaf: its candidates (id, score) in its order, and the LIMIT they were read with
+    let mut cand: Vec<Vec<(i64, f32)>> = vec![Vec::new(); leaves.len()];
+    let mut limit: Vec<i64> = vec![k as i64; leaves.len()];
+    let mut todo: Vec<usize> = (0..leaves.len()).collect();
+    loop {
+        let sql = todo
+            .iter()
+            .map(|&i| {
+                format!(
+                    "(SELECT {i}::pg_catalog.int4, {id}::pg_catalog.int8, {emb}, {emb} OPERATOR({schema}.<~>) $1 FROM {leaf} ORDER BY 4 LIMIT {lim})",
+                    leaf = leaves[i],
+                    lim = limit[i]
+                )
+            })
+            .collect::<Vec<_>>()
+            .join(" UNION ALL ");
+        let sql = format!("SELECT * FROM ({sql}) s");
+        // rows read per leaf this round (a NULL id or embedding counts, and is skipped)
+        let mut read = vec![0i64; leaves.len()];
+        for &i in &todo {
+            cand[i].clear();
+        }
+        crate::spi::connect(|client| {
+            let mut cursor = client.open_cursor(&sql, &[(*query).into()]);
+            loop {
+                let batch = cursor.fetch(10_000)?;
+                if batch.is_empty() {
+                    break;
+                }
+                for row in batch {
+                    let leaf = row.get::<i32>(1)?.unwrap_or(0) as usize;
+                    read[leaf] += 1;
+                    if let (Some(rid), Some(e)) = (row.get::<i64>(2)?, row.get::<crate::types::L2vEmbedding>(3)?) {
+                        cand[leaf].push((rid, score(&e.0)));
+                    }
+                }
+            }
+            Ok::<_, pgrx::spi::Error>(())
+        })
+        .unwrap_or_else(|e: pgrx::spi::Error| error!("l2v_topk: {e}"));
+        let mut top = l2v_core::topk::TopK::new(k as usize);
+        for (rid, s) in cand.iter().flatten() {
+            top.offer(*rid, *s);
+        }
+        let t = top.threshold();
+        todo.retain(|&i| read[i] == limit[i] && cand[i].last().is_none_or(|&(_, s)| t.is_none_or(|t| s + SORT_SLACK >= t)));
+        if todo.is_empty() {
+            return Some(top);
+        }
+        for &i in &todo {
+            limit[i] = limit[i].saturating_mul(4);
+        }
+    }
+}
+
+#[cfg(any(test, feature = "pg_test"))]
+#[pg_schema]
+mod tests {
+    use pgrx::prelude::*;
+
+    fn answers(table: &str, q: i64, k: i32) -> Vec<(i64, f32)> {
+        let sql = format!("SELECT array_agg(id ORDER BY similarity DESC, id), array_agg(similarity ORDER BY similarity DESC, id) FROM l2v_topk((SELECT embedding FROM plain WHERE id = {q}), {k}, '{table}')");
+        let (ids, sims) = Spi::get_two::<Vec<i64>, Vec<f32>>(&sql).unwrap();
+        ids.unwrap().into_iter().zip(sims.unwrap()).collect()
+    }
+
+    /// `l2v_topk` of a partitioned collection (hash: balanced; list: one partition holds
+    /// most rows, so its first LIMIT is often not enough and it is read again; a partition
+    /// without an l2v index) equals the same rows in one table, ids and similarities.
+    #[pg_test]
+    fn topk_of_partitioned_collection_equals_one_table() {
+        Spi::run(
+            "CREATE TABLE plain (id bigint, grp int, embedding l2v_embedding);
+             INSERT INTO plain SELECT i, CASE WHEN i % 10 = 0 THEN 1 ELSE 0 END,
+                    (SELECT array_agg((sin(i * 12.9898 + d * 78.233) * 0.8 + sin((i / 40) * 3.1 + d))::real ORDER BY d) FROM generate_series(1, 32) d)::l2v_embedding
+               FROM generate_series(1, 3000) i;
+             CREATE INDEX ON plain USING l2v (embedding);
+             SELECT l2v_register_collection('plain');
+             CREATE TABLE hashed (id bigint, grp int, embedding l2v_embedding) PARTITION BY HASH (id);
+             CREATE TABLE hashed0 PARTITION OF hashed FOR VALUES WITH (MODULUS 3, REMAINDER 0);
+             CREATE TABLE hashed1 PARTITION OF hashed FOR VALUES WITH (MODULUS 3, REMAINDER 1);
+             CREATE TABLE hashed2 PARTITION OF hashed FOR VALUES WITH (MODULUS 3, REMAINDER 2);
+             INSERT INTO hashed SELECT * FROM plain;
+             CREATE INDEX ON hashed0 USING l2v (embedding);
+             CREATE INDEX ON hashed1 USING l2v (embedding);
+             SELECT l2v_register_collection('hashed');
+             CREATE TABLE listed (id bigint, grp int, embedding l2v_embedding) PARTITION BY LIST (grp);
+             CREATE TABLE listed0 PARTITION OF listed FOR VALUES IN (0);
+             CREATE TABLE listed1 PARTITION OF listed FOR VALUES IN (1);
+             INSERT INTO listed SELECT * FROM plain;
+             CREATE INDEX ON listed USING l2v (embedding);
+             SELECT l2v_register_collection('listed');
+             ANALYZE plain, hashed, listed;",
+        )
+        .unwrap();
+        for q in [1i64, 7, 40, 333, 1000, 2021, 2999] {
+            for k in [1, 5, 50, 400] {
+                let want = answers("plain", q, k);
+                assert_eq!(want.len(), k as usize);
+                assert_eq!(answers("hashed", q, k), want, "hashed, query {q}, k {k}");
+                assert_eq!(answers("listed", q, k), want, "listed, query {q}, k {k}");
+            }
+        }
+    }
 }
