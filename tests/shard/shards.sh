@@ -80,8 +80,8 @@ for sp in s1 s2; do
         || { log "$sp does not plan its l2v index scan"; exit 1; }
 done
 # The concurrent form (docs/scale-out.md; what l2v_topk runs): one ordered, limited branch per shard, an Append of Async Foreign Scans.
-aplan=$(c -c "EXPLAIN (VERBOSE, COSTS OFF) (SELECT id, embedding <~> $Q1 AS d FROM scans_shard1 ORDER BY 2, 1 LIMIT 10)
-                UNION ALL (SELECT id, embedding <~> $Q1 AS d FROM scans_shard2 ORDER BY 2, 1 LIMIT 10)")
+aplan=$(c -c "EXPLAIN (VERBOSE, COSTS OFF) (SELECT id, embedding <~> $Q1 AS d FROM scans_shard1 ORDER BY 2 LIMIT 10)
+                UNION ALL (SELECT id, embedding <~> $Q1 AS d FROM scans_shard2 ORDER BY 2 LIMIT 10)")
 if [ "$(grep -c "Async Foreign Scan" <<<"$aplan")" != 2 ] || [ "$(grep -c "Remote SQL: .*ORDER BY .*OPERATOR(public.<~>).* LIMIT 10" <<<"$aplan")" != 2 ]; then
     log "expected an Append of 2 Async Foreign Scans with a remote ORDER BY <~> LIMIT:"; echo "$aplan"; exit 1
 fi
