@@ -96,6 +96,10 @@ cmp_sql="FROM runs a JOIN runs b USING (qid) JOIN queries USING (qid) WHERE a.pl
            AND substr(a.plan, 9) = substr(b.plan, 23)"
 ids_differ=$(c -c "SELECT count(*) $cmp_sql AND a.ids IS DISTINCT FROM b.ids")
 wrong=$(c -c "SELECT count(*) $cmp_sql AND sims(q, a.ids) IS DISTINCT FROM sims(q, b.ids)")
+# where they differ: the plan, the query, the first rank that differs and both similarities there
+c -c "SELECT 'differs: ' || b.plan || ', query ' || qid || ', rank ' || r || ': ' || x || ' vs ' || y FROM (
+        SELECT b.plan, qid, (SELECT min(o) FROM unnest(sims(q, a.ids), sims(q, b.ids)) WITH ORDINALITY u(x, y, o) WHERE x IS DISTINCT FROM y) AS r,
+               sims(q, a.ids) AS sa, sims(q, b.ids) AS sb $cmp_sql) b, LATERAL (SELECT sa[r] AS x, sb[r] AS y) z WHERE r IS NOT NULL" >&2
 
 n1=$(sh 1 -c "SELECT count(*) FROM scans"); n2=$(sh 2 -c "SELECT count(*) FROM scans")
 echo "Command: \`tests/shard/bench.sh\` (L2V_SHARD_BENCH_N=$N, Q=$Q, K=$K), $(date -u +%F), $(nproc) cores, load average at end: $(cut -d' ' -f1-3 /proc/loadavg)"
