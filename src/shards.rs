@@ -1,12 +1,14 @@
 //! Partitioned and sharded collections (issue 15, docs/scale-out.md): a collection may be a
 //! partitioned table whose partitions are local tables with their own `l2v` index, or
-//! `postgres_fdw` foreign tables on shard clusters. `l2v_topk` then reads it with the ordered
-//! query `ORDER BY embedding <~> q` through the planner, which fans out to every partition
-//! (a Merge Append over each partition's ordered index scan; for a foreign partition the
-//! shard's own index scan, the operator shipped by postgres_fdw's `extensions` option) and
-//! merges the ordered streams exactly, pulling rows only as needed; l2v_topk stops reading
-//! once the next row cannot enter the top k. A partitioned table never uses the parent's
-//! (partitioned, storage-less) `l2v` index directly: each partition's scan does.
+//! `postgres_fdw` foreign tables on shard clusters. `l2v_topk` reads it with [`fan_out`]: one
+//! query with a branch per leaf partition (`ORDER BY embedding <~> q LIMIT k`, shipped to a
+//! shard by postgres_fdw's `extensions` option and served by its `l2v` index), run as an
+//! Append whose foreign branches are Async Foreign Scans, so shards work concurrently; the
+//! rows are merged into the exact top k. Where a leaf cannot be read directly (privileges,
+//! row-level security), and for a lone foreign table, it reads the ordered query
+//! `ORDER BY embedding <~> q` through the parent instead ([`planner_ordered`]: a Merge Append
+//! over each partition's ordered scan, exact, stopping once the next row cannot enter). A
+//! partitioned table never uses the parent's (storage-less) `l2v` index directly.
 
 use pgrx::pg_sys::Oid;
 use pgrx::prelude::*;
