@@ -208,7 +208,8 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     // keep the planner from the index's ordered scan.
     let from = format!("FROM {}", c.relation);
     let mut top = TopK::new(k as usize);
-    let indexed = usable_l2v_index(&c);
+    // A partitioned or foreign collection: the planner's ordered fan-out (src/shards.rs).
+    let indexed = crate::shards::planner_ordered(c.oid) || usable_l2v_index(&c);
     // With an l2v index the rows arrive best first (exact best-first search over certified
     // bounds), so reading stops once k rows are in and the next is strictly worse; without
     // one every row is scored (the paper's naive evaluator), in blocks.
@@ -225,6 +226,10 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     // Without an index every row is scored in blocks: the fastest exact kernel the CPU has
     // (l2v.kernel), fp32 rescoring wherever a fast score's certified bound reaches the k-th.
     crate::gucs::apply_kernel();
+    // A partitioned collection: every leaf's ordered scan at once, shards concurrently (src/shards.rs).
+    if let Some(top) = crate::shards::fan_out(c.oid, &schema, &id, &emb, &query, k, &|e| prepared.score(e)) {
+        return TableIterator::new(top.into_sorted().into_iter().map(|s| (s.id, s.similarity)));
+    }
     let mut scorer = l2v_core::similarity::BlockScorer::new();
     crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };

@@ -14,6 +14,7 @@ mod index;
 mod model;
 mod model_check;
 mod security;
+mod shards;
 mod spi;
 mod types;
 
