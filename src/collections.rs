@@ -228,7 +228,7 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     crate::gucs::apply_kernel();
     // A partitioned collection: every leaf's ordered scan at once, shards concurrently (src/shards.rs).
     if let Some(top) = crate::shards::fan_out(c.oid, &schema, &id, &emb, &query, k, &|e| prepared.score(e)) {
-        return TableIterator::new(top.into_sorted().into_iter().map(|s| (s.id, s.similarity)));
+        return (c, top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect());
     }
     let mut scorer = l2v_core::similarity::BlockScorer::new();
     crate::spi::connect(|client| {

@@ -40,17 +40,19 @@ fn leaves(rel: Oid) -> Option<Vec<String>> {
                  JOIN pg_catalog.pg_namespace n ON n.oid OPERATOR(pg_catalog.=) c.relnamespace \
                 ORDER BY t.level, 1";
     let rows: Vec<(String, bool, bool, bool, String)> = crate::spi::connect(|c| {
-        let mut out = Vec::new();
-        for row in c.select(sql, None, &[rel.into()])? {
-            out.push((
-                row.get::<String>(1)?.unwrap_or_default(),
-                row.get::<bool>(2)?.unwrap_or(true),
-                row.get::<bool>(3)?.unwrap_or(false),
-                row.get::<bool>(4)?.unwrap_or(false),
-                row.get::<String>(5)?.unwrap_or_default(),
-            ));
-        }
-        Ok::<_, pgrx::spi::Error>(out)
+        c.select(sql, None, &[rel.into()], |rows| {
+            let mut out = Vec::new();
+            for row in rows {
+                out.push((
+                    row.get::<String>(1)?.unwrap_or_default(),
+                    row.get::<bool>(2)?.unwrap_or(true),
+                    row.get::<bool>(3)?.unwrap_or(false),
+                    row.get::<bool>(4)?.unwrap_or(false),
+                    row.get::<String>(5)?.unwrap_or_default(),
+                ));
+            }
+            Ok(out)
+        })
     })
     .ok()?;
     let parent_partitioned = rows.first().is_some_and(|r| r.4 == "p");
@@ -104,7 +106,7 @@ pub fn fan_out(
             cand[i].clear();
         }
         crate::spi::connect(|client| {
-            let mut cursor = client.open_cursor(&sql, &[(*query).into()]);
+            let mut cursor = client.open_cursor(&sql, &[(*query).into()])?;
             loop {
                 let batch = cursor.fetch(10_000)?;
                 if batch.is_empty() {
