@@ -126,4 +126,16 @@ want_version=$(sed -n 's/^version = "\(.*\)"/\1/p' "$L2V_ROOT/Cargo.toml" | head
 cmp -s "$DIR/before.txt" "$DIR/after.txt" || { diff "$DIR/before.txt" "$DIR/after.txt" | head || true; fail "answers changed"; }
 cmp -s "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" \
     || { diff "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" | head -20 || true; fail "upgraded objects differ from a fresh install's"; }
+# The previous releases' model (models/installed/, v1) is installed beside the new built-in
+# one under $libdir, where the default l2v.model_path finds it (checked in a database whose
+# path is the default), so collections encoded with it keep answering after the upgrade.
+for d in "$L2V_ROOT"/models/installed/*/; do
+    [ -f "$d/manifest.json" ] || continue
+    v=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["model_id"])' "$d/manifest.json")
+    src=$(q fresh -c "SET l2v.model_path = ''" -c "SELECT source FROM l2v_models() WHERE model_id = '$v'")
+    case "$src" in "$("$PG_CONFIG" --pkglibdir)/laser2vec/models/"*) ;; *) fail "the previous model $v is not installed under \$libdir/laser2vec/models (l2v_models: '$src')" ;; esac
+    got=$(q fresh -c "SET l2v.model_path = ''" -c "SELECT l2v_similarity(e, e, '$v') > 0 FROM (SELECT l2v_encode(array_fill(3::real, ARRAY[180]), -pi()::real / 2, (pi() / 180)::real, 80::real, model => '$v') AS e) s")
+    [ "$got" = t ] || fail "the installed previous model $v does not encode and score ('$got')"
+    log "previous model $v: installed at $src, encodes and scores"
+done
 log "upgrade test passed: 0.1.0 → $version, $rebuilt l2v indexes rebuilt and checked, identical answers (also with a second model $B made the default), the same $members extension objects as a fresh install"
