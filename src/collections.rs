@@ -220,6 +220,12 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     };
     let fetch = if indexed { (k as i64 + 1).min(10_000) } else { 10_000 };
     let _hint = indexed.then(|| crate::index::KHint::set(k as usize));
+    // A cursor without LIMIT is planned for reading every row, and for that a sort of the
+    // table looks cheaper than the index's ordered scan (auto_explain showed exactly that:
+    // 345 ms for 100K rows instead of ~30); but reading stops after about k rows, which only
+    // the ordered scan makes cheap. Sorting stays possible (a collection without a usable
+    // ordered path still answers), only priced out.
+    let _plan = indexed.then(|| crate::security::GucScope::set(&[(c"enable_sort", c"off")]));
     // The internal query's `<~>` and index scan use the collection's model too.
     let model_id = std::ffi::CString::new(c.model_id.clone()).unwrap_or_else(|_| error!("model_id holds NUL"));
     let _model = crate::security::GucScope::set(&[(c"l2v.model", model_id.as_c_str())]);

@@ -139,4 +139,28 @@ mod tests {
         Spi::run("CREATE TEMP TABLE par_b AS SELECT * FROM l2v_topk((SELECT embedding FROM par_scans WHERE id = 5), 20, 'par_scans')").unwrap();
         assert_eq!(Spi::get_one::<i64>("SELECT count(*) FROM par_b").unwrap(), Some(20));
     }
+
+    /// `l2v_topk` on an indexed collection reads the index's ordered scan: its cursor (no
+    /// LIMIT) was planned as a sort of the whole table, which reads and scores every row
+    /// before the first comes out (issue 12: 25–56 ms against 9–15 ms without an index).
+    /// The scan stats are only set by an index scan; the answer equals the sequential one.
+    #[pg_test]
+    fn topk_uses_the_index_ordered_scan() {
+        Spi::run(
+            "CREATE TABLE idx_scans (id bigint, embedding l2v_embedding); \
+             INSERT INTO idx_scans SELECT i, array_agg((sin(i * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding \
+               FROM generate_series(1, 5000) i, generate_series(1, 32) d GROUP BY i; \
+             ANALYZE idx_scans; \
+             SELECT l2v_register_collection('idx_scans')",
+        )
+        .unwrap();
+        let q = "SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) \
+                   FROM l2v_topk((SELECT embedding FROM idx_scans WHERE id = 5), 20, 'idx_scans')";
+        let linear = Spi::get_one::<String>(q).unwrap().unwrap();
+        Spi::run("CREATE INDEX ON idx_scans USING l2v (embedding)").unwrap();
+        assert_eq!(Spi::get_one::<pgrx::JsonB>("SELECT l2v_last_scan_stats()").unwrap().map(|j| j.0), None, "no index scan yet");
+        assert_eq!(Spi::get_one::<String>(q).unwrap().unwrap(), linear, "through the index");
+        let returned = Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap();
+        assert!(returned.is_some_and(|n| n >= 20), "l2v_topk did not read the l2v index (stats {returned:?})");
+    }
 }
