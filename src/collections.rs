@@ -225,7 +225,10 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     // 345 ms for 100K rows instead of ~30); but reading stops after about k rows, which only
     // the ordered scan makes cheap. Sorting stays possible (a collection without a usable
     // ordered path still answers), only priced out.
-    let _plan = indexed.then(|| crate::security::GucScope::set(&[(c"enable_sort", c"off")]));
+    // And no JIT: planned for every row, its cost passes jit_above_cost, and compiling the
+    // plan (two columns, no expressions worth it) took ~95 ms of every call (perf: LLVM).
+    let plan: &[(&std::ffi::CStr, &std::ffi::CStr)] = if indexed { &[(c"enable_sort", c"off"), (c"jit", c"off")] } else { &[(c"jit", c"off")] };
+    let _plan = crate::security::GucScope::set(plan);
     // The internal query's `<~>` and index scan use the collection's model too.
     let model_id = std::ffi::CString::new(c.model_id.clone()).unwrap_or_else(|_| error!("model_id holds NUL"));
     let _model = crate::security::GucScope::set(&[(c"l2v.model", model_id.as_c_str())]);
