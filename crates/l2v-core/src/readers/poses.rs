@@ -241,18 +241,8 @@ impl PoseTracker {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::readers::rosmsg::tests::transform as tf;
     use crate::scan::Scan;
-
-    fn tf(t: f64, parent: &str, child: &str, x: f64, y: f64, yaw: f64) -> TransformMsg {
-        TransformMsg {
-            stamp_sec: t.floor() as i64,
-            stamp_nsec: ((t - t.floor()) * 1e9).round() as u32,
-            parent: parent.into(),
-            child: child.into(),
-            translation: [x, y, 0.0],
-            rotation: [0.0, 0.0, (yaw / 2.0).sin(), (yaw / 2.0).cos()],
-        }
-    }
 
     fn scan(seq: usize, t: f64, frame: &str) -> LoggedScan {
         let mut s = LoggedScan::new(seq, Scan::new(vec![1.0; 3], -1.0, 1.0, 10.0).unwrap());

@@ -164,19 +164,9 @@ pub fn decode_pose_array_ros1(buf: &[u8]) -> Result<PoseArrayMsg, String> {
 
 /// Decodes a CDR (ROS 2) serialized LaserScan.
 pub fn decode_cdr(buf: &[u8]) -> Result<LaserScanMsg, String> {
-    if buf.len() < 4 {
-        return Err(format!("{} bytes: shorter than the CDR encapsulation header", buf.len()));
-    }
-    let little = match (buf[0], buf[1]) {
-        (0, 1) => true,
-        (0, 0) => false,
-        (a, b) => return Err(format!("CDR encapsulation {a:#04x}{b:02x} is not plain CDR (0x0000 or 0x0001)")),
-    };
-    let mut c = Cursor { buf, pos: 4, origin: 4, little, align: true };
-    let sec = c.u32("header.stamp.sec")? as i32;
-    let nsec = c.u32("header.stamp.nanosec")?;
-    let frame = c.string("header.frame_id", true)?;
-    body(&mut c, sec as i64, nsec, frame)
+    let mut c = cursor(buf, false)?;
+    let (sec, nsec, frame) = any_header(&mut c, false)?;
+    body(&mut c, sec, nsec, frame)
 }
 
 /// Messages that carry poses: `nav_msgs/Odometry` (the robot's pose in the odometry
