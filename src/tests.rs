@@ -33,6 +33,29 @@ fn similarity_sql(a: &[f32], b: &[f32]) -> f32 {
         .expect("not null")
 }
 
+/// A registered collection `table` (id bigint, embedding l2v_embedding) holding the rows of
+/// `rows` (a SELECT of id, embedding), analyzed.
+fn collection(table: &str, rows: &str) {
+    Spi::run(&format!(
+        "CREATE TABLE {table} (id bigint, embedding l2v_embedding); INSERT INTO {table} {rows}; \
+         ANALYZE {table}; SELECT l2v_register_collection('{table}')"
+    ))
+    .unwrap();
+}
+
+/// The query of `l2v_topk`'s answer for the embedding of row 5 of `table`, k = 20.
+fn topk_of_row_5_sql(table: &str) -> String {
+    format!(
+        "SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) \
+           FROM l2v_topk((SELECT embedding FROM {table} WHERE id = 5), 20, '{table}')"
+    )
+}
+
+/// That answer: "id:similarity,…".
+fn topk_of_row_5(table: &str) -> String {
+    Spi::get_one::<String>(&topk_of_row_5_sql(table)).unwrap().unwrap()
+}
+
 #[pg_schema]
 mod tests {
     use super::*;
@@ -111,31 +134,22 @@ mod tests {
     /// With and without an `l2v` index; the answers equal those of a serial plan.
     #[pg_test]
     fn topk_in_parallel_mode_with_a_transaction_id() {
-        Spi::run(
-            "CREATE TABLE par_scans (id bigint, embedding l2v_embedding); \
-             INSERT INTO par_scans SELECT i, array_fill(((i % 17) / 17.0)::real, ARRAY[32])::l2v_embedding \
-               FROM generate_series(1, 300) i; \
-             ANALYZE par_scans; \
-             SELECT l2v_register_collection('par_scans')",
-        )
-        .unwrap();
-        let q = "SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) \
-                   FROM l2v_topk((SELECT embedding FROM par_scans WHERE id = 5), 20, 'par_scans')";
-        let serial = Spi::get_one::<String>(q).unwrap().unwrap();
+        collection("par_scans", "SELECT i, array_fill(((i % 17) / 17.0)::real, ARRAY[32])::l2v_embedding FROM generate_series(1, 300) i");
+        let serial = topk_of_row_5("par_scans");
         Spi::run(
             "SET LOCAL max_parallel_workers_per_gather = 2; SET LOCAL parallel_setup_cost = 0; \
              SET LOCAL parallel_tuple_cost = 0; SET LOCAL min_parallel_table_scan_size = 0",
         )
         .unwrap();
         let plan_text: Vec<String> = Spi::connect(|c| {
-            c.select(&format!("EXPLAIN (COSTS OFF) {q}"), None, &[]).unwrap().map(|r| r.get::<String>(1).unwrap().unwrap()).collect()
+            c.select(&format!("EXPLAIN (COSTS OFF) {}", topk_of_row_5_sql("par_scans")), None, &[]).unwrap().map(|r| r.get::<String>(1).unwrap().unwrap()).collect()
         });
         assert!(plan_text.iter().any(|l| l.contains("Gather")), "the test needs a parallel plan: {plan_text:?}");
-        assert_eq!(Spi::get_one::<String>(q).unwrap().unwrap(), serial, "no index");
+        assert_eq!(topk_of_row_5("par_scans"), serial, "no index");
         Spi::run("CREATE TEMP TABLE par_a AS SELECT * FROM l2v_topk((SELECT embedding FROM par_scans WHERE id = 5), 20, 'par_scans')").unwrap();
         assert_eq!(Spi::get_one::<i64>("SELECT count(*) FROM par_a").unwrap(), Some(20));
         Spi::run("CREATE INDEX ON par_scans USING l2v (embedding)").unwrap();
-        assert_eq!(Spi::get_one::<String>(q).unwrap().unwrap(), serial, "through the index");
+        assert_eq!(topk_of_row_5("par_scans"), serial, "through the index");
         Spi::run("CREATE TEMP TABLE par_b AS SELECT * FROM l2v_topk((SELECT embedding FROM par_scans WHERE id = 5), 20, 'par_scans')").unwrap();
         assert_eq!(Spi::get_one::<i64>("SELECT count(*) FROM par_b").unwrap(), Some(20));
     }
@@ -146,20 +160,15 @@ mod tests {
     /// The scan stats are only set by an index scan; the answer equals the sequential one.
     #[pg_test]
     fn topk_uses_the_index_ordered_scan() {
-        Spi::run(
-            "CREATE TABLE idx_scans (id bigint, embedding l2v_embedding); \
-             INSERT INTO idx_scans SELECT i, array_agg((sin(i * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding \
-               FROM generate_series(1, 5000) i, generate_series(1, 32) d GROUP BY i; \
-             ANALYZE idx_scans; \
-             SELECT l2v_register_collection('idx_scans')",
-        )
-        .unwrap();
-        let q = "SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) \
-                   FROM l2v_topk((SELECT embedding FROM idx_scans WHERE id = 5), 20, 'idx_scans')";
-        let linear = Spi::get_one::<String>(q).unwrap().unwrap();
+        collection(
+            "idx_scans",
+            "SELECT i, array_agg((sin(i * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding \
+               FROM generate_series(1, 5000) i, generate_series(1, 32) d GROUP BY i",
+        );
+        let linear = topk_of_row_5("idx_scans");
         Spi::run("CREATE INDEX ON idx_scans USING l2v (embedding)").unwrap();
         assert_eq!(Spi::get_one::<pgrx::JsonB>("SELECT l2v_last_scan_stats()").unwrap().map(|j| j.0), None, "no index scan yet");
-        assert_eq!(Spi::get_one::<String>(q).unwrap().unwrap(), linear, "through the index");
+        assert_eq!(topk_of_row_5("idx_scans"), linear, "through the index");
         let returned = Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap();
         assert!(returned.is_some_and(|n| n >= 20), "l2v_topk did not read the l2v index (stats {returned:?})");
     }
