@@ -220,18 +220,18 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     };
     let fetch = if indexed { (k as i64 + 1).min(10_000) } else { 10_000 };
     let _hint = indexed.then(|| crate::index::KHint::set(k as usize));
-    // A cursor without LIMIT is planned for reading every row, and for that a sort of the
-    // table looks cheaper than the index's ordered scan (auto_explain showed exactly that:
-    // 345 ms for 100K rows instead of ~30); but reading stops after about k rows, which only
-    // the ordered scan makes cheap. Sorting stays possible (a collection without a usable
-    // ordered path still answers), only priced out.
-    // And no JIT: planned for every row, its cost passes jit_above_cost, and compiling the
-    // plan (two columns, no expressions worth it) took ~95 ms of every call (perf: LLVM).
-    let plan: &[(&std::ffi::CStr, &std::ffi::CStr)] = if indexed { &[(c"enable_sort", c"off"), (c"jit", c"off")] } else { &[(c"jit", c"off")] };
-    let _plan = crate::security::GucScope::set(plan);
-    // The internal query's `<~>` and index scan use the collection's model too.
+    // The internal query's `<~>` and index scan use the collection's model too. A cursor
+    // without LIMIT is planned for reading every row, and for that a sort of the table looks
+    // cheaper than the index's ordered scan (auto_explain showed exactly that: 345 ms for 100K
+    // rows instead of ~30); but reading stops after about k rows, which only the ordered scan
+    // makes cheap. Sorting stays possible (a collection without a usable ordered path still
+    // answers), only priced out.
     let model_id = std::ffi::CString::new(c.model_id.clone()).unwrap_or_else(|_| error!("model_id holds NUL"));
-    let _model = crate::security::GucScope::set(&[(c"l2v.model", model_id.as_c_str())]);
+    let mut settings = vec![(c"l2v.model", model_id.as_c_str())];
+    if indexed {
+        settings.push((c"enable_sort", c"off"));
+    }
+    let _settings = crate::security::GucScope::set(&settings);
     // Without an index every row is scored in blocks: the fastest exact kernel the CPU has
     // (l2v.kernel), fp32 rescoring wherever a fast score's certified bound reaches the k-th.
     crate::gucs::apply_kernel();

@@ -84,5 +84,9 @@ pub fn one<T: FromDatum + IntoDatum>(sql: &str, args: &[DatumWithOid<'_>]) -> Op
 /// inside `f`).
 pub fn connect<R>(f: impl FnOnce(&Reader<'_, '_>) -> R) -> R {
     let _path = PinnedSearchPath::new();
+    // No JIT for the extension's own queries: simple projections, and the cursors have no
+    // LIMIT, so they are planned for every row and their cost passes jit_above_cost; compiling
+    // the plan took ~95 ms of every l2v_topk call (perf of the backend: LLVM).
+    let _jit = crate::security::GucScope::set(&[(c"jit", c"off")]);
     Spi::connect(|c| f(&Reader(&c)))
 }
