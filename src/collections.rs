@@ -222,8 +222,8 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     let _hint = indexed.then(|| crate::index::KHint::set(k as usize));
     // The internal query's `<~>` and index scan use the collection's model too. A cursor
     // without LIMIT is planned for reading every row, and for that a sort of the table looks
-    // cheaper than the index's ordered scan (auto_explain showed exactly that: 345 ms for 100K
-    // rows instead of ~30); but reading stops after about k rows, which only the ordered scan
+    // cheaper than the index's ordered scan (auto_explain showed exactly that, a Seq Scan
+    // and a Sort); but reading stops after about k rows, which only the ordered scan
     // makes cheap. Sorting stays possible (a collection without a usable ordered path still
     // answers), only priced out.
     let model_id = std::ffi::CString::new(c.model_id.clone()).unwrap_or_else(|_| error!("model_id holds NUL"));

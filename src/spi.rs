@@ -86,7 +86,8 @@ pub fn connect<R>(f: impl FnOnce(&Reader<'_, '_>) -> R) -> R {
     let _path = PinnedSearchPath::new();
     // No JIT for the extension's own queries: simple projections, and the cursors have no
     // LIMIT, so they are planned for every row and their cost passes jit_above_cost; compiling
-    // the plan took ~95 ms of every l2v_topk call (perf of the backend: LLVM).
+    // the plan was most of every l2v_topk call (perf of the backend: LLVM; tests/shard/bench.sh
+    // at 100K rows: 125.4 ms with it, 25.7 without).
     let _jit = crate::security::GucScope::set(&[(c"jit", c"off")]);
     Spi::connect(|c| f(&Reader(&c)))
 }
