@@ -1,14 +1,20 @@
 //! `l2v ingest`: logs into `l2v_logs`/`l2v_scans` (sql/schema.sql).
 //!
 //! Per log: checksum the bytes; a log already complete with the same topic choice is done.
-//! Otherwise read it whole (a corrupt file fails here, before anything is written), then
-//! send the scans not yet in the table in batches: each batch is one transaction that
-//! binary-COPYs into a temp staging table and `INSERT … SELECT l2v_encode(…) … ON CONFLICT
-//! DO NOTHING`. An interrupted run leaves whole batches only; the next run skips the seqs
-//! that are there, so it resumes without duplicates or gaps.
+//! Otherwise survey it (topics; a wrong `--topic` fails here, before anything is written),
+//! then stream its scans (`readers::Reader::scans`, memory bounded by a chunk of the file
+//! and a batch) and send those not yet in the table in batches: each batch is one
+//! transaction that binary-COPYs into a temp staging table and `INSERT … SELECT
+//! l2v_encode(…) … ON CONFLICT DO NOTHING`. A corrupt record part-way fails the log after
+//! the batches before it. An interrupted run leaves whole batches only, written in seq
+//! order; the next run skips the seqs that are there, and the reader does not decode (nor,
+//! where the file's index allows, read) the scans below the last one committed, so it
+//! resumes without duplicates or gaps. A truncated file gives every complete scan before
+//! the cut, and the summary says at which byte it stopped.
 
 use crate::db::{self, err};
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use crate::progress::Progress;
+use indicatif::MultiProgress;
 use l2v_core::readers::{self, LogFormat, LoggedScan, Options};
 use postgres::binary_copy::BinaryCopyInWriter;
 use postgres::types::{ToSql, Type};
@@ -52,6 +58,8 @@ struct Report {
     skipped: bool,
     /// Where a bag's poses came from (`/odom`, `/tf`), see `readers::poses`.
     poses: Option<String>,
+    /// A truncated file: where reading stopped.
+    stopped: Option<String>,
 }
 
 const STAGING: &str = "CREATE TEMP TABLE IF NOT EXISTS l2v_staging (
@@ -141,7 +149,7 @@ fn topic_filter(topics: &[String]) -> String {
     t.join(",")
 }
 
-fn copy_batch(c: &mut Client, log_id: i64, batch: &[&LoggedScan], s: &Settings) -> Result<usize, String> {
+fn copy_batch(c: &mut Client, log_id: i64, batch: &[LoggedScan], s: &Settings) -> Result<usize, String> {
     let mut tx = c.transaction().map_err(err("starting a transaction"))?;
     let sink = tx.copy_in("COPY pg_temp.l2v_staging FROM STDIN (FORMAT binary)").map_err(err("COPY"))?;
     let mut w = BinaryCopyInWriter::new(sink, &STAGING_TYPES);
@@ -191,49 +199,82 @@ fn ingest_one(c: &mut Client, path: &Path, s: &Settings, bars: &MultiProgress, c
             return Ok(r);
         }
     }
-    let log = readers::read(path, &Options { topics: s.topics.clone(), format: s.format }).map_err(|e| e.to_string())?;
-    r.format = log.format.name();
-    r.in_file = log.scans.len();
-    r.poses = log.pose_source.clone();
+    let reader = readers::open(path, &Options { topics: s.topics.clone(), format: s.format }).map_err(|e| e.to_string())?;
+    r.format = reader.format.name();
+    r.poses = reader.pose_source.clone();
     let abs = path.canonicalize().unwrap_or_else(|_| path.to_path_buf()).display().to_string();
     let row = c
         .query_one(
             "INSERT INTO l2v_logs (path, format, sha256, robot, host) VALUES ($1, $2, $3, $4, $5)
              ON CONFLICT (sha256) DO UPDATE SET status = 'ingesting', robot = COALESCE(EXCLUDED.robot, l2v_logs.robot)
              RETURNING id",
-            &[&abs, &r.format, &sha, &s.robot, &log.host],
+            &[&abs, &r.format, &sha, &s.robot, &reader.host],
         )
         .map_err(err("registering the log in l2v_logs"))?;
     r.log_id = row.get(0);
-    let present: HashSet<i32> = c
-        .query("SELECT seq FROM l2v_scans WHERE log_id = $1 AND (ranges IS NOT NULL OR NOT $2)", &[&r.log_id, &s.keep_ranges])
+    // (seq, topic, has ranges) of the scans already there.
+    let rows: Vec<(i32, Option<String>, bool)> = c
+        .query("SELECT seq, topic, ranges IS NOT NULL FROM l2v_scans WHERE log_id = $1", &[&r.log_id])
         .map_err(err("reading the scans already there"))?
         .iter()
-        .map(|row| row.get(0))
+        .map(|row| (row.get(0), row.get(1), row.get(2)))
         .collect();
-    let todo: Vec<&LoggedScan> = log.scans.iter().filter(|sc| !present.contains(&(sc.seq as i32))).collect();
-    r.already = log.scans.len() - todo.len();
-    let bar = bars.add(ProgressBar::new(todo.len() as u64));
-    bar.set_style(
-        ProgressStyle::with_template("{prefix:.bold} [{bar:30}] {pos}/{len} scans, {per_sec}, eta {eta}")
-            .expect("template")
-            .progress_chars("=> "),
-    );
-    bar.set_prefix(path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default());
+    let present: HashSet<i32> = rows.iter().filter(|(_, _, ranged)| *ranged || !s.keep_ranges).map(|(q, _, _)| *q).collect();
+    // Batches are written in seq order, so every chosen scan up to the last one there is
+    // there (unless it lacks the ranges asked for): the reader need not decode them.
+    let chosen = |t: &Option<String>| t.as_ref().is_none_or(|t| reader.keep.iter().any(|k| k == t));
+    let last = rows.iter().filter(|(_, t, _)| chosen(t)).map(|(q, _, _)| *q as i64).max().unwrap_or(-1);
+    let unranged = rows.iter().filter(|(_, t, ranged)| chosen(t) && s.keep_ranges && !ranged).map(|(q, _, _)| *q as i64).min().unwrap_or(i64::MAX);
+    let skip_below = (last + 1).min(unranged).max(0) as usize;
+    r.already = rows.iter().filter(|(q, t, _)| chosen(t) && (*q as usize) < skip_below).count();
+    r.in_file = r.already;
+    let name = path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+    let bar = Progress::new(bars, &name, reader.bytes);
     c.batch_execute(STAGING).map_err(err("creating the staging table"))?;
-    for batch in todo.chunks(s.batch.max(1)) {
+    let mut batch: Vec<LoggedScan> = Vec::with_capacity(s.batch.max(1));
+    let mut failed: Option<String> = None;
+    let send = |c: &mut Client, batch: &mut Vec<LoggedScan>, r: &mut Report| -> Result<(), String> {
+        if batch.is_empty() {
+            return Ok(());
+        }
         let n = copy_batch(c, r.log_id, batch, s)?;
         r.added += n;
         r.already += batch.len() - n; // a concurrent run got there first
-        bar.inc(batch.len() as u64);
         let total = committed.fetch_add(batch.len(), Ordering::SeqCst) + batch.len();
+        batch.clear();
         if s.fail_after.is_some_and(|f| total >= f) {
             bar.abandon();
             eprintln!("l2v: --fail-after: stopping after {total} scans, as if killed");
             std::process::exit(FAIL_AFTER_EXIT);
         }
+        Ok(())
+    };
+    let end = reader.scans(skip_below, &mut |sc, at| {
+        r.in_file += 1;
+        if present.contains(&(sc.seq as i32)) {
+            r.already += 1;
+        } else {
+            batch.push(sc);
+        }
+        if batch.len() >= s.batch.max(1) {
+            if let Err(e) = send(c, &mut batch, &mut r) {
+                failed = Some(e);
+                return Err(std::io::Error::other("the database failed").into());
+            }
+        }
+        bar.update(at, r.in_file);
+        Ok(())
+    });
+    if let Some(e) = failed {
+        return Err(e);
     }
-    bar.finish_and_clear();
+    let end = end.map_err(|e| e.to_string())?;
+    send(c, &mut batch, &mut r)?;
+    bar.finish();
+    if let Some(stop) = &end.stopped {
+        bars.suspend(|| eprintln!("l2v: {}: truncated: {stop}", path.display()));
+    }
+    r.stopped = end.stopped;
     c.execute(
         "UPDATE l2v_logs SET status = 'complete', topic_filter = $2, completed_at = now(),
              scan_count = (SELECT count(*) FROM l2v_scans WHERE log_id = $1),
@@ -299,10 +340,11 @@ fn summary(reports: &[&Report], wall: f64, keep_ranges: bool) {
     for r in reports {
         let name = Path::new(&r.path).file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_else(|| r.path.clone());
         let rate = if r.seconds > 0.0 && r.added > 0 { format!("{:.0}", r.added as f64 / r.seconds) } else { "-".into() };
-        let status = match (&r.error, r.skipped) {
-            (Some(_), _) => "FAILED".to_string(),
-            (None, true) => "already ingested".to_string(),
-            (None, false) => "complete".to_string(),
+        let status = match (&r.error, r.skipped, &r.stopped) {
+            (Some(_), _, _) => "FAILED".to_string(),
+            (None, true, _) => "already ingested".to_string(),
+            (None, false, Some(_)) => "complete (truncated file)".to_string(),
+            (None, false, None) => "complete".to_string(),
         };
         println!("{:<44} {:>6} {:>15} {:>8} {:>8} {:>8} {:>9}  {status}", name, r.log_id, r.format, r.in_file, r.added, r.already, rate);
         added += r.added;
@@ -311,6 +353,10 @@ fn summary(reports: &[&Report], wall: f64, keep_ranges: bool) {
     for r in reports.iter().filter(|r| r.poses.is_some()) {
         let name = Path::new(&r.path).file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_else(|| r.path.clone());
         println!("poses of {name}: {}", r.poses.as_deref().unwrap_or_default());
+    }
+    for r in reports.iter().filter(|r| r.stopped.is_some()) {
+        let name = Path::new(&r.path).file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_else(|| r.path.clone());
+        println!("truncated {name}: {}", r.stopped.as_deref().unwrap_or_default());
     }
     println!("{} logs, {file} scans, {added} added in {wall:.1} s ({:.0} scans/s)", reports.len(), if wall > 0.0 { added as f64 / wall } else { 0.0 });
     if !keep_ranges && added > 0 {

@@ -6,6 +6,7 @@ mod check_bundle;
 mod db;
 mod eval;
 mod ingest;
+mod progress;
 mod query;
 mod reencode;
 mod simulate;

@@ -48,5 +48,5 @@ pub fn read(path: &Path) -> Result<Log> {
         topics.add(TOPIC, "URG-04LX", true);
         scans.push(s);
     }
-    Ok(Log { format: LogFormat::Breezy, scans, topics: topics.into_vec(), host: None, pose_source: None })
+    Ok(Log { format: LogFormat::Breezy, scans, topics: topics.into_vec(), host: None, pose_source: None, stopped: None })
 }

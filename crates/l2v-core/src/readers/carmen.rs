@@ -23,7 +23,7 @@
 //! Poses: `FLASER`/`RLASER` x y theta and `ROBOTLASER` laser_x/y/theta (the laser's pose,
 //! corrected where the log was); `RAWLASER` has none, so it takes the last `ODOM` pose.
 
-use super::{open_maybe_gz, read_error, Log, LogFormat, LoggedScan, TopicCounter, TopicInfo};
+use super::{open_maybe_gz, read_error, Log, LogFormat, LoggedScan, PassEnd, Sink, TopicCounter, TopicInfo};
 use crate::error::Result;
 use crate::scan::{Pose, Scan};
 use std::io::BufRead;
@@ -241,19 +241,28 @@ pub fn detect_range_max(m: f64) -> f64 {
 /// Reads the scans of a CARMEN or full-rate log (plain or gzipped): for CARMEN the
 /// default choice of laser kinds ([`default_kinds`]), for full-rate every line.
 pub fn read(path: &Path, format: Format) -> Result<Vec<LoggedScan>> {
-    let log = read_log(path, format)?;
-    let lasers: Vec<&TopicInfo> = log.topics.iter().filter(|t| t.laser).collect();
-    let keep = default_kinds(&lasers);
-    Ok(log.scans.into_iter().filter(|s| s.topic.as_deref().is_none_or(|t| keep.iter().any(|k| k == t))).collect())
+    let format = Some(if format == Format::Carmen { LogFormat::Carmen } else { LogFormat::FullRate });
+    super::read(path, &super::Options { topics: Vec::new(), format }).map(|l| l.scans)
 }
 
 /// Every laser scan of a CARMEN or full-rate log, all kinds.
 pub fn read_log(path: &Path, format: Format) -> Result<Log> {
+    super::read_all(path, if format == Format::Carmen { LogFormat::Carmen } else { LogFormat::FullRate })
+}
+
+/// What the scan pass needs from the survey: each kind's largest reading, for the kinds
+/// whose lines carry no maximum range (§3).
+pub(crate) struct Survey {
+    format: Format,
+    log_max: Vec<(&'static str, f64)>,
+}
+
+/// The reader loop: every laser line of the log (streamed through gunzip), parsed, with its
+/// seq, in order; the message kinds counted into `topics`.
+fn each_raw(path: &Path, format: Format, topics: &mut TopicCounter, f: &mut dyn FnMut(usize, Raw) -> Result<()>) -> Result<()> {
     let reader = open_maybe_gz(path)?;
-    let mut raws = Vec::new();
     let mut odom = None;
-    let mut topics = TopicCounter::default();
-    let mut host = None;
+    let mut seq = 0usize;
     for (lineno, line) in reader.lines().enumerate() {
         let at = |msg: String| read_error(path, format!("line {}: {msg}", lineno + 1));
         let line = line.map_err(|e| at(e.to_string()))?;
@@ -272,10 +281,8 @@ pub fn read_log(path: &Path, format: Format) -> Result<Log> {
                 if format == Format::Carmen {
                     topics.add(r.kind, r.kind, true);
                 }
-                if host.is_none() {
-                    host = r.host.clone();
-                }
-                raws.push(r);
+                f(seq, r)?;
+                seq += 1;
             }
             Ok(None) => {}
             Err(msg) => {
@@ -284,42 +291,59 @@ pub fn read_log(path: &Path, format: Format) -> Result<Log> {
             }
         }
     }
-    // §3: the kinds without a maximum range use the largest reading of their kind.
-    let mut log_max: Vec<(&str, f64)> = Vec::new();
-    for r in raws.iter().filter(|r| r.geometry.is_none()) {
-        let m = r.ranges.iter().copied().filter(|x| x.is_finite()).fold(0.0f64, f64::max);
-        match log_max.iter_mut().find(|(k, _)| *k == r.kind) {
-            Some((_, v)) => *v = v.max(m),
-            None => log_max.push((r.kind, m)),
+    Ok(())
+}
+
+/// The first pass: the kinds, the host and the kinds' largest readings.
+pub(crate) fn survey(path: &Path, format: Format) -> Result<(PassEnd, Survey)> {
+    let mut topics = TopicCounter::default();
+    let mut host = None;
+    let mut log_max: Vec<(&'static str, f64)> = Vec::new();
+    each_raw(path, format, &mut topics, &mut |_, r| {
+        if host.is_none() {
+            host = r.host.clone();
         }
-    }
-    let scans = raws
-        .into_iter()
-        .enumerate()
-        .map(|(seq, r)| {
-            let n = r.ranges.len();
-            let (angle_min, inc, range_max) = match r.geometry {
-                Some(g) => g,
-                None => {
-                    let m = log_max.iter().find(|(k, _)| *k == r.kind).map(|(_, v)| *v).unwrap_or(0.0);
-                    let inc = match format {
-                        Format::Carmen => carmen_angle_increment(n),
-                        Format::FullRate => full_rate_angle_increment(n),
-                    };
-                    (-std::f64::consts::FRAC_PI_2, inc, detect_range_max(m))
-                }
-            };
-            let scan = Scan::new(r.ranges.iter().map(|&x| x as f32).collect(), angle_min, inc, range_max)
-                .map_err(|e| read_error(path, format!("scan {seq} ({}): {e}", if r.kind.is_empty() { "line" } else { r.kind })))?;
-            let mut s = LoggedScan::new(seq, scan);
-            s.stamp = r.stamp;
-            s.pose = r.pose;
-            s.topic = (!r.kind.is_empty()).then(|| r.kind.to_string());
-            Ok(s)
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let format = if format == Format::Carmen { LogFormat::Carmen } else { LogFormat::FullRate };
-    Ok(Log { format, scans, topics: topics.into_vec(), host, pose_source: None })
+        if r.geometry.is_none() {
+            let m = r.ranges.iter().copied().filter(|x| x.is_finite()).fold(0.0f64, f64::max);
+            match log_max.iter_mut().find(|(k, _)| *k == r.kind) {
+                Some((_, v)) => *v = v.max(m),
+                None => log_max.push((r.kind, m)),
+            }
+        }
+        Ok(())
+    })?;
+    Ok((PassEnd { topics: topics.into_vec(), host, stopped: None }, Survey { format, log_max }))
+}
+
+/// The second pass: the scans of the kinds in `keep` (full-rate lines have no kind and are
+/// all kept) with `seq >= skip_below`, to the sink.
+pub(crate) fn scans(path: &Path, survey: &Survey, keep: &[String], skip_below: usize, sink: &mut Sink) -> Result<()> {
+    let format = survey.format;
+    let mut topics = TopicCounter::default();
+    each_raw(path, format, &mut topics, &mut |seq, r| {
+        if seq < skip_below || !(r.kind.is_empty() || keep.iter().any(|k| k == r.kind)) {
+            return Ok(());
+        }
+        let n = r.ranges.len();
+        let (angle_min, inc, range_max) = match r.geometry {
+            Some(g) => g,
+            None => {
+                let m = survey.log_max.iter().find(|(k, _)| *k == r.kind).map(|(_, v)| *v).unwrap_or(0.0);
+                let inc = match format {
+                    Format::Carmen => carmen_angle_increment(n),
+                    Format::FullRate => full_rate_angle_increment(n),
+                };
+                (-std::f64::consts::FRAC_PI_2, inc, detect_range_max(m))
+            }
+        };
+        let scan = Scan::new(r.ranges.iter().map(|&x| x as f32).collect(), angle_min, inc, range_max)
+            .map_err(|e| read_error(path, format!("scan {seq} ({}): {e}", if r.kind.is_empty() { "line" } else { r.kind })))?;
+        let mut s = LoggedScan::new(seq, scan);
+        s.stamp = r.stamp;
+        s.pose = r.pose;
+        s.topic = (!r.kind.is_empty()).then(|| r.kind.to_string());
+        sink(s, 0)
+    })
 }
 
 #[cfg(test)]

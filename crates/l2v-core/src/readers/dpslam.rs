@@ -67,5 +67,5 @@ pub fn read(path: &Path) -> Result<Log> {
             Ok(s)
         })
         .collect::<Result<Vec<_>>>()?;
-    Ok(Log { format: LogFormat::DpSlam, scans, topics: topics.into_vec(), host: None, pose_source: None })
+    Ok(Log { format: LogFormat::DpSlam, scans, topics: topics.into_vec(), host: None, pose_source: None, stopped: None })
 }

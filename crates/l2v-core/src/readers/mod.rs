@@ -1,8 +1,17 @@
 //! Log readers: what robots write, as scans with time and pose.
 //!
-//! Every reader turns one log (a file, or a rosbag2 folder) into a [`Log`]: all its laser
-//! scans in file order, plus what topics (or CARMEN message kinds) it holds. [`read`] picks
-//! the format by looking at the content ([`detect`]) and keeps the topics asked for.
+//! Every reader streams: [`open`] surveys a log (a file, or a rosbag2 folder) for its topics
+//! (or CARMEN message kinds), from the file's index where it has one, and chooses the topics
+//! asked for; [`Reader::scans`] then hands the chosen scans, in file order, to a sink, one at
+//! a time, so memory is bounded by a chunk of the file and not by the file. [`read`] collects
+//! them into a [`Log`] (small logs, tests). The format is picked by content ([`detect`]).
+//!
+//! Each format has one reader loop ([`Pass`] says what it decodes): the survey, the pose pass
+//! and the scan pass are that loop with other settings, and where the file has an index
+//! (ROS 1 chunk infos, MCAP chunk and message indexes) the loop seeks past the chunks that
+//! hold nothing the pass decodes, counting their scans from the index, without
+//! decompressing them. A file cut short (a recording that was killed) gives every complete
+//! message before the cut, and [`End::stopped`] says at which byte it stopped.
 //!
 //! `seq` numbers a scan among *all* laser scans of the log, whatever the topic filter, so
 //! it names the same scan however a log is read (the ingest's idempotency key).
@@ -22,6 +31,7 @@ mod tests;
 
 use crate::error::{Error, Result};
 use crate::scan::{Pose, Scan};
+use poses::PoseTracker;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
@@ -113,6 +123,8 @@ pub struct Log {
     /// frames, see [`poses`]); None when the bag has no pose messages (and for text logs,
     /// whose poses are in their lines).
     pub pose_source: Option<String>,
+    /// A file cut short: where reading stopped (every complete message before was read).
+    pub stopped: Option<String>,
 }
 
 /// What to read.
@@ -221,28 +233,214 @@ pub fn detect(path: &Path) -> Result<LogFormat> {
 /// Reads a log, keeping the scans of the topics asked for. A topic that the log does not
 /// have, or whose messages are no laser scans, is an error naming the topics it has.
 pub fn read(path: &Path, opts: &Options) -> Result<Log> {
-    let format = match opts.format {
-        Some(f) => f,
-        None => detect(path)?,
-    };
-    let mut log = read_all(path, format)?;
-    let keep = choose_topics(path, &log, &opts.topics)?;
-    log.scans.retain(|s| s.topic.as_deref().is_none_or(|t| keep.iter().any(|k| k == t)));
-    Ok(log)
+    let r = open(path, opts)?;
+    collect(&r)
 }
 
 /// Every laser scan of a log, all topics.
 pub fn read_all(path: &Path, format: LogFormat) -> Result<Log> {
+    collect(&open_all_lasers(path, format)?)
+}
+
+/// A log surveyed with every laser topic chosen.
+pub fn open_all_lasers(path: &Path, format: LogFormat) -> Result<Reader> {
+    open_with(path, format, Choice::AllLasers)
+}
+
+fn collect(r: &Reader) -> Result<Log> {
+    let mut scans = Vec::new();
+    let end = r.scans(0, &mut |s, _| {
+        scans.push(s);
+        Ok(())
+    })?;
+    Ok(Log { format: r.format, scans, topics: r.topics.clone(), host: r.host.clone(), pose_source: r.pose_source.clone(), stopped: end.stopped })
+}
+
+/// Where a pass's scans go, in seq order, with the bytes of the file read so far (for a
+/// progress bar). An error from the sink stops the pass and is returned.
+pub type Sink<'a> = dyn FnMut(LoggedScan, u64) -> Result<()> + 'a;
+
+/// What one pass of a format's reader loop decodes.
+pub(crate) struct Pass<'a> {
+    /// Laser topics whose scans are decoded and handed to the sink (as the log spells
+    /// them); None: every laser topic. Empty: none (the survey, which only counts).
+    pub keep: Option<&'a [String]>,
+    /// Scans with a lower seq are counted, not decoded (a resumed ingest holds them).
+    pub skip_below: usize,
+    /// Some: the pose pass. Pose messages go into it, and every laser scan's receive time.
+    pub poses: Option<&'a mut PoseTracker>,
+}
+
+impl Pass<'_> {
+    pub fn survey() -> Pass<'static> {
+        Pass { keep: Some(&[]), skip_below: 0, poses: None }
+    }
+    /// Whether the scan `seq` of `topic` is decoded.
+    pub fn wants(&self, topic: &str, seq: usize) -> bool {
+        seq >= self.skip_below && self.keep.is_none_or(|k| k.iter().any(|t| t == topic))
+    }
+    /// Whether a run of `count` scans of `topic` starting at `seq` holds one to decode.
+    pub fn wants_any(&self, topic: &str, seq: usize, count: usize) -> bool {
+        seq + count > self.skip_below && self.keep.is_none_or(|k| k.iter().any(|t| t == topic))
+    }
+}
+
+/// What a pass found: the topics with their message counts, and where it stopped.
+#[derive(Default)]
+pub(crate) struct PassEnd {
+    pub topics: Vec<TopicInfo>,
+    pub host: Option<String>,
+    pub stopped: Option<String>,
+}
+
+/// The end of [`Reader::scans`].
+#[derive(Clone, Debug, Default)]
+pub struct End {
+    /// A file cut short: where reading stopped, in words with the byte; every complete
+    /// message before it was read.
+    pub stopped: Option<String>,
+}
+
+enum Choice<'a> {
+    Asked(&'a [String]),
+    AllLasers,
+}
+
+/// A log, surveyed: its format, topics and the topics chosen; [`Self::scans`] streams it.
+pub struct Reader {
+    path: PathBuf,
+    pub format: LogFormat,
+    pub topics: Vec<TopicInfo>,
+    /// The topics whose scans [`Self::scans`] gives.
+    pub keep: Vec<String>,
+    pub host: Option<String>,
+    pub pose_source: Option<String>,
+    /// The bytes of the log's files (what the sink's progress counts up to).
+    pub bytes: u64,
+    /// ROS bags with pose topics: each scan's pose, by seq (from the pose pass).
+    poses: Vec<Option<Pose>>,
+    /// Text logs: what the scan pass needs from the survey (CARMEN's range maxima; the
+    /// whole log for the small BreezySLAM and DP-SLAM formats).
+    text: Option<TextSurvey>,
+}
+
+pub(crate) enum TextSurvey {
+    Carmen(carmen::Survey),
+    Whole(Vec<LoggedScan>),
+}
+
+/// Surveys a log and chooses its topics (see [`read`] for the errors).
+pub fn open(path: &Path, opts: &Options) -> Result<Reader> {
+    let format = match opts.format {
+        Some(f) => f,
+        None => detect(path)?,
+    };
+    open_with(path, format, Choice::Asked(&opts.topics))
+}
+
+fn open_with(path: &Path, format: LogFormat, choice: Choice) -> Result<Reader> {
+    let bytes = source_files(path)?.iter().map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
+    let mut r = Reader { path: path.to_path_buf(), format, topics: Vec::new(), keep: Vec::new(), host: None, pose_source: None, bytes, poses: Vec::new(), text: None };
     match format {
-        LogFormat::Carmen => carmen::read_log(path, carmen::Format::Carmen),
-        LogFormat::FullRate => carmen::read_log(path, carmen::Format::FullRate),
-        LogFormat::Breezy => breezy::read(path),
-        LogFormat::DpSlam => dpslam::read(path),
-        LogFormat::RosBag1 => rosbag1::read(path),
-        #[cfg(feature = "ros2")]
-        LogFormat::Mcap | LogFormat::Rosbag2Sqlite => rosbag2::read(path, format),
-        #[cfg(not(feature = "ros2"))]
-        LogFormat::Mcap | LogFormat::Rosbag2Sqlite => Err(read_error(path, "this build reads no ROS 2 bags (feature ros2)")),
+        LogFormat::Carmen | LogFormat::FullRate => {
+            let f = if format == LogFormat::Carmen { carmen::Format::Carmen } else { carmen::Format::FullRate };
+            let (end, survey) = carmen::survey(path, f)?;
+            r.topics = end.topics;
+            r.host = end.host;
+            r.text = Some(TextSurvey::Carmen(survey));
+        }
+        LogFormat::Breezy | LogFormat::DpSlam => {
+            // Small fixed-format logs of a few hundred scans: read whole.
+            let log = if format == LogFormat::Breezy { breezy::read(path)? } else { dpslam::read(path)? };
+            r.topics = log.topics;
+            r.text = Some(TextSurvey::Whole(log.scans));
+        }
+        _ => {
+            let end = match r.indexed_topics()? {
+                Some(t) => PassEnd { topics: t, ..Default::default() },
+                None => r.pass(&mut Pass::survey(), None, &mut |_, _| Ok(()))?,
+            };
+            r.topics = end.topics;
+        }
+    }
+    let lasers: Vec<&TopicInfo> = r.topics.iter().filter(|t| t.laser && t.count > 0).collect();
+    r.keep = match choice {
+        Choice::AllLasers => lasers.iter().map(|t| t.name.clone()).collect(),
+        Choice::Asked(asked) => choose_topics(path, format, &r.topics, asked)?,
+    };
+    let has_poses = r.topics.iter().any(|t| t.count > 0 && rosmsg::pose_msg_kind(&t.kind, None).is_some());
+    if has_poses && r.text.is_none() {
+        // The pose pass: every laser scan's frame and times, and every transform, so each
+        // scan is posed as it would be with the whole bag in memory (see `poses`).
+        let mut tracker = PoseTracker::default();
+        let mut frames: Vec<(Option<String>, Option<f64>)> = Vec::new();
+        let mut pass = Pass { keep: None, skip_below: 0, poses: Some(&mut tracker) };
+        r.pass(&mut pass, None, &mut |s, _| {
+            frames.push((s.frame, s.stamp));
+            Ok(())
+        })?;
+        let (poses, source) = tracker.solve(&frames);
+        r.poses = poses;
+        r.pose_source = source;
+    }
+    Ok(r)
+}
+
+impl Reader {
+    /// Hands the chosen scans with `seq >= skip_below` to the sink, in seq order.
+    pub fn scans(&self, skip_below: usize, sink: &mut Sink) -> Result<End> {
+        self.scans_with(skip_below, None, sink)
+    }
+
+    /// [`Self::scans`], and a ROS 1 bag's PoseArray messages into `pose_arrays`.
+    pub(crate) fn scans_with(&self, skip_below: usize, pose_arrays: Option<&mut Vec<rosbag1::LoggedPoseArray>>, sink: &mut Sink) -> Result<End> {
+        let keep = self.keep.clone();
+        let in_keep = |s: &LoggedScan| s.topic.as_deref().is_none_or(|t| keep.iter().any(|k| k == t));
+        match &self.text {
+            Some(TextSurvey::Whole(scans)) => {
+                for s in scans.iter().filter(|s| s.seq >= skip_below && in_keep(s)) {
+                    sink(s.clone(), self.bytes)?;
+                }
+                Ok(End::default())
+            }
+            Some(TextSurvey::Carmen(survey)) => {
+                carmen::scans(&self.path, survey, &keep, skip_below, sink)?;
+                Ok(End::default())
+            }
+            None => {
+                let mut pass = Pass { keep: Some(&keep), skip_below, poses: None };
+                let poses = &self.poses;
+                let end = self.pass(&mut pass, pose_arrays, &mut |mut s, at| {
+                    if let Some(p) = poses.get(s.seq).cloned().flatten() {
+                        s.pose = Some(p);
+                    }
+                    sink(s, at)
+                })?;
+                Ok(End { stopped: end.stopped })
+            }
+        }
+    }
+
+    /// The topics from the file's index, when it has a usable one.
+    fn indexed_topics(&self) -> Result<Option<Vec<TopicInfo>>> {
+        match self.format {
+            LogFormat::RosBag1 => Ok(rosbag1::indexed_topics(&self.path)),
+            #[cfg(feature = "ros2")]
+            LogFormat::Mcap | LogFormat::Rosbag2Sqlite => rosbag2::indexed_topics(&self.path, self.format),
+            _ => Ok(None),
+        }
+    }
+
+    /// One pass of the format's reader loop over the whole log.
+    fn pass(&self, pass: &mut Pass, pose_arrays: Option<&mut Vec<rosbag1::LoggedPoseArray>>, sink: &mut Sink) -> Result<PassEnd> {
+        match self.format {
+            LogFormat::RosBag1 => rosbag1::pass(&self.path, pass, pose_arrays, sink),
+            #[cfg(feature = "ros2")]
+            LogFormat::Mcap | LogFormat::Rosbag2Sqlite => rosbag2::pass(&self.path, self.format, pass, sink),
+            #[cfg(not(feature = "ros2"))]
+            LogFormat::Mcap | LogFormat::Rosbag2Sqlite => Err(read_error(&self.path, "this build reads no ROS 2 bags (feature ros2)")),
+            _ => Err(read_error(&self.path, "text logs have no record pass")),
+        }
     }
 }
 
@@ -253,25 +451,25 @@ fn same_topic(a: &str, b: &str) -> bool {
 }
 
 /// The topic names (as the log spells them) to keep.
-fn choose_topics(path: &Path, log: &Log, asked: &[String]) -> Result<Vec<String>> {
-    let lasers: Vec<&TopicInfo> = log.topics.iter().filter(|t| t.laser && t.count > 0).collect();
+fn choose_topics(path: &Path, format: LogFormat, topics: &[TopicInfo], asked: &[String]) -> Result<Vec<String>> {
+    let lasers: Vec<&TopicInfo> = topics.iter().filter(|t| t.laser && t.count > 0).collect();
     if asked.is_empty() {
-        return Ok(match log.format {
+        return Ok(match format {
             LogFormat::Carmen => carmen::default_kinds(&lasers),
             _ => lasers.iter().map(|t| t.name.clone()).collect(),
         });
     }
     let describe = || {
-        if log.topics.is_empty() {
+        if topics.is_empty() {
             "it has no messages".to_string()
         } else {
-            let all: Vec<String> = log.topics.iter().map(|t| format!("{} ({} × {})", t.name, t.count, t.kind)).collect();
+            let all: Vec<String> = topics.iter().map(|t| format!("{} ({} × {})", t.name, t.count, t.kind)).collect();
             format!("it has {}", all.join(", "))
         }
     };
     let mut keep = Vec::new();
     for want in asked {
-        match log.topics.iter().find(|t| same_topic(&t.name, want)) {
+        match topics.iter().find(|t| same_topic(&t.name, want)) {
             Some(t) if t.laser => keep.push(t.name.clone()),
             Some(t) => return Err(read_error(path, format!("topic {want} holds {} messages, not laser scans; {}", t.kind, describe()))),
             None => return Err(read_error(path, format!("no topic {want}; {}", describe()))),
@@ -286,9 +484,13 @@ pub(crate) struct TopicCounter(Vec<TopicInfo>);
 
 impl TopicCounter {
     pub fn add(&mut self, name: &str, kind: &str, laser: bool) {
+        self.add_n(name, kind, laser, 1);
+    }
+    /// `n` messages at once (a chunk skipped by its index).
+    pub fn add_n(&mut self, name: &str, kind: &str, laser: bool, n: usize) {
         match self.0.iter_mut().find(|t| t.name == name) {
-            Some(t) => t.count += 1,
-            None => self.0.push(TopicInfo { name: name.to_string(), kind: kind.to_string(), count: 1, laser }),
+            Some(t) => t.count += n,
+            None => self.0.push(TopicInfo { name: name.to_string(), kind: kind.to_string(), count: n, laser }),
         }
     }
     /// A topic known from its declaration (a bag's connection), perhaps without messages.

@@ -174,9 +174,22 @@ impl PoseTracker {
 
     /// Fills in the pose of every scan that has none; returns a line saying where the poses
     /// came from (None when the bag has no pose messages).
-    pub fn apply(mut self, scans: &mut [LoggedScan]) -> Option<String> {
+    pub fn apply(self, scans: &mut [LoggedScan]) -> Option<String> {
+        let frames: Vec<(Option<String>, Option<f64>)> = scans.iter().map(|s| (s.frame.clone(), if s.pose.is_none() { s.stamp } else { None })).collect();
+        let (poses, source) = self.solve(&frames);
+        for (s, p) in scans.iter_mut().zip(poses) {
+            if p.is_some() {
+                s.pose = p;
+            }
+        }
+        source
+    }
+
+    /// The pose of each scan, by seq, from its frame and header stamp (None: leave it
+    /// unposed), with the line saying where the poses came from.
+    pub fn solve(mut self, scans: &[(Option<String>, Option<f64>)]) -> (Vec<Option<Pose>>, Option<String>) {
         if self.edges.is_empty() {
-            return None;
+            return (Vec::new(), None);
         }
         for e in self.edges.values_mut() {
             e.samples.sort_by(|a, b| a.stamp.total_cmp(&b.stamp));
@@ -193,13 +206,13 @@ impl PoseTracker {
                 })
                 .clone()
         };
-        let plans: Vec<Option<(Vec<String>, String, String)>> = scans.iter().map(|s| resolve(&s.frame)).collect();
+        let plans: Vec<Option<(Vec<String>, String, String)>> = scans.iter().map(|(f, _)| resolve(f)).collect();
         let run = |by_recv: bool| -> Vec<Option<Pose>> {
             let mut out = Vec::with_capacity(scans.len());
-            for (k, (s, plan)) in scans.iter().zip(&plans).enumerate() {
-                let t = if by_recv { self.scan_recv.get(k).copied().flatten().or(s.stamp) } else { s.stamp };
+            for (k, ((_, stamp), plan)) in scans.iter().zip(&plans).enumerate() {
+                let t = if by_recv { self.scan_recv.get(k).copied().flatten().or(*stamp) } else { *stamp };
                 out.push(match (plan, t) {
-                    (Some((chain, _, _)), Some(t)) if s.pose.is_none() => self.pose_at(chain, t, by_recv),
+                    (Some((chain, _, _)), Some(t)) => self.pose_at(chain, t, by_recv),
                     _ => None,
                 });
             }
@@ -216,11 +229,6 @@ impl PoseTracker {
             }
         }
         let n = count(&poses);
-        for (s, p) in scans.iter_mut().zip(poses) {
-            if p.is_some() {
-                s.pose = p;
-            }
-        }
         let mut frames: Vec<String> = Vec::new();
         for (ch, w, f) in plans.iter().flatten().map(|(c, w, f)| (c.len(), w, f)) {
             let d = format!("{f} in {w} ({ch} transform{})", if ch == 1 { "" } else { "s" });
@@ -229,12 +237,13 @@ impl PoseTracker {
             }
         }
         let topics: Vec<&str> = self.odom_topics.iter().chain(&self.tf_topics).map(String::as_str).collect();
-        Some(format!(
+        let line = format!(
             "{}: {n} of {} scans posed{}, by {clock}",
             topics.join(", "),
             scans.len(),
             if frames.is_empty() { " (no scan frame reaches map, world or odom)".to_string() } else { format!(" as {}", frames.join("; ")) },
-        ))
+        );
+        (poses, Some(line))
     }
 }
 

@@ -9,19 +9,23 @@
 //! - 1.2: a file header (op 3), then message definitions (op 1) and messages (op 2) that
 //!   name their topic and type themselves, and an index at the end (op 4).
 //!
-//! The reader goes through the file once, in order, and never uses the index: an unindexed
-//! bag (a recording that was killed) reads as well as a closed one, and so does a bag whose
-//! index data records carry a wrong data length (the shared `laser_scan_matcher_demo.bag`,
-//! 20 bytes an entry claimed for the 12 there are): there the length is taken from the
-//! entry count when `data_len` does not land on a record. Messages come out in file order.
+//! The reader loop ([`pass`]) goes through the file in order, one chunk in memory at a time.
+//! Where the bag has a usable index (connections and chunk infos at `index_pos`), a chunk
+//! whose connections hold nothing the pass decodes is seeked past, its scans counted from
+//! its chunk info, without reading or decompressing it; the survey takes the topics from the
+//! index alone. An unindexed bag (a recording that was killed) reads chunk by chunk, and so
+//! does a bag whose index data records carry a wrong data length (the shared
+//! `laser_scan_matcher_demo.bag`, 20 bytes an entry claimed for the 12 there are): there the
+//! length is taken from the entry count when `data_len` does not land on a record. A bag cut
+//! short gives every complete record before the cut (of a cut chunk, those that decompress).
+//! Messages come out in file order.
 //!
 //! [`read_with_pose_arrays`] also decodes `geometry_msgs/PoseArray` messages (the labels of
 //! labelled bags, e.g. leg positions); [`read`] leaves them alone, so a bad label message
 //! never stops the scans from being read.
 
-use super::poses::PoseTracker;
 use super::rosmsg::{self, decode_pose_array_ros1, decode_ros1, PoseArrayMsg, PoseMsgKind};
-use super::{read_error, Log, LogFormat, LoggedScan, TopicCounter};
+use super::{read_error, Log, LogFormat, Pass, PassEnd, Sink, TopicCounter, TopicInfo};
 use crate::error::Result;
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader, Read, Seek, SeekFrom};
@@ -31,7 +35,9 @@ const OP_MSG_DEF: u8 = 0x01;
 const OP_MSG_DATA: u8 = 0x02;
 const OP_CHUNK: u8 = 0x05;
 const OP_INDEX_DATA: u8 = 0x04;
+const OP_BAG_HEADER: u8 = 0x03;
 const OP_CONNECTION: u8 = 0x07;
+const OP_CHUNK_INFO: u8 = 0x06;
 
 /// Bounds what one header may claim, so a corrupt length cannot make us allocate gigabytes.
 const MAX_HEADER: u32 = 1 << 24;
@@ -73,6 +79,13 @@ impl Header {
     fn string(&self, name: &str) -> std::result::Result<String, String> {
         self.get(name).map(|v| String::from_utf8_lossy(v).into_owned()).ok_or_else(|| format!("no field {name}"))
     }
+    fn u64(&self, name: &str) -> std::result::Result<u64, String> {
+        match self.get(name) {
+            Some(v) if v.len() == 8 => Ok(u64::from_le_bytes(v.try_into().expect("8 bytes"))),
+            Some(v) => Err(format!("field {name} has {} bytes, not 8", v.len())),
+            None => Err(format!("no field {name}")),
+        }
+    }
     /// A `time` field (u32 sec, u32 nsec) as seconds.
     fn time(&self, name: &str) -> Option<f64> {
         let v = self.get(name).filter(|v| v.len() == 8)?;
@@ -90,6 +103,20 @@ struct Connection {
     pose: Option<PoseMsgKind>,
 }
 
+impl Connection {
+    /// From a connection record (op 7): its header and data (the connection header).
+    fn parse(h: &Header, data: &[u8]) -> std::result::Result<(u32, Connection), String> {
+        let conn = h.u32("conn").map_err(|e| format!("connection record: {e}"))?;
+        let topic = h.string("topic").map_err(|e| format!("connection record: {e}"))?;
+        // The data is the connection header (type, md5sum, message_definition, …).
+        let ch = Header::parse(data).map_err(|e| format!("connection {conn} ({topic}): {e}"))?;
+        let kind = ch.string("type").unwrap_or_default();
+        let laser = kind == rosmsg::ROS1_TYPE || ch.get("md5sum") == Some(rosmsg::ROS1_MD5.as_bytes());
+        let pose = rosmsg::pose_msg_kind(&kind, ch.get("md5sum"));
+        Ok((conn, Connection { topic, kind, laser, pose }))
+    }
+}
+
 /// A `geometry_msgs/PoseArray` message of a bag, with its topic and bag receive time.
 #[derive(Clone, Debug)]
 pub struct LoggedPoseArray {
@@ -103,31 +130,117 @@ pub struct LoggedPoseArray {
     pub nearest_scan: Option<usize>,
 }
 
-/// What the records seen so far add up to.
-struct Bag<'p> {
-    path: &'p Path,
-    connections: HashMap<u32, Connection>,
-    scans: Vec<LoggedScan>,
-    topics: TopicCounter,
-    /// Some: PoseArray messages are decoded into it.
-    pose_arrays: Option<Vec<LoggedPoseArray>>,
-    /// Bag receive time of each scan (kept when decoding PoseArrays).
-    scan_times: Vec<Option<f64>>,
-    /// `/odom` and `/tf` transforms, for the scans' poses.
-    poses: PoseTracker,
+/// A v2.0 bag's index (the records at `index_pos`): its connections in order and, per
+/// chunk (by file position), how many messages each connection has there.
+struct Index {
+    conns: Vec<(u32, Connection)>,
+    chunks: HashMap<u64, Vec<(u32, u32)>>,
 }
 
-impl Bag<'_> {
+/// The bag's index, when it has a usable one: None for a 1.2 bag, an unindexed bag (a
+/// recording that was killed: `index_pos` 0), a truncated one (`index_pos` past the end),
+/// or an index that does not parse or does not hold the counts the bag header says.
+fn read_index(path: &Path) -> Option<Index> {
+    let f = std::fs::File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    let mut r = BufReader::with_capacity(1 << 16, f);
+    let mut magic = [0u8; 13];
+    r.read_exact(&mut magic).ok()?;
+    if &magic != b"#ROSBAG V2.0\n" {
+        return None;
+    }
+    let mut recs = Records { r, pos: 13, len };
+    let Ok(Next::Record(head)) = recs.next(path) else { return None };
+    if head.header.op() != Ok(OP_BAG_HEADER) {
+        return None;
+    }
+    let index_pos = head.header.u64("index_pos").ok()?;
+    let (conn_count, chunk_count) = (head.header.u32("conn_count").ok()?, head.header.u32("chunk_count").ok()?);
+    if index_pos <= recs.pos || index_pos >= len {
+        return None;
+    }
+    recs.r.seek(SeekFrom::Start(index_pos)).ok()?;
+    recs.pos = index_pos;
+    let mut index = Index { conns: Vec::new(), chunks: HashMap::new() };
+    loop {
+        let rec = match recs.next(path).ok()? {
+            Next::Record(r) => r,
+            Next::End => break,
+            Next::Cut { .. } => return None,
+        };
+        let data = recs.data(rec.data_len, path).ok()?;
+        match rec.header.op().ok()? {
+            OP_CONNECTION => index.conns.push(Connection::parse(&rec.header, &data).ok()?),
+            OP_CHUNK_INFO => {
+                if rec.header.u32("ver") != Ok(1) {
+                    return None;
+                }
+                let pos = rec.header.u64("chunk_pos").ok()?;
+                let n = rec.header.u32("count").ok()? as usize;
+                if data.len() != 8 * n {
+                    return None;
+                }
+                let counts = data.chunks_exact(8).map(|c| (u32::from_le_bytes(c[..4].try_into().expect("4")), u32::from_le_bytes(c[4..].try_into().expect("4")))).collect();
+                index.chunks.insert(pos, counts);
+            }
+            _ => return None,
+        }
+    }
+    let known = |c: &u32| index.conns.iter().any(|(id, _)| id == c);
+    let consistent = index.conns.len() == conn_count as usize
+        && index.chunks.len() == chunk_count as usize
+        && index.chunks.values().flatten().all(|(c, _)| known(c));
+    consistent.then_some(index)
+}
+
+/// The topics of an indexed bag, from its index alone (connections in the order their
+/// first chunk comes in the file, as a pass over the file declares them).
+pub(crate) fn indexed_topics(path: &Path) -> Option<Vec<TopicInfo>> {
+    let index = read_index(path)?;
+    let mut chunks: Vec<(&u64, &Vec<(u32, u32)>)> = index.chunks.iter().collect();
+    chunks.sort_by_key(|(pos, _)| **pos);
+    let conn = |id: u32| index.conns.iter().find(|(c, _)| *c == id).map(|(_, c)| c).expect("checked in read_index");
+    let mut topics = TopicCounter::default();
+    for (_, counts) in &chunks {
+        for &(id, _) in counts.iter() {
+            let c = conn(id);
+            topics.declare(&c.topic, &c.kind, c.laser);
+        }
+    }
+    for (_, c) in &index.conns {
+        topics.declare(&c.topic, &c.kind, c.laser);
+    }
+    for (_, counts) in &chunks {
+        for &(id, n) in counts.iter() {
+            let c = conn(id);
+            topics.add_n(&c.topic, &c.kind, c.laser, n as usize);
+        }
+    }
+    Some(topics.into_vec())
+}
+
+/// What the records seen so far add up to, and where the pass's scans go.
+struct Bag<'a, 'p, 's> {
+    path: &'a Path,
+    connections: HashMap<u32, Connection>,
+    topics: TopicCounter,
+    /// Some: PoseArray messages are decoded into it.
+    pose_arrays: Option<&'a mut Vec<LoggedPoseArray>>,
+    /// Bag receive time of each scan (kept when decoding PoseArrays).
+    scan_times: Vec<Option<f64>>,
+    pass: &'a mut Pass<'p>,
+    sink: &'a mut Sink<'s>,
+    /// The next laser scan's seq.
+    seq: usize,
+    /// Bytes of the file read (for the sink's progress).
+    pos: u64,
+}
+
+impl Bag<'_, '_, '_> {
     fn connection(&mut self, h: &Header, data: &[u8], at: &str) -> Result<()> {
-        let conn = h.u32("conn").map_err(|e| read_error(self.path, format!("{at}: connection record: {e}")))?;
-        let topic = h.string("topic").map_err(|e| read_error(self.path, format!("{at}: connection record: {e}")))?;
-        // The data is the connection header (type, md5sum, message_definition, …).
-        let ch = Header::parse(data).map_err(|e| read_error(self.path, format!("{at}: connection {conn} ({topic}): {e}")))?;
-        let kind = ch.string("type").unwrap_or_default();
-        let laser = kind == rosmsg::ROS1_TYPE || ch.get("md5sum") == Some(rosmsg::ROS1_MD5.as_bytes());
-        let pose = rosmsg::pose_msg_kind(&kind, ch.get("md5sum"));
-        self.topics.declare(&topic, &kind, laser);
-        self.connections.insert(conn, Connection { topic, kind, laser, pose });
+        let (conn, c) = Connection::parse(h, data).map_err(|e| read_error(self.path, format!("{at}: {e}")))?;
+        self.topics.declare(&c.topic, &c.kind, c.laser);
+        self.connections.insert(conn, c);
         Ok(())
     }
 
@@ -135,12 +248,13 @@ impl Bag<'_> {
     fn message(&mut self, topic: &str, kind: &str, laser: bool, pose: Option<PoseMsgKind>, time: Option<f64>, data: &[u8], at: &str) -> Result<()> {
         self.topics.add(topic, kind, laser);
         if let Some(pk) = pose {
+            let Some(poses) = self.pass.poses.as_deref_mut() else { return Ok(()) };
             let msgs = match pk {
                 PoseMsgKind::Odometry => rosmsg::decode_odometry(data, true).map(|m| vec![m]),
                 PoseMsgKind::Tf => rosmsg::decode_tf(data, true),
             }
             .map_err(|e| read_error(self.path, format!("{at}: {kind} on {topic}: {e}")))?;
-            self.poses.add(topic, pk, msgs, time);
+            poses.add(topic, pk, msgs, time);
             return Ok(());
         }
         if let Some(out) = self.pose_arrays.as_mut().filter(|_| kind == rosmsg::POSE_ARRAY_TYPE) {
@@ -150,25 +264,38 @@ impl Bag<'_> {
         if !laser {
             return Ok(());
         }
-        let seq = self.scans.len();
-        let s = decode_ros1(data)
-            .and_then(|m| m.into_logged(seq, topic, time))
-            .map_err(|e| read_error(self.path, format!("{at}: LaserScan on {topic}: {e}")))?;
-        self.scans.push(s);
-        self.poses.scan(time);
+        let seq = self.seq;
+        self.seq += 1;
+        if let Some(p) = self.pass.poses.as_deref_mut() {
+            p.scan(time);
+        }
         if self.pose_arrays.is_some() {
             self.scan_times.push(time);
         }
-        Ok(())
+        if !self.pass.wants(topic, seq) {
+            return Ok(());
+        }
+        let s = decode_ros1(data)
+            .and_then(|m| m.into_logged(seq, topic, time))
+            .map_err(|e| read_error(self.path, format!("{at}: LaserScan on {topic}: {e}")))?;
+        (self.sink)(s, self.pos)
     }
 
-    /// The records of a v2.0 chunk's (uncompressed) data.
-    fn chunk_records(&mut self, buf: &[u8], chunk_at: u64) -> Result<()> {
+    /// The records of a v2.0 chunk's (uncompressed) data. `salvage`: the chunk was cut by
+    /// the end of the file, so a cut record ends it (returned: how many complete records)
+    /// instead of being an error.
+    fn chunk_records(&mut self, buf: &[u8], chunk_at: u64, salvage: bool) -> Result<usize> {
         let mut i = 0usize;
+        let mut n = 0usize;
         while i < buf.len() {
             let at = format!("record at byte {i} of the chunk at byte {chunk_at}");
             let bad = |msg: String| read_error(self.path, format!("{at}: {msg}"));
             let u32_at = |j: usize| buf.get(j..j + 4).map(|b| u32::from_le_bytes(b.try_into().expect("4")) as usize);
+            let dl_at = u32_at(i).map(|hl| i + 4 + hl);
+            let data_end = dl_at.and_then(|d| u32_at(d).map(|dl| d + 4 + dl));
+            if salvage && data_end.is_none_or(|e| e > buf.len()) {
+                return Ok(n);
+            }
             let hl = u32_at(i).ok_or_else(|| bad("cut short".into()))?;
             let header = buf.get(i + 4..(i + 4).saturating_add(hl)).ok_or_else(|| bad(format!("header of {hl} bytes runs past the chunk")))?;
             let h = Header::parse(header).map_err(bad)?;
@@ -181,8 +308,9 @@ impl Bag<'_> {
                 _ => {}
             }
             i = dl_at + 4 + dl;
+            n += 1;
         }
-        Ok(())
+        Ok(n)
     }
 
     fn v2_message(&mut self, h: &Header, data: &[u8], at: &str) -> Result<()> {
@@ -193,6 +321,33 @@ impl Bag<'_> {
             .cloned()
             .ok_or_else(|| read_error(self.path, format!("{at}: message on connection {conn}, which no connection record declared")))?;
         self.message(&c.topic, &c.kind, c.laser, c.pose, h.time("time"), data, at)
+    }
+
+    /// A chunk the index describes, when nothing in it is decoded by this pass: its
+    /// messages counted from the index (None: the chunk must be read).
+    fn skip_by_index(&mut self, counts: &[(u32, u32)]) -> Option<()> {
+        let mut seq = self.seq;
+        for &(id, n) in counts {
+            let c = self.connections.get(&id)?;
+            let needed = (c.laser && self.pass.wants_any(&c.topic, seq, n as usize))
+                || (c.pose.is_some() && self.pass.poses.is_some())
+                || (self.pose_arrays.is_some() && (c.kind == rosmsg::POSE_ARRAY_TYPE || c.laser));
+            if needed {
+                return None;
+            }
+            if c.laser {
+                seq += n as usize;
+            }
+        }
+        if self.pass.poses.is_some() && seq != self.seq {
+            return None; // the pose pass records every scan's receive time
+        }
+        for &(id, n) in counts {
+            let c = self.connections[&id].clone();
+            self.topics.add_n(&c.topic, &c.kind, c.laser, n as usize);
+        }
+        self.seq = seq;
+        Some(())
     }
 }
 
@@ -209,6 +364,15 @@ struct RecordHead {
     data_len: u64,
 }
 
+/// What comes next in the file.
+enum Next {
+    Record(RecordHead),
+    End,
+    /// The file ends inside the record at `at` (the bag is truncated); `head` when its
+    /// header was whole (its data is cut).
+    Cut { at: u64, what: String, head: Option<RecordHead> },
+}
+
 impl<R: Read + Seek> Records<R> {
     fn u32(&mut self) -> std::io::Result<u32> {
         let mut b = [0u8; 4];
@@ -217,25 +381,26 @@ impl<R: Read + Seek> Records<R> {
         Ok(u32::from_le_bytes(b))
     }
 
-    /// The next record's header, or None at the end of the file.
-    fn next(&mut self, path: &Path) -> Result<Option<RecordHead>> {
+    /// The next record's header.
+    fn next(&mut self, path: &Path) -> Result<Next> {
         if self.pos == self.len {
-            return Ok(None);
+            return Ok(Next::End);
         }
         let (at, len) = (self.pos, self.len);
-        let cut = |what: &str, need: u64| {
-            read_error(path, format!("record at byte {at}: {what} needs {need} bytes but the file ends at byte {len}: the bag is truncated"))
+        let cut = |what: &str, need: u64, head: Option<RecordHead>| Next::Cut {
+            at,
+            what: format!("record at byte {at}: {what} needs {need} bytes but the file ends at byte {len}: the bag is truncated"),
+            head,
         };
         if self.len - self.pos < 4 {
-            return Err(cut("header length", 4));
+            return Ok(cut("header length", 4, None));
         }
         let hl = self.u32().map_err(|e| read_error(path, format!("byte {at}: {e}")))?;
-        if hl > MAX_HEADER || self.pos + hl as u64 + 4 > self.len {
-            return Err(if hl > MAX_HEADER {
-                read_error(path, format!("record at byte {at}: header length {hl} is not plausible: the bag is corrupt here"))
-            } else {
-                cut("header and data length", hl as u64 + 4)
-            });
+        if hl > MAX_HEADER {
+            return Err(read_error(path, format!("record at byte {at}: header length {hl} is not plausible: the bag is corrupt here")));
+        }
+        if self.pos + hl as u64 + 4 > self.len {
+            return Ok(cut("header and data length", hl as u64 + 4, None));
         }
         let mut hb = vec![0u8; hl as usize];
         self.r.read_exact(&mut hb).map_err(|e| read_error(path, format!("byte {at}: {e}")))?;
@@ -245,9 +410,9 @@ impl<R: Read + Seek> Records<R> {
         // An index data record's data_len may be wrong (see the module doc): the caller
         // checks where it ends.
         if self.pos + data_len > self.len && header.op() != Ok(OP_INDEX_DATA) {
-            return Err(cut("data", data_len));
+            return Ok(cut("data", data_len, Some(RecordHead { at, header, data_len })));
         }
-        Ok(Some(RecordHead { at, header, data_len }))
+        Ok(Next::Record(RecordHead { at, header, data_len }))
     }
 
     fn data(&mut self, n: u64, path: &Path) -> Result<Vec<u8>> {
@@ -291,7 +456,9 @@ impl<R: Read + Seek> Records<R> {
     }
 }
 
-fn decompress(compression: &str, data: Vec<u8>, size: usize) -> std::result::Result<Vec<u8>, String> {
+/// A chunk's data, uncompressed. `cut`: the file ends inside it, so what decompresses
+/// before the cut is returned (the caller salvages its complete records).
+fn decompress(compression: &str, data: Vec<u8>, size: usize, cut: bool) -> std::result::Result<Vec<u8>, String> {
     // The size comes from the (maybe corrupt) header: reserve a bounded amount up front.
     let mut out = Vec::with_capacity(size.min(64 << 20));
     let r = match compression {
@@ -300,6 +467,10 @@ fn decompress(compression: &str, data: Vec<u8>, size: usize) -> std::result::Res
         "lz4" => lz4_flex::frame::FrameDecoder::new(data.as_slice()).take(size as u64 + 1).read_to_end(&mut out),
         other => return Err(format!("unknown compression \"{other}\"")),
     };
+    if cut {
+        // read_to_end keeps what came out before the error.
+        return Ok(out);
+    }
     r.map_err(|e| format!("{compression} data is corrupt: {e}"))?;
     if out.len() != size {
         return Err(format!("{compression} data holds {} bytes, the chunk header says {size}", out.len()));
@@ -308,15 +479,28 @@ fn decompress(compression: &str, data: Vec<u8>, size: usize) -> std::result::Res
 }
 
 pub fn read(path: &Path) -> Result<Log> {
-    read_bag(path, false).map(|(log, _)| log)
+    super::read_all(path, LogFormat::RosBag1)
 }
 
-/// The log and every `geometry_msgs/PoseArray` message of the bag (all topics, file order).
+/// The log (every laser topic) and every `geometry_msgs/PoseArray` message of the bag (all
+/// topics, file order).
 pub fn read_with_pose_arrays(path: &Path) -> Result<(Log, Vec<LoggedPoseArray>)> {
-    read_bag(path, true)
+    let r = super::open_all_lasers(path, LogFormat::RosBag1)?;
+    let mut labels = Vec::new();
+    let mut scans = Vec::new();
+    let end = r.scans_with(0, Some(&mut labels), &mut |s, _| {
+        scans.push(s);
+        Ok(())
+    })?;
+    let log = Log { format: LogFormat::RosBag1, scans, topics: r.topics.clone(), host: None, pose_source: r.pose_source.clone(), stopped: end.stopped };
+    Ok((log, labels))
 }
 
-fn read_bag(path: &Path, pose_arrays: bool) -> Result<(Log, Vec<LoggedPoseArray>)> {
+/// The reader loop: one pass over the bag, in file order (see [`Pass`]). Chunks the index
+/// describes are skipped unread when the pass decodes nothing in them; a bag without a
+/// usable index is read chunk by chunk. A bag cut short ends the pass at the cut, with
+/// every complete message before it.
+pub(crate) fn pass(path: &Path, pass: &mut Pass, pose_arrays: Option<&mut Vec<LoggedPoseArray>>, sink: &mut Sink) -> Result<PassEnd> {
     let f = std::fs::File::open(path).map_err(|e| read_error(path, e.to_string()))?;
     let len = f.metadata().map_err(|e| read_error(path, e.to_string()))?.len();
     let mut r = BufReader::with_capacity(1 << 16, f);
@@ -329,19 +513,50 @@ fn read_bag(path: &Path, pose_arrays: bool) -> Result<(Log, Vec<LoggedPoseArray>
             return Err(read_error(path, format!("not a ROS 1 bag of version 2.0 or 1.2 (starts with {:?})", String::from_utf8_lossy(other))))
         }
     };
+    let index = if v12 { None } else { read_index(path) };
     let mut recs = Records { r, pos: magic.len() as u64, len };
-    let mut bag = Bag { path, connections: HashMap::new(), scans: Vec::new(), topics: TopicCounter::default(), pose_arrays: pose_arrays.then(Vec::new), scan_times: Vec::new(), poses: PoseTracker::default() };
-    while let Some(rec) = recs.next(path)? {
+    let mut bag = Bag { path, connections: HashMap::new(), topics: TopicCounter::default(), pose_arrays, scan_times: Vec::new(), pass, sink, seq: 0, pos: 0 };
+    if let Some(ix) = &index {
+        // Skipped chunks' messages need their connections; they declare nothing yet
+        // (counts come with the chunks, in file order).
+        bag.connections.extend(ix.conns.iter().cloned());
+    }
+    let mut stopped = None;
+    loop {
+        bag.pos = recs.pos;
+        let rec = match recs.next(path)? {
+            Next::Record(r) => r,
+            Next::End => break,
+            Next::Cut { at, what, head } => {
+                stopped = Some(match head.filter(|h| !v12 && h.header.op() == Ok(OP_CHUNK)) {
+                    // A chunk cut short: its complete records are read.
+                    Some(h) => {
+                        let compression = h.header.string("compression").unwrap_or_default();
+                        let size = h.header.u32("size").unwrap_or(0) as usize;
+                        let data = recs.data(len - recs.pos, path)?;
+                        let plain = decompress(&compression, data, size, true).unwrap_or_default();
+                        let n = bag.chunk_records(&plain, h.at, true)?;
+                        format!("the file ends at byte {len}, inside the chunk at byte {at}: stopped there after its first {n} complete records (the bag is truncated)")
+                    }
+                    None => what,
+                });
+                break;
+            }
+        };
         let at = format!("record at byte {}", rec.at);
         let op = rec.header.op().map_err(|e| read_error(path, format!("{at}: {e}")))?;
         let h = &rec.header;
         match (v12, op) {
             (false, OP_CHUNK) => {
+                if index.as_ref().and_then(|ix| ix.chunks.get(&rec.at)).is_some_and(|c| bag.skip_by_index(c).is_some()) {
+                    recs.skip(rec.data_len, path)?;
+                    continue;
+                }
                 let compression = h.string("compression").map_err(|e| read_error(path, format!("chunk at byte {}: {e}", rec.at)))?;
                 let size = h.u32("size").map_err(|e| read_error(path, format!("chunk at byte {}: {e}", rec.at)))? as usize;
                 let data = recs.data(rec.data_len, path)?;
-                let plain = decompress(&compression, data, size).map_err(|e| read_error(path, format!("chunk at byte {}: {e}", rec.at)))?;
-                bag.chunk_records(&plain, rec.at)?;
+                let plain = decompress(&compression, data, size, false).map_err(|e| read_error(path, format!("chunk at byte {}: {e}", rec.at)))?;
+                bag.chunk_records(&plain, rec.at, false)?;
             }
             (false, OP_CONNECTION) => {
                 let data = recs.data(rec.data_len, path)?;
@@ -360,10 +575,15 @@ fn read_bag(path: &Path, pose_arrays: bool) -> Result<(Log, Vec<LoggedPoseArray>
                     _ => claimed,
                 };
                 if next > recs.len {
-                    return Err(read_error(path, format!("{at}: index data runs past the end of the file (byte {}): the bag is truncated", recs.len)));
+                    stopped = Some(format!("{at}: index data runs past the end of the file (byte {}): the bag is truncated", recs.len));
+                    break;
                 }
                 let n = next - recs.pos;
                 recs.skip(n, path)?;
+            }
+            (false, OP_CHUNK_INFO) if index.is_some() => {
+                // The index at the end: everything before it is read.
+                break;
             }
             (true, OP_MSG_DEF) => {
                 let topic = h.string("topic").map_err(|e| read_error(path, format!("{at}: {e}")))?;
@@ -386,15 +606,19 @@ fn read_bag(path: &Path, pose_arrays: bool) -> Result<(Log, Vec<LoggedPoseArray>
             _ => recs.skip(rec.data_len, path)?,
         }
     }
-    let mut labels = bag.pose_arrays.unwrap_or_default();
-    for l in &mut labels {
-        let Some(t) = l.time else { continue };
-        l.nearest_scan = bag.scan_times.iter().enumerate().filter_map(|(i, s)| s.map(|s| (i, (s - t).abs()))).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(i, _)| i);
+    if let Some(labels) = bag.pose_arrays.as_deref_mut() {
+        for l in labels.iter_mut() {
+            let Some(t) = l.time else { continue };
+            l.nearest_scan = bag.scan_times.iter().enumerate().filter_map(|(i, s)| s.map(|s| (i, (s - t).abs()))).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(i, _)| i);
+        }
     }
-    let mut scans = bag.scans;
-    let pose_source = bag.poses.apply(&mut scans);
-    let log = Log { format: LogFormat::RosBag1, scans, topics: bag.topics.into_vec(), host: None, pose_source };
-    Ok((log, labels))
+    if let Some(ix) = &index {
+        // Connections the index declares that no chunk read here did (skipped chunks).
+        for (_, c) in &ix.conns {
+            bag.topics.declare(&c.topic, &c.kind, c.laser);
+        }
+    }
+    Ok(PassEnd { topics: bag.topics.into_vec(), host: None, stopped })
 }
 
 /// Writes small v2.0 bags, for the tests of this reader and of the CLI.
