@@ -4,7 +4,8 @@
 //! the file reaches the size asked for.
 //!
 //! `cargo run --release -p l2v-cli --example synth_bag -- FORMAT OUT MEGABYTES`, FORMAT one
-//! of `rosbag1` (v2.0, lz4 chunks), `mcap` (zstd chunks) or `sqlite3` (a rosbag2 .db3).
+//! of `rosbag1` (v2.0, lz4 chunks), `rosbag1-unindexed` (the same without its index, as
+//! a killed recording leaves it), `mcap` (zstd chunks) or `sqlite3` (a rosbag2 .db3).
 //! The chunked writers close a chunk before and after each image (a message larger than
 //! the chunk size gets a chunk of its own, as rosbag and the MCAP writer do with a full
 //! chunk), so the camera's chunks hold no scan. Prints the number of scans written.
@@ -111,7 +112,7 @@ fn plan(megabytes: u64) -> impl Iterator<Item = (bool, usize)> {
     (0..images).flat_map(|k| (0..SCANS_PER_IMAGE).map(move |j| (false, k * SCANS_PER_IMAGE + j)).chain(std::iter::once((true, k))))
 }
 
-fn rosbag1(out: &str, mb: u64) -> std::io::Result<usize> {
+fn rosbag1(out: &str, mb: u64, indexed: bool) -> std::io::Result<usize> {
     let f = std::fs::File::create(out)?;
     let mut w = BufWriter::with_capacity(1 << 20, f);
     w.write_all(b"#ROSBAG V2.0\n")?;
@@ -176,6 +177,11 @@ fn rosbag1(out: &str, mb: u64) -> std::io::Result<usize> {
         }
     }
     flush(&mut w, &mut chunk, &mut chunk_counts, &mut pos, &mut infos)?;
+    if !indexed {
+        // As a recording that was killed leaves it: index_pos 0, no index.
+        w.flush()?;
+        return Ok(scans);
+    }
     let index_pos = pos;
     for c in 0..2 {
         record(&mut w, &[("op", &[7]), ("conn", &(c as u32).to_le_bytes()), ("topic", conns[c].0.as_bytes())], &conn_data(c))?;
@@ -265,11 +271,12 @@ fn sqlite3(out: &str, mb: u64) -> Result<usize, Box<dyn std::error::Error>> {
 fn main() {
     let a: Vec<String> = std::env::args().collect();
     let (Some(format), Some(out), Some(mb)) = (a.get(1), a.get(2), a.get(3).and_then(|m| m.parse::<u64>().ok())) else {
-        eprintln!("usage: synth_bag rosbag1|mcap|sqlite3 OUT MEGABYTES");
+        eprintln!("usage: synth_bag rosbag1|rosbag1-unindexed|mcap|sqlite3 OUT MEGABYTES");
         std::process::exit(2);
     };
     let r: Result<usize, Box<dyn std::error::Error>> = match format.as_str() {
-        "rosbag1" => rosbag1(out, mb).map_err(Into::into),
+        "rosbag1" => rosbag1(out, mb, true).map_err(Into::into),
+        "rosbag1-unindexed" => rosbag1(out, mb, false).map_err(Into::into),
         "mcap" => mcap(out, mb),
         "sqlite3" => sqlite3(out, mb),
         other => Err(format!("unknown format {other}").into()),

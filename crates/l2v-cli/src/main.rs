@@ -199,11 +199,16 @@ fn export(a: args::Args, out: &mut impl Write) -> Result<(), Fail> {
         .iter()
         .map(|t| serde_json::json!({"name": t.name, "kind": t.kind, "count": t.count, "laser": t.laser}))
         .collect();
-    let head = serde_json::json!({
+    let mut head = serde_json::json!({
         "file": path.display().to_string(), "format": log.format.name(), "pose_source": log.pose_source,
         "topics": topics, "scans": log.scans.len(),
         "posed": log.scans.iter().filter(|s| s.pose.is_some()).count(),
     });
+    if let Some(stop) = &log.stopped {
+        // A truncated file: every complete scan before the cut is exported.
+        head["stopped"] = serde_json::Value::from(stop.as_str());
+        eprintln!("l2v: {}: truncated: {stop}", path.display());
+    }
     writeln!(out, "{head}").map_err(w)?;
     for s in log.scans.iter().step_by(every).take(limit) {
         let pose = s.pose.as_ref().map(|p| format!("[{},{},{}]", json_f64(Some(p.x)), json_f64(Some(p.y)), json_f64(Some(p.theta)))).unwrap_or_else(|| "null".into());

@@ -624,7 +624,7 @@ pub(crate) fn pass(path: &Path, pass: &mut Pass, pose_arrays: Option<&mut Vec<Lo
 /// Writes small v2.0 bags, for the tests of this reader and of the CLI.
 #[cfg(test)]
 pub(crate) mod write {
-    fn field(out: &mut Vec<u8>, name: &str, value: &[u8]) {
+    pub fn field(out: &mut Vec<u8>, name: &str, value: &[u8]) {
         out.extend(((name.len() + 1 + value.len()) as u32).to_le_bytes());
         out.extend(name.as_bytes());
         out.push(b'=');
@@ -735,6 +735,7 @@ pub(crate) mod write {
 
 #[cfg(test)]
 mod tests {
+    use super::write::{field, record};
     use super::*;
     use crate::readers::rosmsg::tests::{encode_ros1, sample};
 
@@ -765,12 +766,85 @@ mod tests {
     }
 
     #[test]
-    fn a_bag_cut_mid_chunk_is_an_error_with_the_byte() {
-        let msgs = vec![encode_ros1(&sample()); 5];
-        let bag = write::bag(&msgs, "none");
-        let p = tmp("cut.bag", &bag[..bag.len() / 2]);
+    fn a_bag_cut_mid_chunk_gives_the_complete_messages_and_the_byte() {
+        let msgs: Vec<Vec<u8>> = (0..5)
+            .map(|i| {
+                let mut m = sample();
+                m.ranges[0] = i as f32;
+                encode_ros1(&m)
+            })
+            .collect();
+        for c in ["none", "lz4"] {
+            let bag = write::bag(&msgs, c);
+            let cut = bag.len() * 2 / 3;
+            let p = tmp(&format!("cut-{c}.bag"), &bag[..cut]);
+            let log = read(&p).unwrap_or_else(|e| panic!("{c}: {e}"));
+            let stop = log.stopped.unwrap();
+            assert!(stop.contains(&format!("the file ends at byte {cut}, inside the chunk at byte")) && stop.contains("truncated"), "{stop}");
+            let got: Vec<f32> = log.scans.iter().map(|s| s.scan.ranges[0]).collect();
+            assert_eq!(got, (0..got.len()).map(|i| i as f32).collect::<Vec<_>>(), "{c}: a prefix, in order");
+            if c == "none" {
+                assert!(got.len() >= 2, "an uncompressed chunk gives its complete records: {got:?}");
+            }
+        }
+    }
+
+    /// A v2.0 bag of two chunks, `/scan` scans in the first and `/camera` in the second
+    /// (whose lz4 data is garbage), with its index, or without (index_pos 0).
+    fn bag_with_a_bad_camera_chunk(indexed: bool) -> Vec<u8> {
+        let conn = |id: u32, topic: &str, kind: &str, md5: &str| {
+            let mut c = Vec::new();
+            field(&mut c, "topic", topic.as_bytes());
+            field(&mut c, "type", kind.as_bytes());
+            field(&mut c, "md5sum", md5.as_bytes());
+            let mut r = Vec::new();
+            record(&mut r, &[("op", &[7]), ("conn", &id.to_le_bytes()), ("topic", topic.as_bytes())], &c);
+            r
+        };
+        let scan_conn = conn(0, "/scan", rosmsg::ROS1_TYPE, rosmsg::ROS1_MD5);
+        let cam_conn = conn(1, "/camera", "sensor_msgs/Image", "060021388200f6f0f447d0fcd9c64743");
+        let mut chunk = scan_conn.clone();
+        for i in 0..3u32 {
+            let mut m = sample();
+            m.ranges[0] = i as f32;
+            record(&mut chunk, &[("op", &[2]), ("conn", &0u32.to_le_bytes()), ("time", &[(100 + i).to_le_bytes(), 0u32.to_le_bytes()].concat())], &encode_ros1(&m));
+        }
+        let header_len = {
+            let mut h = Vec::new();
+            record(&mut h, &[("op", &[3]), ("index_pos", &0u64.to_le_bytes()), ("conn_count", &2u32.to_le_bytes()), ("chunk_count", &2u32.to_le_bytes())], &[b' '; 16]);
+            h.len()
+        };
+        let mut body = Vec::new();
+        let chunk1_at = (13 + header_len) as u64;
+        record(&mut body, &[("op", &[5]), ("compression", b"none"), ("size", &(chunk.len() as u32).to_le_bytes())], &chunk);
+        let chunk2_at = chunk1_at + body.len() as u64;
+        record(&mut body, &[("op", &[5]), ("compression", b"lz4"), ("size", &4000u32.to_le_bytes())], &[0x5A; 300]);
+        let index_pos = chunk1_at + body.len() as u64;
+        body.extend(&scan_conn);
+        body.extend(&cam_conn);
+        for (at, c, n) in [(chunk1_at, 0u32, 3u32), (chunk2_at, 1, 2)] {
+            let z = [0u8; 8];
+            let data = [c.to_le_bytes(), n.to_le_bytes()].concat();
+            record(&mut body, &[("op", &[6]), ("ver", &1u32.to_le_bytes()), ("chunk_pos", &at.to_le_bytes()), ("start_time", &z), ("end_time", &z), ("count", &1u32.to_le_bytes())], &data);
+        }
+        let mut bag = b"#ROSBAG V2.0\n".to_vec();
+        let ip = if indexed { index_pos } else { 0 };
+        record(&mut bag, &[("op", &[3]), ("index_pos", &ip.to_le_bytes()), ("conn_count", &2u32.to_le_bytes()), ("chunk_count", &2u32.to_le_bytes())], &[b' '; 16]);
+        bag.extend(body);
+        bag
+    }
+
+    #[test]
+    fn the_index_skips_other_topics_chunks_without_decompressing_them() {
+        let p = tmp("bad-camera.bag", &bag_with_a_bad_camera_chunk(true));
+        let log = read(&p).unwrap_or_else(|e| panic!("the camera chunk was decompressed: {e}"));
+        assert_eq!(log.scans.iter().map(|s| s.scan.ranges[0]).collect::<Vec<_>>(), [0.0, 1.0, 2.0]);
+        let t: Vec<(&str, usize, bool)> = log.topics.iter().map(|t| (t.name.as_str(), t.count, t.laser)).collect();
+        assert_eq!(t, [("/scan", 3, true), ("/camera", 2, false)], "counts of the skipped chunk from its chunk info");
+        // Without the index the reader must decompress every chunk, and says which is bad.
+        let p = tmp("bad-camera-unindexed.bag", &bag_with_a_bad_camera_chunk(false));
         let e = read(&p).unwrap_err().to_string();
-        assert!(e.contains("record at byte") && e.contains("the bag is truncated"), "{e}");
+        assert!(e.contains("lz4 data is corrupt"), "{e}");
     }
 
     #[test]

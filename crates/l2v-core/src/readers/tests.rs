@@ -377,18 +377,49 @@ fn garbage_lines_are_errors_with_the_line() {
     assert!(e.contains("line 2: 708 values"), "{e}");
 }
 
+/// A file cut at `cut` reads as every complete scan before the cut: a prefix of the whole
+/// file's scans, identical, and says at which byte it stopped.
+fn salvaged(path: &Path, whole: &Log, cut: usize, what: &str) -> usize {
+    let bytes = std::fs::read(path).unwrap();
+    let p = tmp(&format!("cut-{cut}-{}", path.file_name().unwrap().to_string_lossy()), &bytes[..cut]);
+    let log = read(&p, &Options::default()).unwrap_or_else(|e| panic!("{what} cut at {cut}: {e}"));
+    let stop = log.stopped.clone().unwrap_or_else(|| panic!("{what} cut at {cut}: no stop reported"));
+    assert!(stop.contains(&format!("ends at byte {cut}")) && stop.contains("truncated"), "{what}: {stop}");
+    assert!(log.scans.len() <= whole.scans.len(), "{what}");
+    for (a, b) in log.scans.iter().zip(&whole.scans) {
+        let bits = |s: &LoggedScan| s.scan.ranges.iter().map(|r| r.to_bits()).collect::<Vec<_>>();
+        assert_eq!((a.seq, &a.topic, a.stamp, bits(a)), (b.seq, &b.topic, b.stamp, bits(b)), "{what} cut at {cut}");
+    }
+    log.scans.len()
+}
+
 #[test]
-fn a_real_bag_cut_mid_chunk_is_an_error() {
+fn a_real_bag_or_mcap_file_cut_short_gives_every_complete_scan_before_the_cut() {
     let Some(dir) = data_dir() else { return };
-    let bag = std::fs::read(dir.join("rosbag1/scans_demo.bag")).unwrap();
-    let e = read(&tmp("cut.bag", &bag[..bag.len() / 3]), &Options::default()).unwrap_err().to_string();
-    assert!(e.contains("record at byte 4117") && e.contains("truncated"), "{e}");
-    if needs_ros2("x.mcap") {
+    let mut files = vec!["rosbag1/scans_demo.bag", "rosbag1/laser_scan_matcher_demo.bag", "rosbag1/laser_scan_sparsifier_demo_v1.2.bag"];
+    if !needs_ros2("x.mcap") {
+        files.push("rosbag2/obstacle_scans_demo_mcap/obstacle_scans_demo_mcap.mcap");
+    }
+    for rel in files {
+        let path = dir.join(rel);
+        let whole = read(&path, &Options::default()).unwrap();
+        assert!(whole.stopped.is_none(), "{rel}");
+        let len = std::fs::metadata(&path).unwrap().len() as usize;
+        let mut last = 0;
+        for k in 1..10 {
+            let n = salvaged(&path, &whole, len * k / 10, rel);
+            assert!(n >= last, "{rel}: a longer prefix gives no fewer scans");
+            last = n;
+        }
+        // Cut a third of the way in, nearly a third of the scans are there (the scans are
+        // spread through the file; an uncompressed cut chunk gives its complete records).
+        let third = salvaged(&path, &whole, len / 3, rel);
+        assert!(third * 4 >= whole.scans.len(), "{rel}: {third} of {} scans from the first third", whole.scans.len());
+    }
+    if needs_ros2("x.db3") {
         return;
     }
-    let mcap = std::fs::read(dir.join("rosbag2/obstacle_scans_demo_mcap/obstacle_scans_demo_mcap.mcap")).unwrap();
-    let e = read(&tmp("cut.mcap", &mcap[..mcap.len() / 2]), &Options::default()).unwrap_err().to_string();
-    assert!(e.contains("MCAP"), "{e}");
+    // SQLite cannot be salvaged this way: a cut database is an error naming it.
     let db = std::fs::read(dir.join("rosbag2/obstacle_scans_demo_sqlite3/obstacle_scans_demo_sqlite3.db3")).unwrap();
     let e = read(&tmp("cut.db3", &db[..db.len() / 2]), &Options::default()).unwrap_err().to_string();
     assert!(e.contains("sqlite3"), "{e}");
