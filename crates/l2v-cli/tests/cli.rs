@@ -119,7 +119,7 @@ fn info_reads_every_kind_of_shared_log() {
 /// `export`: JSON lines of any log, a header then one line a scan; a cut bag is an error
 /// naming the file and the byte.
 #[test]
-fn export_writes_json_lines_and_names_the_byte_of_a_cut_bag() {
+fn export_writes_json_lines_and_salvages_a_cut_bag_and_mcap_file() {
     let log = tmp("export.log");
     assert!(l2v(&["simulate", "--out", log.to_str().unwrap(), "--scans", "12"]).status.success());
     let out = l2v(&["export", "--log", log.to_str().unwrap(), "--every", "3"]);
@@ -147,8 +147,22 @@ fn export_writes_json_lines_and_names_the_byte_of_a_cut_bag() {
     let bytes = std::fs::read(&bag).unwrap();
     let cut = tmp("cut.bag");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-    let out = l2v(&["export", "--log", cut.to_str().unwrap()]);
-    assert_eq!(out.status.code(), Some(1));
-    let e = text(&out.stderr);
-    assert!(e.contains("cut.bag") && e.contains("byte") && e.contains("truncated"), "{e}");
+    // A cut bag or MCAP file gives every complete scan before the cut, and says where it
+    // stopped (on stderr and in the head line).
+    let mcap = dir.join("rosbag2/obstacle_scans_demo_mcap/obstacle_scans_demo_mcap.mcap");
+    let cut_mcap = tmp("cut.mcap");
+    let mbytes = std::fs::read(&mcap).unwrap();
+    std::fs::write(&cut_mcap, &mbytes[..mbytes.len() / 2]).unwrap();
+    for (cut, len) in [(&cut, bytes.len() / 2), (&cut_mcap, mbytes.len() / 2)] {
+        let out = l2v(&["export", "--log", cut.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        let e = text(&out.stderr);
+        let name = cut.file_name().unwrap().to_string_lossy().into_owned();
+        assert!(e.contains(&name) && e.contains(&format!("ends at byte {len}")) && e.contains("truncated"), "{e}");
+        let lines: Vec<serde_json::Value> = text(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        let scans = lines[0]["scans"].as_u64().unwrap();
+        assert!(lines[0]["stopped"].as_str().is_some_and(|s| s.contains("byte")), "{}", lines[0]);
+        assert!(scans > 200 && scans < 661, "{name}: {scans} of 661 scans from half the file");
+        assert_eq!(lines.len() as u64, scans + 1);
+    }
 }
