@@ -277,3 +277,43 @@ fn ingest_stores_the_poses_of_a_bag_with_odom() {
         assert!((x - (k + f)).abs() < 1e-4 && (y - 2.0 * (k + f)).abs() < 1e-4 && (th - 0.1 * (k + f)).abs() < 1e-4, "scan {k}: {x} {y} {th}");
     }
 }
+
+/// Resume of a bag with several laser topics under topic choices that change between runs:
+/// the streaming reader starts after the last scan of the chosen topics already there, so
+/// it must neither skip a scan of a topic a previous run left out nor duplicate one.
+#[test]
+fn resume_of_a_multi_laser_bag_under_changing_topics_is_exact() {
+    let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
+        eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
+        return;
+    };
+    let Some(bag) = data_file("rosbag1/negative_2.bag") else {
+        eprintln!("SKIP: no shared data (rosbag1/negative_2.bag)");
+        return;
+    };
+    let db = TestDb::create(&admin);
+    let url = db.url.as_str();
+    let bag_s = bag.to_str().unwrap();
+    let per_topic = |c: &mut Client| -> Vec<(String, i64, i64)> {
+        c.query("SELECT topic, count(*), count(DISTINCT seq) FROM l2v_scans GROUP BY topic ORDER BY topic", &[])
+            .unwrap()
+            .iter()
+            .map(|r| (r.get(0), r.get(1), r.get(2)))
+            .collect()
+    };
+    // /left_scan whole; then /rear_scan interrupted after 200 (its seqs interleave with
+    // /left_scan's, which reach higher); then /rear_scan resumed.
+    assert!(l2v(&["ingest", bag_s, "--db", url, "--no-embed", "--topic", "/left_scan"]).status.success());
+    let out = l2v(&["ingest", bag_s, "--db", url, "--no-embed", "--topic", "/rear_scan", "--batch", "100", "--fail-after", "200"]);
+    assert_eq!(out.status.code(), Some(75), "{}", text(&out.stderr));
+    let mut c = db.client();
+    assert_eq!(per_topic(&mut c), [("/left_scan".to_string(), 435, 435), ("/rear_scan".to_string(), 200, 200)]);
+    let out = l2v(&["ingest", bag_s, "--db", url, "--no-embed", "--topic", "/rear_scan", "--batch", "100"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let summary = text(&out.stdout);
+    assert!(summary.contains("complete"), "{summary}");
+    assert_eq!(per_topic(&mut c), [("/left_scan".to_string(), 435, 435), ("/rear_scan".to_string(), 435, 435)]);
+    // The seqs are those of a whole read: every scan of the bag numbered among all lasers.
+    let max: i32 = c.query_one("SELECT max(seq) FROM l2v_scans", &[]).unwrap().get(0);
+    assert!(max < 435 * 2 + 434, "{max}");
+}
