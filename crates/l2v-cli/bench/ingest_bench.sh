@@ -30,26 +30,16 @@ fi
 
 PGBIN="$(pg_config --bindir 2>/dev/null || echo /usr/lib/postgresql/15/bin)"
 WORK="$(mktemp -d /tmp/l2v-bench.XXXXXX)"
+source "$ROOT/crates/l2v-cli/bench/cluster.sh"
 cleanup() {
-    if [ -n "${PGDATA_DIR:-}" ]; then
-        run_pg "$PGBIN/pg_ctl" -D "$PGDATA_DIR" -m immediate stop >/dev/null 2>&1 || true
-    fi
+    bench_cluster_stop
     rm -rf "$WORK"
 }
 trap cleanup EXIT
-# initdb refuses to run as root: use the postgres account then.
-run_pg() { if [ "$(id -u)" = 0 ]; then sudo -u postgres "$@"; else "$@"; fi; }
-
 if [ -n "${L2V_BENCH_DB_URL:-}" ]; then
     ADMIN="$L2V_BENCH_DB_URL"
 else
-    PORT=$(( 55000 + RANDOM % 5000 ))
-    PGDATA_DIR="$WORK/data"
-    [ "$(id -u)" = 0 ] && chown postgres "$WORK"
-    run_pg "$PGBIN/initdb" -D "$PGDATA_DIR" -A trust -U postgres >/dev/null
-    run_pg "$PGBIN/pg_ctl" -D "$PGDATA_DIR" -l "$WORK/pg.log" -w \
-        -o "-p $PORT -k $WORK -c listen_addresses='' -c fsync=off -c synchronous_commit=off" start >/dev/null
-    ADMIN="host=$WORK port=$PORT user=postgres dbname=postgres"
+    bench_cluster $(( 55000 + RANDOM % 5000 ))
 fi
 export PGOPTIONS="-c client_min_messages=warning"
 PSQL=(psql -X -q -v ON_ERROR_STOP=1)

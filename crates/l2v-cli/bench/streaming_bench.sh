@@ -24,19 +24,13 @@ SYNTH="${CARGO_TARGET_DIR:-$ROOT/target}/release/examples/synth_bag"
 
 PGBIN="$(pg_config --bindir 2>/dev/null || echo /usr/lib/postgresql/15/bin)"
 WORK="$(mktemp -d "${L2V_BENCH_TMP:-/tmp}/l2v-stream-bench.XXXXXX")"
+source "$ROOT/crates/l2v-cli/bench/cluster.sh"
 cleanup() {
-    [ -n "${PGDATA_DIR:-}" ] && run_pg "$PGBIN/pg_ctl" -D "$PGDATA_DIR" -m immediate stop >/dev/null 2>&1 || true
+    bench_cluster_stop
     rm -rf "$WORK"
 }
 trap cleanup EXIT
-run_pg() { if [ "$(id -u)" = 0 ]; then sudo -u postgres "$@"; else "$@"; fi; }
-PORT=$(( 55400 + RANDOM % 100 ))
-PGDATA_DIR="$WORK/data"
-[ "$(id -u)" = 0 ] && chown postgres "$WORK"
-run_pg "$PGBIN/initdb" -D "$PGDATA_DIR" -A trust -U postgres >/dev/null
-run_pg "$PGBIN/pg_ctl" -D "$PGDATA_DIR" -l "$WORK/pg.log" -w \
-    -o "-p $PORT -k $WORK -c listen_addresses='' -c fsync=off -c synchronous_commit=off" start >/dev/null
-ADMIN="host=$WORK port=$PORT user=postgres dbname=postgres"
+bench_cluster $(( 55400 + RANDOM % 100 ))
 export PGOPTIONS="-c client_min_messages=warning"
 PSQL=(psql -X -q -v ON_ERROR_STOP=1)
 fresh_db() {

@@ -31,8 +31,19 @@ impl Rng {
     }
 }
 
-fn ranges(i: usize) -> Vec<f32> {
-    (0..BEAMS).map(|k| 2.0 + ((k as f32 * 0.02 + i as f32 * 0.01).sin() + 1.0) * 3.0).collect()
+/// The LaserScan fields after the header (the same bytes in ROS 1 and, 4-aligned, in CDR):
+/// 270° of 720 beams, a smooth room-like profile that moves with `i`.
+fn scan_body(m: &mut Vec<u8>, i: usize) {
+    let inc = std::f32::consts::PI * 1.5 / (BEAMS - 1) as f32;
+    for v in [-std::f32::consts::PI * 0.75, std::f32::consts::PI * 0.75, inc, 0.0, 0.025, 0.05, 30.0] {
+        m.extend(v.to_le_bytes());
+    }
+    m.extend((BEAMS as u32).to_le_bytes());
+    for k in 0..BEAMS {
+        let r = 2.0 + ((k as f32 * 0.02 + i as f32 * 0.01).sin() + 1.0) * 3.0;
+        m.extend(r.to_le_bytes());
+    }
+    m.extend(0u32.to_le_bytes());
 }
 
 /// sensor_msgs/LaserScan, ROS 1 serialization.
@@ -43,15 +54,7 @@ fn scan_ros1(i: usize, t: (u32, u32)) -> Vec<u8> {
     m.extend(t.1.to_le_bytes());
     m.extend(5u32.to_le_bytes());
     m.extend(b"laser");
-    let inc = std::f32::consts::PI * 1.5 / (BEAMS - 1) as f32;
-    for v in [-std::f32::consts::PI * 0.75, std::f32::consts::PI * 0.75, inc, 0.0, 0.025, 0.05, 30.0] {
-        m.extend(v.to_le_bytes());
-    }
-    m.extend((BEAMS as u32).to_le_bytes());
-    for r in ranges(i) {
-        m.extend(r.to_le_bytes());
-    }
-    m.extend(0u32.to_le_bytes());
+    scan_body(&mut m, i);
     m
 }
 
@@ -65,15 +68,7 @@ fn scan_cdr(i: usize, t: (u32, u32)) -> Vec<u8> {
     while (m.len() - 4) % 4 != 0 {
         m.push(0);
     }
-    let inc = std::f32::consts::PI * 1.5 / (BEAMS - 1) as f32;
-    for v in [-std::f32::consts::PI * 0.75, std::f32::consts::PI * 0.75, inc, 0.0, 0.025, 0.05, 30.0] {
-        m.extend(v.to_le_bytes());
-    }
-    m.extend((BEAMS as u32).to_le_bytes());
-    for r in ranges(i) {
-        m.extend(r.to_le_bytes());
-    }
-    m.extend(0u32.to_le_bytes());
+    scan_body(&mut m, i);
     m
 }
 
