@@ -792,6 +792,12 @@ mod tests {
     /// A v2.0 bag of two chunks, `/scan` scans in the first and `/camera` in the second
     /// (whose lz4 data is garbage), with its index, or without (index_pos 0).
     fn bag_with_a_bad_camera_chunk(indexed: bool) -> Vec<u8> {
+        two_chunk_bag(false, indexed)
+    }
+
+    /// Two chunks: 3 good `/scan` scans and 2 messages of garbage lz4 data, on `/camera`
+    /// after them, or (`bad_scans_first`) on `/scan` before them.
+    fn two_chunk_bag(bad_scans_first: bool, indexed: bool) -> Vec<u8> {
         let conn = |id: u32, topic: &str, kind: &str, md5: &str| {
             let mut c = Vec::new();
             field(&mut c, "topic", topic.as_bytes());
@@ -816,13 +822,25 @@ mod tests {
         };
         let mut body = Vec::new();
         let chunk1_at = (13 + header_len) as u64;
-        record(&mut body, &[("op", &[5]), ("compression", b"none"), ("size", &(chunk.len() as u32).to_le_bytes())], &chunk);
+        let good = |body: &mut Vec<u8>| record(body, &[("op", &[5]), ("compression", b"none"), ("size", &(chunk.len() as u32).to_le_bytes())], &chunk);
+        let bad = |body: &mut Vec<u8>| record(body, &[("op", &[5]), ("compression", b"lz4"), ("size", &4000u32.to_le_bytes())], &[0x5A; 300]);
+        // Chunk infos: (connection, messages) of each chunk.
+        let infos = if bad_scans_first { [(0u32, 2u32), (0, 3)] } else { [(0, 3), (1, 2)] };
+        if bad_scans_first {
+            bad(&mut body);
+        } else {
+            good(&mut body);
+        }
         let chunk2_at = chunk1_at + body.len() as u64;
-        record(&mut body, &[("op", &[5]), ("compression", b"lz4"), ("size", &4000u32.to_le_bytes())], &[0x5A; 300]);
+        if bad_scans_first {
+            good(&mut body);
+        } else {
+            bad(&mut body);
+        }
         let index_pos = chunk1_at + body.len() as u64;
         body.extend(&scan_conn);
         body.extend(&cam_conn);
-        for (at, c, n) in [(chunk1_at, 0u32, 3u32), (chunk2_at, 1, 2)] {
+        for (at, (c, n)) in [chunk1_at, chunk2_at].into_iter().zip(infos) {
             let z = [0u8; 8];
             let data = [c.to_le_bytes(), n.to_le_bytes()].concat();
             record(&mut body, &[("op", &[6]), ("ver", &1u32.to_le_bytes()), ("chunk_pos", &at.to_le_bytes()), ("start_time", &z), ("end_time", &z), ("count", &1u32.to_le_bytes())], &data);
@@ -845,6 +863,23 @@ mod tests {
         let p = tmp("bad-camera-unindexed.bag", &bag_with_a_bad_camera_chunk(false));
         let e = read(&p).unwrap_err().to_string();
         assert!(e.contains("lz4 data is corrupt"), "{e}");
+    }
+
+    #[test]
+    fn a_resumed_read_skips_the_chunks_of_the_scans_already_committed() {
+        // The first chunk's two scans are committed (skip_below 2): its (corrupt) data is
+        // never read; the second chunk's scans come out numbered after them.
+        let p = tmp("resume.bag", &two_chunk_bag(true, true));
+        let r = super::super::open_all_lasers(&p, LogFormat::RosBag1).unwrap();
+        let mut seqs = Vec::new();
+        r.scans(2, &mut |s, _| {
+            seqs.push((s.seq, s.scan.ranges[0]));
+            Ok(())
+        })
+        .unwrap_or_else(|e| panic!("the committed chunk was read: {e}"));
+        assert_eq!(seqs, [(2, 0.0), (3, 1.0), (4, 2.0)]);
+        let e = r.scans(1, &mut |_, _| Ok(())).unwrap_err().to_string();
+        assert!(e.contains("lz4 data is corrupt"), "a scan of the first chunk still to send: it is read: {e}");
     }
 
     #[test]

@@ -425,6 +425,67 @@ fn a_real_bag_or_mcap_file_cut_short_gives_every_complete_scan_before_the_cut() 
     assert!(e.contains("sqlite3"), "{e}");
 }
 
+/// An MCAP file (zstd or lz4 chunks) of /scan chunks around a /camera chunk whose data is
+/// then corrupted: the summary's chunk index says the chunk holds no laser channel, so it is
+/// skipped unread, its messages counted from its message index.
+#[cfg(feature = "ros2")]
+#[test]
+fn mcap_chunks_of_other_topics_are_skipped_by_the_index() {
+    use crate::readers::rosmsg::tests::{encode_ros1, sample};
+    for compression in [mcap::Compression::Zstd, mcap::Compression::Lz4] {
+        let path = std::env::temp_dir().join(format!("l2v-readers-{}-skip-{compression:?}.mcap", std::process::id()));
+        let (scan_ch, cam_ch);
+        {
+            let f = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+            let mut w = mcap::WriteOptions::new().compression(Some(compression)).create(f).unwrap();
+            let s = w.add_schema("sensor_msgs/msg/LaserScan", "ros2msg", b"").unwrap();
+            // ros1-encoded LaserScans, as MCAP files converted from ROS 1 bags hold.
+            scan_ch = w.add_channel(s, "/scan", "ros1", &Default::default()).unwrap();
+            let c = w.add_schema("sensor_msgs/msg/Image", "ros2msg", b"").unwrap();
+            cam_ch = w.add_channel(c, "/camera", "cdr", &Default::default()).unwrap();
+            let mut k = 0u32;
+            let mut put = |w: &mut mcap::Writer<_>, ch: u16, data: Vec<u8>| {
+                let h = mcap::records::MessageHeader { channel_id: ch, sequence: k, log_time: 1_000_000_000 + k as u64, publish_time: 0 };
+                w.write_to_known_channel(&h, &data).unwrap();
+                k += 1;
+            };
+            for i in 0..6 {
+                if i == 3 {
+                    w.flush().unwrap();
+                    for j in 0..4u8 {
+                        put(&mut w, cam_ch, vec![j; 50_000]);
+                    }
+                    w.flush().unwrap();
+                }
+                let mut m = sample();
+                m.ranges[0] = i as f32;
+                put(&mut w, scan_ch, encode_ros1(&m));
+            }
+            w.finish().unwrap();
+        }
+        let whole = std::fs::read(&path).unwrap();
+        let sum = mcap::Summary::read(&whole).unwrap().unwrap();
+        let chunk_of = |ch: u16| sum.chunk_indexes.iter().find(|c| c.message_index_offsets.keys().eq([&ch])).unwrap().clone();
+        let corrupt = |c: &mcap::records::ChunkIndex| {
+            let mut b = whole.clone();
+            let end = (c.chunk_start_offset + c.chunk_length) as usize;
+            for x in &mut b[end - 60..end - 8] {
+                *x ^= 0x5A;
+            }
+            b
+        };
+        let p = tmp(&format!("skip-{compression:?}.mcap"), &corrupt(&chunk_of(cam_ch)));
+        let log = read(&p, &Options::default()).unwrap_or_else(|e| panic!("{compression:?}: the camera chunk was read: {e}"));
+        assert_eq!(log.scans.iter().map(|s| (s.seq, s.scan.ranges[0])).collect::<Vec<_>>(), (0..6).map(|i| (i, i as f32)).collect::<Vec<_>>());
+        let t: Vec<(&str, usize)> = log.topics.iter().map(|t| (t.name.as_str(), t.count)).collect();
+        assert_eq!(t, [("/scan", 6), ("/camera", 4)], "{compression:?}");
+        // The same corruption in a chunk of scans is read, and is an error.
+        let scans_chunk = sum.chunk_indexes.iter().find(|c| c.message_index_offsets.contains_key(&scan_ch)).unwrap().clone();
+        let p = tmp(&format!("bad-scans-{compression:?}.mcap"), &corrupt(&scans_chunk));
+        assert!(read(&p, &Options::default()).is_err(), "{compression:?}: a corrupt chunk of scans reads");
+    }
+}
+
 #[test]
 fn a_wrong_topic_is_an_error_naming_the_topics() {
     let Some(dir) = data_dir() else { return };
