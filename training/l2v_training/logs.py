@@ -143,6 +143,9 @@ def read_logs(paths, topics=None, limit: Optional[int] = None, log=print) -> Lis
         if got is None:
             head, rows = _export(cli, path, topics, limit)
             got = _from_rows(path, head, rows, log)
+        if head.get("stopped"):
+            # a truncated bag or MCAP file: the CLI gave every complete scan before the cut
+            log(f"log {path} is truncated: {head['stopped']}")
         if not got:
             raise LogError(f"cannot train on log {path}: no laser topic with at least 10 scans")
         for lg in got:

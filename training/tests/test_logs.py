@@ -4,7 +4,8 @@
   fine-tuned from the repository's ``models/`` (a bundle without weights.pt: encoder.onnx's
   weights), then again from the bundle that wrote (its weights.pt);
 * a small ROS 1 bag written here, with /odom: its poses give pose pairs;
-* an unreadable (cut) bag is an error naming the file and the byte.
+* a cut bag trains on its complete scans and says where it stopped; an unreadable one is an
+  error naming the file and the byte.
 
 The CLI is ``$L2V_CLI`` or target/release/l2v (``cargo test --release -p l2v-cli`` builds it,
 scripts/test.sh runs that first); without either these tests skip.
@@ -142,18 +143,25 @@ def test_a_bag_with_odom_trains_pose_pairs(cli, tmp_path):
     assert places["rosbag1/odom/scan#train"]["revisit_pairs"] > 0, places
 
 
-def test_an_unreadable_log_names_the_file_and_the_byte(data_dir, cli, tmp_path):
+def test_a_cut_bag_trains_on_its_complete_scans_and_an_unreadable_log_names_the_byte(data_dir, cli, tmp_path):
     src = (data_dir / "rosbag1" / "scans_demo.bag").read_bytes()
     cut = tmp_path / "cut.bag"
     cut.write_bytes(src[: len(src) // 2])
+    said = []
+    got = logsmod.read_logs([cut], log=said.append)
+    assert got and all(len(lg) > 0 for lg in got), said
+    assert any("truncated" in m and f"ends at byte {len(src) // 2}" in m for m in said), said
+    # a file that is no bag past its magic line: an error naming the file and the byte
+    bad = tmp_path / "bad.bag"
+    bad.write_bytes(b"#ROSBAG V2.0\n" + b"\xff" * 64)
     with pytest.raises(SystemExit) as e:
-        logsmod.read_logs([cut], log=lambda *a: None)
+        logsmod.read_logs([bad], log=lambda *a: None)
     msg = str(e.value)
-    assert str(cut) in msg and "byte" in msg and "truncated" in msg, msg
+    assert str(bad) in msg and "byte" in msg, msg
     # and through the command: exit status 1, the message on stderr
-    r = subprocess.run([sys.executable, "-m", "training", "train", "--smoke", "--threads", "1", "--logs", str(cut),
+    r = subprocess.run([sys.executable, "-m", "training", "train", "--smoke", "--threads", "1", "--logs", str(bad),
                         "--run-dir", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True)
-    assert r.returncode == 1 and f"cannot read log {cut}: " in r.stderr and "byte" in r.stderr, r.stderr[-2000:]
+    assert r.returncode == 1 and f"cannot read log {bad}: " in r.stderr and "byte" in r.stderr, r.stderr[-2000:]
 
 
 def test_an_interrupted_logs_run_resumes(data_dir, cli, tmp_path):
