@@ -276,6 +276,9 @@ fn mcap_pass(path: &Path, pass: &mut Pass, st: &mut State, sink: &mut Sink) -> R
         return Err(read_error(path, "MCAP: not an MCAP file (bad magic)"));
     }
     let summary = Summary::read(path);
+    // Message index records are read through a handle of their own, so the main reader's
+    // buffer is not refilled around each skipped chunk.
+    let mut index_file = std::fs::File::open(path).map_err(|e| read_error(path, e.to_string()))?;
     let mut f = McapFile { path, schemas: HashMap::new(), channels: HashMap::new(), pass, st, sink, pos: 8 };
     if let Some(s) = &summary {
         for (id, ch) in &s.channels {
@@ -315,7 +318,7 @@ fn mcap_pass(path: &Path, pass: &mut Pass, st: &mut State, sink: &mut Sink) -> R
         }
         match op {
             OP_CHUNK => {
-                let skip = summary.as_ref().and_then(|s| s.chunks.get(&pos)).is_some_and(|ix| f.skip_by_index(ix, &mut r, body_at));
+                let skip = summary.as_ref().and_then(|s| s.chunks.get(&pos)).is_some_and(|ix| f.skip_by_index(ix, &mut index_file));
                 if skip {
                     r.seek(SeekFrom::Start(pos + 9 + n)).map_err(|e| read_error(path, format!("MCAP, byte {pos}: {e}")))?;
                 } else {
@@ -425,9 +428,8 @@ impl McapFile<'_, '_, '_> {
     }
 
     /// Whether the chunk (its message index records by channel) holds nothing this pass
-    /// decodes; if so its messages are counted from the index and true is returned. The
-    /// reader is left where it was.
-    fn skip_by_index<R: Read + Seek>(&mut self, ix: &BTreeMap<u16, u64>, r: &mut R, back: u64) -> bool {
+    /// decodes; if so its messages are counted from the index and true is returned.
+    fn skip_by_index(&mut self, ix: &BTreeMap<u16, u64>, index_file: &mut std::fs::File) -> bool {
         let mut counts = Vec::new();
         let mut seq = self.st.seq;
         for (&id, &at) in ix {
@@ -440,22 +442,17 @@ impl McapFile<'_, '_, '_> {
             // A message index record: opcode, length, channel id (u16), entries' byte
             // length (u32), entries of 16 bytes.
             let mut h = [0u8; 15];
-            if r.seek(SeekFrom::Start(at)).is_err() || r.read_exact(&mut h).is_err() || h[0] != 0x07 || u16::from_le_bytes([h[9], h[10]]) != id {
-                let _ = r.seek(SeekFrom::Start(back));
+            if index_file.seek(SeekFrom::Start(at)).is_err() || index_file.read_exact(&mut h).is_err() || h[0] != 0x07 || u16::from_le_bytes([h[9], h[10]]) != id {
                 return false;
             }
             let n = u32::from_le_bytes(h[11..15].try_into().expect("4")) as usize / 16;
             if laser && (self.pass.wants_any(topic, seq, n) || self.pass.poses.is_some()) {
-                let _ = r.seek(SeekFrom::Start(back));
                 return false;
             }
             if laser {
                 seq += n;
             }
             counts.push((topic.clone(), kind, laser, n));
-        }
-        if r.seek(SeekFrom::Start(back)).is_err() {
-            return false;
         }
         for (topic, kind, laser, n) in counts {
             self.st.topics.add_n(&topic, &kind, laser, n);
