@@ -317,3 +317,36 @@ fn resume_of_a_multi_laser_bag_under_changing_topics_is_exact() {
     let max: i32 = c.query_one("SELECT max(seq) FROM l2v_scans", &[]).unwrap().get(0);
     assert!(max < 435 * 2 + 434, "{max}");
 }
+
+/// A bag cut in half (a killed recording, a partial copy) ingests every complete scan
+/// before the cut, and the summary says at which byte it stopped (issue 14).
+#[test]
+fn a_truncated_bag_ingests_its_complete_scans_and_names_the_byte() {
+    let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
+        eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
+        return;
+    };
+    let Some(bag) = data_file("rosbag1/scans_demo.bag") else {
+        eprintln!("SKIP: no shared data (rosbag1/scans_demo.bag)");
+        return;
+    };
+    let db = TestDb::create(&admin);
+    let bytes = std::fs::read(&bag).unwrap();
+    let dir = std::env::temp_dir().join(format!("l2v-e2e-cut-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cut = dir.join("cut_scans_demo.bag");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let exported = l2v(&["export", "--log", cut.to_str().unwrap()]);
+    assert!(exported.status.success(), "{}", text(&exported.stderr));
+    let head: serde_json::Value = serde_json::from_str(text(&exported.stdout).lines().next().unwrap()).unwrap();
+    let scans = head["scans"].as_i64().unwrap();
+    assert!(scans > 0 && scans < 661, "{head}");
+    let out = l2v(&["ingest", cut.to_str().unwrap(), "--db", &db.url, "--no-embed"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let summary = text(&out.stdout);
+    assert!(summary.contains("complete (truncated file)") && summary.contains(&format!("ends at byte {}", bytes.len() / 2)), "{summary}");
+    let mut c = db.client();
+    assert_eq!(counts(&mut c, "cut_scans_demo.bag").0, scans);
+    assert_eq!(status(&mut c, "cut_scans_demo.bag"), Some(("complete".into(), scans as i32)));
+    let _ = std::fs::remove_dir_all(&dir);
+}
