@@ -278,20 +278,25 @@ fn ingest_stores_the_poses_of_a_bag_with_odom() {
     }
 }
 
+/// A fresh database and a file of the shared data; None (after saying SKIP) without either.
+fn db_and_data(rel: &str) -> Option<(TestDb, PathBuf)> {
+    let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
+        eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
+        return None;
+    };
+    let Some(path) = data_file(rel) else {
+        eprintln!("SKIP: no shared data ({rel})");
+        return None;
+    };
+    Some((TestDb::create(&admin), path))
+}
+
 /// Resume of a bag with several laser topics under topic choices that change between runs:
 /// the streaming reader starts after the last scan of the chosen topics already there, so
 /// it must neither skip a scan of a topic a previous run left out nor duplicate one.
 #[test]
 fn resume_of_a_multi_laser_bag_under_changing_topics_is_exact() {
-    let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
-        eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
-        return;
-    };
-    let Some(bag) = data_file("rosbag1/negative_2.bag") else {
-        eprintln!("SKIP: no shared data (rosbag1/negative_2.bag)");
-        return;
-    };
-    let db = TestDb::create(&admin);
+    let Some((db, bag)) = db_and_data("rosbag1/negative_2.bag") else { return };
     let url = db.url.as_str();
     let bag_s = bag.to_str().unwrap();
     let per_topic = |c: &mut Client| -> Vec<(String, i64, i64)> {
@@ -322,15 +327,7 @@ fn resume_of_a_multi_laser_bag_under_changing_topics_is_exact() {
 /// before the cut, and the summary says at which byte it stopped (issue 14).
 #[test]
 fn a_truncated_bag_ingests_its_complete_scans_and_names_the_byte() {
-    let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
-        eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
-        return;
-    };
-    let Some(bag) = data_file("rosbag1/scans_demo.bag") else {
-        eprintln!("SKIP: no shared data (rosbag1/scans_demo.bag)");
-        return;
-    };
-    let db = TestDb::create(&admin);
+    let Some((db, bag)) = db_and_data("rosbag1/scans_demo.bag") else { return };
     let bytes = std::fs::read(&bag).unwrap();
     let dir = std::env::temp_dir().join(format!("l2v-e2e-cut-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

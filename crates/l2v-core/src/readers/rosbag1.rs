@@ -745,15 +745,20 @@ mod tests {
         p
     }
 
-    #[test]
-    fn reads_every_compression_and_survives_a_wrong_index_length() {
-        let msgs: Vec<Vec<u8>> = (0..3)
+    /// `n` LaserScans (ROS 1), scan i with `ranges[0] = i`.
+    fn numbered(n: usize) -> Vec<Vec<u8>> {
+        (0..n)
             .map(|i| {
                 let mut m = sample();
                 m.ranges[0] = i as f32;
                 encode_ros1(&m)
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn reads_every_compression_and_survives_a_wrong_index_length() {
+        let msgs = numbered(3);
         for c in ["none", "bz2", "lz4"] {
             let p = tmp(&format!("{c}.bag"), &write::bag(&msgs, c));
             let log = read(&p).unwrap_or_else(|e| panic!("{c}: {e}"));
@@ -767,13 +772,7 @@ mod tests {
 
     #[test]
     fn a_bag_cut_mid_chunk_gives_the_complete_messages_and_the_byte() {
-        let msgs: Vec<Vec<u8>> = (0..5)
-            .map(|i| {
-                let mut m = sample();
-                m.ranges[0] = i as f32;
-                encode_ros1(&m)
-            })
-            .collect();
+        let msgs = numbered(5);
         for c in ["none", "lz4"] {
             let bag = write::bag(&msgs, c);
             let cut = bag.len() * 2 / 3;
@@ -810,10 +809,8 @@ mod tests {
         let scan_conn = conn(0, "/scan", rosmsg::ROS1_TYPE, rosmsg::ROS1_MD5);
         let cam_conn = conn(1, "/camera", "sensor_msgs/Image", "060021388200f6f0f447d0fcd9c64743");
         let mut chunk = scan_conn.clone();
-        for i in 0..3u32 {
-            let mut m = sample();
-            m.ranges[0] = i as f32;
-            record(&mut chunk, &[("op", &[2]), ("conn", &0u32.to_le_bytes()), ("time", &[(100 + i).to_le_bytes(), 0u32.to_le_bytes()].concat())], &encode_ros1(&m));
+        for (i, m) in numbered(3).iter().enumerate() {
+            record(&mut chunk, &[("op", &[2]), ("conn", &0u32.to_le_bytes()), ("time", &[(100 + i as u32).to_le_bytes(), 0u32.to_le_bytes()].concat())], m);
         }
         let header_len = {
             let mut h = Vec::new();
