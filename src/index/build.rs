@@ -17,6 +17,9 @@ use pgrx::prelude::*;
 /// Visits every row the table AM's index-build scan yields for `index` — the rows its
 /// predicate accepts, with the value its column or expression gives (NULL: not indexed) —
 /// calling `f(tid, embedding)`. The one heap scan of CREATE INDEX and `l2v_index_check`.
+///
+/// # Safety
+/// `heap` and `index` are open and locked, `info` is the index's `IndexInfo`.
 pub(super) unsafe fn for_each_heap_row<F: FnMut(pg_sys::ItemPointerData, Option<[f32; DIM]>)>(
     heap: pg_sys::Relation,
     index: pg_sys::Relation,
@@ -24,6 +27,8 @@ pub(super) unsafe fn for_each_heap_row<F: FnMut(pg_sys::ItemPointerData, Option<
     progress: bool,
     mut f: F,
 ) {
+    /// # Safety
+    /// Called only by the table AM scan below, with the state it was given.
     #[pg_guard]
     unsafe extern "C-unwind" fn trampoline<F: FnMut(pg_sys::ItemPointerData, Option<[f32; DIM]>)>(
         _index: pg_sys::Relation,
@@ -81,7 +86,12 @@ fn new_meta(leaf: usize, epsilon: f32) -> Meta {
 }
 
 /// Writes a fresh meta page into `fork` (block 0 of an empty fork).
+///
+/// # Safety
+/// `index` is open and exclusively locked (CREATE INDEX, or the init fork's creation).
 unsafe fn write_new_meta(index: pg_sys::Relation, fork: pg_sys::ForkNumber::Type, m: &Meta) {
+    // SAFETY: the buffer is pinned and exclusively locked by `b`, declared before the `Wal`
+    // so it outlives the registered image.
     unsafe {
         let b = Buf::extend(index, fork);
         if b.blkno() != META_BLKNO {
@@ -96,7 +106,12 @@ unsafe fn write_new_meta(index: pg_sys::Relation, fork: pg_sys::ForkNumber::Type
 }
 
 /// Writes the leaves and directory for `rows` (already ordered) and updates the meta page.
+///
+/// # Safety
+/// `index` is open and exclusively locked by CREATE INDEX (no concurrent readers or writers).
 unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, epsilon: f32) -> usize {
+    // SAFETY: each page image is changed only between `Wal::register` and `commit`, while the
+    // `Buf` declared before the `Wal` holds it pinned and exclusively locked.
     unsafe {
         let mut dir: Vec<DirItem> = Vec::with_capacity(rows.len().div_ceil(leaf));
         for (i, chunk) in rows.chunks(leaf).enumerate() {
@@ -157,12 +172,16 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `ambuild`, with both relations open and locked.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn ambuild(
     heap: pg_sys::Relation,
     index: pg_sys::Relation,
     index_info: *mut pg_sys::IndexInfo,
 ) -> *mut pg_sys::IndexBuildResult {
+    // SAFETY: the relations are open and locked by CREATE INDEX for the whole call; the
+    // result is palloc'd in the caller's context, as ambuild must return it.
     unsafe {
         if pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM) != 0 {
             error!("l2v: index \"{}\" already contains data", rel_name(index));
@@ -208,7 +227,10 @@ fn link_rows(rows: &mut [LeafItem], leaf: usize, epsilon: f32) {
 }
 
 /// The init fork of an unlogged index: just a meta page.
+/// # Safety
+/// Called by PostgreSQL as `ambuildempty` on an open, exclusively locked unlogged index.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn ambuildempty(index: pg_sys::Relation) {
+    // SAFETY: the init fork is empty and the index locked, as `write_new_meta` needs.
     unsafe { write_new_meta(index, pg_sys::ForkNumber::INIT_FORKNUM, &new_meta(leaf_size(index), graph_epsilon())) }
 }

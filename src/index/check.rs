@@ -71,6 +71,9 @@ fn heap_of(index: pg_sys::Oid) -> pg_sys::Oid {
 /// Live heap rows (TID key → embedding hash) the index must hold: the rows its predicate
 /// accepts, with the values its expression gives, visible to a fresh MVCC snapshot. HOT
 /// chains are reported at their root TID, which is what the index stores.
+///
+/// # Safety
+/// `heap` is the table of `index`; both are open and locked (AccessShareLock at least).
 unsafe fn heap_rows(heap: pg_sys::Relation, index: pg_sys::Relation) -> HashMap<i64, u64> {
     let mut out: HashMap<i64, u64> = HashMap::new();
     // SAFETY: both relations are open and locked; `ii_Concurrent` makes the scan take and
@@ -108,6 +111,9 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
     let epsilon: f32;
     let model_id: Option<String>;
     let heap;
+    // SAFETY: the table and the index are opened and locked here and closed at the end (an
+    // ERROR releases them with the transaction); every page is read under a share lock held
+    // by its `Buf`, and `kind_of` is indexed only by blocks checked to be below `nblocks`.
     unsafe {
         // The table first, then the index, as every other path locks them.
         let heap_rel = pg_sys::table_open(heap_oid, pg_sys::AccessShareLock as pg_sys::LOCKMODE);

@@ -18,6 +18,8 @@ const BOX_BOUND: f64 = 30.0;
 /// scripts/bench_index.sh).
 const FIRST_ROW_FRACTION: f64 = 0.05;
 
+/// # Safety
+/// Called by the planner as `amcostestimate`, with valid planner nodes and out-pointers.
 #[pg_guard]
 #[allow(clippy::too_many_arguments)]
 pub unsafe extern "C-unwind" fn amcostestimate(
@@ -30,6 +32,8 @@ pub unsafe extern "C-unwind" fn amcostestimate(
     correlation: *mut f64,
     pages: *mut f64,
 ) {
+    // SAFETY: the planner passes live `root`/`path` nodes and writable out-parameters;
+    // genericcostestimate reads only those nodes.
     unsafe {
         if (*path).indexorderbys.is_null() {
             // Infinite, not disable_cost: with enable_seqscan = off a seq scan costs

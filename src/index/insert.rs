@@ -22,7 +22,11 @@ fn widen(d: &mut DirItem, e: &[f32; DIM]) {
 }
 
 /// The rows of a leaf page with their refs.
+///
+/// # Safety
+/// `page` is a leaf page pinned and locked by the caller.
 unsafe fn rows_of(page: pg_sys::Page, blkno: pg_sys::BlockNumber) -> Vec<(Embedding, u32)> {
+    // SAFETY: offsets stay in `1..=n_items(page)`, as `get_item` needs.
     unsafe {
         (1..=n_items(page))
             .filter_map(|off| get_item::<LeafItem>(page, off).map(|it| (Embedding(it.emb), make_ref(blkno, off as usize - 1))))
@@ -32,7 +36,12 @@ unsafe fn rows_of(page: pg_sys::Page, blkno: pg_sys::BlockNumber) -> Vec<(Embedd
 
 /// Adds the new row (`new_ref`, at offset `at`) to the lists of `near`, its neighbours on
 /// its own page, that have a free slot.
+///
+/// # Safety
+/// `page` is a registered `Wal` image of a leaf page.
 unsafe fn link_back(page: pg_sys::Page, at: u16, near: &[u32; MAX_DEGREE], new_ref: u32) {
+    // SAFETY: an item is changed in place only after `get_item` found a live `LeafItem` at
+    // that offset, so `item_ptr` points at `size_of::<LeafItem>()` bytes of the image.
     unsafe {
         for r in near.iter().take_while(|r| **r != NO_REF) {
             let off = split_ref(*r).1 as u16 + 1;
@@ -47,6 +56,8 @@ unsafe fn link_back(page: pg_sys::Page, at: u16, near: &[u32; MAX_DEGREE], new_r
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `aminsert`, with the index open and RowExclusiveLock held.
 #[pg_guard]
 #[allow(clippy::too_many_arguments)]
 pub unsafe extern "C-unwind" fn aminsert(
@@ -59,6 +70,10 @@ pub unsafe extern "C-unwind" fn aminsert(
     _index_unchanged: bool,
     _index_info: *mut pg_sys::IndexInfo,
 ) -> bool {
+    // SAFETY: `values`/`isnull` hold the one column (an l2v_embedding datum points to 128
+    // bytes, read unaligned); every page is changed only through a `Wal` image while its
+    // `Buf` (declared before the `Wal`) holds it exclusively locked, the meta page's lock
+    // serialising inserts.
     unsafe {
         if *isnull {
             return false;

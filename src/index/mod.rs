@@ -53,9 +53,13 @@ pub extern "C" fn pg_finfo_l2v_amhandler() -> &'static pg_sys::Pg_finfo_record {
     &V1
 }
 
+/// # Safety
+/// Called by PostgreSQL through the V1 convention declared above.
 #[no_mangle]
 #[pg_guard]
 pub unsafe extern "C-unwind" fn l2v_amhandler(_fcinfo: pg_sys::FunctionCallInfo) -> pg_sys::Datum {
+    // SAFETY: palloc0 returns zeroed memory of the node's size in the caller's context (or
+    // raises), and we fill it before handing it out.
     unsafe {
         let am = pg_sys::palloc0(std::mem::size_of::<pg_sys::IndexAmRoutine>()) as *mut pg_sys::IndexAmRoutine;
         let a = &mut *am;
@@ -106,6 +110,8 @@ pub unsafe extern "C-unwind" fn l2v_amhandler(_fcinfo: pg_sys::FunctionCallInfo)
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `amvalidate`; it reads nothing.
 #[pg_guard]
 unsafe extern "C-unwind" fn amvalidate(_opclassoid: pg_sys::Oid) -> bool {
     true

@@ -18,6 +18,8 @@ thread_local! { static KIND: Cell<pg_sys::relopt_kind::Type> = const { Cell::new
 
 /// Registers the reloption kind (from `_PG_init`).
 pub fn init() {
+    // SAFETY: called once from _PG_init, in the postmaster or a backend loading the
+    // library, where registering reloption kinds is allowed; the strings are 'static.
     unsafe {
         let kind = pg_sys::add_reloption_kind();
         KIND.with(|k| k.set(kind));
@@ -33,6 +35,8 @@ pub fn init() {
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `amoptions` with a reloptions datum.
 #[pgrx::pg_guard]
 pub unsafe extern "C-unwind" fn amoptions(reloptions: pg_sys::Datum, validate: bool) -> *mut pg_sys::bytea {
     let tab = [pg_sys::relopt_parse_elt {
@@ -40,6 +44,8 @@ pub unsafe extern "C-unwind" fn amoptions(reloptions: pg_sys::Datum, validate: b
         opttype: pg_sys::relopt_type::RELOPT_TYPE_INT,
         offset: std::mem::offset_of!(Options, leaf_size) as i32,
     }];
+    // SAFETY: `tab` describes `Options` (offset_of) and lives across the call; the result is
+    // palloc'd by build_reloptions.
     unsafe {
         pg_sys::build_reloptions(reloptions, validate, KIND.with(|k| k.get()), std::mem::size_of::<Options>(), tab.as_ptr(), 1)
             as *mut pg_sys::bytea
@@ -47,7 +53,11 @@ pub unsafe extern "C-unwind" fn amoptions(reloptions: pg_sys::Datum, validate: b
 }
 
 /// `leaf_size` of an index relation.
+///
+/// # Safety
+/// `index` is an open `l2v` index relation.
 pub unsafe fn leaf_size(index: pg_sys::Relation) -> usize {
+    // SAFETY: rd_options of an `l2v` index is null or the `Options` amoptions built.
     unsafe {
         let o = (*index).rd_options as *const Options;
         let v = if o.is_null() { DEFAULT_LEAF_SIZE } else { (*o).leaf_size };

@@ -113,11 +113,17 @@ pub struct Buf {
 
 impl Buf {
     /// Reads block `blkno` of the main fork and locks it (`BUFFER_LOCK_SHARE` / `_EXCLUSIVE`).
+    /// # Safety
+    /// `rel` is an open, locked index relation and `blkno` one of its blocks.
     pub unsafe fn read(rel: pg_sys::Relation, blkno: pg_sys::BlockNumber, lock: u32) -> Buf {
         Self::read_with(rel, blkno, lock, std::ptr::null_mut())
     }
 
+    /// # Safety
+    /// As [`Buf::read`]; `strategy` is null or a live access strategy.
     pub unsafe fn read_with(rel: pg_sys::Relation, blkno: pg_sys::BlockNumber, lock: u32, strategy: pg_sys::BufferAccessStrategy) -> Buf {
+        // SAFETY: the caller's contract; ReadBufferExtended raises (never returns an invalid
+        // buffer) for a block past the end.
         unsafe {
             let buf = pg_sys::ReadBufferExtended(rel, pg_sys::ForkNumber::MAIN_FORKNUM, blkno, pg_sys::ReadBufferMode::RBM_NORMAL, strategy);
             // From here the pin is ours: release it even if the lock call raises.
@@ -128,7 +134,11 @@ impl Buf {
     }
 
     /// A new block at the end of `fork`, exclusively locked.
+    /// # Safety
+    /// `rel` is an open index relation locked against concurrent DROP (any index lock).
     pub unsafe fn extend(rel: pg_sys::Relation, fork: pg_sys::ForkNumber::Type) -> Buf {
+        // SAFETY: the caller's contract; the extension lock is released before the buffer
+        // lock is taken, as PostgreSQL's own AMs do (no lock-order inversion with readers).
         unsafe {
             // Two backends extending at once must not get the same block.
             pg_sys::LockRelationForExtension(rel, pg_sys::ExclusiveLock as i32);
@@ -141,16 +151,19 @@ impl Buf {
     }
 
     pub fn blkno(&self) -> pg_sys::BlockNumber {
+        // SAFETY: `self.buf` is a valid buffer we pin until drop.
         unsafe { pg_sys::BufferGetBlockNumber(self.buf) }
     }
 
     pub fn page(&self) -> pg_sys::Page {
+        // SAFETY: `self.buf` is pinned for our lifetime, so its page stays in shared buffers.
         unsafe { pg_sys::BufferGetPage(self.buf) }
     }
 }
 
 impl Drop for Buf {
     fn drop(&mut self) {
+        // SAFETY: the pin and lock taken in `read_with`/`extend` are ours and released once, here.
         unsafe { pg_sys::UnlockReleaseBuffer(self.buf) }
     }
 }
@@ -161,18 +174,27 @@ pub struct Wal {
 }
 
 impl Wal {
+    /// # Safety
+    /// `rel` is an open index relation that outlives the record.
     pub unsafe fn start(rel: pg_sys::Relation) -> Wal {
+        // SAFETY: the caller's contract; the state is freed by commit or Drop (abort).
         Wal { state: unsafe { pg_sys::GenericXLogStart(rel) } }
     }
 
     /// The page image to change; `full` for a new or rewritten page.
+    /// # Safety
+    /// `b` is exclusively locked and stays locked and pinned until the record is committed or
+    /// aborted (declare it before the `Wal`); at most 4 buffers per record. The returned image
+    /// is valid until then.
     pub unsafe fn register(&mut self, b: &Buf, full: bool) -> pg_sys::Page {
         let flags = if full { pg_sys::GENERIC_XLOG_FULL_IMAGE as i32 } else { 0 };
+        // SAFETY: `state` is a live record (not yet finished or aborted); the caller keeps `b` locked.
         unsafe { pg_sys::GenericXLogRegisterBuffer(self.state, b.buf, flags) }
     }
 
     pub fn commit(mut self) {
         let s = std::mem::replace(&mut self.state, std::ptr::null_mut());
+        // SAFETY: `s` is the live record; taking it out of `self` makes Drop skip the abort.
         unsafe { pg_sys::GenericXLogFinish(s) };
     }
 }
@@ -180,6 +202,8 @@ impl Wal {
 impl Drop for Wal {
     fn drop(&mut self) {
         if !self.state.is_null() {
+            // SAFETY: a record that was neither finished nor aborted: aborting frees it and leaves
+            // the registered pages as they were.
             unsafe { pg_sys::GenericXLogAbort(self.state) }
         }
     }
@@ -187,19 +211,31 @@ impl Drop for Wal {
 
 // ---- page access -------------------------------------------------------------------------
 
+/// # Safety
+/// `page` is a BLCKSZ page image we may write (a registered `Wal` image or a local copy).
 pub unsafe fn init_page(page: pg_sys::Page, kind: u16) {
+    // SAFETY: the contract gives a writable BLCKSZ image; after PageInit the special space
+    // is `size_of::<Opaque>()` bytes at its end, so the `Opaque` write stays inside.
     unsafe {
         pg_sys::PageInit(page, pg_sys::BLCKSZ as usize, size_of::<Opaque>());
         *opaque(page) = Opaque { next: INVALID_BLOCK, kind, page_id: PAGE_ID };
     }
 }
 
+/// # Safety
+/// `page` is an initialised `l2v` page (pd_special at `BLCKSZ - size_of::<Opaque>()`,
+/// which [`page_kind`] checks); writes through the pointer need a registered image.
 pub unsafe fn opaque(page: pg_sys::Page) -> *mut Opaque {
+    // SAFETY: by the contract the special space lies inside the page and holds an `Opaque`.
     unsafe { pg_sys::PageGetSpecialPointer(page) as *mut Opaque }
 }
 
 /// The page's kind, or 0 when it is not an initialised `l2v` page.
+/// # Safety
+/// `page` points to a BLCKSZ page pinned and locked (at least shared) by the caller.
 pub unsafe fn page_kind(page: pg_sys::Page) -> u16 {
+    // SAFETY: the header is inside any page; the special space is read only after pd_special
+    // is checked to place an `Opaque` inside the page.
     unsafe {
         if pg_sys::PageIsNew(page) {
             return 0;
@@ -217,7 +253,11 @@ pub unsafe fn page_kind(page: pg_sys::Page) -> u16 {
     }
 }
 
+/// # Safety
+/// `page` is a writable image of an initialised meta page.
 pub unsafe fn write_meta(page: pg_sys::Page, m: &Meta) {
+    // SAFETY: `Meta` fits in the contents of an initialised page (far below BLCKSZ minus
+    // header and special space); the image is writable by the contract.
     unsafe {
         let p = pg_sys::PageGetContents(page) as *mut Meta;
         std::ptr::write_unaligned(p, *m);
@@ -227,16 +267,29 @@ pub unsafe fn write_meta(page: pg_sys::Page, m: &Meta) {
     }
 }
 
+/// # Safety
+/// `page` points to a pinned and locked BLCKSZ page (any contents: `Meta` is plain data).
 pub unsafe fn read_meta(page: pg_sys::Page) -> Meta {
+    // SAFETY: `Meta` (< 100 bytes) lies inside the page's contents whatever they are; every bit
+    // pattern is a valid `Meta`, so a damaged page gives wrong values, which `check_meta` rejects.
     unsafe { std::ptr::read_unaligned(pg_sys::PageGetContents(page) as *const Meta) }
 }
 
+/// # Safety
+/// `page` points to a pinned and locked BLCKSZ page whose header PostgreSQL verified on read.
 pub unsafe fn n_items(page: pg_sys::Page) -> u16 {
+    // SAFETY: reads pd_lower only, inside the page header.
     unsafe { pg_sys::PageGetMaxOffsetNumber(page) }
 }
 
 /// Item `off` (1-based) copied out, or None for an unused line pointer or a wrong size.
+/// # Safety
+/// `page` points to a pinned and locked page; `off` is in `1..=n_items(page)`; `T` is plain
+/// data (any bit pattern valid).
 pub unsafe fn get_item<T: Copy>(page: pg_sys::Page, off: u16) -> Option<T> {
+    // SAFETY: `off` is within the line pointer array (contract); the item is read only when
+    // its line pointer says it is in use and exactly `size_of::<T>()` bytes long, unaligned
+    // since PostgreSQL aligns items to MAXALIGN only.
     unsafe {
         let id = pg_sys::PageGetItemId(page, off);
         if (*id).lp_flags() != pg_sys::LP_NORMAL || (*id).lp_len() as usize != size_of::<T>() {
@@ -247,13 +300,21 @@ pub unsafe fn get_item<T: Copy>(page: pg_sys::Page, off: u16) -> Option<T> {
 }
 
 /// Pointer to item `off` in place, for changing it on a registered page image.
+/// # Safety
+/// `page` is a registered `Wal` image and item `off` a live item of `size_of::<T>()` bytes
+/// (checked with [`get_item`] first).
 pub unsafe fn item_ptr<T>(page: pg_sys::Page, off: u16) -> *mut T {
+    // SAFETY: by the contract the item exists and is `size_of::<T>()` bytes inside the page.
     unsafe { pg_sys::PageGetItem(page, pg_sys::PageGetItemId(page, off)) as *mut T }
 }
 
 /// Adds an item (in a line pointer VACUUM freed, else at the end); its offset, or None
 /// when the page is full.
+/// # Safety
+/// `page` is a registered `Wal` image of an initialised page.
 pub unsafe fn add_item<T: Copy>(page: pg_sys::Page, item: &T) -> Option<u16> {
+    // SAFETY: PageAddItemExtended copies `size_of::<T>()` bytes from `item` (a live reference)
+    // into the writable image, checking the free space itself.
     unsafe {
         let off = pg_sys::PageAddItemExtended(
             page,
@@ -280,12 +341,18 @@ pub fn key_tid(k: i64) -> pg_sys::ItemPointerData {
     }
 }
 
+/// # Safety
+/// `page` points to a pinned and locked page.
 pub unsafe fn has_room<T>(page: pg_sys::Page) -> bool {
+    // SAFETY: reads pd_lower and pd_upper, inside the page header.
     unsafe { pg_sys::PageGetFreeSpace(page) >= size_of::<T>() }
 }
 
 /// Checks the meta page and returns its contents; a damaged index is an ERROR.
+/// # Safety
+/// `rel` is an open index; `page` is its block 0, pinned and locked.
 pub unsafe fn check_meta(rel: pg_sys::Relation, page: pg_sys::Page) -> Meta {
+    // SAFETY: the caller's contract is that of `read_meta`, `page_kind` and `rel_name`.
     unsafe {
         let m = read_meta(page);
         if page_kind(page) != PAGE_META || m.magic != MAGIC || m.version != VERSION || m.dim != DIM as u32 {
@@ -300,6 +367,9 @@ pub unsafe fn check_meta(rel: pg_sys::Relation, page: pg_sys::Page) -> Meta {
     }
 }
 
+/// # Safety
+/// `rel` is an open relation.
 pub unsafe fn rel_name(rel: pg_sys::Relation) -> String {
+    // SAFETY: an open relation's rd_rel is its pg_class row; relname is NUL-terminated NameData.
     unsafe { std::ffi::CStr::from_ptr((*(*rel).rd_rel).relname.data.as_ptr()).to_string_lossy().into_owned() }
 }

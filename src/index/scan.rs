@@ -138,6 +138,8 @@ struct PgLeaves {
 impl LeafStore for PgLeaves {
     fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
         let blk = self.blknos[leaf];
+        // SAFETY: `self.index` is the scan's index relation, open until amendscan; the page
+        // is read under the share lock `b` holds, and items are copied out before it drops.
         unsafe {
             let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
             let p = b.page();
@@ -175,8 +177,12 @@ struct Holder {
     state: *mut State,
 }
 
+/// # Safety
+/// Called by PostgreSQL with the `Holder` registered in ambeginscan, before it is freed.
 #[pg_guard]
 unsafe extern "C-unwind" fn free_state(arg: *mut std::ffi::c_void) {
+    // SAFETY: `arg` is that `Holder` (palloc'd in the same context, so still allocated while
+    // the context's reset callbacks run); `state` is null or the Box we leaked, freed once.
     unsafe {
         let h = &mut *(arg as *mut Holder);
         if !h.state.is_null() {
@@ -186,15 +192,23 @@ unsafe extern "C-unwind" fn free_state(arg: *mut std::ffi::c_void) {
     }
 }
 
+/// # Safety
+/// `scan` was opened by [`ambeginscan`] and not ended; the caller holds no other reference
+/// to the state (PostgreSQL calls the AM one function at a time).
 unsafe fn state<'a>(scan: pg_sys::IndexScanDesc) -> &'a mut State {
+    // SAFETY: ambeginscan set `opaque` to a `Holder` whose `state` is live until amendscan.
     unsafe {
         let h = (*scan).opaque as *mut Holder;
         &mut *(*h).state
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `ambeginscan` with the index open and locked.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn ambeginscan(index: pg_sys::Relation, nkeys: i32, norderbys: i32) -> pg_sys::IndexScanDesc {
+    // SAFETY: the `Holder` is palloc0'd in the scan's context, so it lives exactly as long as
+    // the reset callback registered in it; `state` is owned by it (freed once, see free_state).
     unsafe {
         let scan = pg_sys::RelationGetIndexScan(index, nkeys, norderbys);
         let st = Box::new(State { query: None, search: None, params: SearchParams::default() });
@@ -208,6 +222,8 @@ pub unsafe extern "C-unwind" fn ambeginscan(index: pg_sys::Relation, nkeys: i32,
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `amrescan` on a scan from [`ambeginscan`].
 #[pg_guard]
 pub unsafe extern "C-unwind" fn amrescan(
     scan: pg_sys::IndexScanDesc,
@@ -216,6 +232,8 @@ pub unsafe extern "C-unwind" fn amrescan(
     orderbys: pg_sys::ScanKey,
     norderbys: i32,
 ) {
+    // SAFETY: `orderbys` holds `norderbys` keys; a non-null key argument of `<~>` is an
+    // l2v_embedding datum, a pointer to 128 bytes (read unaligned); `scan` is ours.
     unsafe {
         // Rows are returned from copies of the leaves, without holding pins that would keep
         // VACUUM from recycling their TIDs: safe only because an MVCC snapshot cannot see a
@@ -252,7 +270,12 @@ pub unsafe extern "C-unwind" fn amrescan(
 
 impl State {
     /// Reads the directory, bounds every leaf and runs phase 1 (Algorithm 1).
+    ///
+    /// # Safety
+    /// `index` is the scan's open index relation.
     unsafe fn start(&mut self, index: pg_sys::Relation) {
+        // SAFETY: every page is read under the share lock of its `Buf`, copied out before the
+        // lock is released; `leaf_at` is only written at blocks below `nblocks`.
         unsafe {
             crate::gucs::apply_kernel();
             let meta = {
@@ -320,8 +343,12 @@ impl State {
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `amgettuple` on a scan from [`ambeginscan`], after amrescan.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, direction: pg_sys::ScanDirection::Type) -> bool {
+    // SAFETY: `scan` is live and ours; the only pages read are through `start`/`PgLeaves`,
+    // and `xs_heaptid` is a plain field we set.
     unsafe {
         if direction != pg_sys::ScanDirection::ForwardScanDirection {
             error!("l2v index scans go forward only");
@@ -354,8 +381,12 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `amendscan`, once, on a scan from [`ambeginscan`].
 #[pg_guard]
 pub unsafe extern "C-unwind" fn amendscan(scan: pg_sys::IndexScanDesc) {
+    // SAFETY: the `Holder` is still allocated (the scan's context is not yet reset); nulling
+    // `state` after the drop keeps the reset callback from freeing it twice.
     unsafe {
         let h = (*scan).opaque as *mut Holder;
         if !h.is_null() && !(*h).state.is_null() {

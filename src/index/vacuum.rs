@@ -7,8 +7,11 @@ use super::page::*;
 use pgrx::pg_sys;
 use pgrx::prelude::*;
 
+/// # Safety
+/// `stats` is null or the result of an earlier pass of this VACUUM.
 unsafe fn new_stats(stats: *mut pg_sys::IndexBulkDeleteResult) -> *mut pg_sys::IndexBulkDeleteResult {
     if stats.is_null() {
+        // SAFETY: zeroed memory of the struct's size, in VACUUM's memory context.
         unsafe { pg_sys::palloc0(std::mem::size_of::<pg_sys::IndexBulkDeleteResult>()) as *mut pg_sys::IndexBulkDeleteResult }
     } else {
         stats
@@ -16,11 +19,16 @@ unsafe fn new_stats(stats: *mut pg_sys::IndexBulkDeleteResult) -> *mut pg_sys::I
 }
 
 /// Visits every leaf page; `dead(tid)` says which rows to delete (None: count only).
+///
+/// # Safety
+/// `info` and `stats` come from VACUUM, with `info.index` open and locked.
 unsafe fn each_leaf(
     info: *mut pg_sys::IndexVacuumInfo,
     stats: *mut pg_sys::IndexBulkDeleteResult,
     mut dead: Option<&mut dyn FnMut(&mut pg_sys::ItemPointerData) -> bool>,
 ) {
+    // SAFETY: each page is read under the lock its `Buf` holds (exclusive when deleting) and
+    // changed only through the `Wal` image registered while that lock is held.
     unsafe {
         let index = (*info).index;
         let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
@@ -65,6 +73,8 @@ unsafe fn each_leaf(
     }
 }
 
+/// # Safety
+/// Called by VACUUM as `ambulkdelete`, with a live callback and its state.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn ambulkdelete(
     info: *mut pg_sys::IndexVacuumInfo,
@@ -72,6 +82,7 @@ pub unsafe extern "C-unwind" fn ambulkdelete(
     callback: pg_sys::IndexBulkDeleteCallback,
     callback_state: *mut std::ffi::c_void,
 ) -> *mut pg_sys::IndexBulkDeleteResult {
+    // SAFETY: VACUUM's arguments, passed on; the callback is called with a TID we own.
     unsafe {
         let stats = new_stats(stats);
         let cb = callback.expect("bulk-delete callback");
@@ -81,11 +92,14 @@ pub unsafe extern "C-unwind" fn ambulkdelete(
     }
 }
 
+/// # Safety
+/// Called by VACUUM as `amvacuumcleanup`.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn amvacuumcleanup(
     info: *mut pg_sys::IndexVacuumInfo,
     stats: *mut pg_sys::IndexBulkDeleteResult,
 ) -> *mut pg_sys::IndexBulkDeleteResult {
+    // SAFETY: VACUUM's `info` (live for the call) and `stats` (null or our own result).
     unsafe {
         if (*info).analyze_only {
             return stats;
