@@ -21,15 +21,17 @@ fn widen(d: &mut DirItem, e: &[f32; DIM]) {
     }
 }
 
-/// The rows of a leaf page with their refs.
+/// The rows of a leaf page with their refs; an index-corruption ERROR if it is damaged.
 ///
 /// # Safety
-/// `page` is a leaf page pinned and locked by the caller.
-unsafe fn rows_of(page: pg_sys::Page, blkno: pg_sys::BlockNumber) -> Vec<(Embedding, u32)> {
-    // SAFETY: offsets stay in `1..=n_items(page)`, as `get_item` needs.
+/// `index` is open; `leaf` is one of its blocks, locked.
+unsafe fn rows_of(index: pg_sys::Relation, leaf: &Buf) -> Vec<(Embedding, u32)> {
+    // SAFETY: the contract of `page_items`.
     unsafe {
-        (1..=n_items(page))
-            .filter_map(|off| get_item::<LeafItem>(page, off).map(|it| (Embedding(it.emb), make_ref(blkno, off as usize - 1))))
+        let blkno = leaf.blkno();
+        page_items::<LeafItem>(index, blkno, leaf.page(), PAGE_LEAF, leaf_capacity())
+            .into_iter()
+            .map(|(off, it)| (Embedding(it.emb), make_ref(blkno, off as usize - 1)))
             .collect()
     }
 }
@@ -88,13 +90,16 @@ pub unsafe extern "C-unwind" fn aminsert(
         // Fast path: room on the last leaf.
         if m.last_leaf != INVALID_BLOCK && m.last_dir != INVALID_BLOCK {
             let leaf = Buf::read(index, m.last_leaf, pg_sys::BUFFER_LOCK_EXCLUSIVE);
-            if page_kind(leaf.page()) == PAGE_LEAF && has_room::<LeafItem>(leaf.page()) {
+            if page_kind(leaf.page()) != PAGE_LEAF {
+                corrupt(index, m.last_leaf, "is the meta page's last leaf, but is not a leaf page");
+            }
+            if has_room::<LeafItem>(leaf.page()) {
                 let dir = Buf::read(index, m.last_dir, pg_sys::BUFFER_LOCK_EXCLUSIVE);
                 let off = n_items(dir.page());
                 let entry: Option<DirItem> = if off > 0 { get_item(dir.page(), off) } else { None };
                 match entry {
                     Some(d) if d.blkno == m.last_leaf => {
-                        let peers = rows_of(leaf.page(), leaf.blkno());
+                        let peers = rows_of(index, &leaf);
                         item.neighbours = neighbours_among(&Embedding(emb), &peers, m.epsilon);
                         let mut wal = Wal::start(index);
                         let lp = wal.register(&leaf, false);
@@ -107,7 +112,7 @@ pub unsafe extern "C-unwind" fn aminsert(
                         wal.commit();
                         return false;
                     }
-                    _ => error!("l2v index \"{}\": directory does not end with the last leaf; REINDEX it", rel_name(index)),
+                    _ => corrupt(index, m.last_dir, format!("is the last directory page, but does not end with the last leaf (block {})", m.last_leaf)),
                 }
             }
         }
@@ -116,9 +121,7 @@ pub unsafe extern "C-unwind" fn aminsert(
         // row's neighbours come from the previous last leaf.
         if m.last_leaf != INVALID_BLOCK {
             let prev = Buf::read(index, m.last_leaf, pg_sys::BUFFER_LOCK_SHARE);
-            if page_kind(prev.page()) == PAGE_LEAF {
-                item.neighbours = neighbours_among(&Embedding(emb), &rows_of(prev.page(), prev.blkno()), m.epsilon);
-            }
+            item.neighbours = neighbours_among(&Embedding(emb), &rows_of(index, &prev), m.epsilon);
         }
         let leaf = Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM);
         let entry = DirItem { blkno: leaf.blkno(), _pad: 0, lo: emb, hi: emb };

@@ -282,21 +282,110 @@ pub unsafe fn n_items(page: pg_sys::Page) -> u16 {
     unsafe { pg_sys::PageGetMaxOffsetNumber(page) }
 }
 
-/// Item `off` (1-based) copied out, or None for an unused line pointer or a wrong size.
+/// What line pointer `off` of a page holds.
+pub enum Slot<T> {
+    /// Unused (VACUUM freed it).
+    Unused,
+    Item(T),
+    /// Not an item of this kind: the reason, for the corruption report.
+    Damaged(String),
+}
+
+/// Item `off` (1-based), copied out, checked to lie inside the page with `T`'s size.
+///
 /// # Safety
-/// `page` points to a pinned and locked page; `off` is in `1..=n_items(page)`; `T` is plain
-/// data (any bit pattern valid).
-pub unsafe fn get_item<T: Copy>(page: pg_sys::Page, off: u16) -> Option<T> {
-    // SAFETY: `off` is within the line pointer array (contract); the item is read only when
-    // its line pointer says it is in use and exactly `size_of::<T>()` bytes long, unaligned
-    // since PostgreSQL aligns items to MAXALIGN only.
+/// `page` points to a pinned and locked page whose header PostgreSQL verified on read; `off`
+/// is in `1..=n_items(page)`; `T` is plain data (any bit pattern valid).
+pub unsafe fn slot<T: Copy>(page: pg_sys::Page, off: u16) -> Slot<T> {
+    // SAFETY: `off` is within the line pointer array (contract), which lies below pd_lower;
+    // the item is read only when its line pointer is in use, exactly `size_of::<T>()` bytes
+    // and between pd_upper and pd_special, i.e. inside the page; unaligned, since PostgreSQL
+    // aligns items to MAXALIGN only.
     unsafe {
         let id = pg_sys::PageGetItemId(page, off);
-        if (*id).lp_flags() != pg_sys::LP_NORMAL || (*id).lp_len() as usize != size_of::<T>() {
-            return None;
+        let hdr = page as *const pg_sys::PageHeaderData;
+        let (start, len) = ((*id).lp_off() as usize, (*id).lp_len() as usize);
+        match (*id).lp_flags() {
+            pg_sys::LP_UNUSED => Slot::Unused,
+            pg_sys::LP_NORMAL if len != size_of::<T>() => Slot::Damaged(format!("item {off} is {len} bytes, not {}", size_of::<T>())),
+            pg_sys::LP_NORMAL if start < (*hdr).pd_upper as usize || start + len > (*hdr).pd_special as usize => {
+                Slot::Damaged(format!("item {off} (bytes {start}..{}) lies outside the page's item space", start + len))
+            }
+            pg_sys::LP_NORMAL => Slot::Item(std::ptr::read_unaligned(pg_sys::PageGetItem(page, id) as *const T)),
+            flags => Slot::Damaged(format!("item {off} has line pointer state {flags}, which l2v never writes")),
         }
-        Some(std::ptr::read_unaligned(pg_sys::PageGetItem(page, id) as *const T))
     }
+}
+
+/// Item `off` copied out, or None for an unused or damaged line pointer.
+///
+/// # Safety
+/// As [`slot`].
+pub unsafe fn get_item<T: Copy>(page: pg_sys::Page, off: u16) -> Option<T> {
+    // SAFETY: the same contract.
+    match unsafe { slot(page, off) } {
+        Slot::Item(t) => Some(t),
+        _ => None,
+    }
+}
+
+/// The items of block `blk` with their offsets, copied out (unused line pointers skipped);
+/// an index-corruption ERROR unless it is a page of `kind` with at most `max` line pointers,
+/// every one unused or an intact `T`.
+///
+/// # Safety
+/// `rel` is open; `page` is its block `blk`, pinned and locked.
+pub unsafe fn page_items<T: Copy>(rel: pg_sys::Relation, blk: pg_sys::BlockNumber, page: pg_sys::Page, kind: u16, max: usize) -> Vec<(u16, T)> {
+    // SAFETY: offsets stay in `1..=n_items(page)`, as `slot` needs.
+    unsafe {
+        let found = page_kind(page);
+        if found != kind {
+            corrupt(rel, blk, format!("is not {} page (page kind {found})", kind_name(kind)));
+        }
+        let n = n_items(page) as usize;
+        if n > max {
+            corrupt(rel, blk, format!("has {n} line pointers, more than the {max} {} page can hold", kind_name(kind)));
+        }
+        let mut out = Vec::with_capacity(n);
+        for off in 1..=n as u16 {
+            match slot::<T>(page, off) {
+                Slot::Unused => {}
+                Slot::Item(t) => out.push((off, t)),
+                Slot::Damaged(what) => corrupt(rel, blk, what),
+            }
+        }
+        out
+    }
+}
+
+fn kind_name(kind: u16) -> &'static str {
+    match kind {
+        PAGE_META => "a meta",
+        PAGE_LEAF => "a leaf",
+        PAGE_DIR => "a directory",
+        _ => "an l2v",
+    }
+}
+
+/// Most directory entries a page holds.
+pub const fn dir_capacity() -> usize {
+    let usable = pg_sys::BLCKSZ as usize - size_of::<pg_sys::PageHeaderData>() - size_of::<Opaque>();
+    usable / (size_of::<DirItem>() + size_of::<pg_sys::ItemIdData>())
+}
+
+/// The ERROR for a damaged index: SQLSTATE XX002 (index corrupted), naming the index, the
+/// block and what is wrong with it.
+///
+/// # Safety
+/// `rel` is an open relation.
+pub unsafe fn corrupt(rel: pg_sys::Relation, blk: pg_sys::BlockNumber, what: impl std::fmt::Display) -> ! {
+    // SAFETY: the contract of `rel_name`.
+    let name = unsafe { rel_name(rel) };
+    crate::errors::raise_hint(
+        pgrx::PgSqlErrorCode::ERRCODE_INDEX_CORRUPTED,
+        format!("l2v index \"{name}\" is corrupted: block {blk} {what}"),
+        "REINDEX it.",
+    )
 }
 
 /// Pointer to item `off` in place, for changing it on a registered page image.
@@ -348,20 +437,23 @@ pub unsafe fn has_room<T>(page: pg_sys::Page) -> bool {
     unsafe { pg_sys::PageGetFreeSpace(page) >= size_of::<T>() }
 }
 
-/// Checks the meta page and returns its contents; a damaged index is an ERROR.
+/// Checks the meta page and returns its contents; a damaged index is an ERROR (XX002).
+///
 /// # Safety
 /// `rel` is an open index; `page` is its block 0, pinned and locked.
 pub unsafe fn check_meta(rel: pg_sys::Relation, page: pg_sys::Page) -> Meta {
-    // SAFETY: the caller's contract is that of `read_meta`, `page_kind` and `rel_name`.
+    // SAFETY: the caller's contract is that of `read_meta`, `page_kind` and `corrupt`.
     unsafe {
         let m = read_meta(page);
         if page_kind(page) != PAGE_META || m.magic != MAGIC || m.version != VERSION || m.dim != DIM as u32 {
-            let name = rel_name(rel);
-            crate::errors::raise_hint(
-                pgrx::PgSqlErrorCode::ERRCODE_INDEX_CORRUPTED,
-                format!("l2v index \"{name}\" has no valid meta page"),
-                "REINDEX it.",
-            );
+            corrupt(rel, META_BLKNO, "is not a valid meta page");
+        }
+        // The block numbers it names must exist: reading past the end would be a bare I/O error.
+        let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(rel, pg_sys::ForkNumber::MAIN_FORKNUM);
+        for (what, b) in [("first directory page", m.first_dir), ("last directory page", m.last_dir), ("last leaf", m.last_leaf)] {
+            if b != INVALID_BLOCK && (b == META_BLKNO || b >= nblocks) {
+                corrupt(rel, META_BLKNO, format!("names block {b} as its {what}, but the index has {nblocks} blocks"));
+            }
         }
         m
     }

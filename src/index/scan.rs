@@ -142,16 +142,10 @@ impl LeafStore for PgLeaves {
         // is read under the share lock `b` holds, and items are copied out before it drops.
         unsafe {
             let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
-            let p = b.page();
-            if page_kind(p) != PAGE_LEAF {
-                error!("l2v index \"{}\": block {blk} is not a leaf page; REINDEX it", rel_name(self.index));
-            }
-            for off in 1..=n_items(p) {
-                if let Some(it) = get_item::<LeafItem>(p, off) {
-                    out.embeddings.push(Embedding(it.emb));
-                    out.keys.push(tid_key(&it.tid));
-                    out.neighbours.push(it.neighbours);
-                }
+            for (_, it) in page_items::<LeafItem>(self.index, blk, b.page(), PAGE_LEAF, leaf_capacity()) {
+                out.embeddings.push(Embedding(it.emb));
+                out.keys.push(tid_key(&it.tid));
+                out.neighbours.push(it.neighbours);
             }
         }
         pg_sys::check_for_interrupts!();
@@ -304,21 +298,23 @@ impl State {
             while blk != INVALID_BLOCK {
                 let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
                 let p = b.page();
-                if page_kind(p) != PAGE_DIR {
-                    error!("l2v index \"{}\": block {blk} is not a directory page; REINDEX it", rel_name(index));
-                }
-                for off in 1..=n_items(p) {
-                    if let Some(d) = get_item::<DirItem>(p, off) {
-                        blknos.push(d.blkno);
-                        lo.extend_from_slice(&d.lo);
-                        hi.extend_from_slice(&d.hi);
+                for (_, d) in page_items::<DirItem>(index, blk, p, PAGE_DIR, dir_capacity()) {
+                    if d.blkno == META_BLKNO || d.blkno >= nblocks {
+                        corrupt(index, blk, format!("has a directory entry for block {}, but the index has {nblocks} blocks", d.blkno));
                     }
+                    blknos.push(d.blkno);
+                    lo.extend_from_slice(&d.lo);
+                    hi.extend_from_slice(&d.hi);
                 }
-                blk = (*opaque(p)).next;
+                let next = (*opaque(p)).next;
                 pages += 1;
-                if pages > nblocks as u64 {
-                    error!("l2v index \"{}\": directory chain loops; REINDEX it", rel_name(index));
+                if next != INVALID_BLOCK && (next == META_BLKNO || next >= nblocks) {
+                    corrupt(index, blk, format!("links to directory block {next}, but the index has {nblocks} blocks"));
                 }
+                if pages > nblocks as u64 {
+                    corrupt(index, blk, "is in a directory chain that loops");
+                }
+                blk = next;
             }
             let n = blknos.len();
             let mut leaf_at = vec![u32::MAX; nblocks as usize];

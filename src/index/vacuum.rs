@@ -37,21 +37,24 @@ unsafe fn each_leaf(
             pg_sys::vacuum_delay_point();
             let lock = if dead.is_some() { pg_sys::BUFFER_LOCK_EXCLUSIVE } else { pg_sys::BUFFER_LOCK_SHARE };
             let b = Buf::read_with(index, blk, lock, (*info).strategy);
-            if page_kind(b.page()) != PAGE_LEAF {
-                continue;
+            match page_kind(b.page()) {
+                PAGE_LEAF => {}
+                PAGE_META | PAGE_DIR => continue,
+                // Extended by an insert that then failed: never linked, nothing to delete.
+                0 if pg_sys::PageIsNew(b.page()) => continue,
+                // A damaged leaf skipped would keep its dead TIDs, which new rows then reuse.
+                kind => corrupt(index, blk, format!("is not an l2v page (page kind {kind})")),
             }
             let mut gone: Vec<pg_sys::OffsetNumber> = Vec::new();
-            for off in 1..=n_items(b.page()) {
-                if let Some(mut it) = get_item::<LeafItem>(b.page(), off) {
-                    let is_dead = match dead.as_mut() {
-                        Some(f) => f(&mut it.tid),
-                        None => false,
-                    };
-                    if is_dead {
-                        gone.push(off);
-                    } else {
-                        live += 1.0;
-                    }
+            for (off, mut it) in page_items::<LeafItem>(index, blk, b.page(), PAGE_LEAF, leaf_capacity()) {
+                let is_dead = match dead.as_mut() {
+                    Some(f) => f(&mut it.tid),
+                    None => false,
+                };
+                if is_dead {
+                    gone.push(off);
+                } else {
+                    live += 1.0;
                 }
             }
             if !gone.is_empty() {
