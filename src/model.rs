@@ -212,6 +212,14 @@ pub fn current_id() -> String {
     current().borrow().bundle.model_id().to_owned()
 }
 
+/// What fixes the order a model scores rows in: its model_id and the sha256 of its
+/// similarity weights, so a bundle installed again under the same id with other weights
+/// (another `l2v.model_dir`, a replaced directory in a new backend) differs too.
+pub fn fingerprint(m: &Model) -> String {
+    let m = m.borrow();
+    format!("{} (similarity sha256 {})", m.bundle.model_id(), m.bundle.manifest.files.similarity.sha256)
+}
+
 /// A model named in a call, or the session's when None.
 pub fn named(model_id: Option<&str>) -> Model {
     match model_id {

@@ -172,4 +172,85 @@ mod tests {
         let returned = Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap();
         assert!(returned.is_some_and(|n| n >= 20), "l2v_topk did not read the l2v index (stats {returned:?})");
     }
+
+    /// An `l2v` index scan records the model it started with: a cursor whose FETCHes
+    /// straddle a change of the session's model gets an ERROR, never rows in another model's
+    /// order — another model_id (`SET l2v.model` to the bundle of release 0.3 in
+    /// models/installed), or the same model_id with other similarity weights (a copy of the
+    /// built-in bundle with one weight changed, under `l2v.model_dir`). Setting it to the
+    /// model it already is (by id) is no change, and a cursor opened after the change is
+    /// checked against the index's own model when it starts.
+    #[pg_test]
+    fn index_scan_refuses_a_model_changed_between_fetches() {
+        let built_in = Spi::get_one::<String>("SELECT model_id FROM l2v_models() WHERE source = 'built-in'").unwrap().unwrap();
+        // The same model_id, other weights: the first bias of the similarity MLP nudged.
+        let dir = std::env::temp_dir().join(format!("l2v-fingerprint-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut sim: serde_json::Value = serde_json::from_slice(&std::fs::read(repo().join("models/similarity.json")).unwrap()).unwrap();
+        let b = &mut sim["layers"][0]["bias"][0];
+        *b = serde_json::json!(b.as_f64().unwrap() + 0.25);
+        let sim = serde_json::to_vec(&sim).unwrap();
+        let mut man: serde_json::Value = serde_json::from_slice(&std::fs::read(repo().join("models/manifest.json")).unwrap()).unwrap();
+        man["files"]["similarity"]["sha256"] = serde_json::json!(l2v_core::util::sha256_hex(&sim));
+        std::fs::write(dir.join("similarity.json"), &sim).unwrap();
+        std::fs::write(dir.join("manifest.json"), serde_json::to_vec(&man).unwrap()).unwrap();
+        let enc = man["files"]["encoder"]["path"].as_str().unwrap().to_owned();
+        std::fs::copy(repo().join("models").join(&enc), dir.join(&enc)).unwrap();
+        Spi::run(
+            "CREATE TABLE fp (id bigint, embedding l2v_embedding); \
+             INSERT INTO fp SELECT i, array_agg((sin(i * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding \
+               FROM generate_series(1, 600) i, generate_series(1, 32) d GROUP BY i; \
+             CREATE INDEX fp_l2v ON fp USING l2v (embedding); ANALYZE fp; \
+             SET LOCAL enable_seqscan = off; SET LOCAL enable_sort = off",
+        )
+        .unwrap();
+        // Opens a cursor over the index, FETCHes a row, sets `setting` to `value`, FETCHes
+        // again: 'ok' or the ERROR's SQLSTATE and message; the setting is restored.
+        Spi::run(
+            r#"CREATE FUNCTION fp_fetch(setting text, value text) RETURNS text LANGUAGE plpgsql AS $$
+            DECLARE c refcursor; r record; old text := current_setting(setting); st text; msg text;
+            BEGIN
+              OPEN c FOR SELECT id FROM fp ORDER BY embedding <~> (SELECT embedding FROM fp WHERE id = 3);
+              FETCH c INTO r;
+              IF r.id IS NULL THEN RETURN 'no first row'; END IF;
+              PERFORM set_config(setting, value, true);
+              BEGIN
+                FETCH c INTO r;
+                FETCH c INTO r;
+                st := 'ok';
+              EXCEPTION WHEN OTHERS THEN
+                GET STACKED DIAGNOSTICS st = RETURNED_SQLSTATE, msg = MESSAGE_TEXT;
+                st := st || ' ' || msg;
+              END;
+              PERFORM set_config(setting, old, true);
+              RETURN st;
+            END $$"#,
+        )
+        .unwrap();
+        let plan: Vec<String> = Spi::connect(|c| {
+            c.select("EXPLAIN (COSTS OFF) SELECT id FROM fp ORDER BY embedding <~> (SELECT embedding FROM fp WHERE id = 3)", None, &[])
+                .unwrap()
+                .map(|r| r.get::<String>(1).unwrap().unwrap())
+                .collect()
+        });
+        assert!(plan.iter().any(|l| l.contains("fp_l2v")), "the test needs the index scan: {plan:?}");
+        let fetch = |setting: &str, value: &str| {
+            Spi::get_one_with_args::<String>("SELECT fp_fetch($1, $2)", &[setting.into(), value.into()]).unwrap().unwrap()
+        };
+        assert_eq!(fetch("l2v.model", &built_in), "ok", "the same model, named by id");
+        Spi::run(&format!("SET LOCAL l2v.model_path = '{}'", repo().join("models/installed").display())).unwrap();
+        let other = fetch("l2v.model", "02c400d0065c8e39");
+        assert!(
+            other.starts_with("55000 the scan of l2v index \"fp_l2v\" started with model ") && other.contains("model is now 02c400d0065c8e39"),
+            "another model_id: {other}"
+        );
+        let reweighted = fetch("l2v.model_dir", &dir.display().to_string());
+        assert!(
+            reweighted.starts_with(&format!("55000 the scan of l2v index \"fp_l2v\" started with model {built_in} (similarity sha256 "))
+                && reweighted.contains(&format!("model is now {built_in} (similarity sha256 {})", l2v_core::util::sha256_hex(&sim))),
+            "the same model_id with other weights: {reweighted}"
+        );
+        assert_eq!(fetch("l2v.model", &built_in), "ok", "the settings were restored");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -161,6 +161,10 @@ struct State {
     query: Option<Embedding>,
     search: Option<(PagedSearch, PgLeaves)>,
     params: SearchParams,
+    /// The model the scan started with and its fingerprint: the bounds and the rows scored
+    /// so far are its, so every later call scores with it and checks the session still
+    /// uses it (a cursor's FETCHes may straddle a `SET l2v.model`).
+    model: Option<(model::Model, String)>,
 }
 
 /// Owner of the Rust state, in the scan's memory context: freed by amendscan, or by the
@@ -205,7 +209,7 @@ pub unsafe extern "C-unwind" fn ambeginscan(index: pg_sys::Relation, nkeys: i32,
     // the reset callback registered in it; `state` is owned by it (freed once, see free_state).
     unsafe {
         let scan = pg_sys::RelationGetIndexScan(index, nkeys, norderbys);
-        let st = Box::new(State { query: None, search: None, params: SearchParams::default() });
+        let st = Box::new(State { query: None, search: None, params: SearchParams::default(), model: None });
         let h = pg_sys::palloc0(std::mem::size_of::<Holder>()) as *mut Holder;
         (*h).state = Box::into_raw(st);
         (*h).cb.func = Some(free_state);
@@ -248,7 +252,9 @@ pub unsafe extern "C-unwind" fn amrescan(
                 st.query = Some(Embedding(e));
             }
         }
+        // A new search, started (and its model recorded) by the next amgettuple.
         st.search = None;
+        st.model = None;
         let budget = MAX_EVALUATIONS.get();
         let ms = MAX_TIME_MS.get();
         st.params = SearchParams {
@@ -263,6 +269,29 @@ pub unsafe extern "C-unwind" fn amrescan(
 }
 
 impl State {
+    /// The model the scan started with, after checking the session's is still that one: rows
+    /// returned so far came in its order, and scoring the rest with another would mix two
+    /// orders silently.
+    ///
+    /// # Safety
+    /// `index` is the scan's open index relation.
+    unsafe fn model_in_force(&self, index: pg_sys::Relation) -> model::Model {
+        let (started, fp) = self.model.as_ref().expect("started");
+        let now = model::current();
+        if !std::rc::Rc::ptr_eq(&now, started) {
+            let now_fp = model::fingerprint(&now);
+            if now_fp != *fp {
+                crate::errors::raise_hint(
+                    PgSqlErrorCode::ERRCODE_OBJECT_NOT_IN_PREREQUISITE_STATE,
+                    // SAFETY: the contract of `rel_name`.
+                    format!("the scan of l2v index \"{}\" started with model {fp}, but this session's model is now {now_fp}", unsafe { rel_name(index) }),
+                    "Keep l2v.model, l2v.model_dir and l2v.model_path unchanged while a cursor over the index is open; close it and run the query again.",
+                );
+            }
+        }
+        started.clone()
+    }
+
     /// Reads the directory, bounds every leaf and runs phase 1 (Algorithm 1).
     ///
     /// # Safety
@@ -326,8 +355,9 @@ impl State {
             // Without a query (ORDER BY embedding <~> NULL) every row still comes out, in an
             // arbitrary order: all bounds equal, scored against zeros.
             let q = self.query.unwrap_or(Embedding([0.0; DIM]));
-            let m = model::current();
-            let m = m.borrow();
+            let started = model::current();
+            self.model = Some((started.clone(), model::fingerprint(&started)));
+            let m = started.borrow();
             let bound = if self.query.is_some() { box_bound_fn(&m.bundle.similarity, &q, lo, hi) } else { Box::new(|_| 1.0f32) as _ };
             let mut store = PgLeaves { index, blknos, leaf_at };
             let mut search = PagedSearch::new(n, bound, self.params.clone());
@@ -358,9 +388,9 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
             st.start(index);
         }
         let q = st.query.unwrap_or(Embedding([0.0; DIM]));
+        let m = st.model_in_force(index);
         let (search, store) = st.search.as_mut().expect("started");
         let out = {
-            let m = model::current();
             let m = m.borrow();
             search.next(store, &m.bundle.similarity.prepare(&q))
         };
