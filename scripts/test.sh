@@ -36,6 +36,12 @@ bash tests/crash/index_crash.sh
 log "crash test: kill -9 during CREATE INDEX, CREATE INDEX CONCURRENTLY and VACUUM"
 bash tests/crash/build_vacuum_crash.sh
 
+log "damaged index files: XX002 naming the index and block, never a crash"
+bash tests/index/corrupt_index.sh
+
+log "TID reuse: a cursor across VACUUM and inserts that take over scored TIDs"
+bash tests/index/tid_reuse.sh
+
 log "dump/restore: pg_dump + pg_restore give identical answers"
 bash tests/dump/dump_restore.sh
 

@@ -110,6 +110,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
     let mut in_index: HashMap<i64, u64> = HashMap::new();
     let epsilon: f32;
     let model_id: Option<String>;
+    let name: String;
     let heap;
     // SAFETY: the table and the index are opened and locked here and closed at the end (an
     // ERROR releases them with the transaction); every page is read under a share lock held
@@ -122,6 +123,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
             let am = std::ffi::CStr::from_ptr(pg_sys::get_am_name((*(*rel).rd_rel).relam)).to_string_lossy().into_owned();
             raise(PgSqlErrorCode::ERRCODE_WRONG_OBJECT_TYPE, format!("l2v_index_check: the index uses access method {am}, not l2v"));
         }
+        name = rel_name(rel);
         heap = heap_rows(heap_rel, rel);
         let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(rel, pg_sys::ForkNumber::MAIN_FORKNUM);
         let meta = {
@@ -257,7 +259,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
         }
     }
     if !problems.is_empty() {
-        raise_detail(PgSqlErrorCode::ERRCODE_INDEX_CORRUPTED, format!("l2v index check failed: {}", problems[0]), problems.join("; "));
+        raise_detail(PgSqlErrorCode::ERRCODE_INDEX_CORRUPTED, format!("l2v index \"{name}\" is corrupted: {}", problems[0]), problems.join("; "));
     }
     pgrx::JsonB(serde_json::json!({
         "format_version": VERSION,

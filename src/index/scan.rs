@@ -233,9 +233,15 @@ pub unsafe extern "C-unwind" fn amrescan(
     // SAFETY: `orderbys` holds `norderbys` keys; a non-null key argument of `<~>` is an
     // l2v_embedding datum, a pointer to 128 bytes (read unaligned); `scan` is ours.
     unsafe {
-        // Rows are returned from copies of the leaves, without holding pins that would keep
-        // VACUUM from recycling their TIDs: safe only because an MVCC snapshot cannot see a
-        // tuple that reuses a TID after the scan began (as nbtree argues when it drops pins).
+        // Rows are returned from copies of the leaves (TID and score), without pins that
+        // would hold VACUUM off, so a TID the scan scored may be removed and taken by a new
+        // row before the scan returns it. That row is never returned in the old one's place:
+        // VACUUM removes only rows whose deletion every snapshot sees, this scan's included
+        // (its MVCC snapshot holds back the xmin horizon; on a standby, replaying the prune
+        // waits for or cancels the query), and the new row comes after VACUUM freed the TID,
+        // so after the snapshot: the heap fetch finds a tuple the snapshot cannot see and
+        // skips it. Hence MVCC snapshots only (nbtree drops pins on the same argument).
+        // tests/index/tid_reuse.sh stages the race and checks the answers.
         let snap = (*scan).xs_snapshot;
         if !snap.is_null() {
             let t = (*snap).snapshot_type;

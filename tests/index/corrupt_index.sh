@@ -41,7 +41,8 @@ fails=0
 # in ERROR XX002 naming t_l2v and BLOCK, and the server must still answer afterwards.
 expect() {
     local name="$1" blk="$2" out s
-    local args=(-c '\set VERBOSITY verbose' -c "SET enable_seqscan = off")
+    # search_k above the row count: the scan reads every leaf (none pruned by its bound).
+    local args=(-c '\set VERBOSITY verbose' -c "SET enable_seqscan = off" -c "SET l2v.search_k = 1000000")
     for s in "${@:3}"; do args+=(-c "$s"); done
     out=$(psql_at "$DIR/data" "$PORT" corrupt -At -v ON_ERROR_STOP=1 "${args[@]}" 2>&1 || true)
     if grep -q "ERROR:  XX002: l2v index \"t_l2v\" is corrupted: block $blk " <<<"$out" && [ "$(q -c 'SELECT 1')" = 1 ]; then

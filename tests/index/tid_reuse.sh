@@ -39,10 +39,11 @@ q -c "CREATE TABLE expected AS SELECT array_agg(id ORDER BY l2v_similarity($Q, e
 
 # Session A: the long scan, a cursor open across the other session's VACUUM and INSERT.
 coproc A { stdbuf -oL "$PG_BIN/psql" -X -q -At -h "$DIR/data" -p "$PORT" -U postgres -d tid 2>&1; }
+exec 7>&"${A[1]}" 8<&"${A[0]}"   # coproc descriptors are closed in subshells ($(a ...)); copies are not
 a() {  # a SQL: run SQL in session A, print its output
-    printf '%s\n\\echo __done__\n' "$1" >&"${A[1]}"
+    printf '%s;\n\\echo __done__\n' "$1" >&7
     local line
-    while IFS= read -r -t 120 line <&"${A[0]}"; do
+    while IFS= read -r -t 120 line <&8; do
         [ "$line" = __done__ ] && return 0
         printf '%s\n' "$line"
     done
@@ -53,7 +54,7 @@ check() {  # check WHAT CONDITION-OUTPUT: CONDITION-OUTPUT must be "t"
     if [ "$2" = t ]; then log "ok: $1"; else log "FAILED: $1 (got: $2)"; fails=$((fails + 1)); fi
 }
 a "SET enable_seqscan = off; SET l2v.search_k = 1000000"   # k above the row count: no leaf is pruned
-a "BEGIN; DECLARE c CURSOR FOR SELECT id FROM t ORDER BY embedding <~> $Q" >/dev/null
+a "BEGIN; DECLARE c CURSOR FOR SELECT id FROM t ORDER BY embedding <~> $Q"
 first=$(a "FETCH 1 FROM c")
 stats=$(a "SELECT (l2v_last_scan_stats()->>'leaves_visited') = (l2v_last_scan_stats()->>'leaves_total')")
 check "the scan copied every leaf (victims included) before VACUUM" "$stats"
