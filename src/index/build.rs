@@ -90,17 +90,16 @@ fn new_meta(leaf: usize, epsilon: f32) -> Meta {
 /// # Safety
 /// `index` is open and exclusively locked (CREATE INDEX, or the init fork's creation).
 unsafe fn write_new_meta(index: pg_sys::Relation, fork: pg_sys::ForkNumber::Type, m: &Meta) {
-    // SAFETY: the buffer is pinned and exclusively locked by `b`, declared before the `Wal`
-    // so it outlives the registered image.
+    // SAFETY: the contract (the relation is open and ours).
     unsafe {
         let b = Buf::extend(index, fork);
         if b.blkno() != META_BLKNO {
             error!("l2v: index is not empty at build");
         }
-        let mut wal = Wal::start(index);
-        let p = wal.register(&b, true);
-        init_page(p, PAGE_META);
-        write_meta(p, m);
+        let wal = Wal::start(index);
+        let mut p = wal.register(&b, true);
+        p.init(PAGE_META);
+        p.write_meta(m);
         wal.commit();
     }
 }
@@ -110,8 +109,8 @@ unsafe fn write_new_meta(index: pg_sys::Relation, fork: pg_sys::ForkNumber::Type
 /// # Safety
 /// `index` is open and exclusively locked by CREATE INDEX (no concurrent readers or writers).
 unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, epsilon: f32) -> usize {
-    // SAFETY: each page image is changed only between `Wal::register` and `commit`, while the
-    // `Buf` declared before the `Wal` holds it pinned and exclusively locked.
+    // SAFETY: the contract (the relation is open and ours); pages change only through `Wal`
+    // images, whose lifetimes the guards check.
     unsafe {
         let mut dir: Vec<DirItem> = Vec::with_capacity(rows.len().div_ceil(leaf));
         for (i, chunk) in rows.chunks(leaf).enumerate() {
@@ -119,11 +118,11 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
             if b.blkno() != 1 + i as u32 {
                 error!("l2v: leaf {i} landed in block {}, not {}", b.blkno(), 1 + i);
             }
-            let mut wal = Wal::start(index);
-            let p = wal.register(&b, true);
-            init_page(p, PAGE_LEAF);
+            let wal = Wal::start(index);
+            let mut p = wal.register(&b, true);
+            p.init(PAGE_LEAF);
             for it in chunk {
-                if add_item(p, it).is_none() {
+                if p.add_item(it).is_none() {
                     error!("l2v: leaf page overflow");
                 }
             }
@@ -140,11 +139,10 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
         let mut i = 0;
         while i < dir.len() {
             let b = Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM);
-            let mut wal = Wal::start(index);
-            let p = wal.register(&b, true);
-            init_page(p, PAGE_DIR);
-            while i < dir.len() && has_room::<DirItem>(p) {
-                add_item(p, &dir[i]);
+            let wal = Wal::start(index);
+            let mut p = wal.register(&b, true);
+            p.init(PAGE_DIR);
+            while i < dir.len() && p.add_item(&dir[i]).is_some() {
                 i += 1;
             }
             wal.commit();
@@ -154,9 +152,8 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
                 None => m.first_dir = blk,
                 Some(pb) => {
                     let pbuf = Buf::read(index, pb, pg_sys::BUFFER_LOCK_EXCLUSIVE);
-                    let mut wal = Wal::start(index);
-                    let p = wal.register(&pbuf, false);
-                    (*opaque(p)).next = blk;
+                    let wal = Wal::start(index);
+                    wal.register(&pbuf, false).set_next(blk);
                     wal.commit();
                 }
             }
@@ -164,9 +161,8 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
             m.last_dir = blk;
         }
         let mb = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_EXCLUSIVE);
-        let mut wal = Wal::start(index);
-        let p = wal.register(&mb, false);
-        write_meta(p, &m);
+        let wal = Wal::start(index);
+        wal.register(&mb, false).write_meta(&m);
         wal.commit();
         dir.len()
     }

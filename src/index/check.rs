@@ -128,7 +128,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
         let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(rel, pg_sys::ForkNumber::MAIN_FORKNUM);
         let meta = {
             let mb = Buf::read(rel, META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
-            check_meta(rel, mb.page())
+            check_meta(rel, mb.view())
         };
         epsilon = meta.epsilon;
         model_id = meta.model_id();
@@ -143,20 +143,22 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
                 break;
             }
             let b = Buf::read(rel, blk, pg_sys::BUFFER_LOCK_SHARE);
-            if page_kind(b.page()) != PAGE_DIR {
+            let p = b.view();
+            if p.kind() != PAGE_DIR {
                 note(format!("block {blk} in the directory chain is not a directory page"));
                 break;
             }
             kind_of[blk as usize] = PAGE_DIR;
             dir_pages += 1;
-            for off in 1..=n_items(b.page()) {
-                match get_item::<DirItem>(b.page(), off) {
-                    Some(d) => dir.push(d),
-                    None => note(format!("directory block {blk} item {off} is not a directory entry")),
+            for off in 1..=p.n_items() {
+                match p.slot::<DirItem>(off) {
+                    Slot::Item(d) => dir.push(d),
+                    Slot::Unused => note(format!("directory block {blk} item {off} is unused")),
+                    Slot::Damaged(what) => note(format!("directory block {blk}: {what}")),
                 }
             }
             last_dir = blk;
-            blk = (*opaque(b.page())).next;
+            blk = p.next();
         }
         if last_dir != meta.last_dir {
             note(format!("meta page says the last directory page is {}, the chain ends at {last_dir}", meta.last_dir));
@@ -181,20 +183,20 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
             }
             pg_sys::check_for_interrupts!();
             let b = Buf::read(rel, d.blkno, pg_sys::BUFFER_LOCK_SHARE);
-            let p = b.page();
-            if page_kind(p) != PAGE_LEAF {
+            let p = b.view();
+            if p.kind() != PAGE_LEAF {
                 note(format!("block {} is in the directory but is not a leaf page", d.blkno));
                 continue;
             }
             leaves += 1;
-            for off in 1..=n_items(p) {
-                let id = pg_sys::PageGetItemId(p, off);
-                if (*id).lp_flags() == pg_sys::LP_UNUSED {
-                    continue;
-                }
-                let Some(it) = get_item::<LeafItem>(p, off) else {
-                    note(format!("leaf block {} item {off} has the wrong size or state", d.blkno));
-                    continue;
+            for off in 1..=p.n_items() {
+                let it = match p.slot::<LeafItem>(off) {
+                    Slot::Item(it) => it,
+                    Slot::Unused => continue,
+                    Slot::Damaged(what) => {
+                        note(format!("leaf block {}: {what}", d.blkno));
+                        continue;
+                    }
                 };
                 rows += 1;
                 let emb = it.emb;
@@ -222,7 +224,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
                         note(format!("leaf block {} item {off}: a neighbour in slot {slot}, past a leaf's capacity", d.blkno));
                     } else {
                         // A slot VACUUM freed (or reused) is a stale edge: harmless, counted.
-                        if nb == d.blkno && get_item::<LeafItem>(p, slot as u16 + 1).is_none() {
+                        if nb == d.blkno && p.get::<LeafItem>(slot as u16 + 1).is_none() {
                             stale += 1;
                         }
                     }
@@ -236,10 +238,11 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
         for (b, k) in kind_of.iter().enumerate().skip(1) {
             if *k == 0 {
                 let buf = Buf::read(rel, b as u32, pg_sys::BUFFER_LOCK_SHARE);
-                match page_kind(buf.page()) {
+                let p = buf.view();
+                match p.kind() {
                     // A page added by an insert that then failed: empty, never linked.
-                    0 if pg_sys::PageIsNew(buf.page()) => unused_pages += 1,
-                    PAGE_LEAF if n_items(buf.page()) == 0 => unused_pages += 1,
+                    0 if p.is_new() => unused_pages += 1,
+                    PAGE_LEAF if p.n_items() == 0 => unused_pages += 1,
                     kind => note(format!("block {b} (kind {kind}) is not reachable from the meta page")),
                 }
             }

@@ -29,7 +29,7 @@ unsafe fn rows_of(index: pg_sys::Relation, leaf: &Buf) -> Vec<(Embedding, u32)> 
     // SAFETY: the contract of `page_items`.
     unsafe {
         let blkno = leaf.blkno();
-        page_items::<LeafItem>(index, blkno, leaf.page(), PAGE_LEAF, leaf_capacity())
+        page_items::<LeafItem>(index, leaf, PAGE_LEAF, leaf_capacity())
             .into_iter()
             .map(|(off, it)| (Embedding(it.emb), make_ref(blkno, off as usize - 1)))
             .collect()
@@ -37,24 +37,18 @@ unsafe fn rows_of(index: pg_sys::Relation, leaf: &Buf) -> Vec<(Embedding, u32)> 
 }
 
 /// Adds the new row (`new_ref`, at offset `at`) to the lists of `near`, its neighbours on
-/// its own page, that have a free slot.
-///
-/// # Safety
-/// `page` is a registered `Wal` image of a leaf page.
-unsafe fn link_back(page: pg_sys::Page, at: u16, near: &[u32; MAX_DEGREE], new_ref: u32) {
-    // SAFETY: an item is changed in place only after `get_item` found a live `LeafItem` at
-    // that offset, so `item_ptr` points at `size_of::<LeafItem>()` bytes of the image.
-    unsafe {
-        for r in near.iter().take_while(|r| **r != NO_REF) {
-            let off = split_ref(*r).1 as u16 + 1;
-            if off == at || get_item::<LeafItem>(page, off).is_none() {
-                continue;
-            }
-            let it = &mut *item_ptr::<LeafItem>(page, off);
+/// its own page (the image `page`), that have a free slot.
+fn link_back(page: &mut PageMut<'_>, at: u16, near: &[u32; MAX_DEGREE], new_ref: u32) {
+    for r in near.iter().take_while(|r| **r != NO_REF) {
+        let off = split_ref(*r).1 as u16 + 1;
+        if off == at {
+            continue;
+        }
+        page.update_item::<LeafItem>(off, |it| {
             if let Some(slot) = it.neighbours.iter().position(|n| *n == NO_REF) {
                 it.neighbours[slot] = new_ref;
             }
-        }
+        });
     }
 }
 
@@ -73,9 +67,8 @@ pub unsafe extern "C-unwind" fn aminsert(
     _index_info: *mut pg_sys::IndexInfo,
 ) -> bool {
     // SAFETY: `values`/`isnull` hold the one column (an l2v_embedding datum points to 128
-    // bytes, read unaligned); every page is changed only through a `Wal` image while its
-    // `Buf` (declared before the `Wal`) holds it exclusively locked, the meta page's lock
-    // serialising inserts.
+    // bytes, read unaligned); the index is open; pages change only through `Wal` images of
+    // exclusively locked buffers, the meta page's lock serialising inserts.
     unsafe {
         if *isnull {
             return false;
@@ -85,30 +78,30 @@ pub unsafe extern "C-unwind" fn aminsert(
         crate::errors::check(Embedding::from_slice(&emb));
         let mut item = LeafItem { tid: *heap_tid, _pad: 0, emb, neighbours: [NO_REF; MAX_DEGREE] };
         let meta_buf = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_EXCLUSIVE);
-        let mut m = check_meta(index, meta_buf.page());
+        let mut m = check_meta(index, meta_buf.view());
 
         // Fast path: room on the last leaf.
         if m.last_leaf != INVALID_BLOCK && m.last_dir != INVALID_BLOCK {
             let leaf = Buf::read(index, m.last_leaf, pg_sys::BUFFER_LOCK_EXCLUSIVE);
-            if page_kind(leaf.page()) != PAGE_LEAF {
+            if leaf.view().kind() != PAGE_LEAF {
                 corrupt(index, m.last_leaf, "is the meta page's last leaf, but is not a leaf page");
             }
-            if has_room::<LeafItem>(leaf.page()) {
+            if leaf.view().has_room::<LeafItem>() {
                 let dir = Buf::read(index, m.last_dir, pg_sys::BUFFER_LOCK_EXCLUSIVE);
-                let off = n_items(dir.page());
-                let entry: Option<DirItem> = if off > 0 { get_item(dir.page(), off) } else { None };
+                let off = dir.view().n_items();
+                let entry: Option<DirItem> = if off > 0 { dir.view().get(off) } else { None };
                 match entry {
                     Some(d) if d.blkno == m.last_leaf => {
                         let peers = rows_of(index, &leaf);
                         item.neighbours = neighbours_among(&Embedding(emb), &peers, m.epsilon);
-                        let mut wal = Wal::start(index);
-                        let lp = wal.register(&leaf, false);
-                        let dp = wal.register(&dir, false);
-                        let Some(at) = add_item(lp, &item) else {
+                        let wal = Wal::start(index);
+                        let mut lp = wal.register(&leaf, false);
+                        let mut dp = wal.register(&dir, false);
+                        let Some(at) = lp.add_item(&item) else {
                             error!("l2v: leaf page overflow");
                         };
-                        link_back(lp, at, &item.neighbours, make_ref(leaf.blkno(), at as usize - 1));
-                        widen(&mut *item_ptr::<DirItem>(dp, off), &emb);
+                        link_back(&mut lp, at, &item.neighbours, make_ref(leaf.blkno(), at as usize - 1));
+                        dp.update_item::<DirItem>(off, |d| widen(d, &emb));
                         wal.commit();
                         return false;
                     }
@@ -126,33 +119,31 @@ pub unsafe extern "C-unwind" fn aminsert(
         let leaf = Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM);
         let entry = DirItem { blkno: leaf.blkno(), _pad: 0, lo: emb, hi: emb };
         let old_dir = if m.last_dir != INVALID_BLOCK { Some(Buf::read(index, m.last_dir, pg_sys::BUFFER_LOCK_EXCLUSIVE)) } else { None };
-        let room = old_dir.as_ref().map(|d| has_room::<DirItem>(d.page())).unwrap_or(false);
+        let room = old_dir.as_ref().map(|d| d.view().has_room::<DirItem>()).unwrap_or(false);
         let new_dir = if room { None } else { Some(Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM)) };
 
-        let mut wal = Wal::start(index);
-        let mp = wal.register(&meta_buf, false);
-        let lp = wal.register(&leaf, true);
-        init_page(lp, PAGE_LEAF);
-        if add_item(lp, &item).is_none() {
+        let wal = Wal::start(index);
+        let mut mp = wal.register(&meta_buf, false);
+        let mut lp = wal.register(&leaf, true);
+        lp.init(PAGE_LEAF);
+        if lp.add_item(&item).is_none() {
             error!("l2v: leaf page overflow");
         }
         match (&old_dir, &new_dir) {
             (Some(od), None) => {
-                let dp = wal.register(od, false);
-                if add_item(dp, &entry).is_none() {
+                if wal.register(od, false).add_item(&entry).is_none() {
                     error!("l2v: directory page overflow");
                 }
             }
             (od, Some(nd)) => {
-                let np = wal.register(nd, true);
-                init_page(np, PAGE_DIR);
-                if add_item(np, &entry).is_none() {
+                let mut np = wal.register(nd, true);
+                np.init(PAGE_DIR);
+                if np.add_item(&entry).is_none() {
                     error!("l2v: directory page overflow");
                 }
                 match od {
                     Some(od) => {
-                        let op = wal.register(od, false);
-                        (*opaque(op)).next = nd.blkno();
+                        wal.register(od, false).set_next(nd.blkno());
                     }
                     None => m.first_dir = nd.blkno(),
                 }
@@ -162,7 +153,7 @@ pub unsafe extern "C-unwind" fn aminsert(
         }
         m.last_leaf = leaf.blkno();
         m.n_leaves += 1;
-        write_meta(mp, &m);
+        mp.write_meta(&m);
         wal.commit();
         false
     }

@@ -32,7 +32,7 @@ pub fn index_model(index: pg_sys::Oid) -> Option<String> {
         let rel = pg_sys::index_open(index, pg_sys::AccessShareLock as pg_sys::LOCKMODE);
         let m = {
             let b = page::Buf::read(rel, page::META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
-            page::check_meta(rel, b.page())
+            page::check_meta(rel, b.view())
         };
         pg_sys::index_close(rel, pg_sys::AccessShareLock as pg_sys::LOCKMODE);
         m.model_id()

@@ -9,14 +9,19 @@
 //! naming the same slot; a ref to a slot reused later names another row of the same page,
 //! which only changes the order of work, never an answer.
 //!
-//! Every change goes through [`Wal`] (Generic WAL): register the buffers, change the
-//! returned page images, `commit()`. A `Wal` dropped without commit (an ERROR unwinding
-//! through Rust) aborts, leaving the pages untouched; a [`Buf`] dropped unlocks and unpins.
-//! Declare `Buf`s before the `Wal` that registers them so the `Wal` is dropped first.
+//! Pages are read through [`PageRef`], a view borrowed from the [`Buf`] (pin + lock) that
+//! holds the page, and changed through [`PageMut`], the image a [`Wal`] (Generic WAL record)
+//! returns for a registered, exclusively locked `Buf`: the borrows make the compiler check
+//! that no view outlives its buffer, that every `Buf` outlives the record registering it,
+//! and that no image is used after `commit()`. A `Wal` dropped without commit (an ERROR
+//! unwinding through Rust) aborts, leaving the pages untouched; a `Buf` dropped unlocks and
+//! unpins. Raw page pointers stay inside this module; item reads are bounds-checked
+//! ([`Slot`]), so a damaged page is an index-corruption ERROR ([`corrupt`]), never a wild read.
 
 use l2v_core::embedding::DIM;
 use l2v_core::paged::MAX_DEGREE;
 use pgrx::pg_sys;
+use std::marker::PhantomData;
 use std::mem::size_of;
 
 pub const MAGIC: u32 = 0x4C32_5649; // "L2VI"
@@ -96,6 +101,17 @@ pub struct DirItem {
     pub hi: [f32; DIM],
 }
 
+/// A type stored as page items and read back from page bytes.
+///
+/// # Safety
+/// `Copy` plain data without padding invariants: every bit pattern of its size is a valid
+/// value (so a damaged page gives wrong numbers, never undefined behaviour).
+pub unsafe trait OnPage: Copy {}
+// SAFETY: integers and floats only (`ItemPointerData` is three u16s).
+unsafe impl OnPage for LeafItem {}
+// SAFETY: integers and floats only.
+unsafe impl OnPage for DirItem {}
+
 const _: () = assert!(size_of::<LeafItem>() == 168);
 const _: () = assert!(leaf_capacity() <= l2v_core::paged::MAX_LEAF_ROWS);
 const _: () = assert!(size_of::<DirItem>() == 264);
@@ -108,15 +124,18 @@ pub const fn leaf_capacity() -> usize {
 
 /// A pinned and locked buffer, released on drop.
 pub struct Buf {
-    pub buf: pg_sys::Buffer,
+    buf: pg_sys::Buffer,
+    exclusive: bool,
 }
 
 impl Buf {
     /// Reads block `blkno` of the main fork and locks it (`BUFFER_LOCK_SHARE` / `_EXCLUSIVE`).
+    ///
     /// # Safety
     /// `rel` is an open, locked index relation and `blkno` one of its blocks.
     pub unsafe fn read(rel: pg_sys::Relation, blkno: pg_sys::BlockNumber, lock: u32) -> Buf {
-        Self::read_with(rel, blkno, lock, std::ptr::null_mut())
+        // SAFETY: the same contract.
+        unsafe { Self::read_with(rel, blkno, lock, std::ptr::null_mut()) }
     }
 
     /// # Safety
@@ -127,13 +146,14 @@ impl Buf {
         unsafe {
             let buf = pg_sys::ReadBufferExtended(rel, pg_sys::ForkNumber::MAIN_FORKNUM, blkno, pg_sys::ReadBufferMode::RBM_NORMAL, strategy);
             // From here the pin is ours: release it even if the lock call raises.
-            let b = Buf { buf };
+            let b = Buf { buf, exclusive: lock == pg_sys::BUFFER_LOCK_EXCLUSIVE };
             pg_sys::LockBuffer(buf, lock as i32);
             b
         }
     }
 
     /// A new block at the end of `fork`, exclusively locked.
+    ///
     /// # Safety
     /// `rel` is an open index relation locked against concurrent DROP (any index lock).
     pub unsafe fn extend(rel: pg_sys::Relation, fork: pg_sys::ForkNumber::Type) -> Buf {
@@ -144,7 +164,7 @@ impl Buf {
             pg_sys::LockRelationForExtension(rel, pg_sys::ExclusiveLock as i32);
             let buf = pg_sys::ReadBufferExtended(rel, fork, pg_sys::InvalidBlockNumber, pg_sys::ReadBufferMode::RBM_NORMAL, std::ptr::null_mut());
             pg_sys::UnlockRelationForExtension(rel, pg_sys::ExclusiveLock as i32);
-            let b = Buf { buf };
+            let b = Buf { buf, exclusive: true };
             pg_sys::LockBuffer(buf, pg_sys::BUFFER_LOCK_EXCLUSIVE as i32);
             b
         }
@@ -155,9 +175,11 @@ impl Buf {
         unsafe { pg_sys::BufferGetBlockNumber(self.buf) }
     }
 
-    pub fn page(&self) -> pg_sys::Page {
-        // SAFETY: `self.buf` is pinned for our lifetime, so its page stays in shared buffers.
-        unsafe { pg_sys::BufferGetPage(self.buf) }
+    /// The page, to read for as long as this guard holds it.
+    pub fn view(&self) -> PageRef<'_> {
+        // SAFETY: `self.buf` is pinned and locked for our lifetime, so its page stays in
+        // shared buffers and nobody changes it (a share lock) or only we do (exclusive).
+        PageRef { page: unsafe { pg_sys::BufferGetPage(self.buf) }, _life: PhantomData }
     }
 }
 
@@ -168,118 +190,13 @@ impl Drop for Buf {
     }
 }
 
-/// A Generic WAL record in progress (at most 4 buffers).
-pub struct Wal {
-    state: *mut pg_sys::GenericXLogState,
-}
-
-impl Wal {
-    /// # Safety
-    /// `rel` is an open index relation that outlives the record.
-    pub unsafe fn start(rel: pg_sys::Relation) -> Wal {
-        // SAFETY: the caller's contract; the state is freed by commit or Drop (abort).
-        Wal { state: unsafe { pg_sys::GenericXLogStart(rel) } }
-    }
-
-    /// The page image to change; `full` for a new or rewritten page.
-    /// # Safety
-    /// `b` is exclusively locked and stays locked and pinned until the record is committed or
-    /// aborted (declare it before the `Wal`); at most 4 buffers per record. The returned image
-    /// is valid until then.
-    pub unsafe fn register(&mut self, b: &Buf, full: bool) -> pg_sys::Page {
-        let flags = if full { pg_sys::GENERIC_XLOG_FULL_IMAGE as i32 } else { 0 };
-        // SAFETY: `state` is a live record (not yet finished or aborted); the caller keeps `b` locked.
-        unsafe { pg_sys::GenericXLogRegisterBuffer(self.state, b.buf, flags) }
-    }
-
-    pub fn commit(mut self) {
-        let s = std::mem::replace(&mut self.state, std::ptr::null_mut());
-        // SAFETY: `s` is the live record; taking it out of `self` makes Drop skip the abort.
-        unsafe { pg_sys::GenericXLogFinish(s) };
-    }
-}
-
-impl Drop for Wal {
-    fn drop(&mut self) {
-        if !self.state.is_null() {
-            // SAFETY: a record that was neither finished nor aborted: aborting frees it and leaves
-            // the registered pages as they were.
-            unsafe { pg_sys::GenericXLogAbort(self.state) }
-        }
-    }
-}
-
-// ---- page access -------------------------------------------------------------------------
-
-/// # Safety
-/// `page` is a BLCKSZ page image we may write (a registered `Wal` image or a local copy).
-pub unsafe fn init_page(page: pg_sys::Page, kind: u16) {
-    // SAFETY: the contract gives a writable BLCKSZ image; after PageInit the special space
-    // is `size_of::<Opaque>()` bytes at its end, so the `Opaque` write stays inside.
-    unsafe {
-        pg_sys::PageInit(page, pg_sys::BLCKSZ as usize, size_of::<Opaque>());
-        *opaque(page) = Opaque { next: INVALID_BLOCK, kind, page_id: PAGE_ID };
-    }
-}
-
-/// # Safety
-/// `page` is an initialised `l2v` page (pd_special at `BLCKSZ - size_of::<Opaque>()`,
-/// which [`page_kind`] checks); writes through the pointer need a registered image.
-pub unsafe fn opaque(page: pg_sys::Page) -> *mut Opaque {
-    // SAFETY: by the contract the special space lies inside the page and holds an `Opaque`.
-    unsafe { pg_sys::PageGetSpecialPointer(page) as *mut Opaque }
-}
-
-/// The page's kind, or 0 when it is not an initialised `l2v` page.
-/// # Safety
-/// `page` points to a BLCKSZ page pinned and locked (at least shared) by the caller.
-pub unsafe fn page_kind(page: pg_sys::Page) -> u16 {
-    // SAFETY: the header is inside any page; the special space is read only after pd_special
-    // is checked to place an `Opaque` inside the page.
-    unsafe {
-        if pg_sys::PageIsNew(page) {
-            return 0;
-        }
-        let hdr = page as *const pg_sys::PageHeaderData;
-        if (*hdr).pd_special as usize != pg_sys::BLCKSZ as usize - size_of::<Opaque>() {
-            return 0;
-        }
-        let o = *opaque(page);
-        if o.page_id != PAGE_ID {
-            0
-        } else {
-            o.kind
-        }
-    }
-}
-
-/// # Safety
-/// `page` is a writable image of an initialised meta page.
-pub unsafe fn write_meta(page: pg_sys::Page, m: &Meta) {
-    // SAFETY: `Meta` fits in the contents of an initialised page (far below BLCKSZ minus
-    // header and special space); the image is writable by the contract.
-    unsafe {
-        let p = pg_sys::PageGetContents(page) as *mut Meta;
-        std::ptr::write_unaligned(p, *m);
-        // Keep pd_lower past the struct so Generic WAL does not treat it as the hole.
-        let hdr = page as *mut pg_sys::PageHeaderData;
-        (*hdr).pd_lower = ((p as usize + size_of::<Meta>()) - page as usize) as u16;
-    }
-}
-
-/// # Safety
-/// `page` points to a pinned and locked BLCKSZ page (any contents: `Meta` is plain data).
-pub unsafe fn read_meta(page: pg_sys::Page) -> Meta {
-    // SAFETY: `Meta` (< 100 bytes) lies inside the page's contents whatever they are; every bit
-    // pattern is a valid `Meta`, so a damaged page gives wrong values, which `check_meta` rejects.
-    unsafe { std::ptr::read_unaligned(pg_sys::PageGetContents(page) as *const Meta) }
-}
-
-/// # Safety
-/// `page` points to a pinned and locked BLCKSZ page whose header PostgreSQL verified on read.
-pub unsafe fn n_items(page: pg_sys::Page) -> u16 {
-    // SAFETY: reads pd_lower only, inside the page header.
-    unsafe { pg_sys::PageGetMaxOffsetNumber(page) }
+/// A read-only view of a page that stays pinned and locked for `'a` (a [`Buf`], or the
+/// image of a [`PageMut`]). PostgreSQL verified the header when the block was read
+/// (pd_lower ≤ pd_upper ≤ pd_special ≤ BLCKSZ); everything past it is checked here.
+#[derive(Clone, Copy)]
+pub struct PageRef<'a> {
+    page: pg_sys::Page,
+    _life: PhantomData<&'a ()>,
 }
 
 /// What line pointer `off` of a page holds.
@@ -291,64 +208,118 @@ pub enum Slot<T> {
     Damaged(String),
 }
 
-/// Item `off` (1-based), copied out, checked to lie inside the page with `T`'s size.
-///
-/// # Safety
-/// `page` points to a pinned and locked page whose header PostgreSQL verified on read; `off`
-/// is in `1..=n_items(page)`; `T` is plain data (any bit pattern valid).
-pub unsafe fn slot<T: Copy>(page: pg_sys::Page, off: u16) -> Slot<T> {
-    // SAFETY: `off` is within the line pointer array (contract), which lies below pd_lower;
-    // the item is read only when its line pointer is in use, exactly `size_of::<T>()` bytes
-    // and between pd_upper and pd_special, i.e. inside the page; unaligned, since PostgreSQL
-    // aligns items to MAXALIGN only.
-    unsafe {
-        let id = pg_sys::PageGetItemId(page, off);
-        let hdr = page as *const pg_sys::PageHeaderData;
-        let (start, len) = ((*id).lp_off() as usize, (*id).lp_len() as usize);
-        match (*id).lp_flags() {
-            pg_sys::LP_UNUSED => Slot::Unused,
-            pg_sys::LP_NORMAL if len != size_of::<T>() => Slot::Damaged(format!("item {off} is {len} bytes, not {}", size_of::<T>())),
-            pg_sys::LP_NORMAL if start < (*hdr).pd_upper as usize || start + len > (*hdr).pd_special as usize => {
-                Slot::Damaged(format!("item {off} (bytes {start}..{}) lies outside the page's item space", start + len))
-            }
-            pg_sys::LP_NORMAL => Slot::Item(std::ptr::read_unaligned(pg_sys::PageGetItem(page, id) as *const T)),
-            flags => Slot::Damaged(format!("item {off} has line pointer state {flags}, which l2v never writes")),
+impl<'a> PageRef<'a> {
+    fn header(&self) -> pg_sys::PageHeaderData {
+        // SAFETY: every page starts with its header; the view's page is valid for 'a.
+        unsafe { std::ptr::read(self.page as *const pg_sys::PageHeaderData) }
+    }
+
+    pub fn is_new(&self) -> bool {
+        self.header().pd_upper == 0
+    }
+
+    /// The page's kind, or 0 when it is not an initialised `l2v` page.
+    pub fn kind(&self) -> u16 {
+        if self.is_new() || self.header().pd_special as usize != pg_sys::BLCKSZ as usize - size_of::<Opaque>() {
+            return 0;
+        }
+        let o = self.opaque();
+        if o.page_id != PAGE_ID {
+            0
+        } else {
+            o.kind
         }
     }
-}
 
-/// Item `off` copied out, or None for an unused or damaged line pointer.
-///
-/// # Safety
-/// As [`slot`].
-pub unsafe fn get_item<T: Copy>(page: pg_sys::Page, off: u16) -> Option<T> {
-    // SAFETY: the same contract.
-    match unsafe { slot(page, off) } {
-        Slot::Item(t) => Some(t),
-        _ => None,
+    /// The special space; meaningful only on an `l2v` page (`kind() != 0`).
+    fn opaque(&self) -> Opaque {
+        // SAFETY: the last `size_of::<Opaque>()` bytes are inside the page whatever it holds;
+        // every bit pattern is a valid `Opaque`.
+        unsafe { std::ptr::read_unaligned((self.page as *const u8).add(pg_sys::BLCKSZ as usize - size_of::<Opaque>()) as *const Opaque) }
+    }
+
+    /// The next page of a directory chain (INVALID_BLOCK at its end or on a non-l2v page).
+    pub fn next(&self) -> pg_sys::BlockNumber {
+        if self.kind() == 0 {
+            INVALID_BLOCK
+        } else {
+            self.opaque().next
+        }
+    }
+
+    /// The meta page's contents (any bits on another page: [`check_meta`] rejects them).
+    pub fn meta(&self) -> Meta {
+        // SAFETY: `Meta` (< 100 bytes) lies inside the page after the header whatever the
+        // page holds; every bit pattern is a valid `Meta`.
+        unsafe { std::ptr::read_unaligned(pg_sys::PageGetContents(self.page) as *const Meta) }
+    }
+
+    pub fn n_items(&self) -> u16 {
+        let lower = self.header().pd_lower as usize;
+        let hdr = size_of::<pg_sys::PageHeaderData>();
+        (lower.saturating_sub(hdr) / size_of::<pg_sys::ItemIdData>()) as u16
+    }
+
+    /// Item `off` (1-based), copied out, checked to lie inside the page with `T`'s size.
+    pub fn slot<T: OnPage>(&self, off: u16) -> Slot<T> {
+        if off == 0 || off > self.n_items() {
+            return Slot::Damaged(format!("item {off} does not exist ({} line pointers)", self.n_items()));
+        }
+        let h = self.header();
+        // SAFETY: `off` is within the line pointer array, which lies below pd_lower (checked
+        // by PostgreSQL to be inside the page); the item is read only when its line pointer
+        // is in use, exactly `size_of::<T>()` bytes long and between pd_upper and pd_special,
+        // i.e. inside the page; unaligned, since PostgreSQL aligns items to MAXALIGN only; any
+        // bit pattern is a valid `T` (`OnPage`).
+        unsafe {
+            let id = pg_sys::PageGetItemId(self.page, off);
+            let (start, len) = ((*id).lp_off() as usize, (*id).lp_len() as usize);
+            match (*id).lp_flags() {
+                pg_sys::LP_UNUSED => Slot::Unused,
+                pg_sys::LP_NORMAL if len != size_of::<T>() => Slot::Damaged(format!("item {off} is {len} bytes, not {}", size_of::<T>())),
+                pg_sys::LP_NORMAL if start < h.pd_upper as usize || start + len > h.pd_special as usize => {
+                    Slot::Damaged(format!("item {off} (bytes {start}..{}) lies outside the page's item space", start + len))
+                }
+                pg_sys::LP_NORMAL => Slot::Item(std::ptr::read_unaligned((self.page as *const u8).add(start) as *const T)),
+                flags => Slot::Damaged(format!("item {off} has line pointer state {flags}, which l2v never writes")),
+            }
+        }
+    }
+
+    /// Item `off` copied out, or None for an unused or damaged line pointer.
+    pub fn get<T: OnPage>(&self, off: u16) -> Option<T> {
+        match self.slot(off) {
+            Slot::Item(t) => Some(t),
+            _ => None,
+        }
+    }
+
+    pub fn has_room<T>(&self) -> bool {
+        // SAFETY: reads pd_lower and pd_upper, inside the page header.
+        unsafe { pg_sys::PageGetFreeSpace(self.page) >= size_of::<T>() }
     }
 }
 
-/// The items of block `blk` with their offsets, copied out (unused line pointers skipped);
+/// The items of `b`'s page with their offsets, copied out (unused line pointers skipped);
 /// an index-corruption ERROR unless it is a page of `kind` with at most `max` line pointers,
 /// every one unused or an intact `T`.
 ///
 /// # Safety
-/// `rel` is open; `page` is its block `blk`, pinned and locked.
-pub unsafe fn page_items<T: Copy>(rel: pg_sys::Relation, blk: pg_sys::BlockNumber, page: pg_sys::Page, kind: u16, max: usize) -> Vec<(u16, T)> {
-    // SAFETY: offsets stay in `1..=n_items(page)`, as `slot` needs.
+/// `rel` is open and `b` one of its blocks.
+pub unsafe fn page_items<T: OnPage>(rel: pg_sys::Relation, b: &Buf, kind: u16, max: usize) -> Vec<(u16, T)> {
+    let (p, blk) = (b.view(), b.blkno());
+    // SAFETY (for `corrupt`): the contract.
     unsafe {
-        let found = page_kind(page);
-        if found != kind {
-            corrupt(rel, blk, format!("is not {} page (page kind {found})", kind_name(kind)));
+        if p.kind() != kind {
+            corrupt(rel, blk, format!("is not {} page (page kind {})", kind_name(kind), p.kind()));
         }
-        let n = n_items(page) as usize;
+        let n = p.n_items() as usize;
         if n > max {
             corrupt(rel, blk, format!("has {n} line pointers, more than the {max} {} page can hold", kind_name(kind)));
         }
         let mut out = Vec::with_capacity(n);
         for off in 1..=n as u16 {
-            match slot::<T>(page, off) {
+            match p.slot::<T>(off) {
                 Slot::Unused => {}
                 Slot::Item(t) => out.push((off, t)),
                 Slot::Damaged(what) => corrupt(rel, blk, what),
@@ -388,31 +359,137 @@ pub unsafe fn corrupt(rel: pg_sys::Relation, blk: pg_sys::BlockNumber, what: imp
     )
 }
 
-/// Pointer to item `off` in place, for changing it on a registered page image.
-/// # Safety
-/// `page` is a registered `Wal` image and item `off` a live item of `size_of::<T>()` bytes
-/// (checked with [`get_item`] first).
-pub unsafe fn item_ptr<T>(page: pg_sys::Page, off: u16) -> *mut T {
-    // SAFETY: by the contract the item exists and is `size_of::<T>()` bytes inside the page.
-    unsafe { pg_sys::PageGetItem(page, pg_sys::PageGetItemId(page, off)) as *mut T }
+/// A Generic WAL record in progress (at most 4 buffers), over buffers that outlive it
+/// (`'b`); the images it hands out ([`PageMut`]) borrow it, so none is used after
+/// `commit()` or the abort on drop.
+pub struct Wal<'b> {
+    state: *mut pg_sys::GenericXLogState,
+    registered: std::cell::Cell<usize>,
+    _bufs: PhantomData<&'b Buf>,
 }
 
-/// Adds an item (in a line pointer VACUUM freed, else at the end); its offset, or None
-/// when the page is full.
-/// # Safety
-/// `page` is a registered `Wal` image of an initialised page.
-pub unsafe fn add_item<T: Copy>(page: pg_sys::Page, item: &T) -> Option<u16> {
-    // SAFETY: PageAddItemExtended copies `size_of::<T>()` bytes from `item` (a live reference)
-    // into the writable image, checking the free space itself.
-    unsafe {
-        let off = pg_sys::PageAddItemExtended(
-            page,
-            item as *const T as pg_sys::Item,
-            size_of::<T>(),
-            pg_sys::InvalidOffsetNumber,
-            0,
-        );
+impl<'b> Wal<'b> {
+    /// # Safety
+    /// `rel` is an open index relation that outlives the record.
+    pub unsafe fn start(rel: pg_sys::Relation) -> Wal<'b> {
+        // SAFETY: the caller's contract; the state is freed by commit or Drop (abort).
+        Wal { state: unsafe { pg_sys::GenericXLogStart(rel) }, registered: std::cell::Cell::new(0), _bufs: PhantomData }
+    }
+
+    /// The image of `b`'s page to change (`full`: a new or rewritten page, logged whole).
+    /// `b` must be exclusively locked; it stays so while `'b` lasts.
+    pub fn register(&self, b: &'b Buf, full: bool) -> PageMut<'_> {
+        if !b.exclusive {
+            pgrx::error!("l2v: a page changed under Generic WAL must be locked exclusively");
+        }
+        let n = self.registered.get() + 1;
+        if n > pg_sys::MAX_GENERIC_XLOG_PAGES as usize {
+            pgrx::error!("l2v: more than {} pages in one Generic WAL record", pg_sys::MAX_GENERIC_XLOG_PAGES);
+        }
+        self.registered.set(n);
+        let flags = if full { pg_sys::GENERIC_XLOG_FULL_IMAGE as i32 } else { 0 };
+        // SAFETY: `state` is a live record (commit consumes `self`, so not yet finished or
+        // aborted); `b` is pinned and exclusively locked for `'b`, which outlives the record.
+        PageMut { page: unsafe { pg_sys::GenericXLogRegisterBuffer(self.state, b.buf, flags) }, _wal: PhantomData }
+    }
+
+    pub fn commit(mut self) {
+        let s = std::mem::replace(&mut self.state, std::ptr::null_mut());
+        // SAFETY: `s` is the live record; no image is borrowed any more (they borrow `self`),
+        // and taking it out of `self` makes Drop skip the abort.
+        unsafe { pg_sys::GenericXLogFinish(s) };
+    }
+}
+
+impl Drop for Wal<'_> {
+    fn drop(&mut self) {
+        if !self.state.is_null() {
+            // SAFETY: a record that was neither finished nor aborted: aborting frees it and
+            // leaves the registered pages as they were.
+            unsafe { pg_sys::GenericXLogAbort(self.state) }
+        }
+    }
+}
+
+/// A page image of a [`Wal`] record, to change; valid while the record is (`'w`).
+pub struct PageMut<'w> {
+    page: pg_sys::Page,
+    _wal: PhantomData<&'w ()>,
+}
+
+impl PageMut<'_> {
+    pub fn view(&self) -> PageRef<'_> {
+        PageRef { page: self.page, _life: PhantomData }
+    }
+
+    /// Makes it an empty `l2v` page of `kind`.
+    pub fn init(&mut self, kind: u16) {
+        // SAFETY: the image is a writable BLCKSZ page; after PageInit the special space is
+        // `size_of::<Opaque>()` bytes at its end, so the `Opaque` write stays inside.
+        unsafe {
+            pg_sys::PageInit(self.page, pg_sys::BLCKSZ as usize, size_of::<Opaque>());
+            std::ptr::write_unaligned(pg_sys::PageGetSpecialPointer(self.page) as *mut Opaque, Opaque { next: INVALID_BLOCK, kind, page_id: PAGE_ID });
+        }
+    }
+
+    /// Links a directory page to the next one.
+    pub fn set_next(&mut self, next: pg_sys::BlockNumber) {
+        if self.view().kind() != PAGE_DIR {
+            pgrx::error!("l2v: linking a page that is not a directory page");
+        }
+        // SAFETY: an `l2v` page (checked): its special space is an `Opaque` inside the page.
+        unsafe { (*(pg_sys::PageGetSpecialPointer(self.page) as *mut Opaque)).next = next }
+    }
+
+    /// Writes the meta page's contents (an initialised meta page).
+    pub fn write_meta(&mut self, m: &Meta) {
+        if self.view().kind() != PAGE_META {
+            pgrx::error!("l2v: writing meta contents to a page that is not the meta page");
+        }
+        // SAFETY: `Meta` fits in the contents of an initialised page (far below BLCKSZ minus
+        // header and special space).
+        unsafe {
+            let p = pg_sys::PageGetContents(self.page) as *mut Meta;
+            std::ptr::write_unaligned(p, *m);
+            // Keep pd_lower past the struct so Generic WAL does not treat it as the hole.
+            let hdr = self.page as *mut pg_sys::PageHeaderData;
+            (*hdr).pd_lower = ((p as usize + size_of::<Meta>()) - self.page as usize) as u16;
+        }
+    }
+
+    /// Adds an item (in a line pointer VACUUM freed, else at the end); its offset, or None
+    /// when the page is full.
+    pub fn add_item<T: OnPage>(&mut self, item: &T) -> Option<u16> {
+        // SAFETY: PageAddItemExtended copies `size_of::<T>()` bytes from `item` (a live
+        // reference) into the writable image, checking the free space itself.
+        let off = unsafe { pg_sys::PageAddItemExtended(self.page, item as *const T as pg_sys::Item, size_of::<T>(), pg_sys::InvalidOffsetNumber, 0) };
         (off != pg_sys::InvalidOffsetNumber).then_some(off)
+    }
+
+    /// Changes item `off` in place with `f`; false (nothing changed) when it is not an
+    /// intact `T`.
+    pub fn update_item<T: OnPage>(&mut self, off: u16, f: impl FnOnce(&mut T)) -> bool {
+        let Some(mut t) = self.view().get::<T>(off) else { return false };
+        f(&mut t);
+        // SAFETY: `get` found an intact `T` at this offset, inside the page.
+        unsafe { std::ptr::write_unaligned(pg_sys::PageGetItem(self.page, pg_sys::PageGetItemId(self.page, off)) as *mut T, t) };
+        true
+    }
+
+    /// Frees the line pointers `offs` (ascending) without moving the others, which keeps
+    /// the refs to the remaining rows valid; inserts then reuse them.
+    pub fn delete_items(&mut self, offs: &[u16]) {
+        let n = self.view().n_items();
+        // SAFETY: each offset is checked to be a line pointer of the page; highest first,
+        // since deleting the last line pointer truncates the array.
+        unsafe {
+            for off in offs.iter().rev().filter(|o| **o >= 1 && **o <= n) {
+                pg_sys::PageIndexTupleDeleteNoCompact(self.page, *off);
+            }
+            // So inserts reuse the freed line pointers instead of growing the array (slots
+            // must stay below the 64 a ref can name).
+            (*(self.page as *mut pg_sys::PageHeaderData)).pd_flags |= pg_sys::PD_HAS_FREE_LINES as u16;
+        }
     }
 }
 
@@ -430,22 +507,15 @@ pub fn key_tid(k: i64) -> pg_sys::ItemPointerData {
     }
 }
 
-/// # Safety
-/// `page` points to a pinned and locked page.
-pub unsafe fn has_room<T>(page: pg_sys::Page) -> bool {
-    // SAFETY: reads pd_lower and pd_upper, inside the page header.
-    unsafe { pg_sys::PageGetFreeSpace(page) >= size_of::<T>() }
-}
-
 /// Checks the meta page and returns its contents; a damaged index is an ERROR (XX002).
 ///
 /// # Safety
-/// `rel` is an open index; `page` is its block 0, pinned and locked.
-pub unsafe fn check_meta(rel: pg_sys::Relation, page: pg_sys::Page) -> Meta {
-    // SAFETY: the caller's contract is that of `read_meta`, `page_kind` and `corrupt`.
+/// `rel` is an open index; `p` is its block 0.
+pub unsafe fn check_meta(rel: pg_sys::Relation, p: PageRef<'_>) -> Meta {
+    // SAFETY: `rel` is open (contract), as `corrupt` and RelationGetNumberOfBlocksInFork need.
     unsafe {
-        let m = read_meta(page);
-        if page_kind(page) != PAGE_META || m.magic != MAGIC || m.version != VERSION || m.dim != DIM as u32 {
+        let m = p.meta();
+        if p.kind() != PAGE_META || m.magic != MAGIC || m.version != VERSION || m.dim != DIM as u32 {
             corrupt(rel, META_BLKNO, "is not a valid meta page");
         }
         // The block numbers it names must exist: reading past the end would be a bare I/O error.

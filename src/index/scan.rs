@@ -142,7 +142,7 @@ impl LeafStore for PgLeaves {
         // is read under the share lock `b` holds, and items are copied out before it drops.
         unsafe {
             let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
-            for (_, it) in page_items::<LeafItem>(self.index, blk, b.page(), PAGE_LEAF, leaf_capacity()) {
+            for (_, it) in page_items::<LeafItem>(self.index, &b, PAGE_LEAF, leaf_capacity()) {
                 out.embeddings.push(Embedding(it.emb));
                 out.keys.push(tid_key(&it.tid));
                 out.neighbours.push(it.neighbours);
@@ -309,7 +309,7 @@ impl State {
             crate::gucs::apply_kernel();
             let meta = {
                 let mb = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
-                check_meta(index, mb.page())
+                check_meta(index, mb.view())
             };
             let first = meta.first_dir;
             // The rows were embedded with the index's model: ordering them by another would
@@ -332,8 +332,7 @@ impl State {
             let mut pages = 0u64;
             while blk != INVALID_BLOCK {
                 let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
-                let p = b.page();
-                for (_, d) in page_items::<DirItem>(index, blk, p, PAGE_DIR, dir_capacity()) {
+                for (_, d) in page_items::<DirItem>(index, &b, PAGE_DIR, dir_capacity()) {
                     if d.blkno == META_BLKNO || d.blkno >= nblocks {
                         corrupt(index, blk, format!("has a directory entry for block {}, but the index has {nblocks} blocks", d.blkno));
                     }
@@ -341,7 +340,7 @@ impl State {
                     lo.extend_from_slice(&d.lo);
                     hi.extend_from_slice(&d.hi);
                 }
-                let next = (*opaque(p)).next;
+                let next = b.view().next();
                 pages += 1;
                 if next != INVALID_BLOCK && (next == META_BLKNO || next >= nblocks) {
                     corrupt(index, blk, format!("links to directory block {next}, but the index has {nblocks} blocks"));

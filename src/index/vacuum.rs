@@ -27,8 +27,8 @@ unsafe fn each_leaf(
     stats: *mut pg_sys::IndexBulkDeleteResult,
     mut dead: Option<&mut dyn FnMut(&mut pg_sys::ItemPointerData) -> bool>,
 ) {
-    // SAFETY: each page is read under the lock its `Buf` holds (exclusive when deleting) and
-    // changed only through the `Wal` image registered while that lock is held.
+    // SAFETY: `info` and `stats` are VACUUM's (contract); pages are read through `Buf` views
+    // and changed through `Wal` images (exclusive lock when deleting).
     unsafe {
         let index = (*info).index;
         let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
@@ -37,16 +37,16 @@ unsafe fn each_leaf(
             pg_sys::vacuum_delay_point();
             let lock = if dead.is_some() { pg_sys::BUFFER_LOCK_EXCLUSIVE } else { pg_sys::BUFFER_LOCK_SHARE };
             let b = Buf::read_with(index, blk, lock, (*info).strategy);
-            match page_kind(b.page()) {
+            match b.view().kind() {
                 PAGE_LEAF => {}
                 PAGE_META | PAGE_DIR => continue,
                 // Extended by an insert that then failed: never linked, nothing to delete.
-                0 if pg_sys::PageIsNew(b.page()) => continue,
+                0 if b.view().is_new() => continue,
                 // A damaged leaf skipped would keep its dead TIDs, which new rows then reuse.
                 kind => corrupt(index, blk, format!("is not an l2v page (page kind {kind})")),
             }
             let mut gone: Vec<pg_sys::OffsetNumber> = Vec::new();
-            for (off, mut it) in page_items::<LeafItem>(index, blk, b.page(), PAGE_LEAF, leaf_capacity()) {
+            for (off, mut it) in page_items::<LeafItem>(index, &b, PAGE_LEAF, leaf_capacity()) {
                 let is_dead = match dead.as_mut() {
                     Some(f) => f(&mut it.tid),
                     None => false,
@@ -58,15 +58,8 @@ unsafe fn each_leaf(
                 }
             }
             if !gone.is_empty() {
-                let mut wal = Wal::start(index);
-                let p = wal.register(&b, false);
-                // Highest offset first: deleting the last line pointer truncates the array.
-                for off in gone.iter().rev() {
-                    pg_sys::PageIndexTupleDeleteNoCompact(p, *off);
-                }
-                // So inserts reuse the freed line pointers instead of growing the array
-                // (slots must stay below the 64 a ref can name).
-                (*(p as *mut pg_sys::PageHeaderData)).pd_flags |= pg_sys::PD_HAS_FREE_LINES as u16;
+                let wal = Wal::start(index);
+                wal.register(&b, false).delete_items(&gone);
                 wal.commit();
                 (*stats).tuples_removed += gone.len() as f64;
             }
