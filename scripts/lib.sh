@@ -66,6 +66,17 @@ throwaway_cluster() {
     cluster_start "$DIR/data" "$PORT"
 }
 
+# extension_db NAME BASEPORT DB: a throwaway cluster (throwaway_cluster NAME BASEPORT) with a
+# database DB holding the extension and rnd_emb(); defines q ARGS... (psql -At on DB).
+extension_db() {
+    throwaway_cluster "$1" "$2"
+    L2V_DB="$3"
+    q() { psql_at "$DIR/data" "$PORT" "$L2V_DB" -At "$@"; }
+    psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE $L2V_DB"
+    q -c "CREATE EXTENSION laser2vec"
+    sql_rnd_emb | q
+}
+
 # psql_at DIR PORT DB ARGS...: psql over the cluster's own socket directory.
 psql_at() {
     local dir="$1" port="$2" db="$3"

@@ -5,11 +5,7 @@
 # SQLSTATE XX002 (index corrupted) naming the index and the block, and that the server is
 # still up. Expects the extension installed (scripts/setup.sh). Usage: tests/index/corrupt_index.sh
 source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
-throwaway_cluster corrupt "${L2V_CORRUPT_PORT:-54360}"
-q() { psql_at "$DIR/data" "$PORT" corrupt -At "$@"; }
-psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE corrupt"
-q -c "CREATE EXTENSION laser2vec"
-sql_rnd_emb | q
+extension_db corrupt "${L2V_CORRUPT_PORT:-54360}" corrupt
 q <<'SQL'
 CREATE TABLE t (id bigint, embedding l2v_embedding);
 INSERT INTO t SELECT i, rnd_emb(i) FROM generate_series(1, 600) i;
@@ -44,7 +40,7 @@ expect() {
     # search_k above the row count: the scan reads every leaf (none pruned by its bound).
     local args=(-c '\set VERBOSITY verbose' -c "SET enable_seqscan = off" -c "SET l2v.search_k = 1000000")
     for s in "${@:3}"; do args+=(-c "$s"); done
-    out=$(psql_at "$DIR/data" "$PORT" corrupt -At -v ON_ERROR_STOP=1 "${args[@]}" 2>&1 || true)
+    out=$(q -v ON_ERROR_STOP=1 "${args[@]}" 2>&1 || true)
     if grep -q "ERROR:  XX002: l2v index \"t_l2v\" is corrupted: block $blk " <<<"$out" && [ "$(q -c 'SELECT 1')" = 1 ]; then
         log "ok: $name: $(grep -o 'is corrupted: .*' <<<"$out" | head -1)"
     else

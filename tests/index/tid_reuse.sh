@@ -15,11 +15,7 @@
 # and a new query returns the new rows first.
 # Expects the extension installed (scripts/setup.sh). Usage: tests/index/tid_reuse.sh
 source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
-throwaway_cluster tidreuse "${L2V_TIDREUSE_PORT:-54364}"
-q() { psql_at "$DIR/data" "$PORT" tid -At "$@"; }
-psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE tid"
-q -c "CREATE EXTENSION laser2vec"
-sql_rnd_emb | q
+extension_db tidreuse "${L2V_TIDREUSE_PORT:-54364}" tid
 Q="rnd_emb(100003)"   # the query: not a row of the table
 q <<SQL
 CREATE TABLE t (id bigint, embedding l2v_embedding) WITH (autovacuum_enabled = off);
