@@ -52,6 +52,22 @@ fn link_back(page: &mut PageMut<'_>, at: u16, near: &[u32; MAX_DEGREE], new_ref:
     }
 }
 
+/// The meta page's last directory page, exclusively locked; an index-corruption ERROR if it
+/// is not a directory page (an entry added to another page would damage it further).
+///
+/// # Safety
+/// `index` is open and `m` its meta page (checked, so `m.last_dir` is one of its blocks).
+unsafe fn last_dir(index: pg_sys::Relation, m: &Meta) -> Buf {
+    // SAFETY: the contract.
+    unsafe {
+        let b = Buf::read(index, m.last_dir, pg_sys::BUFFER_LOCK_EXCLUSIVE);
+        if b.view().kind() != PAGE_DIR {
+            corrupt(index, m.last_dir, format!("is the meta page's last directory page, but is not a directory page (page kind {})", b.view().kind()));
+        }
+        b
+    }
+}
+
 /// # Safety
 /// Called by PostgreSQL as `aminsert`, with the index open and RowExclusiveLock held.
 #[pg_guard]
@@ -87,7 +103,7 @@ pub unsafe extern "C-unwind" fn aminsert(
                 corrupt(index, m.last_leaf, "is the meta page's last leaf, but is not a leaf page");
             }
             if leaf.view().has_room::<LeafItem>() {
-                let dir = Buf::read(index, m.last_dir, pg_sys::BUFFER_LOCK_EXCLUSIVE);
+                let dir = last_dir(index, &m);
                 let off = dir.view().n_items();
                 let entry: Option<DirItem> = if off > 0 { dir.view().get(off) } else { None };
                 match entry {
@@ -118,7 +134,7 @@ pub unsafe extern "C-unwind" fn aminsert(
         }
         let leaf = Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM);
         let entry = DirItem { blkno: leaf.blkno(), _pad: 0, lo: emb, hi: emb };
-        let old_dir = if m.last_dir != INVALID_BLOCK { Some(Buf::read(index, m.last_dir, pg_sys::BUFFER_LOCK_EXCLUSIVE)) } else { None };
+        let old_dir = if m.last_dir != INVALID_BLOCK { Some(last_dir(index, &m)) } else { None };
         let room = old_dir.as_ref().map(|d| d.view().has_room::<DirItem>()).unwrap_or(false);
         let new_dir = if room { None } else { Some(Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM)) };
 

@@ -79,6 +79,11 @@ damage 2 28 I "$(lp 8000 1 100)"                  # leaf block 2, item 2 of the 
 expect "leaf item of the wrong size" 2 "$SCAN"
 cluster_stop "$DIR/data"
 
+damage "$DIR_BLK" $((8192 - 2)) H 0               # directory page: page id in the special space
+expect "directory page id" "$DIR_BLK" "$SCAN"
+expect "directory page id, INSERT" "$DIR_BLK" "INSERT INTO t VALUES (0, rnd_emb(0))"
+cluster_stop "$DIR/data"
+
 damage "$DIR_BLK" $((8192 - 8)) I "$DIR_BLK"      # directory page linked to itself
 expect "directory chain loop" "$DIR_BLK" "$SCAN"
 cluster_stop "$DIR/data"
