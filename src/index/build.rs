@@ -17,6 +17,9 @@ use pgrx::prelude::*;
 /// Visits every row the table AM's index-build scan yields for `index` — the rows its
 /// predicate accepts, with the value its column or expression gives (NULL: not indexed) —
 /// calling `f(tid, embedding)`. The one heap scan of CREATE INDEX and `l2v_index_check`.
+///
+/// # Safety
+/// `heap` and `index` are open and locked, `info` is the index's `IndexInfo`.
 pub(super) unsafe fn for_each_heap_row<F: FnMut(pg_sys::ItemPointerData, Option<[f32; DIM]>)>(
     heap: pg_sys::Relation,
     index: pg_sys::Relation,
@@ -24,6 +27,8 @@ pub(super) unsafe fn for_each_heap_row<F: FnMut(pg_sys::ItemPointerData, Option<
     progress: bool,
     mut f: F,
 ) {
+    /// # Safety
+    /// Called only by the table AM scan below, with the state it was given.
     #[pg_guard]
     unsafe extern "C-unwind" fn trampoline<F: FnMut(pg_sys::ItemPointerData, Option<[f32; DIM]>)>(
         _index: pg_sys::Relation,
@@ -81,22 +86,31 @@ fn new_meta(leaf: usize, epsilon: f32) -> Meta {
 }
 
 /// Writes a fresh meta page into `fork` (block 0 of an empty fork).
+///
+/// # Safety
+/// `index` is open and exclusively locked (CREATE INDEX, or the init fork's creation).
 unsafe fn write_new_meta(index: pg_sys::Relation, fork: pg_sys::ForkNumber::Type, m: &Meta) {
+    // SAFETY: the contract (the relation is open and ours).
     unsafe {
         let b = Buf::extend(index, fork);
         if b.blkno() != META_BLKNO {
             error!("l2v: index is not empty at build");
         }
-        let mut wal = Wal::start(index);
-        let p = wal.register(&b, true);
-        init_page(p, PAGE_META);
-        write_meta(p, m);
+        let wal = Wal::start(index);
+        let mut p = wal.register(&b, true);
+        p.init(PAGE_META);
+        p.write_meta(m);
         wal.commit();
     }
 }
 
 /// Writes the leaves and directory for `rows` (already ordered) and updates the meta page.
+///
+/// # Safety
+/// `index` is open and exclusively locked by CREATE INDEX (no concurrent readers or writers).
 unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, epsilon: f32) -> usize {
+    // SAFETY: the contract (the relation is open and ours); pages change only through `Wal`
+    // images, whose lifetimes the guards check.
     unsafe {
         let mut dir: Vec<DirItem> = Vec::with_capacity(rows.len().div_ceil(leaf));
         for (i, chunk) in rows.chunks(leaf).enumerate() {
@@ -104,11 +118,11 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
             if b.blkno() != 1 + i as u32 {
                 error!("l2v: leaf {i} landed in block {}, not {}", b.blkno(), 1 + i);
             }
-            let mut wal = Wal::start(index);
-            let p = wal.register(&b, true);
-            init_page(p, PAGE_LEAF);
+            let wal = Wal::start(index);
+            let mut p = wal.register(&b, true);
+            p.init(PAGE_LEAF);
             for it in chunk {
-                if add_item(p, it).is_none() {
+                if p.add_item(it).is_none() {
                     error!("l2v: leaf page overflow");
                 }
             }
@@ -125,11 +139,10 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
         let mut i = 0;
         while i < dir.len() {
             let b = Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM);
-            let mut wal = Wal::start(index);
-            let p = wal.register(&b, true);
-            init_page(p, PAGE_DIR);
-            while i < dir.len() && has_room::<DirItem>(p) {
-                add_item(p, &dir[i]);
+            let wal = Wal::start(index);
+            let mut p = wal.register(&b, true);
+            p.init(PAGE_DIR);
+            while i < dir.len() && p.add_item(&dir[i]).is_some() {
                 i += 1;
             }
             wal.commit();
@@ -139,9 +152,8 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
                 None => m.first_dir = blk,
                 Some(pb) => {
                     let pbuf = Buf::read(index, pb, pg_sys::BUFFER_LOCK_EXCLUSIVE);
-                    let mut wal = Wal::start(index);
-                    let p = wal.register(&pbuf, false);
-                    (*opaque(p)).next = blk;
+                    let wal = Wal::start(index);
+                    wal.register(&pbuf, false).set_next(blk);
                     wal.commit();
                 }
             }
@@ -149,20 +161,23 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
             m.last_dir = blk;
         }
         let mb = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_EXCLUSIVE);
-        let mut wal = Wal::start(index);
-        let p = wal.register(&mb, false);
-        write_meta(p, &m);
+        let wal = Wal::start(index);
+        wal.register(&mb, false).write_meta(&m);
         wal.commit();
         dir.len()
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `ambuild`, with both relations open and locked.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn ambuild(
     heap: pg_sys::Relation,
     index: pg_sys::Relation,
     index_info: *mut pg_sys::IndexInfo,
 ) -> *mut pg_sys::IndexBuildResult {
+    // SAFETY: the relations are open and locked by CREATE INDEX for the whole call; the
+    // result is palloc'd in the caller's context, as ambuild must return it.
     unsafe {
         if pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM) != 0 {
             error!("l2v: index \"{}\" already contains data", rel_name(index));
@@ -208,7 +223,10 @@ fn link_rows(rows: &mut [LeafItem], leaf: usize, epsilon: f32) {
 }
 
 /// The init fork of an unlogged index: just a meta page.
+/// # Safety
+/// Called by PostgreSQL as `ambuildempty` on an open, exclusively locked unlogged index.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn ambuildempty(index: pg_sys::Relation) {
+    // SAFETY: the init fork is empty and the index locked, as `write_new_meta` needs.
     unsafe { write_new_meta(index, pg_sys::ForkNumber::INIT_FORKNUM, &new_meta(leaf_size(index), graph_epsilon())) }
 }

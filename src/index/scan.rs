@@ -138,18 +138,14 @@ struct PgLeaves {
 impl LeafStore for PgLeaves {
     fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
         let blk = self.blknos[leaf];
+        // SAFETY: `self.index` is the scan's index relation, open until amendscan; the page
+        // is read under the share lock `b` holds, and items are copied out before it drops.
         unsafe {
             let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
-            let p = b.page();
-            if page_kind(p) != PAGE_LEAF {
-                error!("l2v index \"{}\": block {blk} is not a leaf page; REINDEX it", rel_name(self.index));
-            }
-            for off in 1..=n_items(p) {
-                if let Some(it) = get_item::<LeafItem>(p, off) {
-                    out.embeddings.push(Embedding(it.emb));
-                    out.keys.push(tid_key(&it.tid));
-                    out.neighbours.push(it.neighbours);
-                }
+            for (_, it) in page_items::<LeafItem>(self.index, &b, PAGE_LEAF, leaf_capacity()) {
+                out.embeddings.push(Embedding(it.emb));
+                out.keys.push(tid_key(&it.tid));
+                out.neighbours.push(it.neighbours);
             }
         }
         pg_sys::check_for_interrupts!();
@@ -165,6 +161,10 @@ struct State {
     query: Option<Embedding>,
     search: Option<(PagedSearch, PgLeaves)>,
     params: SearchParams,
+    /// The model the scan started with and its fingerprint: the bounds and the rows scored
+    /// so far are its, so every later call scores with it and checks the session still
+    /// uses it (a cursor's FETCHes may straddle a `SET l2v.model`).
+    model: Option<(model::Model, String)>,
 }
 
 /// Owner of the Rust state, in the scan's memory context: freed by amendscan, or by the
@@ -175,8 +175,12 @@ struct Holder {
     state: *mut State,
 }
 
+/// # Safety
+/// Called by PostgreSQL with the `Holder` registered in ambeginscan, before it is freed.
 #[pg_guard]
 unsafe extern "C-unwind" fn free_state(arg: *mut std::ffi::c_void) {
+    // SAFETY: `arg` is that `Holder` (palloc'd in the same context, so still allocated while
+    // the context's reset callbacks run); `state` is null or the Box we leaked, freed once.
     unsafe {
         let h = &mut *(arg as *mut Holder);
         if !h.state.is_null() {
@@ -186,18 +190,26 @@ unsafe extern "C-unwind" fn free_state(arg: *mut std::ffi::c_void) {
     }
 }
 
+/// # Safety
+/// `scan` was opened by [`ambeginscan`] and not ended; the caller holds no other reference
+/// to the state (PostgreSQL calls the AM one function at a time).
 unsafe fn state<'a>(scan: pg_sys::IndexScanDesc) -> &'a mut State {
+    // SAFETY: ambeginscan set `opaque` to a `Holder` whose `state` is live until amendscan.
     unsafe {
         let h = (*scan).opaque as *mut Holder;
         &mut *(*h).state
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `ambeginscan` with the index open and locked.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn ambeginscan(index: pg_sys::Relation, nkeys: i32, norderbys: i32) -> pg_sys::IndexScanDesc {
+    // SAFETY: the `Holder` is palloc0'd in the scan's context, so it lives exactly as long as
+    // the reset callback registered in it; `state` is owned by it (freed once, see free_state).
     unsafe {
         let scan = pg_sys::RelationGetIndexScan(index, nkeys, norderbys);
-        let st = Box::new(State { query: None, search: None, params: SearchParams::default() });
+        let st = Box::new(State { query: None, search: None, params: SearchParams::default(), model: None });
         let h = pg_sys::palloc0(std::mem::size_of::<Holder>()) as *mut Holder;
         (*h).state = Box::into_raw(st);
         (*h).cb.func = Some(free_state);
@@ -208,6 +220,8 @@ pub unsafe extern "C-unwind" fn ambeginscan(index: pg_sys::Relation, nkeys: i32,
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `amrescan` on a scan from [`ambeginscan`].
 #[pg_guard]
 pub unsafe extern "C-unwind" fn amrescan(
     scan: pg_sys::IndexScanDesc,
@@ -216,10 +230,18 @@ pub unsafe extern "C-unwind" fn amrescan(
     orderbys: pg_sys::ScanKey,
     norderbys: i32,
 ) {
+    // SAFETY: `orderbys` holds `norderbys` keys; a non-null key argument of `<~>` is an
+    // l2v_embedding datum, a pointer to 128 bytes (read unaligned); `scan` is ours.
     unsafe {
-        // Rows are returned from copies of the leaves, without holding pins that would keep
-        // VACUUM from recycling their TIDs: safe only because an MVCC snapshot cannot see a
-        // tuple that reuses a TID after the scan began (as nbtree argues when it drops pins).
+        // Rows are returned from copies of the leaves (TID and score), without pins that
+        // would hold VACUUM off, so a TID the scan scored may be removed and taken by a new
+        // row before the scan returns it. That row is never returned in the old one's place:
+        // VACUUM removes only rows whose deletion every snapshot sees, this scan's included
+        // (its MVCC snapshot holds back the xmin horizon; on a standby, replaying the prune
+        // waits for or cancels the query), and the new row comes after VACUUM freed the TID,
+        // so after the snapshot: the heap fetch finds a tuple the snapshot cannot see and
+        // skips it. Hence MVCC snapshots only (nbtree drops pins on the same argument).
+        // tests/index/tid_reuse.sh stages the race and checks the answers.
         let snap = (*scan).xs_snapshot;
         if !snap.is_null() {
             let t = (*snap).snapshot_type;
@@ -236,7 +258,9 @@ pub unsafe extern "C-unwind" fn amrescan(
                 st.query = Some(Embedding(e));
             }
         }
+        // A new search, started (and its model recorded) by the next amgettuple.
         st.search = None;
+        st.model = None;
         let budget = MAX_EVALUATIONS.get();
         let ms = MAX_TIME_MS.get();
         st.params = SearchParams {
@@ -251,13 +275,41 @@ pub unsafe extern "C-unwind" fn amrescan(
 }
 
 impl State {
+    /// The model the scan started with, after checking the session's is still that one: rows
+    /// returned so far came in its order, and scoring the rest with another would mix two
+    /// orders silently.
+    ///
+    /// # Safety
+    /// `index` is the scan's open index relation.
+    unsafe fn model_in_force(&self, index: pg_sys::Relation) -> model::Model {
+        let (started, fp) = self.model.as_ref().expect("started");
+        let now = model::current();
+        if !std::rc::Rc::ptr_eq(&now, started) {
+            let now_fp = model::fingerprint(&now);
+            if now_fp != *fp {
+                crate::errors::raise_hint(
+                    PgSqlErrorCode::ERRCODE_OBJECT_NOT_IN_PREREQUISITE_STATE,
+                    // SAFETY: the contract of `rel_name`.
+                    format!("the scan of l2v index \"{}\" started with model {fp}, but this session's model is now {now_fp}", unsafe { rel_name(index) }),
+                    "Keep l2v.model, l2v.model_dir and l2v.model_path unchanged while a cursor over the index is open; close it and run the query again.",
+                );
+            }
+        }
+        started.clone()
+    }
+
     /// Reads the directory, bounds every leaf and runs phase 1 (Algorithm 1).
+    ///
+    /// # Safety
+    /// `index` is the scan's open index relation.
     unsafe fn start(&mut self, index: pg_sys::Relation) {
+        // SAFETY: every page is read under the share lock of its `Buf`, copied out before the
+        // lock is released; `leaf_at` is only written at blocks below `nblocks`.
         unsafe {
             crate::gucs::apply_kernel();
             let meta = {
                 let mb = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
-                check_meta(index, mb.page())
+                check_meta(index, mb.view())
             };
             let first = meta.first_dir;
             // The rows were embedded with the index's model: ordering them by another would
@@ -280,22 +332,23 @@ impl State {
             let mut pages = 0u64;
             while blk != INVALID_BLOCK {
                 let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
-                let p = b.page();
-                if page_kind(p) != PAGE_DIR {
-                    error!("l2v index \"{}\": block {blk} is not a directory page; REINDEX it", rel_name(index));
-                }
-                for off in 1..=n_items(p) {
-                    if let Some(d) = get_item::<DirItem>(p, off) {
-                        blknos.push(d.blkno);
-                        lo.extend_from_slice(&d.lo);
-                        hi.extend_from_slice(&d.hi);
+                for (_, d) in page_items::<DirItem>(index, &b, PAGE_DIR, dir_capacity()) {
+                    if d.blkno == META_BLKNO || d.blkno >= nblocks {
+                        corrupt(index, blk, format!("has a directory entry for block {}, but the index has {nblocks} blocks", d.blkno));
                     }
+                    blknos.push(d.blkno);
+                    lo.extend_from_slice(&d.lo);
+                    hi.extend_from_slice(&d.hi);
                 }
-                blk = (*opaque(p)).next;
+                let next = b.view().next();
                 pages += 1;
-                if pages > nblocks as u64 {
-                    error!("l2v index \"{}\": directory chain loops; REINDEX it", rel_name(index));
+                if next != INVALID_BLOCK && (next == META_BLKNO || next >= nblocks) {
+                    corrupt(index, blk, format!("links to directory block {next}, but the index has {nblocks} blocks"));
                 }
+                if pages > nblocks as u64 {
+                    corrupt(index, blk, "is in a directory chain that loops");
+                }
+                blk = next;
             }
             let n = blknos.len();
             let mut leaf_at = vec![u32::MAX; nblocks as usize];
@@ -307,8 +360,9 @@ impl State {
             // Without a query (ORDER BY embedding <~> NULL) every row still comes out, in an
             // arbitrary order: all bounds equal, scored against zeros.
             let q = self.query.unwrap_or(Embedding([0.0; DIM]));
-            let m = model::current();
-            let m = m.borrow();
+            let started = model::current();
+            self.model = Some((started.clone(), model::fingerprint(&started)));
+            let m = started.borrow();
             let bound = if self.query.is_some() { box_bound_fn(&m.bundle.similarity, &q, lo, hi) } else { Box::new(|_| 1.0f32) as _ };
             let mut store = PgLeaves { index, blknos, leaf_at };
             let mut search = PagedSearch::new(n, bound, self.params.clone());
@@ -320,8 +374,12 @@ impl State {
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `amgettuple` on a scan from [`ambeginscan`], after amrescan.
 #[pg_guard]
 pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, direction: pg_sys::ScanDirection::Type) -> bool {
+    // SAFETY: `scan` is live and ours; the only pages read are through `start`/`PgLeaves`,
+    // and `xs_heaptid` is a plain field we set.
     unsafe {
         if direction != pg_sys::ScanDirection::ForwardScanDirection {
             error!("l2v index scans go forward only");
@@ -335,9 +393,9 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
             st.start(index);
         }
         let q = st.query.unwrap_or(Embedding([0.0; DIM]));
+        let m = st.model_in_force(index);
         let (search, store) = st.search.as_mut().expect("started");
         let out = {
-            let m = model::current();
             let m = m.borrow();
             search.next(store, &m.bundle.similarity.prepare(&q))
         };
@@ -354,8 +412,12 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
     }
 }
 
+/// # Safety
+/// Called by PostgreSQL as `amendscan`, once, on a scan from [`ambeginscan`].
 #[pg_guard]
 pub unsafe extern "C-unwind" fn amendscan(scan: pg_sys::IndexScanDesc) {
+    // SAFETY: the `Holder` is still allocated (the scan's context is not yet reset); nulling
+    // `state` after the drop keeps the reset callback from freeing it twice.
     unsafe {
         let h = (*scan).opaque as *mut Holder;
         if !h.is_null() && !(*h).state.is_null() {
