@@ -6,7 +6,8 @@ source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 cd "$L2V_ROOT"
 
 SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
-pkgs=(postgresql-15 postgresql-server-dev-15 libclang-dev clang pkg-config libssl-dev sudo unzip)
+pkgs=(postgresql-15 postgresql-server-dev-15 libclang-dev clang pkg-config libssl-dev sudo unzip
+      chromium)  # chromium: tests/serve renders the viewer headless to a screenshot
 missing=()
 for p in "${pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then

@@ -8,6 +8,7 @@ mod eval;
 mod ingest;
 mod query;
 mod reencode;
+mod serve;
 mod simulate;
 
 use args::Spec;
@@ -39,6 +40,9 @@ usage:
   l2v render --db URL --like LOG:SEQ [--k 5] --out FILE.png
   l2v render --log FILE --seq N[,N...] --out FILE.png
       the bitmaps the encoder sees, side by side (the query first)
+  l2v serve --db URL [--port 8765] [--bind 127.0.0.1]
+      a local read-only web viewer: the logs, each log's trajectory and bitmaps, each scan's
+      top-k and passes as images on their trajectories, with k and a beam window to choose
   l2v simulate --out FILE [--scans N] [--seed S]
       a CARMEN FLASER log from a laser in a generated floor plan, place labels in
       FILE.places.csv
@@ -376,6 +380,11 @@ fn run(argv: Vec<String>) -> Result<(), Fail> {
                 println!("wrote {} (the query, then its {} best matches)", png.display(), m.len());
                 return Ok(());
             }
+        }
+        "serve" => {
+            let a = args::parse(rest, &[db_flag, ("--port", 1), ("--bind", 1)]).usage()?;
+            drop(out);
+            return Ok(serve::run(a.require("--db").usage()?, a.num("--port", 8765u16).usage()?, a.get("--bind").unwrap_or("127.0.0.1"))?);
         }
         "simulate" => {
             let a = args::parse(rest, &[("--out", 1), ("--scans", 1), ("--seed", 1)]).usage()?;

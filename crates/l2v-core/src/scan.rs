@@ -62,7 +62,15 @@ impl Scan {
 
     /// Checks a window against this scan.
     pub fn window(&self, first: i64, last: i64) -> Result<Window> {
-        let n = self.ranges.len() as i64;
+        Window::within(first, last, self.ranges.len())
+    }
+}
+
+impl Window {
+    /// Checks a window against a scan of `beams` beams (for callers that know the count
+    /// before they have the ranges, e.g. a viewer validating a form).
+    pub fn within(first: i64, last: i64, beams: usize) -> Result<Window> {
+        let n = beams as i64;
         if first < 0 || last < first || last >= n {
             return Err(Error::InvalidScan(format!(
                 "beam window [{first}, {last}] must satisfy 0 <= first_beam <= last_beam < {n} (the number of beams)"
