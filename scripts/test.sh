@@ -45,6 +45,9 @@ bash tests/upgrade/upgrade.sh
 log "models side by side: a collection keeps its model's answers; l2v reencode migrates it under a reader"
 bash tests/models/reencode.sh
 
+log "viewer: l2v serve's pages, PNGs and top-k equal l2v_topk; 404/400 pages; headless Chromium screenshot; database down"
+bash tests/serve/serve.sh
+
 log "replication: a streaming standby answers like the primary"
 bash tests/replication/standby.sh
 

@@ -14,6 +14,7 @@ import sys
 import urllib.error
 import urllib.request
 
+import numpy as np
 from PIL import Image
 
 BASE, SHOT = sys.argv[1], sys.argv[2]
@@ -93,7 +94,7 @@ def png(src):
         fail(f"{src}: {im.format} {im.size}, expected a 256x256 PNG")
     im.load()
     checked_images.add(src)
-    return sum(1 for v in im.convert("L").getdata() if v > 127)
+    return int((np.asarray(im.convert("L")) > 127).sum())
 
 
 def f32(s):
@@ -173,14 +174,13 @@ if not browser:
     fail("no chromium (scripts/setup.sh installs the Debian package)")
 url = f"{BASE}/scan/{log_id}/150?k=10"
 subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--hide-scrollbars",
-                "--window-size=1280,1500", "--virtual-time-budget=20000", f"--screenshot={SHOT}", url],
+                "--window-size=1280,1600", "--virtual-time-budget=20000", f"--screenshot={SHOT}", url],
                check=True, capture_output=True, timeout=180)
-im = Image.open(SHOT).convert("RGB")
-background = im.getpixel((im.width - 1, im.height - 1))
-small = im.resize((320, 375))
-differ = sum(1 for px in small.getdata() if max(abs(a - b) for a, b in zip(px, background)) > 40)
-dark = sum(1 for px in small.getdata() if max(px) < 30)
+im = np.asarray(Image.open(SHOT).convert("RGB")).astype(int)
+background = im[-1, -1]
+differ = (np.abs(im - background).max(axis=2) > 40).mean()
+dark = (im.max(axis=2) < 30).mean()
 # The page's bitmaps are black squares: a screenshot without them did not load the images.
-if differ < 0.05 * 320 * 375 or dark < 0.02 * 320 * 375:
-    fail(f"the screenshot {SHOT} of {url} looks blank ({differ} pixels differ from the background, {dark} dark)")
-print(f"chromium screenshot of {url}: {im.width}x{im.height}, {100 * differ / (320 * 375):.0f}% non-background, {100 * dark / (320 * 375):.0f}% bitmap black")
+if differ < 0.05 or dark < 0.02:
+    fail(f"the screenshot {SHOT} of {url} looks blank ({differ:.1%} of it differs from the background, {dark:.1%} is dark)")
+print(f"chromium screenshot of {url}: {im.shape[1]}x{im.shape[0]}, {differ:.0%} non-background, {dark:.0%} bitmap black")

@@ -30,8 +30,8 @@ nav{margin-bottom:.8em;color:#666}
 table{border-collapse:collapse} td,th{padding:.25em .7em;border-bottom:1px solid #ddd;text-align:left;vertical-align:middle}
 img.bm{background:#000;image-rendering:pixelated;border-radius:3px}
 .cards{display:flex;flex-wrap:wrap;gap:.6em}
-.card{background:#fff;border:1px solid #ddd;border-radius:5px;padding:.4em;font-size:.8em;width:160px}
-.card img{width:160px;height:160px;display:block;margin-bottom:.3em}
+.card{background:#fff;border:1px solid #ddd;border-radius:5px;padding:.4em;font-size:.75em;width:128px;overflow-wrap:anywhere}
+.card img{width:128px;height:128px;display:block;margin-bottom:.3em}
 .card.self{border-color:#d33}
 .strip{display:flex;flex-wrap:wrap;gap:4px}
 .strip img{width:96px;height:96px}
@@ -133,7 +133,8 @@ pub fn trajectory_svg(log: i64, poses: &[Pose], link_every: usize, marks: &[Mark
     let mut s = format!("<svg class=\"traj\" data-log=\"{log}\" xmlns=\"http://www.w3.org/2000/svg\" width=\"{width}\" height=\"{height}\" viewBox=\"0 0 {width} {height}\"><polyline points=\"");
     // At most ~2000 vertices: enough for the eye, small for the page.
     let step = poses.len().div_ceil(2000).max(1);
-    for p in poses.iter().step_by(step).chain(poses.last()) {
+    let last = ((poses.len() - 1) % step != 0).then(|| &poses[poses.len() - 1]);
+    for p in poses.iter().step_by(step).chain(last) {
         let (x, y) = at(p);
         let _ = write!(s, "{x:.1},{y:.1} ");
     }
@@ -256,8 +257,6 @@ pub fn scan_page(v: &ScanView) -> String {
     );
     let _ = write!(b, "<h2>The {} scans most like it (l2v_topk{window})</h2>", v.k);
     b += &cards("topk", q, v.frames);
-    let _ = write!(b, "<h2>Its {} best passes (l2v_topk_episodes, a pass = scans of one log at most {} s apart)</h2>", v.k, v.gap);
-    b += &cards("episodes", q, v.episodes);
     b += "<h2>Where they are</h2><p class=\"muted\">Red: the query; orange: the top-k, numbered by rank. Each log in its own frame.</p><div class=\"row\">";
     for (log, poses) in v.trajectories {
         let mut marks = Vec::new();
@@ -272,8 +271,32 @@ pub fn scan_page(v: &ScanView) -> String {
         // The query's mark drawn last, on top.
         marks.rotate_left(usize::from(*log == q.log_id));
         let name = v.frames.iter().flatten().chain(std::iter::once(q)).find(|m| m.log_id == *log).map(file_of).unwrap_or("");
-        let _ = write!(b, "<div><a href=\"/log/{log}\">log {log}</a> {}<br>{}</div>", esc(name), trajectory_svg(*log, poses, usize::MAX, &marks, 420.0, 320.0));
+        let _ = write!(b, "<div><a href=\"/log/{log}\">log {log}</a> {}<br>{}</div>", esc(name), trajectory_svg(*log, poses, poses.len().div_ceil(150), &marks, 420.0, 320.0));
     }
     b += "</div>";
+    let _ = write!(b, "<h2>Its {} best passes (l2v_topk_episodes, a pass = scans of one log at most {} s apart)</h2>", v.k, v.gap);
+    b += &cards("episodes", q, v.episodes);
     layout(&format!("Scan {} of log {}", q.seq, q.log_id), &b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn escapes_what_html_reads() {
+        assert_eq!(esc("<a href=\"x\">'&'</a>"), "&lt;a href=&quot;x&quot;&gt;&#39;&amp;&#39;&lt;/a&gt;");
+    }
+
+    #[test]
+    fn trajectory_is_north_up_with_equal_scales() {
+        let poses = [Pose { seq: 0, x: 0.0, y: 0.0 }, Pose { seq: 1, x: 10.0, y: 5.0 }];
+        let marks = [Mark { seq: 1, label: "1".into(), class: "match", title: "<b>".into() }];
+        let svg = trajectory_svg(7, &poses, 1, &marks, 220.0, 220.0);
+        // 12 px of padding, 196 px for the 10 m of x: y = 5 m is 98 px up from the bottom.
+        assert!(svg.contains("points=\"12.0,208.0 208.0,110.0 \""), "{svg}");
+        assert!(svg.contains("<a href=\"/scan/7/1\"><circle class=\"match\" data-seq=\"1\" cx=\"208.0\" cy=\"110.0\""), "{svg}");
+        assert!(svg.contains("<title>&lt;b&gt;</title>"));
+        assert!(trajectory_svg(7, &[], 1, &[], 10.0, 10.0).contains("No poses"));
+    }
 }

@@ -196,9 +196,9 @@ async fn scan_page(State(app): Shared, Path((log, seq)): Path<(String, String)>,
             Ok(f) => (Ok(f), ranked(c, Ranking::Episodes { gap: s.gap })),
             Err(e) => (Err(e.clone()), Err(e)),
         };
-        // The trajectories of the query's log and of every log a match is in.
+        // The trajectories of the query's log and of every log a top-k match is in.
         let mut logs = vec![q.log_id];
-        for m in frames.iter().flatten().chain(episodes.iter().flatten()) {
+        for m in frames.iter().flatten() {
             if !logs.contains(&m.log_id) {
                 logs.push(m.log_id);
             }
@@ -224,4 +224,53 @@ async fn png(State(app): Shared, Path((log, seq)): Path<(String, String)>, Query
     })
     .await?;
     Ok(([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=60")], bytes).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(kv: &[(&str, &str)]) -> HashMap<String, String> {
+        kv.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    fn bad(kv: &[(&str, &str)]) -> String {
+        match settings(&params(kv), 180) {
+            Err(Error::BadRequest(m)) => m,
+            Err(_) => panic!("{kv:?}: not a 400"),
+            Ok(_) => panic!("{kv:?} was accepted"),
+        }
+    }
+
+    #[test]
+    fn settings_default_and_parse() {
+        let s = settings(&params(&[("k", ""), ("first", " "), ("last", "")]), 180).ok().unwrap();
+        assert_eq!((s.k, s.window, s.gap), (10, None, 10.0));
+        let s = settings(&params(&[("k", "100"), ("first", "0"), ("last", "179"), ("gap", "0")]), 180).ok().unwrap();
+        assert_eq!((s.k, s.window, s.gap), (100, Some(Window { first: 0, last: 179 }), 0.0));
+    }
+
+    #[test]
+    fn bad_settings_say_why() {
+        assert_eq!(bad(&[("k", "0")]), "k must be from 1 to 100 (the matches a page shows), got 0.");
+        assert!(bad(&[("k", "101")]).contains("got 101"));
+        assert_eq!(bad(&[("k", "ten")]), "k must be a number, got \"ten\".");
+        assert!(bad(&[("first", "3")]).contains("needs both first and last"));
+        assert!(bad(&[("first", "0"), ("last", "180")]).contains("last_beam < 180"));
+        assert!(bad(&[("first", "9"), ("last", "8")]).contains("beam window [9, 8]"));
+        assert!(bad(&[("gap", "-1")]).starts_with("gap must be"));
+        assert!(bad(&[("gap", "NaN")]).starts_with("gap must be"));
+    }
+
+    #[test]
+    fn path_parts_that_are_not_numbers_are_404s() {
+        assert!(matches!(path_int::<i64>("12", "log"), Ok(12)));
+        assert!(matches!(path_int::<i32>("x1", "scan"), Err(Error::NotFound(m)) if m.contains("\"x1\" is not a number")));
+    }
+
+    #[test]
+    fn bad_bind_and_url_are_errors_at_start() {
+        assert!(run("host=/tmp dbname=x", 0, "localhost:1").unwrap_err().contains("is not an IP address"));
+        assert!(run("postgresql://[::1", 0, "127.0.0.1").unwrap_err().contains("is not a connection string"));
+    }
 }
