@@ -154,6 +154,7 @@ for path, status, reason in [
     ("/scan/999999/0", 404, "There is no log 999999"),
     (f"/png/{log_id}/999999", 404, "has no scan 999999"),
     ("/nothing/here", 404, "There is no such page"),
+    ("/log/%FF", 404, "Invalid UTF-8"),
     (f"/scan/{log_id}/10?k=0", 400, "k must be from 1 to 100"),
     (f"/scan/{log_id}/10?k=101", 400, "k must be from 1 to 100"),
     (f"/scan/{log_id}/10?k=abc", 400, "k must be a number"),

@@ -11,6 +11,7 @@ mod html;
 
 use crate::db;
 use crate::query::{self, Match, Ranking};
+use axum::extract::rejection::{PathRejection, QueryRejection};
 use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::{Html, IntoResponse, Response};
@@ -105,6 +106,19 @@ pub fn run(url: &str, port: u16, bind: &str) -> Result<(), String> {
     })
 }
 
+/// The path's parts and the query string, or a page saying why they cannot be read (say,
+/// percent-escapes that are not UTF-8) instead of axum's plain-text rejection.
+type Parts<T> = Result<Path<T>, PathRejection>;
+type Params = Result<Query<HashMap<String, String>>, QueryRejection>;
+
+fn parts<T>(p: Parts<T>) -> Result<T, Error> {
+    p.map(|Path(t)| t).map_err(|e| Error::NotFound(format!("This address names nothing: {}.", e.body_text())))
+}
+
+fn params(q: Params) -> Result<HashMap<String, String>, Error> {
+    q.map(|Query(p)| p).map_err(|e| Error::BadRequest(format!("The query string cannot be read: {}.", e.body_text())))
+}
+
 /// A log id or a seq from a path: anything else names nothing, so it is a 404.
 fn path_int<T: std::str::FromStr>(v: &str, what: &str) -> Result<T, Error> {
     v.parse().map_err(|_| Error::NotFound(format!("{what} {v:?} is not a number, so there is no such {what}.")))
@@ -154,8 +168,8 @@ fn no_schema() -> Error {
     Error::NotFound("This database has no l2v_logs/l2v_scans: nothing was ingested (l2v ingest FILE --db URL).".into())
 }
 
-async fn log_page(State(app): Shared, Path(log): Path<String>) -> Result<Html<String>, Error> {
-    let id: i64 = path_int(&log, "log")?;
+async fn log_page(State(app): Shared, log: Parts<String>) -> Result<Html<String>, Error> {
+    let id: i64 = path_int(&parts(log)?, "log")?;
     let page = with_db(&app, move |c| {
         if !data::has_schema(c)? {
             return Err(no_schema());
@@ -183,7 +197,8 @@ fn scan_of(c: &mut Client, log: i64, seq: i32) -> Result<Match, Error> {
     }))
 }
 
-async fn scan_page(State(app): Shared, Path((log, seq)): Path<(String, String)>, Query(p): Query<HashMap<String, String>>) -> Result<Html<String>, Error> {
+async fn scan_page(State(app): Shared, at: Parts<(String, String)>, p: Params) -> Result<Html<String>, Error> {
+    let ((log, seq), p) = (parts(at)?, params(p)?);
     let (log, seq): (i64, i32) = (path_int(&log, "log")?, path_int(&seq, "scan")?);
     let page = with_db(&app, move |c| {
         let q = scan_of(c, log, seq)?;
@@ -214,7 +229,8 @@ async fn scan_page(State(app): Shared, Path((log, seq)): Path<(String, String)>,
     Ok(Html(page))
 }
 
-async fn png(State(app): Shared, Path((log, seq)): Path<(String, String)>, Query(p): Query<HashMap<String, String>>) -> Result<Response, Error> {
+async fn png(State(app): Shared, at: Parts<(String, String)>, p: Params) -> Result<Response, Error> {
+    let ((log, seq), p) = (parts(at)?, params(p)?);
     let (log, seq): (i64, i32) = (path_int(&log, "log")?, path_int(&seq, "scan")?);
     let bytes = with_db(&app, move |c| {
         let m = scan_of(c, log, seq)?;
@@ -230,12 +246,12 @@ async fn png(State(app): Shared, Path((log, seq)): Path<(String, String)>, Query
 mod tests {
     use super::*;
 
-    fn params(kv: &[(&str, &str)]) -> HashMap<String, String> {
+    fn query(kv: &[(&str, &str)]) -> HashMap<String, String> {
         kv.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
     }
 
     fn bad(kv: &[(&str, &str)]) -> String {
-        match settings(&params(kv), 180) {
+        match settings(&query(kv), 180) {
             Err(Error::BadRequest(m)) => m,
             Err(_) => panic!("{kv:?}: not a 400"),
             Ok(_) => panic!("{kv:?} was accepted"),
@@ -244,9 +260,9 @@ mod tests {
 
     #[test]
     fn settings_default_and_parse() {
-        let s = settings(&params(&[("k", ""), ("first", " "), ("last", "")]), 180).ok().unwrap();
+        let s = settings(&query(&[("k", ""), ("first", " "), ("last", "")]), 180).ok().unwrap();
         assert_eq!((s.k, s.window, s.gap), (10, None, 10.0));
-        let s = settings(&params(&[("k", "100"), ("first", "0"), ("last", "179"), ("gap", "0")]), 180).ok().unwrap();
+        let s = settings(&query(&[("k", "100"), ("first", "0"), ("last", "179"), ("gap", "0")]), 180).ok().unwrap();
         assert_eq!((s.k, s.window, s.gap), (100, Some(Window { first: 0, last: 179 }), 0.0));
     }
 
