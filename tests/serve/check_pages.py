@@ -119,10 +119,19 @@ for log_id, _ in index.logs:
         fail(f"/log/{log_id}: expected a trajectory with scan links and a strip of bitmaps")
 print(f"/ and /log/N for {len(index.logs)} logs: 200, {len(checked_images)} PNGs decode")
 
+# A scan without an embedding: its page shows it, and says why there are no matches.
+no_emb = sql("SELECT log_id, seq FROM l2v_scans WHERE embedding IS NULL ORDER BY id LIMIT 1")
+if not no_emb:
+    fail("the test database has no scan without an embedding (serve.sh ingests one log --no-embed)")
+p, text = page(f"/scan/{no_emb[0][0]}/{no_emb[0][1]}")
+if "has no embedding (ingested with --no-embed?)" not in text or p.cards["topk"]:
+    fail("the page of a scan without an embedding does not say why it has no matches")
+embedded = [int(r[0]) for r in sql("SELECT DISTINCT log_id FROM l2v_scans WHERE embedding IS NOT NULL ORDER BY 1")]
+
 EMB = "(SELECT embedding FROM l2v_scans WHERE log_id = {l} AND seq = {s})"
 WIN = ("(SELECT l2v_encode(ranges, angle_min, angle_increment, {f}, {t}, range_max, "
        "(SELECT model_id FROM l2v_collections WHERE collection = 'l2v_scans'::regclass)) FROM l2v_scans WHERE log_id = {l} AND seq = {s})")
-queries = [(index.logs[0][0], 10), (index.logs[0][0], 150), (index.logs[-1][0], 77)]
+queries = [(embedded[0], 10), (embedded[0], 150), (embedded[-1], 77)]
 for log_id, seq in queries:
     for k, window in ((10, None), (25, None), (5, (30, 120))):
         extra = f"&first={window[0]}&last={window[1]}" if window else ""

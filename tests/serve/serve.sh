@@ -21,6 +21,9 @@ trap '[ -n "$SERVE_PID" ] && kill "$SERVE_PID" 2>/dev/null; cluster_stop "$DIR/d
 URL="host=$DIR/data port=$PORT user=postgres dbname=l2v"
 psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE l2v" >/dev/null
 "$L2V" ingest "${logs[@]}" --db "$URL" >"$DIR/ingest.txt" 2>&1 || fail "ingest: $(cat "$DIR/ingest.txt")"
+# and a log without embeddings: its scans show, their matches are replaced by the reason
+"$L2V" simulate --out "$DIR/sim.log" --scans 100 >/dev/null
+"$L2V" ingest "$DIR/sim.log" --no-embed --db "$URL" >>"$DIR/ingest.txt" 2>&1 || fail "ingest --no-embed: $(cat "$DIR/ingest.txt")"
 log "ingested $(psql_at "$DIR/data" "$PORT" l2v -At -c "SELECT count(*) FROM l2v_scans") scans of ${#logs[@]} logs"
 
 WEB_PORT="$(free_port "${L2V_SERVE_WEB_PORT:-54550}")"
@@ -34,6 +37,15 @@ for _ in $(seq 100); do
 done
 shot="${L2V_SERVE_SCREENSHOT:-$DIR/scan.png}"
 python3 tests/serve/check_pages.py "$WEB" "$shot" -- "$PG_BIN/psql" -h "$DIR/data" -p "$PORT" -U postgres -d l2v || fail "page checks"
+
+# A database with nothing ingested: / says so.
+psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE empty" >/dev/null
+EMPTY_PORT="$(free_port $((WEB_PORT + 1)))"
+"$L2V" serve --db "host=$DIR/data port=$PORT user=postgres dbname=empty" --port "$EMPTY_PORT" >"$DIR/serve-empty.log" 2>&1 &
+EMPTY_PID=$!
+for _ in $(seq 100); do curl -s -o "$DIR/empty.html" "http://127.0.0.1:$EMPTY_PORT/" && break; sleep 0.2; done
+kill "$EMPTY_PID"
+grep -q "has no <code>l2v_logs</code>" "$DIR/empty.html" || fail "/ of an empty database: $(cat "$DIR/empty.html")"
 
 # The database goes away: a clear page, and the server lives on.
 cluster_stop "$DIR/data"
