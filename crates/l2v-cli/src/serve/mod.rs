@@ -60,7 +60,12 @@ impl IntoResponse for Error {
 
 struct App {
     url: String,
+    /// At most this many requests at the database at once (a page of k = 100 asks for
+    /// 200 images), so the viewer never takes many of the server's connections.
+    connections: tokio::sync::Semaphore,
 }
+
+const CONNECTIONS: usize = 4;
 
 type Shared = State<Arc<App>>;
 
@@ -68,6 +73,7 @@ type Shared = State<Arc<App>>;
 /// blocks). A panic in `f` is a 500 page, not a dead server.
 async fn with_db<T: Send + 'static>(app: &App, f: impl FnOnce(&mut Client) -> Result<T, Error> + Send + 'static) -> Result<T, Error> {
     let url = app.url.clone();
+    let _permit = app.connections.acquire().await.map_err(|e| Error::Internal(format!("the server is stopping: {e}")))?;
     tokio::task::spawn_blocking(move || {
         let mut c = db::connect(&url).map_err(Error::DbDown)?;
         c.batch_execute(
@@ -90,7 +96,7 @@ pub fn run(url: &str, port: u16, bind: &str) -> Result<(), String> {
     let addr = SocketAddr::new(ip, port);
     // The URL is checked now, so a typo is an error at start, not on every page.
     let _: postgres::Config = url.parse().map_err(|e| format!("--db {url:?} is not a connection string: {e}"))?;
-    let app = Arc::new(App { url: url.to_string() });
+    let app = Arc::new(App { url: url.to_string(), connections: tokio::sync::Semaphore::new(CONNECTIONS) });
     let router = Router::new()
         .route("/", get(index))
         .route("/log/{log}", get(log_page))
