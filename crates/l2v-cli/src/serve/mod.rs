@@ -75,7 +75,8 @@ async fn with_db<T: Send + 'static>(app: &App, f: impl FnOnce(&mut Client) -> Re
     let url = app.url.clone();
     let _permit = app.connections.acquire().await.map_err(|e| Error::Internal(format!("the server is stopping: {e}")))?;
     tokio::task::spawn_blocking(move || {
-        let mut c = db::connect(&url).map_err(Error::DbDown)?;
+        // The page does not repeat the URL: it may hold a password.
+        let mut c = db::connect(&url).map_err(|e| Error::DbDown(e.replace(url.as_str(), "--db URL")))?;
         c.batch_execute(
             "SET default_transaction_read_only = on; SET statement_timeout = '60s';
              BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY",
