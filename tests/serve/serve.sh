@@ -24,7 +24,7 @@ psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE l2v" >/dev/null
 # and a log without embeddings: its scans show, their matches are replaced by the reason
 "$L2V" simulate --out "$DIR/sim.log" --scans 100 >/dev/null
 "$L2V" ingest "$DIR/sim.log" --no-embed --db "$URL" >>"$DIR/ingest.txt" 2>&1 || fail "ingest --no-embed: $(cat "$DIR/ingest.txt")"
-log "ingested $(psql_at "$DIR/data" "$PORT" l2v -At -c "SELECT count(*) FROM l2v_scans") scans of ${#logs[@]} logs"
+log "ingested $(psql_at "$DIR/data" "$PORT" l2v -At -c "SELECT count(*) FROM l2v_scans") scans: ${#logs[@]} real logs, and 100 simulated scans without embeddings"
 
 WEB_PORT="$(free_port "${L2V_SERVE_WEB_PORT:-54550}")"
 WEB="http://127.0.0.1:$WEB_PORT"
