@@ -1168,7 +1168,7 @@ mod x86 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::embedding::Embedding;
     use crate::evaluator::brute_force_with;
@@ -1178,7 +1178,7 @@ mod tests {
     use crate::topk::Scored;
 
     /// The shipped model (the crate's tests may read models/), else a random one of its shape.
-    fn real_mlp() -> SimilarityMlp {
+    pub(crate) fn real_mlp() -> SimilarityMlp {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json");
         match std::fs::read(&p) {
             Ok(b) => SimilarityMlp::from_json(&b).expect("models/similarity.json"),

@@ -15,6 +15,7 @@ pub mod geometry;
 pub mod graph;
 pub mod kernel;
 pub mod paged;
+pub mod parallel;
 pub mod readers;
 pub mod sampling;
 pub mod scan;

@@ -36,6 +36,7 @@ use crate::geometry::{bounding_box, order_into_leaves};
 use crate::sampling::RandomOrder;
 use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
 use crate::kernel::KernelPath;
+use crate::parallel::{for_each_part, part_range, parts_for};
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Ranked, TopK};
 use std::collections::BinaryHeap;
@@ -257,10 +258,32 @@ pub struct PagedSearch {
     cursor: usize,
     emitting: bool,
     stats: SearchStats,
+    /// The rows of the leaves being scored (one leaf, or a batch: see [`Self::run`]), and
+    /// where each leaf's rows start in it.
     rows: LeafRows,
+    starts: Vec<usize>,
     scores: Vec<f32>,
+    /// One per thread ([`crate::parallel`]); part 0 runs on the calling thread.
+    parts: Vec<ScorePart>,
+}
+
+/// Leaves per thread in one batch of phase 1 on several threads: ~3,000 rows, so a batch
+/// costs far more than starting its threads.
+const LEAVES_PER_THREAD: usize = 64;
+
+/// One thread's scorer and what it found in its share of a batch of leaves.
+struct ScorePart {
     scorer: BlockScorer,
+    /// `(row in the batch, exact score)` of the rows that may reach the cut, in row order.
     picked: Vec<(u32, f32)>,
+    /// Per leaf of its share: the certified bound of the rows it left out (`−∞` if none).
+    skipped: Vec<f32>,
+}
+
+impl ScorePart {
+    fn new(path: KernelPath) -> Self {
+        ScorePart { scorer: BlockScorer::with_path(path), picked: Vec::new(), skipped: Vec::new() }
+    }
 }
 
 impl PagedSearch {
@@ -286,16 +309,35 @@ impl PagedSearch {
             emitting: false,
             stats: SearchStats { leaves_total: n as u64, ..Default::default() },
             rows: LeafRows::default(),
+            starts: Vec::new(),
             scores: Vec::new(),
-            scorer: BlockScorer::new(),
-            picked: Vec::new(),
+            parts: (0..crate::parallel::threads()).map(|_| ScorePart::new(crate::kernel::kernel_path())).collect(),
         }
     }
 
     /// Scores with `path` instead of the process-wide kernel path (same answers; tests and
     /// benchmarks).
     pub fn set_kernel_path(&mut self, path: KernelPath) {
-        self.scorer = BlockScorer::with_path(path);
+        self.parts.iter_mut().for_each(|p| *p = ScorePart::new(path));
+    }
+
+    /// Scores on `threads` threads instead of the process-wide count (same answers; tests
+    /// and benchmarks). Call before [`Self::run`].
+    pub fn set_threads(&mut self, threads: usize) {
+        let path = self.parts[0].scorer.path();
+        self.parts = (0..threads.clamp(1, crate::parallel::MAX_THREADS)).map(|_| ScorePart::new(path)).collect();
+    }
+
+    /// Leaves phase 1 scores at once: one (the paper's order exactly) unless an exact search
+    /// has several threads, which then share a batch. Anytime searches stay one leaf at a
+    /// time, so what a budget buys does not depend on the thread count.
+    fn batch_leaves(&self) -> usize {
+        let exact = self.params.max_evaluations.is_none() && self.params.deadline.is_none();
+        if exact && self.parts.len() > 1 {
+            self.parts.len() * LEAVES_PER_THREAD
+        } else {
+            1
+        }
     }
 
     pub fn stats(&self) -> SearchStats {
@@ -340,38 +382,78 @@ impl PagedSearch {
     /// them): the leaf becomes `Deferred` with the best of them as its bound, and is scored
     /// again if emission ever needs rows that low.
     fn score_leaf(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, i: usize) {
-        let rescore = self.state[i] == Leaf::Deferred;
-        let below = if rescore { Some(self.cut[i]) } else { None };
+        if self.state[i] != Leaf::Deferred {
+            self.state[i] = Leaf::Scored;
+            return self.score_fresh(store, pq, &[i]);
+        }
+        let cut = self.cut[i];
         self.state[i] = Leaf::Scored;
         self.rows.clear();
         store.read_leaf(i, &mut self.rows);
         let n = self.rows.embeddings.len();
         self.stats.rows_scored += n as u64;
-        if let Some(cut) = below {
-            self.scores.resize(n, 0.0);
-            self.scorer.score_exact(pq, &self.rows.embeddings, &mut self.scores);
-            self.stats.rows_exact += n as u64;
-            // The rows kept the first time are out already or waiting.
-            for r in 0..n {
-                if self.scores[r] < cut {
-                    self.waiting.push(Ranked::new(self.rows.keys[r], self.scores[r], ()));
-                }
+        self.scores.resize(n, 0.0);
+        self.parts[0].scorer.score_exact(pq, &self.rows.embeddings, &mut self.scores);
+        self.stats.rows_exact += n as u64;
+        // The rows kept the first time are out already or waiting.
+        for r in 0..n {
+            if self.scores[r] < cut {
+                self.waiting.push(Ranked::new(self.rows.keys[r], self.scores[r], ()));
             }
-            self.stats.leaves_rescored += 1;
-            return;
         }
-        let keep_from = if self.emitting { None } else { self.kset.threshold() };
+        self.stats.leaves_rescored += 1;
+    }
+
+    /// Scores leaves not scored before (already marked `Scored`, so no other step picks
+    /// them), on up to one thread per part: reads them all (the caller's thread: the store
+    /// may be the database), scores each thread's share, then keeps the results leaf by leaf
+    /// in the order given — what scoring them one at a time with the cut of the first would
+    /// do. A cut from before the batch is lower than each leaf's own would have been, so more
+    /// rows are scored exactly, never fewer; a row's score is the same bits either way.
+    fn score_fresh(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, leaves: &[usize]) {
+        self.rows.clear();
+        self.starts.clear();
+        for &i in leaves {
+            self.starts.push(self.rows.embeddings.len());
+            store.read_leaf(i, &mut self.rows);
+        }
+        self.starts.push(self.rows.embeddings.len());
+        self.stats.rows_scored += self.rows.embeddings.len() as u64;
         // In phase 1 a row below K's threshold (at most the k-th score: K holds more rows)
         // enters neither set and is deferred, so its exact score is not needed now: with a
         // fast kernel, rows whose certified bound is below it are skipped, and their bound
         // goes into the leaf's (the set of deferred rows is the same: exact < cut either way).
         let reach = if self.emitting { None } else { self.expand_set.threshold() };
-        let mut picked = std::mem::take(&mut self.picked);
-        picked.clear();
-        let skipped_best = self.scorer.score_reaching(pq, &self.rows.embeddings, reach, |r, s| picked.push((r as u32, s)));
+        let used = parts_for(leaves.len(), self.parts.len(), 1);
+        let (rows, starts, n) = (&self.rows.embeddings, &self.starts, leaves.len());
+        for_each_part(&mut self.parts[..used], |p, part| {
+            part.picked.clear();
+            part.skipped.clear();
+            for l in part_range(n, used, p) {
+                let (a, b) = (starts[l], starts[l + 1]);
+                let left_out = part.scorer.score_reaching(pq, &rows[a..b], reach, |r, s| part.picked.push(((a + r) as u32, s)));
+                part.skipped.push(left_out);
+            }
+        });
+        let mut parts = std::mem::take(&mut self.parts);
+        for (p, part) in parts[..used].iter().enumerate() {
+            let mut picked = &part.picked[..];
+            for (j, l) in part_range(n, used, p).enumerate() {
+                let end = picked.partition_point(|(r, _)| (*r as usize) < self.starts[l + 1]);
+                self.keep_scored(leaves[l], &picked[..end], part.skipped[j]);
+                picked = &picked[end..];
+            }
+        }
+        self.parts = std::mem::take(&mut parts);
+    }
+
+    /// The sets' step for freshly scored leaf `i`: its rows `picked` (row in `self.rows`,
+    /// exact score) and the bound `skipped_best` of the rows left unscored.
+    fn keep_scored(&mut self, i: usize, picked: &[(u32, f32)], skipped_best: f32) {
+        let keep_from = if self.emitting { None } else { self.kset.threshold() };
         self.stats.rows_exact += picked.len() as u64;
         let mut deferred_best = skipped_best;
-        for &(r, sim) in &picked {
+        for &(r, sim) in picked {
             let r = r as usize;
             let key = self.rows.keys[r];
             if keep_from.is_some_and(|t| sim < t) {
@@ -395,7 +477,6 @@ impl PagedSearch {
             self.bounds[i] = deferred_best;
             self.cut[i] = t;
         }
-        self.picked = picked;
     }
 
     /// Lines 12–13: the unscored leaf of the nearest unvisited neighbour of the best member
@@ -440,54 +521,78 @@ impl PagedSearch {
 
     /// Phase 1: Algorithm 1 with pruning, until every leaf is scored or pruned, or a budget
     /// stops it.
+    ///
+    /// With several threads an exact search takes its leaves a batch at a time (the next
+    /// expansions, or the next random leaves) and scores the batch on all of them
+    /// ([`Self::score_fresh`]); the answer is the same, only the order of work differs.
     pub fn run(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery) {
         let n = self.bounds.len();
         let mut order = RandomOrder::new(n, self.params.seed);
         let t = self.params.sample_period.max(1) as u64;
         let mut sampling_left = t;
+        let batch_leaves = self.batch_leaves();
+        let mut batch: Vec<usize> = Vec::with_capacity(batch_leaves);
         loop {
             if self.out_of_budget() {
                 return;
             }
             if sampling_left == 0 {
-                if let Some(leaf) = self.next_expansion(store) {
-                    self.score_leaf(store, pq, leaf);
-                    self.stats.leaves_expanded += 1;
+                self.take_expansions(store, &mut batch, batch_leaves);
+                if !batch.is_empty() {
+                    self.score_fresh(store, pq, &batch);
+                    self.stats.leaves_expanded += batch.len() as u64;
                     continue;
                 }
                 sampling_left = t; // line 21
             }
-            // Lines 5–9: the next random unscored leaf.
-            let leaf = loop {
+            // Lines 5–9: the next random unscored leaves.
+            batch.clear();
+            while batch.len() < batch_leaves {
                 match order.next() {
-                    None => break None,
+                    None => break,
                     Some(i) if self.state[i as usize] != Leaf::Unscored => continue,
                     Some(i) if self.prunable(i as usize) => {
                         self.state[i as usize] = Leaf::Pruned;
                         self.stats.leaves_pruned += 1;
                     }
-                    Some(i) => break Some(i as usize),
-                }
-            };
-            match leaf {
-                Some(leaf) => {
-                    let before = self.stats.rows_scored;
-                    self.score_leaf(store, pq, leaf);
-                    self.stats.leaves_sampled += 1;
-                    sampling_left = sampling_left.saturating_sub(self.stats.rows_scored - before);
-                }
-                None => {
-                    // Nothing left to sample: expand what remains, then stop.
-                    while let Some(leaf) = self.next_expansion(store) {
-                        if self.out_of_budget() {
-                            return;
-                        }
-                        self.score_leaf(store, pq, leaf);
-                        self.stats.leaves_expanded += 1;
+                    Some(i) => {
+                        self.state[i as usize] = Leaf::Scored;
+                        batch.push(i as usize);
                     }
+                }
+            }
+            if !batch.is_empty() {
+                let before = self.stats.rows_scored;
+                self.score_fresh(store, pq, &batch);
+                self.stats.leaves_sampled += batch.len() as u64;
+                sampling_left = sampling_left.saturating_sub(self.stats.rows_scored - before);
+                if batch.len() == batch_leaves {
+                    continue;
+                }
+            }
+            // Nothing left to sample: expand what remains, then stop.
+            loop {
+                self.take_expansions(store, &mut batch, batch_leaves);
+                if batch.is_empty() {
+                    return;
+                }
+                self.score_fresh(store, pq, &batch);
+                self.stats.leaves_expanded += batch.len() as u64;
+                if self.out_of_budget() {
                     return;
                 }
             }
+        }
+    }
+
+    /// Up to `max` leaves of [`Self::next_expansion`] into `batch` (cleared first), each
+    /// marked `Scored` as taken so the next call finds another.
+    fn take_expansions(&mut self, store: &dyn LeafStore, batch: &mut Vec<usize>, max: usize) {
+        batch.clear();
+        while batch.len() < max {
+            let Some(leaf) = self.next_expansion(store) else { break };
+            self.state[leaf] = Leaf::Scored;
+            batch.push(leaf);
         }
     }
 
@@ -634,6 +739,9 @@ mod tests {
                 let want = brute_force(&pq, &ids, &rows, rows.len());
                 let mut s = search(&mlp, &q, &boxes, SearchParams { k, expansion: 2 * k, sample_period: 100, ..Default::default() });
                 s.set_kernel_path(path);
+                // One leaf at a time: a batch of all 49 leaves would start with no cut, and
+                // this checks that rows are skipped (threads: `answers_do_not_depend_on_threads`).
+                s.set_threads(1);
                 s.run(&mut store, &pq);
                 for w in want.iter().take(k + 100) {
                     let (key, sim) = s.next(&mut store, &pq).expect("a row");
@@ -648,12 +756,53 @@ mod tests {
         }
     }
 
+    /// The index's exact scan on 1 and N threads: the same rows in the same order with the
+    /// same score bits, on the shipped model and every kernel path, with near-ties
+    /// (duplicated and one-ulp-moved rows), k from 1 to past the rows, pulling past k.
+    #[test]
+    fn answers_do_not_depend_on_threads() {
+        let mlp = crate::kernel::tests::real_mlp();
+        let mut rows = synthetic::robot_log(9000, 5);
+        for i in 0..300 {
+            let mut e = rows[i * 29];
+            if i % 2 == 0 {
+                e.0[i % DIM] = e.0[i % DIM].next_up();
+            }
+            rows.push(e);
+        }
+        let ids: Vec<i64> = (0..rows.len() as i64).map(|i| (i * 7919) % 10_007).collect();
+        let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: f32::INFINITY, max_degree: MAX_DEGREE, ..Default::default() });
+        let mut queries = 0;
+        for path in [KernelPath::Auto, KernelPath::F32Avx512].into_iter().filter(|p| p.available()) {
+            for (qi, k) in [(5usize, 1usize), (700, 10), (4000, 200), (8999, 200), (2500, 12_000)] {
+                let q = Embedding(std::array::from_fn(|d| rows[qi].0[d] + 0.005 * (d % 3) as f32));
+                let pq = mlp.prepare(&q);
+                let pull = (k + 100).min(rows.len());
+                let run = |threads: usize, store: &mut MemoryLeaves| {
+                    let mut s = search(&mlp, &q, &boxes, SearchParams { k, ..Default::default() });
+                    s.set_kernel_path(path);
+                    s.set_threads(threads);
+                    s.run(store, &pq);
+                    (0..pull).map(|_| s.next(store, &pq).map(|(key, sim)| (key, sim.to_bits()))).collect::<Vec<_>>()
+                };
+                let one = run(1, &mut store);
+                assert!(one.iter().all(|r| r.is_some()));
+                for threads in [2, 3] {
+                    assert_eq!(run(threads, &mut store), one, "{path:?}, query {qi}, k {k}, {threads} threads");
+                }
+                queries += 1;
+            }
+        }
+        assert!(queries >= 5);
+    }
+
     #[test]
     fn every_row_comes_out_once() {
         let (mlp, _ids, rows, mut store, boxes) = setup(500, 20);
         let q = rows[17];
         let pq = mlp.prepare(&q);
         let mut s = search(&mlp, &q, &boxes, SearchParams { k: 10, ..Default::default() });
+        s.set_threads(1); // the paper's order, whose deferral this checks
         s.run(&mut store, &pq);
         let mut got = Vec::new();
         while let Some((key, _)) = s.next(&mut store, &pq) {
@@ -695,6 +844,7 @@ mod tests {
         let pq = mlp.prepare(&q);
         let want = brute_force(&pq, &ids, &rows, 50);
         let mut s = search(&mlp, &q, &boxes, SearchParams { k: 50, ..Default::default() });
+        s.set_threads(1); // the paper's order, one leaf at a time (a batch takes all 125)
         s.run(&mut store, &pq);
         let st = s.stats();
         assert!(st.leaves_expanded > 0, "{st:?}");
@@ -712,6 +862,7 @@ mod tests {
         let q = rows[99];
         let pq = mlp.prepare(&q);
         let mut s = PagedSearch::new(store.leaves.len(), Box::new(|_| 1.0), SearchParams { k: 20, ..Default::default() });
+        s.set_threads(1);
         s.run(&mut store, &pq);
         let st = s.stats();
         assert!(st.bounds_abandoned, "{st:?}");
