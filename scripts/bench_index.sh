@@ -8,8 +8,11 @@
 #   L2V_BENCH_NS="100000" L2V_BENCH_QUERIES=10 scripts/bench_index.sh
 #
 # Connects with the usual libpq variables (PGHOST, PGPORT, PGUSER) as a superuser and
-# (re)creates the database l2v_bench. One backend, one core. Per N it prints, over the same
-# queries: the linear scan in SQL (seq scan + top-N sort by <~>), l2v_topk without an index
+# (re)creates the database l2v_bench. One backend; the exact plans run on 1 thread and on
+# every core (l2v.threads, at most 8). Per N it prints, over the same queries: an L2 seq
+# scan of the same rows as 32-d points (contrib `cube`, `ORDER BY c <-> q LIMIT k`: the
+# yardstick, its p50 is the ratio column's denominator), the linear scan in SQL (seq scan
+# + top-N sort by the similarity), l2v_topk without an index
 # (the extension's brute-force block kernel over every row), the l2v index (Algorithm 1 with
 # certified pruning, exact) through ORDER BY <~> LIMIT k and through l2v_topk, the index in
 # anytime mode (l2v.max_evaluations) at the smallest budget with mean recall ≥ 0.99; rows
@@ -21,6 +24,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 NS="${L2V_BENCH_NS:-100000 1000000}"; K="${L2V_BENCH_K:-200}"; Q="${L2V_BENCH_QUERIES:-20}"
 QSEQ="${L2V_BENCH_SEQ_QUERIES:-5}"   # the slow linear plans run on the first QSEQ queries
+T="${L2V_BENCH_THREADS:-$(nproc)}"; [ "$T" -le 8 ] || T=8   # "all cores": l2v.threads' cap
 DATA="${L2V_DATA_DIR:-$ROOT/../shared/data}"
 PSQL=(psql -X -q -v ON_ERROR_STOP=1 -At)
 export PGOPTIONS="${PGOPTIONS:-} -c client_min_messages=warning"
@@ -51,14 +55,15 @@ URL="dbname=l2v_bench${PGHOST:+ host=$PGHOST}${PGPORT:+ port=$PGPORT}${PGUSER:+ 
 t0=$(date +%s.%N)
 "$L2V" ingest "$DATA"/fullrate/*.scans.txt.gz "$DATA"/carmen-corrected/*.log.gz --db "$URL" --jobs 1 >/dev/null
 REAL=$("${PSQL[@]}" "${DB[@]}" -c "SELECT count(*) FROM l2v_scans WHERE embedding IS NOT NULL")
-echo "# Index benchmark (issue 4)"
+echo "# Index benchmark (issues 4 and 12)"
 echo
 echo "Command: \`PGHOST=… PGPORT=… L2V_BENCH_NS=\"$NS\" L2V_BENCH_QUERIES=$Q scripts/bench_index.sh\` ($(date -u +%F), laser2vec $("${PSQL[@]}" "${DB[@]}" -c "SELECT extversion FROM pg_extension WHERE extname = 'laser2vec'"), similarity.json sha256 $(sha256sum "$ROOT/models/similarity.json" | cut -c1-16)…)  "
 echo "# $REAL real scans ingested and encoded in $(printf '%.0f' "$(echo "$(date +%s.%N) - $t0" | bc)") s; model $("${PSQL[@]}" "${DB[@]}" -c "SELECT l2v_model_info()->>'model_id'")"
-echo "# $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs); load average at start: $(cut -d' ' -f1-3 /proc/loadavg)"
+echo "# $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores visible; load average at start: $(cut -d' ' -f1-3 /proc/loadavg)"
 
 "${PSQL[@]}" "${DB[@]}" <<'SQL'
 SET check_function_bodies = off;
+CREATE EXTENSION IF NOT EXISTS cube;
 SELECT setseed(0.42);
 CREATE TABLE real_emb AS SELECT row_number() OVER (ORDER BY log_id, seq) - 1 AS rid, embedding::real[] AS v
   FROM l2v_scans WHERE embedding IS NOT NULL;
@@ -68,11 +73,12 @@ CREATE TABLE noise AS SELECT n, array_agg((0.0228 * sqrt(-2 * ln(1 - random())) 
 CREATE FUNCTION plus(a real[], b real[]) RETURNS l2v_embedding LANGUAGE sql IMMUTABLE AS
   $$ SELECT array_agg(a[d] + b[d] ORDER BY d)::l2v_embedding FROM generate_series(1, 32) d $$;
 -- Times one plan over the queries; checks each answer's similarities against the seq scan's.
-CREATE FUNCTION bench_run(plan text, k int, nq int, budget int DEFAULT 0)
+CREATE FUNCTION bench_run(plan text, k int, nq int, budget int DEFAULT 0, threads int DEFAULT 0)
 RETURNS TABLE(qid int, ms float8, scored bigint, ids bigint[]) LANGUAGE plpgsql AS $$
 DECLARE r record; t0 timestamptz;
 BEGIN
   PERFORM set_config('l2v.max_evaluations', budget::text, true);
+  PERFORM set_config('l2v.threads', threads::text, true);
   PERFORM set_config('enable_indexscan', CASE WHEN plan IN ('index', 'topk') THEN 'on' ELSE 'off' END, true);
   PERFORM set_config('enable_seqscan', CASE WHEN plan IN ('index', 'topk') THEN 'off' ELSE 'on' END, true);
   FOR r IN SELECT qq.qid, qq.q FROM queries qq WHERE qq.qid <= nq ORDER BY qq.qid LOOP
@@ -80,6 +86,8 @@ BEGIN
     t0 := clock_timestamp();
     IF plan IN ('topk', 'topk_noindex') THEN
       SELECT array_agg(id ORDER BY similarity DESC, id) INTO ids FROM l2v_topk(r.q, k, 'bench');
+    ELSIF plan = 'l2seq' THEN
+      SELECT array_agg(id) INTO ids FROM (SELECT id FROM bench_l2 ORDER BY c OPERATOR(public.<->) public.cube(r.q::real[]::float8[]) LIMIT k) s;
     ELSIF plan = 'seqscan' THEN
       -- by the similarity itself: ORDER BY <~> sorts by 1 − similarity in float4, which
       -- ties rows whose similarities differ, so its order could not be compared exactly
@@ -98,26 +106,30 @@ CREATE FUNCTION sims(q l2v_embedding, ids bigint[]) RETURNS real[] LANGUAGE sql 
   $$ SELECT array_agg(l2v_similarity(q, b.embedding) ORDER BY o) FROM unnest(ids) WITH ORDINALITY u(id, o) JOIN bench b USING (id) $$;
 SQL
 
-row() { printf '| %9s | %-44s | %8s | %8s | %11s | %7s | %s |\n' "$@"; }
+row() { printf '| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |\n' "$@"; }
 for N in $NS; do
   echo
   echo "## N = $N, top-$K, $Q queries ($QSEQ for the linear plans)"
   echo
-  row N plan "p50 ms" "p95 ms" "rows scored" recall notes
-  row ---: --- ---: ---: ---: ---: ---
+  row N plan "p50 ms" "p95 ms" "÷ L2" "rows scored" recall notes
+  row ---: --- ---: ---: ---: ---: ---: ---
   "${PSQL[@]}" "${DB[@]}" <<SQL
-DROP TABLE IF EXISTS bench, queries, truth, runs;
+DROP TABLE IF EXISTS bench, bench_l2, queries, truth, runs;
 CREATE TABLE bench (id bigint, embedding l2v_embedding);
 INSERT INTO bench SELECT i, CASE WHEN i < (SELECT count(*) FROM real_emb) THEN r.v::l2v_embedding
                                  ELSE plus(r.v, (SELECT e FROM noise WHERE n = (i * 2654435761) % 4096)) END
   FROM generate_series(0, $N - 1) i JOIN real_emb r ON r.rid = i % (SELECT count(*) FROM real_emb);
 VACUUM ANALYZE bench;
+CREATE TABLE bench_l2 AS SELECT id, public.cube(embedding::real[]::float8[]) AS c FROM bench;
+VACUUM ANALYZE bench_l2;
 SELECT l2v_register_collection('bench');
 CREATE TABLE queries AS SELECT row_number() OVER ()::int AS qid, plus(embedding::real[], (SELECT e FROM noise WHERE n = 7)) AS q
   FROM (SELECT embedding FROM bench ORDER BY random() LIMIT $Q) s;
-CREATE TABLE runs (plan text, qid int, ms float8, scored bigint, ids bigint[], budget int DEFAULT 0);
+CREATE TABLE runs (plan text, qid int, ms float8, scored bigint, ids bigint[], budget int DEFAULT 0, threads int DEFAULT 1);
+INSERT INTO runs SELECT 'l2seq', * FROM bench_run('l2seq', $K, $Q);
 INSERT INTO runs SELECT 'seqscan', * FROM bench_run('seqscan', $K, $QSEQ);
-INSERT INTO runs SELECT 'topk_noindex', * FROM bench_run('topk_noindex', $K, $QSEQ);
+INSERT INTO runs SELECT 'topk_noindex', *, 0, 1 FROM bench_run('topk_noindex', $K, $QSEQ, 0, 1);
+INSERT INTO runs SELECT 'topk_noindex', *, 0, $T FROM bench_run('topk_noindex', $K, $Q, 0, $T);
 SQL
   build=$("${PSQL[@]}" "${DB[@]}" <<SQL
 CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
@@ -126,10 +138,12 @@ SELECT round(extract(epoch FROM clock_timestamp() - t)::numeric, 1) || ' ' || ro
 SQL
 )
   "${PSQL[@]}" "${DB[@]}" <<SQL
-INSERT INTO runs SELECT 'index', * FROM bench_run('index', $K, $Q);
-INSERT INTO runs SELECT 'topk', * FROM bench_run('topk', $K, $Q);
+INSERT INTO runs SELECT 'index', *, 0, 1 FROM bench_run('index', $K, $Q, 0, 1);
+INSERT INTO runs SELECT 'topk', *, 0, 1 FROM bench_run('topk', $K, $Q, 0, 1);
+INSERT INTO runs SELECT 'index', *, 0, $T FROM bench_run('index', $K, $Q, 0, $T);
+INSERT INTO runs SELECT 'topk', *, 0, $T FROM bench_run('topk', $K, $Q, 0, $T);
 -- the exact answer of each query, checked against the seq scan where it ran
-CREATE TABLE truth AS SELECT qid, ids FROM runs WHERE plan = 'index';
+CREATE TABLE truth AS SELECT qid, ids FROM runs WHERE plan = 'index' AND threads = 1;
 SQL
   # anytime: budgets as fractions of N, smallest first, until mean recall ≥ 0.99
   ladder=""
@@ -146,24 +160,29 @@ SQL
   done
   "${PSQL[@]}" "${DB[@]}" <<SQL
 WITH s AS (
-  SELECT r.plan, r.budget, percentile_cont(0.5) WITHIN GROUP (ORDER BY r.ms) AS p50, percentile_cont(0.95) WITHIN GROUP (ORDER BY r.ms) AS p95,
+  SELECT r.plan, r.budget, r.threads, percentile_cont(0.5) WITHIN GROUP (ORDER BY r.ms) AS p50, percentile_cont(0.95) WITHIN GROUP (ORDER BY r.ms) AS p95,
          avg(r.scored) AS scored,
          avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K) AS recall,
-         bool_and(r.plan = 'anytime' OR r.ids = t.ids OR sims(q.q, r.ids) = sims(q.q, t.ids)) AS same
-    FROM runs r JOIN truth t USING (qid) JOIN queries q USING (qid) GROUP BY r.plan, r.budget),
+         bool_and(r.plan IN ('anytime', 'l2seq') OR r.ids = t.ids OR sims(q.q, r.ids) = sims(q.q, t.ids)) AS same
+    FROM runs r JOIN truth t USING (qid) JOIN queries q USING (qid) GROUP BY r.plan, r.budget, r.threads),
+l2 AS (SELECT p50 FROM s WHERE plan = 'l2seq'),
 exact AS (SELECT bool_and(sims(q.q, r.ids) = sims(q.q, t.ids)) AS ok FROM runs r JOIN truth t USING (qid) JOIN queries q USING (qid) WHERE r.plan = 'seqscan')
-SELECT format('| %9s | %-44s | %8s | %8s | %11s | %7s | %s |', $N,
-  CASE plan WHEN 'seqscan' THEN 'linear scan in SQL (seq scan + top-N sort)'
+SELECT format('| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |', $N,
+  CASE plan WHEN 'l2seq' THEN 'L2 seq scan, cube <-> (32 float8; not the similarity)'
+            WHEN 'seqscan' THEN 'linear scan in SQL (seq scan + top-N sort)'
             WHEN 'topk_noindex' THEN 'l2v_topk, no index (brute-force kernel)'
             WHEN 'index' THEN 'l2v index, exact (ORDER BY <~> LIMIT k)'
             WHEN 'topk' THEN 'l2v index, exact (l2v_topk)'
-            ELSE 'l2v index, anytime (max_evaluations ' || budget || ')' END,
-  round(p50::numeric, 1), round(p95::numeric, 1), round(scored), round(recall, 3),
-  CASE WHEN plan = 'anytime' THEN 'approximate'
+            ELSE 'l2v index, anytime (max_evaluations ' || budget || ')' END
+    || CASE WHEN plan IN ('topk_noindex', 'index', 'topk') THEN ', ' || threads || CASE threads WHEN 1 THEN ' thread' ELSE ' threads' END ELSE '' END,
+  round(p50::numeric, 1), round(p95::numeric, 1), round((p50 / (SELECT p50 FROM l2))::numeric, 2), round(scored),
+  CASE WHEN plan = 'l2seq' THEN '' ELSE round(recall, 3)::text END,
+  CASE WHEN plan = 'l2seq' THEN 'exact L2 top-k (another metric): the yardstick'
+       WHEN plan = 'anytime' THEN 'approximate'
        WHEN plan = 'index' THEN 'exact: same similarities as the seq scan: ' || (SELECT ok FROM exact)
        ELSE 'exact: ' || same END)
 FROM s WHERE plan <> 'anytime' OR budget = (SELECT max(budget) FROM runs WHERE plan = 'anytime')
-ORDER BY CASE plan WHEN 'seqscan' THEN 0 WHEN 'topk_noindex' THEN 1 WHEN 'index' THEN 2 WHEN 'topk' THEN 3 ELSE 4 END;
+ORDER BY CASE plan WHEN 'l2seq' THEN -1 WHEN 'seqscan' THEN 0 WHEN 'topk_noindex' THEN 1 WHEN 'index' THEN 2 WHEN 'topk' THEN 3 ELSE 4 END, threads;
 SQL
   ins=$("${PSQL[@]}" "${DB[@]}" <<SQL
 CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
@@ -187,10 +206,10 @@ SQL
 SET l2v.model_dir = '$BUNDLE';
 DROP INDEX bench_l2v;
 CREATE INDEX bench_l2v ON bench USING l2v (embedding);
-CREATE TEMP TABLE l1 AS SELECT * FROM bench_run('index', $K, $Q);
+CREATE TEMP TABLE l1 AS SELECT * FROM bench_run('index', $K, $Q, 0, $T);
 CREATE TEMP TABLE l1_seq AS SELECT * FROM bench_run('seqscan', $K, $QSEQ);
-SELECT format('| %9s | %-44s | %8s | %8s | %11s | %7s | %s |', $N, 'l2v index, exact, distance-like model',
-  round(percentile_cont(0.5) WITHIN GROUP (ORDER BY ms)::numeric, 1), round(percentile_cont(0.95) WITHIN GROUP (ORDER BY ms)::numeric, 1),
+SELECT format('| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |', $N, 'l2v index, exact, distance-like model, ' || $T || ' threads',
+  round(percentile_cont(0.5) WITHIN GROUP (ORDER BY ms)::numeric, 1), round(percentile_cont(0.95) WITHIN GROUP (ORDER BY ms)::numeric, 1), '',
   round(avg(scored)), '',
   'sigmoid(4 − ‖q − v‖₁), certified pruning at work; same similarities as its seq scan: '
     || (SELECT bool_and(sims(q.q, a.ids) = sims(q.q, b.ids)) FROM l1 a JOIN l1_seq b USING (qid) JOIN queries q USING (qid))) FROM l1;

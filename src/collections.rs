@@ -26,8 +26,9 @@ pub const MAX_K: i32 = 1_000_000;
 /// two float4 roundings of `1 − similarity` (similarity in (0, 1), ulp ≤ 6e-8).
 const SORT_SLACK: f32 = 1e-6;
 
-/// Rows scored per block by the similarity kernel.
-const BLOCK: usize = 256;
+/// Rows read before the scoring threads get them (per thread: enough that starting one
+/// costs little next to its share).
+const ROWS_PER_THREAD: usize = 16_384;
 
 #[derive(Clone, Copy, Debug)]
 pub struct Regclass(pub Oid);
@@ -239,12 +240,15 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     if let Some(top) = crate::shards::fan_out(c.oid, &schema, &id, &emb, &query, k, &|e| prepared.score(e)) {
         return (c, top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect());
     }
-    let mut scorer = l2v_core::similarity::BlockScorer::new();
+    // Without an index: read in batches, each scored on l2v.threads threads (pure
+    // arithmetic; this thread alone talks to the database), each with its own top k.
+    let mut scored = l2v_core::parallel::ParallelTopK::new(k as usize);
+    let batch_rows = if indexed { 0 } else { scored.threads() * ROWS_PER_THREAD };
     crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };
         let mut cursor = client.open_cursor(&sql, &args)?;
-        let mut ids = Vec::with_capacity(BLOCK);
-        let mut rows: Vec<Embedding> = Vec::with_capacity(BLOCK);
+        let mut ids = Vec::with_capacity(batch_rows);
+        let mut rows: Vec<Embedding> = Vec::with_capacity(batch_rows);
         'fetching: loop {
             let batch = cursor.fetch(fetch as _)?;
             if batch.is_empty() {
@@ -268,17 +272,18 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
                 }
                 ids.push(id);
                 rows.push(e.0);
-                if rows.len() == BLOCK {
-                    scorer.offer_block(&prepared, &ids, &rows, &mut top);
+                if rows.len() >= batch_rows {
+                    scored.offer(&prepared, &ids, &rows);
                     ids.clear();
                     rows.clear();
                 }
             }
         }
-        scorer.offer_block(&prepared, &ids, &rows, &mut top);
+        scored.offer(&prepared, &ids, &rows);
         Ok::<_, pgrx::spi::Error>(())
     })
     .unwrap_or_else(|e| error!("l2v_topk: {e}"));
+    let top = if indexed { top } else { scored.into_topk() };
     let top = top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect();
     (c, top)
 }

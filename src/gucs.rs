@@ -10,6 +10,7 @@ pub static MODEL: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::n
 pub static MODEL_PATH: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static KERNEL: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static COLLECTION: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
+pub static THREADS: GucSetting<i32> = GucSetting::<i32>::new(0);
 
 pub fn init() {
     GucRegistry::define_string_guc(
@@ -52,6 +53,16 @@ pub fn init() {
         GucContext::Userset,
         GucFlags::default(),
     );
+    GucRegistry::define_int_guc(
+        c"l2v.threads",
+        c"Threads that score one exact search (l2v_topk, an l2v index's exact scan).",
+        c"0 (the default) means the cores this server may use, at most 8. The threads only compute scores of rows the backend read; answers are the same for every value.",
+        &THREADS,
+        0,
+        l2v_core::parallel::MAX_THREADS as i32,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
     GucRegistry::define_string_guc(
         c"l2v.collection",
         c"Collection table l2v_topk searches when none is named.",
@@ -66,8 +77,9 @@ pub fn get(s: &GucSetting<Option<CString>>) -> Option<String> {
     s.get().map(|c| c.to_string_lossy().into_owned()).filter(|v| !v.trim().is_empty())
 }
 
-/// Makes `l2v.kernel` the process-wide scoring path (called where scoring starts: l2v_topk
-/// and each l2v index scan); an unknown name is an ERROR listing the known ones.
+/// Makes `l2v.kernel` the process-wide scoring path and `l2v.threads` its thread count
+/// (called where scoring starts: l2v_topk and each l2v index scan); an unknown kernel name
+/// is an ERROR listing the known ones.
 pub fn apply_kernel() {
     use l2v_core::kernel::{set_kernel_path, KernelPath};
     let path = match get(&KERNEL) {
@@ -80,4 +92,5 @@ pub fn apply_kernel() {
         }),
     };
     set_kernel_path(path);
+    l2v_core::parallel::set_threads(THREADS.get().max(0) as usize);
 }

@@ -172,4 +172,41 @@ mod tests {
         let returned = Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap();
         assert!(returned.is_some_and(|n| n >= 20), "l2v_topk did not read the l2v index (stats {returned:?})");
     }
+
+    /// `l2v.threads` changes only the speed: `l2v_topk` (without and with an index) and the
+    /// index's `ORDER BY … LIMIT` give the same ids and scores on 1, 2 and 3 threads, and
+    /// with and without the index. 30,000 rows: enough for every thread to get a share.
+    #[pg_test]
+    fn answers_do_not_depend_on_l2v_threads() {
+        collection(
+            "thr_scans",
+            "SELECT i, array_agg((sin((i % 9000) * 12.9898 + d * 78.233) * 0.8 + (i / 9000) * 1e-6)::real ORDER BY d)::l2v_embedding \
+               FROM generate_series(1, 30000) i, generate_series(1, 32) d GROUP BY i",
+        );
+        let topk = || Spi::get_one::<String>(&topk_of_row_5_sql("thr_scans").replace(", 20,", ", 200,")).unwrap().unwrap();
+        let ordered = || {
+            Spi::get_one::<String>(
+                "SELECT string_agg(id::text, ',' ORDER BY n) FROM (SELECT id, row_number() OVER () AS n FROM \
+                   (SELECT id FROM thr_scans ORDER BY embedding <~> (SELECT embedding FROM thr_scans WHERE id = 5) LIMIT 200) s) s",
+            )
+            .unwrap()
+            .unwrap()
+        };
+        Spi::run("SET l2v.threads = 1").unwrap();
+        let linear = topk();
+        assert_eq!(linear.split(',').count(), 200);
+        for t in [2, 3] {
+            Spi::run(&format!("SET l2v.threads = {t}")).unwrap();
+            assert_eq!(topk(), linear, "no index, {t} threads");
+        }
+        Spi::run("CREATE INDEX ON thr_scans USING l2v (embedding); SET enable_seqscan = off; SET enable_sort = off").unwrap();
+        let ids: String = linear.split(',').map(|p| p.split(':').next().unwrap()).collect::<Vec<_>>().join(",");
+        for t in [1, 2, 3] {
+            Spi::run(&format!("SET l2v.threads = {t}")).unwrap();
+            assert_eq!(topk(), linear, "l2v_topk through the index, {t} threads");
+            assert_eq!(ordered(), ids, "ORDER BY through the index, {t} threads");
+        }
+        assert!(Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap().is_some(), "the index was not used");
+        Spi::run("RESET l2v.threads; RESET enable_seqscan; RESET enable_sort").unwrap();
+    }
 }

@@ -12,6 +12,10 @@
 //! (CLOCK_THREAD_CPUTIME_ID), the better number on a shared machine; the portable fp32 path
 //! is timed on a slice of the rows only (it is slow). `--write` writes the tables to
 //! docs/results/kernels.md.
+//!
+//! `--threads`: instead, the exact top-k on 1, 2, … threads (up to `l2v.threads`' default:
+//! the cores visible, at most 8) through `parallel::ParallelTopK`, as `l2v_topk` runs it, in
+//! wall-clock time; with `--write` to docs/results/threads.md.
 
 #[path = "../fixtures/synthetic.rs"]
 mod synthetic;
@@ -19,6 +23,7 @@ mod synthetic;
 use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::graph::SplitMix64;
 use l2v_core::kernel::KernelPath;
+use l2v_core::parallel::ParallelTopK;
 use l2v_core::similarity::{BlockScorer, SimilarityMlp};
 use l2v_core::topk::{Scored, TopK};
 use std::fmt::Write as _;
@@ -64,8 +69,7 @@ fn real_rows(n: usize) -> Option<(Vec<Embedding>, usize)> {
 fn table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, out: &mut String) {
     let n = rows.len();
     let ids: Vec<i64> = (0..n as i64).collect();
-    let mut r = SplitMix64(99);
-    let queries: Vec<Embedding> = (0..nq).map(|_| jitter(&rows[(r.next_u64() % n as u64) as usize], &mut r, 0.05)).collect();
+    let queries = queries(rows, nq);
     let topk = |path: KernelPath, q: &Embedding| -> (Vec<Scored>, f64, u64) {
         let pq = mlp.prepare(q);
         let mut bs = BlockScorer::with_path(path);
@@ -146,8 +150,56 @@ fn table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, out: &mut
     let _ = writeln!(out, "\nReference (fp32 AVX-512 scoring every row, as before this change): {ref_med:.1} ms/query.\n");
 }
 
+/// The queries of a data set: jittered copies of random rows (the same in both tables).
+fn queries(rows: &[Embedding], nq: usize) -> Vec<Embedding> {
+    let mut r = SplitMix64(99);
+    (0..nq).map(|_| jitter(&rows[(r.next_u64() % rows.len() as u64) as usize], &mut r, 0.05)).collect()
+}
+
+/// Exact top-k on 1..=max threads, wall clock, the process-wide (auto) kernel path; every
+/// answer checked against one thread's, ids and score bits.
+fn threads_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, out: &mut String) {
+    let n = rows.len();
+    let ids: Vec<i64> = (0..n as i64).collect();
+    let max = l2v_core::parallel::default_threads();
+    // As l2v_topk: batches of 16,384 rows per thread.
+    let run = |threads: usize, q: &Embedding| -> (Vec<Scored>, f64) {
+        let pq = mlp.prepare(q);
+        let t0 = std::time::Instant::now();
+        let mut t = ParallelTopK::with(k, threads, BlockScorer::new);
+        let batch = threads * 16_384;
+        for (c, chunk) in rows.chunks(batch).enumerate() {
+            t.offer(&pq, &ids[c * batch..c * batch + chunk.len()], chunk);
+        }
+        let top = t.into_topk().into_sorted();
+        (top, t0.elapsed().as_secs_f64() * 1e3)
+    };
+    let mut ms = vec![Vec::new(); max];
+    // Round-robin over thread counts per query, so a change of load falls on all alike.
+    for q in &queries(rows, nq) {
+        let (want, t) = run(1, q);
+        ms[0].push(t);
+        for th in 2..=max {
+            let (top, t) = run(th, q);
+            assert!(same(&top, &want), "{th} threads gave other answers than one");
+            ms[th - 1].push(t);
+        }
+    }
+    let _ = writeln!(out, "| threads | exact top-{k}: p50 ms/query | ns/row | speed-up | answers |");
+    let _ = writeln!(out, "|---:|---:|---:|---:|---|");
+    let one = median(&mut ms[0].clone());
+    for (i, m) in ms.iter_mut().enumerate() {
+        let med = median(m);
+        let _ = writeln!(out, "| {} | {med:.1} | {:.1} | {:.2}× | {} |", i + 1, med * 1e6 / n as f64, one / med, if i == 0 { "the reference" } else { "identical to 1 thread (ids, score bits)" });
+    }
+    let _ = writeln!(out);
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.iter().any(|a| a == "--threads") {
+        return threads_main(&args);
+    }
     let write = args.iter().any(|a| a == "--write");
     let nums: Vec<usize> = args.iter().filter(|a| !a.starts_with("--")).map(|a| a.replace('_', "").parse().expect("a number")).collect();
     let n = nums.first().copied().unwrap_or(1_000_000);
@@ -206,6 +258,39 @@ fn main() {
     if write {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/kernels.md");
         std::fs::write(&p, format!("# Scoring kernels\n\n{out}")).expect("write docs/results/kernels.md");
+        println!("wrote {}", p.display());
+    }
+}
+
+fn threads_main(args: &[String]) {
+    let write = args.iter().any(|a| a == "--write");
+    let nums: Vec<usize> = args.iter().filter(|a| !a.starts_with("--")).map(|a| a.replace('_', "").parse().expect("a number")).collect();
+    let n = nums.first().copied().unwrap_or(1_000_000);
+    let nq = nums.get(1).copied().unwrap_or(20);
+    let k = nums.get(2).copied().unwrap_or(200);
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json");
+    let mlp = SimilarityMlp::from_json(&std::fs::read(&models).expect("models/similarity.json")).expect("weights");
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let mut out = String::new();
+    let _ = writeln!(out, "Command: `nice -n 10 cargo run --release -p l2v-core --example kernels -- {}`  ", args.join(" "));
+    let _ = writeln!(
+        out,
+        "{} CPUs visible (shared with other work); load average at start {}. Path `{}` (auto); {nq} queries, k = {k}; \
+         wall-clock time of `ParallelTopK` (per-thread top-k, merged), batches of 16,384 rows per thread as in `l2v_topk`.\n",
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        load.split(' ').take(3).collect::<Vec<_>>().join(" "),
+        KernelPath::Auto.resolve().name()
+    );
+    let _ = writeln!(out, "## {n} rows: synthetic robot log\n");
+    threads_table(&mlp, &synthetic::robot_log(n, 7), nq, k, &mut out);
+    if let Some((rows, base)) = real_rows(n) {
+        let _ = writeln!(out, "## {n} rows: real embeddings ({base} scans, tiled with jitter)\n");
+        threads_table(&mlp, &rows, nq, k, &mut out);
+    }
+    print!("{out}");
+    if write {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/threads.md");
+        std::fs::write(&p, format!("# All cores for one query\n\n{out}")).expect("write docs/results/threads.md");
         println!("wrote {}", p.display());
     }
 }
