@@ -204,6 +204,8 @@ SQL
   # the same index under the distance-like model, checked against its own seq scan
   "${PSQL[@]}" "${DB[@]}" <<SQL
 SET l2v.model_dir = '$BUNDLE';
+-- a registered collection is scored only with its own model: this one is scored with another
+SELECT l2v_unregister_collection('bench') \\g /dev/null
 DROP INDEX bench_l2v;
 CREATE INDEX bench_l2v ON bench USING l2v (embedding);
 CREATE TEMP TABLE l1 AS SELECT * FROM bench_run('index', $K, $Q, 0, $T);

@@ -33,9 +33,18 @@ const BLOCK: usize = 256;
 const JITTER: f64 = 0.0228;
 
 fn cpu_ns() -> u64 {
+    clock_ns(libc::CLOCK_THREAD_CPUTIME_ID)
+}
+
+/// CPU time of every thread of the process (the work of a parallel search, whatever the load).
+fn process_cpu_ns() -> u64 {
+    clock_ns(libc::CLOCK_PROCESS_CPUTIME_ID)
+}
+
+fn clock_ns(clock: libc::clockid_t) -> u64 {
     let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: a valid pointer to a timespec.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    unsafe { libc::clock_gettime(clock, &mut t) };
     t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
 }
 
@@ -163,51 +172,64 @@ fn threads_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, o
     let ids: Vec<i64> = (0..n as i64).collect();
     let max = l2v_core::parallel::default_threads();
     // As l2v_topk: batches of 16,384 rows per thread.
-    let run = |threads: usize, q: &Embedding| -> (Vec<Scored>, f64) {
+    let run = |threads: usize, q: &Embedding| -> (Vec<Scored>, f64, f64) {
         let pq = mlp.prepare(q);
-        let t0 = std::time::Instant::now();
+        let (t0, c0) = (std::time::Instant::now(), process_cpu_ns());
         let mut t = ParallelTopK::with(k, threads, BlockScorer::new);
         let batch = threads * 16_384;
         for (c, chunk) in rows.chunks(batch).enumerate() {
             t.offer(&pq, &ids[c * batch..c * batch + chunk.len()], chunk);
         }
         let top = t.into_topk().into_sorted();
-        (top, t0.elapsed().as_secs_f64() * 1e3)
+        (top, t0.elapsed().as_secs_f64() * 1e3, (process_cpu_ns() - c0) as f64 / 1e6)
     };
-    let mut ms = vec![Vec::new(); max];
+    let (mut ms, mut cpu) = (vec![Vec::new(); max], vec![Vec::new(); max]);
     // Round-robin over thread counts per query, so a change of load falls on all alike.
     for q in &queries(rows, nq) {
-        let (want, t) = run(1, q);
+        let (want, t, c) = run(1, q);
         ms[0].push(t);
+        cpu[0].push(c);
         for th in 2..=max {
-            let (top, t) = run(th, q);
+            let (top, t, c) = run(th, q);
             assert!(same(&top, &want), "{th} threads gave other answers than one");
             ms[th - 1].push(t);
+            cpu[th - 1].push(c);
         }
     }
-    let _ = writeln!(out, "| threads | exact top-{k}: p50 ms/query | ns/row | speed-up | answers |");
+    let _ = writeln!(out, "| threads | exact top-{k}: p50 wall ms/query | speed-up | p50 CPU ms/query, all threads | answers |");
     let _ = writeln!(out, "|---:|---:|---:|---:|---|");
     let one = median(&mut ms[0].clone());
-    for (i, m) in ms.iter_mut().enumerate() {
+    for (i, (m, c)) in ms.iter_mut().zip(cpu.iter_mut()).enumerate() {
         let med = median(m);
-        let _ = writeln!(out, "| {} | {med:.1} | {:.1} | {:.2}× | {} |", i + 1, med * 1e6 / n as f64, one / med, if i == 0 { "the reference" } else { "identical to 1 thread (ids, score bits)" });
+        let _ = writeln!(out, "| {} | {med:.1} | {:.2}× | {:.1} | {} |", i + 1, one / med, median(c), if i == 0 { "the reference" } else { "identical to 1 thread (ids, score bits)" });
     }
     let _ = writeln!(out);
 }
 
-fn main() {
+/// The command line (`--write`, then ROWS QUERIES K) and the shipped model.
+struct Setup {
+    args: Vec<String>,
+    write: bool,
+    n: usize,
+    nq: usize,
+    k: usize,
+    mlp: SimilarityMlp,
+}
+
+fn setup() -> Setup {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.iter().any(|a| a == "--threads") {
-        return threads_main(&args);
-    }
     let write = args.iter().any(|a| a == "--write");
     let nums: Vec<usize> = args.iter().filter(|a| !a.starts_with("--")).map(|a| a.replace('_', "").parse().expect("a number")).collect();
-    let n = nums.first().copied().unwrap_or(1_000_000);
-    let nq = nums.get(1).copied().unwrap_or(20);
-    let k = nums.get(2).copied().unwrap_or(200);
-
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json");
     let mlp = SimilarityMlp::from_json(&std::fs::read(&models).expect("models/similarity.json")).expect("weights");
+    Setup { write, n: nums.first().copied().unwrap_or(1_000_000), nq: nums.get(1).copied().unwrap_or(20), k: nums.get(2).copied().unwrap_or(200), mlp, args }
+}
+
+fn main() {
+    let Setup { args, write, n, nq, k, mlp } = setup();
+    if args.iter().any(|a| a == "--threads") {
+        return threads_main(Setup { args, write, n, nq, k, mlp });
+    }
     let cpu = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())).unwrap_or_default();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let mut out = String::new();
@@ -262,21 +284,16 @@ fn main() {
     }
 }
 
-fn threads_main(args: &[String]) {
-    let write = args.iter().any(|a| a == "--write");
-    let nums: Vec<usize> = args.iter().filter(|a| !a.starts_with("--")).map(|a| a.replace('_', "").parse().expect("a number")).collect();
-    let n = nums.first().copied().unwrap_or(1_000_000);
-    let nq = nums.get(1).copied().unwrap_or(20);
-    let k = nums.get(2).copied().unwrap_or(200);
-    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json");
-    let mlp = SimilarityMlp::from_json(&std::fs::read(&models).expect("models/similarity.json")).expect("weights");
+fn threads_main(Setup { args, write, n, nq, k, mlp }: Setup) {
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let mut out = String::new();
     let _ = writeln!(out, "Command: `nice -n 10 cargo run --release -p l2v-core --example kernels -- {}`  ", args.join(" "));
     let _ = writeln!(
         out,
         "{} CPUs visible (shared with other work); load average at start {}. Path `{}` (auto); {nq} queries, k = {k}; \
-         wall-clock time of `ParallelTopK` (per-thread top-k, merged), batches of 16,384 rows per thread as in `l2v_topk`.\n",
+         wall-clock time of `ParallelTopK` (per-thread top-k, merged), batches of 16,384 rows per thread as in `l2v_topk`, \
+         and the CPU time of all its threads (the work: if it stays that of one thread, the wall time divides by the \
+         threads wherever the cores are free; on a loaded machine the wall time shows the load).\n",
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         load.split(' ').take(3).collect::<Vec<_>>().join(" "),
         KernelPath::Auto.resolve().name()
@@ -287,6 +304,13 @@ fn threads_main(args: &[String]) {
         let _ = writeln!(out, "## {n} rows: real embeddings ({base} scans, tiled with jitter)\n");
         threads_table(&mlp, &rows, nq, k, &mut out);
     }
+    out.push_str(
+        "Reading the table: the CPU column is the work of a query summed over its threads; where it stays near one \
+         thread's, the threads add no work, and the wall time is that work divided by the threads whenever that many \
+         cores are free. On a shared machine whose load average exceeds its cores a second thread finds no free core, \
+         and the wall time shows the load, not the method (compare the load average above). The threads: \
+         crates/l2v-core/src/parallel.rs; in SQL: `l2v.threads`, docs/results/index-bench.md.\n",
+    );
     print!("{out}");
     if write {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/threads.md");
