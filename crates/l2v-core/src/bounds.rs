@@ -78,7 +78,13 @@ const GIVE_UP_MIN: u64 = 128;
 /// after `checked` of `total` units were bounded against a threshold and `pruned` of them
 /// fell below it.
 pub fn bounding_pays(total: u64, checked: u64, pruned: u64) -> bool {
-    checked < GIVE_UP_MIN.max((total as f64 * GIVE_UP_AFTER) as u64) || pruned as f64 >= GIVE_UP_SHARE * checked as f64
+    !bounding_decided(total, checked) || pruned as f64 >= GIVE_UP_SHARE * checked as f64
+}
+
+/// Whether enough units were checked for [`bounding_pays`] to judge (before that it says
+/// yes whatever was pruned).
+pub fn bounding_decided(total: u64, checked: u64) -> bool {
+    checked >= GIVE_UP_MIN.max((total as f64 * GIVE_UP_AFTER) as u64)
 }
 
 /// How the tree chooses a node's split axis.

@@ -30,7 +30,7 @@
 //! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::bounds`]);
 //! the graph and the sampling decide the order of work, never the answer.
 
-use crate::bounds::{bounding_pays, BoxBounds};
+use crate::bounds::{bounding_decided, bounding_pays, BoxBounds};
 use crate::embedding::{Embedding, DIM};
 use crate::geometry::{bounding_box, order_into_leaves};
 use crate::sampling::RandomOrder;
@@ -329,11 +329,16 @@ impl PagedSearch {
     }
 
     /// Leaves phase 1 scores at once: one (the paper's order exactly) unless an exact search
-    /// has several threads, which then share a batch. Anytime searches stay one leaf at a
-    /// time, so what a budget buys does not depend on the thread count.
+    /// has several threads, which then share a batch — once bounding was judged
+    /// ([`bounding_pays`]): a batch is taken with the cut from before it, and a weaker cut
+    /// during the first checks would make bounds look useless and be abandoned (measured at
+    /// 1M rows: 35 % of the rows pruned one leaf at a time, 3 % with batches from the start).
+    /// Anytime searches stay one leaf at a time, so what a budget buys does not depend on
+    /// the thread count.
     fn batch_leaves(&self) -> usize {
         let exact = self.params.max_evaluations.is_none() && self.params.deadline.is_none();
-        if exact && self.parts.len() > 1 {
+        let judged = !self.bounding || bounding_decided(self.bounds.len() as u64, self.stats.bounds_computed);
+        if exact && judged && self.parts.len() > 1 {
             self.parts.len() * LEAVES_PER_THREAD
         } else {
             1
@@ -530,12 +535,12 @@ impl PagedSearch {
         let mut order = RandomOrder::new(n, self.params.seed);
         let t = self.params.sample_period.max(1) as u64;
         let mut sampling_left = t;
-        let batch_leaves = self.batch_leaves();
-        let mut batch: Vec<usize> = Vec::with_capacity(batch_leaves);
+        let mut batch: Vec<usize> = Vec::new();
         loop {
             if self.out_of_budget() {
                 return;
             }
+            let batch_leaves = self.batch_leaves();
             if sampling_left == 0 {
                 self.take_expansions(store, &mut batch, batch_leaves);
                 if !batch.is_empty() {
@@ -572,7 +577,7 @@ impl PagedSearch {
             }
             // Nothing left to sample: expand what remains, then stop.
             loop {
-                self.take_expansions(store, &mut batch, batch_leaves);
+                self.take_expansions(store, &mut batch, self.batch_leaves());
                 if batch.is_empty() {
                     return;
                 }
