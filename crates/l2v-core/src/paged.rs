@@ -29,6 +29,11 @@
 //!
 //! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::bounds`]);
 //! the graph and the sampling decide the order of work, never the answer.
+//!
+//! All cores ([`crate::parallel`]): an exact search on several threads takes phase 1's
+//! leaves a batch at a time once bounding was judged, reads the batch on the calling thread
+//! (the store may be the database) and scores it on all threads; the answer is the same
+//! rows and score bits as one leaf at a time (tested), only the order of work differs.
 
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds};
 use crate::embedding::{Embedding, DIM};
