@@ -240,15 +240,36 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     if let Some(top) = crate::shards::fan_out(c.oid, &schema, &id, &emb, &query, k, &|e| prepared.score(e)) {
         return (c, top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect());
     }
-    // Without an index: read in batches, each scored on l2v.threads threads (pure
-    // arithmetic; this thread alone talks to the database), each with its own top k.
-    let mut scored = l2v_core::parallel::ParallelTopK::new(k as usize);
-    let batch_rows = if indexed { 0 } else { scored.threads() * ROWS_PER_THREAD };
+    // Without an index: read in batches, each scored on threads (pure arithmetic; this
+    // thread alone talks to the database) with a top k each. Reading a row through SPI costs
+    // more than scoring it, so with l2v.threads = n > 1 this thread reads the next batch
+    // while n − 1 threads score the last; with 1, it does both in turn.
+    let threads = l2v_core::parallel::threads();
+    let scorers = if threads > 1 { threads - 1 } else { 1 };
+    let mut scored = l2v_core::parallel::ParallelTopK::with(k as usize, scorers, l2v_core::similarity::BlockScorer::new);
+    let batch_rows = scorers * ROWS_PER_THREAD;
     crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };
         let mut cursor = client.open_cursor(&sql, &args)?;
-        let mut ids = Vec::with_capacity(batch_rows);
-        let mut rows: Vec<Embedding> = Vec::with_capacity(batch_rows);
+        if !indexed {
+            let (mut reading, mut scoring) = ((Vec::with_capacity(batch_rows), Vec::new()), (Vec::new(), Vec::new()));
+            loop {
+                let more = if threads > 1 {
+                    scored.offer_while(&prepared, &scoring.0, &scoring.1, || read_batch(&mut cursor, fetch, batch_rows, &mut reading))?
+                } else {
+                    scored.offer(&prepared, &scoring.0, &scoring.1);
+                    read_batch(&mut cursor, fetch, batch_rows, &mut reading)?
+                };
+                std::mem::swap(&mut reading, &mut scoring);
+                reading.0.clear();
+                reading.1.clear();
+                if !more {
+                    scored.offer(&prepared, &scoring.0, &scoring.1);
+                    return Ok(());
+                }
+            }
+        }
+        // Through the index: rows best first, scored here one at a time.
         'fetching: loop {
             let batch = cursor.fetch(fetch as _)?;
             if batch.is_empty() {
@@ -258,34 +279,41 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
                 let (Some(id), Some(e)) = (row.get::<i64>(1)?, row.get::<L2vEmbedding>(2)?) else {
                     continue;
                 };
-                if indexed {
-                    let s = prepared.score(&e.0);
-                    // Rows come by non-decreasing `<~>`: by exact similarity from the index,
-                    // or by 1 − similarity rounded to float4 if the planner sorts instead, so
-                    // a later row beats this one by at most SORT_SLACK. Past the k-th score by
-                    // more than that nothing can enter (ties with it still may, by id).
-                    if top.threshold().is_some_and(|t| s + SORT_SLACK < t) {
-                        break 'fetching;
-                    }
-                    top.offer(id, s);
-                    continue;
+                let s = prepared.score(&e.0);
+                // Rows come by non-decreasing `<~>`: by exact similarity from the index, or
+                // by 1 − similarity rounded to float4 if the planner sorts instead, so a
+                // later row beats this one by at most SORT_SLACK. Past the k-th score by more
+                // than that nothing can enter (ties with it still may, by id).
+                if top.threshold().is_some_and(|t| s + SORT_SLACK < t) {
+                    break 'fetching;
                 }
-                ids.push(id);
-                rows.push(e.0);
-                if rows.len() >= batch_rows {
-                    scored.offer(&prepared, &ids, &rows);
-                    ids.clear();
-                    rows.clear();
-                }
+                top.offer(id, s);
             }
         }
-        scored.offer(&prepared, &ids, &rows);
         Ok::<_, pgrx::spi::Error>(())
     })
     .unwrap_or_else(|e| error!("l2v_topk: {e}"));
     let top = if indexed { top } else { scored.into_topk() };
     let top = top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect();
     (c, top)
+}
+
+/// Reads rows of `cursor` (id, embedding; NULLs skipped) into `batch` until it holds `want`
+/// or the rows run out; whether any may remain.
+fn read_batch(cursor: &mut pgrx::spi::SpiCursor<'_>, fetch: i64, want: usize, batch: &mut (Vec<i64>, Vec<Embedding>)) -> Result<bool, pgrx::spi::Error> {
+    while batch.1.len() < want {
+        let rows = cursor.fetch(fetch as _)?;
+        if rows.is_empty() {
+            return Ok(false);
+        }
+        for row in rows {
+            if let (Some(id), Some(e)) = (row.get::<i64>(1)?, row.get::<L2vEmbedding>(2)?) {
+                batch.0.push(id);
+                batch.1.push(e.0);
+            }
+        }
+    }
+    Ok(true)
 }
 
 extension_sql!(

@@ -56,7 +56,7 @@ pub fn init() {
     GucRegistry::define_int_guc(
         c"l2v.threads",
         c"Threads that score one exact search (l2v_topk, an l2v index's exact scan).",
-        c"0 (the default) means the cores this server may use, at most 8. The threads only compute scores of rows the backend read; answers are the same for every value.",
+        c"0 (the default) means the cores this server may use, at most 8. The threads only compute scores of rows the backend read (l2v_topk without an index: the backend reads the next batch while n - 1 threads score the last); answers are the same for every value.",
         &THREADS,
         0,
         l2v_core::parallel::MAX_THREADS as i32,

@@ -61,28 +61,43 @@ pub fn threads() -> usize {
 /// cancel and latch handlers) keep running on the calling thread only. A thread the OS
 /// refuses to start leaves its part to the calling thread.
 pub fn for_each_part<T: Send>(parts: &mut [T], work: impl Fn(usize, &mut T) + Sync) {
-    if parts.len() <= 1 {
-        if let Some(p) = parts.first_mut() {
-            work(0, p);
-        }
-        return;
+    match parts {
+        [] => {}
+        [one] => work(0, one),
+        _ => run_parts(parts, 1, work, || ()),
     }
+}
+
+/// Runs every part on a thread of its own while the calling thread runs `caller` (the
+/// database reading the next rows, say), and returns `caller`'s result once all are done.
+/// If `caller` panics (a database error), the threads finish their parts first.
+pub fn for_each_part_while<T: Send, R>(parts: &mut [T], work: impl Fn(usize, &mut T) + Sync, caller: impl FnOnce() -> R) -> R {
+    if parts.is_empty() {
+        return caller();
+    }
+    run_parts(parts, 0, work, caller)
+}
+
+/// Parts `on_caller..` on scoped threads (signals blocked), `caller` then parts
+/// `..on_caller` and any part the OS refused a thread for on the calling thread.
+fn run_parts<T: Send, R>(parts: &mut [T], on_caller: usize, work: impl Fn(usize, &mut T) + Sync, caller: impl FnOnce() -> R) -> R {
     let slots: Vec<Mutex<&mut T>> = parts.iter_mut().map(Mutex::new).collect();
     let run = |i: usize| work(i, &mut slots[i].lock().unwrap_or_else(|e| e.into_inner()));
     std::thread::scope(|s| {
         let mut refused = Vec::new();
         {
             let _blocked = SignalsBlocked::new();
-            for i in 1..slots.len() {
+            for i in on_caller..slots.len() {
                 let run = &run;
                 if std::thread::Builder::new().name(format!("l2v-score-{i}")).spawn_scoped(s, move || run(i)).is_err() {
                     refused.push(i);
                 }
             }
         }
-        run(0);
-        refused.into_iter().for_each(run);
-    });
+        let r = caller();
+        (0..on_caller).chain(refused).for_each(run);
+        r
+    })
 }
 
 /// Every signal blocked on the calling thread while it lives (threads started meanwhile
@@ -139,6 +154,16 @@ struct Part {
     top: TopK,
 }
 
+impl Part {
+    /// Share `i` of `used` of the rows, offered to this part's top k a block at a time.
+    fn offer_share(&mut self, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], used: usize, i: usize) {
+        let r = part_range(rows.len(), used, i);
+        for (ids, rows) in ids[r.clone()].chunks(BLOCK).zip(rows[r].chunks(BLOCK)) {
+            self.scorer.offer_block(pq, ids, rows, &mut self.top);
+        }
+    }
+}
+
 /// The exact top k of rows offered in batches, scored on [`threads`] threads (see the module
 /// notes). Offer large batches (thousands of rows per thread); finish with
 /// [`Self::into_topk`].
@@ -166,16 +191,21 @@ impl ParallelTopK {
     /// Offers every row (`ids[i]` is row `i`'s id) with its exact score; a batch too small to
     /// share is scored on fewer threads.
     pub fn offer(&mut self, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding]) {
-        assert_eq!(ids.len(), rows.len(), "ParallelTopK::offer: one id per row");
-        let n = rows.len();
-        let used = parts_for(n, self.parts.len(), MIN_ROWS_PER_THREAD);
-        for_each_part(&mut self.parts[..used], |i, p| {
-            let r = part_range(n, used, i);
-            let (ids, rows) = (&ids[r.clone()], &rows[r]);
-            for (ids, rows) in ids.chunks(BLOCK).zip(rows.chunks(BLOCK)) {
-                p.scorer.offer_block(pq, ids, rows, &mut p.top);
-            }
-        });
+        let used = self.used(ids, rows);
+        for_each_part(&mut self.parts[..used], |i, p| p.offer_share(pq, ids, rows, used, i));
+    }
+
+    /// [`Self::offer`] on threads of their own while the calling thread runs `caller`
+    /// (reads the next batch: reading and scoring overlap); returns its result.
+    pub fn offer_while<R>(&mut self, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], caller: impl FnOnce() -> R) -> R {
+        let used = if rows.is_empty() { 0 } else { self.used(ids, rows) };
+        for_each_part_while(&mut self.parts[..used], |i, p| p.offer_share(pq, ids, rows, used, i), caller)
+    }
+
+    /// How many threads share `rows`.
+    fn used(&self, ids: &[i64], rows: &[Embedding]) -> usize {
+        assert_eq!(ids.len(), rows.len(), "ParallelTopK: one id per row");
+        parts_for(rows.len(), self.parts.len(), MIN_ROWS_PER_THREAD)
     }
 
     /// The work of every thread's scorer, summed.
@@ -249,9 +279,9 @@ mod tests {
                 let k = [1, 200, 20_000][qi % 3];
                 let run = |threads: usize| {
                     let mut t = ParallelTopK::with(k, threads, || BlockScorer::with_path(path));
-                    // Two batches, as l2v_topk offers them.
-                    t.offer(&pq, &ids[..5000], &rows[..5000]);
-                    t.offer(&pq, &ids[5000..], &rows[5000..]);
+                    // Batches as l2v_topk offers them: the first while "reading" the second.
+                    let read = t.offer_while(&pq, &ids[..5000], &rows[..5000], || 5000);
+                    t.offer(&pq, &ids[read..], &rows[read..]);
                     t.into_topk().into_sorted().iter().map(|s| (s.id, s.similarity.to_bits())).collect::<Vec<_>>()
                 };
                 let one = run(1);
