@@ -272,9 +272,11 @@ pub struct PagedSearch {
     parts: Vec<ScorePart>,
 }
 
-/// Leaves per thread in one batch of phase 1 on several threads: ~3,000 rows, so a batch
-/// costs far more than starting its threads.
-const LEAVES_PER_THREAD: usize = 64;
+/// Leaves per thread in one batch of phase 1 on several threads: ~24,000 rows, so a batch
+/// costs far more than starting and joining its threads, also on a loaded machine where a
+/// join waits for a thread's next time slice (with 64 leaves, ~3,000 rows, 2 threads took
+/// twice one thread's time at 1M under load average 10: docs/results/index-bench.md).
+const LEAVES_PER_THREAD: usize = 512;
 
 /// One thread's scorer and what it found in its share of a batch of leaves.
 struct ScorePart {
