@@ -143,6 +143,9 @@ def main(argv=None):
     pe.add_argument("--seed", type=int, default=0)
     pe.add_argument("--threads", type=int, default=1)
     pe.add_argument("--json", default=None, help="also write the numbers to this file")
+    ph = sub.add_parser("head", help="train a new similarity head on a bundle's frozen embeddings (v3)")
+    from . import head as headmod
+    headmod.add_args(ph)
     pv = sub.add_parser("verify", help="check manifest sha256s / model_id of a bundle")
     pv.add_argument("--bundle", default="models")
     args = p.parse_args(argv)
@@ -159,6 +162,8 @@ def main(argv=None):
         benchmod.run(args)
     elif args.cmd == "evaluate":
         cmd_evaluate(args)
+    elif args.cmd == "head":
+        headmod.run(args, argv)
     elif args.cmd == "verify":
         cmd_verify(args)
 

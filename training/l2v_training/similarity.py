@@ -74,11 +74,15 @@ class SimilarityMLP(nn.Module):
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
 
-    def forward(self, q, v):
+    def logit(self, q, v):
+        """The output before the sigmoid (what ranking losses and the calibration see)."""
         x = torch.cat([(q - self.mean) / self.std, (v - self.mean) / self.std], dim=-1)
         x = torch.relu(self.l1(x))
         x = torch.relu(self.l2(x))
-        return torch.sigmoid(self.l3(x)).squeeze(-1)
+        return self.l3(x).squeeze(-1)
+
+    def forward(self, q, v):
+        return torch.sigmoid(self.logit(q, v))
 
 
 ARCH = {"input": "concat(query embedding, row embedding) = 64",
@@ -114,6 +118,10 @@ def to_json(model: SimilarityMLP) -> dict:
                        "bias": [_f32_json(v) for v in b]})
     return {"format": "l2v-similarity-mlp/1", "embedding_dim": model.l1.in_features // 2,
             "layers": layers}
+
+
+def arch(h1: int = H1, h2: int = H2) -> dict:
+    return {"input": ARCH["input"], "layers": [[64, h1, "relu"], [h1, h2, "relu"], [h2, 1, "sigmoid"]]}
 
 
 def from_json(d: dict) -> SimilarityMLP:
@@ -596,3 +604,82 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
 def save_json(model, path):
     with open(path, "w") as fh:
         json.dump(to_json(model), fh, separators=(",", ":"))
+
+
+# --------------------------------------------------- v3: retrieval head and logit calibration
+
+def multi_positive_nce(z: torch.Tensor, pos: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Listwise retrieval loss on logits z [B, C]: -log(sum over positives of softmax(z)),
+    candidates where ``valid`` is False ignored; rows without a positive are skipped."""
+    neg_inf = torch.finfo(z.dtype).min
+    z = torch.where(valid, z, torch.full_like(z, neg_inf))
+    zp = torch.where(pos & valid, z, torch.full_like(z, neg_inf))
+    has = (pos & valid).any(1)
+    if not bool(has.any()):
+        return z.sum() * 0.0
+    return (torch.logsumexp(z[has], 1) - torch.logsumexp(zp[has], 1)).mean()
+
+
+@torch.no_grad()
+def fold_logit_calibration(model: SimilarityMLP, a: float, c: float) -> None:
+    """s' = sigmoid(a * logit + c), a > 0, folded into layer 3: the same ranking for every
+    query (and self-best stays exact), other score levels.  Layer 3's weights stay <= 0."""
+    if not (a > 0 and math.isfinite(a) and math.isfinite(c)):
+        raise ValueError(f"logit calibration needs a > 0 and a finite c (got a={a}, c={c})")
+    model.l3.weight.mul_(a)
+    model.l3.bias.mul_(a).add_(c)
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+def fit_logit_calibration(z: np.ndarray, y: np.ndarray, z_self: float, z_far: float,
+                          self_min: float = 0.96, far_max: float = 0.04, grid: int = 400):
+    """(a, c) of ``fold_logit_calibration``: Platt scaling, maximum likelihood of the
+    same-place labels y (0/1) of validation pairs with logits z, so that the score is the
+    probability of the same place (the reliability curve), subject to the medians issue 11
+    asks for: sigmoid(a z_self + c) >= self_min and sigmoid(a z_far + c) <= far_max, where
+    z_self / z_far are the median logits of identical pairs / pairs > 10 m apart (a median
+    commutes with a monotone map, so these are linear constraints in (a, c)).  The problem
+    is convex; solved exactly in c for each a of a log grid.  Returns (a, c, info)."""
+    z = np.asarray(z, np.float64)
+    y = np.asarray(y, np.float64)
+    if z.size == 0 or not (0 < y.sum() < y.size):
+        raise ValueError("logit calibration needs pairs of both labels")
+    if not z_self > z_far:
+        raise ValueError(f"median identical logit {z_self} is not above the far one {z_far}")
+    lo_gap = _logit(self_min) - _logit(far_max)
+    a_min = lo_gap / (z_self - z_far)            # smallest a that can meet both medians
+    spread = max(float(np.std(z)), 1e-6)
+    best = None
+    for a in np.exp(np.linspace(math.log(a_min), math.log(max(a_min, 1.0 / spread) * 50.0), grid)):
+        c_lo = _logit(self_min) - a * z_self
+        c_hi = _logit(far_max) - a * z_far
+        if c_lo > c_hi:
+            continue
+        c = float(np.clip(-np.log(1 / max(y.mean(), 1e-12) - 1) - a * float(np.mean(z)), c_lo, c_hi))
+        for _ in range(50):                       # Newton on c (convex), clipped to [c_lo, c_hi]
+            p = 1 / (1 + np.exp(-(a * z + c)))
+            g, h = float((p - y).sum()), float((p * (1 - p)).sum()) + 1e-12
+            c_new = float(np.clip(c - g / h, c_lo, c_hi))
+            if abs(c_new - c) < 1e-9:
+                c = c_new
+                break
+            c = c_new
+        t = a * z + c
+        nll = float(np.mean(np.logaddexp(0, t) - y * t))
+        if best is None or nll < best[2]:
+            best = (float(a), c, nll)
+    a, c, nll = best
+    return a, c, {"nll": nll, "a_min": a_min, "self": 1 / (1 + math.exp(-(a * z_self + c))),
+                  "far": 1 / (1 + math.exp(-(a * z_far + c))), "pairs": int(z.size),
+                  "positives": int(y.sum())}
+
+
+def reliability(s: np.ndarray, y: np.ndarray, bins: int = 10):
+    """Per score bin [k/bins, (k+1)/bins): (pairs, fraction with y = 1)."""
+    k = np.clip((np.asarray(s) * bins).astype(np.int64), 0, bins - 1)
+    n = np.bincount(k, minlength=bins)
+    p = np.bincount(k, weights=np.asarray(y, np.float64), minlength=bins)
+    return [(int(n[b]), float(p[b] / n[b]) if n[b] else None) for b in range(bins)]

@@ -1,0 +1,106 @@
+"""Model v3's similarity head (training/l2v_training/head.py) on synthetic data: the listwise
+loss, the ranking-preserving logit calibration, the head's training on a loop log."""
+import argparse
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from l2v_training import head as headmod
+from l2v_training import similarity as simmod
+
+from test_v2 import loop_log
+
+
+def test_multi_positive_nce_values():
+    z = torch.tensor([[2.0, 0.0, 0.0], [0.0, 1.0, 5.0]])
+    pos = torch.tensor([[True, False, False], [False, False, False]])
+    valid = torch.tensor([[True, True, False], [True, True, True]])
+    # row 0: candidates 0, 1 only (2 is invalid); row 1 has no positive and is skipped
+    want = math.log(math.exp(2.0) + 1.0) - 2.0
+    assert simmod.multi_positive_nce(z, pos, valid).item() == pytest.approx(want, rel=1e-6)
+    assert simmod.multi_positive_nce(z, pos & False, valid).item() == 0.0
+
+
+def test_fit_logit_calibration_meets_medians_and_keeps_ranking():
+    rng = np.random.default_rng(0)
+    z = np.concatenate([rng.normal(-3, 1, 5000), rng.normal(1, 1, 500)])
+    y = np.concatenate([np.zeros(5000), np.ones(500)])
+    a, c, info = simmod.fit_logit_calibration(z, y, z_self=2.5, z_far=-3.0, self_min=0.96, far_max=0.04)
+    assert a > 0
+    sig = lambda t: 1 / (1 + math.exp(-t))
+    assert sig(a * 2.5 + c) >= 0.96 - 1e-9 and sig(a * -3.0 + c) <= 0.04 + 1e-9
+    assert info["self"] == pytest.approx(sig(a * 2.5 + c))
+    # an unconstrained-feasible case is plain Platt scaling: the reliability is calibrated
+    s = 1 / (1 + np.exp(-(a * z + c)))
+    rel = simmod.reliability(s, y)
+    assert sum(n for n, _ in rel) == z.size
+    hi = [f for n, f in rel[7:] if n > 50]
+    lo = [f for n, f in rel[:2] if n > 50]
+    assert min(hi) > max(lo)
+    with pytest.raises(ValueError):
+        simmod.fit_logit_calibration(z, np.zeros_like(y), 2.5, -3.0)
+    with pytest.raises(ValueError):
+        simmod.fit_logit_calibration(z, y, -3.0, 2.5)
+
+
+def test_fold_logit_calibration_is_ranking_preserving():
+    torch.manual_seed(0)
+    m = simmod.SimilarityMLP(h1=128)
+    allv = torch.randn(200, 32)
+    simmod.init_distance_like(m, {"q": allv, "a": allv, "b": allv}, 0)
+    simmod.project_monotone(m)
+    q = allv[:1].expand(200, -1)
+    z0 = m.logit(q, allv).detach()
+    simmod.fold_logit_calibration(m, 2.0, 1.5)
+    z1 = m.logit(q, allv).detach()
+    assert torch.allclose(z1, 2.0 * z0 + 1.5, atol=1e-4)
+    assert torch.equal(torch.argsort(z0, descending=True), torch.argsort(z1, descending=True))
+    assert float(m.l3.weight.detach().max()) <= 0.0
+    with pytest.raises(ValueError):
+        simmod.fold_logit_calibration(m, 0.0, 1.0)
+
+
+def test_parse_variants_wants_multiples_of_64():
+    assert headmod.parse_variants("128:0.5,256:0") == [(128, 0.5), (256, 0.0)]
+    for bad in ("100:0.5", "0:1", "128:-1"):
+        with pytest.raises(ValueError):
+            headmod.parse_variants(bad)
+
+
+def _args(**kw):
+    a = dict(queries=8, pairs=8, positives=2, hard=6, random=4, lr=1e-2, val_every=0.0, seed=0)
+    a.update(kw)
+    return argparse.Namespace(**a)
+
+
+def test_train_head_on_a_loop_log_keeps_self_best_and_learns_revisits():
+    lg = loop_log()
+    # embeddings: the position along the loop (both laps agree) plus noise, so a revisit
+    # is near in embedding space; the head must rank it above far scans
+    rng = np.random.default_rng(1)
+    n = len(lg)
+    ang = 2 * np.pi * (np.arange(n) % (n // 2)) / (n // 2)
+    base = np.stack([np.cos(ang), np.sin(ang)], 1) * 3.0
+    emb = torch.from_numpy(np.concatenate([base, rng.normal(0, 0.3, (n, 30))], 1).astype(np.float32))
+    d = headmod.LogData(lg, emb)
+    assert len(d.queries) > 0 and d.hard.shape == (len(d.queries), min(headmod.HARD_POOL, n))
+    # hard negatives are never within NEG_M of their query
+    xy = d.ix.xy
+    for t in range(0, len(d.queries), 25):
+        i = d.queries[t]
+        assert (np.hypot(*(xy[d.hard[t].numpy()] - xy[i]).T) > headmod.NEG_M).all()
+    q, c, pos, valid, tgt = headmod.sample_batch(np.random.default_rng(0), [d], np.ones(1), _args())
+    assert q.shape == (8, 32) and c.shape == (8, 12, 32) and pos[:, :2].any() and not pos[:, 2:].any()
+    pool = {"q": emb[:50] + 0.01, "a": emb[:50], "b": emb[50:100],
+            "la": torch.full((50,), simmod.SAME), "lb": torch.full((50,), float("nan"))}
+    qidx = list(d.queries[:40])
+    model, info = headmod.train_head([d], {"subset": pool}, 64, 0.5, 1.0, _args(), (lg, emb, qidx),
+                                     log=lambda *a: None)
+    assert info["steps"] > 0 and info["best"]["recall@10"] >= info["history"][0]["recall@10"] - 1.0
+    with torch.no_grad():
+        for i in (0, 77, 250):
+            s = model(emb[i][None].expand(n, -1), emb)
+            assert float(s[i]) >= float(s.max())
+    assert info["best"]["recall@10"] > 0.5
