@@ -55,14 +55,17 @@ def add_args(p):
     p.add_argument("--run-dir", default="training/runs/v3-head")
     p.add_argument("--out", default=None, help="bundle directory to write (default RUN_DIR/bundle)")
     p.add_argument("--pools", default=None, help="triple pools of the bundle's run (default RUN_DIR/pools.pt)")
-    p.add_argument("--variants", default="128:0.5,256:0.5,128:0", help="H1:BCE_WEIGHT,... to compare")
+    p.add_argument("--variants", default="256:0.1,256:0,128:0.1", help="H1:BCE_WEIGHT,... to compare")
     p.add_argument("--minutes", type=float, default=3.0, help="training time per variant")
     p.add_argument("--queries", type=int, default=48, help="revisit queries per batch")
     p.add_argument("--pairs", type=int, default=48, help="partial-scan and identical pairs per batch (each)")
     p.add_argument("--positives", type=int, default=4)
     p.add_argument("--hard", type=int, default=48)
     p.add_argument("--random", type=int, default=16)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--init", choices=["l2", "distance"], default="l2",
+                   help="start: similarity.init_l2_like (unpaired units with thresholds) or v2's "
+                        "init_distance_like (pairs over random directions)")
     p.add_argument("--val-queries", type=int, default=300)
     p.add_argument("--val-every", type=float, default=30.0, help="seconds between validations")
     p.add_argument("--calibration-queries", type=int, default=300)
@@ -187,15 +190,17 @@ def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print):
     rng = np.random.default_rng(args.seed)
     model = simmod.SimilarityMLP(h1=h1)
     allv = torch.cat([d.emb for d in datas])
-    init = simmod.init_distance_like(model, {"q": allv, "a": allv, "b": allv}, args.seed)
-    simmod.project_monotone(model)
+    paired = args.init == "distance"
+    init_fn = simmod.init_distance_like if paired else simmod.init_l2_like
+    init = init_fn(model, {"q": allv, "a": allv, "b": allv}, args.seed)
+    simmod.project_monotone(model, paired=paired)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     w = np.array([len(d.queries) for d in datas], np.float64) ** 0.5
     p = w / w.sum()
     lg, emb, qidx = val
     best = {"step": 0, **validation_recall(model, lg, emb, qidx)}
     best_state = copy.deepcopy(model.state_dict())
-    log(f"  variant h1={h1} bce={bce_weight}: start (distance-like) validation {best}")
+    log(f"  variant h1={h1} bce={bce_weight}: start ({args.init}-like) validation {best}")
     t0 = last = time.time()
     step = 0
     hist = []
@@ -216,11 +221,11 @@ def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print):
         opt.zero_grad()
         total.backward()
         opt.step()
-        simmod.project_monotone(model)
+        simmod.project_monotone(model, paired=paired)
         step += 1
         if time.time() - last > args.val_every or time.time() - t0 >= seconds:
             r = validation_recall(model, lg, emb, qidx)
-            hist.append({"step": step, "seconds": time.time() - t0, "loss": float(loss), "bce": float(bce), **r})
+            hist.append({"step": step, "seconds": time.time() - t0, "loss": float(loss.detach()), "bce": float(bce.detach()), **r})
             log(f"  step {step} loss {float(loss):.3f} bce {float(bce):.3f} validation recall@1 "
                 f"{r['recall@1']:.3f} @10 {r['recall@10']:.3f}")
             if (r["recall@10"], r["recall@1"]) > (best["recall@10"], best["recall@1"]):
@@ -229,7 +234,7 @@ def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print):
             last = time.time()
     model.load_state_dict(best_state)
     model.eval()
-    return model, {"h1": h1, "bce_weight": bce_weight, "steps": step, "seconds": time.time() - t0,
+    return model, {"h1": h1, "bce_weight": bce_weight, "init": args.init, "steps": step, "seconds": time.time() - t0,
                    "best": best, "history": hist, "distance_init": init}
 
 

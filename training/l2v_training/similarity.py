@@ -492,8 +492,66 @@ def init_distance_like(model: SimilarityMLP, pool: dict, seed: int) -> dict:
     return {"directions": K, "alpha": alpha, "beta": beta, "median_random_feature": med}
 
 
+def init_l2_like(model: SimilarityMLP, pool: dict, seed: int) -> dict:
+    """Start the MLP as (a piecewise-linear approximation of) a decreasing function of the
+    squared L2 distance, the metric the VAE's contrastive loss trained (v2's MLP lost to it,
+    partly because ``init_distance_like``'s sum of |w.(q-v)| over 64 random directions is a
+    poor stand-in for it).  Input centred and scaled by one global std (keeps the geometry);
+    layer 1 = for each of the D coordinate directions, both signs and M = h1 / (2 D)
+    thresholds 0 = t_0 < t_1 < ... of that difference: relu(+-(x_q - x_v)_i - t_m) (bias
+    -t_m <= 0, so h1 = 0 at q = v); unit 0 of layer 2 sums them with the weights of the
+    piecewise-linear interpolation of x^2 at the knots t_0..t_M (so it is ~ ||x_q - x_v||^2);
+    the output is sigmoid(alpha - beta h2_0) with s(q, q) = IDENTICAL and s(median random
+    pair) = DIFFERENT.  Needs h1 a multiple of 2 D; keep it with ``project_monotone(paired=False)``."""
+    g = torch.Generator().manual_seed(seed)
+    allv = torch.cat([pool["q"], pool["a"], pool["b"]])
+    D = allv.shape[1]
+    h1 = model.l1.out_features
+    if h1 % (2 * D):
+        raise ValueError(f"init_l2_like needs h1 a multiple of {2 * D} (got {h1})")
+    M = h1 // (2 * D)
+    with torch.no_grad():
+        model.mean.copy_(allv.mean(0))
+        model.std.fill_(max(float(allv.std(0).pow(2).mean().sqrt()), _std_floor(allv)))
+        z = (allv - model.mean) / model.std
+        perm = torch.randperm(z.shape[0], generator=g)
+        diff = (z - z[perm]).abs().flatten()
+        # knots t_1..t_M at quantiles (m / (M + 1))^2 of |difference| of random pairs (denser
+        # where near pairs are), t_0 = 0; the thresholds are t_0..t_(M-1), t_M sets the last slope
+        probs = (torch.arange(1, M + 1, dtype=torch.float32) / (M + 1)) ** 2
+        tq = torch.quantile(diff[torch.randperm(diff.numel(), generator=g)[:1_000_000]], probs)
+        t = torch.cat([torch.zeros(1), tq[:-1]])
+        slope = t + tq                                     # x^2's interpolation on [t_m, t_m+1]
+        c = torch.cat([slope[:1], slope[1:] - slope[:-1]])  # weight of relu(x - t_m)
+        W = torch.zeros(h1, 2 * D)
+        b = torch.zeros(h1)
+        w2 = torch.zeros(h1)
+        k = 0
+        for i in range(D):
+            for sgn in (1.0, -1.0):
+                for m in range(M):
+                    W[k, i], W[k, D + i] = sgn, -sgn
+                    b[k] = -t[m]
+                    w2[k] = c[m]
+                    k += 1
+        model.l1.weight.copy_(W)
+        model.l1.bias.copy_(b)
+        model.l2.weight.copy_(torch.rand(model.l2.weight.shape, generator=g) * 1e-3)
+        model.l2.weight[0] = w2
+        model.l2.bias.zero_()
+        model.l3.weight.zero_()
+        feat = torch.relu(torch.cat([z, z[perm]], 1) @ W.T + b) @ w2
+        med = max(float(feat.median()), 0.5)
+        alpha = math.log(IDENTICAL / (1 - IDENTICAL))
+        beta = (alpha - math.log(DIFFERENT / (1 - DIFFERENT))) / med
+        model.l3.weight[0, 0] = -beta
+        model.l3.bias.fill_(alpha)
+    return {"thresholds_per_direction": M, "knots": [float(v) for v in t], "alpha": alpha, "beta": beta,
+            "median_random_feature": med}
+
+
 @torch.no_grad()
-def project_monotone(model: SimilarityMLP) -> None:
+def project_monotone(model: SimilarityMLP, paired: bool = True) -> None:
     """Keep the MLP a non-increasing function of the projected differences of its inputs:
     layer 1 = pairs of units relu(w.(x_q - x_v)), relu(-w.(x_q - x_v)) without bias (as set by
     ``init_distance_like``), layer 2 weights >= 0, layer 3 weights <= 0.  Then h1 = 0 exactly
@@ -504,9 +562,16 @@ def project_monotone(model: SimilarityMLP) -> None:
     K = model.l1.out_features // 2
     D = model.l1.in_features // 2
     W1 = model.l1.weight
-    w = 0.25 * (W1[:K, :D] - W1[:K, D:] - W1[K:, :D] + W1[K:, D:])    # nearest such layer
-    W1[:K, :D] = w; W1[:K, D:] = -w; W1[K:, :D] = -w; W1[K:, D:] = w
-    model.l1.bias.zero_()
+    if paired:
+        w = 0.25 * (W1[:K, :D] - W1[:K, D:] - W1[K:, :D] + W1[K:, D:])    # nearest such layer
+        W1[:K, :D] = w; W1[:K, D:] = -w; W1[K:, :D] = -w; W1[K:, D:] = w
+        model.l1.bias.zero_()
+    else:
+        # v3 (``init_l2_like``): any unit relu(w.(x_q - x_v) - t) with t >= 0 is 0 at q = v
+        # and >= 0 elsewhere, which is all the argument above needs
+        w = 0.5 * (W1[:, :D] - W1[:, D:])
+        W1[:, :D] = w; W1[:, D:] = -w
+        model.l1.bias.clamp_(max=0.0)
     model.l2.weight.clamp_(min=0.0)
     model.l3.weight.clamp_(max=0.0)
 

@@ -104,3 +104,34 @@ def test_train_head_on_a_loop_log_keeps_self_best_and_learns_revisits():
             s = model(emb[i][None].expand(n, -1), emb)
             assert float(s[i]) >= float(s.max())
     assert info["best"]["recall@10"] > 0.5
+
+
+def test_init_l2_like_ranks_like_l2_and_unpaired_projection_keeps_self_best():
+    torch.manual_seed(0)
+    allv = torch.randn(2000, 32) * 2.0 + 1.0
+    m = simmod.SimilarityMLP(h1=256)
+    info = simmod.init_l2_like(m, {"q": allv, "a": allv, "b": allv}, 0)
+    assert info["thresholds_per_direction"] == 4
+    simmod.project_monotone(m, paired=False)
+    overlap = []
+    for i in range(20):
+        with torch.no_grad():
+            s = m(allv[i][None].expand(2000, -1), allv).numpy()
+        l2 = -(allv - allv[i]).norm(dim=1).numpy()
+        overlap.append(len(set(np.argsort(-s)[:20]) & set(np.argsort(-l2)[:20])))
+        assert s[i] == pytest.approx(simmod.IDENTICAL, abs=1e-4) and s[i] >= s.max()
+    # 32 i.i.d. dimensions are the hard case (neighbours at nearly equal distances): 14.7 of
+    # L2's top 20 on average with 4 knots per direction
+    assert np.mean(overlap) >= 13
+    # any weights, projected, keep s(q, q) the maximum
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn_like(p))
+    simmod.project_monotone(m, paired=False)
+    assert float(m.l1.bias.detach().max()) <= 0.0
+    with torch.no_grad():
+        for i in (0, 5, 17):
+            s = m(allv[i][None].expand(2000, -1), allv)
+            assert float(s[i]) >= float(s.max())
+    with pytest.raises(ValueError):
+        simmod.init_l2_like(simmod.SimilarityMLP(h1=96), {"q": allv, "a": allv, "b": allv}, 0)
