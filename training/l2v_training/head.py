@@ -59,6 +59,8 @@ def add_args(p):
     p.add_argument("--minutes", type=float, default=3.0, help="training time per variant")
     p.add_argument("--queries", type=int, default=48, help="revisit queries per batch")
     p.add_argument("--pairs", type=int, default=48, help="partial-scan and identical pairs per batch (each)")
+    p.add_argument("--pair-weight", type=float, default=1.0,
+                   help="weight of the partial-scan / identical listwise terms (revisits: 1)")
     p.add_argument("--positives", type=int, default=4)
     p.add_argument("--hard", type=int, default=48)
     p.add_argument("--random", type=int, default=16)
@@ -66,6 +68,8 @@ def add_args(p):
     p.add_argument("--init", choices=["l2", "distance"], default="l2",
                    help="start: similarity.init_l2_like (unpaired units with thresholds) or v2's "
                         "init_distance_like (pairs over random directions)")
+    p.add_argument("--tolerance", type=float, default=0.01,
+                   help="ship the smallest variant within this validation recall@10 of the best")
     p.add_argument("--val-queries", type=int, default=300)
     p.add_argument("--val-every", type=float, default=30.0, help="seconds between validations")
     p.add_argument("--calibration-queries", type=int, default=300)
@@ -87,6 +91,14 @@ def parse_variants(spec: str):
                              f"kernel's tile), the BCE weight >= 0")
         out.append((h1, w))
     return out
+
+
+def choose_variant(results, tolerance: float) -> int:
+    """The cheapest variant (smallest h1, then the better) whose validation recall@10 is
+    within ``tolerance`` of the best one's: search cost grows with h1 (issue 11, item 5)."""
+    top = max(r["best"]["recall@10"] for r in results)
+    ok = [j for j, r in enumerate(results) if r["best"]["recall@10"] >= top - tolerance]
+    return min(ok, key=lambda j: (results[j]["h1"], -results[j]["best"]["recall@10"], -results[j]["best"]["recall@1"]))
 
 
 def embed_log(sess, lg, batch: int = 256) -> torch.Tensor:
@@ -215,7 +227,7 @@ def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print):
                 continue
             q2, c2, pos2, valid2, tgt2 = in_batch_pairs(rng, pools[name], args.pairs)
             z2 = _logits(model, q2, c2)
-            loss = loss + simmod.multi_positive_nce(z2, pos2, valid2)
+            loss = loss + args.pair_weight * simmod.multi_positive_nce(z2, pos2, valid2)
             bce = bce + _bce(z2, tgt2)
         total = loss + bce_weight * bce
         opt.zero_grad()
@@ -348,7 +360,7 @@ def run(args, argv):
         results.append(info)
         models.append(m)
         log(f"variant h1={h1} bce={w}: best validation {info['best']}")
-    k = max(range(len(results)), key=lambda j: (results[j]["best"]["recall@10"], results[j]["best"]["recall@1"]))
+    k = choose_variant(results, args.tolerance)
     model = models[k]
     log(f"shipping variant h1={results[k]['h1']} bce={results[k]['bce_weight']}")
     z, y, zs, zf = calibration_data(model, vlg, vemb, args.calibration_queries, args.seed + 5)
@@ -360,12 +372,13 @@ def run(args, argv):
         f"median > 10 m {cal['far']:.3f}; reliability {cal['reliability']}")
     final = validation_recall(model, vlg, vemb, vq)
     info = {"command": command, "seconds": time.time() - T0, "variants": results, "chosen": k,
+            "rule": f"smallest h1 within {args.tolerance} validation recall@10 of the best",
             "validation": {"log": vlg.name, "embedding_l2": {"recall@1": l2["recall@1"], "recall@10": l2["recall@10"]},
                            "laser2vec": final, "queries": len(vq)},
             "calibration": cal,
             "loss": "multi-positive InfoNCE on logits (revisits vs hard/random scans > 3 m; partial-scan and "
                     "identical pairs vs in-batch scans) + bce_weight * BCE on pairs with a target",
-            "batch": {"queries": args.queries, "pairs": args.pairs, "positives": args.positives,
+            "batch": {"queries": args.queries, "pairs": args.pairs, "pair_weight": args.pair_weight, "positives": args.positives,
                       "hard": args.hard, "random": args.random}, "lr": args.lr, "seed": args.seed}
     evaluate_fn = None
     if args.evaluate:

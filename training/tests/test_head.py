@@ -70,7 +70,7 @@ def test_parse_variants_wants_multiples_of_64():
 
 
 def _args(**kw):
-    a = dict(queries=8, pairs=8, positives=2, hard=6, random=4, lr=1e-2, val_every=0.0, seed=0)
+    a = dict(queries=8, pairs=8, pair_weight=1.0, init="l2", positives=2, hard=6, random=4, lr=1e-2, val_every=0.0, seed=0)
     a.update(kw)
     return argparse.Namespace(**a)
 
@@ -135,3 +135,10 @@ def test_init_l2_like_ranks_like_l2_and_unpaired_projection_keeps_self_best():
             assert float(s[i]) >= float(s.max())
     with pytest.raises(ValueError):
         simmod.init_l2_like(simmod.SimilarityMLP(h1=96), {"q": allv, "a": allv, "b": allv}, 0)
+
+
+def test_choose_variant_prefers_the_cheaper_head_when_alike():
+    r = lambda h1, r10, r1: {"h1": h1, "best": {"recall@10": r10, "recall@1": r1}}
+    assert headmod.choose_variant([r(256, 0.767, 0.58), r(512, 0.770, 0.59)], 0.01) == 0
+    assert headmod.choose_variant([r(256, 0.740, 0.58), r(512, 0.770, 0.59)], 0.01) == 1
+    assert headmod.choose_variant([r(256, 0.760, 0.50), r(256, 0.765, 0.40)], 0.01) == 1
