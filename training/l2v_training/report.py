@@ -47,6 +47,19 @@ def write_readme(path, man: dict) -> None:
           f"{_f(r.get('self_match_rate'))} | {_f(r['score'])} |")
     w("\n(validation recall: same place = within 1.5 m, heading within 45°, > 30 s apart; "
       "self-match: a scan scores itself at least as high as every other scan of the log)")
+    hd = tr.get("similarity_head")
+    if hd:
+        hv = hd["variants"][hd["chosen"]]
+        val, cal = hd["validation"], hd["calibration"]
+        w(f"\n- **similarity head replaced** (`training/l2v_training/head.py`, the encoder of "
+          f"{hd['encoder_of']} frozen): `{hd['command']}` ({hd['seconds']:.0f} s). Variants "
+          + ", ".join(f"h1 {r['h1']}: val recall@1 {_f(r['best']['recall@1'])} / @10 {_f(r['best']['recall@10'])} "
+                      f"at step {r['best']['step']} of {r['steps']}" for r in hd["variants"])
+          + f"; shipped h1 {hv['h1']} ({hd.get('rule', 'best validation recall@10')}). Validation "
+          f"{val['log']}: MLP recall@1 {_f(val['laser2vec']['recall@1'])} / @10 {_f(val['laser2vec']['recall@10'])}, "
+          f"L2 {_f(val['embedding_l2']['recall@1'])} / {_f(val['embedding_l2']['recall@10'])}. Logit calibration "
+          f"s = sigmoid({cal['a']:.4f} z {cal['c']:+.4f}) fit on {cal['pairs']} validation pairs: median s(q, q) "
+          f"{_f(cal['self'])}, median > 10 m {_f(cal['far'])}. The tables below are this head's.")
     secs = tr["seconds"]
     w("\n- wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in secs.items()))
     e = man["epsilon_estimation"]

@@ -4,7 +4,7 @@
 //!     nice -n 10 cargo run --release -p l2v-core --example kernels -- [ROWS] [QUERIES] [K] [--write]
 //!
 //! Defaults: 1,000,000 rows, 20 queries, k = 200. The model is the shipped
-//! `models/similarity.json`. Two data sets: the synthetic robot log of
+//! `models/similarity.json` (`L2V_SIMILARITY=FILE`: another one). Two data sets: the synthetic robot log of
 //! `fixtures/synthetic.rs` (unit-variance dimensions, like the encoder's means; reproducible
 //! anywhere), and, when the evaluator benchmark has cached them, the real scans embedded by
 //! the shipped encoder, tiled to ROWS with the benchmarks' jitter (σ = 0.0228 per dimension).
@@ -154,8 +154,11 @@ fn main() {
     let nq = nums.get(1).copied().unwrap_or(20);
     let k = nums.get(2).copied().unwrap_or(200);
 
-    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json");
-    let mlp = SimilarityMlp::from_json(&std::fs::read(&models).expect("models/similarity.json")).expect("weights");
+    // L2V_SIMILARITY=FILE measures another head (e.g. an installed model's) on the same rows
+    let default = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json");
+    let models = std::env::var_os("L2V_SIMILARITY").map(std::path::PathBuf::from).unwrap_or(default);
+    let shown = std::env::var("L2V_SIMILARITY").unwrap_or_else(|_| "models/similarity.json".into());
+    let mlp = SimilarityMlp::from_json(&std::fs::read(&models).unwrap_or_else(|e| panic!("{}: {e}", models.display()))).expect("weights");
     let cpu = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())).unwrap_or_default();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let mut out = String::new();
@@ -163,7 +166,7 @@ fn main() {
     let _ = writeln!(
         out,
         "Machine: {cpu} ({} CPUs visible, shared with other work; one thread used); load average at start {}.  \n\
-         Model: models/similarity.json ({}×{} hidden, {} multiply-adds per row); {nq} queries (jittered rows), k = {k}; \
+         Model: {shown} ({}×{} hidden, {} multiply-adds per row); {nq} queries (jittered rows), k = {k}; \
          blocks of {BLOCK} rows through `BlockScorer::offer_block`. Auto resolves to `{}` here.\n",
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         load.split(' ').take(3).collect::<Vec<_>>().join(" "),
