@@ -126,7 +126,7 @@ want_version=$(sed -n 's/^version = "\(.*\)"/\1/p' "$L2V_ROOT/Cargo.toml" | head
 cmp -s "$DIR/before.txt" "$DIR/after.txt" || { diff "$DIR/before.txt" "$DIR/after.txt" | head || true; fail "answers changed"; }
 cmp -s "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" \
     || { diff "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" | head -20 || true; fail "upgraded objects differ from a fresh install's"; }
-# The previous releases' model (models/installed/, v1) is installed beside the new built-in
+# The previous releases' models (models/installed/: v1 and v2) are installed beside the new built-in
 # one under $libdir, where the default l2v.model_path finds it (checked in a database whose
 # path is the default), so collections encoded with it keep answering after the upgrade.
 for d in "$L2V_ROOT"/models/installed/*/; do
