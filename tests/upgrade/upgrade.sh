@@ -127,8 +127,8 @@ cmp -s "$DIR/before.txt" "$DIR/after.txt" || { diff "$DIR/before.txt" "$DIR/afte
 cmp -s "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" \
     || { diff "$DIR/objects-upgraded.txt" "$DIR/objects-fresh.txt" | head -20 || true; fail "upgraded objects differ from a fresh install's"; }
 # The previous releases' models (models/installed/: v1 and v2) are installed beside the new built-in
-# one under $libdir, where the default l2v.model_path finds it (checked in a database whose
-# path is the default), so collections encoded with it keep answering after the upgrade.
+# one under $libdir, where the default l2v.model_path finds them (checked in a database whose
+# path is the default), so collections encoded with them keep answering after the upgrade.
 for d in "$L2V_ROOT"/models/installed/*/; do
     [ -f "$d/manifest.json" ] || continue
     v=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["model_id"])' "$d/manifest.json")
