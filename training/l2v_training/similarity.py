@@ -42,6 +42,10 @@ Besides the ranking label y, these triples carry absolute targets for the pairs 
 (q, B) (``la``/``lb``, NaN where there is none): IDENTICAL for q = A, SAME for a subset of A or
 a revisit, DIFFERENT for a scan > 8 m away; a binary cross-entropy on them (plus q against
 a scan of another log, DIFFERENT) calibrates the scores: identical ~1, unrelated ~0.
+
+v3 (``head.py``): ``init_l2_like`` (a start ~ squared L2), ``multi_positive_nce`` (listwise
+retrieval loss on the logit) and ``fit_logit_calibration`` / ``fold_logit_calibration`` (a
+ranking-preserving sigmoid(a z + c) fit on validation pairs, folded into layer 3).
 """
 from __future__ import annotations
 
