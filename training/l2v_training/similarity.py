@@ -42,6 +42,10 @@ Besides the ranking label y, these triples carry absolute targets for the pairs 
 (q, B) (``la``/``lb``, NaN where there is none): IDENTICAL for q = A, SAME for a subset of A or
 a revisit, DIFFERENT for a scan > 8 m away; a binary cross-entropy on them (plus q against
 a scan of another log, DIFFERENT) calibrates the scores: identical ~1, unrelated ~0.
+
+v3 (``head.py``): ``init_l2_like`` (a start ~ squared L2), ``multi_positive_nce`` (listwise
+retrieval loss on the logit) and ``fit_logit_calibration`` / ``fold_logit_calibration`` (a
+ranking-preserving sigmoid(a z + c) fit on validation pairs, folded into layer 3).
 """
 from __future__ import annotations
 
@@ -74,11 +78,15 @@ class SimilarityMLP(nn.Module):
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
 
-    def forward(self, q, v):
+    def logit(self, q, v):
+        """The output before the sigmoid (what ranking losses and the calibration see)."""
         x = torch.cat([(q - self.mean) / self.std, (v - self.mean) / self.std], dim=-1)
         x = torch.relu(self.l1(x))
         x = torch.relu(self.l2(x))
-        return torch.sigmoid(self.l3(x)).squeeze(-1)
+        return self.l3(x).squeeze(-1)
+
+    def forward(self, q, v):
+        return torch.sigmoid(self.logit(q, v))
 
 
 ARCH = {"input": "concat(query embedding, row embedding) = 64",
@@ -114,6 +122,10 @@ def to_json(model: SimilarityMLP) -> dict:
                        "bias": [_f32_json(v) for v in b]})
     return {"format": "l2v-similarity-mlp/1", "embedding_dim": model.l1.in_features // 2,
             "layers": layers}
+
+
+def arch(h1: int = H1, h2: int = H2) -> dict:
+    return {"input": ARCH["input"], "layers": [[64, h1, "relu"], [h1, h2, "relu"], [h2, 1, "sigmoid"]]}
 
 
 def from_json(d: dict) -> SimilarityMLP:
@@ -484,8 +496,66 @@ def init_distance_like(model: SimilarityMLP, pool: dict, seed: int) -> dict:
     return {"directions": K, "alpha": alpha, "beta": beta, "median_random_feature": med}
 
 
+def init_l2_like(model: SimilarityMLP, pool: dict, seed: int) -> dict:
+    """Start the MLP as (a piecewise-linear approximation of) a decreasing function of the
+    squared L2 distance, the metric the VAE's contrastive loss trained (v2's MLP lost to it,
+    partly because ``init_distance_like``'s sum of |w.(q-v)| over 64 random directions is a
+    poor stand-in for it).  Input centred and scaled by one global std (keeps the geometry);
+    layer 1 = for each of the D coordinate directions, both signs and M = h1 / (2 D)
+    thresholds 0 = t_0 < t_1 < ... of that difference: relu(+-(x_q - x_v)_i - t_m) (bias
+    -t_m <= 0, so h1 = 0 at q = v); unit 0 of layer 2 sums them with the weights of the
+    piecewise-linear interpolation of x^2 at the knots t_0..t_M (so it is ~ ||x_q - x_v||^2);
+    the output is sigmoid(alpha - beta h2_0) with s(q, q) = IDENTICAL and s(median random
+    pair) = DIFFERENT.  Needs h1 a multiple of 2 D; keep it with ``project_monotone(paired=False)``."""
+    g = torch.Generator().manual_seed(seed)
+    allv = torch.cat([pool["q"], pool["a"], pool["b"]])
+    D = allv.shape[1]
+    h1 = model.l1.out_features
+    if h1 % (2 * D):
+        raise ValueError(f"init_l2_like needs h1 a multiple of {2 * D} (got {h1})")
+    M = h1 // (2 * D)
+    with torch.no_grad():
+        model.mean.copy_(allv.mean(0))
+        model.std.fill_(max(float(allv.std(0).pow(2).mean().sqrt()), _std_floor(allv)))
+        z = (allv - model.mean) / model.std
+        perm = torch.randperm(z.shape[0], generator=g)
+        diff = (z - z[perm]).abs().flatten()
+        # knots t_1..t_M at quantiles (m / (M + 1))^2 of |difference| of random pairs (denser
+        # where near pairs are), t_0 = 0; the thresholds are t_0..t_(M-1), t_M sets the last slope
+        probs = (torch.arange(1, M + 1, dtype=torch.float32) / (M + 1)) ** 2
+        tq = torch.quantile(diff[torch.randperm(diff.numel(), generator=g)[:1_000_000]], probs)
+        t = torch.cat([torch.zeros(1), tq[:-1]])
+        slope = t + tq                                     # x^2's interpolation on [t_m, t_m+1]
+        c = torch.cat([slope[:1], slope[1:] - slope[:-1]])  # weight of relu(x - t_m)
+        W = torch.zeros(h1, 2 * D)
+        b = torch.zeros(h1)
+        w2 = torch.zeros(h1)
+        k = 0
+        for i in range(D):
+            for sgn in (1.0, -1.0):
+                for m in range(M):
+                    W[k, i], W[k, D + i] = sgn, -sgn
+                    b[k] = -t[m]
+                    w2[k] = c[m]
+                    k += 1
+        model.l1.weight.copy_(W)
+        model.l1.bias.copy_(b)
+        model.l2.weight.copy_(torch.rand(model.l2.weight.shape, generator=g) * 1e-3)
+        model.l2.weight[0] = w2
+        model.l2.bias.zero_()
+        model.l3.weight.zero_()
+        feat = torch.relu(torch.cat([z, z[perm]], 1) @ W.T + b) @ w2
+        med = max(float(feat.median()), 0.5)
+        alpha = math.log(IDENTICAL / (1 - IDENTICAL))
+        beta = (alpha - math.log(DIFFERENT / (1 - DIFFERENT))) / med
+        model.l3.weight[0, 0] = -beta
+        model.l3.bias.fill_(alpha)
+    return {"thresholds_per_direction": M, "knots": [float(v) for v in t], "alpha": alpha, "beta": beta,
+            "median_random_feature": med}
+
+
 @torch.no_grad()
-def project_monotone(model: SimilarityMLP) -> None:
+def project_monotone(model: SimilarityMLP, paired: bool = True) -> None:
     """Keep the MLP a non-increasing function of the projected differences of its inputs:
     layer 1 = pairs of units relu(w.(x_q - x_v)), relu(-w.(x_q - x_v)) without bias (as set by
     ``init_distance_like``), layer 2 weights >= 0, layer 3 weights <= 0.  Then h1 = 0 exactly
@@ -496,9 +566,16 @@ def project_monotone(model: SimilarityMLP) -> None:
     K = model.l1.out_features // 2
     D = model.l1.in_features // 2
     W1 = model.l1.weight
-    w = 0.25 * (W1[:K, :D] - W1[:K, D:] - W1[K:, :D] + W1[K:, D:])    # nearest such layer
-    W1[:K, :D] = w; W1[:K, D:] = -w; W1[K:, :D] = -w; W1[K:, D:] = w
-    model.l1.bias.zero_()
+    if paired:
+        w = 0.25 * (W1[:K, :D] - W1[:K, D:] - W1[K:, :D] + W1[K:, D:])    # nearest such layer
+        W1[:K, :D] = w; W1[:K, D:] = -w; W1[K:, :D] = -w; W1[K:, D:] = w
+        model.l1.bias.zero_()
+    else:
+        # v3 (``init_l2_like``): any unit relu(w.(x_q - x_v) - t) with t >= 0 is 0 at q = v
+        # and >= 0 elsewhere, which is all the argument above needs
+        w = 0.5 * (W1[:, :D] - W1[:, D:])
+        W1[:, :D] = w; W1[:, D:] = -w
+        model.l1.bias.clamp_(max=0.0)
     model.l2.weight.clamp_(min=0.0)
     model.l3.weight.clamp_(max=0.0)
 
@@ -596,3 +673,82 @@ def train_similarity(pool: dict, seconds: float, seed: int, lr: float = 1e-3,
 def save_json(model, path):
     with open(path, "w") as fh:
         json.dump(to_json(model), fh, separators=(",", ":"))
+
+
+# --------------------------------------------------- v3: retrieval head and logit calibration
+
+def multi_positive_nce(z: torch.Tensor, pos: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Listwise retrieval loss on logits z [B, C]: -log(sum over positives of softmax(z)),
+    candidates where ``valid`` is False ignored; rows without a positive are skipped."""
+    neg_inf = torch.finfo(z.dtype).min
+    z = torch.where(valid, z, torch.full_like(z, neg_inf))
+    zp = torch.where(pos & valid, z, torch.full_like(z, neg_inf))
+    has = (pos & valid).any(1)
+    if not bool(has.any()):
+        return z.sum() * 0.0
+    return (torch.logsumexp(z[has], 1) - torch.logsumexp(zp[has], 1)).mean()
+
+
+@torch.no_grad()
+def fold_logit_calibration(model: SimilarityMLP, a: float, c: float) -> None:
+    """s' = sigmoid(a * logit + c), a > 0, folded into layer 3: the same ranking for every
+    query (and self-best stays exact), other score levels.  Layer 3's weights stay <= 0."""
+    if not (a > 0 and math.isfinite(a) and math.isfinite(c)):
+        raise ValueError(f"logit calibration needs a > 0 and a finite c (got a={a}, c={c})")
+    model.l3.weight.mul_(a)
+    model.l3.bias.mul_(a).add_(c)
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+def fit_logit_calibration(z: np.ndarray, y: np.ndarray, z_self: float, z_far: float,
+                          self_min: float = 0.96, far_max: float = 0.04, grid: int = 400):
+    """(a, c) of ``fold_logit_calibration``: Platt scaling, maximum likelihood of the
+    same-place labels y (0/1) of validation pairs with logits z, so that the score is the
+    probability of the same place (the reliability curve), subject to the medians issue 11
+    asks for: sigmoid(a z_self + c) >= self_min and sigmoid(a z_far + c) <= far_max, where
+    z_self / z_far are the median logits of identical pairs / pairs > 10 m apart (a median
+    commutes with a monotone map, so these are linear constraints in (a, c)).  The problem
+    is convex; solved exactly in c for each a of a log grid.  Returns (a, c, info)."""
+    z = np.asarray(z, np.float64)
+    y = np.asarray(y, np.float64)
+    if z.size == 0 or not (0 < y.sum() < y.size):
+        raise ValueError("logit calibration needs pairs of both labels")
+    if not z_self > z_far:
+        raise ValueError(f"median identical logit {z_self} is not above the far one {z_far}")
+    lo_gap = _logit(self_min) - _logit(far_max)
+    a_min = lo_gap / (z_self - z_far)            # smallest a that can meet both medians
+    spread = max(float(np.std(z)), 1e-6)
+    best = None
+    for a in np.exp(np.linspace(math.log(a_min), math.log(max(a_min, 1.0 / spread) * 50.0), grid)):
+        c_lo = _logit(self_min) - a * z_self
+        c_hi = _logit(far_max) - a * z_far
+        if c_lo > c_hi:
+            continue
+        c = float(np.clip(-np.log(1 / max(y.mean(), 1e-12) - 1) - a * float(np.mean(z)), c_lo, c_hi))
+        for _ in range(50):                       # Newton on c (convex), clipped to [c_lo, c_hi]
+            p = 1 / (1 + np.exp(-(a * z + c)))
+            g, h = float((p - y).sum()), float((p * (1 - p)).sum()) + 1e-12
+            c_new = float(np.clip(c - g / h, c_lo, c_hi))
+            if abs(c_new - c) < 1e-9:
+                c = c_new
+                break
+            c = c_new
+        t = a * z + c
+        nll = float(np.mean(np.logaddexp(0, t) - y * t))
+        if best is None or nll < best[2]:
+            best = (float(a), c, nll)
+    a, c, nll = best
+    return a, c, {"nll": nll, "a_min": a_min, "self": 1 / (1 + math.exp(-(a * z_self + c))),
+                  "far": 1 / (1 + math.exp(-(a * z_far + c))), "pairs": int(z.size),
+                  "positives": int(y.sum())}
+
+
+def reliability(s: np.ndarray, y: np.ndarray, bins: int = 10):
+    """Per score bin [k/bins, (k+1)/bins): (pairs, fraction with y = 1)."""
+    k = np.clip((np.asarray(s) * bins).astype(np.int64), 0, bins - 1)
+    n = np.bincount(k, minlength=bins)
+    p = np.bincount(k, weights=np.asarray(y, np.float64), minlength=bins)
+    return [(int(n[b]), float(p[b] / n[b]) if n[b] else None) for b in range(bins)]
