@@ -1,9 +1,17 @@
 #!/usr/bin/env bash
 # Everything laser2vec needs on a fresh Debian 12 machine, idempotently: system packages,
-# cargo-pgrx, ONNX Runtime, Python training deps, and a release build installed into the
-# system PostgreSQL 15. Re-running skips what is already there.
+# cargo-pgrx, ONNX Runtime, Python training and test deps, and a release build installed into
+# the system PostgreSQL 15. Re-running skips what is already there.
+# --light (what scripts/demo.sh runs): only what the extension and the CLI need, no Python
+# packages (PyTorch, ~3 GB, is for training and the tests that train; CI runs the full setup).
 source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 cd "$L2V_ROOT"
+LIGHT=""
+case "${1:-}" in
+    --light) LIGHT=1 ;;
+    "") ;;
+    *) echo "usage: scripts/setup.sh [--light]" >&2; exit 2 ;;
+esac
 
 SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
 pkgs=(postgresql-15 postgresql-server-dev-15 libclang-dev clang pkg-config libssl-dev sudo unzip)
@@ -40,7 +48,7 @@ if ! cmp -s "$ORT_DIR/$ORT_FILE" "$PKGLIB/laser2vec/$ORT_FILE"; then
 fi
 export L2V_ONNXRUNTIME="$ORT_DIR/$ORT_FILE"
 
-if [ -z "${L2V_SKIP_PYTHON:-}" ] && ! python3 -c "import torch, onnx, onnxruntime, numpy, pytest, PIL, sqlglot" 2>/dev/null; then
+if [ -z "$LIGHT" ] && [ -z "${L2V_SKIP_PYTHON:-}" ] && ! python3 -c "import torch, onnx, onnxruntime, numpy, pytest, PIL, sqlglot" 2>/dev/null; then
     log "installing Python training dependencies (PyTorch is large)"
     python3 -m pip install --quiet -r training/requirements.txt
 fi
