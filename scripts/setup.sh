@@ -52,6 +52,10 @@ if [ -z "$LIGHT" ] && [ -z "${L2V_SKIP_PYTHON:-}" ] && ! python3 -c "import torc
     log "installing Python training dependencies (PyTorch is large)"
     python3 -m pip install --quiet -r training/requirements.txt
 fi
+if [ -z "$LIGHT" ] && [ -z "${L2V_SKIP_PYTHON:-}" ] && ! python3 -c "import psycopg, psycopg2, sqlalchemy, pandas" 2>/dev/null; then
+    log "installing the Python package's test dependencies (python/requirements-test.txt)"
+    python3 -m pip install --quiet -r python/requirements-test.txt
+fi
 
 log "building and installing the extension (release)"
 install_extension

@@ -59,6 +59,10 @@ log "training tests (pytest)"
 # with the target/release/l2v that cargo test built above
 L2V_CLI="$L2V_ROOT/target/release/l2v" python3 -m pytest -q training/tests tests/integration
 
+log "Python package laser2vec (python/): psycopg 3, psycopg2, SQLAlchemy and pandas against the e2e cluster"
+# a pytest run of its own: training/tests and python/tests each have a conftest.py
+python3 -m pytest -q python/tests
+
 log "l2v eval --quick"; cargo run --release -q -p l2v-cli -- eval --quick --out "$(mktemp -d)"
 
 log "all tests passed"
