@@ -279,9 +279,13 @@ extension_sql!(
     r#"
 CREATE CAST (real[] AS l2v_embedding) WITH FUNCTION l2v_embedding_from_array(real[]) AS ASSIGNMENT;
 CREATE CAST (l2v_embedding AS real[]) WITH FUNCTION l2v_embedding_to_array(l2v_embedding) AS ASSIGNMENT;
+-- HASHES: l2v_embedding_hash agrees with = (-0 and 0 hash alike; NaN is refused at input).
+-- MERGES: = is the equality of l2v_embedding_btree_ops, whose order (l2v_embedding_cmp) is
+-- total and calls two embeddings equal exactly when = does. So hash and merge joins on
+-- embeddings give the nested loop's answer.
 CREATE OPERATOR = (
     LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_embedding_eq,
-    COMMUTATOR = =, NEGATOR = <>, RESTRICT = eqsel, JOIN = eqjoinsel
+    COMMUTATOR = =, NEGATOR = <>, RESTRICT = eqsel, JOIN = eqjoinsel, HASHES, MERGES
 );
 CREATE OPERATOR <> (
     LEFTARG = l2v_embedding, RIGHTARG = l2v_embedding, FUNCTION = l2v_embedding_ne,

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # ALTER EXTENSION laser2vec UPDATE from the first release (0.1.0) to the current one (through
-# every upgrade script: 0.1.0 → 0.2.0 → 0.3.0 → 0.4.0) keeps
+# every upgrade script: 0.1.0 → 0.2.0 → 0.3.0 → 0.4.0 → 0.5.0) keeps
 # every answer, rebuilds the l2v indexes in the new on-disk format, and leaves the same
 # extension objects as a fresh CREATE EXTENSION.
 #
@@ -86,6 +86,17 @@ grep -q "Index Scan using scans_l2v" <<<"$explain_alias" || fail "ORDER BY <=> d
 alias_answer=$(q old -c "SET enable_seqscan = off" -c "SELECT string_agg(id::text, ',') FROM (SELECT id FROM scans ORDER BY embedding <=> (SELECT embedding FROM scans WHERE id = 42) LIMIT 25) s")
 [ "$alias_answer" = "$(sed -n 2p "$DIR/before.txt")" ] || fail "ORDER BY <=> answers $alias_answer, ORDER BY <~> answered $(sed -n 2p "$DIR/before.txt")"
 [ "$(q old -c "SELECT count(DISTINCT embedding) > 1000 FROM scans")" = t ] || fail "count(DISTINCT embedding) after the update"
+# 0.5.0: = HASHES and MERGES: a hash join and a merge join of embeddings, each with the
+# nested loop's answer.
+join_sql="SELECT count(*) FROM scans a JOIN scans b ON a.embedding = b.embedding"
+nested=$(q old -c "SET enable_hashjoin = off" -c "SET enable_mergejoin = off" -c "$join_sql")
+for j in hashjoin mergejoin; do
+    other=$([ $j = hashjoin ] && echo mergejoin || echo hashjoin)
+    plan=$(q old -c "SET enable_nestloop = off" -c "SET enable_$other = off" -c "EXPLAIN (COSTS OFF) $join_sql")
+    grep -q "$([ $j = hashjoin ] && echo 'Hash Join' || echo 'Merge Join')" <<<"$plan" || fail "no $j on = after the update: $plan"
+    got=$(q old -c "SET enable_nestloop = off" -c "SET enable_$other = off" -c "$join_sql")
+    [ "$got" = "$nested" ] || fail "the $j on = counts $got rows, the nested loop $nested"
+done
 checks=$(q old -c "SELECT count(*) FROM (SELECT l2v_index_check(c.oid) r $l2v_indexes) s
                      WHERE (r->>'format_version')::int = 2 AND (r->>'index_rows')::bigint > 0 AND (r->>'heap_rows_missing')::bigint = 0")
 
@@ -109,6 +120,8 @@ SELECT pg_describe_object(d.classid, d.objid, d.objsubid)
   FROM pg_depend d JOIN pg_extension e ON e.oid = d.refobjid
  WHERE d.refclassid = 'pg_extension'::regclass AND e.extname = 'laser2vec' AND d.deptype = 'e'
  ORDER BY 1;
+SELECT oprname, oprleft::regtype, oprright::regtype, oprcanhash, oprcanmerge FROM pg_operator
+ WHERE oprleft = 'l2v_embedding'::regtype OR oprright = 'l2v_embedding'::regtype ORDER BY 1, 2, 3;
 SELECT relacl FROM pg_class WHERE oid = 'l2v_collections'::regclass;
 SELECT policyname, cmd, roles, qual, with_check FROM pg_policies WHERE tablename = 'l2v_collections' ORDER BY 1;
 SQL

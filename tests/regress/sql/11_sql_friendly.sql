@@ -79,6 +79,30 @@ CREATE INDEX f_emb_hash ON f_emb USING hash (embedding);
 SET enable_seqscan = off;
 SELECT id FROM f_emb WHERE embedding = array_fill(0.25::real, ARRAY[32])::l2v_embedding;
 RESET enable_seqscan;
+-- joins on embeddings (0.5.0): = HASHES and MERGES, so the planner may hash- or merge-join
+-- on it, with the nested loop's answer (-0 joins 0). Was (0.4.0): only a nested loop, even
+-- with enable_nestloop off ("Nested Loop" in both plans below, f and f in the first row)
+SELECT oprcanhash, oprcanmerge FROM pg_operator WHERE oid = '=(l2v_embedding,l2v_embedding)'::regoperator;
+CREATE TABLE f_emb2 (id bigint, embedding l2v_embedding);
+INSERT INTO f_emb2 SELECT id + 100, embedding FROM f_emb;
+INSERT INTO f_emb2 SELECT id + 200, embedding FROM f_emb WHERE id > 1;
+INSERT INTO f_emb VALUES (5, array_fill(0::real, ARRAY[32]));
+INSERT INTO f_emb2 VALUES (305, array_fill('-0'::real, ARRAY[32])), (306, array_fill(7::real, ARRAY[32]));
+SET enable_hashjoin = off;
+SET enable_mergejoin = off;
+SELECT a.id, b.id AS match FROM f_emb a JOIN f_emb2 b ON a.embedding = b.embedding ORDER BY 1, 2;
+RESET enable_hashjoin;
+SET enable_nestloop = off;
+EXPLAIN (COSTS OFF) SELECT a.id, b.id AS match FROM f_emb a JOIN f_emb2 b ON a.embedding = b.embedding;
+SELECT a.id, b.id AS match FROM f_emb a JOIN f_emb2 b ON a.embedding = b.embedding ORDER BY 1, 2;
+SET enable_hashjoin = off;
+SET enable_mergejoin = on;
+EXPLAIN (COSTS OFF) SELECT a.id, b.id AS match FROM f_emb a JOIN f_emb2 b ON a.embedding = b.embedding;
+SELECT a.id, b.id AS match FROM f_emb a JOIN f_emb2 b ON a.embedding = b.embedding ORDER BY 1, 2;
+RESET enable_hashjoin;
+RESET enable_mergejoin;
+RESET enable_nestloop;
+DROP TABLE f_emb2;
 DROP TABLE f_emb;
 
 -- 4. a spelling of ORDER BY embedding <~> q that BI tools' SQL parsers accept: <=>
