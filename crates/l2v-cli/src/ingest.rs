@@ -46,6 +46,8 @@ struct Report {
     log_id: i64,
     in_file: usize,
     added: usize,
+    /// Scans that were there without ranges and got them (a re-run after `--no-ranges`).
+    filled: usize,
     already: usize,
     seconds: f64,
     error: Option<String>,
@@ -82,6 +84,7 @@ const STAGING_TYPES: [Type; 14] = [
 /// extension refuses NULL arguments, so the call is left out rather than fed NULL).
 /// With ranges kept, a scan already there without ranges (ingested with --no-ranges, or by
 /// an l2v before 0.3) gets them, so it can be re-encoded; nothing else of it changes.
+/// Each row returned says whether it was inserted (xmax 0) or had its ranges filled in.
 fn insert_sql(embed: bool, keep_ranges: bool) -> String {
     let embedding = if embed { "l2v_encode(encode_ranges, angle_min, angle_increment, range_max)" } else { "NULL::l2v_embedding" };
     let conflict = if keep_ranges {
@@ -95,7 +98,8 @@ fn insert_sql(embed: bool, keep_ranges: bool) -> String {
          SELECT $1, seq, stamp, topic, frame, x, y, theta, angle_min, angle_increment, range_min, range_max, beams,
             ranges, {embedding}
          FROM pg_temp.l2v_staging ORDER BY seq
-         {conflict}"
+         {conflict}
+         RETURNING (xmax = 0) AS inserted"
     )
 }
 
@@ -141,7 +145,8 @@ fn topic_filter(topics: &[String]) -> String {
     t.join(",")
 }
 
-fn copy_batch(c: &mut Client, log_id: i64, batch: &[&LoggedScan], s: &Settings) -> Result<usize, String> {
+/// One batch in one transaction: (scans inserted, scans whose ranges were filled in).
+fn copy_batch(c: &mut Client, log_id: i64, batch: &[&LoggedScan], s: &Settings) -> Result<(usize, usize), String> {
     let mut tx = c.transaction().map_err(err("starting a transaction"))?;
     let sink = tx.copy_in("COPY pg_temp.l2v_staging FROM STDIN (FORMAT binary)").map_err(err("COPY"))?;
     let mut w = BinaryCopyInWriter::new(sink, &STAGING_TYPES);
@@ -162,10 +167,11 @@ fn copy_batch(c: &mut Client, log_id: i64, batch: &[&LoggedScan], s: &Settings) 
         w.write(&row).map_err(err("COPY"))?;
     }
     w.finish().map_err(err("COPY"))?;
-    let n = tx.execute(&insert_sql(s.embed, s.keep_ranges), &[&log_id]).map_err(err("inserting scans (l2v_encode)"))? as usize;
+    let rows = tx.query(&insert_sql(s.embed, s.keep_ranges), &[&log_id]).map_err(err("inserting scans (l2v_encode)"))?;
+    let n = rows.iter().filter(|r| r.get::<_, bool>(0)).count();
     tx.execute("UPDATE l2v_logs SET scan_count = scan_count + $2 WHERE id = $1", &[&log_id, &(n as i32)]).map_err(err("updating l2v_logs"))?;
     tx.commit().map_err(err("committing"))?;
-    Ok(n)
+    Ok((n, rows.len() - n))
 }
 
 fn ingest_one(c: &mut Client, path: &Path, s: &Settings, bars: &MultiProgress, committed: &AtomicUsize) -> Result<Report, String> {
@@ -222,9 +228,10 @@ fn ingest_one(c: &mut Client, path: &Path, s: &Settings, bars: &MultiProgress, c
     bar.set_prefix(path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default());
     c.batch_execute(STAGING).map_err(err("creating the staging table"))?;
     for batch in todo.chunks(s.batch.max(1)) {
-        let n = copy_batch(c, r.log_id, batch, s)?;
+        let (n, filled) = copy_batch(c, r.log_id, batch, s)?;
         r.added += n;
-        r.already += batch.len() - n; // a concurrent run got there first
+        r.filled += filled;
+        r.already += batch.len() - n; // there already: filled in, or a concurrent run got there first
         bar.inc(batch.len() as u64);
         let total = committed.fetch_add(batch.len(), Ordering::SeqCst) + batch.len();
         if s.fail_after.is_some_and(|f| total >= f) {
@@ -302,6 +309,7 @@ fn summary(reports: &[&Report], wall: f64, keep_ranges: bool) {
         let status = match (&r.error, r.skipped) {
             (Some(_), _) => "FAILED".to_string(),
             (None, true) => "already ingested".to_string(),
+            (None, false) if r.filled > 0 => format!("complete, ranges of {} scans filled in", r.filled),
             (None, false) => "complete".to_string(),
         };
         println!("{:<44} {:>6} {:>15} {:>8} {:>8} {:>8} {:>9}  {status}", name, r.log_id, r.format, r.in_file, r.added, r.already, rate);

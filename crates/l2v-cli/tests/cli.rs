@@ -60,7 +60,7 @@ fn render_from_a_file_writes_a_png() {
 fn usage_mistakes_exit_2_and_failures_exit_1() {
     let out = l2v(&["bitmaps", "--lgo", "x"]);
     assert_eq!(out.status.code(), Some(2));
-    assert!(text(&out.stderr).contains("unknown argument --lgo") && text(&out.stderr).contains("usage:"));
+    assert!(text(&out.stderr).contains("unexpected argument '--lgo'") && text(&out.stderr).contains("Usage:"));
     assert_eq!(l2v(&["ingest", "--db", "host=/nonexistent"]).status.code(), Some(2), "no FILE");
     assert_eq!(l2v(&["frobnicate"]).status.code(), Some(2));
     assert_eq!(l2v(&["info", "--format", "xml", "a"]).status.code(), Some(2));
@@ -69,7 +69,7 @@ fn usage_mistakes_exit_2_and_failures_exit_1() {
     let out = l2v(&["bitmaps", "--log", bad.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(1));
     let err = text(&out.stderr);
-    assert!(err.contains("bad.log: line 1: FLASER: range 1 \"oops\" is not a number") && !err.contains("usage:"), "{err}");
+    assert!(err.contains("bad.log: line 1: FLASER: range 1 \"oops\" is not a number") && !err.contains("Usage:"), "{err}");
     assert!(l2v(&["--help"]).status.success());
 }
 

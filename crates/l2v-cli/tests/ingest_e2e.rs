@@ -25,6 +25,14 @@ struct TestDb {
 }
 
 impl TestDb {
+    /// A fresh database on L2V_TEST_DB_URL's cluster; None (the test says SKIP) without it.
+    fn from_env() -> Option<TestDb> {
+        let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
+            eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
+            return None;
+        };
+        Some(TestDb::create(&admin))
+    }
     fn create(admin_url: &str) -> TestDb {
         // tests run in parallel threads: a counter keeps their databases apart
         static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
@@ -77,11 +85,7 @@ fn status(c: &mut Client, file_name: &str) -> Option<(String, i32)> {
 
 #[test]
 fn ingest_interrupt_resume_reingest() {
-    let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
-        eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
-        return;
-    };
-    let db = TestDb::create(&admin);
+    let Some(db) = TestDb::from_env() else { return };
     let url = db.url.as_str();
     let tmp = std::env::temp_dir().join(format!("l2v-e2e-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
@@ -254,11 +258,7 @@ fn odom_bag() -> Vec<u8> {
 /// Issue 14: the poses of a bag's scans (here from /odom) land in l2v_scans.x, y, theta.
 #[test]
 fn ingest_stores_the_poses_of_a_bag_with_odom() {
-    let Some(admin) = std::env::var("L2V_TEST_DB_URL").ok().filter(|u| !u.trim().is_empty()) else {
-        eprintln!("SKIP: L2V_TEST_DB_URL is not set (a libpq connection string to a cluster with laser2vec installed)");
-        return;
-    };
-    let db = TestDb::create(&admin);
+    let Some(db) = TestDb::from_env() else { return };
     let bag = std::env::temp_dir().join(format!("l2v-e2e-{}-odom.bag", std::process::id()));
     std::fs::write(&bag, odom_bag()).unwrap();
     let out = l2v(&["ingest", bag.to_str().unwrap(), "--db", &db.url]);
@@ -276,4 +276,55 @@ fn ingest_stores_the_poses_of_a_bag_with_odom() {
         let k = k as f64;
         assert!((x - (k + f)).abs() < 1e-4 && (y - 2.0 * (k + f)).abs() < 1e-4 && (th - 0.1 * (k + f)).abs() < 1e-4, "scan {k}: {x} {y} {th}");
     }
+}
+
+/// A log ingested with --no-ranges, re-run with --keep-ranges (the default): the ranges are
+/// filled in, nothing else changes, and the summary says so. Was: "already ingested", and
+/// the ranges stayed NULL, so `l2v reencode` and `l2v render` needed the original file.
+#[test]
+fn keep_ranges_on_a_rerun_fills_the_ranges_in() {
+    let Some(db) = TestDb::from_env() else { return };
+    let url = db.url.as_str();
+    let tmp = std::env::temp_dir().join(format!("l2v-e2e-ranges-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let log = tmp.join("ranges.log");
+    assert!(l2v(&["simulate", "--out", log.to_str().unwrap(), "--scans", "150"]).status.success());
+    let log = log.to_str().unwrap();
+    let mut c = db.client();
+    let state = |c: &mut Client| -> (i64, i64, i64, String) {
+        let r = c
+            .query_one(
+                "SELECT count(*), count(ranges), count(*) FILTER (WHERE cardinality(ranges) = beams),
+                        md5(string_agg(embedding::text || stamp::text || angle_min::text, '|' ORDER BY seq))
+                 FROM l2v_scans",
+                &[],
+            )
+            .unwrap();
+        (r.get(0), r.get(1), r.get(2), r.get(3))
+    };
+
+    let out = l2v(&["ingest", log, "--db", url, "--no-ranges", "--batch", "40"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(text(&out.stdout).contains("warning: --no-ranges"), "{}", text(&out.stdout));
+    let before = state(&mut c);
+    assert_eq!((before.0, before.1), (150, 0));
+    let out = l2v(&["ingest", log, "--db", url, "--no-ranges"]);
+    assert!(text(&out.stdout).contains("already ingested"), "{}", text(&out.stdout));
+
+    let out = l2v(&["ingest", log, "--db", url, "--keep-ranges", "--batch", "40"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let summary = text(&out.stdout);
+    assert!(summary.contains("complete, ranges of 150 scans filled in") && summary.contains("150 scans, 0 added"), "{summary}");
+    let after = state(&mut c);
+    assert_eq!((after.0, after.1, after.2), (150, 150, 150));
+    assert_eq!(after.3, before.3, "only the ranges changed");
+    assert_eq!(status(&mut c, "ranges.log"), Some(("complete".into(), 150)));
+    // the stored ranges are the file's
+    let copy = l2v(&["copy", "--log", log, "--limit", "1"]);
+    let first: Vec<f32> = text(&copy.stdout).trim().rsplit('\t').next().unwrap().trim_matches(|c| c == '{' || c == '}').split(',').map(|x| x.parse().unwrap()).collect();
+    let stored: Vec<f32> = c.query_one("SELECT ranges FROM l2v_scans WHERE seq = 0", &[]).unwrap().get(0);
+    assert_eq!(stored, first);
+
+    let out = l2v(&["ingest", log, "--db", url]);
+    assert!(text(&out.stdout).contains("already ingested"), "{}", text(&out.stdout));
 }
