@@ -62,6 +62,13 @@ impl Drop for TestDb {
     }
 }
 
+/// A directory of this test process for the files a test writes.
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
 fn data_file(rel: &str) -> Option<PathBuf> {
     let dir = std::env::var_os("L2V_DATA_DIR").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
     let p = dir.join(rel);
@@ -87,8 +94,7 @@ fn status(c: &mut Client, file_name: &str) -> Option<(String, i32)> {
 fn ingest_interrupt_resume_reingest() {
     let Some(db) = TestDb::from_env() else { return };
     let url = db.url.as_str();
-    let tmp = std::env::temp_dir().join(format!("l2v-e2e-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = scratch("l2v-e2e");
 
     // A real CARMEN log (910 scans) where the shared data is; else a simulated one.
     let (log, scans) = match data_file("carmen-corrected/intel-corrected.log.gz") {
@@ -285,8 +291,7 @@ fn ingest_stores_the_poses_of_a_bag_with_odom() {
 fn keep_ranges_on_a_rerun_fills_the_ranges_in() {
     let Some(db) = TestDb::from_env() else { return };
     let url = db.url.as_str();
-    let tmp = std::env::temp_dir().join(format!("l2v-e2e-ranges-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = scratch("l2v-e2e-ranges");
     let log = tmp.join("ranges.log");
     assert!(l2v(&["simulate", "--out", log.to_str().unwrap(), "--scans", "150"]).status.success());
     let log = log.to_str().unwrap();
