@@ -110,10 +110,13 @@ pub enum Cmd {
     /// their trajectories, with k and a beam window to choose. Read-only transactions; binds
     /// to 127.0.0.1 unless told otherwise.
     Serve {
+        /// the database: a libpq connection string or postgresql:// URL
         #[arg(long, value_name = "URL")]
         db: String,
+        /// the port to listen on
         #[arg(long, default_value_t = 8765)]
         port: u16,
+        /// the address to listen on (any other than 127.0.0.1 exposes the viewer to the network)
         #[arg(long, default_value = "127.0.0.1", value_name = "ADDR")]
         bind: String,
     },
