@@ -515,7 +515,16 @@ pub unsafe fn check_meta(rel: pg_sys::Relation, p: PageRef<'_>) -> Meta {
     // SAFETY: `rel` is open (contract), as `corrupt` and RelationGetNumberOfBlocksInFork need.
     unsafe {
         let m = p.meta();
-        if p.kind() != PAGE_META || m.magic != MAGIC || m.version != VERSION || m.dim != DIM as u32 {
+        if p.kind() == PAGE_META && m.magic == MAGIC && m.version != VERSION {
+            // Not damage: an index of another release's on-disk format (the 0.1.0 library
+            // wrote format 1); ALTER EXTENSION laser2vec UPDATE rebuilds such indexes.
+            crate::errors::raise_hint(
+                pgrx::PgSqlErrorCode::ERRCODE_INDEX_CORRUPTED,
+                format!("l2v index \"{}\" has on-disk format {}; this library reads format {VERSION}", rel_name(rel), m.version),
+                "REINDEX it (ALTER EXTENSION laser2vec UPDATE rebuilds every l2v index).",
+            );
+        }
+        if p.kind() != PAGE_META || m.magic != MAGIC || m.dim != DIM as u32 {
             corrupt(rel, META_BLKNO, "is not a valid meta page");
         }
         // The block numbers it names must exist: reading past the end would be a bare I/O error.

@@ -67,7 +67,7 @@ cluster_start "$DIR/data" "$PORT"
 if out=$(q old -c "SET enable_seqscan = off" -c "SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 1" 2>&1); then
     fail "a format-1 index was not refused: $out"
 fi
-grep -q 'has no valid meta page' <<<"$out" || fail "unexpected error for a format-1 index: $out"
+grep -q 'has on-disk format 1; this library reads format 2' <<<"$out" || fail "unexpected error for a format-1 index: $out"
 
 # 0.1.0 and 0.2.0 left a registry row behind when a registered table was dropped; the update
 # to 0.3.0 deletes such rows.
