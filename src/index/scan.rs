@@ -324,7 +324,11 @@ impl State {
                     );
                 }
             }
-            let nblocks = pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
+            // Concurrent inserts extend the index while the directory is read (a new leaf's
+            // block exists before its directory entry does), so a block past this size is
+            // checked against the size at that moment before it counts as damage.
+            let mut nblocks = pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
+            let size_now = || pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
             let mut blknos = Vec::new();
             let mut lo: Vec<f32> = Vec::new();
             let mut hi: Vec<f32> = Vec::new();
@@ -333,6 +337,9 @@ impl State {
             while blk != INVALID_BLOCK {
                 let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
                 for (_, d) in page_items::<DirItem>(index, &b, PAGE_DIR, dir_capacity()) {
+                    if d.blkno >= nblocks {
+                        nblocks = size_now();
+                    }
                     if d.blkno == META_BLKNO || d.blkno >= nblocks {
                         corrupt(index, blk, format!("has a directory entry for block {}, but the index has {nblocks} blocks", d.blkno));
                     }
@@ -342,6 +349,9 @@ impl State {
                 }
                 let next = b.view().next();
                 pages += 1;
+                if next != INVALID_BLOCK && next >= nblocks {
+                    nblocks = size_now();
+                }
                 if next != INVALID_BLOCK && (next == META_BLKNO || next >= nblocks) {
                     corrupt(index, blk, format!("links to directory block {next}, but the index has {nblocks} blocks"));
                 }
