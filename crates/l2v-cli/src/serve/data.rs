@@ -64,20 +64,24 @@ pub fn log(c: &mut Client, id: i64) -> Result<Option<Log>, Error> {
     Ok(row.as_ref().map(to_log))
 }
 
-/// A scan's place on its log's trajectory.
+/// A scan's place on its log's trajectory, and its time (seconds since the epoch).
 #[derive(Clone, Copy)]
 pub struct Pose {
     pub seq: i32,
     pub x: f64,
     pub y: f64,
+    pub stamp: Option<f64>,
 }
 
 /// The poses of a log's scans, in order.
 pub fn trajectory(c: &mut Client, log_id: i64) -> Result<Vec<Pose>, Error> {
     let rows = c
-        .query("SELECT seq, x, y FROM l2v_scans WHERE log_id = $1 AND x IS NOT NULL AND y IS NOT NULL ORDER BY seq", &[&log_id])
+        .query(
+            "SELECT seq, x, y, extract(epoch FROM stamp)::float8 FROM l2v_scans WHERE log_id = $1 AND x IS NOT NULL AND y IS NOT NULL ORDER BY seq",
+            &[&log_id],
+        )
         .map_err(err("reading the trajectory"))?;
-    Ok(rows.iter().map(|r| Pose { seq: r.get(0), x: r.get(1), y: r.get(2) }).collect())
+    Ok(rows.iter().map(|r| Pose { seq: r.get(0), x: r.get(1), y: r.get(2), stamp: r.get(3) }).collect())
 }
 
 /// About `n` seqs of a log, evenly spread from its first scan.

@@ -6,6 +6,7 @@
 //! session is read-only too), every value a query parameter; so a database that goes away
 //! makes pages that say so, and the server keeps running. Bad input is a 400/404 page.
 
+mod collection;
 mod data;
 mod html;
 
@@ -34,6 +35,15 @@ pub enum Error {
     /// The database cannot be reached: the server stays up, the page says so.
     DbDown(String),
     Internal(String),
+}
+
+impl Error {
+    /// The reason alone, for a part of a page that cannot be shown.
+    fn text(&self) -> String {
+        match self {
+            Error::NotFound(m) | Error::BadRequest(m) | Error::DbDown(m) | Error::Internal(m) => m.clone(),
+        }
+    }
 }
 
 impl From<String> for Error {
@@ -103,7 +113,10 @@ pub fn run(url: &str, port: u16, bind: &str) -> Result<(), String> {
         .route("/log/{log}", get(log_page))
         .route("/scan/{log}/{seq}", get(scan_page))
         .route("/png/{log}/{seq}", get(png))
-        .fallback(|| async { Error::NotFound("There is no such page: the viewer has /, /log/LOG and /scan/LOG/SEQ.".into()) })
+        .route("/c/{collection}", get(collection_page))
+        .route("/c/{collection}/{id}", get(collection_row_page))
+        .route("/c/{collection}/{id}/png", get(collection_png))
+        .fallback(|| async { Error::NotFound("There is no such page: the viewer has /, /log/LOG, /scan/LOG/SEQ and /c/COLLECTION.".into()) })
         .with_state(app);
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| format!("cannot start the server's runtime: {e}"))?;
     rt.block_on(async move {
@@ -155,6 +168,12 @@ fn window_param(p: &HashMap<String, String>, beams: i32) -> Result<Option<Window
 }
 
 fn settings(p: &HashMap<String, String>, beams: i32) -> Result<Settings, Error> {
+    let (k, gap) = k_and_gap(p)?;
+    Ok(Settings { k, window: window_param(p, beams)?, gap })
+}
+
+/// k and the passes' gap, checked.
+fn k_and_gap(p: &HashMap<String, String>) -> Result<(i32, f64), Error> {
     let k = param::<i64>(p, "k", Some(10))?.unwrap_or(10);
     if !(1..=MAX_K as i64).contains(&k) {
         return Err(Error::BadRequest(format!("k must be from 1 to {MAX_K} (the matches a page shows), got {k}.")));
@@ -163,12 +182,21 @@ fn settings(p: &HashMap<String, String>, beams: i32) -> Result<Settings, Error> 
     if !gap.is_finite() || gap < 0.0 {
         return Err(Error::BadRequest(format!("gap must be a finite number of seconds, 0 or more, got {gap}.")));
     }
-    Ok(Settings { k: k as i32, window: window_param(p, beams)?, gap })
+    Ok((k as i32, gap))
 }
 
 async fn index(State(app): Shared) -> Result<Html<String>, Error> {
-    let logs = with_db(&app, |c| if data::has_schema(c)? { data::logs(c).map(Some) } else { Ok(None) }).await?;
-    Ok(Html(html::index_page(logs.as_deref())))
+    let page = with_db(&app, |c| {
+        let logs = if data::has_schema(c)? { Some(data::logs(c)?) } else { None };
+        let mut collections = Vec::new();
+        for col in collection::collections(c)? {
+            let layout = col.layout(None, None)?;
+            collections.push((col, layout));
+        }
+        Ok(html::index_page(logs.as_deref(), &collections))
+    })
+    .await?;
+    Ok(Html(page))
 }
 
 fn no_schema() -> Error {
@@ -218,9 +246,9 @@ async fn scan_page(State(app): Shared, at: Parts<(String, String)>, p: Params) -
             Ok(f) => (Ok(f), ranked(c, Ranking::Episodes { gap: s.gap })),
             Err(e) => (Err(e.clone()), Err(e)),
         };
-        // The trajectories of the query's log and of every log a top-k match is in.
+        // The trajectories of the query's log and of every log a top-k match or pass is in.
         let mut logs = vec![q.log_id];
-        for m in frames.iter().flatten() {
+        for m in frames.iter().flatten().chain(episodes.iter().flatten()) {
             if !logs.contains(&m.log_id) {
                 logs.push(m.log_id);
             }
@@ -244,6 +272,84 @@ async fn png(State(app): Shared, at: Parts<(String, String)>, p: Params) -> Resu
         let window = window_param(&p, m.beams)?;
         let bm = query::bitmap_of(c, &m, window, &mut HashMap::new())?;
         Ok(to_png(&bm))
+    })
+    .await?;
+    Ok(([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=60")], bytes).into_response())
+}
+
+/// A string of the query string, absent or empty = None.
+fn text_param<'a>(p: &'a HashMap<String, String>, name: &str) -> Option<&'a str> {
+    p.get(name).map(|v| v.as_str()).filter(|v| !v.is_empty())
+}
+
+/// A collection and the columns its pages use (the URL's log_column and time_column, else
+/// found by name).
+fn collection_of(c: &mut Client, name: &str, p: &HashMap<String, String>) -> Result<(collection::Collection, collection::Layout), Error> {
+    let col = collection::find(c, name)?;
+    let layout = col.layout(text_param(p, "log_column"), text_param(p, "time_column"))?;
+    Ok((col, layout))
+}
+
+async fn collection_page(State(app): Shared, name: Parts<String>, p: Params) -> Result<Html<String>, Error> {
+    let (name, p) = (parts(name)?, params(p)?);
+    let page = with_db(&app, move |c| {
+        let (col, layout) = collection_of(c, &name, &p)?;
+        let group = text_param(&p, "log").filter(|_| layout.log.is_some());
+        let groups = collection::groups(c, &col, &layout)?;
+        if let Some(g) = group {
+            if !groups.iter().any(|x| x.log.as_deref() == Some(g)) {
+                return Err(Error::NotFound(format!("Collection {} has no rows of log {g:?}.", col.name)));
+            }
+        }
+        let rows = collection::spread_rows(c, &col, &layout, group, 48)?;
+        Ok(html::collection_page(&col, &layout, &groups, group, &rows))
+    })
+    .await?;
+    Ok(Html(page))
+}
+
+/// A row id from a path, and the collection's row of that id (else a 404).
+fn collection_row(c: &mut Client, col: &collection::Collection, layout: &collection::Layout, id: &str) -> Result<collection::Row, Error> {
+    let n: i64 = path_int(id, "row")?;
+    collection::row(c, col, layout, n)?.ok_or_else(|| Error::NotFound(format!("Collection {} has no row with {} = {n}.", col.name, col.id_column)))
+}
+
+async fn collection_row_page(State(app): Shared, at: Parts<(String, String)>, p: Params) -> Result<Html<String>, Error> {
+    let ((name, id), p) = (parts(at)?, params(p)?);
+    let page = with_db(&app, move |c| {
+        let (col, layout) = collection_of(c, &name, &p)?;
+        let q = collection_row(c, &col, &layout, &id)?;
+        let (k, gap) = k_and_gap(&p)?;
+        if text_param(&p, "first").is_some() || text_param(&p, "last").is_some() {
+            return Err(Error::BadRequest("A beam window is for the scans of l2v_scans; a collection's row is searched by its embedding.".into()));
+        }
+        let ranked = |c: &mut Client, r| {
+            if !q.embedded {
+                return Err(format!("Row {} has no embedding ({} is NULL), so nothing can be ranked against it.", q.id, col.embedding_column));
+            }
+            collection::ranked(c, &col, &layout, q.id, k, r)
+        };
+        let frames = ranked(c, collection::Ranking::Frames);
+        let episodes = match &layout.time {
+            Some(_) => ranked(c, collection::Ranking::Episodes { gap }),
+            None => Err(html::no_time_text(&col)),
+        };
+        Ok(html::collection_row_page(&html::RowView { collection: &col, layout: &layout, row: &q, k, gap, frames: &frames, episodes: &episodes }))
+    })
+    .await?;
+    Ok(Html(page))
+}
+
+async fn collection_png(State(app): Shared, at: Parts<(String, String)>, p: Params) -> Result<Response, Error> {
+    let ((name, id), p) = (parts(at)?, params(p)?);
+    let bytes = with_db(&app, move |c| {
+        let (col, layout) = collection_of(c, &name, &p)?;
+        let n: i64 = path_int(&id, "row")?;
+        match collection::png(c, &col, &layout, n)? {
+            Some(Some(png)) => Ok(png),
+            Some(None) => Err(Error::NotFound(format!("Row {n} of collection {} has no ranges (NULL), so no bitmap.", col.name))),
+            None => Err(Error::NotFound(format!("Collection {} has no row with {} = {n}.", col.name, col.id_column))),
+        }
     })
     .await?;
     Ok(([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=60")], bytes).into_response())
