@@ -12,6 +12,7 @@ import struct
 import subprocess
 import sys
 import urllib.error
+import urllib.parse
 import urllib.request
 
 import numpy as np
@@ -46,6 +47,7 @@ class Page(html.parser.HTMLParser):
     def __init__(self, text):
         super().__init__()
         self.imgs, self.links, self.logs, self.marks = [], [], [], []
+        self.passes, self.pass_lines, self.collections, self.groups, self.rows = [], [], [], [], []
         self.cards = {"topk": [], "episodes": []}
         self.section = None
         self.svgs = 0
@@ -66,6 +68,16 @@ class Page(html.parser.HTMLParser):
             self.logs.append((int(a["data-id"]), int(a["data-scans"])))
         elif tag == "circle" and a.get("class") in ("query", "match"):
             self.marks.append((a["class"], self.svg_log, int(a["data-seq"])))
+        elif tag == "circle" and a.get("class") == "pass":
+            self.passes.append((self.svg_log, int(a["data-seq"])))
+        elif tag == "polyline" and a.get("class") == "pass":
+            self.pass_lines.append((self.svg_log, int(a["data-seq"]), len(a["points"].split())))
+        elif tag == "tr" and a.get("class") == "collection":
+            self.collections.append((a["data-name"], a["data-rows"]))
+        elif tag == "tr" and a.get("class") == "group":
+            self.groups.append((a["data-log"], int(a["data-rows"])))
+        elif tag == "div" and "data-row" in a:
+            self.rows.append(int(a["data-row"]))
         elif tag == "div" and "data-rank" in a:
             self.cards[self.section].append((int(a["data-id"]), a["data-similarity"]))
 
@@ -109,7 +121,7 @@ def same_ranking(what, cards, rows):
 
 
 # / : every log, with its scan count
-index, _ = page("/")
+index, index_text = page("/")
 logs = sql("SELECT log_id, count(*) FROM l2v_scans GROUP BY log_id ORDER BY log_id")
 if index.logs != [(int(a), int(b)) for a, b in logs]:
     fail(f"/ lists {index.logs}, the database has {logs}")
@@ -141,6 +153,14 @@ for log_id, seq in queries:
         same_ranking(f"{path} top-k", p.cards["topk"], sql(f"SELECT id, similarity FROM l2v_topk({q}, {k}, 'l2v_scans') ORDER BY similarity DESC, id"))
         same_ranking(f"{path} passes", p.cards["episodes"], sql(
             f"SELECT id, similarity FROM l2v_topk_episodes({q}, {k}, 'l2v_scans', gap => 10, time_column => 'stamp', log_column => 'log_id') ORDER BY similarity DESC, id"))
+        # Every pass is marked on its log's trajectory: its best scan a dot, and (the scans
+        # have times) the stretch of the log within the gap of it a highlighted line.
+        want = sorted((int(l), int(s)) for l, s in sql(f"SELECT s.log_id, s.seq FROM l2v_topk_episodes({q}, {k}, 'l2v_scans', gap => 10, time_column => 'stamp', log_column => 'log_id') t JOIN l2v_scans s USING (id)"))
+        if sorted(p.passes) != want or sorted((l, s) for l, s, n in p.pass_lines if n >= 1) != want:
+            fail(f"{path}: the trajectories mark the passes {sorted(p.passes)} (lines {sorted(p.pass_lines)}), l2v_topk_episodes says {want}")
+        others = sql(f"SELECT count(*) FROM l2v_scans WHERE log_id <> {log_id} AND id IN ({','.join(str(i) for i, _ in p.cards['topk'])})")
+        if others[0][0] != "0" and "distance only within the same log: logs have their own map frames" not in text:
+            fail(f"{path}: matches of other logs do not say why their distance is not shown")
         if ("query", log_id, seq) not in p.marks:
             fail(f"{path}: the query is not marked on its trajectory")
         # Every match is marked on its log's trajectory (by rank).
@@ -152,7 +172,89 @@ for log_id, seq in queries:
             full, part = png(f"/png/{log_id}/{seq}"), png(f"/png/{log_id}/{seq}?first={window[0]}&last={window[1]}")
             if full is not None and part is not None and not part <= full:
                 fail(f"the window's bitmap has more pixels ({part}) than the whole scan's ({full})")
-print(f"/scan pages for {len(queries)} scans x (k 10, k 25, beams 30-120): top-k = l2v_topk, passes = l2v_topk_episodes, {len(checked_images)} PNGs decode")
+print(f"/scan pages for {len(queries)} scans x (k 10, k 25, beams 30-120): top-k = l2v_topk, passes = l2v_topk_episodes (marked on the trajectories), {len(checked_images)} PNGs decode")
+
+
+# Registered collections (serve.sh makes fleet, bare and one with hostile names).
+def lit(v):
+    return "'" + v.replace("'", "''") + "'"
+
+
+def ident(v):
+    return '"' + v.replace('"', '""') + '"'
+
+
+registered = sql("SELECT pg_catalog.format('%I.%I', n.nspname, r.relname) FROM l2v_collections c JOIN pg_class r ON r.oid = c.collection "
+                 "JOIN pg_namespace n ON n.oid = r.relnamespace ORDER BY 1")
+want = [(name, sql(f"SELECT count(*) FROM {name}")[0][0]) for (name,) in registered]
+if sorted(index.collections) != sorted(want):
+    fail(f"/ lists the collections {index.collections}, l2v_collections has {want}")
+HOSTILE = '"sch;ema"."fleet\'""); DROP TABLE l2v_scans; --"'
+if HOSTILE not in dict(index.collections) or HOSTILE in index_text:
+    fail(f"/ does not list {HOSTILE} escaped")
+
+
+def collection(name, columns, has_log, has_time, has_ranges, emb, id_col):
+    """The collection's page and a few of its rows' pages, against l2v_topk / l2v_topk_episodes."""
+    carry = "".join(f"&{k}={urllib.parse.quote(v, safe='')}" for k, v in columns.items())
+    base = f"/c/{urllib.parse.quote(name, safe='')}"
+    p, text = page(f"{base}?k=10{carry}")
+    if any(ch in name for ch in "\"'<>&") and name in text:
+        fail(f"{base}: the name {name!r} is not escaped")
+    for what, there in (("log-column", has_log), ("time-column", has_time), ("ranges", has_ranges)):
+        if (f'id="{what}"' in text) != there or (f'id="no-{what}"' in text) == there:
+            fail(f"{base}: expected {what} {'found' if there else 'missing, naming the column needed'}")
+    if not has_time and "named <code>stamp</code>" not in text:
+        fail(f"{base}: the page without a time column does not name the column needed")
+    if len(p.rows) < 10 or (len(p.imgs) > 0) != has_ranges or (not has_ranges and "embedding only" not in text):
+        fail(f"{base}: expected rows {'with bitmaps' if has_ranges else 'as embedding only'}: {len(p.rows)} rows, {len(p.imgs)} images")
+    rel = name
+    log, time = columns.get("log_column", "log" if has_log else None), columns.get("time_column", "stamp" if has_time else None)
+    if has_log:
+        groups = sql(f"SELECT {ident(log)}::text, count(*) FROM {rel} GROUP BY 1 ORDER BY 1")
+        if sorted(p.groups) != sorted((g, int(n)) for g, n in groups):
+            fail(f"{base}: the logs {p.groups}, SQL says {groups}")
+        g = groups[0][0]
+        gp, _ = page(f"{base}?log={urllib.parse.quote(g, safe='')}{carry}")
+        if not gp.rows or sql(f"SELECT count(*) FROM {rel} WHERE {ident(log)}::text <> {lit(g)} AND {ident(id_col)} IN ({','.join(map(str, gp.rows))})")[0][0] != "0":
+            fail(f"{base}?log={g}: the rows are not all of log {g!r}")
+    q_rel = lit(rel) + "::regclass"
+    emb_ident, id_ident = ident(emb), ident(id_col)
+    for row in p.rows[:3]:
+        path = f"{base}/{row}?k=10{carry}"
+        rp, rtext = page(path)
+        q = f"(SELECT {emb_ident} FROM {rel} WHERE {id_ident} = {row})"
+        same_ranking(f"{path} top-k", rp.cards["topk"], sql(f"SELECT id, similarity FROM l2v_topk({q}, 10, {q_rel}) ORDER BY similarity DESC, id"))
+        if has_time:
+            log_arg = lit(log) if log else "NULL"
+            same_ranking(f"{path} passes", rp.cards["episodes"], sql(
+                f"SELECT id, similarity FROM l2v_topk_episodes({q}, 10, {q_rel}, gap => 10, time_column => {lit(time)}, log_column => {log_arg}) ORDER BY similarity DESC, id"))
+        elif rp.cards["episodes"] or "has no time column" not in rtext or "named stamp" not in rtext:
+            fail(f"{path}: without a time column the passes are not replaced by the column needed")
+    return base, p.rows
+
+
+fleet, fleet_rows = collection("public.fleet", {}, True, True, True, "emb", "id")
+bare, bare_rows = collection("public.bare", {}, False, False, False, "embedding", "id")
+hostile, _ = collection(HOSTILE, {"log_column": "my <log>", "time_column": "t;ime"}, True, True, True, 'emb"x', "row id")
+# Found by name only when they are named so: without the URL's columns it has neither.
+collection(HOSTILE, {}, False, False, True, 'emb"x', "row id")
+if sql("SELECT to_regclass('l2v_scans') IS NOT NULL")[0][0] != "t":
+    fail("l2v_scans is gone")
+for path, status, reason in [
+    ("/c/nope", 404, "There is no registered collection"),
+    (f"{fleet}/999999999", 404, "has no row with id = 999999999"),
+    (f"{fleet}/abc", 404, "is not a number"),
+    (f"{fleet}/{fleet_rows[0]}?k=0", 400, "k must be from 1 to 100"),
+    (f"{fleet}?time_column=nope", 400, "has no such column"),
+    (f"{fleet}?time_column=log", 400, "is text, not a number or timestamp"),
+    (f"{bare}/{bare_rows[0]}/png", 404, "holds no ranges"),
+]:
+    _, text = page(path, status)
+    if reason not in text or 'id="error"' not in text:
+        fail(f"GET {path}: the {status} page does not say {reason!r}: {text[-600:]}")
+print(f"collections: / lists {len(want)} (l2v_collections); fleet (log, time, ranges), bare (embedding only, the time column needed named) "
+      f"and {HOSTILE} (escaped, its columns named by the URL): top-k = l2v_topk(q, k, collection), passes = l2v_topk_episodes; 404/400 pages")
 
 # Bad input: pages with the reason, never a crash.
 log_id = index.logs[0][0]

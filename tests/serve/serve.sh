@@ -2,7 +2,9 @@
 # l2v serve (README "Viewer"): two real logs ingested into a throwaway cluster, the viewer
 # started on it; check_pages.py fetches every page and image (PNG), compares each scan
 # page's top-k and passes with l2v_topk / l2v_topk_episodes, checks the 404/400 pages and
-# renders a scan page in headless Chromium to a non-blank screenshot. Then the database is
+# renders a scan page in headless Chromium to a non-blank screenshot; registered collections
+# (with and without log/time columns and ranges, one with hostile names) are listed, their
+# pages render and their top-k and passes equal l2v_topk / l2v_topk_episodes over them. Then the database is
 # stopped: pages say so (503) and the server stays up, and answers again once it is back.
 # L2V_SERVE_SCREENSHOT=FILE keeps the screenshot (docs/viewer.png is one).
 # Expects the extension installed (scripts/setup.sh) and target/release/l2v built.
@@ -25,6 +27,23 @@ psql_at "$DIR/data" "$PORT" postgres -c "CREATE DATABASE l2v" >/dev/null
 "$L2V" simulate --out "$DIR/sim.log" --scans 100 >/dev/null
 "$L2V" ingest "$DIR/sim.log" --no-embed --db "$URL" >>"$DIR/ingest.txt" 2>&1 || fail "ingest --no-embed: $(cat "$DIR/ingest.txt")"
 log "ingested $(psql_at "$DIR/data" "$PORT" l2v -At -c "SELECT count(*) FROM l2v_scans") scans: ${#logs[@]} real logs, and 100 simulated scans without embeddings"
+
+# Registered collections besides l2v_scans (check_pages.py reads them): one with a log and
+# a time column and ranges, one with neither nor ranges (the embedding only), and one whose
+# schema, table and columns are named with quotes, semicolons and angle brackets.
+psql_at "$DIR/data" "$PORT" l2v -v ON_ERROR_STOP=1 -q >/dev/null <<'SQL' || fail "creating the test collections"
+CREATE TABLE fleet (id bigint PRIMARY KEY, log text, stamp timestamptz, ranges real[], angle_min real, angle_increment real, range_max real, emb l2v_embedding);
+INSERT INTO fleet SELECT id, 'run-' || log_id, stamp, ranges, angle_min, angle_increment, range_max, embedding FROM l2v_scans WHERE embedding IS NOT NULL;
+SELECT l2v_register_collection('fleet', 'id', 'emb');
+CREATE TABLE bare (id integer PRIMARY KEY, embedding l2v_embedding);
+INSERT INTO bare SELECT id, embedding FROM l2v_scans WHERE embedding IS NOT NULL AND seq % 3 = 0;
+SELECT l2v_register_collection('bare');
+CREATE SCHEMA "sch;ema";
+CREATE TABLE "sch;ema"."fleet'""); DROP TABLE l2v_scans; --" ("row id" bigint, "emb""x" l2v_embedding, "my <log>" text, "t;ime" double precision, ranges real[], angle_min real, angle_increment real);
+INSERT INTO "sch;ema"."fleet'""); DROP TABLE l2v_scans; --"
+    SELECT id, embedding, 'log <' || log_id || '> & "' || log_id || '"', extract(epoch FROM stamp), ranges, angle_min, angle_increment FROM l2v_scans WHERE embedding IS NOT NULL AND seq % 2 = 0;
+SELECT l2v_register_collection('"sch;ema"."fleet''""); DROP TABLE l2v_scans; --"', 'row id', 'emb"x');
+SQL
 
 WEB_PORT="$(free_port "${L2V_SERVE_WEB_PORT:-54550}")"
 WEB="http://127.0.0.1:$WEB_PORT"
