@@ -85,7 +85,9 @@ class Page(html.parser.HTMLParser):
 def page(path, status=200):
     code, ctype, body = get(path)
     if code != status:
-        fail(f"GET {path}: {code}, expected {status}: {body[:400]!r}")
+        text = body.decode(errors="replace")
+        at = text.find('id="error"')
+        fail(f"GET {path}: {code}, expected {status}: {text[at:at + 600] if at >= 0 else text[:400]}")
     if not ctype.startswith("text/html"):
         fail(f"GET {path}: Content-Type {ctype!r}, expected text/html")
     p = Page(body.decode())
@@ -100,7 +102,9 @@ def png(src):
         return None
     code, ctype, body = get(src)
     if code != 200 or ctype != "image/png":
-        fail(f"GET {src}: {code} {ctype!r}, expected 200 image/png")
+        text = body.decode(errors="replace")
+        at = text.find('id="error"')
+        fail(f"GET {src}: {code} {ctype!r}, expected 200 image/png: {text[at:at + 600] if at >= 0 else ''}")
     im = Image.open(io.BytesIO(body))
     if im.format != "PNG" or im.size != (256, 256):
         fail(f"{src}: {im.format} {im.size}, expected a 256x256 PNG")

@@ -275,7 +275,7 @@ pub fn spread_rows(c: &mut Client, col: &Collection, l: &Layout, group: Option<&
         "SELECT i, l, t, r, e FROM (SELECT s.*, pg_catalog.row_number() OVER (ORDER BY s.l NULLS LAST, s.t NULLS LAST, s.i) OPERATOR(pg_catalog.-) 1 AS n,
                                            pg_catalog.count(*) OVER () AS total
                                       FROM ({inner}) s (i, l, t, r, e) {filter}) w
-          WHERE w.n OPERATOR(pg_catalog.%) pg_catalog.greatest(w.total OPERATOR(pg_catalog./) $1::pg_catalog.int8, 1::pg_catalog.int8) OPERATOR(pg_catalog.=) 0
+          WHERE w.n OPERATOR(pg_catalog.%) GREATEST(w.total OPERATOR(pg_catalog./) $1::pg_catalog.int8, 1::pg_catalog.int8) OPERATOR(pg_catalog.=) 0
           ORDER BY w.n LIMIT $1::pg_catalog.int8"
     );
     let rows = c.query(&q, &params).map_err(err("reading the collection's rows"))?;
@@ -349,7 +349,7 @@ pub fn png(c: &mut Client, col: &Collection, l: &Layout, id: i64) -> Result<Opti
     let mut idents = vec![ext.as_str(), "ranges", "angle_min", "angle_increment"];
     let max = if has_max {
         idents.push("range_max");
-        "pg_catalog.coalesce(%I::pg_catalog.float8, 10::pg_catalog.float8)"
+        "COALESCE(%I::pg_catalog.float8, 10::pg_catalog.float8)"
     } else {
         "10::pg_catalog.float8"
     };
@@ -363,4 +363,49 @@ pub fn png(c: &mut Client, col: &Collection, l: &Layout, id: i64) -> Result<Opti
     )?;
     let r = c.query_opt(&q, &[&id]).map_err(err("l2v_render"))?;
     Ok(r.map(|r| r.get(0)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table(columns: &[(&str, u32)]) -> Collection {
+        Collection {
+            oid: 1,
+            name: "public.t".into(),
+            regclass: "t".into(),
+            schema: "public".into(),
+            table: "t".into(),
+            id_column: "id".into(),
+            embedding_column: "embedding".into(),
+            model_id: "m".into(),
+            rows: Some(0),
+            columns: columns.iter().map(|&(n, t)| Column { name: n.into(), type_name: format!("type {t}"), type_oid: t }).collect(),
+        }
+    }
+
+    #[test]
+    fn columns_found_by_name_and_type() {
+        let t = table(&[("id", 20), ("embedding", 1), ("log_id", 20), ("time", 25), ("stamp", 1184), ("ranges", 1021), ("angle_min", 700), ("angle_increment", 700)]);
+        let l = t.layout(None, None).ok().unwrap();
+        // "time" is text, so not a time: "stamp" is, a timestamptz; no range_max (10 m).
+        assert_eq!((l.log.as_deref(), l.time.as_deref(), l.time_is_timestamp, l.ranges), (Some("log_id"), Some("stamp"), true, Some(false)));
+        let bare = table(&[("id", 23), ("embedding", 1), ("ranges", 25)]).layout(None, None).ok().unwrap();
+        assert_eq!((bare.log, bare.time, bare.ranges), (None, None, None));
+    }
+
+    #[test]
+    fn columns_the_url_names_are_checked() {
+        let t = table(&[("id", 20), ("embedding", 1), ("run", 25), ("t;ime", 701)]);
+        let l = t.layout(Some("run"), Some("t;ime")).ok().unwrap();
+        assert_eq!((l.log.as_deref(), l.time.as_deref(), l.time_is_timestamp), (Some("run"), Some("t;ime"), false));
+        let bad = |log, time| match t.layout(log, time) {
+            Err(Error::BadRequest(m)) => m,
+            _ => panic!("{log:?} {time:?} accepted"),
+        };
+        assert!(bad(Some("nope"), None).contains("has no such column besides its id and embedding; it has id (type 20)"));
+        assert!(bad(Some("embedding"), None).contains("no such column besides its id and embedding"));
+        assert!(bad(None, Some("run")).contains("is type 25, not a number or timestamp"));
+        assert!(bad(None, Some("nope")).contains("has no such column"));
+    }
 }
