@@ -245,7 +245,22 @@ hostile, _ = collection(HOSTILE, {"log_column": "my <log>", "time_column": "t;im
 collection(HOSTILE, {}, False, False, True, 'emb"x', "row id")
 if sql("SELECT to_regclass('l2v_scans') IS NOT NULL")[0][0] != "t":
     fail("l2v_scans is gone")
-for path, status, reason in [
+
+
+def error_pages(cases):
+    """Each (path, status, reason): that status, on an error page saying the reason."""
+    for path, status, reason in cases:
+        _, text = page(path, status)
+        if reason not in text or 'id="error"' not in text:
+            fail(f"GET {path}: the {status} page does not say {reason!r}: {text[-600:]}")
+
+
+print(f"collections: / lists {len(want)} (l2v_collections); fleet (log, time, ranges), bare (embedding only, the time column needed named) "
+      f"and {HOSTILE} (escaped, its columns named by the URL): top-k = l2v_topk(q, k, collection), passes = l2v_topk_episodes")
+
+# Bad input: pages with the reason, never a crash (collections' too).
+log_id = index.logs[0][0]
+error_pages([
     ("/c/nope", 404, "There is no registered collection"),
     (f"{fleet}/999999999", 404, "has no row with id = 999999999"),
     (f"{fleet}/abc", 404, "is not a number"),
@@ -253,16 +268,6 @@ for path, status, reason in [
     (f"{fleet}?time_column=nope", 400, "has no such column"),
     (f"{fleet}?time_column=log", 400, "is text, not a number or timestamp"),
     (f"{bare}/{bare_rows[0]}/png", 404, "holds no ranges"),
-]:
-    _, text = page(path, status)
-    if reason not in text or 'id="error"' not in text:
-        fail(f"GET {path}: the {status} page does not say {reason!r}: {text[-600:]}")
-print(f"collections: / lists {len(want)} (l2v_collections); fleet (log, time, ranges), bare (embedding only, the time column needed named) "
-      f"and {HOSTILE} (escaped, its columns named by the URL): top-k = l2v_topk(q, k, collection), passes = l2v_topk_episodes; 404/400 pages")
-
-# Bad input: pages with the reason, never a crash.
-log_id = index.logs[0][0]
-for path, status, reason in [
     ("/log/999999", 404, "There is no log 999999"),
     ("/log/abc", 404, "is not a number"),
     (f"/scan/{log_id}/999999", 404, "has no scan 999999"),
@@ -278,11 +283,8 @@ for path, status, reason in [
     (f"/scan/{log_id}/10?first=0&last=100000", 400, "must satisfy 0 &lt;= first_beam &lt;= last_beam"),
     (f"/png/{log_id}/10?first=-1&last=3", 400, "must satisfy"),
     (f"/scan/{log_id}/10?gap=-1", 400, "gap must be"),
-]:
-    _, text = page(path, status)
-    if reason not in text or 'id="error"' not in text:
-        fail(f"GET {path}: the {status} page does not say {reason!r}: {text[-600:]}")
-print("bad input: 404 pages for unknown logs, scans and pages; 400 pages naming the bad k, beam window or gap")
+])
+print("bad input: 404 pages for unknown logs, scans, collections, rows and pages; 400 pages naming the bad k, beam window, gap or column")
 
 # The scan page in a real browser: a screenshot that is not blank.
 browser = shutil.which("chromium") or shutil.which("chromium-browser")
