@@ -47,7 +47,9 @@ pub struct Collection {
     pub id_column: String,
     pub embedding_column: String,
     pub model_id: String,
-    /// None: the viewer's role may not read the table.
+    /// Whether the viewer's role may read the table.
+    pub readable: bool,
+    /// Its row count, once counted (`count_rows`).
     pub rows: Option<i64>,
     pub columns: Vec<Column>,
 }
@@ -118,7 +120,7 @@ fn sql(c: &mut Client, template: &str, idents: &[&str]) -> Result<String, Error>
     Ok(r.get(0))
 }
 
-/// Every registered collection, by name (without the extension: none).
+/// Every registered collection, by name (without the extension: none), rows not counted.
 pub fn collections(c: &mut Client) -> Result<Vec<Collection>, Error> {
     let Some(ext) = extension_schema(c)? else { return Ok(Vec::new()) };
     let q = sql(
@@ -145,7 +147,7 @@ pub fn collections(c: &mut Client) -> Result<Vec<Collection>, Error> {
             .iter()
             .map(|a| Column { name: a.get(0), type_name: a.get(1), type_oid: a.get(2) })
             .collect();
-        let mut col = Collection {
+        out.push(Collection {
             oid,
             name: r.get(1),
             regclass: r.get(2),
@@ -154,16 +156,21 @@ pub fn collections(c: &mut Client) -> Result<Vec<Collection>, Error> {
             id_column: r.get(5),
             embedding_column: r.get(6),
             model_id: r.get(7),
+            readable: r.get(8),
             rows: None,
             columns,
-        };
-        if r.get::<_, bool>(8) {
-            let q = sql(c, "SELECT pg_catalog.count(*) FROM %I.%I", &[&col.schema, &col.table])?;
-            col.rows = Some(c.query_one(&q, &[]).map_err(err("counting the collection's rows"))?.get(0));
-        }
-        out.push(col);
+        });
     }
     Ok(out)
+}
+
+/// Counts the collection's rows, where the viewer's role may read it.
+pub fn count_rows(c: &mut Client, col: &mut Collection) -> Result<(), Error> {
+    if col.readable {
+        let q = sql(c, "SELECT pg_catalog.count(*) FROM %I.%I", &[&col.schema, &col.table])?;
+        col.rows = Some(c.query_one(&q, &[]).map_err(err("counting the collection's rows"))?.get(0));
+    }
+    Ok(())
 }
 
 /// The registered collection a page names (as listed, or as `regclass` prints it), or a 404.
@@ -171,7 +178,10 @@ pub fn find(c: &mut Client, name: &str) -> Result<Collection, Error> {
     let all = collections(c)?;
     let names: Vec<String> = all.iter().map(|c| c.name.clone()).collect();
     match all.into_iter().find(|c| c.name == name || c.regclass == name) {
-        Some(col) if col.rows.is_some() => Ok(col),
+        Some(mut col) if col.readable => {
+            count_rows(c, &mut col)?;
+            Ok(col)
+        }
         Some(col) => Err(Error::NotFound(format!("The viewer's role may not read collection {} (no SELECT privilege).", col.name))),
         None if names.is_empty() => Err(Error::NotFound(format!("There is no registered collection {name:?}: none is registered (SELECT l2v_register_collection('TABLE', 'id', 'embedding')).",))),
         None => Err(Error::NotFound(format!("There is no registered collection {name:?}; the registered ones are {}.", names.join(", ")))),
@@ -379,6 +389,7 @@ mod tests {
             id_column: "id".into(),
             embedding_column: "embedding".into(),
             model_id: "m".into(),
+            readable: true,
             rows: Some(0),
             columns: columns.iter().map(|&(n, t)| Column { name: n.into(), type_name: format!("type {t}"), type_oid: t }).collect(),
         }

@@ -5,7 +5,7 @@ use super::collection::{Collection, Group, Layout, Row, LOG_NAMES, RANGE_COLUMNS
 use super::data::{Log, Pose};
 use crate::query::{time_text, Match};
 use l2v_core::scan::Window;
-use percent_encoding::{utf8_percent_encode, NON_ALPHANUMERIC};
+use percent_encoding::{utf8_percent_encode, AsciiSet, NON_ALPHANUMERIC};
 use std::fmt::Write;
 
 /// Text for HTML (element content and quoted attributes).
@@ -51,9 +51,12 @@ svg.traj text.pass{fill:#1a9850;font-weight:bold}
 .muted{color:#777}
 ";
 
+/// What an address part escapes: all but RFC 3986's unreserved characters.
+const URL_PART: &AsciiSet = &NON_ALPHANUMERIC.remove(b'-').remove(b'.').remove(b'_').remove(b'~');
+
 /// Text for one part of an address (a path segment or a query value).
 pub fn url_part(s: &str) -> String {
-    utf8_percent_encode(s, NON_ALPHANUMERIC).to_string()
+    utf8_percent_encode(s, URL_PART).to_string()
 }
 
 fn layout(title: &str, body: &str) -> String {
@@ -559,7 +562,7 @@ pub fn collection_row_page(v: &RowView) -> String {
     let _ = write!(
         b,
         "<div class=\"row\"><div>{img}</div><div><form method=\"get\" action=\"{action}\">{hidden}<label>k <input name=\"k\" type=\"number\" min=\"1\" max=\"{max}\" value=\"{k}\"></label>\
-         <label>pass gap <input name=\"gap\" type=\"number\" min=\"0\" step=\"any\" value=\"{gap}\"></label><button>search</button></form></div></div>",
+         {gap}<button>search</button></form></div></div>",
         img = match row_image(c, l, r) {
             Some(src) => format!("<img class=\"bm\" id=\"query\" src=\"{src}\" width=\"256\" height=\"256\" alt=\"the row's bitmap\">"),
             None => format!("<div class=\"noimg\" id=\"query\">{}</div>", no_image(l)),
@@ -567,7 +570,8 @@ pub fn collection_row_page(v: &RowView) -> String {
         action = esc(&format!("/c/{}/{}", url_part(&c.name), r.id)),
         max = super::MAX_K,
         k = v.k,
-        gap = v.gap,
+        // Passes need a time column.
+        gap = if l.time.is_some() { format!("<label>pass gap <input name=\"gap\" type=\"number\" min=\"0\" step=\"any\" value=\"{}\"></label>", v.gap) } else { String::new() },
     );
     let _ = write!(b, "<h2>The {} rows most like it (l2v_topk(query, {}, {}))</h2>", v.k, v.k, esc(&c.regclass));
     b += &row_cards(v, "topk", v.frames);
@@ -598,6 +602,12 @@ mod tests {
     #[test]
     fn escapes_what_html_reads() {
         assert_eq!(esc("<a href=\"x\">'&'</a>"), "&lt;a href=&quot;x&quot;&gt;&#39;&amp;&#39;&lt;/a&gt;");
+    }
+
+    #[test]
+    fn address_parts_escape_all_but_unreserved() {
+        assert_eq!(url_part("public.my_scans-1~"), "public.my_scans-1~");
+        assert_eq!(url_part("\"a/b\"; --&?#%é"), "%22a%2Fb%22%3B%20%2D%2D%26%3F%23%25%C3%A9".replace("%2D", "-"));
     }
 
     #[test]

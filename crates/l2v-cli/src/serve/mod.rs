@@ -1,4 +1,5 @@
-//! `l2v serve`: a local, read-only web viewer of the ingested logs (`l2v_logs`/`l2v_scans`):
+//! `l2v serve`: a local, read-only web viewer of the ingested logs (`l2v_logs`/`l2v_scans`)
+//! and the registered collections (`collection.rs`):
 //! each log's trajectory and bitmaps, each scan's top-k (`l2v_topk`) and passes
 //! (`l2v_topk_episodes`) as images, marked on their logs' trajectories.
 //!
@@ -189,7 +190,8 @@ async fn index(State(app): Shared) -> Result<Html<String>, Error> {
     let page = with_db(&app, |c| {
         let logs = if data::has_schema(c)? { Some(data::logs(c)?) } else { None };
         let mut collections = Vec::new();
-        for col in collection::collections(c)? {
+        for mut col in collection::collections(c)? {
+            collection::count_rows(c, &mut col)?;
             let layout = col.layout(None, None)?;
             collections.push((col, layout));
         }
