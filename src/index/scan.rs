@@ -327,8 +327,8 @@ impl State {
             // Concurrent inserts extend the index while the directory is read (a new leaf's
             // block exists before its directory entry does), so a block past this size is
             // checked against the size at that moment before it counts as damage.
-            let mut nblocks = pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
             let size_now = || pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
+            let mut nblocks = size_now();
             let mut blknos = Vec::new();
             let mut lo: Vec<f32> = Vec::new();
             let mut hi: Vec<f32> = Vec::new();
