@@ -323,8 +323,9 @@ def evaluate_all(vae, sim, test_logs: List[Log], test_pools: dict, cfg: dict, se
                  png_path=None, log=print) -> dict:
     t0 = time.time()
     m = {"eval_config": dict(cfg, seed=seed)}
-    log("eval: reconstruction")
-    m["reconstruction"] = reconstruction(vae, test_logs, cfg["recon_scans"], seed, png_path)
+    if cfg["recon_scans"]:      # 0: an encoder without its decoder (export.OnnxEncoder)
+        log("eval: reconstruction")
+        m["reconstruction"] = reconstruction(vae, test_logs, cfg["recon_scans"], seed, png_path)
     log("eval: synthetic triples")
     m["triples"] = triple_accuracy(sim, test_pools)
     log("eval: place retrieval")

@@ -72,6 +72,20 @@ def ort_session(path, threads: int = 1):
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
+class OnnxEncoder:
+    """A bundle's encoder.onnx behind ``vae.VAE.embed`` (what the evaluation calls), for a
+    bundle whose VAE state dict is not at hand: these are the embeddings the extension
+    computes.  No decoder, so no reconstruction metrics."""
+
+    def __init__(self, path, threads: int = 1):
+        self.sess = ort_session(path, threads)
+
+    def embed(self, x) -> torch.Tensor:
+        x = x.numpy() if isinstance(x, torch.Tensor) else x
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        return torch.from_numpy(self.sess.run(["embedding"], {"bitmap": x})[0])
+
+
 def check_onnx_matches_torch(path, enc: Encoder, bitmaps: np.ndarray, tol: float = 1e-5) -> float:
     """Max |ONNX - PyTorch| on the given [N,1,256,256] float32 bitmaps; raises if > tol."""
     sess = ort_session(path)

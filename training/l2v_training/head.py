@@ -1,7 +1,7 @@
 """A new similarity head on a bundle's frozen embeddings (model v3, issue 11):
 
-    python3 -m training head --from models/ --vae RUN/vae.pt --run-dir training/runs/v3-head \\
-        --out training/runs/v3-head/bundle --threads 1
+    python3 -m training head --from models/ --run-dir /work/runs/v4-head \\
+        --out /work/runs/v4-head/bundle --threads 1 [--evaluate]
 
 The encoder is the bundle's encoder.onnx, unchanged: every scan of the train and validation
 buildings (training/split.json) is embedded with it once, as the extension would.  The head
@@ -50,13 +50,18 @@ HARD_POOL = 64       # hard negatives are drawn from this many L2 nearest far sc
 
 def add_args(p):
     p.add_argument("--from", dest="from_bundle", default="models", help="bundle whose encoder is kept")
-    p.add_argument("--vae", default=None, help="the bundle's VAE state dict (vae.pt of its run), for "
-                                                "--evaluate (the test pools embed new rasters)")
+    p.add_argument("--vae", default=None, help="the bundle's VAE state dict (vae.pt of its run): --evaluate "
+                                                "embeds with it instead of encoder.onnx")
     p.add_argument("--run-dir", default="training/runs/v3-head")
     p.add_argument("--out", default=None, help="bundle directory to write (default RUN_DIR/bundle)")
     p.add_argument("--pools", default=None, help="triple pools of the bundle's run (default RUN_DIR/pools.pt)")
     p.add_argument("--variants", default="256:0.1,256:0,128:0.1", help="H1:BCE_WEIGHT,... to compare")
     p.add_argument("--minutes", type=float, default=3.0, help="training time per variant")
+    p.add_argument("--steps", type=int, default=0,
+                   help="at most this many steps per variant (0: --minutes alone); with --val-steps, a "
+                        "budget that does not depend on the machine's load")
+    p.add_argument("--val-steps", type=int, default=0,
+                   help="validate every this many steps (0: every --val-every seconds)")
     p.add_argument("--queries", type=int, default=48, help="revisit queries per batch")
     p.add_argument("--pairs", type=int, default=48, help="partial-scan and identical pairs per batch (each)")
     p.add_argument("--pair-weight", type=float, default=1.0,
@@ -101,13 +106,12 @@ def choose_variant(results, tolerance: float) -> int:
     return min(ok, key=lambda j: (results[j]["h1"], -results[j]["best"]["recall@10"], -results[j]["best"]["recall@1"]))
 
 
-def embed_log(sess, lg, batch: int = 256) -> torch.Tensor:
-    """The encoder.onnx embeddings of every scan of a log (the contract bitmaps)."""
-    parts = []
-    for s in range(0, len(lg), batch):
-        x = ev.raster_log(lg, np.arange(s, min(len(lg), s + batch)))
-        parts.append(sess.run(["embedding"], {"bitmap": x})[0])
-    return torch.from_numpy(np.concatenate(parts)) if parts else torch.zeros(0, 32)
+def embed_log(enc, lg, batch: int = 256) -> torch.Tensor:
+    """The embeddings (``enc``: an export.OnnxEncoder) of every scan of a log (the contract
+    bitmaps), rasterised a batch at a time."""
+    parts = [enc.embed(ev.raster_log(lg, np.arange(s, min(len(lg), s + batch))))
+             for s in range(0, len(lg), batch)]
+    return torch.cat(parts) if parts else torch.zeros(0, 32)
 
 
 class LogData:
@@ -216,7 +220,8 @@ def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print):
     t0 = last = time.time()
     step = 0
     hist = []
-    while time.time() - t0 < seconds:
+    max_steps = args.steps or math.inf
+    while time.time() - t0 < seconds and step < max_steps:
         model.train()
         q, c, pos, valid, tgt = sample_batch(rng, datas, p, args)
         z = _logits(model, q, c)
@@ -235,10 +240,11 @@ def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print):
         opt.step()
         simmod.project_monotone(model, paired=paired)
         step += 1
-        if time.time() - last > args.val_every or time.time() - t0 >= seconds:
+        due = step % args.val_steps == 0 if args.val_steps else time.time() - last > args.val_every
+        if due or time.time() - t0 >= seconds or step >= max_steps:
             r = validation_recall(model, lg, emb, qidx)
             hist.append({"step": step, "seconds": time.time() - t0, "loss": float(loss.detach()), "bce": float(bce.detach()), **r})
-            log(f"  step {step} loss {float(loss):.3f} bce {float(bce):.3f} validation recall@1 "
+            log(f"  step {step} loss {hist[-1]['loss']:.3f} bce {hist[-1]['bce']:.3f} validation recall@1 "
                 f"{r['recall@1']:.3f} @10 {r['recall@10']:.3f}")
             if (r["recall@10"], r["recall@1"]) > (best["recall@10"], best["recall@1"]):
                 best = {"step": step, **r}
@@ -321,7 +327,7 @@ def run(args, argv):
     variants = parse_variants(args.variants)
     split = load_split(args.smoke)
     limit = split.get("limit")
-    sess = ex.ort_session(src / "encoder.onnx", args.threads)
+    enc = ex.OnnxEncoder(src / "encoder.onnx", args.threads)
     t = time.time()
     train_logs = datamod.load_logs(split["train"], limit)
     val_logs = datamod.load_logs(split["validation"], limit)
@@ -332,7 +338,7 @@ def run(args, argv):
         embs = saved["embs"]
         log(f"embeddings loaded from {cache}")
     else:
-        embs = {lg.name: embed_log(sess, lg) for lg in train_logs + val_logs}
+        embs = {lg.name: embed_log(enc, lg) for lg in train_logs + val_logs}
         ckpt.save_torch({"key": key, "embs": embs}, cache)
     log(f"data and embeddings: {sum(len(l) for l in train_logs)} train, {sum(len(l) for l in val_logs)} "
         f"validation scans in {time.time() - t:.0f}s")
@@ -382,20 +388,24 @@ def run(args, argv):
                       "hard": args.hard, "random": args.random}, "lr": args.lr, "seed": args.seed}
     evaluate_fn = None
     if args.evaluate:
-        evaluate_fn = _test_metrics(args, split, limit, log)
+        evaluate_fn = _test_metrics(args, split, limit, enc, log)
     return write_bundle(src, out, model, info, evaluate_fn, log)
 
 
-def _test_metrics(args, split, limit, log):
-    """The manifest's test metrics (train.run_train's evaluation stage) for the new head."""
+def _test_metrics(args, split, limit, enc, log):
+    """The manifest's test metrics (train.run_train's evaluation stage) for the new head,
+    embedded by the bundle's encoder.onnx ``enc`` (the same embeddings as its VAE's mean
+    head, within the export's 1e-5), or by the VAE of ``--vae``, which also re-measures
+    the reconstructions (otherwise the bundle's reconstruction numbers stay)."""
     from .train import make_embed_fn
-    from .vae import VAE, widths_of
-    if not args.vae:
-        raise SystemExit("--evaluate needs --vae (the bundle's VAE state dict)")
-    sd = torch.load(args.vae, map_location="cpu")
-    vae = VAE(widths_of(sd))
-    vae.load_state_dict(sd)
-    vae.eval()
+    if args.vae:
+        from .vae import VAE, widths_of
+        sd = torch.load(args.vae, map_location="cpu")
+        vae = VAE(widths_of(sd))
+        vae.load_state_dict(sd)
+        vae.eval()
+    else:
+        vae = enc
     test_logs = datamod.load_logs(split["test"], limit)
 
     def f(sim):
@@ -409,7 +419,7 @@ def _test_metrics(args, split, limit, log):
         n = 32 if args.smoke else 1000
         pools = {m: simmod.build_pool(test_logs, m, n, args.seed + 30 + k, embed_fn, ctxs=ctx)
                  for k, m in enumerate(simmod.METHODS)}
-        cfg = {"recon_scans": 16,  # the encoder is unchanged: its reconstruction numbers stay
+        cfg = {"recon_scans": 16 if args.vae else 0,  # the encoder is unchanged: its reconstruction numbers stay
                "retrieval_queries": 5 if args.smoke else 300,
                "rho_queries": 2 if args.smoke else 10, "mnss_db": 210 if args.smoke else 400,
                "snms_db": 210 if args.smoke else 400}

@@ -203,10 +203,13 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         return {"recall@1": float(np.mean([r["recall@1"] for r in rs])),
                 "recall@10": float(np.mean([r["recall@10"] for r in rs]))}
 
-    t_sit = time.time()
+    # the budget's clock: wall time, or this process's CPU time ("cpu": a run niced on a shared
+    # machine, or stopped with SIGSTOP, has its schedule advance only with the work it did)
+    clock = time.process_time if args.vae_clock == "cpu" else time.time
+    t_sit = clock()
 
     def elapsed():
-        return elapsed0 + (time.time() - t_sit)
+        return elapsed0 + (clock() - t_sit)
 
     if args.metric_weight > 0 and args.p_hard_bank:
         tb = time.time()
@@ -297,7 +300,7 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
     for p_ in model.parameters():       # plain NCHW weights for export / evaluation
         p_.data = p_.data.contiguous()
     info = {"steps": step, "epochs": seen / n_items, "samples": seen,
-            "seconds": elapsed(), "val_loss": vl[0], "val_rec": vl[1], "val_kl": vl[2],
+            "seconds": elapsed(), "clock": args.vae_clock, "val_loss": vl[0], "val_rec": vl[1], "val_kl": vl[2],
             "val_revisit_l2": vr, "selected": chosen, "best": best, "val_history": hist,
             "train_scans": n_items, "widths": list(widths), "precision": args.precision,
             "channels_last": cl, "metric_weight": args.metric_weight, "tau": float(head.tau().detach()),
@@ -758,6 +761,9 @@ def add_args(p):
     p.add_argument("--cpu", action="store_true", help="ignore CUDA")
     p.add_argument("--vae-minutes", type=float, default=30.0)
     p.add_argument("--vae-max-steps", type=int, default=0)
+    p.add_argument("--vae-clock", choices=["wall", "cpu"], default="wall",
+                   help="what --vae-minutes (and its LR / KL schedule) counts: wall time, or the "
+                        "process's CPU time (time a niced or SIGSTOPped run does not get is not spent)")
     p.add_argument("--vae-batch", type=int, default=128)
     p.add_argument("--widths", default="16/32/64/64", help="conv widths of the VAE (decoder mirrors them)")
     p.add_argument("--precision", choices=["bf16", "fp32"], default="bf16",

@@ -1,15 +1,22 @@
 """Model v3's similarity head (training/l2v_training/head.py) on synthetic data: the listwise
 loss, the ranking-preserving logit calibration, the head's training on a loop log."""
 import argparse
+import json
 import math
+import subprocess
+import sys
+import warnings
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import REPO
+from l2v_training import export as ex
 from l2v_training import head as headmod
 from l2v_training import similarity as simmod
 
+from test_bundle import check_bundle
 from test_v2 import loop_log
 
 
@@ -70,7 +77,8 @@ def test_parse_variants_wants_multiples_of_64():
 
 
 def _args(**kw):
-    a = dict(queries=8, pairs=8, pair_weight=1.0, init="l2", positives=2, hard=6, random=4, lr=1e-2, val_every=0.0, seed=0)
+    a = dict(queries=8, pairs=8, pair_weight=1.0, init="l2", positives=2, hard=6, random=4, lr=1e-2, val_every=0.0, seed=0,
+             steps=0, val_steps=0)
     a.update(kw)
     return argparse.Namespace(**a)
 
@@ -96,8 +104,11 @@ def test_train_head_on_a_loop_log_keeps_self_best_and_learns_revisits():
     pool = {"q": emb[:50] + 0.01, "a": emb[:50], "b": emb[50:100],
             "la": torch.full((50,), simmod.SAME), "lb": torch.full((50,), float("nan"))}
     qidx = list(d.queries[:40])
-    model, info = headmod.train_head([d], {"subset": pool}, 64, 0.5, 1.0, _args(), (lg, emb, qidx),
-                                     log=lambda *a: None)
+    with warnings.catch_warnings(record=True) as caught:    # the logged losses are detached
+        warnings.simplefilter("always")
+        model, info = headmod.train_head([d], {"subset": pool}, 64, 0.5, 1.0, _args(), (lg, emb, qidx),
+                                         log=lambda *a: None)
+    assert not [w for w in caught if "requires_grad" in str(w.message)]
     assert info["steps"] > 0 and info["best"]["recall@10"] >= info["history"][0]["recall@10"] - 1.0
     with torch.no_grad():
         for i in (0, 77, 250):
@@ -142,3 +153,36 @@ def test_choose_variant_prefers_the_cheaper_head_when_alike():
     assert headmod.choose_variant([r(256, 0.767, 0.58), r(512, 0.770, 0.59)], 0.01) == 0
     assert headmod.choose_variant([r(256, 0.740, 0.58), r(512, 0.770, 0.59)], 0.01) == 1
     assert headmod.choose_variant([r(256, 0.760, 0.50), r(256, 0.765, 0.40)], 0.01) == 1
+
+
+def test_onnx_encoder_gives_the_reference_embeddings():
+    """export.OnnxEncoder (head.py's embeddings, and --evaluate's without --vae) is the
+    bundle's encoder: the shipped reference bitmaps give the reference embeddings."""
+    from l2v_training import bitmap as bmp
+    d = REPO / "models"
+    ref = json.loads((d / "reference.json").read_text())
+    x = np.stack([bmp.rasterize(np.array(s["ranges"], np.float64).astype(np.float32), s["angle_min"],
+                                s["angle_increment"], s["range_max"], s["first_beam"], s["last_beam"])
+                  for s in ref["scans"]])[:, None].astype(np.float32)
+    enc = ex.OnnxEncoder(d / "encoder.onnx")
+    want = np.array([s["embedding"] for s in ref["scans"]], np.float32)
+    for got in (enc.embed(x), enc.embed(torch.from_numpy(x))):
+        assert isinstance(got, torch.Tensor) and got.shape == (len(ref["scans"]), 32)
+        assert float((got - torch.from_numpy(want)).abs().max()) <= 1e-5
+
+
+def test_head_smoke_evaluates_without_the_vae(data_dir, tmp_path):
+    """`head --evaluate` with only the bundle (no --vae): the test metrics are recomputed
+    with encoder.onnx, the reconstruction numbers are the bundle's own."""
+    out = tmp_path / "bundle"
+    subprocess.run([sys.executable, "-m", "training", "head", "--smoke", "--from", "models",
+                    "--run-dir", str(tmp_path / "run"), "--out", str(out), "--variants", "64:0",
+                    "--evaluate", "--threads", "1"], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
+    man = check_bundle(out)
+    src = json.loads((REPO / "models" / "manifest.json").read_text())
+    assert man["architecture"]["similarity"] == simmod.arch(64, 64)
+    assert man["training"]["similarity_head"]["encoder_of"] == src["model_id"] != man["model_id"]
+    assert man["metrics"]["reconstruction"] == src["metrics"]["reconstruction"]
+    pr = man["metrics"]["place_retrieval"]
+    assert set(pr) == {"fullrate/fr079", "fullrate/mit_csail"} and all(r["database"] <= 150 for r in pr.values())
+    assert man["metrics"]["eval_config"]["recon_scans"] == 0

@@ -60,3 +60,47 @@ def test_kill_and_resume(data_dir, tmp_path):
     assert tr["seconds"]["total"] >= tr["seconds"]["this_sitting"] + state["sittings"][0]["seconds"] - 1e-6
     assert tr["seconds"]["vae"] >= torch.load(ck, weights_only=False)["elapsed"] - 1e-6
     assert tr["command"] == "python3 -m training " + " ".join(cmd[3:])
+
+
+def _ckpt(path):
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:       # not written yet
+        return None
+
+
+def test_cpu_clock_does_not_spend_the_budget_while_stopped(data_dir, tmp_path):
+    """--vae-clock cpu: the VAE budget (and its LR / KL schedule) counts the process's CPU
+    time, so a run stopped with SIGSTOP (around timing benchmarks) spends none of it."""
+    import signal
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "training", "train", "--smoke", "--out", str(tmp_path / "bundle"),
+           "--run-dir", str(run), "--threads", "1", "--vae-max-steps", "100000", "--vae-batch", "4",
+           "--vae-minutes", "30", "--vae-clock", "cpu", "--checkpoint-minutes", "0", "--log-every", "50"]
+    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ck_path = run / "vae_ckpt.pt"
+    stop_s = 6.0
+
+    def wait_step(k):
+        t0 = time.time()
+        while True:
+            ck = _ckpt(ck_path)
+            if ck is not None and ck["step"] >= k:
+                return ck
+            assert p.poll() is None, "training ended early"
+            assert time.time() - t0 < 300, f"no checkpoint at step {k} after 300 s"
+            time.sleep(0.2)
+    try:
+        wait_step(3)
+        p.send_signal(signal.SIGSTOP)
+        a = _ckpt(ck_path)              # the last checkpoint before the stop
+        time.sleep(stop_s)
+        p.send_signal(signal.SIGCONT)
+        b = wait_step(a["step"] + 3)
+    finally:
+        p.kill()
+        p.wait()
+    wall = b["saved_at"] - a["saved_at"]
+    assert wall >= stop_s
+    # the budget advanced by the CPU time of the steps in between, not by the stop
+    assert 0 < b["elapsed"] - a["elapsed"] < wall - stop_s / 2
