@@ -3,8 +3,6 @@ loss, the ranking-preserving logit calibration, the head's training on a loop lo
 import argparse
 import json
 import math
-import subprocess
-import sys
 import warnings
 
 import numpy as np
@@ -16,7 +14,6 @@ from l2v_training import export as ex
 from l2v_training import head as headmod
 from l2v_training import similarity as simmod
 
-from test_bundle import check_bundle
 from test_v2 import loop_log
 
 
@@ -171,18 +168,22 @@ def test_onnx_encoder_gives_the_reference_embeddings():
         assert float((got - torch.from_numpy(want)).abs().max()) <= 1e-5
 
 
-def test_head_smoke_evaluates_without_the_vae(data_dir, tmp_path):
-    """`head --evaluate` with only the bundle (no --vae): the test metrics are recomputed
-    with encoder.onnx, the reconstruction numbers are the bundle's own."""
-    out = tmp_path / "bundle"
-    subprocess.run([sys.executable, "-m", "training", "head", "--smoke", "--from", "models",
-                    "--run-dir", str(tmp_path / "run"), "--out", str(out), "--variants", "64:0",
-                    "--evaluate", "--threads", "1"], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
-    man = check_bundle(out)
-    src = json.loads((REPO / "models" / "manifest.json").read_text())
-    assert man["architecture"]["similarity"] == simmod.arch(64, 64)
-    assert man["training"]["similarity_head"]["encoder_of"] == src["model_id"] != man["model_id"]
-    assert man["metrics"]["reconstruction"] == src["metrics"]["reconstruction"]
-    pr = man["metrics"]["place_retrieval"]
-    assert set(pr) == {"fullrate/fr079", "fullrate/mit_csail"} and all(r["database"] <= 150 for r in pr.values())
-    assert man["metrics"]["eval_config"]["recon_scans"] == 0
+def test_test_metrics_without_the_vae(data_dir):
+    """`head --evaluate` without --vae: the test metrics are computed with the bundle's
+    encoder.onnx (export.OnnxEncoder); no decoder, so no reconstruction numbers (the
+    bundle's own stay in its manifest)."""
+    from l2v_training.train import load_split
+    split = load_split(True)
+    args = argparse.Namespace(vae=None, smoke=True, seed=0, threads=1)
+    enc = ex.OnnxEncoder(REPO / "models" / "encoder.onnx")
+    f = headmod._test_metrics(args, split, split.get("limit"), enc, log=lambda *a: None)
+    sim = simmod.from_json(json.loads((REPO / "models" / "similarity.json").read_text())).eval()
+    m = f(sim)
+    assert "reconstruction" not in m and m["eval_config"]["recon_scans"] == 0
+    pr = m["place_retrieval"]
+    assert set(pr) == {"fullrate/fr079", "fullrate/mit_csail"}
+    assert all(0 < r["database"] <= split["limit"] for r in pr.values())
+    assert {"mixing", "rotation", "injection"} <= set(m["triples"])
+    for t in m["triples"].values():
+        assert t["triples"] > 0 and 0 <= t["laser2vec"] <= 1
+    assert set(m["mnss"]) == {"laser2vec", "embedding_l2", "raw_scan"}
