@@ -10,12 +10,14 @@
 use crate::model;
 use crate::types::L2vEmbedding;
 use l2v_core::embedding::Embedding;
+use l2v_core::paged::SearchStats;
 use l2v_core::topk::TopK;
 use pgrx::callconv::{Arg, ArgAbi};
 use pgrx::nullable::Nullable;
 use pgrx::pg_sys::{Datum, Oid};
 use crate::catalog::quote_ident;
 use crate::errors::{raise, raise_hint};
+use crate::index::record_topk_stats;
 use pgrx::prelude::*;
 use pgrx::FromDatum;
 
@@ -154,7 +156,7 @@ fn resolve(collection: Option<Regclass>, schema: &str) -> Collection {
 /// with the collection's model (an index built with another model — or rebuilt by an
 /// `l2v reencode` that commits while this statement's snapshot still sees the old model —
 /// is not used: every row is scored instead, still exactly).
-fn usable_l2v_index(c: &Collection) -> bool {
+fn usable_l2v_index(c: &Collection) -> Option<Oid> {
     let index = crate::spi::one::<Oid>(
         "SELECT i.indexrelid FROM pg_catalog.pg_index i \
            JOIN pg_catalog.pg_class ic ON ic.oid OPERATOR(pg_catalog.=) i.indexrelid \
@@ -165,7 +167,7 @@ fn usable_l2v_index(c: &Collection) -> bool {
           ORDER BY i.indexrelid LIMIT 1",
         &[c.oid.into(), c.embedding_column.clone().into()],
     );
-    index.is_some_and(|ix| crate::index::index_model(ix).is_none_or(|m| m == c.model_id))
+    index.filter(|ix| crate::index::index_model(*ix).is_none_or(|m| m == c.model_id))
 }
 
 /// Exact top-k of a collection by learned similarity to `query`, best first.
@@ -210,7 +212,9 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     let from = format!("FROM {}", c.relation);
     let mut top = TopK::new(k as usize);
     // A partitioned or foreign collection: the planner's ordered fan-out (src/shards.rs).
-    let indexed = crate::shards::planner_ordered(c.oid) || usable_l2v_index(&c);
+    let planner = crate::shards::planner_ordered(c.oid);
+    let index = if planner { None } else { usable_l2v_index(&c) };
+    let indexed = planner || index.is_some();
     // With an l2v index the rows arrive best first (exact best-first search over certified
     // bounds), so reading stops once k rows are in and the next is strictly worse; without
     // one every row is scored (the paper's naive evaluator), in blocks.
@@ -236,38 +240,52 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     // Without an index every row is scored in blocks: the fastest exact kernel the CPU has
     // (l2v.kernel), fp32 rescoring wherever a fast score's certified bound reaches the k-th.
     crate::gucs::apply_kernel();
+    // l2v_last_scan_stats() reports this call, never an earlier query.
+    crate::index::forget_last_scan_stats();
+    let sorted = |top: TopK| top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect::<Vec<_>>();
     // A partitioned collection: every leaf's ordered scan at once, shards concurrently (src/shards.rs).
     if let Some(top) = crate::shards::fan_out(c.oid, &schema, &id, &emb, &query, k, &|e| prepared.score(e)) {
-        return (c, top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect());
+        record_topk_stats("partitions", SearchStats { rows_returned: top.len() as u64, ..Default::default() });
+        return (c, sorted(top));
     }
     // Without an index: read in batches, each scored on threads (pure arithmetic; this
-    // thread alone talks to the database) with a top k each. Reading a row through SPI costs
-    // more than scoring it, so with l2v.threads = n > 1 this thread reads the next batch
-    // while n − 1 threads score the last; with 1, it does both in turn.
+    // thread alone talks to the database) with a top k each, this thread reading the next
+    // batch while n − 1 threads score the last (l2v.threads = n > 1); with 1, it does both
+    // in turn.
     let threads = l2v_core::parallel::threads();
     let scorers = if threads > 1 { threads - 1 } else { 1 };
     let mut scored = l2v_core::parallel::ParallelTopK::with(k as usize, scorers, l2v_core::similarity::BlockScorer::new);
     let batch_rows = scorers * ROWS_PER_THREAD;
+    // The direct read (src/direct_read.rs): the index's ordered scan or the table's rows,
+    // without an SQL query; None where only SQL reads the collection as the caller's SELECT
+    // would (row-level security, inheritance, ...).
+    let direct = if planner || !crate::gucs::TOPK_DIRECT_READ.get() {
+        None
+    } else {
+        crate::direct_read::DirectRead::open(c.oid, &c.id_column, &c.embedding_column)
+    };
+    if let Some(d) = &direct {
+        let through_index = index.and_then(|ix| d.ordered(ix, &query, |id, e| offer_ordered(&mut top, id, prepared.score(&e))));
+        if through_index.is_some() {
+            record_topk_stats("index", crate::index::last_scan_stats().unwrap_or_default());
+            return (c, sorted(top));
+        }
+        let mut rows = d.rows();
+        score_every_row(&mut scored, &prepared, threads, |b| Ok::<_, std::convert::Infallible>(rows.next_batch(batch_rows, &mut b.0, &mut b.1)))
+            .unwrap_or_else(|never| match never {});
+        drop(rows);
+        let s = scored.stats();
+        let top = scored.into_topk();
+        record_topk_stats("table", SearchStats { rows_scored: s.rows, rows_exact: s.exact, rows_returned: top.len() as u64, ..Default::default() });
+        return (c, sorted(top));
+    }
+    // Through SQL: the query runs as the caller's own SELECT would.
+    let mut read = 0u64;
     crate::spi::connect(|client| {
         let args = if indexed { vec![query.into()] } else { vec![] };
         let mut cursor = client.open_cursor(&sql, &args)?;
         if !indexed {
-            let (mut reading, mut scoring) = ((Vec::with_capacity(batch_rows), Vec::new()), (Vec::new(), Vec::new()));
-            loop {
-                let more = if threads > 1 {
-                    scored.offer_while(&prepared, &scoring.0, &scoring.1, || read_batch(&mut cursor, fetch, batch_rows, &mut reading))?
-                } else {
-                    scored.offer(&prepared, &scoring.0, &scoring.1);
-                    read_batch(&mut cursor, fetch, batch_rows, &mut reading)?
-                };
-                std::mem::swap(&mut reading, &mut scoring);
-                reading.0.clear();
-                reading.1.clear();
-                if !more {
-                    scored.offer(&prepared, &scoring.0, &scoring.1);
-                    return Ok(());
-                }
-            }
+            return score_every_row(&mut scored, &prepared, threads, |b| read_batch(&mut cursor, fetch, batch_rows, b));
         }
         // Through the index: rows best first, scored here one at a time.
         'fetching: loop {
@@ -276,26 +294,71 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
                 break;
             }
             for row in batch {
+                read += 1;
                 let (Some(id), Some(e)) = (row.get::<i64>(1)?, row.get::<L2vEmbedding>(2)?) else {
                     continue;
                 };
-                let s = prepared.score(&e.0);
-                // Rows come by non-decreasing `<~>`: by exact similarity from the index, or
-                // by 1 − similarity rounded to float4 if the planner sorts instead, so a
-                // later row beats this one by at most SORT_SLACK. Past the k-th score by more
-                // than that nothing can enter (ties with it still may, by id).
-                if top.threshold().is_some_and(|t| s + SORT_SLACK < t) {
+                if !offer_ordered(&mut top, id, prepared.score(&e.0)) {
                     break 'fetching;
                 }
-                top.offer(id, s);
             }
         }
         Ok::<_, pgrx::spi::Error>(())
     })
     .unwrap_or_else(|e| error!("l2v_topk: {e}"));
-    let top = if indexed { top } else { scored.into_topk() };
-    let top = top.into_sorted().into_iter().map(|s| (s.id, s.similarity)).collect();
-    (c, top)
+    let label = if planner { "partitions" } else if indexed { "sql-index" } else { "sql" };
+    let (top, stats) = if indexed {
+        // The index scan's own counts, or (the planner sorted instead) the rows read.
+        let stats = crate::index::last_scan_stats().unwrap_or(SearchStats { rows_scored: read, rows_exact: read, rows_returned: read, ..Default::default() });
+        (top, stats)
+    } else {
+        let s = scored.stats();
+        let top = scored.into_topk();
+        let n = top.len() as u64;
+        (top, SearchStats { rows_scored: s.rows, rows_exact: s.exact, rows_returned: n, ..Default::default() })
+    };
+    record_topk_stats(label, stats);
+    (c, sorted(top))
+}
+
+/// Offers the next row of an ordered read (rows by non-increasing `<~>`: by exact
+/// similarity from the index, or by 1 − similarity rounded to float4 if the planner sorts
+/// instead, so a later row beats this one by at most SORT_SLACK) with its exact score;
+/// false once it is past the k-th score by more than that, when nothing later can enter
+/// (ties with the k-th still may, by id).
+fn offer_ordered(top: &mut TopK, id: i64, s: f32) -> bool {
+    if top.threshold().is_some_and(|t| s + SORT_SLACK < t) {
+        return false;
+    }
+    top.offer(id, s);
+    true
+}
+
+/// Scores every row `read` yields (it appends a batch to the pair and says whether more may
+/// follow): with `threads` > 1 this thread reads the next batch while the scorers score
+/// the last.
+fn score_every_row<E>(
+    scored: &mut l2v_core::parallel::ParallelTopK,
+    prepared: &l2v_core::similarity::PreparedQuery,
+    threads: usize,
+    mut read: impl FnMut(&mut (Vec<i64>, Vec<Embedding>)) -> Result<bool, E>,
+) -> Result<(), E> {
+    let (mut reading, mut scoring) = ((Vec::new(), Vec::new()), (Vec::new(), Vec::new()));
+    loop {
+        let more = if threads > 1 {
+            scored.offer_while(prepared, &scoring.0, &scoring.1, || read(&mut reading))?
+        } else {
+            scored.offer(prepared, &scoring.0, &scoring.1);
+            read(&mut reading)?
+        };
+        std::mem::swap(&mut reading, &mut scoring);
+        reading.0.clear();
+        reading.1.clear();
+        if !more {
+            scored.offer(prepared, &scoring.0, &scoring.1);
+            return Ok(());
+        }
+    }
 }
 
 /// Reads rows of `cursor` (id, embedding; NULLs skipped) into `batch` until it holds `want`

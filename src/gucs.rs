@@ -11,6 +11,7 @@ pub static MODEL_PATH: GucSetting<Option<CString>> = GucSetting::<Option<CString
 pub static KERNEL: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static COLLECTION: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static THREADS: GucSetting<i32> = GucSetting::<i32>::new(0);
+pub static TOPK_DIRECT_READ: GucSetting<bool> = GucSetting::<bool>::new(true);
 
 pub fn init() {
     GucRegistry::define_string_guc(
@@ -60,6 +61,14 @@ pub fn init() {
         &THREADS,
         0,
         l2v_core::parallel::MAX_THREADS as i32,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
+    GucRegistry::define_bool_guc(
+        c"l2v.topk_direct_read",
+        c"Whether l2v_topk reads a collection directly (its l2v index's ordered scan, or its rows through the table access method) rather than through an SQL query.",
+        c"On (the default) is faster and sees what a SELECT would (same snapshot, privileges and locks); tables where a SELECT does more (row-level security that applies to you, inheritance children) are read through SQL either way. Answers are the same.",
+        &TOPK_DIRECT_READ,
         GucContext::Userset,
         GucFlags::default(),
     );

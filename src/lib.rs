@@ -6,6 +6,7 @@ use pgrx::prelude::*;
 mod catalog;
 mod comments;
 mod collections;
+mod direct_read;
 mod episodes;
 mod errors;
 mod functions;

@@ -21,7 +21,7 @@ mod page;
 mod scan;
 mod vacuum;
 
-pub use scan::KHint;
+pub use scan::{forget_last_scan_stats, last_scan_stats, record_topk_stats, KHint};
 
 /// The model an `l2v` index was built with (its meta page), None if it predates recording
 /// models. Takes AccessShareLock on the index: waits for a REINDEX in progress to commit.

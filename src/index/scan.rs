@@ -100,18 +100,44 @@ impl Drop for KHint {
     }
 }
 
-thread_local! { static LAST: Cell<Option<SearchStats>> = const { Cell::new(None) }; }
+thread_local! { static LAST: Cell<Option<(SearchStats, Option<&'static str>)>> = const { Cell::new(None) }; }
 
-/// Counts of the last `l2v` index scan of this backend, as JSON; NULL when none ran yet.
-/// Leaves are scored by random sampling, by ε-graph expansion (Algorithm 1) or while rows
+fn set_last(stats: SearchStats) {
+    LAST.with(|l| l.set(Some((stats, None))));
+}
+
+/// The counts of the last `l2v` index scan of this backend, if one ran.
+pub fn last_scan_stats() -> Option<SearchStats> {
+    LAST.with(|l| l.get()).map(|(s, _)| s)
+}
+
+/// Forgets the last scan's counts (an `l2v_topk` call starts, and must not report an
+/// earlier query's).
+pub fn forget_last_scan_stats() {
+    LAST.with(|l| l.set(None));
+}
+
+/// Records what an `l2v_topk` call did: `read` says how it read the collection
+/// ("index", "table", "sql-index", "sql", "partitions"), `stats` its counts.
+pub fn record_topk_stats(read: &'static str, stats: SearchStats) {
+    LAST.with(|l| l.set(Some((stats, Some(read)))));
+}
+
+/// Counts of the last `l2v` index scan or `l2v_topk` call of this backend, as JSON; NULL
+/// when none ran yet. Leaves are scored by random sampling, by ε-graph expansion (Algorithm 1) or while rows
 /// are returned; pruned ones were skipped on a certified bound; rescored ones were scored
 /// again to return rows first set aside as below the k-th score; bounds are abandoned when
-/// they do not prune enough to pay for themselves.
+/// they do not prune enough to pay for themselves. After `l2v_topk`, "read" says how it read
+/// the collection: "index" (its l2v index's ordered scan, called directly), "table" (every
+/// row, read through the table access method), "sql-index" and "sql" (the same through an
+/// SQL query: row-level security and the like), "partitions" (a partitioned or foreign
+/// collection); a read of every row scores every row and uses no leaves.
 #[pg_extern(volatile, parallel_unsafe)]
 fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
-    let s = LAST.with(|l| l.get())?;
+    let (s, read) = LAST.with(|l| l.get())?;
     let scored = s.leaves_sampled + s.leaves_expanded + s.leaves_emission;
     Some(pgrx::JsonB(serde_json::json!({
+        "read": read,
         "rows_scored": s.rows_scored,
         "rows_returned": s.rows_returned,
         "leaves_total": s.leaves_total,
@@ -409,7 +435,7 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
             let m = m.borrow();
             search.next(store, &m.bundle.similarity.prepare(&q))
         };
-        LAST.with(|l| l.set(Some(search.stats())));
+        set_last(search.stats());
         match out {
             Some((key, _)) => {
                 (*scan).xs_heaptid = key_tid(key);
@@ -432,7 +458,7 @@ pub unsafe extern "C-unwind" fn amendscan(scan: pg_sys::IndexScanDesc) {
         let h = (*scan).opaque as *mut Holder;
         if !h.is_null() && !(*h).state.is_null() {
             if let Some((s, _)) = &(*(*h).state).search {
-                LAST.with(|l| l.set(Some(s.stats())));
+                set_last(s.stats());
             }
             drop(Box::from_raw((*h).state));
             (*h).state = std::ptr::null_mut();
