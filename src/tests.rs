@@ -51,6 +51,11 @@ fn topk_of_row_5_sql(table: &str) -> String {
     )
 }
 
+/// How the last `l2v_topk` call read its collection (l2v_last_scan_stats()'s "read").
+fn last_read() -> Option<String> {
+    Spi::get_one::<String>("SELECT l2v_last_scan_stats()->>'read'").unwrap()
+}
+
 /// That answer: "id:similarity,…".
 fn topk_of_row_5(table: &str) -> String {
     Spi::get_one::<String>(&topk_of_row_5_sql(table)).unwrap().unwrap()
@@ -165,12 +170,100 @@ mod tests {
             "SELECT i, array_agg((sin(i * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding \
                FROM generate_series(1, 5000) i, generate_series(1, 32) d GROUP BY i",
         );
+        assert_eq!(Spi::get_one::<pgrx::JsonB>("SELECT l2v_last_scan_stats()").unwrap().map(|j| j.0), None, "no scan yet");
         let linear = topk_of_row_5("idx_scans");
+        assert_eq!(last_read().as_deref(), Some("table"), "without an index every row is read");
         Spi::run("CREATE INDEX ON idx_scans USING l2v (embedding)").unwrap();
-        assert_eq!(Spi::get_one::<pgrx::JsonB>("SELECT l2v_last_scan_stats()").unwrap().map(|j| j.0), None, "no index scan yet");
         assert_eq!(topk_of_row_5("idx_scans"), linear, "through the index");
+        assert_eq!(last_read().as_deref(), Some("index"));
         let returned = Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap();
-        assert!(returned.is_some_and(|n| n >= 20), "l2v_topk did not read the l2v index (stats {returned:?})");
+        assert!(returned.is_some_and(|n| (20..5000).contains(&n)), "l2v_topk did not read the l2v index's ordered scan (stats {returned:?})");
+    }
+
+    /// The direct read (src/direct_read.rs: the index's ordered scan called directly, or
+    /// every row through the table access method) gives exactly the answers of the read
+    /// through SQL (`l2v.topk_direct_read = off`, the path before it): ids, similarity bits
+    /// and ties, for k = 1, 200 and more than the rows, without and with an index, after
+    /// deletes and updates in the same transaction, with NULL ids and embeddings, exact
+    /// duplicates (ties broken by id) and an integer id column. l2v_last_scan_stats() says
+    /// which read each call took. (VACUUM runs outside a transaction: tests/regress
+    /// 13_direct_read.sql.)
+    #[pg_test]
+    fn topk_direct_read_gives_the_sql_answers() {
+        Spi::run(
+            "CREATE TABLE dr (pad text, id bigint, embedding l2v_embedding); \
+             INSERT INTO dr SELECT repeat('x', i % 50), i, array_agg((sin((i % 3000) * 12.9898 + d * 78.233) * 0.8 + (i / 3000) * 1e-7)::real ORDER BY d)::l2v_embedding \
+               FROM generate_series(1, 12000) i, generate_series(1, 32) d GROUP BY i; \
+             INSERT INTO dr SELECT 'dup', id + 100000, embedding FROM dr WHERE id % 97 = 0; \
+             INSERT INTO dr VALUES ('no id', NULL, (SELECT embedding FROM dr WHERE id = 5)), ('no embedding', 999999, NULL); \
+             ANALYZE dr; SELECT l2v_register_collection('dr')",
+        )
+        .unwrap();
+        let answer = |q: i64, k: i32, direct: bool| {
+            Spi::run(&format!("SET l2v.topk_direct_read = {direct}")).unwrap();
+            let a = Spi::get_one::<String>(&format!(
+                "SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) \
+                   FROM l2v_topk((SELECT embedding FROM dr WHERE id = {q}), {k}, 'dr')"
+            ))
+            .unwrap()
+            .unwrap();
+            (a, last_read().unwrap_or_default())
+        };
+        let compare = |what: &str, reads: (&str, &str)| {
+            for (q, k) in [(5, 1), (5, 200), (97, 200), (2222, 20_000), (3001, 30)] {
+                let (direct, read) = answer(q, k, true);
+                let (sql, sql_read) = answer(q, k, false);
+                assert_eq!(direct, sql, "{what}: query row {q}, k {k}");
+                assert_eq!((read.as_str(), sql_read.as_str()), reads, "{what}: how l2v_topk read");
+                let n = Spi::get_one::<i64>("SELECT count(*) FROM dr WHERE id IS NOT NULL AND embedding IS NOT NULL").unwrap().unwrap();
+                assert_eq!(direct.split(',').count() as i64, n.min(k as i64), "{what}: k {k}");
+            }
+        };
+        compare("no index", ("table", "sql"));
+        Spi::run("DELETE FROM dr WHERE id % 7 = 0; UPDATE dr SET embedding = (SELECT embedding FROM dr WHERE id = 5) WHERE id % 11 = 0").unwrap();
+        compare("no index, after deletes and updates", ("table", "sql"));
+        Spi::run("CREATE INDEX ON dr USING l2v (embedding); SET enable_seqscan = off").unwrap();
+        compare("index", ("index", "sql-index"));
+        Spi::run("DELETE FROM dr WHERE id % 5 = 0; UPDATE dr SET embedding = (SELECT embedding FROM dr WHERE id = 97) WHERE id % 13 = 0").unwrap();
+        compare("index, after deletes and updates", ("index", "sql-index"));
+        Spi::run("RESET enable_seqscan; RESET l2v.topk_direct_read").unwrap();
+        // an integer id column, read directly
+        collection("dr_int", "SELECT id::int, embedding FROM dr WHERE id < 50000");
+        Spi::run("ALTER TABLE dr_int ALTER COLUMN id TYPE integer").unwrap();
+        let int_direct = Spi::get_one::<String>("SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) FROM l2v_topk((SELECT embedding FROM dr WHERE id = 5), 50, 'dr_int')").unwrap();
+        assert_eq!(last_read().as_deref(), Some("table"));
+        Spi::run("SET l2v.topk_direct_read = off").unwrap();
+        let int_sql = Spi::get_one::<String>("SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) FROM l2v_topk((SELECT embedding FROM dr WHERE id = 5), 50, 'dr_int')").unwrap();
+        assert_eq!(int_direct, int_sql, "integer ids");
+        Spi::run("RESET l2v.topk_direct_read").unwrap();
+    }
+
+    /// Every way `l2v_topk` reads leaves l2v_last_scan_stats() set, saying which.
+    #[pg_test]
+    fn topk_reports_every_read() {
+        collection("rep", "SELECT i, array_fill(((i % 17) / 17.0)::real, ARRAY[32])::l2v_embedding FROM generate_series(1, 300) i");
+        let run = |sql: &str| {
+            Spi::get_one::<i64>(&format!("SELECT count(*) FROM l2v_topk((SELECT embedding FROM rep WHERE id = 5), 10, 'rep'){sql}")).unwrap();
+            let rows = Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_scored')::int8").unwrap();
+            (last_read(), rows)
+        };
+        assert_eq!(run(""), (Some("table".into()), Some(300)));
+        Spi::run("SET l2v.topk_direct_read = off").unwrap();
+        assert_eq!(run(""), (Some("sql".into()), Some(300)));
+        Spi::run("RESET l2v.topk_direct_read; CREATE INDEX ON rep USING l2v (embedding)").unwrap();
+        let (read, scored) = run("");
+        assert_eq!(read.as_deref(), Some("index"));
+        assert!(scored.is_some_and(|n| n > 0));
+        Spi::run("SET l2v.topk_direct_read = off").unwrap();
+        assert_eq!(run("").0.as_deref(), Some("sql-index"));
+        Spi::run("RESET l2v.topk_direct_read").unwrap();
+        // inheritance: a SELECT reads the children too, so only SQL reads it
+        Spi::run("CREATE TABLE rep_child () INHERITS (rep); INSERT INTO rep_child SELECT 1000 + i, embedding FROM rep WHERE id <= 3 ORDER BY id").unwrap();
+        let (read, scored) = run("");
+        assert_eq!(read.as_deref(), Some("sql-index"));
+        assert!(scored.is_some());
+        Spi::run("DROP INDEX rep_embedding_idx").unwrap();
+        assert_eq!(run(""), (Some("sql".into()), Some(303)));
     }
 
     /// An `l2v` index scan records the model it started with: a cursor whose FETCHes

@@ -218,6 +218,62 @@ SELECT (l2v_index_check('l2v_sec_shared_idx')->>'heap_rows')::int AS owner_sees;
 ALTER TABLE l2v_sec_shared DISABLE ROW LEVEL SECURITY;
 DROP POLICY few ON l2v_sec_shared;
 
+-- 6. l2v_topk reads a table directly (its l2v index's ordered scan, or every row through the
+-- table access method): only with the rights of the caller's own SELECT — SELECT on the table
+-- or on both columns, USAGE on its schema — and where row-level security applies to the
+-- caller it reads through SQL, which applies the policies: the rows of a SELECT under them.
+CREATE TABLE l2v_sec_direct (note text, id bigint, embedding l2v_embedding);
+INSERT INTO l2v_sec_direct SELECT 'n', id, embedding FROM l2v_sec_shared;
+SELECT l2v_register_collection('l2v_sec_direct');
+SET ROLE l2v_alice;
+SELECT * FROM l2v_topk(l2v_sec_q(), 3, 'l2v_sec_direct');
+RESET ROLE;
+GRANT SELECT (id) ON l2v_sec_direct TO l2v_alice;
+SET ROLE l2v_alice;
+SELECT * FROM l2v_topk(l2v_sec_q(), 3, 'l2v_sec_direct');
+RESET ROLE;
+GRANT SELECT (embedding) ON l2v_sec_direct TO l2v_alice;
+SET ROLE l2v_alice;
+SELECT count(*) AS with_both_columns FROM l2v_topk(l2v_sec_q(), 3, 'l2v_sec_direct');
+SELECT l2v_last_scan_stats()->>'read' AS read;
+RESET ROLE;
+REVOKE SELECT (id, embedding) ON l2v_sec_direct FROM l2v_alice;
+CREATE INDEX ON l2v_sec_direct USING l2v (embedding);
+SET ROLE l2v_alice;
+SELECT * FROM l2v_topk(l2v_sec_q(), 3, 'l2v_sec_direct');
+RESET ROLE;
+CREATE SCHEMA l2v_sec_closed;
+CREATE TABLE l2v_sec_closed.t AS SELECT id, embedding FROM l2v_sec_shared;
+GRANT SELECT ON l2v_sec_closed.t TO l2v_alice;
+SELECT l2v_register_collection('l2v_sec_closed.t');
+SELECT 'l2v_sec_closed.t'::regclass::oid AS closed_oid \gset
+SET ROLE l2v_alice;
+-- (named by OID: alice cannot look the name up in a schema she may not use)
+SELECT * FROM l2v_topk(l2v_sec_q(), 3, :closed_oid::oid::regclass);
+RESET ROLE;
+GRANT SELECT ON l2v_sec_direct TO l2v_alice;
+ALTER TABLE l2v_sec_direct ENABLE ROW LEVEL SECURITY;
+CREATE POLICY few ON l2v_sec_direct FOR SELECT USING (id < 10);
+CREATE FUNCTION l2v_sec_policy_check() RETURNS TABLE (read text, ids bigint[], same_as_select boolean) LANGUAGE sql AS $$
+  SELECT l2v_last_scan_stats()->>'read', t.ids,
+         t.ids = (SELECT array_agg(id ORDER BY l2v_similarity(embedding, l2v_sec_q()) DESC, id) FROM l2v_sec_direct)
+    FROM (SELECT array_agg(id ORDER BY similarity DESC, id) AS ids FROM l2v_topk(l2v_sec_q(), 40, 'l2v_sec_direct')) t $$;
+SET ROLE l2v_alice;
+SELECT * FROM l2v_sec_policy_check();
+SET row_security = off;
+SELECT * FROM l2v_topk(l2v_sec_q(), 3, 'l2v_sec_direct');
+RESET row_security;
+RESET ROLE;
+SELECT read, cardinality(ids) AS owner_sees, same_as_select FROM l2v_sec_policy_check();
+DROP INDEX l2v_sec_direct_embedding_idx;
+SET ROLE l2v_alice;
+SELECT * FROM l2v_sec_policy_check();
+RESET ROLE;
+SELECT read, cardinality(ids) AS owner_sees, same_as_select FROM l2v_sec_policy_check();
+DROP FUNCTION l2v_sec_policy_check();
+DROP TABLE l2v_sec_direct;
+DROP SCHEMA l2v_sec_closed CASCADE;
+
 -- the trap never ran as a superuser, and bob is not one
 SELECT count(*) AS trap_calls_as_superuser FROM l2v_trap_log WHERE super;
 SELECT rolsuper AS bob_is_superuser FROM pg_roles WHERE rolname = 'l2v_bob';
