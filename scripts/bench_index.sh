@@ -14,7 +14,9 @@
 # yardstick, its p50 is the ratio column's denominator), the linear scan in SQL (seq scan
 # + top-N sort by the similarity), l2v_topk without an index
 # (the extension's brute-force block kernel over every row), the l2v index (Algorithm 1 with
-# certified pruning, exact) through ORDER BY <~> LIMIT k and through l2v_topk, the index in
+# certified pruning, exact) through ORDER BY <~> LIMIT k and through l2v_topk (both
+# l2v_topk plans also with l2v.topk_direct_read = off: reading through an SQL query, as
+# before the direct read of src/direct_read.rs), the index in
 # anytime mode (l2v.max_evaluations) at the smallest budget with mean recall ≥ 0.99; rows
 # scored per query; index build time and bytes per row; insert throughput into the indexed
 # table; l2v_index_check time. Then the same index under a distance-like synthetic model
@@ -79,12 +81,14 @@ DECLARE r record; t0 timestamptz;
 BEGIN
   PERFORM set_config('l2v.max_evaluations', budget::text, true);
   PERFORM set_config('l2v.threads', threads::text, true);
-  PERFORM set_config('enable_indexscan', CASE WHEN plan IN ('index', 'topk') THEN 'on' ELSE 'off' END, true);
-  PERFORM set_config('enable_seqscan', CASE WHEN plan IN ('index', 'topk') THEN 'off' ELSE 'on' END, true);
+  PERFORM set_config('enable_indexscan', CASE WHEN plan IN ('index', 'topk', 'topk_sql') THEN 'on' ELSE 'off' END, true);
+  PERFORM set_config('enable_seqscan', CASE WHEN plan IN ('index', 'topk', 'topk_sql') THEN 'off' ELSE 'on' END, true);
+  -- *_sql: l2v_topk reading through an SQL query (its path before the direct read)
+  PERFORM set_config('l2v.topk_direct_read', CASE WHEN plan LIKE '%\_sql' THEN 'off' ELSE 'on' END, true);
   FOR r IN SELECT qq.qid, qq.q FROM queries qq WHERE qq.qid <= nq ORDER BY qq.qid LOOP
     qid := r.qid;
     t0 := clock_timestamp();
-    IF plan IN ('topk', 'topk_noindex') THEN
+    IF plan LIKE 'topk%' THEN
       SELECT array_agg(id ORDER BY similarity DESC, id) INTO ids FROM l2v_topk(r.q, k, 'bench');
     ELSIF plan = 'l2seq' THEN
       SELECT array_agg(id) INTO ids FROM (SELECT id FROM bench_l2 ORDER BY c OPERATOR(public.<->) public.cube(r.q::real[]::float8[]) LIMIT k) s;
@@ -97,7 +101,7 @@ BEGIN
     END IF;
     ms := extract(epoch FROM clock_timestamp() - t0) * 1000;
     scored := CASE WHEN plan = 'index' THEN (l2v_last_scan_stats()->>'rows_scored')::bigint
-                   WHEN plan = 'topk' THEN (l2v_last_scan_stats()->>'rows_scored')::bigint
+                   WHEN plan LIKE 'topk%' THEN (l2v_last_scan_stats()->>'rows_scored')::bigint
                    ELSE (SELECT count(*) FROM bench) END;
     RETURN NEXT;
   END LOOP;
@@ -130,6 +134,7 @@ INSERT INTO runs SELECT 'l2seq', * FROM bench_run('l2seq', $K, $Q);
 INSERT INTO runs SELECT 'seqscan', * FROM bench_run('seqscan', $K, $QSEQ);
 INSERT INTO runs SELECT 'topk_noindex', *, 0, 1 FROM bench_run('topk_noindex', $K, $QSEQ, 0, 1);
 INSERT INTO runs SELECT 'topk_noindex', *, 0, $T FROM bench_run('topk_noindex', $K, $Q, 0, $T);
+INSERT INTO runs SELECT 'topk_noindex_sql', *, 0, $T FROM bench_run('topk_noindex_sql', $K, $Q, 0, $T);
 SQL
   build=$("${PSQL[@]}" "${DB[@]}" <<SQL
 CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
@@ -142,6 +147,7 @@ INSERT INTO runs SELECT 'index', *, 0, 1 FROM bench_run('index', $K, $Q, 0, 1);
 INSERT INTO runs SELECT 'topk', *, 0, 1 FROM bench_run('topk', $K, $Q, 0, 1);
 INSERT INTO runs SELECT 'index', *, 0, $T FROM bench_run('index', $K, $Q, 0, $T);
 INSERT INTO runs SELECT 'topk', *, 0, $T FROM bench_run('topk', $K, $Q, 0, $T);
+INSERT INTO runs SELECT 'topk_sql', *, 0, 1 FROM bench_run('topk_sql', $K, $Q, 0, 1);
 -- the exact answer of each query, checked against the seq scan where it ran
 CREATE TABLE truth AS SELECT qid, ids FROM runs WHERE plan = 'index' AND threads = 1;
 SQL
@@ -171,10 +177,12 @@ SELECT format('| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |', $N,
   CASE plan WHEN 'l2seq' THEN 'L2 seq scan, cube <-> (32 float8; not the similarity)'
             WHEN 'seqscan' THEN 'linear scan in SQL (seq scan + top-N sort)'
             WHEN 'topk_noindex' THEN 'l2v_topk, no index (brute-force kernel)'
+            WHEN 'topk_noindex_sql' THEN 'l2v_topk, no index, read through SQL'
             WHEN 'index' THEN 'l2v index, exact (ORDER BY <~> LIMIT k)'
             WHEN 'topk' THEN 'l2v index, exact (l2v_topk)'
+            WHEN 'topk_sql' THEN 'l2v index, exact (l2v_topk read through SQL)'
             ELSE 'l2v index, anytime (max_evaluations ' || budget || ')' END
-    || CASE WHEN plan IN ('topk_noindex', 'index', 'topk') THEN ', ' || threads || CASE threads WHEN 1 THEN ' thread' ELSE ' threads' END ELSE '' END,
+    || CASE WHEN plan IN ('topk_noindex', 'topk_noindex_sql', 'index', 'topk', 'topk_sql') THEN ', ' || threads || CASE threads WHEN 1 THEN ' thread' ELSE ' threads' END ELSE '' END,
   round(p50::numeric, 1), round(p95::numeric, 1), round((p50 / (SELECT p50 FROM l2))::numeric, 2), round(scored),
   CASE WHEN plan = 'l2seq' THEN '' ELSE round(recall, 3)::text END,
   CASE WHEN plan = 'l2seq' THEN 'exact L2 top-k (another metric): the yardstick'
@@ -182,7 +190,8 @@ SELECT format('| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |', $N,
        WHEN plan = 'index' THEN 'exact: same similarities as the seq scan: ' || (SELECT ok FROM exact)
        ELSE 'exact: ' || same END)
 FROM s WHERE plan <> 'anytime' OR budget = (SELECT max(budget) FROM runs WHERE plan = 'anytime')
-ORDER BY CASE plan WHEN 'l2seq' THEN -1 WHEN 'seqscan' THEN 0 WHEN 'topk_noindex' THEN 1 WHEN 'index' THEN 2 WHEN 'topk' THEN 3 ELSE 4 END, threads;
+ORDER BY CASE plan WHEN 'l2seq' THEN -1 WHEN 'seqscan' THEN 0 WHEN 'topk_noindex' THEN 1 WHEN 'topk_noindex_sql' THEN 1.5
+                   WHEN 'index' THEN 2 WHEN 'topk' THEN 3 WHEN 'topk_sql' THEN 3.5 ELSE 4 END, threads;
 SQL
   ins=$("${PSQL[@]}" "${DB[@]}" <<SQL
 CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
