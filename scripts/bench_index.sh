@@ -193,11 +193,19 @@ FROM s WHERE plan <> 'anytime' OR budget = (SELECT max(budget) FROM runs WHERE p
 ORDER BY CASE plan WHEN 'l2seq' THEN -1 WHEN 'seqscan' THEN 0 WHEN 'topk_noindex' THEN 1 WHEN 'topk_noindex_sql' THEN 1.5
                    WHEN 'index' THEN 2 WHEN 'topk' THEN 3 WHEN 'topk_sql' THEN 3.5 ELSE 4 END, threads;
 SQL
+  # The rows are made first (plus() and the noise look-up cost more than the insert), so
+  # the time is the INSERT's own: the heap and the l2v index. The same rows into a copy of
+  # the table without the index tell the index's share.
   ins=$("${PSQL[@]}" "${DB[@]}" <<SQL
-CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
-INSERT INTO bench SELECT $N + i, plus(r.v, (SELECT e FROM noise WHERE n = (i * 40503) % 4096))
+CREATE TEMP TABLE staged AS SELECT $N + i AS id, plus(r.v, (SELECT e FROM noise WHERE n = (i * 40503) % 4096)) AS embedding
   FROM generate_series(0, 9999) i JOIN real_emb r ON r.rid = (i * 7) % (SELECT count(*) FROM real_emb);
-SELECT round(10000 / extract(epoch FROM clock_timestamp() - t)::numeric) FROM t0;
+CREATE TEMP TABLE plain (LIKE bench);
+CREATE TEMP TABLE t0 AS SELECT clock_timestamp() AS t;
+INSERT INTO plain SELECT * FROM staged;
+CREATE TEMP TABLE t1 AS SELECT clock_timestamp() AS t;
+INSERT INTO bench SELECT * FROM staged;
+SELECT round(10000 / extract(epoch FROM clock_timestamp() - (SELECT t FROM t1))::numeric) || ' rows/s (without the index: '
+       || round(10000 / extract(epoch FROM (SELECT t FROM t1) - (SELECT t FROM t0))::numeric) || ' rows/s)' FROM t0;
 SQL
 )
   chk=$("${PSQL[@]}" "${DB[@]}" <<SQL
@@ -209,7 +217,7 @@ SQL
   echo
   echo "Anytime mean recall by l2v.max_evaluations:$ladder"
   echo
-  echo "N = $N: CREATE INDEX $(cut -d' ' -f1 <<<"$build") s, $(cut -d' ' -f2 <<<"$build") index bytes per row ($(echo "$(cut -d' ' -f2 <<<"$build") - 128" | bc) beyond the 128-byte embedding); INSERT into the indexed table (one statement, 10000 rows, l2v_embedding values): $ins rows/s; l2v_index_check: $chk s."
+  echo "N = $N: CREATE INDEX $(cut -d' ' -f1 <<<"$build") s, $(cut -d' ' -f2 <<<"$build") index bytes per row ($(echo "$(cut -d' ' -f2 <<<"$build") - 128" | bc) beyond the 128-byte embedding); INSERT into the indexed table (one statement, 10000 rows made beforehand): $ins; l2v_index_check: $chk s."
   # the same index under the distance-like model, checked against its own seq scan
   "${PSQL[@]}" "${DB[@]}" <<SQL
 SET l2v.model_dir = '$BUNDLE';
