@@ -210,7 +210,7 @@ mod tests {
             (a, last_read().unwrap_or_default())
         };
         let compare = |what: &str, reads: (&str, &str)| {
-            for (q, k) in [(5, 1), (5, 200), (97, 200), (2222, 20_000), (3001, 30)] {
+            for (q, k) in [(1, 1), (1, 200), (97, 200), (2222, 20_000), (3001, 30)] {
                 let (direct, read) = answer(q, k, true);
                 let (sql, sql_read) = answer(q, k, false);
                 assert_eq!(direct, sql, "{what}: query row {q}, k {k}");
@@ -258,7 +258,7 @@ mod tests {
         assert_eq!(run("").0.as_deref(), Some("sql-index"));
         Spi::run("RESET l2v.topk_direct_read").unwrap();
         // inheritance: a SELECT reads the children too, so only SQL reads it
-        Spi::run("CREATE TABLE rep_child () INHERITS (rep); INSERT INTO rep_child SELECT 1000 + i, embedding FROM rep WHERE id <= 3 ORDER BY id").unwrap();
+        Spi::run("CREATE TABLE rep_child () INHERITS (rep); INSERT INTO rep_child SELECT 1000 + id, embedding FROM rep WHERE id <= 3 ORDER BY id").unwrap();
         let (read, scored) = run("");
         assert_eq!(read.as_deref(), Some("sql-index"));
         assert!(scored.is_some());
