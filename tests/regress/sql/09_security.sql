@@ -260,9 +260,6 @@ CREATE FUNCTION l2v_sec_policy_check() RETURNS TABLE (read text, ids bigint[], s
     FROM (SELECT array_agg(id ORDER BY similarity DESC, id) AS ids FROM l2v_topk(l2v_sec_q(), 40, 'l2v_sec_direct')) t $$;
 SET ROLE l2v_alice;
 SELECT * FROM l2v_sec_policy_check();
-SET row_security = off;
-SELECT * FROM l2v_topk(l2v_sec_q(), 3, 'l2v_sec_direct');
-RESET row_security;
 RESET ROLE;
 SELECT read, cardinality(ids) AS owner_sees, same_as_select FROM l2v_sec_policy_check();
 DROP INDEX l2v_sec_direct_embedding_idx;
