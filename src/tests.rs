@@ -230,10 +230,10 @@ mod tests {
         // an integer id column, read directly
         collection("dr_int", "SELECT id::int, embedding FROM dr WHERE id < 50000");
         Spi::run("ALTER TABLE dr_int ALTER COLUMN id TYPE integer").unwrap();
-        let int_direct = Spi::get_one::<String>("SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) FROM l2v_topk((SELECT embedding FROM dr WHERE id = 5), 50, 'dr_int')").unwrap();
+        let int_direct = Spi::get_one::<String>("SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) FROM l2v_topk((SELECT embedding FROM dr WHERE id = 1), 50, 'dr_int')").unwrap();
         assert_eq!(last_read().as_deref(), Some("table"));
         Spi::run("SET l2v.topk_direct_read = off").unwrap();
-        let int_sql = Spi::get_one::<String>("SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) FROM l2v_topk((SELECT embedding FROM dr WHERE id = 5), 50, 'dr_int')").unwrap();
+        let int_sql = Spi::get_one::<String>("SELECT string_agg(id || ':' || similarity, ',' ORDER BY similarity DESC, id) FROM l2v_topk((SELECT embedding FROM dr WHERE id = 1), 50, 'dr_int')").unwrap();
         assert_eq!(int_direct, int_sql, "integer ids");
         Spi::run("RESET l2v.topk_direct_read").unwrap();
     }
