@@ -39,17 +39,18 @@ INSERT INTO dread SELECT 'new', 10000 + id, embedding FROM dread WHERE id % 13 =
 SELECT dread_record('table, vacuumed, TIDs reused');
 CREATE INDEX dread_l2v ON dread USING l2v (embedding);
 SELECT dread_record('index');
+-- with the index: deleted rows vacuumed away first, then new row versions (updates) and new
+-- rows fill the freed TIDs, and the index has entries of both
 DELETE FROM dread WHERE id % 5 = 0;
-UPDATE dread SET embedding = (SELECT embedding FROM dread WHERE id = 2099) WHERE id % 17 = 0;
-SELECT dread_record('index, deleted and updated');
 VACUUM dread;
+UPDATE dread SET embedding = (SELECT embedding FROM dread WHERE id = 2099) WHERE id % 17 = 0;
 INSERT INTO dread SELECT 'newer', 20000 + id, embedding FROM dread WHERE id % 19 = 0;
-SELECT dread_record('index, vacuumed, TIDs reused');
+SELECT dread_record('index, vacuumed, updated, TIDs reused');
 SELECT * FROM dread_compare();
 -- the exact answer also equals the brute force in SQL
 SELECT bool_and(a.ids = (SELECT array_agg(id) FROM (SELECT id FROM dread WHERE id IS NOT NULL AND embedding IS NOT NULL
          ORDER BY l2v_similarity((SELECT embedding FROM dread WHERE id = a.q), embedding) DESC, id LIMIT a.k) b)) AS equals_brute_force
-  FROM dread_answers a WHERE a.state = 'index, vacuumed, TIDs reused';
+  FROM dread_answers a WHERE a.state = 'index, vacuumed, updated, TIDs reused';
 -- every visible row with an id and an embedding, and only those
 SELECT (SELECT count(*) FROM l2v_topk((SELECT embedding FROM dread WHERE id = 1), 100000, 'dread'))
      = (SELECT count(*) FROM dread WHERE id IS NOT NULL AND embedding IS NOT NULL) AS every_visible_row;
