@@ -46,6 +46,11 @@ impl DirectRead {
             if std::ptr::addr_of!(pg_sys::ExecutorCheckPerms_hook).read().is_some() {
                 return None;
             }
+            // The scans read under the statement's snapshot: without one (never inside a
+            // query), SQL takes its own.
+            if !pg_sys::ActiveSnapshotSet() {
+                return None;
+            }
             let rel = pg_sys::try_table_open(oid, LOCK);
             if rel.is_null() {
                 return None; // dropped meanwhile: the SQL read reports it
