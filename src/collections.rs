@@ -5,7 +5,9 @@
 //!
 //! `l2v_topk` reads the collection through its `l2v` index when it has one (Algorithm 1 with
 //! certified pruning, `src/index/scan.rs`, told this call's k), else scores every row (the
-//! paper's naive evaluator); both are exact.
+//! paper's naive evaluator); both are exact. It reads directly (`src/direct_read.rs`: the
+//! index's ordered scan or the table's rows, no SQL query planned or rows copied through
+//! SPI) unless only an SQL query reads the table as the caller's SELECT would.
 
 use crate::model;
 use crate::types::L2vEmbedding;
