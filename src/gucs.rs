@@ -11,6 +11,7 @@ pub static MODEL_PATH: GucSetting<Option<CString>> = GucSetting::<Option<CString
 pub static KERNEL: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static COLLECTION: GucSetting<Option<CString>> = GucSetting::<Option<CString>>::new(None);
 pub static THREADS: GucSetting<i32> = GucSetting::<i32>::new(0);
+pub static CASCADE: GucSetting<bool> = GucSetting::<bool>::new(true);
 
 pub fn init() {
     GucRegistry::define_string_guc(
@@ -53,6 +54,14 @@ pub fn init() {
         GucContext::Userset,
         GucFlags::default(),
     );
+    GucRegistry::define_bool_guc(
+        c"l2v.cascade",
+        c"Rule rows out of an exact search by a certified truncated network first (monotone models).",
+        c"On (the default), a model whose head is monotone (the built-in one) scores each row first with a fraction of its first layer's units, which bounds the full score from above with its rounding error certified; rows whose bound is below the running k-th score are skipped. Answers are the same on and off; other models ignore it.",
+        &CASCADE,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
     GucRegistry::define_int_guc(
         c"l2v.threads",
         c"Threads that score one exact search (l2v_topk, an l2v index's exact scan).",
@@ -77,7 +86,8 @@ pub fn get(s: &GucSetting<Option<CString>>) -> Option<String> {
     s.get().map(|c| c.to_string_lossy().into_owned()).filter(|v| !v.trim().is_empty())
 }
 
-/// Makes `l2v.kernel` the process-wide scoring path and `l2v.threads` its thread count
+/// Makes `l2v.kernel` the process-wide scoring path, `l2v.cascade` its cascade setting and
+/// `l2v.threads` its thread count
 /// (called where scoring starts: l2v_topk and each l2v index scan); an unknown kernel name
 /// is an ERROR listing the known ones.
 pub fn apply_kernel() {
@@ -92,5 +102,6 @@ pub fn apply_kernel() {
         }),
     };
     set_kernel_path(path);
+    l2v_core::cascade::set_enabled(CASCADE.get());
     l2v_core::parallel::set_threads(THREADS.get().max(0) as usize);
 }

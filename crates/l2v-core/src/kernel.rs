@@ -278,7 +278,7 @@ pub fn amx_enabled() -> bool {
 // ---------------------------------------------------------------------------------------
 
 /// fp32 unit roundoff of the fp32 kernels (IEEE FMA, round to nearest even).
-const U_REF: f64 = 1.0 / 16_777_216.0; // 2^-24
+pub(crate) const U_REF: f64 = 1.0 / 16_777_216.0; // 2^-24
 /// fp32 accumulation unit of the bf16 instructions: twice the RNE unit, so the bound holds
 /// whatever rounding their internal fp32 adds use (RNE, or a directed one).
 const U_FAST: f64 = 1.0 / 8_388_608.0; // 2^-23
@@ -289,15 +289,15 @@ pub const X_LIMIT: f32 = 65536.0;
 pub const BASE_LIMIT: f32 = 1.0e12;
 /// The fast path must stay far below f32's range at the limits.
 const SAFE_MAGNITUDE: f64 = 1.0e30;
-const TINY: f64 = 1.1754943508222875e-38; // 2^-126, the largest flushed magnitude
+pub(crate) const TINY: f64 = 1.1754943508222875e-38; // 2^-126, the largest flushed magnitude
 
 /// `γ_n`: relative error bound of a sum with `n` roundings of unit `u`.
-fn gamma(n: usize, u: f64) -> f64 {
+pub(crate) fn gamma(n: usize, u: f64) -> f64 {
     n as f64 * u / (1.0 - n as f64 * u)
 }
 
 /// `v` as f32, rounded up (so an f64 bound stays a bound).
-fn f32_up(v: f64) -> f32 {
+pub(crate) fn f32_up(v: f64) -> f32 {
     let f = v as f32;
     if (f as f64) < v {
         f.next_up()
@@ -503,6 +503,26 @@ impl BoundCoefficients {
     }
 }
 
+/// Whether every value of the network stays far inside f32's range for rows and bases within
+/// the guards ([`X_LIMIT`], [`BASE_LIMIT`]): `|h1| ≤ A1`, `|h2| ≤ A2`, `|z| ≤ A3` below
+/// `SAFE_MAGNITUDE`, with room for a weight grown by bf16 rounding (2^-8 at most) or an
+/// fp32 chain's rounding. The fast kernels and the cascade ([`crate::cascade`]) need it.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn worst_case_in_range(h1: usize, h2: usize, w1v_t: &[f32], b1: &[f32], w2_t: &[f32], b2: &[f32], w3: &[f32], b3: f32) -> bool {
+    let mut a1 = 0f64;
+    for j in 0..h1 {
+        let s: f64 = (0..DIM).map(|i| w1v_t[i * h1 + j].abs() as f64).sum();
+        a1 = a1.max(BASE_LIMIT as f64 + (b1[j].abs() as f64) + 1.02 * X_LIMIT as f64 * s);
+    }
+    let mut a2 = 0f64;
+    for k in 0..h2 {
+        let s: f64 = (0..h1).map(|j| w2_t[j * h2 + k].abs() as f64).sum();
+        a2 = a2.max(b2[k].abs() as f64 + 1.02 * a1 * s);
+    }
+    let a3 = b3.abs() as f64 + a2 * w3.iter().map(|w| w.abs() as f64).sum::<f64>();
+    a1 < SAFE_MAGNITUDE && a2 < SAFE_MAGNITUDE && a3 < SAFE_MAGNITUDE
+}
+
 impl FastWeights {
     /// From the fp32 weights as the exact kernel reads them: `w1v_t` `[DIM][h1]`,
     /// `w2_t` `[h1][h2]`. `None` if the model does not suit the fast kernels.
@@ -511,20 +531,7 @@ impl FastWeights {
         if h1 == 0 || h2 == 0 || !h1.is_multiple_of(64) || !h2.is_multiple_of(64) || h1 > 4096 || h2 > 4096 {
             return None;
         }
-        // Worst case in range: |h1| ≤ A1, |h2| ≤ A2, |z| ≤ A3 for rows and bases within the
-        // guards (bf16 rounding can grow a weight by 2^-8 at most).
-        let mut a1 = 0f64;
-        for j in 0..h1 {
-            let s: f64 = (0..DIM).map(|i| w1v_t[i * h1 + j].abs() as f64).sum();
-            a1 = a1.max(BASE_LIMIT as f64 + (b1[j].abs() as f64) + 1.02 * X_LIMIT as f64 * s);
-        }
-        let mut a2 = 0f64;
-        for k in 0..h2 {
-            let s: f64 = (0..h1).map(|j| w2_t[j * h2 + k].abs() as f64).sum();
-            a2 = a2.max(b2[k].abs() as f64 + 1.02 * a1 * s);
-        }
-        let a3 = b3.abs() as f64 + a2 * w3.iter().map(|w| w.abs() as f64).sum::<f64>();
-        if !(a1 < SAFE_MAGNITUDE && a2 < SAFE_MAGNITUDE && a3 < SAFE_MAGNITUDE) {
+        if !worst_case_in_range(h1, h2, w1v_t, b1, w2_t, b2, w3, b3) {
             return None;
         }
         let (s1, s2) = (layer_split(w1v_t, DIM, Split::Single), layer_split(w2_t, h1, Split::Single));
@@ -1196,7 +1203,7 @@ pub(crate) mod tests {
     }
 
     /// The fp32 kernel's logits, as it computes them (the same chains: `affine`, `dot_lanes`).
-    fn exact_logits(pq: &PreparedQuery, rows: &[Embedding]) -> Vec<f32> {
+    pub(crate) fn exact_logits(pq: &PreparedQuery, rows: &[Embedding]) -> Vec<f32> {
         let w = pq.mlp().weights();
         let (x, n) = (embeddings_as_f32(rows), rows.len());
         let mut h1 = vec![0f32; n * w.h1];
@@ -1331,6 +1338,9 @@ pub(crate) mod tests {
         v
     }
 
+    /// Every path, with the cascade on and off, against the portable fp32 kernel scoring every
+    /// row: the shipped model (v3, monotone: the cascade runs), a synthetic monotone head, the
+    /// distance-shaped fixture (monotone too) and a random head (not monotone: it falls back).
     #[test]
     fn every_path_gives_the_scalar_fp32_top_k() {
         let rows = near_tie_rows(450, 5);
@@ -1339,8 +1349,16 @@ pub(crate) mod tests {
         let ids: Vec<i64> = (0..n as i64).map(|i| (i * 7919) % n as i64).collect();
         let mut r = SplitMix64(2024);
         let paths: Vec<KernelPath> = KernelPath::ALL.into_iter().filter(|p| p.available()).collect();
-        for (name, mlp) in [("real", real_mlp()), ("random-128-64", synthetic::random_mlp(3, 128, 64))] {
-            let mut skipped = vec![0u64; paths.len()];
+        let models = [
+            ("real", real_mlp()),
+            ("random-128-64", synthetic::random_mlp(3, 128, 64)),
+            ("monotone-256-64", synthetic::monotone_mlp(4, 256, 64)),
+            ("distance", synthetic::distance_mlp(2)),
+        ];
+        assert!(models[1].1.cascade().is_none() && models[2].1.cascade().is_some() && models[3].1.cascade().is_some());
+        for (name, mlp) in models {
+            let mut skipped = vec![[0u64; 2]; paths.len()];
+            let mut ruled_out = [0u64; 2];
             for qi in 0..100 {
                 let q = query_near(&rows, &mut r);
                 let pq = mlp.prepare(&q);
@@ -1355,31 +1373,45 @@ pub(crate) mod tests {
                     let mut s = vec![0f32; n];
                     pq.score_block_with(path, &rows, &mut s);
                     assert!(s.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits()), "{name} {path:?}: fp32 scores differ from scalar");
-                    let mut bs = BlockScorer::with_path(path);
-                    let got = brute_force_with(&mut bs, &pq, &ids, &rows, k);
-                    assert_eq!(got.len(), want.len());
-                    for (g, w) in got.iter().zip(&want) {
-                        assert_eq!((g.id, g.similarity.to_bits()), (w.id, w.similarity.to_bits()), "{name} {path:?} query {qi} k {k}");
+                    for (ci, cascade) in [false, true].into_iter().enumerate() {
+                        let mut bs = BlockScorer::with_path(path).with_cascade(cascade);
+                        assert_eq!(bs.is_cascade_for(&pq), cascade && mlp.cascade().is_some(), "{name}");
+                        let got = brute_force_with(&mut bs, &pq, &ids, &rows, k);
+                        assert_eq!(got.len(), want.len());
+                        for (g, w) in got.iter().zip(&want) {
+                            assert_eq!((g.id, g.similarity.to_bits()), (w.id, w.similarity.to_bits()), "{name} {path:?} cascade {cascade} query {qi} k {k}");
+                        }
+                        let st = bs.stats();
+                        skipped[pi][ci] += st.rows - st.exact;
+                        if cascade {
+                            ruled_out[ci] += st.stage[0] - st.survived;
+                        } else {
+                            assert_eq!(st.stage, [0; 2]);
+                        }
                     }
-                    skipped[pi] += bs.stats().rows - bs.stats().exact;
                 }
             }
             for (p, s) in paths.iter().zip(&skipped) {
-                eprintln!("{name} {p:?}: {:.1} % of rows not rescored", 100.0 * *s as f64 / (100 * n) as f64);
+                eprintln!("{name} {p:?}: {:.1} % / {:.1} % of rows not rescored (cascade off / on)", 100.0 * s[0] as f64 / (100 * n) as f64, 100.0 * s[1] as f64 / (100 * n) as f64);
                 if p.is_fast() && name == "random-128-64" {
-                    assert!(*s > 0, "{p:?} never skipped a row");
+                    assert!(s[0] > 0, "{p:?} never skipped a row");
                 }
+            }
+            eprintln!("{name}: the cascade ruled out {} row scorings", ruled_out[1]);
+            if name.starts_with("monotone") || name == "distance" {
+                assert!(ruled_out[1] > 0, "{name}: the cascade never ruled out a row");
             }
         }
     }
 
     #[test]
     fn score_reaching_returns_every_row_that_reaches_t() {
-        let mlp = synthetic::random_mlp(3, 128, 64);
         let rows = near_tie_rows(600, 6);
         let mut r = SplitMix64(5);
+        let models = [synthetic::random_mlp(3, 128, 64), synthetic::monotone_mlp(4, 256, 64), real_mlp()];
+        for (mlp, cascade) in models.iter().flat_map(|m| [(m, false), (m, true)]) {
         for path in KernelPath::ALL.into_iter().filter(|p| p.available() && *p != KernelPath::F32Scalar) {
-            let mut bs = BlockScorer::with_path(path);
+            let mut bs = BlockScorer::with_path(path).with_cascade(cascade);
             for _ in 0..10 {
                 let pq = mlp.prepare(&query_near(&rows, &mut r));
                 let exact = pq.score_many(&rows);
@@ -1395,11 +1427,12 @@ pub(crate) mod tests {
                     }
                     for i in 0..rows.len() {
                         if !seen[i] {
-                            assert!(t.is_some_and(|t| exact[i] < t) && exact[i] <= left, "{path:?} row {i} left out");
+                            assert!(t.is_some_and(|t| exact[i] < t) && exact[i] <= left, "{path:?} cascade {cascade} row {i} left out");
                         }
                     }
                 }
             }
+        }
         }
     }
 

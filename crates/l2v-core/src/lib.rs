@@ -6,6 +6,7 @@
 pub mod bitmap;
 pub mod bounds;
 pub mod bundle;
+pub mod cascade;
 pub mod embedding;
 pub mod encoder;
 pub mod error;

@@ -210,10 +210,7 @@ impl ParallelTopK {
 
     /// The work of every thread's scorer, summed.
     pub fn stats(&self) -> ScorerStats {
-        self.parts.iter().fold(ScorerStats::default(), |a, p| {
-            let s = p.scorer.stats();
-            ScorerStats { rows: a.rows + s.rows, fast: a.fast + s.fast, exact: a.exact + s.exact }
-        })
+        self.parts.iter().fold(ScorerStats::default(), |a, p| a + p.scorer.stats())
     }
 
     /// The merged top k: the same set, scores and order whatever the thread count.

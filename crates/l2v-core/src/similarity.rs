@@ -9,13 +9,14 @@
 //! [`BlockScorer`] puts a fast bf16 kernel with a certified error bound in front of it
 //! ([`crate::kernel`]) and rescores in fp32 only the rows that can still enter the top k.
 
+use crate::cascade::{Cascade, CascadeQuery, Stage, STAGES};
 use crate::embedding::{Embedding, DIM};
 use crate::error::{Error, Result};
 use crate::kernel::{self, ExactKernel, FastWeights, KernelPath};
 use crate::topk::TopK;
 use ndarray::{Array1, Array2};
 use serde::Deserialize;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 pub const FORMAT: &str = "l2v-similarity-mlp/1";
 
@@ -45,6 +46,8 @@ pub struct SimilarityMlp {
     /// bf16 weights and bound coefficients of the fast kernels ([`crate::kernel`]); `None`
     /// for a model they do not suit (its rows are then always scored in fp32).
     pub(crate) fast: Option<Arc<FastWeights>>,
+    /// The certified cascade of a monotone head ([`crate::cascade`]); `None` for others.
+    pub(crate) cascade: Option<Arc<Cascade>>,
 }
 
 /// A query prepared once: `W1q · q + b1`.
@@ -54,6 +57,9 @@ pub struct PreparedQuery<'m> {
     /// The query's constants of the fast kernels' error bounds, single and split (`+∞`:
     /// no fast path).
     fast_constant: [f32; 2],
+    /// The cascade's stages for this query, made on first use (a pair scored alone never
+    /// needs them).
+    cascade: OnceLock<Option<CascadeQuery>>,
 }
 
 fn matrix(name: &str, rows: &[Vec<f32>], n_out: usize, n_in: usize) -> Result<Array2<f32>> {
@@ -101,10 +107,18 @@ impl SimilarityMlp {
             w3: w3.row(0).to_owned(),
             b3: j.layers[2].bias[0],
             fast: None,
+            cascade: None,
         };
         let w = mlp.weights();
-        mlp.fast = FastWeights::new(w.h1, w.h2, w.w1v_t, w.b1, w.w2_t, w.b2, w.w3, w.b3).map(Arc::new);
+        let fast = FastWeights::new(w.h1, w.h2, w.w1v_t, w.b1, w.w2_t, w.b2, w.w3, w.b3).map(Arc::new);
+        let cascade = Cascade::new(&w).map(Arc::new);
+        (mlp.fast, mlp.cascade) = (fast, cascade);
         Ok(mlp)
+    }
+
+    /// The model's cascade, if its head is monotone ([`crate::cascade`]).
+    pub fn cascade(&self) -> Option<&Cascade> {
+        self.cascade.as_deref()
     }
 
     /// Whether the fast kernels can score this model (see [`crate::kernel`]).
@@ -123,7 +137,7 @@ impl SimilarityMlp {
             Some(f) => f.query_constants(base.as_slice().expect("contiguous")),
             None => [f32::INFINITY; 2],
         };
-        PreparedQuery { mlp: self, base, fast_constant }
+        PreparedQuery { mlp: self, base, fast_constant, cascade: OnceLock::new() }
     }
 
     /// Similarity of one pair (query first: the network is not symmetric).
@@ -226,8 +240,39 @@ impl<'m> PreparedQuery<'m> {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `exact()` picks AVX2 only where it was detected.
             ExactKernel::Avx2 => unsafe { score_avx2(&w, base, x, rows.len(), out) },
-            _ => score_rows_with::<8>(&w, base, x, rows.len(), out),
+            _ => score_rows_with::<8, false>(&w, base, x, rows.len(), out),
         }
+    }
+
+    /// The cascade's stages for this query (made once), if the model has a cascade and the
+    /// query is within its guard.
+    pub(crate) fn cascade_query(&self) -> Option<&CascadeQuery> {
+        let c = self.mlp.cascade.as_deref()?;
+        self.cascade.get_or_init(|| c.prepare(&self.mlp.weights(), self.first_layer_base())).as_ref()
+    }
+
+    /// Logits of the truncated network of one cascade stage, by the fp32 kernel of `path`
+    /// (the same chains as the full network, over the stage's units only).
+    pub(crate) fn stage_logits_with(&self, path: KernelPath, stage: &Stage, rows: &[Embedding], out: &mut [f32]) {
+        assert!(out.len() >= rows.len(), "stage_logits: output shorter than input");
+        let full = self.mlp.weights();
+        let w = MlpWeights { h1: stage.units, h2: full.h2, w1v_t: &stage.w1v_t, b1: &stage.base, w2_t: &stage.w2_t, b2: full.b2, w3: full.w3, b3: full.b3 };
+        let x = embeddings_as_f32(rows);
+        let path = if path == KernelPath::Auto || !path.available() { path.resolve() } else { path };
+        match path.exact() {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `exact()` picks AVX-512 only where it was detected.
+            ExactKernel::Avx512 => unsafe { stage_avx512(&w, &stage.base, x, rows.len(), out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `exact()` picks AVX2 only where it was detected.
+            ExactKernel::Avx2 => unsafe { stage_avx2(&w, &stage.base, x, rows.len(), out) },
+            _ => score_rows_with::<8, true>(&w, &stage.base, x, rows.len(), out),
+        }
+    }
+
+    #[cfg(test)]
+    pub(crate) fn stage_logits(&self, stage: &Stage, rows: &[Embedding], out: &mut [f32]) {
+        self.stage_logits_with(kernel::kernel_path().resolve(), stage, rows, out)
     }
 }
 
@@ -248,18 +293,32 @@ pub(crate) fn has_avx2() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn score_avx512(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-    score_rows_with::<64>(w, base, x, n, out)
+    score_rows_with::<64, false>(w, base, x, n, out)
+}
+
+// A cascade stage has 32 or 64 units: 32-wide tiles (two zmm a row) fit both.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn stage_avx512(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+    score_rows_with::<32, true>(w, base, x, n, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn stage_avx2(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+    score_rows_with::<16, true>(w, base, x, n, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn score_avx2(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-    score_rows_with::<16>(w, base, x, n, out)
+    score_rows_with::<16, false>(w, base, x, n, out)
 }
 
-/// The whole network for `n` rows, a tile of rows at a time (hidden activations stay in L1).
+/// The whole network for `n` rows, a tile of rows at a time (hidden activations stay in L1):
+/// scores, or logits if `LOGIT`.
 #[inline(always)]
-fn score_rows_with<const C: usize>(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+fn score_rows_with<const C: usize, const LOGIT: bool>(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
     let mut h1 = vec![0f32; TILE_ROWS * w.h1];
     let mut h2 = vec![0f32; TILE_ROWS * w.h2];
     let mut r = 0;
@@ -268,7 +327,8 @@ fn score_rows_with<const C: usize>(w: &MlpWeights, base: &[f32], x: &[f32], n: u
         affine_rows::<TILE_ROWS, C>(&x[r * DIM..(r + m) * DIM], m, w.w1v_t, DIM, w.h1, base, &mut h1, true);
         affine_rows::<TILE_ROWS, C>(&h1[..m * w.h1], m, w.w2_t, w.h1, w.h2, w.b2, &mut h2, true);
         for i in 0..m {
-            out[r + i] = sigmoid(dot_lanes(&h2[i * w.h2..(i + 1) * w.h2], w.w3) + w.b3);
+            let z = dot_lanes(&h2[i * w.h2..(i + 1) * w.h2], w.w3) + w.b3;
+            out[r + i] = if LOGIT { z } else { sigmoid(z) };
         }
         r += m;
     }
@@ -415,10 +475,30 @@ pub struct ScorerStats {
     /// Rows scored exactly in fp32 (all rows on an fp32 path; on a fast path those whose
     /// bound reached the cut, plus every row while the top k was not full).
     pub exact: u64,
+    /// Rows scored by each stage of the cascade ([`crate::cascade::STAGES`]; zero without
+    /// one). Stage `s + 1` scores the rows stage `s` could not rule out.
+    pub stage: [u64; STAGES.len()],
+    /// Rows no stage could rule out (they went on to the fast kernel or fp32).
+    pub survived: u64,
 }
 
-/// Scores blocks of rows for a top-k search, exactly as the fp32 kernel would: with a fast
-/// path ([`KernelPath::Bf16Amx`], [`KernelPath::Bf16Avx512`]) each block first goes through
+impl std::ops::Add for ScorerStats {
+    type Output = ScorerStats;
+    fn add(self, o: ScorerStats) -> ScorerStats {
+        ScorerStats {
+            rows: self.rows + o.rows,
+            fast: self.fast + o.fast,
+            exact: self.exact + o.exact,
+            stage: std::array::from_fn(|s| self.stage[s] + o.stage[s]),
+            survived: self.survived + o.survived,
+        }
+    }
+}
+
+/// Scores blocks of rows for a top-k search, exactly as the fp32 kernel would: for a
+/// monotone head the certified cascade ([`crate::cascade`]) first rules out the rows whose
+/// truncated network's bound is below the running k-th score; with a fast
+/// path ([`KernelPath::Bf16Amx`], [`KernelPath::Bf16Avx512`]) each block then goes through
 /// the bf16 kernel, which gives every row a certified upper bound of its fp32 score, and
 /// only the rows whose bound reaches the running k-th score are scored in fp32. Rows are
 /// offered with their fp32 scores only, so the answer (ties included: score desc, id asc)
@@ -427,7 +507,12 @@ pub struct ScorerStats {
 /// Query-independent: keep one per search (or thread) and pass each block's query.
 pub struct BlockScorer {
     path: KernelPath,
+    cascade: bool,
     scratch: kernel::Scratch,
+    /// The cascade's survivors (rows, their indices in the block) and stage logits.
+    cand: Vec<Embedding>,
+    cand_idx: Vec<u32>,
+    stage_z: Vec<f32>,
     approx: Vec<f32>,
     upper: Vec<f32>,
     picked: Vec<u32>,
@@ -448,11 +533,16 @@ impl BlockScorer {
         BlockScorer::with_path(kernel::kernel_path())
     }
 
-    /// With `path`, resolved to what this CPU runs ([`KernelPath::resolve`]).
+    /// With `path`, resolved to what this CPU runs ([`KernelPath::resolve`]), and the
+    /// process-wide cascade setting ([`crate::cascade::set_enabled`]).
     pub fn with_path(path: KernelPath) -> Self {
         BlockScorer {
             path: path.resolve(),
+            cascade: crate::cascade::enabled(),
             scratch: kernel::Scratch::default(),
+            cand: Vec::new(),
+            cand_idx: Vec::new(),
+            stage_z: Vec::new(),
             approx: Vec::new(),
             upper: Vec::new(),
             picked: Vec::new(),
@@ -465,6 +555,17 @@ impl BlockScorer {
     /// The path that runs.
     pub fn path(&self) -> KernelPath {
         self.path
+    }
+
+    /// With the cascade on or off (for models that have one; answers are the same).
+    pub fn with_cascade(mut self, on: bool) -> Self {
+        self.cascade = on;
+        self
+    }
+
+    /// Whether blocks for `pq` go through the cascade.
+    pub fn is_cascade_for(&self, pq: &PreparedQuery) -> bool {
+        self.cascade && pq.cascade_query().is_some()
     }
 
     pub fn stats(&self) -> ScorerStats {
@@ -512,14 +613,14 @@ impl BlockScorer {
         true
     }
 
-    /// Every row of `rows` that may score `≥ t` (all rows if `t` is `None` or there is no
-    /// fast kernel), with its exact fp32 score: `each(i, score)` in row order. Returns a
-    /// certified upper bound of the scores of the rows left out (`−∞` if none).
+    /// Every row of `rows` that may score `≥ t` (all rows if `t` is `None`, or if neither a
+    /// cascade nor a fast kernel applies), with its exact fp32 score: `each(i, score)` in row
+    /// order. Returns a certified upper bound of the scores of the rows left out (`−∞` if
+    /// none).
     pub fn score_reaching(&mut self, pq: &PreparedQuery, rows: &[Embedding], t: Option<f32>, mut each: impl FnMut(usize, f32)) -> f32 {
         let n = rows.len();
         let cut = t.map(kernel::logit_cut).filter(|c| *c > f32::NEG_INFINITY);
-        let fast = cut.is_some() && n > 0 && self.is_fast_for(pq);
-        if !fast {
+        let Some(cut) = cut.filter(|_| n > 0 && (self.is_fast_for(pq) || self.is_cascade_for(pq))) else {
             self.exact.resize(n, 0.0);
             let mut out = std::mem::take(&mut self.exact);
             self.score_exact(pq, rows, &mut out);
@@ -528,38 +629,108 @@ impl BlockScorer {
             }
             self.exact = out;
             return f32::NEG_INFINITY;
-        }
-        let cut = cut.expect("fast");
+        };
         self.stats.rows += n as u64;
-        let (mut approx, mut upper) = (std::mem::take(&mut self.approx), std::mem::take(&mut self.upper));
-        approx.resize(n, 0.0);
-        upper.resize(n, 0.0);
-        self.fast_bounds(pq, rows, &mut approx, &mut upper);
-        self.picked.clear();
-        self.rows.clear();
+        // A logit bound of the rows left out, by the cascade or the fast kernel.
         let mut left_out = f32::NEG_INFINITY;
-        for (i, u) in upper.iter().enumerate() {
-            // A NaN bound (never produced, but cheap to refuse) is rescored too.
-            if *u >= cut || u.is_nan() {
-                self.picked.push(i as u32);
-                self.rows.push(rows[i]);
-            } else {
-                left_out = left_out.max(*u);
+        let (mut cand, mut cand_idx) = (std::mem::take(&mut self.cand), std::mem::take(&mut self.cand_idx));
+        let cascaded = match pq.cascade_query().filter(|_| self.cascade) {
+            Some(cq) => {
+                left_out = self.cascade_filter(pq, cq, rows, cut, &mut cand, &mut cand_idx);
+                true
+            }
+            None => false,
+        };
+        // The rows still in: the cascade's survivors (`cand_idx` maps them back), or all.
+        let (sub, map): (&[Embedding], Option<&[u32]>) = if cascaded { (&cand, Some(&cand_idx)) } else { (rows, None) };
+        let orig = |i: usize| map.map_or(i, |m| m[i] as usize);
+        if sub.is_empty() {
+            // Nothing left to score.
+        } else if self.is_fast_for(pq) {
+            let m = sub.len();
+            let (mut approx, mut upper) = (std::mem::take(&mut self.approx), std::mem::take(&mut self.upper));
+            approx.resize(m, 0.0);
+            upper.resize(m, 0.0);
+            self.fast_bounds(pq, sub, &mut approx, &mut upper);
+            self.picked.clear();
+            self.rows.clear();
+            for (i, u) in upper.iter().enumerate() {
+                // A NaN bound (never produced, but cheap to refuse) is rescored too.
+                if *u >= cut || u.is_nan() {
+                    self.picked.push(i as u32);
+                    self.rows.push(sub[i]);
+                } else {
+                    left_out = left_out.max(*u);
+                }
+            }
+            self.approx = approx;
+            self.upper = upper;
+            self.exact.resize(self.rows.len(), 0.0);
+            pq.score_block_with(self.path, &self.rows, &mut self.exact);
+            self.stats.exact += self.rows.len() as u64;
+            for (i, s) in self.picked.iter().zip(&self.exact) {
+                each(orig(*i as usize), *s);
+            }
+        } else {
+            self.exact.resize(sub.len(), 0.0);
+            pq.score_block_with(self.path, sub, &mut self.exact);
+            self.stats.exact += sub.len() as u64;
+            for (i, s) in self.exact.iter().enumerate() {
+                each(orig(i), *s);
             }
         }
-        self.approx = approx;
-        self.upper = upper;
-        self.exact.resize(self.rows.len(), 0.0);
-        pq.score_block_with(self.path, &self.rows, &mut self.exact);
-        self.stats.exact += self.rows.len() as u64;
-        for (i, s) in self.picked.iter().zip(&self.exact) {
-            each(*i as usize, *s);
-        }
+        self.cand = cand;
+        self.cand_idx = cand_idx;
         if left_out == f32::NEG_INFINITY {
             f32::NEG_INFINITY
         } else {
             kernel::score_upper_bound(left_out)
         }
+    }
+
+    /// The cascade's stages over a block: `cand` gets the rows no stage could rule out (in
+    /// row order), `cand_idx` their indices in `rows`. Returns a certified upper bound
+    /// (rounded up to f32) of the fp32 logits of the rows ruled out, `−∞` if none. A row is
+    /// ruled out when its stage bound ([`CascadeQuery::upper`], `≥` the fp32 logit as a real
+    /// number) is below `cut`, the logit under which no score reaches the k-th.
+    fn cascade_filter(&mut self, pq: &PreparedQuery, cq: &CascadeQuery, rows: &[Embedding], cut: f32, cand: &mut Vec<Embedding>, cand_idx: &mut Vec<u32>) -> f32 {
+        cand.clear();
+        cand_idx.clear();
+        let cut = cut as f64;
+        let mut left = f64::NEG_INFINITY;
+        let mut z = std::mem::take(&mut self.stage_z);
+        for (s, stage) in cq.stages.iter().enumerate() {
+            let m = if s == 0 { rows.len() } else { cand.len() };
+            if m == 0 {
+                break;
+            }
+            z.resize(m, 0.0);
+            pq.stage_logits_with(self.path, stage, if s == 0 { rows } else { &cand[..] }, &mut z);
+            self.stats.stage[s] += m as u64;
+            let mut kept = 0;
+            for i in 0..m {
+                let x = if s == 0 { rows[i] } else { cand[i] };
+                let u = cq.upper(&x, z[i]);
+                // `!(u < cut)`: a NaN bound (never produced) keeps the row too.
+                if !(u < cut) {
+                    if s == 0 {
+                        cand.push(x);
+                        cand_idx.push(i as u32);
+                    } else {
+                        cand[kept] = x;
+                        cand_idx[kept] = cand_idx[i];
+                    }
+                    kept += 1;
+                } else {
+                    left = left.max(u);
+                }
+            }
+            cand.truncate(kept);
+            cand_idx.truncate(kept);
+        }
+        self.stage_z = z;
+        self.stats.survived += cand.len() as u64;
+        kernel::f32_up(left)
     }
 
     /// The top-k step of a scan: offers to `top`, with its exact fp32 score, every row of the

@@ -1,0 +1,324 @@
+//! A certified cascade for monotone similarity heads: most rows of a top-k search are ruled
+//! out by a network of a fraction of the first layer's units, and the answer stays exactly
+//! the fp32 network's.
+//!
+//! # Why a truncated network bounds the full one
+//!
+//! A head is *monotone* when every layer-2 weight is `≥ 0` and every layer-3 weight `≤ 0`
+//! (what `training/l2v_training/similarity.py`'s `project_monotone` enforces; detected
+//! exactly at load, [`Cascade::new`]). Its layer-1 activations `h1 = relu(…)` are `≥ 0`, so
+//! for any subset `S` of the layer-1 units, in real arithmetic on the same inputs (the row
+//! `x` and the query's fp32 base `b = fl(W1q·q + b1)`), dropping the units outside `S`
+//! removes non-negative terms `h1_j·W2_jk` from every `z2_k`, ReLU keeps the order, and
+//! `w3 ≤ 0` turns a smaller `h2` into a larger logit: `z_S ≥ z`.
+//!
+//! The kernels compute neither in real arithmetic. With `ẑ` the fp32 kernel's logit and
+//! `ẑ_S` the truncated network's by the same kernel, `|ẑ − z| ≤ E` and `|ẑ_S − z_S| ≤ E_S`,
+//! so `ẑ ≤ ẑ_S + E_S + E`. Both bounds are the standard ones for chains of fused
+//! multiply-adds (`|fl(Σ) − Σ| ≤ γ_n Σ|terms|`, `γ_n = n·u/(1 − n·u)`, `u = 2⁻²⁴`, any
+//! order), carried through ReLU (1-Lipschitz) and the layers. Writing
+//! `P1_j = |b_j| + Σ_i |x_i||W1_ij|` (it bounds `|a1_j|`, and `ĥ1_j ≤ (1+g1)P1_j`), with
+//! `g1 = γ_{DIM+2}`, `g2 = γ_{h1+2}`, `g3 = γ_{h2+2}`:
+//!
+//! `d1_j ≤ g1·P1_j`, `d2_k ≤ g2(|b2_k| + Σ_j ĥ1_j|W2_jk|) + Σ_j d1_j|W2_jk|`,
+//! `ĥ2_k ≤ (1+g2)(|b2_k| + Σ_j ĥ1_j|W2_jk|)`, `E ≤ g3(|b3| + Σ_k ĥ2_k|w3_k|) + Σ_k d2_k|w3_k|`,
+//!
+//! a linear form in `P1` with non-negative coefficients, so in `|x|` and `|b|`:
+//! `E ≤ C + Σ_j c_j|b_j| + Σ_i α_i|x_i|`, the coefficients computed once per model in f64.
+//! `E_S`'s bound is the same sums over `S ⊂` all units with `γ_{|S|+2} ≤ γ_{h1+2}`, so it is
+//! at most `E`'s, and the cascade's slack is twice `E`'s bound: `DIM` multiply-adds a row.
+//! Subnormals (read as zero or flushed, should the process run with DAZ/FTZ) add at most
+//! `2⁻¹²⁶` per value or step; a generous constant `τ` covers them through the same weights.
+//! The slack is evaluated with its roundings covered by a relative margin, and `ẑ_S + slack`
+//! in f64 with one more (see [`CascadeQuery::upper`]), so the upper bound is `≥ ẑ` as a real
+//! number. A row whose bound is below the logit of the running k-th score
+//! ([`crate::kernel::logit_cut`]) cannot enter the top k, ties included; the others go on to
+//! the next stage and finally to the fast kernel and fp32 rescoring of
+//! [`crate::similarity::BlockScorer`].
+//!
+//! Guards as the fast kernels': rows with a value beyond [`X_LIMIT`] (or NaN) always go on,
+//! queries with a base beyond [`BASE_LIMIT`] get no cascade, and a model whose worst case at
+//! those limits could overflow f32 (or that has subnormal weights) has none; within them no
+//! step overflows, so the analysis holds for every row the cascade rules out.
+//!
+//! # Which units
+//!
+//! Any subset is certified; a good one makes `z_S` close to `z` for the many far rows. Per
+//! query the units are ranked by `E[h1_j] · Σ_k W2_jk|w3_k|`: how far unit `j` can pull the
+//! logit down, times its expected activation over rows of unit-variance dimensions (the
+//! encoder's), `E[relu(N(b_j, ‖W1_j‖²))]`. Stage `s` takes the first `STAGES[s]` of them.
+
+use crate::embedding::{Embedding, DIM};
+use crate::kernel::{self, BASE_LIMIT, X_LIMIT};
+use crate::similarity::MlpWeights;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Layer-1 units of each stage, smallest first (a row ruled out by a stage skips the rest).
+pub const STAGES: [usize; 2] = [32, 64];
+
+static ENABLED: AtomicBool = AtomicBool::new(true);
+
+/// Sets the process-wide default of [`crate::similarity::BlockScorer`]s made from now on
+/// (`l2v.cascade`; tests and benchmarks force one). Answers are the same either way.
+pub fn set_enabled(on: bool) {
+    ENABLED.store(on, Ordering::Relaxed);
+}
+
+/// The process-wide setting (on unless set).
+pub fn enabled() -> bool {
+    ENABLED.load(Ordering::Relaxed)
+}
+
+/// A monotone model's cascade: what ranks the units per query, and the slack coefficients.
+#[derive(Clone, Debug)]
+pub struct Cascade {
+    h1: usize,
+    h2: usize,
+    stages: Vec<usize>,
+    /// `Σ_k W2_jk·|w3_k|` per unit: how much one unit of activation lowers the logit at most.
+    pull: Vec<f64>,
+    /// `‖W1_j‖₂` per unit (the row half): the spread of its pre-activation.
+    spread: Vec<f64>,
+    /// Slack coefficients of `|x_i|`, rounded up.
+    alpha: [f32; DIM],
+    /// Slack coefficients of the query's `|b_j|`, and the constant.
+    base_coef: Vec<f64>,
+    c_model: f64,
+}
+
+/// One stage for one query: the chosen units' weights, gathered.
+#[derive(Debug)]
+pub(crate) struct Stage {
+    pub(crate) units: usize,
+    /// `[DIM][units]`, `[units]`, `[units][h2]`.
+    pub(crate) w1v_t: Vec<f32>,
+    pub(crate) base: Vec<f32>,
+    pub(crate) w2_t: Vec<f32>,
+}
+
+/// The cascade prepared for one query ([`Cascade::prepare`]).
+#[derive(Debug)]
+pub(crate) struct CascadeQuery {
+    pub(crate) stages: Vec<Stage>,
+    /// The query's part of the slack (`2(C + Σ c_j|b_j|)`), rounded up.
+    constant: f64,
+    alpha: [f32; DIM],
+}
+
+impl Cascade {
+    /// The cascade of a model, if it is monotone (every `W2 ≥ 0`, every `w3 ≤ 0`, checked
+    /// weight by weight), larger than the first stage, free of subnormal weights, and in
+    /// range at the guards; `None` otherwise (its rows take today's path).
+    pub fn new(w: &MlpWeights) -> Option<Cascade> {
+        let (h1, h2) = (w.h1, w.h2);
+        let stages: Vec<usize> = STAGES.iter().copied().filter(|s| *s < h1).collect();
+        if stages.is_empty() || h2 == 0 {
+            return None;
+        }
+        // `>= 0.0` is false for NaN (the loader refuses non-finite weights anyway).
+        if !w.w2_t.iter().all(|v| *v >= 0.0) || !w.w3.iter().all(|v| *v <= 0.0) {
+            return None;
+        }
+        let subnormal = |v: &f32| *v != 0.0 && v.abs() < f32::MIN_POSITIVE;
+        if [w.w1v_t, w.b1, w.w2_t, w.b2, w.w3, &[w.b3][..]].iter().any(|s| s.iter().any(subnormal)) {
+            return None;
+        }
+        if !kernel::worst_case_in_range(h1, h2, w.w1v_t, w.b1, w.w2_t, w.b2, w.w3, w.b3) {
+            return None;
+        }
+        let u = kernel::U_REF;
+        let (g1, g2, g3) = (kernel::gamma(DIM + 2, u), kernel::gamma(h1 + 2, u), kernel::gamma(h2 + 2, u));
+        // E ≤ g3|b3| + Σ_k |w3_k|(g3(1+g2) + g2)|b2_k| + Σ_j P1_j·c_j (module notes), with
+        // c_j = Σ_k |w3_k||W2_jk|·(g3(1+g2)(1+g1) + g2(1+g1) + g1).
+        let per_w2 = g3 * (1.0 + g2) * (1.0 + g1) + g2 * (1.0 + g1) + g1;
+        let mut pull = vec![0f64; h1];
+        for (j, p) in pull.iter_mut().enumerate() {
+            *p = (0..h2).map(|k| w.w2_t[j * h2 + k] as f64 * (w.w3[k] as f64).abs()).sum();
+        }
+        let c: Vec<f64> = pull.iter().map(|p| p * per_w2).collect();
+        let mut alpha = [0f32; DIM];
+        for (i, a) in alpha.iter_mut().enumerate() {
+            let s: f64 = (0..h1).map(|j| (w.w1v_t[i * h1 + j] as f64).abs() * c[j]).sum();
+            // Twice: the full network's error and the truncated one's (at most the same).
+            *a = kernel::f32_up(2.0 * s * (1.0 + 1e-12));
+        }
+        let sum_abs = |v: &[f32]| v.iter().map(|x| (*x as f64).abs()).sum::<f64>();
+        let c_b = g3 * (w.b3 as f64).abs() + (0..h2).map(|k| (w.w3[k] as f64).abs() * (g3 * (1.0 + g2) + g2) * (w.b2[k] as f64).abs()).sum::<f64>();
+        // Subnormals: at most 2^-126 per value read or step written, amplified at most by
+        // each later layer's largest absolute row sum (plus one for the step itself).
+        let a1 = (0..h1).map(|j| (0..DIM).map(|i| (w.w1v_t[i * h1 + j] as f64).abs()).sum::<f64>()).fold(0f64, f64::max) + 1.0;
+        let a2 = (0..h2).map(|k| (0..h1).map(|j| w.w2_t[j * h2 + k] as f64).sum::<f64>()).fold(0f64, f64::max) + 1.0;
+        let a3 = sum_abs(w.w3) + 1.0;
+        let steps = (DIM + h1 + h2 + 8) as f64 * (h1 * h2) as f64;
+        let tau = 16.0 * kernel::TINY * steps * a1 * a2 * a3;
+        let spread = (0..h1).map(|j| (0..DIM).map(|i| (w.w1v_t[i * h1 + j] as f64).powi(2)).sum::<f64>().sqrt()).collect();
+        Some(Cascade {
+            h1,
+            h2,
+            stages,
+            pull,
+            spread,
+            alpha,
+            base_coef: c.iter().map(|c| 2.0 * c).collect(),
+            c_model: 2.0 * c_b + 2.0 * tau,
+        })
+    }
+
+    /// The stages' sizes.
+    pub fn stages(&self) -> &[usize] {
+        &self.stages
+    }
+
+    /// Ranks the units for a query's base `b` and gathers each stage's weights; `None` for a
+    /// base beyond the guard.
+    pub(crate) fn prepare(&self, w: &MlpWeights, base: &[f32]) -> Option<CascadeQuery> {
+        if base.len() != self.h1 || base.iter().any(|b| !(b.abs() <= BASE_LIMIT)) {
+            return None;
+        }
+        let expected: Vec<f64> = (0..self.h1).map(|j| expected_relu(base[j] as f64, self.spread[j]) * self.pull[j]).collect();
+        let mut order: Vec<usize> = (0..self.h1).collect();
+        order.sort_by(|a, b| expected[*b].total_cmp(&expected[*a]).then(a.cmp(b)));
+        let h2 = self.h2;
+        let stages = self
+            .stages
+            .iter()
+            .map(|&m| {
+                // Units in index order within a stage: the chains read W1 rows contiguously.
+                let mut units = order[..m].to_vec();
+                units.sort_unstable();
+                let mut w1v_t = Vec::with_capacity(DIM * m);
+                for i in 0..DIM {
+                    w1v_t.extend(units.iter().map(|&j| w.w1v_t[i * self.h1 + j]));
+                }
+                let mut w2_t = Vec::with_capacity(m * h2);
+                for &j in &units {
+                    w2_t.extend_from_slice(&w.w2_t[j * h2..(j + 1) * h2]);
+                }
+                Stage { units: m, w1v_t, base: units.iter().map(|&j| base[j]).collect(), w2_t }
+            })
+            .collect();
+        let constant = self.c_model + self.base_coef.iter().zip(base).map(|(c, b)| c * (*b as f64).abs()).sum::<f64>();
+        Some(CascadeQuery { stages, constant: constant * (1.0 + 1e-12) + 64.0 * kernel::TINY, alpha: self.alpha })
+    }
+}
+
+/// `E[relu(Y)]` for `Y ~ N(m, s²)`: `m·Φ(m/s) + s·φ(m/s)` (a ranking heuristic only, so
+/// Φ's logistic approximation is plenty).
+fn expected_relu(m: f64, s: f64) -> f64 {
+    if s <= 0.0 {
+        return m.max(0.0);
+    }
+    let t = m / s;
+    let phi = (-0.5 * t * t).exp() / (2.0 * std::f64::consts::PI).sqrt();
+    let cdf = 1.0 / (1.0 + (-1.702 * t).exp());
+    (m * cdf + s * phi).max(0.0)
+}
+
+impl CascadeQuery {
+    /// A certified upper bound of the fp32 kernel's logit of row `x`, from its truncated
+    /// logit `z_s` (module notes); `+∞` for a row beyond the guard.
+    #[inline]
+    pub(crate) fn upper(&self, x: &Embedding, z_s: f32) -> f64 {
+        // Σ α_i|x_i| in 8 lanes (it vectorises), non-negative terms: at most 12 roundings
+        // per term, a relative 2^-20, covered by the factor 1 + 2^-16 below.
+        let mut lanes = [0f32; 8];
+        let mut ok = true;
+        for (xs, al) in x.0.chunks_exact(8).zip(self.alpha.chunks_exact(8)) {
+            for l in 0..8 {
+                let a = xs[l].abs();
+                ok &= a <= X_LIMIT; // false for NaN
+                lanes[l] += a * al[l];
+            }
+        }
+        if !ok {
+            return f64::INFINITY;
+        }
+        let s: f32 = lanes.iter().sum();
+        // f64 from here: a handful of roundings of 2^-53 each, on non-negative values but
+        // the last sum, covered by the factor 1 + 2^-30 and the 2^-30|z_s| term.
+        let e = (s as f64 * (1.0 + 1.0 / 65536.0) + self.constant) * (1.0 + 1.0 / 1_073_741_824.0) + (z_s as f64).abs() / 1_073_741_824.0;
+        z_s as f64 + e
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernel::tests::real_mlp;
+    use crate::similarity::SimilarityMlp;
+    use crate::synthetic;
+
+    #[test]
+    fn the_shipped_model_is_monotone_and_random_ones_are_not() {
+        let real = real_mlp();
+        // models/similarity.json is v3 (monotone); without it a random model stands in.
+        if std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json").is_file() {
+            assert!(real.cascade().is_some(), "the shipped model should be monotone");
+        }
+        assert!(synthetic::random_mlp(3, 128, 64).cascade().is_none());
+        assert!(synthetic::monotone_mlp(4, 256, 64).cascade().is_some());
+    }
+
+    #[test]
+    fn one_wrong_sign_turns_the_cascade_off() {
+        let base = synthetic::monotone_json(4, 256, 64);
+        let mut j = base.clone();
+        j["layers"][1]["weight"][3][5] = serde_json::json!(-1e-6);
+        assert!(SimilarityMlp::from_json(j.to_string().as_bytes()).unwrap().cascade().is_none());
+        let mut j = base.clone();
+        j["layers"][2]["weight"][0][7] = serde_json::json!(1e-6);
+        assert!(SimilarityMlp::from_json(j.to_string().as_bytes()).unwrap().cascade().is_none());
+        assert!(SimilarityMlp::from_json(base.to_string().as_bytes()).unwrap().cascade().is_some());
+        // The distance-shaped fixture is monotone too.
+        assert!(synthetic::distance_mlp(1).cascade().is_some());
+    }
+
+    #[test]
+    fn stage_bounds_contain_the_fp32_logit() {
+        for (name, mlp) in [("real", real_mlp()), ("monotone", synthetic::monotone_mlp(4, 256, 64))] {
+            let Some(cascade) = mlp.cascade() else {
+                eprintln!("note: {name} is not monotone; nothing to test");
+                continue;
+            };
+            let rows = synthetic::robot_log(3000, 8);
+            let mut r = crate::util::SplitMix64(3);
+            for qi in 0..20 {
+                let q = rows[(r.next_u64() % rows.len() as u64) as usize];
+                let pq = mlp.prepare(&q);
+                let cq = cascade.prepare(&mlp.weights(), pq.first_layer_base()).expect("in range");
+                let exact = crate::kernel::tests::exact_logits(&pq, &rows);
+                for (si, stage) in cq.stages.iter().enumerate() {
+                    let mut z = vec![0f32; rows.len()];
+                    pq.stage_logits(stage, &rows, &mut z);
+                    let mut below = 0;
+                    for i in 0..rows.len() {
+                        let u = cq.upper(&rows[i], z[i]);
+                        assert!(u >= exact[i] as f64, "{name} q{qi} stage {si} row {i}: bound {u} < logit {}", exact[i]);
+                        below += (u < exact.iter().fold(f32::NEG_INFINITY, |a, b| a.max(*b)) as f64) as usize;
+                    }
+                    if qi == 0 {
+                        let gap: f64 = (0..rows.len()).map(|i| z[i] as f64 - exact[i] as f64).sum::<f64>() / rows.len() as f64;
+                        let slack: f64 = (0..rows.len()).map(|i| cq.upper(&rows[i], z[i]) - z[i] as f64).sum::<f64>() / rows.len() as f64;
+                        eprintln!("{name} stage {} units: mean z_S − z {gap:.3}, mean slack {slack:.2e}, {below} of {} rows below the best logit", stage.units, rows.len());
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn guarded_rows_and_queries() {
+        let mlp = synthetic::monotone_mlp(4, 256, 64);
+        let cascade = mlp.cascade().unwrap();
+        let rows = synthetic::robot_log(10, 1);
+        let pq = mlp.prepare(&rows[0]);
+        let cq = cascade.prepare(&mlp.weights(), pq.first_layer_base()).unwrap();
+        let mut bad = rows[1];
+        bad.0[4] = f32::NAN;
+        assert_eq!(cq.upper(&bad, -50.0), f64::INFINITY);
+        bad.0[4] = X_LIMIT * 2.0;
+        assert_eq!(cq.upper(&bad, -50.0), f64::INFINITY);
+        let huge = mlp.prepare(&Embedding([1e20; DIM]));
+        assert!(cascade.prepare(&mlp.weights(), huge.first_layer_base()).is_none());
+    }
+}
