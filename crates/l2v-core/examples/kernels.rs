@@ -13,6 +13,12 @@
 //! is timed on a slice of the rows only (it is slow). `--write` writes the tables to
 //! docs/results/kernels.md.
 //!
+//! The path table runs with the cascade off (the paths alone); `--cascade` measures it.
+//!
+//! `--cascade`: instead, the certified cascade of a monotone head ([`l2v_core::cascade`]) off
+//! and on, for `auto` and `f32-avx512`, on 1 and 2 threads: ms and ns per row, and the rows
+//! that reach each stage, the fast kernel and fp32; with `--write` to docs/results/cascade.md.
+//!
 //! `--threads`: instead, the exact top-k on 1, 2, … threads (up to `l2v.threads`' default:
 //! the cores visible, at most 8) through `parallel::ParallelTopK`, as `l2v_topk` runs it, in
 //! wall-clock time; with `--write` to docs/results/threads.md.
@@ -24,7 +30,7 @@ use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::graph::SplitMix64;
 use l2v_core::kernel::KernelPath;
 use l2v_core::parallel::ParallelTopK;
-use l2v_core::similarity::{BlockScorer, SimilarityMlp};
+use l2v_core::similarity::{BlockScorer, ScorerStats, SimilarityMlp};
 use l2v_core::topk::{Scored, TopK};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -81,7 +87,7 @@ fn table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, out: &mut
     let queries = queries(rows, nq);
     let topk = |path: KernelPath, q: &Embedding| -> (Vec<Scored>, f64, u64) {
         let pq = mlp.prepare(q);
-        let mut bs = BlockScorer::with_path(path);
+        let mut bs = BlockScorer::with_path(path).with_cascade(false);
         let t0 = cpu_ns();
         let mut top = TopK::new(k);
         for (c, chunk) in rows.chunks(BLOCK).enumerate() {
@@ -100,7 +106,7 @@ fn table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, out: &mut
     for _ in 0..3 {
         for (pi, &path) in paths.iter().enumerate() {
             let slice = if path == KernelPath::F32Scalar { n.min(20_000) } else { n };
-            let mut bs = BlockScorer::with_path(path);
+            let mut bs = BlockScorer::with_path(path).with_cascade(false);
             let (mut s, mut u) = (vec![0f32; BLOCK], vec![0f32; BLOCK]);
             let t0 = cpu_ns();
             for chunk in rows[..slice].chunks(BLOCK) {
@@ -232,6 +238,17 @@ fn main() {
     if args.iter().any(|a| a == "--threads") {
         return threads_main(Setup { args, write, n, nq, k, mlp });
     }
+    if args.iter().any(|a| a == "--cascade") {
+        // `--stages=32x32,64x64`: other stages than the built-in ones (same answers).
+        let mlp = match args.iter().find_map(|a| a.strip_prefix("--stages=")) {
+            None => mlp,
+            Some(spec) => {
+                let stages: Vec<(usize, usize)> = spec.split(',').map(|p| p.split_once('x').map(|(u, o)| (u.parse().expect("units"), o.parse().expect("units"))).expect("UNITSxUNITS")).collect();
+                mlp.with_cascade_stages(&stages).expect("stages that fit a monotone model")
+            }
+        };
+        return cascade_main(Setup { args, write, n, nq, k, mlp });
+    }
     let shown = std::env::var("L2V_SIMILARITY").unwrap_or_else(|_| "models/similarity.json".into());
     let cpu = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())).unwrap_or_default();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
@@ -318,6 +335,124 @@ fn threads_main(Setup { args, write, n, nq, k, mlp }: Setup) {
     if write {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/threads.md");
         std::fs::write(&p, format!("# All cores for one query\n\n{out}")).expect("write docs/results/threads.md");
+        println!("wrote {}", p.display());
+    }
+}
+
+/// The cascade off and on: per path and thread count, the exact top-k's wall time per query
+/// (median), its CPU time over all threads, and where the rows went (summed over queries).
+fn cascade_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, out: &mut String) {
+    let n = rows.len();
+    let ids: Vec<i64> = (0..n as i64).collect();
+    let paths: Vec<KernelPath> = [KernelPath::Auto, KernelPath::F32Avx512].into_iter().map(|p| p.resolve()).collect();
+    let run = |path: KernelPath, cascade: bool, threads: usize, q: &Embedding| {
+        let pq = mlp.prepare(q);
+        let (t0, c0) = (std::time::Instant::now(), process_cpu_ns());
+        let mut t = ParallelTopK::with(k, threads, || BlockScorer::with_path(path).with_cascade(cascade));
+        let batch = threads * 16_384;
+        for (c, chunk) in rows.chunks(batch).enumerate() {
+            t.offer(&pq, &ids[c * batch..c * batch + chunk.len()], chunk);
+        }
+        let stats = t.stats();
+        let top = t.into_topk().into_sorted();
+        (top, t0.elapsed().as_secs_f64() * 1e3, (process_cpu_ns() - c0) as f64 / 1e6, stats)
+    };
+    // Configurations: path × cascade × threads, taken in turn per query (a change of load
+    // falls on all alike); every answer checked against the first's (ids, score bits).
+    let mut configs = Vec::new();
+    for &path in &paths {
+        for cascade in [false, true] {
+            for threads in [1usize, 2] {
+                configs.push((path, cascade, threads));
+            }
+        }
+    }
+    let mut ms = vec![Vec::new(); configs.len()];
+    let mut cpu = vec![Vec::new(); configs.len()];
+    let mut st = vec![ScorerStats::default(); configs.len()];
+    for q in &queries(rows, nq) {
+        let mut want = None;
+        for (ci, &(path, cascade, threads)) in configs.iter().enumerate() {
+            let (top, t, c, s) = run(path, cascade, threads, q);
+            match &want {
+                None => want = Some(top),
+                Some(w) => assert!(same(&top, w), "{} cascade {cascade} {threads} threads gave other answers", path.name()),
+            }
+            ms[ci].push(t);
+            cpu[ci].push(c);
+            st[ci] = st[ci] + s;
+        }
+    }
+    let pct = |v: u64| format!("{:.2} %", 100.0 * v as f64 / (nq * n) as f64);
+    let stage_sizes: Vec<(usize, usize)> = mlp.cascade().map(|c| c.stages().to_vec()).unwrap_or_default();
+    let stage_cols: String = stage_sizes.iter().map(|(u, o)| format!(" rows into stage {u}×{o} |")).collect();
+    let _ = writeln!(out, "| path | cascade | threads | p50 wall ms/query | ns/row | p50 CPU ms/query, all threads |{stage_cols} rows past the cascade | rows through the fast kernel | rows scored in fp32 | answers |");
+    let _ = writeln!(out, "|---|---|---:|---:|---:|---:|{}---:|---:|---:|---|", "---:|".repeat(stage_sizes.len()));
+    for (ci, &(path, cascade, threads)) in configs.iter().enumerate() {
+        let med = median(&mut ms[ci]);
+        let s = st[ci];
+        let stages: String = s.stage[..stage_sizes.len()].iter().map(|v| format!(" {} |", if cascade { pct(*v) } else { "–".into() })).collect();
+        let _ = writeln!(
+            out,
+            "| {} | {} | {threads} | {med:.1} | {:.1} | {:.1} |{stages} {} | {} | {} | {} |",
+            path.name(),
+            if cascade { "on" } else { "off" },
+            med * 1e6 / n as f64,
+            median(&mut cpu[ci]),
+            if cascade { pct(s.survived) } else { "–".into() },
+            pct(s.fast),
+            pct(s.exact),
+            if ci == 0 { "the reference" } else { "identical (ids, score bits)" }
+        );
+    }
+    let _ = writeln!(out);
+}
+
+fn cascade_main(Setup { args, write, n, nq, k, mlp }: Setup) {
+    let uptime = std::process::Command::new("uptime").output().map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string()).unwrap_or_default();
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())).unwrap_or_default();
+    let mut out = String::new();
+    let _ = writeln!(out, "Command: `nice -n 10 cargo run --release -p l2v-core --example kernels -- {}`  ", args.join(" "));
+    let stages = match mlp.cascade() {
+        Some(c) => format!("cascade stages (layer-1 × layer-2 units) {}", c.stages().iter().map(|(u, o)| format!("{u}×{o}")).collect::<Vec<_>>().join(", ")),
+        None => "**not monotone: no cascade, both settings run the same path**".into(),
+    };
+    let _ = writeln!(
+        out,
+        "Machine: {cpu} ({} CPUs visible, shared with other work); `uptime` at start: {uptime}.  \n\
+         Model: {} ({}×{} hidden; {stages}); {nq} queries (jittered rows), k = {k}; `ParallelTopK` (as `l2v_topk`), \
+         batches of 16,384 rows per thread. Shares of rows are of all rows of all queries.\n",
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        std::env::var("L2V_SIMILARITY").unwrap_or_else(|_| "models/similarity.json".into()),
+        mlp.hidden().0,
+        mlp.hidden().1,
+    );
+    print!("{out}");
+    let mut sets: Vec<(String, Vec<Embedding>)> = Vec::new();
+    if let Some((rows, base)) = real_rows(n) {
+        sets.push((format!("{n} rows: real embeddings ({base} scans of ../shared/data by the shipped encoder, tiled with jitter)"), rows));
+    } else {
+        println!("(no cached real embeddings: run `cargo bench -p l2v-core --bench evaluators -- --scenarios real --rows 0 --nard-queries 0` once)");
+    }
+    sets.push((format!("{n} rows: synthetic robot log"), synthetic::robot_log(n, 7)));
+    for (title, rows) in sets {
+        let mut t = format!("## {title}\n\n");
+        cascade_table(&mlp, &rows, nq, k, &mut t);
+        print!("{t}");
+        out.push_str(&t);
+    }
+    out.push_str(
+        "Columns: *rows into stage u units* — rows the truncated network of `u` first-layer units scored (stage 1 gets \
+         every row once the top k is full; stage 2 the rows stage 1 could not rule out). *rows past the cascade* — rows \
+         no stage ruled out; they go on to the fast kernel (AMX bf16x3, `auto`) or straight to fp32. *rows scored in fp32* — \
+         exact scores (every row until k are in, then those whose bound reaches the k-th score). Answers: every \
+         configuration's top k against the first's, ids and score bits, every query (the benchmark stops otherwise). \
+         The bound and why it is certified: crates/l2v-core/src/cascade.rs. Wall times on a shared machine show its load \
+         (`uptime` above); the CPU column is the work.\n",
+    );
+    if write {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/cascade.md");
+        std::fs::write(&p, format!("# Certified cascade (monotone heads)\n\n{out}")).expect("write docs/results/cascade.md");
         println!("wrote {}", p.display());
     }
 }

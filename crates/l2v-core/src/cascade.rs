@@ -10,7 +10,9 @@
 //! for any subset `S` of the layer-1 units, in real arithmetic on the same inputs (the row
 //! `x` and the query's fp32 base `b = fl(W1q·q + b1)`), dropping the units outside `S`
 //! removes non-negative terms `h1_j·W2_jk` from every `z2_k`, ReLU keeps the order, and
-//! `w3 ≤ 0` turns a smaller `h2` into a larger logit: `z_S ≥ z`.
+//! `w3 ≤ 0` turns a smaller `h2` into a larger logit: `z_S ≥ z`. Dropping layer-2 units
+//! too (a subset `K`) removes non-positive terms `w3_k·h2_k` from the logit: `z_{S,K} ≥ z`.
+//! A stage of `|S|` and `|K|` units costs `DIM·|S| + |S|·|K| + |K|` multiply-adds a row.
 //!
 //! The kernels compute neither in real arithmetic. With `ẑ` the fp32 kernel's logit and
 //! `ẑ_S` the truncated network's by the same kernel, `|ẑ − z| ≤ E` and `|ẑ_S − z_S| ≤ E_S`,
@@ -25,8 +27,8 @@
 //!
 //! a linear form in `P1` with non-negative coefficients, so in `|x|` and `|b|`:
 //! `E ≤ C + Σ_j c_j|b_j| + Σ_i α_i|x_i|`, the coefficients computed once per model in f64.
-//! `E_S`'s bound is the same sums over `S ⊂` all units with `γ_{|S|+2} ≤ γ_{h1+2}`, so it is
-//! at most `E`'s, and the cascade's slack is twice `E`'s bound: `DIM` multiply-adds a row.
+//! `E_S`'s bound is the same sums over `S ⊂` all units (and `K`) with `γ_{|S|+2} ≤ γ_{h1+2}`
+//! (and `γ_{|K|+2} ≤ γ_{h2+2}`), so it is at most `E`'s, and the cascade's slack is twice `E`'s bound: `DIM` multiply-adds a row.
 //! Subnormals (read as zero or flushed, should the process run with DAZ/FTZ) add at most
 //! `2⁻¹²⁶` per value or step; a generous constant `τ` covers them through the same weights.
 //! The slack is evaluated with its roundings covered by a relative margin, and `ẑ_S + slack`
@@ -36,6 +38,16 @@
 //! the next stage and finally to the fast kernel and fp32 rescoring of
 //! [`crate::similarity::BlockScorer`].
 //!
+//! # Which arithmetic
+//!
+//! On fp32 paths every stage runs the fp32 kernel. On the AMX path
+//! ([`crate::kernel::KernelPath::Bf16Amx`]) the stages whose sizes suit the tile kernel
+//! (multiples of 64) run on it instead, and the others are skipped: the tile kernel gives
+//! a certified upper bound `ũ_S ≥ ẑ_S` of the truncated network's fp32 logit (the bound of
+//! [`crate::kernel`], for the truncated weights, made once per query), and
+//! `ũ_S + E_S + E ≥ ẑ` as before. A 64×64 stage on AMX costs about a quarter of the full
+//! network there.
+//!
 //! Guards as the fast kernels': rows with a value beyond [`X_LIMIT`] (or NaN) always go on,
 //! queries with a base beyond [`BASE_LIMIT`] get no cascade, and a model whose worst case at
 //! those limits could overflow f32 (or that has subnormal weights) has none; within them no
@@ -44,17 +56,22 @@
 //! # Which units
 //!
 //! Any subset is certified; a good one makes `z_S` close to `z` for the many far rows. Per
-//! query the units are ranked by `E[h1_j] · Σ_k W2_jk|w3_k|`: how far unit `j` can pull the
-//! logit down, times its expected activation over rows of unit-variance dimensions (the
-//! encoder's), `E[relu(N(b_j, ‖W1_j‖²))]`. Stage `s` takes the first `STAGES[s]` of them.
+//! query the layer-1 units are ranked by `E[h1_j] · Σ_k W2_jk|w3_k|`: how far unit `j` can
+//! pull the logit down, times its expected activation over rows of unit-variance dimensions
+//! (the encoder's), `E[relu(N(b_j, ‖W1_j‖²))]`; the layer-2 units by
+//! `|w3_k| · relu(b2_k + Σ_j W2_jk E[h1_j])`. Stage `s` takes the first [`STAGES`]`[s]` of each.
 
 use crate::embedding::{Embedding, DIM};
-use crate::kernel::{self, BASE_LIMIT, X_LIMIT};
+use crate::kernel::{self, FastWeights, BASE_LIMIT, X_LIMIT};
 use crate::similarity::MlpWeights;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::OnceLock;
 
-/// Layer-1 units of each stage, smallest first (a row ruled out by a stage skips the rest).
-pub const STAGES: [usize; 2] = [32, 64];
+/// `(layer-1 units, layer-2 units)` of each stage, cheapest first (a row ruled out by a
+/// stage skips the rest); stages larger than the model are left out. Multiples of 16.
+pub const STAGES: [(usize, usize); 2] = [(32, 32), (64, 64)];
+/// At most this many stages ([`Cascade::with_stages`]).
+pub const MAX_STAGES: usize = 3;
 
 static ENABLED: AtomicBool = AtomicBool::new(true);
 
@@ -74,7 +91,7 @@ pub fn enabled() -> bool {
 pub struct Cascade {
     h1: usize,
     h2: usize,
-    stages: Vec<usize>,
+    stages: Vec<(usize, usize)>,
     /// `Σ_k W2_jk·|w3_k|` per unit: how much one unit of activation lowers the logit at most.
     pull: Vec<f64>,
     /// `‖W1_j‖₂` per unit (the row half): the spread of its pre-activation.
@@ -90,10 +107,37 @@ pub struct Cascade {
 #[derive(Debug)]
 pub(crate) struct Stage {
     pub(crate) units: usize,
-    /// `[DIM][units]`, `[units]`, `[units][h2]`.
+    pub(crate) outputs: usize,
+    /// `[DIM][units]`, `[units]`, `[units][outputs]`, `[outputs]`, `[outputs]`.
     pub(crate) w1v_t: Vec<f32>,
     pub(crate) base: Vec<f32>,
     pub(crate) w2_t: Vec<f32>,
+    pub(crate) b2: Vec<f32>,
+    pub(crate) w3: Vec<f32>,
+    /// The stage's weights for the tile kernel and its bound's query constant (AMX
+    /// split), made on first use by an AMX scorer; `None` if the stage does not suit it.
+    fast: OnceLock<Option<(FastWeights, f32)>>,
+}
+
+impl Stage {
+    /// Whether the tile kernel can run this stage (its sizes are multiples of 64).
+    pub(crate) fn suits_tiles(&self) -> bool {
+        self.units.is_multiple_of(64) && self.outputs.is_multiple_of(64)
+    }
+
+    /// The stage as the AMX kernel runs it, with the query constant of its bound.
+    pub(crate) fn tile_weights(&self, b3: f32) -> Option<(&FastWeights, f32)> {
+        let f = self.fast.get_or_init(|| {
+            if !self.suits_tiles() {
+                return None;
+            }
+            // `b1` only enters the range check there; the base bounds it (|b| ≤ BASE_LIMIT).
+            let fw = FastWeights::new(self.units, self.outputs, &self.w1v_t, &self.base, &self.w2_t, &self.b2, &self.w3, b3)?;
+            let c = fw.query_constants(&self.base)[1];
+            c.is_finite().then_some((fw, c))
+        });
+        f.as_ref().map(|(fw, c)| (fw, *c))
+    }
 }
 
 /// The cascade prepared for one query ([`Cascade::prepare`]).
@@ -111,7 +155,7 @@ impl Cascade {
     /// range at the guards; `None` otherwise (its rows take today's path).
     pub fn new(w: &MlpWeights) -> Option<Cascade> {
         let (h1, h2) = (w.h1, w.h2);
-        let stages: Vec<usize> = STAGES.iter().copied().filter(|s| *s < h1).collect();
+        let stages: Vec<(usize, usize)> = STAGES.iter().copied().filter(|(u, o)| *u < h1 && *o <= h2).collect();
         if stages.is_empty() || h2 == 0 {
             return None;
         }
@@ -164,9 +208,20 @@ impl Cascade {
         })
     }
 
-    /// The stages' sizes.
-    pub fn stages(&self) -> &[usize] {
+    /// The stages' sizes, `(layer-1 units, layer-2 units)`.
+    pub fn stages(&self) -> &[(usize, usize)] {
         &self.stages
+    }
+
+    /// With other stages (every size a multiple of 16, at most the model's, at most
+    /// [`MAX_STAGES`] of them; `None` otherwise): any subsets are certified, this only
+    /// changes the speed (benchmarks compare them).
+    pub fn with_stages(&self, stages: &[(usize, usize)]) -> Option<Cascade> {
+        let ok = |(u, o): &(usize, usize)| *u > 0 && *o > 0 && u % 16 == 0 && o % 16 == 0 && *u <= self.h1 && *o <= self.h2;
+        if stages.is_empty() || stages.len() > MAX_STAGES || !stages.iter().all(ok) {
+            return None;
+        }
+        Some(Cascade { stages: stages.to_vec(), ..self.clone() })
     }
 
     /// Ranks the units for a query's base `b` and gathers each stage's weights; `None` for a
@@ -175,31 +230,50 @@ impl Cascade {
         if base.len() != self.h1 || base.iter().any(|b| !(b.abs() <= BASE_LIMIT)) {
             return None;
         }
-        let expected: Vec<f64> = (0..self.h1).map(|j| expected_relu(base[j] as f64, self.spread[j]) * self.pull[j]).collect();
-        let mut order: Vec<usize> = (0..self.h1).collect();
-        order.sort_by(|a, b| expected[*b].total_cmp(&expected[*a]).then(a.cmp(b)));
+        let e1: Vec<f64> = (0..self.h1).map(|j| expected_relu(base[j] as f64, self.spread[j])).collect();
+        let order1 = ranking(&(0..self.h1).map(|j| e1[j] * self.pull[j]).collect::<Vec<_>>());
         let h2 = self.h2;
+        let imp2: Vec<f64> = (0..h2).map(|k| (w.w3[k] as f64).abs() * (w.b2[k] as f64 + (0..self.h1).map(|j| w.w2_t[j * h2 + k] as f64 * e1[j]).sum::<f64>()).max(0.0)).collect();
+        let order2 = ranking(&imp2);
         let stages = self
             .stages
             .iter()
-            .map(|&m| {
-                // Units in index order within a stage: the chains read W1 rows contiguously.
-                let mut units = order[..m].to_vec();
+            .map(|&(m, o)| {
+                // Units in index order within a stage: the chains read weight rows in order.
+                let mut units = order1[..m].to_vec();
                 units.sort_unstable();
+                let mut outs = order2[..o].to_vec();
+                outs.sort_unstable();
                 let mut w1v_t = Vec::with_capacity(DIM * m);
                 for i in 0..DIM {
                     w1v_t.extend(units.iter().map(|&j| w.w1v_t[i * self.h1 + j]));
                 }
-                let mut w2_t = Vec::with_capacity(m * h2);
+                let mut w2_t = Vec::with_capacity(m * o);
                 for &j in &units {
-                    w2_t.extend_from_slice(&w.w2_t[j * h2..(j + 1) * h2]);
+                    w2_t.extend(outs.iter().map(|&k| w.w2_t[j * h2 + k]));
                 }
-                Stage { units: m, w1v_t, base: units.iter().map(|&j| base[j]).collect(), w2_t }
+                Stage {
+                    units: m,
+                    outputs: o,
+                    w1v_t,
+                    base: units.iter().map(|&j| base[j]).collect(),
+                    w2_t,
+                    b2: outs.iter().map(|&k| w.b2[k]).collect(),
+                    w3: outs.iter().map(|&k| w.w3[k]).collect(),
+                    fast: OnceLock::new(),
+                }
             })
             .collect();
         let constant = self.c_model + self.base_coef.iter().zip(base).map(|(c, b)| c * (*b as f64).abs()).sum::<f64>();
         Some(CascadeQuery { stages, constant: constant * (1.0 + 1e-12) + 64.0 * kernel::TINY, alpha: self.alpha })
     }
+}
+
+/// Indices by descending value, ties to the smaller index.
+fn ranking(v: &[f64]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|a, b| v[*b].total_cmp(&v[*a]).then(a.cmp(b)));
+    order
 }
 
 /// `E[relu(Y)]` for `Y ~ N(m, s²)`: `m·Φ(m/s) + s·φ(m/s)` (a ranking heuristic only, so
@@ -276,10 +350,14 @@ mod tests {
     #[test]
     fn stage_bounds_contain_the_fp32_logit() {
         for (name, mlp) in [("real", real_mlp()), ("monotone", synthetic::monotone_mlp(4, 256, 64))] {
-            let Some(cascade) = mlp.cascade() else {
+            let Some(default) = mlp.cascade() else {
                 eprintln!("note: {name} is not monotone; nothing to test");
                 continue;
             };
+            // The default stages, and others that take every tile width of the stage kernel.
+            let other = default.with_stages(&[(16, 16), (48, 32), (128, 48)]).expect("fits");
+            assert!(default.with_stages(&[(20, 16)]).is_none() && default.with_stages(&[(16, 16); MAX_STAGES + 1]).is_none());
+            for cascade in [default, &other] {
             let rows = synthetic::robot_log(3000, 8);
             let mut r = crate::util::SplitMix64(3);
             for qi in 0..20 {
@@ -290,18 +368,33 @@ mod tests {
                 for (si, stage) in cq.stages.iter().enumerate() {
                     let mut z = vec![0f32; rows.len()];
                     pq.stage_logits(stage, &rows, &mut z);
+                    // The tile kernel's bound of the stage, where it runs (AMX).
+                    let mut tile_upper = None;
+                    #[cfg(target_arch = "x86_64")]
+                    if let (true, Some((fw, c_q))) = (crate::kernel::KernelPath::Bf16Amx.available(), stage.tile_weights(mlp.weights().b3)) {
+                        let (mut a, mut u) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);
+                        let mut scratch = crate::kernel::Scratch::default();
+                        // SAFETY: AMX is available; fast_block checks the slices.
+                        unsafe { kernel::fast_block(crate::kernel::KernelPath::Bf16Amx, fw, &stage.base, c_q, crate::similarity::embeddings_as_f32(&rows), rows.len(), &mut a, &mut u, &mut scratch) };
+                        tile_upper = Some(u);
+                    }
                     let mut below = 0;
                     for i in 0..rows.len() {
                         let u = cq.upper(&rows[i], z[i]);
                         assert!(u >= exact[i] as f64, "{name} q{qi} stage {si} row {i}: bound {u} < logit {}", exact[i]);
+                        if let Some(t) = &tile_upper {
+                            assert!(t[i] >= z[i], "{name} q{qi} stage {si} row {i}: tile bound {} < stage logit {}", t[i], z[i]);
+                            assert!(cq.upper(&rows[i], t[i]) >= exact[i] as f64);
+                        }
                         below += (u < exact.iter().fold(f32::NEG_INFINITY, |a, b| a.max(*b)) as f64) as usize;
                     }
                     if qi == 0 {
                         let gap: f64 = (0..rows.len()).map(|i| z[i] as f64 - exact[i] as f64).sum::<f64>() / rows.len() as f64;
                         let slack: f64 = (0..rows.len()).map(|i| cq.upper(&rows[i], z[i]) - z[i] as f64).sum::<f64>() / rows.len() as f64;
-                        eprintln!("{name} stage {} units: mean z_S − z {gap:.3}, mean slack {slack:.2e}, {below} of {} rows below the best logit", stage.units, rows.len());
+                        eprintln!("{name} stage {}×{} units: mean z_S − z {gap:.3}, mean slack {slack:.2e}, {below} of {} rows below the best logit", stage.units, stage.outputs, rows.len());
                     }
                 }
+            }
             }
         }
     }

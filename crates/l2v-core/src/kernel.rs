@@ -1354,6 +1354,7 @@ pub(crate) mod tests {
             ("random-128-64", synthetic::random_mlp(3, 128, 64)),
             ("monotone-256-64", synthetic::monotone_mlp(4, 256, 64)),
             ("distance", synthetic::distance_mlp(2)),
+            ("real, other stages", real_mlp().with_cascade_stages(&[(16, 16), (48, 32), (128, 48)]).unwrap_or_else(|| synthetic::distance_mlp(3))),
         ];
         assert!(models[1].1.cascade().is_none() && models[2].1.cascade().is_some() && models[3].1.cascade().is_some());
         for (name, mlp) in models {
@@ -1386,7 +1387,7 @@ pub(crate) mod tests {
                         if cascade {
                             ruled_out[ci] += st.stage[0] - st.survived;
                         } else {
-                            assert_eq!(st.stage, [0; 2]);
+                            assert_eq!(st.stage, [0; crate::cascade::MAX_STAGES]);
                         }
                     }
                 }

@@ -9,7 +9,7 @@
 //! [`BlockScorer`] puts a fast bf16 kernel with a certified error bound in front of it
 //! ([`crate::kernel`]) and rescores in fp32 only the rows that can still enter the top k.
 
-use crate::cascade::{Cascade, CascadeQuery, Stage, STAGES};
+use crate::cascade::{Cascade, CascadeQuery, Stage, MAX_STAGES};
 use crate::embedding::{Embedding, DIM};
 use crate::error::{Error, Result};
 use crate::kernel::{self, ExactKernel, FastWeights, KernelPath};
@@ -119,6 +119,13 @@ impl SimilarityMlp {
     /// The model's cascade, if its head is monotone ([`crate::cascade`]).
     pub fn cascade(&self) -> Option<&Cascade> {
         self.cascade.as_deref()
+    }
+
+    /// The model with other cascade stages ([`Cascade::with_stages`]); `None` if it has no
+    /// cascade or the stages do not fit it.
+    pub fn with_cascade_stages(mut self, stages: &[(usize, usize)]) -> Option<Self> {
+        self.cascade = Some(Arc::new(self.cascade()?.with_stages(stages)?));
+        Some(self)
     }
 
     /// Whether the fast kernels can score this model (see [`crate::kernel`]).
@@ -240,7 +247,7 @@ impl<'m> PreparedQuery<'m> {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `exact()` picks AVX2 only where it was detected.
             ExactKernel::Avx2 => unsafe { score_avx2(&w, base, x, rows.len(), out) },
-            _ => score_rows_with::<8, false>(&w, base, x, rows.len(), out),
+            _ => score_rows_with::<8, 8, false>(&w, base, x, rows.len(), out),
         }
     }
 
@@ -256,7 +263,7 @@ impl<'m> PreparedQuery<'m> {
     pub(crate) fn stage_logits_with(&self, path: KernelPath, stage: &Stage, rows: &[Embedding], out: &mut [f32]) {
         assert!(out.len() >= rows.len(), "stage_logits: output shorter than input");
         let full = self.mlp.weights();
-        let w = MlpWeights { h1: stage.units, h2: full.h2, w1v_t: &stage.w1v_t, b1: &stage.base, w2_t: &stage.w2_t, b2: full.b2, w3: full.w3, b3: full.b3 };
+        let w = MlpWeights { h1: stage.units, h2: stage.outputs, w1v_t: &stage.w1v_t, b1: &stage.base, w2_t: &stage.w2_t, b2: &stage.b2, w3: &stage.w3, b3: full.b3 };
         let x = embeddings_as_f32(rows);
         let path = if path == KernelPath::Auto || !path.available() { path.resolve() } else { path };
         match path.exact() {
@@ -266,7 +273,7 @@ impl<'m> PreparedQuery<'m> {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `exact()` picks AVX2 only where it was detected.
             ExactKernel::Avx2 => unsafe { stage_avx2(&w, &stage.base, x, rows.len(), out) },
-            _ => score_rows_with::<8, true>(&w, &stage.base, x, rows.len(), out),
+            _ => score_rows_with::<8, 8, true>(&w, &stage.base, x, rows.len(), out),
         }
     }
 
@@ -293,39 +300,45 @@ pub(crate) fn has_avx2() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn score_avx512(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-    score_rows_with::<64, false>(w, base, x, n, out)
+    score_rows_with::<64, 64, false>(w, base, x, n, out)
 }
 
-// A cascade stage has 32 or 64 units: 32-wide tiles (two zmm a row) fit both.
+// A cascade stage's layers are multiples of 16 units wide: 32-wide tiles (two zmm a row)
+// where they fit, else 16.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn stage_avx512(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-    score_rows_with::<32, true>(w, base, x, n, out)
+    match (w.h1 % 32, w.h2 % 32) {
+        (0, 0) => score_rows_with::<32, 32, true>(w, base, x, n, out),
+        (0, _) => score_rows_with::<32, 16, true>(w, base, x, n, out),
+        (_, 0) => score_rows_with::<16, 32, true>(w, base, x, n, out),
+        _ => score_rows_with::<16, 16, true>(w, base, x, n, out),
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn stage_avx2(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-    score_rows_with::<16, true>(w, base, x, n, out)
+    score_rows_with::<16, 16, true>(w, base, x, n, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn score_avx2(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-    score_rows_with::<16, false>(w, base, x, n, out)
+    score_rows_with::<16, 16, false>(w, base, x, n, out)
 }
 
 /// The whole network for `n` rows, a tile of rows at a time (hidden activations stay in L1):
 /// scores, or logits if `LOGIT`.
 #[inline(always)]
-fn score_rows_with<const C: usize, const LOGIT: bool>(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+fn score_rows_with<const C1: usize, const C2: usize, const LOGIT: bool>(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
     let mut h1 = vec![0f32; TILE_ROWS * w.h1];
     let mut h2 = vec![0f32; TILE_ROWS * w.h2];
     let mut r = 0;
     while r < n {
         let m = TILE_ROWS.min(n - r);
-        affine_rows::<TILE_ROWS, C>(&x[r * DIM..(r + m) * DIM], m, w.w1v_t, DIM, w.h1, base, &mut h1, true);
-        affine_rows::<TILE_ROWS, C>(&h1[..m * w.h1], m, w.w2_t, w.h1, w.h2, w.b2, &mut h2, true);
+        affine_rows::<TILE_ROWS, C1>(&x[r * DIM..(r + m) * DIM], m, w.w1v_t, DIM, w.h1, base, &mut h1, true);
+        affine_rows::<TILE_ROWS, C2>(&h1[..m * w.h1], m, w.w2_t, w.h1, w.h2, w.b2, &mut h2, true);
         for i in 0..m {
             let z = dot_lanes(&h2[i * w.h2..(i + 1) * w.h2], w.w3) + w.b3;
             out[r + i] = if LOGIT { z } else { sigmoid(z) };
@@ -475,9 +488,9 @@ pub struct ScorerStats {
     /// Rows scored exactly in fp32 (all rows on an fp32 path; on a fast path those whose
     /// bound reached the cut, plus every row while the top k was not full).
     pub exact: u64,
-    /// Rows scored by each stage of the cascade ([`crate::cascade::STAGES`]; zero without
-    /// one). Stage `s + 1` scores the rows stage `s` could not rule out.
-    pub stage: [u64; STAGES.len()],
+    /// Rows scored by each stage of the cascade ([`crate::cascade::Cascade::stages`]; zero
+    /// without one). Stage `s + 1` scores the rows stage `s` could not rule out.
+    pub stage: [u64; MAX_STAGES],
     /// Rows no stage could rule out (they went on to the fast kernel or fp32).
     pub survived: u64,
 }
@@ -699,21 +712,41 @@ impl BlockScorer {
         let cut = cut as f64;
         let mut left = f64::NEG_INFINITY;
         let mut z = std::mem::take(&mut self.stage_z);
+        let mut approx = std::mem::take(&mut self.approx);
+        // On the AMX path the stages that suit the tile kernel run on it, the others not at
+        // all (see crate::cascade); elsewhere every stage runs in fp32.
+        let b3 = pq.mlp.b3;
+        let tiles = self.path == KernelPath::Bf16Amx && cq.stages.iter().any(|st| st.tile_weights(b3).is_some());
+        let mut first = true;
         for (s, stage) in cq.stages.iter().enumerate() {
-            let m = if s == 0 { rows.len() } else { cand.len() };
+            let on_tiles = if tiles { stage.tile_weights(b3) } else { None };
+            if tiles && on_tiles.is_none() {
+                continue;
+            }
+            let m = if first { rows.len() } else { cand.len() };
             if m == 0 {
                 break;
             }
             z.resize(m, 0.0);
-            pq.stage_logits_with(self.path, stage, if s == 0 { rows } else { &cand[..] }, &mut z);
+            let src = if first { rows } else { &cand[..] };
+            match on_tiles {
+                #[cfg(target_arch = "x86_64")]
+                Some((fw, c_q)) => {
+                    approx.resize(m, 0.0);
+                    // SAFETY: the path is AMX and resolved, so available on this CPU; the
+                    // stage's base is `fw.h1` long and `fast_block` checks the slices.
+                    unsafe { kernel::fast_block(self.path, fw, &stage.base, c_q, embeddings_as_f32(src), m, &mut approx, &mut z, &mut self.scratch) };
+                }
+                _ => pq.stage_logits_with(self.path, stage, src, &mut z),
+            }
             self.stats.stage[s] += m as u64;
             let mut kept = 0;
             for i in 0..m {
-                let x = if s == 0 { rows[i] } else { cand[i] };
+                let x = if first { rows[i] } else { cand[i] };
                 let u = cq.upper(&x, z[i]);
                 // `!(u < cut)`: a NaN bound (never produced) keeps the row too.
                 if !(u < cut) {
-                    if s == 0 {
+                    if first {
                         cand.push(x);
                         cand_idx.push(i as u32);
                     } else {
@@ -727,7 +760,14 @@ impl BlockScorer {
             }
             cand.truncate(kept);
             cand_idx.truncate(kept);
+            first = false;
         }
+        if first {
+            // No stage ran (no rows): all go on.
+            cand.extend_from_slice(rows);
+            cand_idx.extend(0..rows.len() as u32);
+        }
+        self.approx = approx;
         self.stage_z = z;
         self.stats.survived += cand.len() as u64;
         kernel::f32_up(left)
