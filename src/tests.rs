@@ -290,4 +290,42 @@ mod tests {
         assert!(Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap().is_some(), "the index was not used");
         Spi::run("RESET l2v.threads; RESET enable_seqscan; RESET enable_sort").unwrap();
     }
+
+    /// `l2v.cascade` changes no answer: `l2v_topk` (no index, then through the index) and the
+    /// index's `ORDER BY … LIMIT` give the same ids and scores with it on and off, on the
+    /// default kernel and on fp32 (the built-in model's head is monotone, so it runs).
+    #[pg_test]
+    fn answers_do_not_depend_on_l2v_cascade() {
+        collection(
+            "cas_scans",
+            "SELECT i, array_agg((sin((i % 7000) * 12.9898 + d * 78.233) * 1.5 + (i / 7000) * 1e-6)::real ORDER BY d)::l2v_embedding \
+               FROM generate_series(1, 20000) i, generate_series(1, 32) d GROUP BY i",
+        );
+        let topk = || Spi::get_one::<String>(&topk_of_row_5_sql("cas_scans").replace(", 20,", ", 200,")).unwrap().unwrap();
+        let ordered = || {
+            Spi::get_one::<String>(
+                "SELECT string_agg(id::text, ',' ORDER BY n) FROM (SELECT id, row_number() OVER () AS n FROM \
+                   (SELECT id FROM cas_scans ORDER BY embedding <~> (SELECT embedding FROM cas_scans WHERE id = 5) LIMIT 200) s) s",
+            )
+            .unwrap()
+            .unwrap()
+        };
+        Spi::run("SET l2v.cascade = off").unwrap();
+        let want = topk();
+        assert_eq!(want.split(',').count(), 200);
+        let settings = ["SET l2v.kernel = 'auto'; SET l2v.cascade = on", "SET l2v.kernel = 'f32-avx512'; SET l2v.cascade = on", "SET l2v.kernel = 'f32-avx512'; SET l2v.cascade = off"];
+        for set in settings {
+            Spi::run(set).unwrap();
+            assert_eq!(topk(), want, "no index, {set}");
+        }
+        Spi::run("CREATE INDEX ON cas_scans USING l2v (embedding); SET enable_seqscan = off; SET enable_sort = off").unwrap();
+        let ids: String = want.split(',').map(|p| p.split(':').next().unwrap()).collect::<Vec<_>>().join(",");
+        for set in ["RESET l2v.kernel; SET l2v.cascade = off", settings[0], settings[1], settings[2]] {
+            Spi::run(set).unwrap();
+            assert_eq!(topk(), want, "l2v_topk through the index, {set}");
+            assert_eq!(ordered(), ids, "ORDER BY through the index, {set}");
+        }
+        assert!(Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap().is_some(), "the index was not used");
+        Spi::run("RESET l2v.cascade; RESET l2v.kernel; RESET enable_seqscan; RESET enable_sort").unwrap();
+    }
 }

@@ -288,7 +288,8 @@ fn main() {
         certified bound only, no rescoring; median of 3 passes). *exact top-k* — the whole search, median over the queries: \
         fast kernel, then fp32 rescoring of every row whose bound reaches the running k-th score (and of every row until k are \
         in). *rows rescored* — the share of all rows scored in fp32. *speed-up* — against the reference. *answers* — the top k \
-        against the reference's, ids and score bits, every query (the benchmark stops otherwise).\n\n\
+        against the reference's, ids and score bits, every query (the benchmark stops otherwise). The certified cascade of \
+        monotone heads is off in this table (the paths alone); `--cascade` measures it (docs/results/cascade.md).\n\n\
         Why: `bf16-amx` computes each multiply-add as three bf16 tile products (hi·hi + lo·hi + hi·lo, fp32 accumulation), \
         so its certified bound is a few thousandths of a logit and only the rows near the k-th score are rescored; \
         `vdpbf16ps` does no more multiply-adds per cycle than fp32 FMA on this CPU, and its one-product bound (about a \

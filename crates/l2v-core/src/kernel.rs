@@ -8,7 +8,9 @@
 //! whose upper bound `z̃ + E` is below the logit of the running k-th score cannot enter the
 //! top k, so only the others are rescored in fp32 — and the answer is exactly the fp32
 //! network's, ties included. [`crate::similarity::BlockScorer`] does that; this module holds
-//! the arithmetic and the choice of path ([`KernelPath`], [`set_kernel_path`]).
+//! the arithmetic and the choice of path ([`KernelPath`], [`set_kernel_path`]). For a
+//! monotone head, [`crate::cascade`] first rules rows out with truncated networks (their
+//! 64×64 stage on the AMX kernel below, with this bound for the truncated weights).
 //!
 //! Two fast kernels:
 //!

@@ -7,7 +7,9 @@
 //!
 //! Exact scores are always this module's fp32 block kernel. For a top-k search,
 //! [`BlockScorer`] puts a fast bf16 kernel with a certified error bound in front of it
-//! ([`crate::kernel`]) and rescores in fp32 only the rows that can still enter the top k.
+//! ([`crate::kernel`]) and rescores in fp32 only the rows that can still enter the top k;
+//! for a monotone head a certified cascade of truncated networks ([`crate::cascade`]) rules
+//! most rows out before that.
 
 use crate::cascade::{Cascade, CascadeQuery, Stage, MAX_STAGES};
 use crate::embedding::{Embedding, DIM};
