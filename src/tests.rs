@@ -254,25 +254,40 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// A registered collection of `rows` pseudo-random embeddings (`sin` hashes of the row
+    /// modulo `period`, times `amplitude`; a tiny step per period keeps repeats distinct).
+    fn wavy_collection(table: &str, rows: usize, period: usize, amplitude: f64) {
+        collection(
+            table,
+            &format!(
+                "SELECT i, array_agg((sin((i % {period}) * 12.9898 + d * 78.233) * {amplitude} + (i / {period}) * 1e-6)::real ORDER BY d)::l2v_embedding \
+                   FROM generate_series(1, {rows}) i, generate_series(1, 32) d GROUP BY i"
+            ),
+        );
+    }
+
+    /// The top 200 of row 5 of `table`: `l2v_topk`'s `id:score` list, and the ids of
+    /// `ORDER BY embedding <~> … LIMIT 200`.
+    fn top200_of_row_5(table: &str) -> (impl Fn() -> String + '_, impl Fn() -> String + '_) {
+        let topk = move || Spi::get_one::<String>(&topk_of_row_5_sql(table).replace(", 20,", ", 200,")).unwrap().unwrap();
+        let ordered = move || {
+            Spi::get_one::<String>(&format!(
+                "SELECT string_agg(id::text, ',' ORDER BY n) FROM (SELECT id, row_number() OVER () AS n FROM \
+                   (SELECT id FROM {table} ORDER BY embedding <~> (SELECT embedding FROM {table} WHERE id = 5) LIMIT 200) s) s"
+            ))
+            .unwrap()
+            .unwrap()
+        };
+        (topk, ordered)
+    }
+
     /// `l2v.threads` changes only the speed: `l2v_topk` (without and with an index) and the
     /// index's `ORDER BY … LIMIT` give the same ids and scores on 1, 2 and 3 threads, and
     /// with and without the index. 30,000 rows: enough for every thread to get a share.
     #[pg_test]
     fn answers_do_not_depend_on_l2v_threads() {
-        collection(
-            "thr_scans",
-            "SELECT i, array_agg((sin((i % 9000) * 12.9898 + d * 78.233) * 0.8 + (i / 9000) * 1e-6)::real ORDER BY d)::l2v_embedding \
-               FROM generate_series(1, 30000) i, generate_series(1, 32) d GROUP BY i",
-        );
-        let topk = || Spi::get_one::<String>(&topk_of_row_5_sql("thr_scans").replace(", 20,", ", 200,")).unwrap().unwrap();
-        let ordered = || {
-            Spi::get_one::<String>(
-                "SELECT string_agg(id::text, ',' ORDER BY n) FROM (SELECT id, row_number() OVER () AS n FROM \
-                   (SELECT id FROM thr_scans ORDER BY embedding <~> (SELECT embedding FROM thr_scans WHERE id = 5) LIMIT 200) s) s",
-            )
-            .unwrap()
-            .unwrap()
-        };
+        wavy_collection("thr_scans", 30000, 9000, 0.8);
+        let (topk, ordered) = top200_of_row_5("thr_scans");
         Spi::run("SET l2v.threads = 1").unwrap();
         let linear = topk();
         assert_eq!(linear.split(',').count(), 200);
@@ -296,20 +311,8 @@ mod tests {
     /// default kernel and on fp32 (the built-in model's head is monotone, so it runs).
     #[pg_test]
     fn answers_do_not_depend_on_l2v_cascade() {
-        collection(
-            "cas_scans",
-            "SELECT i, array_agg((sin((i % 7000) * 12.9898 + d * 78.233) * 1.5 + (i / 7000) * 1e-6)::real ORDER BY d)::l2v_embedding \
-               FROM generate_series(1, 20000) i, generate_series(1, 32) d GROUP BY i",
-        );
-        let topk = || Spi::get_one::<String>(&topk_of_row_5_sql("cas_scans").replace(", 20,", ", 200,")).unwrap().unwrap();
-        let ordered = || {
-            Spi::get_one::<String>(
-                "SELECT string_agg(id::text, ',' ORDER BY n) FROM (SELECT id, row_number() OVER () AS n FROM \
-                   (SELECT id FROM cas_scans ORDER BY embedding <~> (SELECT embedding FROM cas_scans WHERE id = 5) LIMIT 200) s) s",
-            )
-            .unwrap()
-            .unwrap()
-        };
+        wavy_collection("cas_scans", 20000, 7000, 1.5);
+        let (topk, ordered) = top200_of_row_5("cas_scans");
         Spi::run("SET l2v.cascade = off").unwrap();
         let want = topk();
         assert_eq!(want.split(',').count(), 200);

@@ -387,19 +387,23 @@ fn cascade_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, o
     let pct = |v: u64| format!("{:.2} %", 100.0 * v as f64 / (nq * n) as f64);
     let stage_sizes: Vec<(usize, usize)> = mlp.cascade().map(|c| c.stages().to_vec()).unwrap_or_default();
     let stage_cols: String = stage_sizes.iter().map(|(u, o)| format!(" rows into stage {u}×{o} |")).collect();
-    let _ = writeln!(out, "| path | cascade | threads | p50 wall ms/query | ns/row | p50 CPU ms/query, all threads |{stage_cols} rows past the cascade | rows through the fast kernel | rows scored in fp32 | answers |");
-    let _ = writeln!(out, "|---|---|---:|---:|---:|---:|{}---:|---:|---:|---|", "---:|".repeat(stage_sizes.len()));
+    let _ = writeln!(out, "| path | cascade | threads | p50 wall ms/query | p50 CPU ms/query, all threads | CPU ns/row | speed-up (CPU) |{stage_cols} rows past the cascade | rows through the fast kernel | rows scored in fp32 | answers |");
+    let _ = writeln!(out, "|---|---|---:|---:|---:|---:|---:|{}---:|---:|---:|---|", "---:|".repeat(stage_sizes.len()));
+    let cpu_med: Vec<f64> = cpu.iter_mut().map(|c| median(c)).collect();
     for (ci, &(path, cascade, threads)) in configs.iter().enumerate() {
         let med = median(&mut ms[ci]);
         let s = st[ci];
+        // Against the same path and thread count with the cascade off.
+        let off = configs.iter().position(|c| *c == (path, false, threads)).expect("listed");
         let stages: String = s.stage[..stage_sizes.len()].iter().map(|v| format!(" {} |", if cascade { pct(*v) } else { "–".into() })).collect();
         let _ = writeln!(
             out,
-            "| {} | {} | {threads} | {med:.1} | {:.1} | {:.1} |{stages} {} | {} | {} | {} |",
+            "| {} | {} | {threads} | {med:.1} | {:.1} | {:.1} | {:.2}× |{stages} {} | {} | {} | {} |",
             path.name(),
             if cascade { "on" } else { "off" },
-            med * 1e6 / n as f64,
-            median(&mut cpu[ci]),
+            cpu_med[ci],
+            cpu_med[ci] * 1e6 / n as f64,
+            cpu_med[off] / cpu_med[ci],
             if cascade { pct(s.survived) } else { "–".into() },
             pct(s.fast),
             pct(s.exact),
@@ -446,7 +450,8 @@ fn cascade_main(Setup { args, write, n, nq, k, mlp }: Setup) {
         "Columns: *rows into stage u units* — rows the truncated network of `u` first-layer units scored (stage 1 gets \
          every row once the top k is full; stage 2 the rows stage 1 could not rule out). *rows past the cascade* — rows \
          no stage ruled out; they go on to the fast kernel (AMX bf16x3, `auto`) or straight to fp32. *rows scored in fp32* — \
-         exact scores (every row until k are in, then those whose bound reaches the k-th score). Answers: every \
+         exact scores (every row until k are in, then those whose bound reaches the k-th score). *CPU* — the CPU time of all the search's threads (the work; on a loaded machine the better \
+         number), and per row; *speed-up* against the same path and threads with the cascade off. Answers: every \
          configuration's top k against the first's, ids and score bits, every query (the benchmark stops otherwise). \
          The bound and why it is certified: crates/l2v-core/src/cascade.rs. Wall times on a shared machine show its load \
          (`uptime` above); the CPU column is the work.\n",
