@@ -358,43 +358,43 @@ mod tests {
             let other = default.with_stages(&[(16, 16), (48, 32), (128, 48)]).expect("fits");
             assert!(default.with_stages(&[(20, 16)]).is_none() && default.with_stages(&[(16, 16); MAX_STAGES + 1]).is_none());
             for cascade in [default, &other] {
-            let rows = synthetic::robot_log(3000, 8);
-            let mut r = crate::util::SplitMix64(3);
-            for qi in 0..20 {
-                let q = rows[(r.next_u64() % rows.len() as u64) as usize];
-                let pq = mlp.prepare(&q);
-                let cq = cascade.prepare(&mlp.weights(), pq.first_layer_base()).expect("in range");
-                let exact = crate::kernel::tests::exact_logits(&pq, &rows);
-                for (si, stage) in cq.stages.iter().enumerate() {
-                    let mut z = vec![0f32; rows.len()];
-                    pq.stage_logits(stage, &rows, &mut z);
-                    // The tile kernel's bound of the stage, where it runs (AMX).
-                    let mut tile_upper = None;
-                    #[cfg(target_arch = "x86_64")]
-                    if let (true, Some((fw, c_q))) = (crate::kernel::KernelPath::Bf16Amx.available(), stage.tile_weights(mlp.weights().b3)) {
-                        let (mut a, mut u) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);
-                        let mut scratch = crate::kernel::Scratch::default();
-                        // SAFETY: AMX is available; fast_block checks the slices.
-                        unsafe { kernel::fast_block(crate::kernel::KernelPath::Bf16Amx, fw, &stage.base, c_q, crate::similarity::embeddings_as_f32(&rows), rows.len(), &mut a, &mut u, &mut scratch) };
-                        tile_upper = Some(u);
-                    }
-                    let mut below = 0;
-                    for i in 0..rows.len() {
-                        let u = cq.upper(&rows[i], z[i]);
-                        assert!(u >= exact[i] as f64, "{name} q{qi} stage {si} row {i}: bound {u} < logit {}", exact[i]);
-                        if let Some(t) = &tile_upper {
-                            assert!(t[i] >= z[i], "{name} q{qi} stage {si} row {i}: tile bound {} < stage logit {}", t[i], z[i]);
-                            assert!(cq.upper(&rows[i], t[i]) >= exact[i] as f64);
+                let rows = synthetic::robot_log(3000, 8);
+                let mut r = crate::util::SplitMix64(3);
+                for qi in 0..20 {
+                    let q = rows[(r.next_u64() % rows.len() as u64) as usize];
+                    let pq = mlp.prepare(&q);
+                    let cq = cascade.prepare(&mlp.weights(), pq.first_layer_base()).expect("in range");
+                    let exact = crate::kernel::tests::exact_logits(&pq, &rows);
+                    for (si, stage) in cq.stages.iter().enumerate() {
+                        let mut z = vec![0f32; rows.len()];
+                        pq.stage_logits(stage, &rows, &mut z);
+                        // The tile kernel's bound of the stage, where it runs (AMX).
+                        let mut tile_upper = None;
+                        #[cfg(target_arch = "x86_64")]
+                        if let (true, Some((fw, c_q))) = (crate::kernel::KernelPath::Bf16Amx.available(), stage.tile_weights(mlp.weights().b3)) {
+                            let (mut a, mut u) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);
+                            let mut scratch = crate::kernel::Scratch::default();
+                            // SAFETY: AMX is available; fast_block checks the slices.
+                            unsafe { kernel::fast_block(crate::kernel::KernelPath::Bf16Amx, fw, &stage.base, c_q, crate::similarity::embeddings_as_f32(&rows), rows.len(), &mut a, &mut u, &mut scratch) };
+                            tile_upper = Some(u);
                         }
-                        below += (u < exact.iter().fold(f32::NEG_INFINITY, |a, b| a.max(*b)) as f64) as usize;
-                    }
-                    if qi == 0 {
-                        let gap: f64 = (0..rows.len()).map(|i| z[i] as f64 - exact[i] as f64).sum::<f64>() / rows.len() as f64;
-                        let slack: f64 = (0..rows.len()).map(|i| cq.upper(&rows[i], z[i]) - z[i] as f64).sum::<f64>() / rows.len() as f64;
-                        eprintln!("{name} stage {}×{} units: mean z_S − z {gap:.3}, mean slack {slack:.2e}, {below} of {} rows below the best logit", stage.units, stage.outputs, rows.len());
+                        let mut below = 0;
+                        for i in 0..rows.len() {
+                            let u = cq.upper(&rows[i], z[i]);
+                            assert!(u >= exact[i] as f64, "{name} q{qi} stage {si} row {i}: bound {u} < logit {}", exact[i]);
+                            if let Some(t) = &tile_upper {
+                                assert!(t[i] >= z[i], "{name} q{qi} stage {si} row {i}: tile bound {} < stage logit {}", t[i], z[i]);
+                                assert!(cq.upper(&rows[i], t[i]) >= exact[i] as f64);
+                            }
+                            below += (u < exact.iter().fold(f32::NEG_INFINITY, |a, b| a.max(*b)) as f64) as usize;
+                        }
+                        if qi == 0 {
+                            let gap: f64 = (0..rows.len()).map(|i| z[i] as f64 - exact[i] as f64).sum::<f64>() / rows.len() as f64;
+                            let slack: f64 = (0..rows.len()).map(|i| cq.upper(&rows[i], z[i]) - z[i] as f64).sum::<f64>() / rows.len() as f64;
+                            eprintln!("{name} stage {}×{} units: mean z_S − z {gap:.3}, mean slack {slack:.2e}, {below} of {} rows below the best logit", stage.units, stage.outputs, rows.len());
+                        }
                     }
                 }
-            }
             }
         }
     }

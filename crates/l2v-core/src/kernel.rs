@@ -1413,29 +1413,29 @@ pub(crate) mod tests {
         let mut r = SplitMix64(5);
         let models = [synthetic::random_mlp(3, 128, 64), synthetic::monotone_mlp(4, 256, 64), real_mlp()];
         for (mlp, cascade) in models.iter().flat_map(|m| [(m, false), (m, true)]) {
-        for path in KernelPath::ALL.into_iter().filter(|p| p.available() && *p != KernelPath::F32Scalar) {
-            let mut bs = BlockScorer::with_path(path).with_cascade(cascade);
-            for _ in 0..10 {
-                let pq = mlp.prepare(&query_near(&rows, &mut r));
-                let exact = pq.score_many(&rows);
-                let mut sorted = exact.clone();
-                sorted.sort_by(|a, b| b.total_cmp(a));
-                for t in [None, Some(sorted[0]), Some(sorted[7]), Some(sorted[200]), Some(0.0), Some(1.0)] {
-                    let mut got = Vec::new();
-                    let left = bs.score_reaching(&pq, &rows, t, |i, s| got.push((i, s)));
-                    let mut seen = vec![false; rows.len()];
-                    for (i, s) in got {
-                        assert_eq!(s.to_bits(), exact[i].to_bits());
-                        seen[i] = true;
-                    }
-                    for i in 0..rows.len() {
-                        if !seen[i] {
-                            assert!(t.is_some_and(|t| exact[i] < t) && exact[i] <= left, "{path:?} cascade {cascade} row {i} left out");
+            for path in KernelPath::ALL.into_iter().filter(|p| p.available() && *p != KernelPath::F32Scalar) {
+                let mut bs = BlockScorer::with_path(path).with_cascade(cascade);
+                for _ in 0..10 {
+                    let pq = mlp.prepare(&query_near(&rows, &mut r));
+                    let exact = pq.score_many(&rows);
+                    let mut sorted = exact.clone();
+                    sorted.sort_by(|a, b| b.total_cmp(a));
+                    for t in [None, Some(sorted[0]), Some(sorted[7]), Some(sorted[200]), Some(0.0), Some(1.0)] {
+                        let mut got = Vec::new();
+                        let left = bs.score_reaching(&pq, &rows, t, |i, s| got.push((i, s)));
+                        let mut seen = vec![false; rows.len()];
+                        for (i, s) in got {
+                            assert_eq!(s.to_bits(), exact[i].to_bits());
+                            seen[i] = true;
+                        }
+                        for i in 0..rows.len() {
+                            if !seen[i] {
+                                assert!(t.is_some_and(|t| exact[i] < t) && exact[i] <= left, "{path:?} cascade {cascade} row {i} left out");
+                            }
                         }
                     }
                 }
             }
-        }
         }
     }
 
