@@ -17,6 +17,7 @@
 use super::page::*;
 use crate::model;
 use l2v_core::embedding::{Embedding, DIM};
+use l2v_core::budget::Budget;
 use l2v_core::paged::{box_bound_fn, split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
 use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
 use pgrx::pg_sys;
@@ -143,9 +144,7 @@ impl LeafStore for PgLeaves {
         unsafe {
             let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
             for (_, it) in page_items::<LeafItem>(self.index, &b, PAGE_LEAF, leaf_capacity()) {
-                out.embeddings.push(Embedding(it.emb));
-                out.keys.push(tid_key(&it.tid));
-                out.neighbours.push(it.neighbours);
+                out.push(Embedding(it.emb), tid_key(&it.tid), &it.neighbours);
             }
         }
         pg_sys::check_for_interrupts!();
@@ -267,8 +266,10 @@ pub unsafe extern "C-unwind" fn amrescan(
             k: TOPK_HINT.with(|h| h.get()).unwrap_or(SEARCH_K.get().max(1) as usize),
             expansion: EXPANSION.get().max(0) as usize,
             sample_period: SAMPLING_PERIOD.get().max(1) as usize,
-            max_evaluations: (budget > 0).then_some(budget as u64),
-            deadline: (ms > 0).then(|| Instant::now() + Duration::from_millis(ms as u64)),
+            budget: Budget {
+                max_evaluations: (budget > 0).then_some(budget as u64),
+                deadline: (ms > 0).then(|| Instant::now() + Duration::from_millis(ms as u64)),
+            },
             ..SearchParams::default()
         };
     }

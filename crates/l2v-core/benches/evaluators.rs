@@ -30,6 +30,7 @@ mod synthetic;
 use l2v_core::bounds::{BoundsTree, TreeParams};
 use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::eval::metrics::residual_distance;
+use l2v_core::budget::Budget;
 use l2v_core::evaluator::{reorder, Algorithm1Params, Anytime, Index};
 use l2v_core::graph::{EpsilonGraph, GraphParams, SplitMix64};
 use l2v_core::similarity::SimilarityMlp;
@@ -355,12 +356,12 @@ fn run_size(s: &Scenario, n: usize, o: &Options, report: &mut String) {
         let pq = idx.prepare(q);
         let (truth, t) = timed(|| idx.brute_force(&pq, o.k));
         brute.push(t, n);
-        let ((got, st), t) = timed(|| idx.bounded(&pq, o.k, None));
+        let ((got, st), t) = timed(|| idx.bounded(&pq, o.k, Budget::EXACT));
         assert!(same(&got, &truth), "bounded evaluator differs from brute force");
         bounded.push(t, st.rows_scored as usize);
         bounded.extra.push(st.bounds_computed as f64);
         let p = Algorithm1Params { seed: qi as u64, ..p1.clone() };
-        let (got, t) = timed(|| idx.algorithm1(&pq, o.k, &p).run(None));
+        let (got, t) = timed(|| idx.algorithm1(&pq, o.k, &p).run(Budget::EXACT));
         assert!(same(&got, &truth), "Algorithm 1 differs from brute force");
         a1.push(t, n);
         // Checkpointed: first row count with recall ≥ 0.99, and with the exact answer.
@@ -379,7 +380,7 @@ fn run_size(s: &Scenario, n: usize, o: &Options, report: &mut String) {
         }
         let at99 = at99.unwrap_or(n);
         a1_exact.rows.push(at_exact.unwrap_or(n) as f64);
-        let (got, t) = timed(|| idx.algorithm1(&pq, o.k, &p).run(Some(at99)));
+        let (got, t) = timed(|| idx.algorithm1(&pq, o.k, &p).run(Budget::at_most(Some(at99))));
         any.push(t, at99);
         any.extra.push(recall(&got, &truth));
         // Random order reaches recall 0.99 after ~99 % of the rows in expectation; measured on

@@ -8,6 +8,7 @@
 use l2v_core::embedding::Embedding;
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
+use l2v_core::budget::Budget;
 use l2v_core::paged::*;
 use std::collections::HashSet;
 
@@ -36,7 +37,7 @@ fn main() {
             let mut rec = 0.0;
             for (q, truth) in qs.iter().zip(&truths) {
                 let pq = mlp.prepare(q);
-                let p = SearchParams { k, expansion: factor * k, max_evaluations: Some((n as f64 * frac) as u64), ..Default::default() };
+                let p = SearchParams { k, expansion: factor * k, budget: Budget::evaluations((n as f64 * frac) as u64), ..Default::default() };
                 let mut s = PagedSearch::new(nl, box_bound_fn(mlp, q, lo.clone(), hi.clone()), p);
                 s.run(&mut store, &pq);
                 rec += (0..k).filter_map(|_| s.next(&mut store, &pq)).filter(|x| truth.contains(&x.0)).count() as f64 / k as f64;

@@ -5,6 +5,11 @@
 //! * [`LinearScan`]: every row in a random order, anytime — the paper's naive baseline.
 //! * [`Algorithm1`]: the paper's evaluator — random sampling, then expanding the ε-graph
 //!   neighbours of the top k while they enter it, then sampling again — anytime.
+//!
+//!   Both are the one Algorithm 1 of [`crate::paged`] ([`PagedSearch`], which the `l2v`
+//!   index runs over pages), here over the index's rows as leaves of one row each
+//!   ([`RowLeaves`]) and without bounds; the random order is that search over rows without
+//!   neighbours.
 //! * [`Index::bounded`]: exact with pruning — visits the [`BoundsTree`] best upper bound
 //!   first and skips every node whose certified bound (IBP and CROWN, see [`crate::bounds`])
 //!   is below the current k-th score. Where the bounds do not pay (a model they cannot
@@ -21,14 +26,13 @@
 //! ids, the graph and the tree, and the similarity model the tree's bounds were built for.
 
 use crate::bounds::{BestFirst, BoundsTree, TreeParams};
+use crate::budget::Budget;
 use crate::embedding::Embedding;
 use crate::error::{Error, Result};
 use crate::graph::{EpsilonGraph, GraphParams};
-use crate::paged::SearchStats;
-use crate::sampling::RandomOrder;
+use crate::paged::{LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
-use crate::topk::{Offer, Ranked, Scored, TopK};
-use std::collections::BinaryHeap;
+use crate::topk::{Scored, TopK};
 
 /// Rows scored per call of the kernel when the evaluator is free to choose.
 pub const BLOCK: usize = 256;
@@ -62,6 +66,8 @@ pub struct Index {
     ids: Vec<i64>,
     rows: Vec<Embedding>,
     graph: EpsilonGraph,
+    /// The graph's longest neighbour list.
+    degree: usize,
     tree: BoundsTree,
 }
 
@@ -95,7 +101,8 @@ impl Index {
         if !tree.built_for(&mlp) {
             return Err(Error::Model("the bounds tree was built for another similarity model".into()));
         }
-        Ok(Index { mlp, ids, rows, graph, tree })
+        let degree = (0..graph.len()).map(|i| graph.neighbours(i).len()).max().unwrap_or(0);
+        Ok(Index { mlp, ids, rows, graph, degree, tree })
     }
 
     pub fn prepare(&self, q: &Embedding) -> PreparedQuery<'_> {
@@ -144,20 +151,19 @@ impl Index {
     }
 
     /// Top-k with exact pruning (see [`BoundsTree`]): exact (equal to [`brute_force`]) unless
-    /// `max_evaluations` stops it first, which `stats.budget_stopped` reports. The stats are
+    /// the budget stops it first, which `stats.budget_stopped` reports. The stats are
     /// the index's ([`SearchStats`]): leaves are scored best bound first, as the index's
     /// emission does (`leaves_emission`); a walk that gives up scores the rest whole.
-    pub fn bounded(&self, pq: &PreparedQuery, k: usize, max_evaluations: Option<usize>) -> (Vec<Scored>, SearchStats) {
+    pub fn bounded(&self, pq: &PreparedQuery, k: usize, budget: Budget) -> (Vec<Scored>, SearchStats) {
         let mut stats = SearchStats { leaves_total: self.tree.node_count().div_ceil(2) as u64, ..Default::default() };
         if k == 0 || self.is_empty() {
             return (Vec::new(), stats);
         }
-        let budget = max_evaluations.unwrap_or(usize::MAX);
         let mut top = TopK::new(k);
         let mut leaves = BestFirst::new(&self.tree, pq);
         let mut scores = vec![0f32; BLOCK];
         let mut score = |range: std::ops::Range<usize>, top: &mut TopK, stats: &mut SearchStats| -> bool {
-            if stats.rows_scored as usize + range.len() > budget {
+            if !budget.allows(stats.rows_scored, range.len() as u64) {
                 stats.budget_stopped = true;
                 return false;
             }
@@ -231,70 +237,92 @@ pub trait Anytime {
     /// The current top-k, best first.
     fn top_k(&self) -> Vec<Scored>;
 
-    /// Runs to completion, or until `max_evaluations` rows are scored.
-    fn run(&mut self, max_evaluations: Option<usize>) -> Vec<Scored> {
-        let mut left = max_evaluations.unwrap_or(usize::MAX).saturating_sub(self.evaluated());
-        while left > 0 && !self.is_complete() {
-            let did = self.advance(left.min(1 << 20));
-            if did == 0 {
+    /// Runs to completion, or until the budget is spent.
+    fn run(&mut self, budget: Budget) -> Vec<Scored> {
+        // Steps short enough that a deadline is looked at often.
+        let step = if budget.deadline.is_some() { 16 * BLOCK as u64 } else { 1 << 20 };
+        while !self.is_complete() && !budget.spent(self.evaluated() as u64) {
+            if self.advance(budget.rows_left(self.evaluated() as u64).min(step) as usize) == 0 {
                 break;
             }
-            left -= did;
         }
         self.top_k()
     }
 }
 
-/// The paper's naive evaluator: every row once, in a random order, anytime.
-pub struct LinearScan<'a> {
+/// The rows of an [`Index`] as leaves of one row each, for [`PagedSearch`]: leaf `i` is
+/// storage position `i`, a ref is a position, and a row's neighbours are its ε-graph
+/// neighbours — or none, for the random order of [`LinearScan`].
+pub struct RowLeaves<'a> {
     index: &'a Index,
-    pq: &'a PreparedQuery<'a>,
-    /// The top k, each with its row's slot.
-    top: TopK<u32>,
-    order: RandomOrder,
-    evaluated: usize,
-    rows: Vec<Embedding>,
-    slots: Vec<u32>,
-    scores: Vec<f32>,
+    graph: bool,
 }
 
-impl<'a> LinearScan<'a> {
-    pub fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, seed: u64) -> Self {
-        LinearScan { index, pq, top: TopK::new(k), order: RandomOrder::new(index.len(), seed), evaluated: 0, rows: Vec::new(), slots: Vec::new(), scores: vec![0.0; BLOCK] }
+impl LeafStore for RowLeaves<'_> {
+    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
+        let nb = if self.graph { self.index.graph.neighbours(leaf) } else { &[] };
+        out.push(self.index.rows[leaf], self.index.ids[leaf], nb);
+    }
+
+    fn leaf_of(&self, r: u32) -> Option<usize> {
+        // Positions are below u32::MAX (`check_rows`), so none is NO_REF.
+        ((r as usize) < self.index.len()).then_some(r as usize)
+    }
+
+    fn degree(&self) -> usize {
+        if self.graph {
+            self.index.degree
+        } else {
+            0
+        }
     }
 }
 
-impl Anytime for LinearScan<'_> {
+/// Algorithm 1 over an index's rows (see the module notes): the set K holds the top k, no
+/// leaf is pruned, t rows are sampled a block at a time, on one thread so that what a
+/// budget buys is fixed by the seed.
+struct RowSearch<'a> {
+    search: PagedSearch,
+    store: RowLeaves<'a>,
+    pq: &'a PreparedQuery<'a>,
+    k: usize,
+}
+
+impl<'a> RowSearch<'a> {
+    fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, sample_period: usize, seed: u64, graph: bool) -> Self {
+        let kk = k.max(1);
+        let params = SearchParams { k: kk, expansion: kk, sample_period, sample_block: BLOCK, budget: Budget::EXACT, seed };
+        let mut search = PagedSearch::unbounded(index.len(), params);
+        search.set_threads(1);
+        // With k = 0 nothing enters K, so nothing is expanded: the random order.
+        RowSearch { search, store: RowLeaves { index, graph: graph && k > 0 }, pq, k }
+    }
+
     fn advance(&mut self, budget: usize) -> usize {
-        let mut done = 0;
-        while done < budget {
-            self.slots.clear();
-            self.slots.extend((&mut self.order).take((budget - done).min(BLOCK)));
-            if self.slots.is_empty() {
-                break;
-            }
-            self.rows.clear();
-            self.rows.extend(self.slots.iter().map(|&s| self.index.rows[s as usize]));
-            self.pq.score_block(&self.rows, &mut self.scores);
-            for (i, &slot) in self.slots.iter().enumerate() {
-                self.top.offer_with(self.index.ids[slot as usize], self.scores[i], slot);
-            }
-            done += self.slots.len();
-        }
-        self.evaluated += done;
-        done
+        self.search.advance(&mut self.store, self.pq, budget as u64) as usize
     }
 
     fn evaluated(&self) -> usize {
-        self.evaluated
+        self.search.stats().rows_scored as usize
     }
 
     fn is_complete(&self) -> bool {
-        self.evaluated == self.index.len()
+        self.evaluated() == self.store.index.len()
     }
 
     fn top_k(&self) -> Vec<Scored> {
-        self.top.sorted()
+        let mut v = self.search.top_k();
+        v.truncate(self.k);
+        v
+    }
+}
+
+/// The paper's naive evaluator: every row once, in a random order, anytime.
+pub struct LinearScan<'a>(RowSearch<'a>);
+
+impl<'a> LinearScan<'a> {
+    pub fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, seed: u64) -> Self {
+        LinearScan(RowSearch::new(index, pq, k, BLOCK, seed, false))
     }
 }
 
@@ -311,22 +339,7 @@ impl Default for Algorithm1Params {
     }
 }
 
-/// A row's place in Algorithm 1: not yet scored, in `K`, or in `E` (scored, not in `K`).
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum State {
-    Unseen,
-    InK,
-    InE,
-}
-
-/// A member of `K` that may still have unexpanded neighbours (in the frontier, ranked by its
-/// score, best first); `cursor` is how far its neighbour list (nearest first) has been walked.
-struct Expansion {
-    slot: u32,
-    cursor: u8,
-}
-
-/// The paper's Algorithm 1 (Laser2Vec Query Evaluator), anytime.
+/// The paper's Algorithm 1 (Laser2Vec Query Evaluator) over an index's rows, anytime.
 ///
 /// ```text
 ///  3  K ← ∅; E ← ∅                               K: the top k so far; E: scored, not in K
@@ -338,7 +351,8 @@ struct Expansion {
 /// 21  if G ∖ (K ∪ E) ≠ ∅: go to 5
 /// ```
 ///
-/// Readings of the pseudo-code, where it is silent:
+/// Readings of the pseudo-code, where it is silent (the one implementation is
+/// [`PagedSearch`], whose unit here is a row):
 /// * "unexpanded neighbour" of `v_i`: a graph neighbour not yet scored (not in K ∪ E);
 ///   neighbours are taken nearest first.
 /// * Line 12 picks the **best-scoring** `v_i` in K that has one ("the neighbors of
@@ -350,141 +364,43 @@ struct Expansion {
 ///   and any row enters while K holds fewer than k.
 /// * Lines 5–9 score their t rows as one block (the rows are chosen before any is scored,
 ///   so this is the same algorithm, only faster).
-pub struct Algorithm1<'a> {
-    index: &'a Index,
-    pq: &'a PreparedQuery<'a>,
-    t: usize,
-    /// K, each member with its row's slot.
-    kset: TopK<u32>,
-    state: Vec<State>,
-    order: RandomOrder,
-    frontier: BinaryHeap<Ranked<Expansion>>,
-    /// Rows still to draw in the current sampling period; 0 while expanding.
-    sampling_left: usize,
-    evaluated: usize,
-    /// Rows scored by expansion (lines 12–20) rather than sampling.
-    pub expanded: usize,
-    rows: Vec<Embedding>,
-    slots: Vec<u32>,
-    scores: Vec<f32>,
-}
+pub struct Algorithm1<'a>(RowSearch<'a>);
 
 impl<'a> Algorithm1<'a> {
     pub fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, p: &Algorithm1Params) -> Self {
-        let t = p.sample_period.max(1);
-        Algorithm1 {
-            index,
-            pq,
-            t,
-            kset: TopK::new(k),
-            state: vec![State::Unseen; index.len()],
-            order: RandomOrder::new(index.len(), p.seed),
-            frontier: BinaryHeap::new(),
-            sampling_left: t,
-            evaluated: 0,
-            expanded: 0,
-            rows: Vec::new(),
-            slots: Vec::new(),
-            scores: vec![0.0; BLOCK],
-        }
+        Algorithm1(RowSearch::new(index, pq, k, p.sample_period.max(1), p.seed, true))
     }
 
-    /// Records a scored row in K or E; a row entering K joins the frontier.
-    fn record(&mut self, slot: u32, similarity: f32) {
-        let id = self.index.ids[slot as usize];
-        self.evaluated += 1;
-        match self.kset.offer_with(id, similarity, slot) {
-            Offer::Rejected => self.state[slot as usize] = State::InE,
-            Offer::Entered { evicted } => {
-                self.state[slot as usize] = State::InK;
-                if let Some(x) = evicted {
-                    self.state[x as usize] = State::InE;
-                }
-                if !self.index.graph.neighbours(slot as usize).is_empty() {
-                    self.frontier.push(Ranked::new(id, similarity, Expansion { slot, cursor: 0 }));
-                }
-            }
-        }
-    }
-
-    /// Lines 12–13: the nearest unscored neighbour of the best member of K that has one.
-    fn next_expansion(&mut self) -> Option<u32> {
-        while let Some(mut top) = self.frontier.peek_mut() {
-            let slot = top.item.slot as usize;
-            if self.state[slot] != State::InK {
-                std::collections::binary_heap::PeekMut::pop(top);
-                continue;
-            }
-            let nb = self.index.graph.neighbours(slot);
-            let mut c = top.item.cursor as usize;
-            while c < nb.len() && self.state[nb[c] as usize] != State::Unseen {
-                c += 1;
-            }
-            if c == nb.len() {
-                std::collections::binary_heap::PeekMut::pop(top);
-                continue;
-            }
-            // The order key (similarity, id) is unchanged, so the heap stays valid.
-            top.item.cursor = (c + 1) as u8;
-            return Some(nb[c]);
-        }
-        None
+    /// Rows scored by expansion (lines 12–20) rather than sampling.
+    pub fn expanded(&self) -> usize {
+        self.0.search.stats().leaves_expanded as usize
     }
 }
 
-impl Anytime for Algorithm1<'_> {
-    fn advance(&mut self, budget: usize) -> usize {
-        let start = self.evaluated;
-        let n = self.index.len();
-        while self.evaluated - start < budget && self.evaluated < n {
-            if self.sampling_left > 0 {
-                // Lines 5–9, in blocks.
-                let want = self.sampling_left.min(budget - (self.evaluated - start)).min(BLOCK);
-                self.slots.clear();
-                while self.slots.len() < want {
-                    match self.order.next() {
-                        Some(s) if self.state[s as usize] == State::Unseen => self.slots.push(s),
-                        Some(_) => continue,
-                        None => break,
-                    }
-                }
-                if self.slots.is_empty() {
-                    self.sampling_left = 0;
-                    continue;
-                }
-                self.rows.clear();
-                self.rows.extend(self.slots.iter().map(|&s| self.index.rows[s as usize]));
-                self.pq.score_block(&self.rows, &mut self.scores);
-                for i in 0..self.slots.len() {
-                    self.record(self.slots[i], self.scores[i]);
-                }
-                self.sampling_left -= self.slots.len();
-            } else if let Some(j) = self.next_expansion() {
-                // Lines 12–20.
-                let mut s = [0f32];
-                self.pq.score_block(std::slice::from_ref(&self.index.rows[j as usize]), &mut s);
-                self.record(j, s[0]);
-                self.expanded += 1;
-            } else {
-                // Line 21: go back to sampling.
-                self.sampling_left = self.t;
+/// [`Anytime`] for the wrappers of [`RowSearch`].
+macro_rules! anytime_row_search {
+    ($t:ident) => {
+        impl Anytime for $t<'_> {
+            fn advance(&mut self, budget: usize) -> usize {
+                self.0.advance(budget)
+            }
+
+            fn evaluated(&self) -> usize {
+                self.0.evaluated()
+            }
+
+            fn is_complete(&self) -> bool {
+                self.0.is_complete()
+            }
+
+            fn top_k(&self) -> Vec<Scored> {
+                self.0.top_k()
             }
         }
-        self.evaluated - start
-    }
-
-    fn evaluated(&self) -> usize {
-        self.evaluated
-    }
-
-    fn is_complete(&self) -> bool {
-        self.evaluated == self.index.len()
-    }
-
-    fn top_k(&self) -> Vec<Scored> {
-        self.kset.sorted()
-    }
+    };
 }
+anytime_row_search!(LinearScan);
+anytime_row_search!(Algorithm1);
 
 #[cfg(test)]
 pub(crate) mod tests {
@@ -492,9 +408,10 @@ pub(crate) mod tests {
     use crate::synthetic;
     use crate::eval::metrics::residual_distance;
     use crate::util::SplitMix64;
-        use crate::bounds::{FirstLayer, Split};
+    use crate::bounds::{FirstLayer, Split};
     use crate::embedding::DIM;
     use crate::similarity::tests::test_mlp;
+    use crate::sampling::RandomOrder;
 
     /// Test sizes: as given under `--release`, a third in debug builds (the kernel is slow
     /// unoptimised), so `cargo test` stays quick and `cargo test --release` is thorough.
@@ -589,14 +506,14 @@ pub(crate) mod tests {
                 let k = [1usize, 10, 200, 5000][qi % 4];
                 let want = idx.brute_force(&pq, k);
                 assert_eq!(want.len(), k.min(rows.len()));
-                let (got, stats) = idx.bounded(&pq, k, None);
+                let (got, stats) = idx.bounded(&pq, k, Budget::EXACT);
                 assert!(!stats.budget_stopped);
                 assert_eq!(bits(&got), bits(&want), "bounded, model {mi} query {qi} k {k}");
                 let mut a1 = idx.algorithm1(&pq, k, &Algorithm1Params { sample_period: 100, seed: qi as u64 });
-                assert_eq!(bits(&a1.run(None)), bits(&want), "Algorithm 1");
+                assert_eq!(bits(&a1.run(Budget::EXACT)), bits(&want), "Algorithm 1");
                 assert!(a1.is_complete() && a1.evaluated() == rows.len());
                 let mut ls = idx.linear_scan(&pq, k, qi as u64);
-                assert_eq!(bits(&ls.run(None)), bits(&want), "linear scan");
+                assert_eq!(bits(&ls.run(Budget::EXACT)), bits(&want), "linear scan");
             }
         }
     }
@@ -609,7 +526,7 @@ pub(crate) mod tests {
         let idx = index(rows.clone(), synthetic::random_mlp(18, 128, 64), 32);
         for qi in 0..scaled(3).max(1) {
             let pq = idx.prepare(&rows[qi * 7777]);
-            let (got, st) = idx.bounded(&pq, 200, None);
+            let (got, st) = idx.bounded(&pq, 200, Budget::EXACT);
             assert!(st.bounds_abandoned && !st.budget_stopped, "{st:?}");
             assert_eq!(bits(&got), bits(&idx.brute_force(&pq, 200)));
             assert!(st.bounds_computed as usize * BOUND_COST_IN_ROWS < rows.len() / 2, "gave up early: {st:?}");
@@ -648,8 +565,8 @@ pub(crate) mod tests {
         let pq = idx.prepare(&base[0]);
         for k in [1usize, 5, 99, 100, 101, 299, 300, 301, 1000] {
             let want = idx.brute_force(&pq, k);
-            assert_eq!(bits(&idx.bounded(&pq, k, None).0), bits(&want), "k={k}");
-            assert_eq!(bits(&idx.algorithm1(&pq, k, &Algorithm1Params::default()).run(None)), bits(&want));
+            assert_eq!(bits(&idx.bounded(&pq, k, Budget::EXACT).0), bits(&want), "k={k}");
+            assert_eq!(bits(&idx.algorithm1(&pq, k, &Algorithm1Params::default()).run(Budget::EXACT)), bits(&want));
         }
         for n in [0usize, 1, 2, 5] {
             let idx = index(clustered(n, 8), mlp.clone(), 4);
@@ -657,9 +574,9 @@ pub(crate) mod tests {
             for k in [0usize, 1, 3, 10] {
                 let want = idx.brute_force(&pq, k);
                 assert_eq!(want.len(), k.min(n));
-                assert_eq!(bits(&idx.bounded(&pq, k, None).0), bits(&want));
-                assert_eq!(bits(&idx.algorithm1(&pq, k, &Algorithm1Params::default()).run(None)), bits(&want));
-                assert_eq!(bits(&idx.linear_scan(&pq, k, 1).run(None)), bits(&want));
+                assert_eq!(bits(&idx.bounded(&pq, k, Budget::EXACT).0), bits(&want));
+                assert_eq!(bits(&idx.algorithm1(&pq, k, &Algorithm1Params::default()).run(Budget::EXACT)), bits(&want));
+                assert_eq!(bits(&idx.linear_scan(&pq, k, 1).run(Budget::EXACT)), bits(&want));
             }
         }
     }
@@ -673,7 +590,7 @@ pub(crate) mod tests {
             let idx = Index::build((0..rows.len() as i64).collect(), rows.clone(), mlp.clone(), &p).unwrap();
             for qi in 0..scaled(10) {
                 let pq = idx.prepare(&rows[qi * 97]);
-                assert_eq!(bits(&idx.bounded(&pq, 20, None).0), bits(&idx.brute_force(&pq, 20)));
+                assert_eq!(bits(&idx.bounded(&pq, 20, Budget::EXACT).0), bits(&idx.brute_force(&pq, 20)));
             }
         }
     }
@@ -685,7 +602,7 @@ pub(crate) mod tests {
         let pq = idx.prepare(&idx.rows()[3]);
         let p = Algorithm1Params { sample_period: 200, seed: 3 };
         let mut a = idx.algorithm1(&pq, 20, &p);
-        let first = a.run(Some(1234));
+        let first = a.run(Budget::evaluations(1234));
         assert_eq!(a.evaluated(), 1234);
         assert!(!a.is_complete());
         let mut b = idx.algorithm1(&pq, 20, &p);
@@ -695,11 +612,11 @@ pub(crate) mod tests {
         }
         assert_eq!(steps, 1234);
         assert_eq!(bits(&b.top_k()), bits(&first), "same state whatever the step sizes");
-        assert!(a.expanded > 0, "the graph was used");
-        let (_, st) = idx.bounded(&pq, 20, Some(100));
+        assert!(a.expanded() > 0, "the graph was used");
+        let (_, st) = idx.bounded(&pq, 20, Budget::evaluations(100));
         assert!(st.budget_stopped && st.rows_scored <= 100);
         let mut ls = idx.linear_scan(&pq, 20, 1);
-        ls.run(Some(999));
+        ls.run(Budget::evaluations(999));
         assert_eq!(ls.evaluated(), 999);
     }
 
@@ -714,8 +631,8 @@ pub(crate) mod tests {
             let d_t = residual_distance(&truth);
             let mut a1 = idx.algorithm1(&pq, 20, &Algorithm1Params { sample_period: 200, seed: qi as u64 });
             let mut ls = idx.linear_scan(&pq, 20, qi as u64);
-            a1_sum += residual_distance(&a1.run(Some(rows.len() / 10))) - d_t;
-            ls_sum += residual_distance(&ls.run(Some(rows.len() / 10))) - d_t;
+            a1_sum += residual_distance(&a1.run(Budget::at_most(Some(rows.len() / 10)))) - d_t;
+            ls_sum += residual_distance(&ls.run(Budget::at_most(Some(rows.len() / 10)))) - d_t;
         }
         assert!(a1_sum < 0.5 * ls_sum, "Algorithm 1 residual {a1_sum} vs random order {ls_sum}");
     }

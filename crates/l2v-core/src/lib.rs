@@ -5,6 +5,7 @@
 
 pub mod bitmap;
 pub mod bounds;
+pub mod budget;
 pub mod bundle;
 pub mod embedding;
 pub mod encoder;

@@ -27,6 +27,13 @@
 //!    first) for *any* number of rows pulled, whatever `k` phase 1 used: the first k without
 //!    further work, later ones (a filter above the scan rejected some) by best-first search.
 //!
+//! **The unit is a parameter.** A leaf may hold one row: [`crate::evaluator::Algorithm1`]
+//! runs this same search over the rows of an in-memory index as one-row leaves (the paper's
+//! unit, without bounds), and [`crate::evaluator::LinearScan`] over one-row leaves without
+//! neighbours (the paper's random order). [`SearchParams::sample_block`] lets such small
+//! leaves be sampled a block at a time, and [`PagedSearch::advance`] lets a caller stop and
+//! resume phase 1 at any row.
+//!
 //! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::bounds`]);
 //! the graph and the sampling decide the order of work, never the answer.
 //!
@@ -36,6 +43,7 @@
 //! rows and score bits as one leaf at a time (tested), only the order of work differs.
 
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds};
+use crate::budget::Budget;
 use crate::embedding::{Embedding, DIM};
 use crate::geometry::{bounding_box, order_into_leaves};
 use crate::sampling::RandomOrder;
@@ -45,7 +53,6 @@ use crate::parallel::{for_each_part, part_range, parts_for};
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Ranked, TopK};
 use std::collections::BinaryHeap;
-use std::time::Instant;
 
 /// Bound not computed yet.
 const UNKNOWN: f32 = f32::NAN;
@@ -154,19 +161,45 @@ pub fn neighbours_among(row: &Embedding, candidates: &[(Embedding, u32)], epsilo
 }
 
 /// One leaf's rows as read from storage.
-#[derive(Default)]
 pub struct LeafRows {
     pub embeddings: Vec<Embedding>,
     /// The row's key (the index: its heap TID as a number); ties go to the smaller key.
     pub keys: Vec<i64>,
-    pub neighbours: Vec<[u32; MAX_DEGREE]>,
+    /// `degree` refs per row, nearest first, [`NO_REF`]-padded.
+    neighbours: Vec<u32>,
+    degree: usize,
+}
+
+impl Default for LeafRows {
+    fn default() -> Self {
+        LeafRows::new(MAX_DEGREE)
+    }
 }
 
 impl LeafRows {
+    /// Rows with up to `degree` neighbours each (the store's [`LeafStore::degree`]).
+    pub fn new(degree: usize) -> Self {
+        LeafRows { embeddings: Vec::new(), keys: Vec::new(), neighbours: Vec::new(), degree }
+    }
+
     pub fn clear(&mut self) {
         self.embeddings.clear();
         self.keys.clear();
         self.neighbours.clear();
+    }
+
+    /// Appends a row; its neighbour refs beyond `degree` are dropped, missing ones padded.
+    pub fn push(&mut self, embedding: Embedding, key: i64, neighbours: &[u32]) {
+        self.embeddings.push(embedding);
+        self.keys.push(key);
+        let n = neighbours.len().min(self.degree);
+        self.neighbours.extend_from_slice(&neighbours[..n]);
+        self.neighbours.extend(std::iter::repeat_n(NO_REF, self.degree - n));
+    }
+
+    /// Row `r`'s neighbour refs ([`NO_REF`]-padded).
+    pub fn neighbours(&self, r: usize) -> &[u32] {
+        &self.neighbours[r * self.degree..(r + 1) * self.degree]
     }
 }
 
@@ -176,6 +209,10 @@ pub trait LeafStore {
     fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows);
     /// The leaf holding the row `r` names, if any.
     fn leaf_of(&self, r: u32) -> Option<usize>;
+    /// Neighbour refs per row ([`LeafRows::new`]).
+    fn degree(&self) -> usize {
+        MAX_DEGREE
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -187,16 +224,19 @@ pub struct SearchParams {
     pub expansion: usize,
     /// t: rows sampled per sampling period.
     pub sample_period: usize,
-    /// Anytime mode: stop phase 1 and further scoring once this many rows were scored.
-    pub max_evaluations: Option<u64>,
-    /// Anytime mode: the same, at this instant.
-    pub deadline: Option<Instant>,
+    /// Leaves sampled at once in the paper's order (one thread, or anytime): 1 for pages of
+    /// rows; more for one-row leaves, whose rows are then scored as one block (the leaves
+    /// are drawn before any is scored and kept in the order drawn, so the search is the
+    /// same, only faster). Never past the sampling period's or the budget's rows.
+    pub sample_block: usize,
+    /// Anytime mode: stop phase 1 and further scoring when this is spent.
+    pub budget: Budget,
     pub seed: u64,
 }
 
 impl Default for SearchParams {
     fn default() -> Self {
-        SearchParams { k: 100, expansion: 0, sample_period: 200, max_evaluations: None, deadline: None, seed: 0x5eed }
+        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed }
     }
 }
 
@@ -236,10 +276,11 @@ enum Leaf {
 }
 
 /// A member of K whose neighbours may still be unvisited (in the frontier, ranked by its
-/// score, best first).
+/// score, best first): `refs[next..end]` of the search are those not walked yet, nearest
+/// first (a row's list is copied there when it enters K, as its leaf is not read again).
 struct Expansion {
-    neighbours: [u32; MAX_DEGREE],
-    cursor: u8,
+    next: usize,
+    end: usize,
 }
 
 /// One query's search over a set of leaves (see the module notes).
@@ -255,6 +296,16 @@ pub struct PagedSearch {
     kset: TopK,
     expand_set: TopK,
     frontier: BinaryHeap<Ranked<Expansion>>,
+    /// The neighbour lists of the frontier's rows (see [`Expansion`]).
+    refs: Vec<u32>,
+    /// Phase 1's state between calls of [`Self::advance`]: the random order of leaves
+    /// (lines 5–9), rows left in the sampling period (0 while expanding), whether the order
+    /// is used up, and whether phase 1 is over.
+    order: RandomOrder,
+    sampling_left: u64,
+    sampled_all: bool,
+    phase1_done: bool,
+    batch: Vec<usize>,
     /// Scored rows waiting to be returned, best first (ties: the smaller key).
     waiting: BinaryHeap<Ranked>,
     /// Unscored leaves best bound first, built when emission starts.
@@ -300,8 +351,15 @@ impl PagedSearch {
         let bounds = vec![UNKNOWN; n];
         let k = params.k.max(1);
         let e = if params.expansion == 0 { k.saturating_mul(EXPANSION_FACTOR) } else { params.expansion.max(k) };
+        let t = params.sample_period.max(1) as u64;
         PagedSearch {
             state: vec![Leaf::Unscored; n],
+            refs: Vec::new(),
+            order: RandomOrder::new(n, params.seed),
+            sampling_left: t,
+            sampled_all: false,
+            phase1_done: false,
+            batch: Vec::new(),
             kset: TopK::new(k),
             expand_set: TopK::new(e),
             params,
@@ -320,6 +378,13 @@ impl PagedSearch {
             scores: Vec::new(),
             parts: (0..crate::parallel::threads()).map(|_| ScorePart::new(crate::kernel::kernel_path())).collect(),
         }
+    }
+
+    /// A search without bounds (nothing is pruned; emission scores every leaf it needs).
+    pub fn unbounded(n: usize, params: SearchParams) -> Self {
+        let mut s = PagedSearch::new(n, Box::new(|_| f32::INFINITY), params);
+        s.bounding = false;
+        s
     }
 
     /// Scores with `path` instead of the process-wide kernel path (same answers; tests and
@@ -343,7 +408,7 @@ impl PagedSearch {
     /// Anytime searches stay one leaf at a time, so what a budget buys does not depend on
     /// the thread count.
     fn batch_leaves(&self) -> usize {
-        let exact = self.params.max_evaluations.is_none() && self.params.deadline.is_none();
+        let exact = self.params.budget.is_exact();
         let judged = !self.bounding || bounding_decided(self.bounds.len() as u64, self.stats.bounds_computed);
         if exact && judged && self.parts.len() > 1 {
             self.parts.len() * LEAVES_PER_THREAD
@@ -356,9 +421,18 @@ impl PagedSearch {
         self.stats
     }
 
+    /// The K set's rows so far, best first (Algorithm 1's answer when it stops).
+    pub fn top_k(&self) -> Vec<crate::topk::Scored> {
+        self.kset.sorted()
+    }
+
+    /// Whether phase 1 is over: every leaf scored or pruned.
+    pub fn phase1_done(&self) -> bool {
+        self.phase1_done
+    }
+
     fn out_of_budget(&mut self) -> bool {
-        let over = self.params.max_evaluations.is_some_and(|m| self.stats.rows_scored >= m)
-            || self.params.deadline.is_some_and(|d| Instant::now() >= d);
+        let over = self.params.budget.spent(self.stats.rows_scored);
         if over {
             self.stats.budget_stopped = true;
         }
@@ -477,8 +551,11 @@ impl PagedSearch {
                 continue;
             }
             self.kset.offer(key, sim);
-            if self.expand_set.offer(key, sim) && self.rows.neighbours[r][0] != NO_REF {
-                self.frontier.push(Ranked::new(key, sim, Expansion { neighbours: self.rows.neighbours[r], cursor: 0 }));
+            let nb = self.rows.neighbours(r);
+            if self.expand_set.offer(key, sim) && nb.first().is_some_and(|&f| f != NO_REF) {
+                let next = self.refs.len();
+                self.refs.extend(nb.iter().copied().take_while(|&f| f != NO_REF));
+                self.frontier.push(Ranked::new(key, sim, Expansion { next, end: self.refs.len() }));
             }
         }
         if let Some(t) = keep_from.filter(|_| deferred_best > f32::NEG_INFINITY) {
@@ -501,13 +578,9 @@ impl PagedSearch {
                 continue;
             }
             let mut found = None;
-            while (top.item.cursor as usize) < MAX_DEGREE {
-                let r = top.item.neighbours[top.item.cursor as usize];
-                top.item.cursor += 1;
-                if r == NO_REF {
-                    top.item.cursor = MAX_DEGREE as u8;
-                    break;
-                }
+            while top.item.next < top.item.end {
+                let r = self.refs[top.item.next];
+                top.item.next += 1;
                 if let Some(leaf) = store.leaf_of(r) {
                     if self.state[leaf] == Leaf::Unscored {
                         found = Some(leaf);
@@ -515,7 +588,7 @@ impl PagedSearch {
                     }
                 }
             }
-            if (top.item.cursor as usize) >= MAX_DEGREE {
+            if top.item.next >= top.item.end {
                 std::collections::binary_heap::PeekMut::pop(top);
             } else {
                 drop(top);
@@ -538,30 +611,51 @@ impl PagedSearch {
     /// expansions, or the next random leaves) and scores the batch on all of them
     /// ([`Self::score_fresh`]); the answer is the same, only the order of work differs.
     pub fn run(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery) {
-        let n = self.bounds.len();
-        let mut order = RandomOrder::new(n, self.params.seed);
+        self.advance(store, pq, u64::MAX);
+    }
+
+    /// Phase 1 until `rows` more rows were scored (a leaf is never split, so it may pass
+    /// them by part of one), it is over, or the budget is spent; returns the rows scored.
+    /// Calls may follow each other: the search is the same whatever the steps.
+    pub fn advance(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, rows: u64) -> u64 {
+        let start = self.stats.rows_scored;
+        let step_end = start.saturating_add(rows);
+        if self.rows.degree != store.degree() {
+            self.rows = LeafRows::new(store.degree());
+        }
         let t = self.params.sample_period.max(1) as u64;
-        let mut sampling_left = t;
-        let mut batch: Vec<usize> = Vec::new();
-        loop {
-            if self.out_of_budget() {
-                return;
-            }
+        let mut batch = std::mem::take(&mut self.batch);
+        while !self.phase1_done && self.stats.rows_scored < step_end && !self.out_of_budget() {
             let batch_leaves = self.batch_leaves();
-            if sampling_left == 0 {
+            if self.sampling_left == 0 || self.sampled_all {
                 self.take_expansions(store, &mut batch, batch_leaves);
                 if !batch.is_empty() {
                     self.score_fresh(store, pq, &batch);
                     self.stats.leaves_expanded += batch.len() as u64;
                     continue;
                 }
-                sampling_left = t; // line 21
+                if self.sampled_all {
+                    // Nothing left to sample or expand.
+                    self.phase1_done = true;
+                    break;
+                }
+                self.sampling_left = t; // line 21
             }
-            // Lines 5–9: the next random unscored leaves.
+            // Lines 5–9: the next random unscored leaves (one leaf, a block of one-row leaves
+            // within the period and the budget, or a batch for the threads).
+            let want = if batch_leaves > 1 {
+                batch_leaves
+            } else {
+                let rows_left = (step_end - self.stats.rows_scored).min(self.params.budget.rows_left(self.stats.rows_scored));
+                (self.params.sample_block as u64).min(self.sampling_left).min(rows_left).max(1) as usize
+            };
             batch.clear();
-            while batch.len() < batch_leaves {
-                match order.next() {
-                    None => break,
+            while batch.len() < want {
+                match self.order.next() {
+                    None => {
+                        self.sampled_all = true;
+                        break;
+                    }
                     Some(i) if self.state[i as usize] != Leaf::Unscored => continue,
                     Some(i) if self.prunable(i as usize) => {
                         self.state[i as usize] = Leaf::Pruned;
@@ -577,24 +671,11 @@ impl PagedSearch {
                 let before = self.stats.rows_scored;
                 self.score_fresh(store, pq, &batch);
                 self.stats.leaves_sampled += batch.len() as u64;
-                sampling_left = sampling_left.saturating_sub(self.stats.rows_scored - before);
-                if batch.len() == batch_leaves {
-                    continue;
-                }
-            }
-            // Nothing left to sample: expand what remains, then stop.
-            loop {
-                self.take_expansions(store, &mut batch, self.batch_leaves());
-                if batch.is_empty() {
-                    return;
-                }
-                self.score_fresh(store, pq, &batch);
-                self.stats.leaves_expanded += batch.len() as u64;
-                if self.out_of_budget() {
-                    return;
-                }
+                self.sampling_left = self.sampling_left.saturating_sub(self.stats.rows_scored - before);
             }
         }
+        self.batch = batch;
+        self.stats.rows_scored - start
     }
 
     /// Up to `max` leaves of [`Self::next_expansion`] into `batch` (cleared first), each
@@ -666,11 +747,11 @@ impl MemoryLeaves {
         for (c, chunk) in order.chunks(leaf).enumerate() {
             let (lo, hi) = bounding_box(chunk.iter().map(|r| &r.0 .0));
             boxes.push((Embedding(lo), Embedding(hi)));
-            leaves.push(LeafRows {
-                embeddings: chunk.iter().map(|r| r.0).collect(),
-                keys: chunk.iter().map(|r| r.1).collect(),
-                neighbours: refs[c * leaf..c * leaf + chunk.len()].to_vec(),
-            });
+            let mut rows = LeafRows::default();
+            for (i, r) in chunk.iter().enumerate() {
+                rows.push(r.0, r.1, &refs[c * leaf + i]);
+            }
+            leaves.push(rows);
         }
         (MemoryLeaves { leaves }, boxes)
     }
@@ -682,6 +763,7 @@ impl LeafStore for MemoryLeaves {
         out.embeddings.extend_from_slice(&l.embeddings);
         out.keys.extend_from_slice(&l.keys);
         out.neighbours.extend_from_slice(&l.neighbours);
+        debug_assert_eq!(out.degree, l.degree);
     }
 
     fn leaf_of(&self, r: u32) -> Option<usize> {
@@ -834,7 +916,7 @@ mod tests {
         let (mlp, _ids, rows, mut store, boxes) = setup(2000, 40);
         let q = rows[3];
         let pq = mlp.prepare(&q);
-        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 10, max_evaluations: Some(400), ..Default::default() });
+        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 10, budget: Budget::evaluations(400), ..Default::default() });
         s.run(&mut store, &pq);
         assert!(s.stats().budget_stopped);
         assert!(s.stats().rows_scored < 500, "scored {}", s.stats().rows_scored);
