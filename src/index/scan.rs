@@ -17,7 +17,7 @@
 use super::page::*;
 use crate::model;
 use l2v_core::embedding::{Embedding, DIM};
-use l2v_core::budget::Budget;
+use l2v_core::search::Budget;
 use l2v_core::paged::{box_bound_fn, split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
 use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
 use pgrx::pg_sys;

@@ -30,7 +30,7 @@ mod synthetic;
 use l2v_core::bounds::{BoundsTree, TreeParams};
 use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::eval::metrics::residual_distance;
-use l2v_core::budget::Budget;
+use l2v_core::search::Budget;
 use l2v_core::evaluator::{reorder, Algorithm1Params, Anytime, Index};
 use l2v_core::graph::{EpsilonGraph, GraphParams, SplitMix64};
 use l2v_core::similarity::SimilarityMlp;

@@ -8,7 +8,7 @@
 use l2v_core::embedding::Embedding;
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
-use l2v_core::budget::Budget;
+use l2v_core::search::Budget;
 use l2v_core::paged::*;
 use std::collections::HashSet;
 

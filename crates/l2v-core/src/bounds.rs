@@ -1031,7 +1031,7 @@ mod tests {
     use super::*;
     use crate::graph::SplitMix64;
     use crate::synthetic::random_mlp;
-    use crate::evaluator::tests::scaled;
+    use crate::search::evaluators::tests::scaled;
     use crate::similarity::tests::test_mlp;
 
     fn random_embedding(r: &mut SplitMix64, scale: f64) -> Embedding {

@@ -5,26 +5,37 @@
 
 pub mod bitmap;
 pub mod bounds;
-pub mod budget;
 pub mod bundle;
 pub mod embedding;
 pub mod encoder;
 pub mod error;
 pub mod eval;
-pub mod evaluator;
 pub mod geometry;
 pub mod graph;
 pub mod kernel;
-pub mod paged;
 pub mod parallel;
 pub mod readers;
 pub mod sampling;
 pub mod scan;
+pub mod search;
 pub mod similarity;
 pub mod topk;
 pub mod util;
 
 pub use error::{Error, Result};
+
+/// The index's evaluator at its old path (`src/index`, examples): [`search::algorithm1`],
+/// its [`search::store`] and the graph's [`graph::refs`].
+pub mod paged {
+    pub use crate::graph::refs::*;
+    pub use crate::search::algorithm1::*;
+    pub use crate::search::store::*;
+}
+
+/// The in-memory evaluators at their old path (benches, the CLI): [`search::evaluators`].
+pub mod evaluator {
+    pub use crate::search::evaluators::*;
+}
 
 // Test fixtures live outside the library (`fixtures/`); the unit tests include them by
 // path, with `l2v_core` naming this crate as it does in benches and examples.

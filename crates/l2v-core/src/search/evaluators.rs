@@ -6,7 +6,7 @@
 //! * [`Algorithm1`]: the paper's evaluator — random sampling, then expanding the ε-graph
 //!   neighbours of the top k while they enter it, then sampling again — anytime.
 //!
-//!   Both are the one Algorithm 1 of [`crate::paged`] ([`PagedSearch`], which the `l2v`
+//!   Both are the one Algorithm 1 of [`crate::search::algorithm1`] ([`PagedSearch`], which the `l2v`
 //!   index runs over pages), here over the index's rows as leaves of one row each
 //!   ([`RowLeaves`]) and without bounds; the random order is that search over rows without
 //!   neighbours.
@@ -26,11 +26,12 @@
 //! ids, the graph and the tree, and the similarity model the tree's bounds were built for.
 
 use crate::bounds::{BestFirst, BoundsTree, TreeParams};
-use crate::budget::Budget;
 use crate::embedding::Embedding;
 use crate::error::{Error, Result};
 use crate::graph::{EpsilonGraph, GraphParams};
-use crate::paged::{LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
+use crate::search::algorithm1::{PagedSearch, SearchParams, SearchStats};
+use crate::search::budget::Budget;
+use crate::search::store::{LeafRows, LeafStore};
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Scored, TopK};
 

@@ -20,6 +20,8 @@
 //! Storage is compressed sparse rows of `u32` ids: `4 · (n + 1) + 4 · edges` bytes, at most
 //! `4 + 4M` bytes per row.
 
+pub mod refs;
+
 use crate::embedding::{Embedding, DIM};
 
 #[derive(Clone, Debug)]
@@ -314,7 +316,7 @@ mod tests {
     use super::*;
 
     fn clustered(n: usize, seed: u64) -> Vec<Embedding> {
-        crate::evaluator::tests::clustered_around(n, seed, 20, 2.0)
+        crate::search::evaluators::tests::clustered_around(n, seed, 20, 2.0)
     }
 
     #[test]
@@ -356,7 +358,7 @@ mod tests {
 
     #[test]
     fn approximate_graph_is_close_to_exact() {
-        let rows = clustered(crate::evaluator::tests::scaled(3000), 3);
+        let rows = clustered(crate::search::evaluators::tests::scaled(3000), 3);
         let p = GraphParams { max_degree: 10, ..Default::default() };
         let g = EpsilonGraph::build(&rows, &p);
         let e = EpsilonGraph::exact(&rows, f32::INFINITY, 10);

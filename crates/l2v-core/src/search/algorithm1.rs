@@ -5,8 +5,8 @@
 //! Why leaves: in a database the unit of reading is a page, and scoring the other rows of a
 //! page already read costs less than reading another, so "evaluate a row" becomes "evaluate
 //! its leaf". Leaves are built so their rows are alike (a median split on the widest
-//! dimension, [`order_into_leaves`]), and every row keeps up to [`MAX_DEGREE`] ε-graph
-//! neighbours as *refs* (leaf unit and slot, see [`make_ref`]) to rows of any leaf.
+//! dimension, [`crate::geometry::order_into_leaves`]), and every row keeps up to [`MAX_DEGREE`] ε-graph
+//! neighbours as *refs* (leaf unit and slot, see [`crate::graph::refs::make_ref`]) to rows of any leaf.
 //!
 //! [`PagedSearch`] has two phases:
 //!
@@ -27,9 +27,9 @@
 //!    first) for *any* number of rows pulled, whatever `k` phase 1 used: the first k without
 //!    further work, later ones (a filter above the scan rejected some) by best-first search.
 //!
-//! **The unit is a parameter.** A leaf may hold one row: [`crate::evaluator::Algorithm1`]
+//! **The unit is a parameter.** A leaf may hold one row: [`crate::search::evaluators::Algorithm1`]
 //! runs this same search over the rows of an in-memory index as one-row leaves (the paper's
-//! unit, without bounds), and [`crate::evaluator::LinearScan`] over one-row leaves without
+//! unit, without bounds), and [`crate::search::evaluators::LinearScan`] over one-row leaves without
 //! neighbours (the paper's random order). [`SearchParams::sample_block`] lets such small
 //! leaves be sampled a block at a time, and [`PagedSearch::advance`] lets a caller stop and
 //! resume phase 1 at any row.
@@ -43,12 +43,13 @@
 //! rows and score bits as one leaf at a time (tested), only the order of work differs.
 
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds};
-use crate::budget::Budget;
 use crate::embedding::{Embedding, DIM};
-use crate::geometry::{bounding_box, order_into_leaves};
-use crate::sampling::RandomOrder;
-use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
+use crate::geometry::bounding_box;
+use crate::graph::refs::{MAX_DEGREE, NO_REF};
 use crate::kernel::KernelPath;
+use crate::sampling::RandomOrder;
+use crate::search::budget::Budget;
+use crate::search::store::{LeafRows, LeafStore};
 use crate::parallel::{for_each_part, part_range, parts_for};
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Ranked, TopK};
@@ -74,146 +75,6 @@ pub fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f3
 
 /// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
 pub const EXPANSION_FACTOR: usize = 50;
-
-/// Neighbours kept per row (the ε-graph's degree cap in the index).
-pub const MAX_DEGREE: usize = 8;
-/// Nearest rows within ε considered for them (see [`graph_refs`]).
-const CANDIDATES: usize = 24;
-/// An empty neighbour slot.
-pub const NO_REF: u32 = u32::MAX;
-/// Bits of a ref that hold the slot within its leaf: leaves hold at most 64 rows.
-pub const SLOT_BITS: u32 = 6;
-pub const MAX_LEAF_ROWS: usize = 1 << SLOT_BITS;
-/// The largest leaf unit a ref can name.
-pub const MAX_UNIT: u32 = (u32::MAX >> SLOT_BITS) - 1;
-
-/// A row's address as its neighbours store it: the leaf's unit (the index uses the block
-/// number) and the row's slot (0-based) in it; [`NO_REF`] if either is out of range.
-pub fn make_ref(unit: u32, slot: usize) -> u32 {
-    if unit > MAX_UNIT || slot >= MAX_LEAF_ROWS {
-        NO_REF
-    } else {
-        (unit << SLOT_BITS) | slot as u32
-    }
-}
-
-/// `(unit, slot)` of a ref.
-pub fn split_ref(r: u32) -> (u32, usize) {
-    (r >> SLOT_BITS, (r & (MAX_LEAF_ROWS as u32 - 1)) as usize)
-}
-
-/// The ε-graph of rows already in leaf order (runs of `leaf` rows), as refs: leaf `i` is
-/// unit `unit_of_leaf(i)`. Nearest neighbours first, [`NO_REF`]-padded.
-///
-/// Each row keeps [`MAX_DEGREE`] of its `CANDIDATES` nearest rows within ε, chosen for
-/// diversity (HNSW's neighbour heuristic): a candidate is skipped when it is nearer to a
-/// neighbour already kept than to the row. Without it the M nearest of a row that has many
-/// near-duplicates (a robot standing still, or a tiled benchmark) are all duplicates, the
-/// graph falls apart into cliques, and Algorithm 1 cannot walk from one place to the next.
-pub fn graph_refs(rows: &[Embedding], leaf: usize, params: &GraphParams, unit_of_leaf: impl Fn(usize) -> u32) -> Vec<[u32; MAX_DEGREE]> {
-    assert!(leaf >= 1 && leaf <= MAX_LEAF_ROWS, "leaves hold 1 to {MAX_LEAF_ROWS} rows");
-    let p = GraphParams { max_degree: CANDIDATES, ..params.clone() };
-    let g = EpsilonGraph::build(rows, &p);
-    let keep = params.max_degree.min(MAX_DEGREE);
-    (0..rows.len())
-        .map(|i| {
-            let mut out = [NO_REF; MAX_DEGREE];
-            let mut kept: Vec<usize> = Vec::with_capacity(keep);
-            let cands = g.neighbours(i);
-            for &j in cands {
-                let j = j as usize;
-                let d = squared_distance(&rows[i], &rows[j]);
-                if kept.iter().all(|&s| squared_distance(&rows[s], &rows[j]) > d) {
-                    kept.push(j);
-                    if kept.len() == keep {
-                        break;
-                    }
-                }
-            }
-            // Fill up with the nearest skipped ones: a full list is never worse.
-            for &j in cands {
-                if kept.len() == keep {
-                    break;
-                }
-                if !kept.contains(&(j as usize)) {
-                    kept.push(j as usize);
-                }
-            }
-            for (o, j) in out.iter_mut().zip(kept) {
-                *o = make_ref(unit_of_leaf(j / leaf), j % leaf);
-            }
-            out
-        })
-        .collect()
-}
-
-/// Neighbours of a new row among `candidates` (embedding, ref): those within ε, nearest
-/// first, at most [`MAX_DEGREE`] — how a row inserted after the build joins the graph.
-pub fn neighbours_among(row: &Embedding, candidates: &[(Embedding, u32)], epsilon: f32) -> [u32; MAX_DEGREE] {
-    let eps2 = if epsilon.is_finite() { epsilon * epsilon } else { f32::INFINITY };
-    let mut c: Vec<(f32, u32)> = candidates.iter().map(|(e, r)| (squared_distance(row, e), *r)).filter(|(d, _)| *d <= eps2).collect();
-    c.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let mut out = [NO_REF; MAX_DEGREE];
-    for (o, (_, r)) in out.iter_mut().zip(c) {
-        *o = r;
-    }
-    out
-}
-
-/// One leaf's rows as read from storage.
-pub struct LeafRows {
-    pub embeddings: Vec<Embedding>,
-    /// The row's key (the index: its heap TID as a number); ties go to the smaller key.
-    pub keys: Vec<i64>,
-    /// `degree` refs per row, nearest first, [`NO_REF`]-padded.
-    neighbours: Vec<u32>,
-    degree: usize,
-}
-
-impl Default for LeafRows {
-    fn default() -> Self {
-        LeafRows::new(MAX_DEGREE)
-    }
-}
-
-impl LeafRows {
-    /// Rows with up to `degree` neighbours each (the store's [`LeafStore::degree`]).
-    pub fn new(degree: usize) -> Self {
-        LeafRows { embeddings: Vec::new(), keys: Vec::new(), neighbours: Vec::new(), degree }
-    }
-
-    pub fn clear(&mut self) {
-        self.embeddings.clear();
-        self.keys.clear();
-        self.neighbours.clear();
-    }
-
-    /// Appends a row; its neighbour refs beyond `degree` are dropped, missing ones padded.
-    pub fn push(&mut self, embedding: Embedding, key: i64, neighbours: &[u32]) {
-        self.embeddings.push(embedding);
-        self.keys.push(key);
-        let n = neighbours.len().min(self.degree);
-        self.neighbours.extend_from_slice(&neighbours[..n]);
-        self.neighbours.extend(std::iter::repeat_n(NO_REF, self.degree - n));
-    }
-
-    /// Row `r`'s neighbour refs ([`NO_REF`]-padded).
-    pub fn neighbours(&self, r: usize) -> &[u32] {
-        &self.neighbours[r * self.degree..(r + 1) * self.degree]
-    }
-}
-
-/// Where the leaves live (index pages, or memory in tests and benchmarks).
-pub trait LeafStore {
-    /// Appends the rows of leaf `leaf` (0-based, in the order the bounds were given) to `out`.
-    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows);
-    /// The leaf holding the row `r` names, if any.
-    fn leaf_of(&self, r: u32) -> Option<usize>;
-    /// Neighbour refs per row ([`LeafRows::new`]).
-    fn degree(&self) -> usize {
-        MAX_DEGREE
-    }
-}
 
 #[derive(Clone, Debug)]
 pub struct SearchParams {
@@ -620,7 +481,7 @@ impl PagedSearch {
     pub fn advance(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, rows: u64) -> u64 {
         let start = self.stats.rows_scored;
         let step_end = start.saturating_add(rows);
-        if self.rows.degree != store.degree() {
+        if self.rows.degree() != store.degree() {
             self.rows = LeafRows::new(store.degree());
         }
         let t = self.params.sample_period.max(1) as u64;
@@ -729,53 +590,13 @@ impl PagedSearch {
     }
 }
 
-/// Leaves in memory, for tests and benchmarks; a ref's unit is the leaf's position.
-pub struct MemoryLeaves {
-    pub leaves: Vec<LeafRows>,
-}
-
-impl MemoryLeaves {
-    /// Leaves of `leaf` rows over `rows` (ids in `ids`), ordered and linked as the index
-    /// builds them; returns the store and each leaf's box.
-    pub fn build(ids: &[i64], rows: &[Embedding], leaf: usize, graph: &GraphParams) -> (MemoryLeaves, Vec<(Embedding, Embedding)>) {
-        let mut order: Vec<(Embedding, i64)> = rows.iter().copied().zip(ids.iter().copied()).collect();
-        order_into_leaves(&mut order, leaf, |r| &r.0 .0);
-        let embs: Vec<Embedding> = order.iter().map(|r| r.0).collect();
-        let refs = graph_refs(&embs, leaf, graph, |i| i as u32);
-        let mut leaves = Vec::new();
-        let mut boxes = Vec::new();
-        for (c, chunk) in order.chunks(leaf).enumerate() {
-            let (lo, hi) = bounding_box(chunk.iter().map(|r| &r.0 .0));
-            boxes.push((Embedding(lo), Embedding(hi)));
-            let mut rows = LeafRows::default();
-            for (i, r) in chunk.iter().enumerate() {
-                rows.push(r.0, r.1, &refs[c * leaf + i]);
-            }
-            leaves.push(rows);
-        }
-        (MemoryLeaves { leaves }, boxes)
-    }
-}
-
-impl LeafStore for MemoryLeaves {
-    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
-        let l = &self.leaves[leaf];
-        out.embeddings.extend_from_slice(&l.embeddings);
-        out.keys.extend_from_slice(&l.keys);
-        out.neighbours.extend_from_slice(&l.neighbours);
-        debug_assert_eq!(out.degree, l.degree);
-    }
-
-    fn leaf_of(&self, r: u32) -> Option<usize> {
-        let (unit, slot) = split_ref(r);
-        self.leaves.get(unit as usize).filter(|l| slot < l.keys.len()).map(|_| unit as usize)
-    }
-}
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::evaluator::brute_force;
+    use crate::search::evaluators::brute_force;
+    use crate::search::store::MemoryLeaves;
+    use crate::graph::GraphParams;
     use crate::synthetic;
 
     fn setup(n: usize, leaf: usize) -> (crate::similarity::SimilarityMlp, Vec<i64>, Vec<Embedding>, MemoryLeaves, Vec<(Embedding, Embedding)>) {
@@ -792,12 +613,6 @@ mod tests {
         PagedSearch::new(boxes.len(), box_bound_fn(mlp, q, lo, hi), p)
     }
 
-    #[test]
-    fn refs_round_trip_and_saturate() {
-        assert_eq!(split_ref(make_ref(12345, 63)), (12345, 63));
-        assert_eq!(make_ref(MAX_UNIT + 1, 0), NO_REF);
-        assert_eq!(make_ref(7, MAX_LEAF_ROWS), NO_REF);
-    }
 
     #[test]
     fn emits_exactly_the_brute_force_order_for_any_k() {
@@ -966,15 +781,4 @@ mod tests {
         }
     }
 
-    #[test]
-    fn new_rows_link_to_near_candidates_only() {
-        let a = Embedding([0.0; DIM]);
-        let mut b = a;
-        b.0[0] = 0.5;
-        let mut c = a;
-        c.0[0] = 2.0;
-        let got = neighbours_among(&a, &[(c, 3), (b, 7)], 1.0);
-        assert_eq!(got[0], 7);
-        assert_eq!(got[1], NO_REF);
-    }
 }

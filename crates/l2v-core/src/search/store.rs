@@ -1,0 +1,111 @@
+//! Where Algorithm 1's leaves live: a [`LeafStore`] reads a leaf's rows ([`LeafRows`]) —
+//! index pages in the extension, [`MemoryLeaves`] in tests and benchmarks, the rows of an
+//! in-memory index as one-row leaves in [`super::evaluators::RowLeaves`].
+
+use crate::embedding::Embedding;
+use crate::geometry::{bounding_box, order_into_leaves};
+use crate::graph::refs::{graph_refs, split_ref, MAX_DEGREE, NO_REF};
+use crate::graph::GraphParams;
+
+/// One leaf's rows as read from storage.
+pub struct LeafRows {
+    pub embeddings: Vec<Embedding>,
+    /// The row's key (the index: its heap TID as a number); ties go to the smaller key.
+    pub keys: Vec<i64>,
+    /// `degree` refs per row, nearest first, [`NO_REF`]-padded.
+    neighbours: Vec<u32>,
+    degree: usize,
+}
+
+impl Default for LeafRows {
+    fn default() -> Self {
+        LeafRows::new(MAX_DEGREE)
+    }
+}
+
+impl LeafRows {
+    /// Rows with up to `degree` neighbours each (the store's [`LeafStore::degree`]).
+    pub fn new(degree: usize) -> Self {
+        LeafRows { embeddings: Vec::new(), keys: Vec::new(), neighbours: Vec::new(), degree }
+    }
+
+    pub fn clear(&mut self) {
+        self.embeddings.clear();
+        self.keys.clear();
+        self.neighbours.clear();
+    }
+
+    /// Appends a row; its neighbour refs beyond `degree` are dropped, missing ones padded.
+    pub fn push(&mut self, embedding: Embedding, key: i64, neighbours: &[u32]) {
+        self.embeddings.push(embedding);
+        self.keys.push(key);
+        let n = neighbours.len().min(self.degree);
+        self.neighbours.extend_from_slice(&neighbours[..n]);
+        self.neighbours.extend(std::iter::repeat_n(NO_REF, self.degree - n));
+    }
+
+    /// Neighbour refs kept per row.
+    pub fn degree(&self) -> usize {
+        self.degree
+    }
+
+    /// Row `r`'s neighbour refs ([`NO_REF`]-padded).
+    pub fn neighbours(&self, r: usize) -> &[u32] {
+        &self.neighbours[r * self.degree..(r + 1) * self.degree]
+    }
+}
+
+/// Where the leaves live (index pages, or memory in tests and benchmarks).
+pub trait LeafStore {
+    /// Appends the rows of leaf `leaf` (0-based, in the order the bounds were given) to `out`.
+    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows);
+    /// The leaf holding the row `r` names, if any.
+    fn leaf_of(&self, r: u32) -> Option<usize>;
+    /// Neighbour refs per row ([`LeafRows::new`]).
+    fn degree(&self) -> usize {
+        MAX_DEGREE
+    }
+}
+
+/// Leaves in memory, for tests and benchmarks; a ref's unit is the leaf's position.
+pub struct MemoryLeaves {
+    pub leaves: Vec<LeafRows>,
+}
+
+impl MemoryLeaves {
+    /// Leaves of `leaf` rows over `rows` (ids in `ids`), ordered and linked as the index
+    /// builds them; returns the store and each leaf's box.
+    pub fn build(ids: &[i64], rows: &[Embedding], leaf: usize, graph: &GraphParams) -> (MemoryLeaves, Vec<(Embedding, Embedding)>) {
+        let mut order: Vec<(Embedding, i64)> = rows.iter().copied().zip(ids.iter().copied()).collect();
+        order_into_leaves(&mut order, leaf, |r| &r.0 .0);
+        let embs: Vec<Embedding> = order.iter().map(|r| r.0).collect();
+        let refs = graph_refs(&embs, leaf, graph, |i| i as u32);
+        let mut leaves = Vec::new();
+        let mut boxes = Vec::new();
+        for (c, chunk) in order.chunks(leaf).enumerate() {
+            let (lo, hi) = bounding_box(chunk.iter().map(|r| &r.0 .0));
+            boxes.push((Embedding(lo), Embedding(hi)));
+            let mut rows = LeafRows::default();
+            for (i, r) in chunk.iter().enumerate() {
+                rows.push(r.0, r.1, &refs[c * leaf + i]);
+            }
+            leaves.push(rows);
+        }
+        (MemoryLeaves { leaves }, boxes)
+    }
+}
+
+impl LeafStore for MemoryLeaves {
+    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
+        let l = &self.leaves[leaf];
+        out.embeddings.extend_from_slice(&l.embeddings);
+        out.keys.extend_from_slice(&l.keys);
+        out.neighbours.extend_from_slice(&l.neighbours);
+        debug_assert_eq!(out.degree, l.degree);
+    }
+
+    fn leaf_of(&self, r: u32) -> Option<usize> {
+        let (unit, slot) = split_ref(r);
+        self.leaves.get(unit as usize).filter(|l| slot < l.keys.len()).map(|_| unit as usize)
+    }
+}
