@@ -1,7 +1,28 @@
 //! Laser2Vec core: everything but the database. The paper's pipeline is
 //! scan → [`bitmap`] → [`encoder`] → [`embedding`] → [`similarity`] → [`topk`]; the query
-//! [`evaluator`]s order the scoring with the ε-[`graph`] (Algorithm 1) or prune it exactly
-//! with certified [`bounds`].
+//! evaluators ([`search`]) order the scoring with the ε-[`graph`] (Algorithm 1) or prune it
+//! exactly with certified [`bounds`].
+//!
+//! # Each concept of the paper, and its one module
+//!
+//! | concept | module |
+//! |---|---|
+//! | laser scan, log readers | [`scan`], [`readers`] |
+//! | occupancy bitmap (rasterised scan) | [`bitmap`] |
+//! | encoder network → embedding | [`encoder`], [`embedding`], model bundle [`bundle`] |
+//! | learned similarity network (fp32, exact) | [`similarity`]; fast kernels with certified error [`kernel`]; threads [`parallel`] |
+//! | top-k set and its (similarity desc, id asc) key | [`topk`] |
+//! | ε-graph (rows and their neighbours) | [`graph`]; as the index stores it (refs) [`graph::refs`] |
+//! | random sampling (`getNewRandNode`) | [`sampling`] |
+//! | Algorithm 1 (rows or leaves as its unit), ordered emission | [`search::algorithm1`] |
+//! | where the units live (index pages, memory) | [`search::store`] |
+//! | brute force, random order (linear scan), in-memory index, best-first over the tree | [`search::evaluators`] |
+//! | anytime budget (evaluations and/or deadline) | [`search::budget`] |
+//! | certified bounds (IBP, CROWN, slack γ(n), give-up rule, bounds tree) | [`bounds`] |
+//! | leaf boxes, leaf order | [`geometry`] |
+//! | the paper's experiments and metrics (NARD = residual distance, recall, ρ) | [`eval`], [`eval::metrics`] |
+//!
+//! No module uses, directly or through others, one that uses it (`tests/module_dag.rs`).
 
 pub mod bitmap;
 pub mod bounds;
