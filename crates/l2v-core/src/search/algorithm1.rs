@@ -5,7 +5,7 @@
 //! Why leaves: in a database the unit of reading is a page, and scoring the other rows of a
 //! page already read costs less than reading another, so "evaluate a row" becomes "evaluate
 //! its leaf". Leaves are built so their rows are alike (a median split on the widest
-//! dimension, [`crate::geometry::order_into_leaves`]), and every row keeps up to [`MAX_DEGREE`] ε-graph
+//! dimension, [`crate::geometry::order_into_leaves`]), and every row keeps up to [`crate::graph::refs::MAX_DEGREE`] ε-graph
 //! neighbours as *refs* (leaf unit and slot, see [`crate::graph::refs::make_ref`]) to rows of any leaf.
 //!
 //! [`PagedSearch`] has two phases:
@@ -45,7 +45,7 @@
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds};
 use crate::embedding::{Embedding, DIM};
 use crate::geometry::bounding_box;
-use crate::graph::refs::{MAX_DEGREE, NO_REF};
+use crate::graph::refs::NO_REF;
 use crate::kernel::KernelPath;
 use crate::sampling::RandomOrder;
 use crate::search::budget::Budget;
@@ -376,7 +376,21 @@ impl PagedSearch {
         for_each_part(&mut self.parts[..used], |p, part| {
             part.picked.clear();
             part.skipped.clear();
-            for l in part_range(n, used, p) {
+            let share = part_range(n, used, p);
+            if share.len() > 1 && share.clone().all(|l| starts[l + 1] - starts[l] == 1) {
+                // One-row leaves (an in-memory index's rows): the share is scored as one
+                // block, as a row loop would; a row left out gets the bound of all rows left
+                // out (certified for it, if looser).
+                let (a, b) = (starts[share.start], starts[share.end]);
+                let left_out = part.scorer.score_reaching(pq, &rows[a..b], reach, |r, s| part.picked.push(((a + r) as u32, s)));
+                let mut picked = part.picked.iter().peekable();
+                for l in share {
+                    let kept = picked.next_if(|(r, _)| *r as usize == starts[l]).is_some();
+                    part.skipped.push(if kept { f32::NEG_INFINITY } else { left_out });
+                }
+                return;
+            }
+            for l in share {
                 let (a, b) = (starts[l], starts[l + 1]);
                 let left_out = part.scorer.score_reaching(pq, &rows[a..b], reach, |r, s| part.picked.push(((a + r) as u32, s)));
                 part.skipped.push(left_out);
@@ -597,6 +611,7 @@ mod tests {
     use crate::search::evaluators::brute_force;
     use crate::search::store::MemoryLeaves;
     use crate::graph::GraphParams;
+    use crate::graph::refs::MAX_DEGREE;
     use crate::synthetic;
 
     fn setup(n: usize, leaf: usize) -> (crate::similarity::SimilarityMlp, Vec<i64>, Vec<Embedding>, MemoryLeaves, Vec<(Embedding, Embedding)>) {
