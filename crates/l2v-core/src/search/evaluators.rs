@@ -335,8 +335,10 @@ pub struct Algorithm1Params {
 }
 
 impl Default for Algorithm1Params {
+    /// The search's defaults ([`SearchParams`]), defined once.
     fn default() -> Self {
-        Algorithm1Params { sample_period: 200, seed: 0x5eed }
+        let p = SearchParams::default();
+        Algorithm1Params { sample_period: p.sample_period, seed: p.seed }
     }
 }
 
