@@ -5,8 +5,8 @@
 //! Why leaves: in a database the unit of reading is a page, and scoring the other rows of a
 //! page already read costs less than reading another, so "evaluate a row" becomes "evaluate
 //! its leaf". Leaves are built so their rows are alike (a median split on the widest
-//! dimension, [`order_into_leaves`]), and every row keeps up to [`MAX_DEGREE`] ε-graph
-//! neighbours as *refs* (leaf unit and slot, see [`make_ref`]) to rows of any leaf.
+//! dimension, [`crate::geometry::order_into_leaves`]), and every row keeps up to [`crate::graph::refs::MAX_DEGREE`] ε-graph
+//! neighbours as *refs* (leaf unit and slot, see [`crate::graph::refs::make_ref`]) to rows of any leaf.
 //!
 //! [`PagedSearch`] has two phases:
 //!
@@ -27,6 +27,13 @@
 //!    first) for *any* number of rows pulled, whatever `k` phase 1 used: the first k without
 //!    further work, later ones (a filter above the scan rejected some) by best-first search.
 //!
+//! **The unit is a parameter.** A leaf may hold one row: [`crate::search::evaluators::Algorithm1`]
+//! runs this same search over the rows of an in-memory index as one-row leaves (the paper's
+//! unit, without bounds), and [`crate::search::evaluators::LinearScan`] over one-row leaves without
+//! neighbours (the paper's random order). [`SearchParams::sample_block`] lets such small
+//! leaves be sampled a block at a time, and [`PagedSearch::advance`] lets a caller stop and
+//! resume phase 1 at any row.
+//!
 //! Exactness needs only `bound ≥ score` for every row of a leaf (see [`crate::bounds`]);
 //! the graph and the sampling decide the order of work, never the answer.
 //!
@@ -37,15 +44,16 @@
 
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds};
 use crate::embedding::{Embedding, DIM};
-use crate::geometry::{bounding_box, order_into_leaves};
-use crate::sampling::RandomOrder;
-use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
+use crate::geometry::bounding_box;
+use crate::graph::refs::NO_REF;
 use crate::kernel::KernelPath;
+use crate::sampling::RandomOrder;
+use crate::search::budget::Budget;
+use crate::search::store::{LeafRows, LeafStore};
 use crate::parallel::{for_each_part, part_range, parts_for};
 use crate::similarity::{BlockScorer, PreparedQuery, SimilarityMlp};
 use crate::topk::{Ranked, TopK};
 use std::collections::BinaryHeap;
-use std::time::Instant;
 
 /// Bound not computed yet.
 const UNKNOWN: f32 = f32::NAN;
@@ -68,116 +76,6 @@ pub fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f3
 /// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
 pub const EXPANSION_FACTOR: usize = 50;
 
-/// Neighbours kept per row (the ε-graph's degree cap in the index).
-pub const MAX_DEGREE: usize = 8;
-/// Nearest rows within ε considered for them (see [`graph_refs`]).
-const CANDIDATES: usize = 24;
-/// An empty neighbour slot.
-pub const NO_REF: u32 = u32::MAX;
-/// Bits of a ref that hold the slot within its leaf: leaves hold at most 64 rows.
-pub const SLOT_BITS: u32 = 6;
-pub const MAX_LEAF_ROWS: usize = 1 << SLOT_BITS;
-/// The largest leaf unit a ref can name.
-pub const MAX_UNIT: u32 = (u32::MAX >> SLOT_BITS) - 1;
-
-/// A row's address as its neighbours store it: the leaf's unit (the index uses the block
-/// number) and the row's slot (0-based) in it; [`NO_REF`] if either is out of range.
-pub fn make_ref(unit: u32, slot: usize) -> u32 {
-    if unit > MAX_UNIT || slot >= MAX_LEAF_ROWS {
-        NO_REF
-    } else {
-        (unit << SLOT_BITS) | slot as u32
-    }
-}
-
-/// `(unit, slot)` of a ref.
-pub fn split_ref(r: u32) -> (u32, usize) {
-    (r >> SLOT_BITS, (r & (MAX_LEAF_ROWS as u32 - 1)) as usize)
-}
-
-/// The ε-graph of rows already in leaf order (runs of `leaf` rows), as refs: leaf `i` is
-/// unit `unit_of_leaf(i)`. Nearest neighbours first, [`NO_REF`]-padded.
-///
-/// Each row keeps [`MAX_DEGREE`] of its `CANDIDATES` nearest rows within ε, chosen for
-/// diversity (HNSW's neighbour heuristic): a candidate is skipped when it is nearer to a
-/// neighbour already kept than to the row. Without it the M nearest of a row that has many
-/// near-duplicates (a robot standing still, or a tiled benchmark) are all duplicates, the
-/// graph falls apart into cliques, and Algorithm 1 cannot walk from one place to the next.
-pub fn graph_refs(rows: &[Embedding], leaf: usize, params: &GraphParams, unit_of_leaf: impl Fn(usize) -> u32) -> Vec<[u32; MAX_DEGREE]> {
-    assert!(leaf >= 1 && leaf <= MAX_LEAF_ROWS, "leaves hold 1 to {MAX_LEAF_ROWS} rows");
-    let p = GraphParams { max_degree: CANDIDATES, ..params.clone() };
-    let g = EpsilonGraph::build(rows, &p);
-    let keep = params.max_degree.min(MAX_DEGREE);
-    (0..rows.len())
-        .map(|i| {
-            let mut out = [NO_REF; MAX_DEGREE];
-            let mut kept: Vec<usize> = Vec::with_capacity(keep);
-            let cands = g.neighbours(i);
-            for &j in cands {
-                let j = j as usize;
-                let d = squared_distance(&rows[i], &rows[j]);
-                if kept.iter().all(|&s| squared_distance(&rows[s], &rows[j]) > d) {
-                    kept.push(j);
-                    if kept.len() == keep {
-                        break;
-                    }
-                }
-            }
-            // Fill up with the nearest skipped ones: a full list is never worse.
-            for &j in cands {
-                if kept.len() == keep {
-                    break;
-                }
-                if !kept.contains(&(j as usize)) {
-                    kept.push(j as usize);
-                }
-            }
-            for (o, j) in out.iter_mut().zip(kept) {
-                *o = make_ref(unit_of_leaf(j / leaf), j % leaf);
-            }
-            out
-        })
-        .collect()
-}
-
-/// Neighbours of a new row among `candidates` (embedding, ref): those within ε, nearest
-/// first, at most [`MAX_DEGREE`] — how a row inserted after the build joins the graph.
-pub fn neighbours_among(row: &Embedding, candidates: &[(Embedding, u32)], epsilon: f32) -> [u32; MAX_DEGREE] {
-    let eps2 = if epsilon.is_finite() { epsilon * epsilon } else { f32::INFINITY };
-    let mut c: Vec<(f32, u32)> = candidates.iter().map(|(e, r)| (squared_distance(row, e), *r)).filter(|(d, _)| *d <= eps2).collect();
-    c.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let mut out = [NO_REF; MAX_DEGREE];
-    for (o, (_, r)) in out.iter_mut().zip(c) {
-        *o = r;
-    }
-    out
-}
-
-/// One leaf's rows as read from storage.
-#[derive(Default)]
-pub struct LeafRows {
-    pub embeddings: Vec<Embedding>,
-    /// The row's key (the index: its heap TID as a number); ties go to the smaller key.
-    pub keys: Vec<i64>,
-    pub neighbours: Vec<[u32; MAX_DEGREE]>,
-}
-
-impl LeafRows {
-    pub fn clear(&mut self) {
-        self.embeddings.clear();
-        self.keys.clear();
-        self.neighbours.clear();
-    }
-}
-
-/// Where the leaves live (index pages, or memory in tests and benchmarks).
-pub trait LeafStore {
-    /// Appends the rows of leaf `leaf` (0-based, in the order the bounds were given) to `out`.
-    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows);
-    /// The leaf holding the row `r` names, if any.
-    fn leaf_of(&self, r: u32) -> Option<usize>;
-}
-
 #[derive(Clone, Debug)]
 pub struct SearchParams {
     /// The rank whose score prunes leaves (the query's k).
@@ -187,16 +85,19 @@ pub struct SearchParams {
     pub expansion: usize,
     /// t: rows sampled per sampling period.
     pub sample_period: usize,
-    /// Anytime mode: stop phase 1 and further scoring once this many rows were scored.
-    pub max_evaluations: Option<u64>,
-    /// Anytime mode: the same, at this instant.
-    pub deadline: Option<Instant>,
+    /// Leaves sampled at once in the paper's order (one thread, or anytime): 1 for pages of
+    /// rows; more for one-row leaves, whose rows are then scored as one block (the leaves
+    /// are drawn before any is scored and kept in the order drawn, so the search is the
+    /// same, only faster). Never past the sampling period's or the budget's rows.
+    pub sample_block: usize,
+    /// Anytime mode: stop phase 1 and further scoring when this is spent.
+    pub budget: Budget,
     pub seed: u64,
 }
 
 impl Default for SearchParams {
     fn default() -> Self {
-        SearchParams { k: 100, expansion: 0, sample_period: 200, max_evaluations: None, deadline: None, seed: 0x5eed }
+        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed }
     }
 }
 
@@ -236,10 +137,11 @@ enum Leaf {
 }
 
 /// A member of K whose neighbours may still be unvisited (in the frontier, ranked by its
-/// score, best first).
+/// score, best first): `refs[next..end]` of the search are those not walked yet, nearest
+/// first (a row's list is copied there when it enters K, as its leaf is not read again).
 struct Expansion {
-    neighbours: [u32; MAX_DEGREE],
-    cursor: u8,
+    next: usize,
+    end: usize,
 }
 
 /// One query's search over a set of leaves (see the module notes).
@@ -255,6 +157,16 @@ pub struct PagedSearch {
     kset: TopK,
     expand_set: TopK,
     frontier: BinaryHeap<Ranked<Expansion>>,
+    /// The neighbour lists of the frontier's rows (see [`Expansion`]).
+    refs: Vec<u32>,
+    /// Phase 1's state between calls of [`Self::advance`]: the random order of leaves
+    /// (lines 5–9), rows left in the sampling period (0 while expanding), whether the order
+    /// is used up, and whether phase 1 is over.
+    order: RandomOrder,
+    sampling_left: u64,
+    sampled_all: bool,
+    phase1_done: bool,
+    batch: Vec<usize>,
     /// Scored rows waiting to be returned, best first (ties: the smaller key).
     waiting: BinaryHeap<Ranked>,
     /// Unscored leaves best bound first, built when emission starts.
@@ -300,8 +212,15 @@ impl PagedSearch {
         let bounds = vec![UNKNOWN; n];
         let k = params.k.max(1);
         let e = if params.expansion == 0 { k.saturating_mul(EXPANSION_FACTOR) } else { params.expansion.max(k) };
+        let t = params.sample_period.max(1) as u64;
         PagedSearch {
             state: vec![Leaf::Unscored; n],
+            refs: Vec::new(),
+            order: RandomOrder::new(n, params.seed),
+            sampling_left: t,
+            sampled_all: false,
+            phase1_done: false,
+            batch: Vec::new(),
             kset: TopK::new(k),
             expand_set: TopK::new(e),
             params,
@@ -320,6 +239,13 @@ impl PagedSearch {
             scores: Vec::new(),
             parts: (0..crate::parallel::threads()).map(|_| ScorePart::new(crate::kernel::kernel_path())).collect(),
         }
+    }
+
+    /// A search without bounds (nothing is pruned; emission scores every leaf it needs).
+    pub fn unbounded(n: usize, params: SearchParams) -> Self {
+        let mut s = PagedSearch::new(n, Box::new(|_| f32::INFINITY), params);
+        s.bounding = false;
+        s
     }
 
     /// Scores with `path` instead of the process-wide kernel path (same answers; tests and
@@ -343,7 +269,7 @@ impl PagedSearch {
     /// Anytime searches stay one leaf at a time, so what a budget buys does not depend on
     /// the thread count.
     fn batch_leaves(&self) -> usize {
-        let exact = self.params.max_evaluations.is_none() && self.params.deadline.is_none();
+        let exact = self.params.budget.is_exact();
         let judged = !self.bounding || bounding_decided(self.bounds.len() as u64, self.stats.bounds_computed);
         if exact && judged && self.parts.len() > 1 {
             self.parts.len() * LEAVES_PER_THREAD
@@ -356,9 +282,18 @@ impl PagedSearch {
         self.stats
     }
 
+    /// The K set's rows so far, best first (Algorithm 1's answer when it stops).
+    pub fn top_k(&self) -> Vec<crate::topk::Scored> {
+        self.kset.sorted()
+    }
+
+    /// Whether phase 1 is over: every leaf scored or pruned.
+    pub fn phase1_done(&self) -> bool {
+        self.phase1_done
+    }
+
     fn out_of_budget(&mut self) -> bool {
-        let over = self.params.max_evaluations.is_some_and(|m| self.stats.rows_scored >= m)
-            || self.params.deadline.is_some_and(|d| Instant::now() >= d);
+        let over = self.params.budget.spent(self.stats.rows_scored);
         if over {
             self.stats.budget_stopped = true;
         }
@@ -441,7 +376,21 @@ impl PagedSearch {
         for_each_part(&mut self.parts[..used], |p, part| {
             part.picked.clear();
             part.skipped.clear();
-            for l in part_range(n, used, p) {
+            let share = part_range(n, used, p);
+            if share.len() > 1 && share.clone().all(|l| starts[l + 1] - starts[l] == 1) {
+                // One-row leaves (an in-memory index's rows): the share is scored as one
+                // block, as a row loop would; a row left out gets the bound of all rows left
+                // out (certified for it, if looser).
+                let (a, b) = (starts[share.start], starts[share.end]);
+                let left_out = part.scorer.score_reaching(pq, &rows[a..b], reach, |r, s| part.picked.push(((a + r) as u32, s)));
+                let mut picked = part.picked.iter().peekable();
+                for l in share {
+                    let kept = picked.next_if(|(r, _)| *r as usize == starts[l]).is_some();
+                    part.skipped.push(if kept { f32::NEG_INFINITY } else { left_out });
+                }
+                return;
+            }
+            for l in share {
                 let (a, b) = (starts[l], starts[l + 1]);
                 let left_out = part.scorer.score_reaching(pq, &rows[a..b], reach, |r, s| part.picked.push(((a + r) as u32, s)));
                 part.skipped.push(left_out);
@@ -477,8 +426,11 @@ impl PagedSearch {
                 continue;
             }
             self.kset.offer(key, sim);
-            if self.expand_set.offer(key, sim) && self.rows.neighbours[r][0] != NO_REF {
-                self.frontier.push(Ranked::new(key, sim, Expansion { neighbours: self.rows.neighbours[r], cursor: 0 }));
+            let nb = self.rows.neighbours(r);
+            if self.expand_set.offer(key, sim) && nb.first().is_some_and(|&f| f != NO_REF) {
+                let next = self.refs.len();
+                self.refs.extend(nb.iter().copied().take_while(|&f| f != NO_REF));
+                self.frontier.push(Ranked::new(key, sim, Expansion { next, end: self.refs.len() }));
             }
         }
         if let Some(t) = keep_from.filter(|_| deferred_best > f32::NEG_INFINITY) {
@@ -501,13 +453,9 @@ impl PagedSearch {
                 continue;
             }
             let mut found = None;
-            while (top.item.cursor as usize) < MAX_DEGREE {
-                let r = top.item.neighbours[top.item.cursor as usize];
-                top.item.cursor += 1;
-                if r == NO_REF {
-                    top.item.cursor = MAX_DEGREE as u8;
-                    break;
-                }
+            while top.item.next < top.item.end {
+                let r = self.refs[top.item.next];
+                top.item.next += 1;
                 if let Some(leaf) = store.leaf_of(r) {
                     if self.state[leaf] == Leaf::Unscored {
                         found = Some(leaf);
@@ -515,7 +463,7 @@ impl PagedSearch {
                     }
                 }
             }
-            if (top.item.cursor as usize) >= MAX_DEGREE {
+            if top.item.next >= top.item.end {
                 std::collections::binary_heap::PeekMut::pop(top);
             } else {
                 drop(top);
@@ -538,30 +486,51 @@ impl PagedSearch {
     /// expansions, or the next random leaves) and scores the batch on all of them
     /// ([`Self::score_fresh`]); the answer is the same, only the order of work differs.
     pub fn run(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery) {
-        let n = self.bounds.len();
-        let mut order = RandomOrder::new(n, self.params.seed);
+        self.advance(store, pq, u64::MAX);
+    }
+
+    /// Phase 1 until `rows` more rows were scored (a leaf is never split, so it may pass
+    /// them by part of one), it is over, or the budget is spent; returns the rows scored.
+    /// Calls may follow each other: the search is the same whatever the steps.
+    pub fn advance(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, rows: u64) -> u64 {
+        let start = self.stats.rows_scored;
+        let step_end = start.saturating_add(rows);
+        if self.rows.degree() != store.degree() {
+            self.rows = LeafRows::new(store.degree());
+        }
         let t = self.params.sample_period.max(1) as u64;
-        let mut sampling_left = t;
-        let mut batch: Vec<usize> = Vec::new();
-        loop {
-            if self.out_of_budget() {
-                return;
-            }
+        let mut batch = std::mem::take(&mut self.batch);
+        while !self.phase1_done && self.stats.rows_scored < step_end && !self.out_of_budget() {
             let batch_leaves = self.batch_leaves();
-            if sampling_left == 0 {
+            if self.sampling_left == 0 || self.sampled_all {
                 self.take_expansions(store, &mut batch, batch_leaves);
                 if !batch.is_empty() {
                     self.score_fresh(store, pq, &batch);
                     self.stats.leaves_expanded += batch.len() as u64;
                     continue;
                 }
-                sampling_left = t; // line 21
+                if self.sampled_all {
+                    // Nothing left to sample or expand.
+                    self.phase1_done = true;
+                    break;
+                }
+                self.sampling_left = t; // line 21
             }
-            // Lines 5–9: the next random unscored leaves.
+            // Lines 5–9: the next random unscored leaves (one leaf, a block of one-row leaves
+            // within the period and the budget, or a batch for the threads).
+            let want = if batch_leaves > 1 {
+                batch_leaves
+            } else {
+                let rows_left = (step_end - self.stats.rows_scored).min(self.params.budget.rows_left(self.stats.rows_scored));
+                (self.params.sample_block as u64).min(self.sampling_left).min(rows_left).max(1) as usize
+            };
             batch.clear();
-            while batch.len() < batch_leaves {
-                match order.next() {
-                    None => break,
+            while batch.len() < want {
+                match self.order.next() {
+                    None => {
+                        self.sampled_all = true;
+                        break;
+                    }
                     Some(i) if self.state[i as usize] != Leaf::Unscored => continue,
                     Some(i) if self.prunable(i as usize) => {
                         self.state[i as usize] = Leaf::Pruned;
@@ -577,24 +546,11 @@ impl PagedSearch {
                 let before = self.stats.rows_scored;
                 self.score_fresh(store, pq, &batch);
                 self.stats.leaves_sampled += batch.len() as u64;
-                sampling_left = sampling_left.saturating_sub(self.stats.rows_scored - before);
-                if batch.len() == batch_leaves {
-                    continue;
-                }
-            }
-            // Nothing left to sample: expand what remains, then stop.
-            loop {
-                self.take_expansions(store, &mut batch, self.batch_leaves());
-                if batch.is_empty() {
-                    return;
-                }
-                self.score_fresh(store, pq, &batch);
-                self.stats.leaves_expanded += batch.len() as u64;
-                if self.out_of_budget() {
-                    return;
-                }
+                self.sampling_left = self.sampling_left.saturating_sub(self.stats.rows_scored - before);
             }
         }
+        self.batch = batch;
+        self.stats.rows_scored - start
     }
 
     /// Up to `max` leaves of [`Self::next_expansion`] into `batch` (cleared first), each
@@ -648,52 +604,14 @@ impl PagedSearch {
     }
 }
 
-/// Leaves in memory, for tests and benchmarks; a ref's unit is the leaf's position.
-pub struct MemoryLeaves {
-    pub leaves: Vec<LeafRows>,
-}
-
-impl MemoryLeaves {
-    /// Leaves of `leaf` rows over `rows` (ids in `ids`), ordered and linked as the index
-    /// builds them; returns the store and each leaf's box.
-    pub fn build(ids: &[i64], rows: &[Embedding], leaf: usize, graph: &GraphParams) -> (MemoryLeaves, Vec<(Embedding, Embedding)>) {
-        let mut order: Vec<(Embedding, i64)> = rows.iter().copied().zip(ids.iter().copied()).collect();
-        order_into_leaves(&mut order, leaf, |r| &r.0 .0);
-        let embs: Vec<Embedding> = order.iter().map(|r| r.0).collect();
-        let refs = graph_refs(&embs, leaf, graph, |i| i as u32);
-        let mut leaves = Vec::new();
-        let mut boxes = Vec::new();
-        for (c, chunk) in order.chunks(leaf).enumerate() {
-            let (lo, hi) = bounding_box(chunk.iter().map(|r| &r.0 .0));
-            boxes.push((Embedding(lo), Embedding(hi)));
-            leaves.push(LeafRows {
-                embeddings: chunk.iter().map(|r| r.0).collect(),
-                keys: chunk.iter().map(|r| r.1).collect(),
-                neighbours: refs[c * leaf..c * leaf + chunk.len()].to_vec(),
-            });
-        }
-        (MemoryLeaves { leaves }, boxes)
-    }
-}
-
-impl LeafStore for MemoryLeaves {
-    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
-        let l = &self.leaves[leaf];
-        out.embeddings.extend_from_slice(&l.embeddings);
-        out.keys.extend_from_slice(&l.keys);
-        out.neighbours.extend_from_slice(&l.neighbours);
-    }
-
-    fn leaf_of(&self, r: u32) -> Option<usize> {
-        let (unit, slot) = split_ref(r);
-        self.leaves.get(unit as usize).filter(|l| slot < l.keys.len()).map(|_| unit as usize)
-    }
-}
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::evaluator::brute_force;
+    use crate::search::evaluators::brute_force;
+    use crate::search::store::MemoryLeaves;
+    use crate::graph::GraphParams;
+    use crate::graph::refs::MAX_DEGREE;
     use crate::synthetic;
 
     fn setup(n: usize, leaf: usize) -> (crate::similarity::SimilarityMlp, Vec<i64>, Vec<Embedding>, MemoryLeaves, Vec<(Embedding, Embedding)>) {
@@ -710,12 +628,6 @@ mod tests {
         PagedSearch::new(boxes.len(), box_bound_fn(mlp, q, lo, hi), p)
     }
 
-    #[test]
-    fn refs_round_trip_and_saturate() {
-        assert_eq!(split_ref(make_ref(12345, 63)), (12345, 63));
-        assert_eq!(make_ref(MAX_UNIT + 1, 0), NO_REF);
-        assert_eq!(make_ref(7, MAX_LEAF_ROWS), NO_REF);
-    }
 
     #[test]
     fn emits_exactly_the_brute_force_order_for_any_k() {
@@ -834,7 +746,7 @@ mod tests {
         let (mlp, _ids, rows, mut store, boxes) = setup(2000, 40);
         let q = rows[3];
         let pq = mlp.prepare(&q);
-        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 10, max_evaluations: Some(400), ..Default::default() });
+        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 10, budget: Budget::evaluations(400), ..Default::default() });
         s.run(&mut store, &pq);
         assert!(s.stats().budget_stopped);
         assert!(s.stats().rows_scored < 500, "scored {}", s.stats().rows_scored);
@@ -884,15 +796,4 @@ mod tests {
         }
     }
 
-    #[test]
-    fn new_rows_link_to_near_candidates_only() {
-        let a = Embedding([0.0; DIM]);
-        let mut b = a;
-        b.0[0] = 0.5;
-        let mut c = a;
-        c.0[0] = 2.0;
-        let got = neighbours_among(&a, &[(c, 3), (b, 7)], 1.0);
-        assert_eq!(got[0], 7);
-        assert_eq!(got[1], NO_REF);
-    }
 }
