@@ -62,8 +62,7 @@
 //! `|w3_k| · relu(b2_k + Σ_j W2_jk E[h1_j])`. Stage `s` takes the first [`STAGES`]`[s]` of each.
 
 use crate::embedding::{Embedding, DIM};
-use crate::kernel::{self, FastWeights, BASE_LIMIT, X_LIMIT};
-use crate::similarity::MlpWeights;
+use crate::kernel::{self, FastWeights, MlpWeights, BASE_LIMIT, X_LIMIT};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::OnceLock;
 

@@ -92,6 +92,22 @@ use crate::embedding::DIM;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::OnceLock;
 
+/// Read-only view of the weights, for analyses of the network such as interval bounds.
+/// Matrices are row-major and transposed (`[in][out]`), as the kernel reads them.
+pub struct MlpWeights<'a> {
+    pub h1: usize,
+    pub h2: usize,
+    /// `[DIM][h1]`: the row half of the first layer.
+    pub w1v_t: &'a [f32],
+    pub b1: &'a [f32],
+    /// `[h1][h2]`.
+    pub w2_t: &'a [f32],
+    pub b2: &'a [f32],
+    /// `[h2]`.
+    pub w3: &'a [f32],
+    pub b3: f32,
+}
+
 /// The arithmetic that scores a block; see [`set_kernel_path`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(u8)]

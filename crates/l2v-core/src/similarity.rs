@@ -186,21 +186,9 @@ const TILE_ROWS: usize = 4;
 /// Lanes of the last layer's dot product (see [`dot_lanes`]).
 const LANES: usize = 16;
 
-/// Read-only view of the weights, for analyses of the network such as interval bounds.
-/// Matrices are row-major and transposed (`[in][out]`), as the kernel reads them.
-pub struct MlpWeights<'a> {
-    pub h1: usize,
-    pub h2: usize,
-    /// `[DIM][h1]`: the row half of the first layer.
-    pub w1v_t: &'a [f32],
-    pub b1: &'a [f32],
-    /// `[h1][h2]`.
-    pub w2_t: &'a [f32],
-    pub b2: &'a [f32],
-    /// `[h2]`.
-    pub w3: &'a [f32],
-    pub b3: f32,
-}
+// The weights' view lives beside the arithmetic that reads it (kernel.rs), so the cascade
+// (below the scorer) can take it without importing this module.
+pub use crate::kernel::MlpWeights;
 
 impl SimilarityMlp {
     pub fn weights(&self) -> MlpWeights<'_> {
