@@ -374,6 +374,20 @@ mod tests {
         (topk, ordered)
     }
 
+    /// The last statement read through the l2v index: `l2v_topk` reports `"read": "index"`
+    /// (`by_topk`), an `ORDER BY … <~>` plan only the index scan's counts (no `"read"`, leaves
+    /// counted); `l2v_topk` without its index would say `"table"`.
+    fn assert_read_was_index_scan(by_topk: bool) {
+        let read = Spi::get_one::<String>("SELECT l2v_last_scan_stats()->>'read'").unwrap();
+        let leaves = Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'leaves_total')::int8").unwrap();
+        if by_topk {
+            assert_eq!(read.as_deref(), Some("index"), "l2v_topk did not read through the index");
+        } else {
+            assert_eq!(read, None, "the last statement was l2v_topk, not the ORDER BY");
+        }
+        assert!(leaves.unwrap_or(0) > 0, "no index leaves were counted: {leaves:?}");
+    }
+
     /// `l2v.threads` changes only the speed: `l2v_topk` (without and with an index) and the
     /// index's `ORDER BY … LIMIT` give the same ids and scores on 1, 2 and 3 threads, and
     /// with and without the index. 30,000 rows: enough for every thread to get a share.
@@ -393,9 +407,10 @@ mod tests {
         for t in [1, 2, 3] {
             Spi::run(&format!("SET l2v.threads = {t}")).unwrap();
             assert_eq!(topk(), linear, "l2v_topk through the index, {t} threads");
+            assert_read_was_index_scan(true);
             assert_eq!(ordered(), ids, "ORDER BY through the index, {t} threads");
+            assert_read_was_index_scan(false);
         }
-        assert!(Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap().is_some(), "the index was not used");
         Spi::run("RESET l2v.threads; RESET enable_seqscan; RESET enable_sort").unwrap();
     }
 
@@ -419,9 +434,10 @@ mod tests {
         for set in ["RESET l2v.kernel; SET l2v.cascade = off", settings[0], settings[1], settings[2]] {
             Spi::run(set).unwrap();
             assert_eq!(topk(), want, "l2v_topk through the index, {set}");
+            assert_read_was_index_scan(true);
             assert_eq!(ordered(), ids, "ORDER BY through the index, {set}");
+            assert_read_was_index_scan(false);
         }
-        assert!(Spi::get_one::<i64>("SELECT (l2v_last_scan_stats()->>'rows_returned')::int8").unwrap().is_some(), "the index was not used");
         Spi::run("RESET l2v.cascade; RESET l2v.kernel; RESET enable_seqscan; RESET enable_sort").unwrap();
     }
 }
