@@ -252,10 +252,11 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
     }
     // Without an index: read in batches, each scored on threads (pure arithmetic; this
     // thread alone talks to the database) with a top k each, this thread reading the next
-    // batch while n − 1 threads score the last (l2v.threads = n > 1); with 1, it does both
-    // in turn.
+    // batch while n − 1 threads score the last, then scoring what they have not taken
+    // (l2v.threads = n > 1; a thread that waited for the read idled a core); with 1, it
+    // does both in turn.
     let threads = l2v_core::parallel::threads();
-    let scorers = if threads > 1 { threads - 1 } else { 1 };
+    let scorers = threads.max(1);
     let mut scored = l2v_core::parallel::ParallelTopK::with(k as usize, scorers, l2v_core::similarity::BlockScorer::new);
     let batch_rows = scorers * ROWS_PER_THREAD;
     // The direct read (src/direct_read.rs): the index's ordered scan or the table's rows,

@@ -340,13 +340,21 @@ fn threads_main(Setup { args, write, n, nq, k, mlp }: Setup) {
     }
 }
 
-/// The cascade off and on: per path and thread count, the exact top-k's wall time per query
-/// (median), its CPU time over all threads, and where the rows went (summed over queries).
-fn cascade_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, out: &mut String) {
+/// The cascade off, its unit stages alone, and with the linear stage first: per path and
+/// thread count, the exact top-k's wall time per query (median), its CPU time over all
+/// threads, and where the rows went (summed over queries).
+fn cascade_table(mlp: &SimilarityMlp, stages_only: Option<&SimilarityMlp>, rows: &[Embedding], nq: usize, k: usize, out: &mut String) {
     let n = rows.len();
     let ids: Vec<i64> = (0..n as i64).collect();
-    let paths: Vec<KernelPath> = [KernelPath::Auto, KernelPath::F32Avx512].into_iter().map(|p| p.resolve()).collect();
-    let run = |path: KernelPath, cascade: bool, threads: usize, q: &Embedding| {
+    let mut paths: Vec<KernelPath> = [KernelPath::Auto, KernelPath::F32Avx512].into_iter().map(|p| p.resolve()).collect();
+    paths.dedup();
+    // Mode 0: cascade off; 1: the unit stages alone (no linear stage); 2: as shipped.
+    let modes: &[u8] = if stages_only.is_some() { &[0, 1, 2] } else { &[0, 2] };
+    let run = |path: KernelPath, mode: u8, threads: usize, q: &Embedding| {
+        let (mlp, cascade) = match mode {
+            1 => (stages_only.expect("listed"), true),
+            m => (mlp, m == 2),
+        };
         let pq = mlp.prepare(q);
         let (t0, c0) = (std::time::Instant::now(), process_cpu_ns());
         let mut t = ParallelTopK::with(k, threads, || BlockScorer::with_path(path).with_cascade(cascade));
@@ -362,9 +370,9 @@ fn cascade_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, o
     // falls on all alike); every answer checked against the first's (ids, score bits).
     let mut configs = Vec::new();
     for &path in &paths {
-        for cascade in [false, true] {
+        for &mode in modes {
             for threads in [1usize, 2] {
-                configs.push((path, cascade, threads));
+                configs.push((path, mode, threads));
             }
         }
     }
@@ -373,11 +381,11 @@ fn cascade_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, o
     let mut st = vec![ScorerStats::default(); configs.len()];
     for q in &queries(rows, nq) {
         let mut want = None;
-        for (ci, &(path, cascade, threads)) in configs.iter().enumerate() {
-            let (top, t, c, s) = run(path, cascade, threads, q);
+        for (ci, &(path, mode, threads)) in configs.iter().enumerate() {
+            let (top, t, c, s) = run(path, mode, threads, q);
             match &want {
                 None => want = Some(top),
-                Some(w) => assert!(same(&top, w), "{} cascade {cascade} {threads} threads gave other answers", path.name()),
+                Some(w) => assert!(same(&top, w), "{} cascade mode {mode} {threads} threads gave other answers", path.name()),
             }
             ms[ci].push(t);
             cpu[ci].push(c);
@@ -387,23 +395,25 @@ fn cascade_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, o
     let pct = |v: u64| format!("{:.2} %", 100.0 * v as f64 / (nq * n) as f64);
     let stage_sizes: Vec<(usize, usize)> = mlp.cascade().map(|c| c.stages().to_vec()).unwrap_or_default();
     let stage_cols: String = stage_sizes.iter().map(|(u, o)| format!(" rows into stage {u}×{o} |")).collect();
-    let _ = writeln!(out, "| path | cascade | threads | p50 wall ms/query | p50 CPU ms/query, all threads | CPU ns/row | speed-up (CPU) |{stage_cols} rows past the cascade | rows through the fast kernel | rows scored in fp32 | answers |");
-    let _ = writeln!(out, "|---|---|---:|---:|---:|---:|---:|{}---:|---:|---:|---|", "---:|".repeat(stage_sizes.len()));
+    let _ = writeln!(out, "| path | cascade | threads | p50 wall ms/query | p50 CPU ms/query, all threads | CPU ns/row | speed-up (CPU) | rows into the linear stage |{stage_cols} rows past the cascade | rows through the fast kernel | rows scored in fp32 | answers |");
+    let _ = writeln!(out, "|---|---|---:|---:|---:|---:|---:|---:|{}---:|---:|---:|---|", "---:|".repeat(stage_sizes.len()));
     let cpu_med: Vec<f64> = cpu.iter_mut().map(|c| median(c)).collect();
-    for (ci, &(path, cascade, threads)) in configs.iter().enumerate() {
+    for (ci, &(path, mode, threads)) in configs.iter().enumerate() {
         let med = median(&mut ms[ci]);
         let s = st[ci];
+        let cascade = mode > 0;
         // Against the same path and thread count with the cascade off.
-        let off = configs.iter().position(|c| *c == (path, false, threads)).expect("listed");
+        let off = configs.iter().position(|c| *c == (path, 0, threads)).expect("listed");
         let stages: String = s.stage[..stage_sizes.len()].iter().map(|v| format!(" {} |", if cascade { pct(*v) } else { "–".into() })).collect();
         let _ = writeln!(
             out,
-            "| {} | {} | {threads} | {med:.1} | {:.1} | {:.1} | {:.2}× |{stages} {} | {} | {} | {} |",
+            "| {} | {} | {threads} | {med:.1} | {:.1} | {:.1} | {:.2}× | {} |{stages} {} | {} | {} | {} |",
             path.name(),
-            if cascade { "on" } else { "off" },
+            ["off", "unit stages only", "on (linear + unit stages)"][mode as usize],
             cpu_med[ci],
             cpu_med[ci] * 1e6 / n as f64,
             cpu_med[off] / cpu_med[ci],
+            if mode == 2 { pct(s.linear) } else { "–".into() },
             if cascade { pct(s.survived) } else { "–".into() },
             pct(s.fast),
             pct(s.exact),
@@ -411,6 +421,17 @@ fn cascade_table(mlp: &SimilarityMlp, rows: &[Embedding], nq: usize, k: usize, o
         );
     }
     let _ = writeln!(out);
+}
+
+/// The benchmark's model loaded again, with the same cascade stages.
+fn reload(mlp: &SimilarityMlp) -> SimilarityMlp {
+    let default = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/similarity.json");
+    let models = std::env::var_os("L2V_SIMILARITY").map(std::path::PathBuf::from).unwrap_or(default);
+    let m = SimilarityMlp::from_json(&std::fs::read(&models).expect("read again")).expect("weights");
+    match mlp.cascade() {
+        Some(c) => m.with_cascade_stages(c.stages()).expect("the same stages"),
+        None => m,
+    }
 }
 
 fn cascade_main(Setup { args, write, n, nq, k, mlp }: Setup) {
@@ -440,15 +461,19 @@ fn cascade_main(Setup { args, write, n, nq, k, mlp }: Setup) {
         println!("(no cached real embeddings: run `cargo bench -p l2v-core --bench evaluators -- --scenarios real --rows 0 --nard-queries 0` once)");
     }
     sets.push((format!("{n} rows: synthetic robot log"), synthetic::robot_log(n, 7)));
+    // The same cascade without its linear stage, beside it (answers identical).
+    let stages_only = mlp.cascade().is_some().then(|| reload(&mlp).with_cascade_linear(false).expect("a cascade"));
     for (title, rows) in sets {
         let mut t = format!("## {title}\n\n");
-        cascade_table(&mlp, &rows, nq, k, &mut t);
+        cascade_table(&mlp, stages_only.as_ref(), &rows, nq, k, &mut t);
         print!("{t}");
         out.push_str(&t);
     }
     out.push_str(
-        "Columns: *rows into stage u units* — rows the truncated network of `u` first-layer units scored (stage 1 gets \
-         every row once the top k is full; stage 2 the rows stage 1 could not rule out). *rows past the cascade* — rows \
+        "Columns: *cascade* — off; *unit stages only*: the truncated networks without the linear stage; *on*: as shipped, \
+         the linear stage (`c + u·x`, one multiply-add per dimension, see crates/l2v-core/src/cascade.rs) first. *rows into \
+         the linear stage* — every row once the top k is full. *rows into stage u units* — rows the truncated network of `u` \
+         first-layer units scored (the rows no earlier stage could rule out). *rows past the cascade* — rows \
          no stage ruled out; they go on to the fast kernel (AMX bf16x3, `auto`) or straight to fp32. *rows scored in fp32* — \
          exact scores (every row until k are in, then those whose bound reaches the k-th score). *CPU* — the CPU time of all the search's threads (the work; on a loaded machine the better \
          number), and per row; *speed-up* against the same path and threads with the cascade off. Answers: every \

@@ -38,6 +38,28 @@
 //! the next stage and finally to the fast kernel and fp32 rescoring of
 //! [`crate::similarity::BlockScorer`].
 //!
+//! # A linear stage first
+//!
+//! For any `λ_j, μ_k ∈ [0, 1]`, `relu(t) ≥ λt`. With `W2 ≥ 0`, `z2_k ≥ ℓ_k(x) = b2_k +
+//! Σ_j W2_jk λ_j a1_j`, and then `relu(z2_k) ≥ μ_k ℓ_k(x)`; with `w3 ≤ 0` the real logit is
+//! `z ≤ L(x) = b3 + Σ_k w3_k μ_k ℓ_k(x)`, which is *linear* in the row: `L(x) = c + u·x`,
+//! `v_j = λ_j Σ_k w3_k μ_k W2_jk`, `u_i = Σ_j v_j W1_ij`, `c = b3 + Σ_k w3_k μ_k b2_k +
+//! Σ_j v_j b_j`, all made once per query (in f64). So a row costs `DIM` multiply-adds
+//! (and `DIM` for the slack), against `DIM·|S| + |S|·|K|` for a stage of `|S|×|K|` units:
+//! [`LinearStage`] runs before the stages and rules out most far rows (their units are
+//! mostly on where the query's are). Per query `λ_j = 1` for the units whose pre-activation
+//! is positive at a row of zero mean (`b_j > 0`), else `0`, and `μ_k = 1` where `ℓ_k` is
+//! positive there; any choice is certified.
+//!
+//! Rounding: `c` and `u` are sums of exact f64 products of f32 weights, each within
+//! `γ_n` (f64, `n ≤ DIM + h1 + h2 + 4`) of its absolute sum, taken as `10⁻¹²` of it;
+//! `u` is rounded to f32 (`2⁻²⁴` relative) and `u·x` is summed in f32 in 8 lanes of 4
+//! products and 7 adds (`γ₁₂ < 2⁻²⁰` of `Σ|u_i x_i|`), so the per-dimension slack
+//! `β_i = 2⁻¹⁹|u_i|` covers both, added to the fp32 kernel's `α_i`: the bound is
+//! `c + fl(u·x) + Σ(α_i + β_i)|x_i| + E's constant`, that sum's own roundings covered as in
+//! [`CascadeQuery::upper`]. Underflow in the 64 products and sums adds at most `2⁻¹²⁶` each.
+//! A query whose `Σ|u_i|·X_LIMIT` could leave f32's range gets no linear stage.
+//!
 //! # Which arithmetic
 //!
 //! On fp32 paths every stage runs the fp32 kernel. On the AMX path
@@ -91,6 +113,8 @@ pub struct Cascade {
     h1: usize,
     h2: usize,
     stages: Vec<(usize, usize)>,
+    /// Whether the linear stage runs first ([`Cascade::with_linear`]).
+    linear: bool,
     /// `Σ_k W2_jk·|w3_k|` per unit: how much one unit of activation lowers the logit at most.
     pull: Vec<f64>,
     /// `‖W1_j‖₂` per unit (the row half): the spread of its pre-activation.
@@ -139,9 +163,23 @@ impl Stage {
     }
 }
 
+/// The linear stage for one query (module notes): the bound `c + u·x` of the real logit,
+/// with every rounding covered.
+#[derive(Debug)]
+pub(crate) struct LinearStage {
+    u: [f32; DIM],
+    /// The fp32 kernel's `α` plus the stage's own `β`, rounded up.
+    slack: [f32; DIM],
+    /// `c` rounded up, and the slack's constant (non-negative).
+    c: f64,
+    constant: f64,
+}
+
 /// The cascade prepared for one query ([`Cascade::prepare`]).
 #[derive(Debug)]
 pub(crate) struct CascadeQuery {
+    /// The linear stage, run before the others; `None` if off or out of range.
+    pub(crate) linear: Option<LinearStage>,
     pub(crate) stages: Vec<Stage>,
     /// The query's part of the slack (`2(C + Σ c_j|b_j|)`), rounded up.
     constant: f64,
@@ -199,6 +237,7 @@ impl Cascade {
             h1,
             h2,
             stages,
+            linear: true,
             pull,
             spread,
             alpha,
@@ -221,6 +260,58 @@ impl Cascade {
             return None;
         }
         Some(Cascade { stages: stages.to_vec(), ..self.clone() })
+    }
+
+    /// Whether the linear stage runs first (it does unless turned off here).
+    pub fn linear(&self) -> bool {
+        self.linear
+    }
+
+    /// With the linear stage on or off (benchmarks compare; answers are the same).
+    pub fn with_linear(&self, on: bool) -> Cascade {
+        Cascade { linear: on, ..self.clone() }
+    }
+
+    /// The linear stage for a query's base (module notes); `None` where its worst case at
+    /// the guard could leave f32's range.
+    fn linear_stage(&self, w: &MlpWeights, base: &[f32], constant: f64) -> Option<LinearStage> {
+        let (h1, h2) = (self.h1, self.h2);
+        let lam: Vec<bool> = base.iter().map(|b| *b > 0.0).collect();
+        // μ_k = 1 where ℓ_k is positive at x = 0 (λ_j a1_j = λ_j b_j there).
+        let mu: Vec<bool> = (0..h2).map(|k| w.b2[k] as f64 + (0..h1).filter(|j| lam[*j]).map(|j| w.w2_t[j * h2 + k] as f64 * base[j] as f64).sum::<f64>() > 0.0).collect();
+        // v_j ≤ 0: every term has the sign of w3_k ≤ 0 (W2 ≥ 0), so |v_j| is its own absolute sum.
+        let v: Vec<f64> = (0..h1).map(|j| if lam[j] { (0..h2).filter(|k| mu[*k]).map(|k| w.w3[k] as f64 * w.w2_t[j * h2 + k] as f64).sum() } else { 0.0 }).collect();
+        let mut c = w.b3 as f64;
+        let mut c_abs = (w.b3 as f64).abs();
+        for k in (0..h2).filter(|k| mu[*k]) {
+            c += w.w3[k] as f64 * w.b2[k] as f64;
+            c_abs += (w.w3[k] as f64 * w.b2[k] as f64).abs();
+        }
+        for j in 0..h1 {
+            c += v[j] * base[j] as f64;
+            c_abs += (v[j] * base[j] as f64).abs();
+        }
+        let mut u = [0f32; DIM];
+        let mut slack = [0f32; DIM];
+        let mut reach = 0f64;
+        for i in 0..DIM {
+            let (mut s, mut s_abs) = (0f64, 0f64);
+            for j in 0..h1 {
+                let t = v[j] * w.w1v_t[i * h1 + j] as f64;
+                s += t;
+                s_abs += t.abs();
+            }
+            u[i] = s as f32;
+            let beta = (s.abs() + 1e-12 * s_abs) / 524_288.0 + 1e-12 * s_abs; // 2^-19|u_i| + f64's error
+            slack[i] = kernel::f32_up((self.alpha[i] as f64 + beta) * (1.0 + 1e-12));
+            reach += (s.abs() + slack[i] as f64) * X_LIMIT as f64;
+        }
+        if !(reach < 1e30 && c.abs() < 1e30) || u.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        // Underflow: at most 2^-126 for each of the 64 products and 14 sums of a row.
+        let constant = constant + 128.0 * kernel::TINY;
+        Some(LinearStage { u, slack, c: c + 1e-12 * c_abs + kernel::TINY, constant })
     }
 
     /// Ranks the units for a query's base `b` and gathers each stage's weights; `None` for a
@@ -264,7 +355,9 @@ impl Cascade {
             })
             .collect();
         let constant = self.c_model + self.base_coef.iter().zip(base).map(|(c, b)| c * (*b as f64).abs()).sum::<f64>();
-        Some(CascadeQuery { stages, constant: constant * (1.0 + 1e-12) + 64.0 * kernel::TINY, alpha: self.alpha })
+        let constant = constant * (1.0 + 1e-12) + 64.0 * kernel::TINY;
+        let linear = if self.linear { self.linear_stage(w, base, constant) } else { None };
+        Some(CascadeQuery { linear, stages, constant, alpha: self.alpha })
     }
 }
 
@@ -285,6 +378,67 @@ fn expected_relu(m: f64, s: f64) -> f64 {
     let phi = (-0.5 * t * t).exp() / (2.0 * std::f64::consts::PI).sqrt();
     let cdf = 1.0 / (1.0 + (-1.702 * t).exp());
     (m * cdf + s * phi).max(0.0)
+}
+
+impl LinearStage {
+    /// A certified upper bound of the fp32 kernel's logit of row `x` (module notes); `+∞`
+    /// for a row beyond the guard.
+    #[inline(always)]
+    pub(crate) fn upper(&self, x: &Embedding) -> f64 {
+        let (mut dot, mut abs) = ([0f32; 8], [0f32; 8]);
+        let mut ok = true;
+        for ((xs, us), al) in x.0.chunks_exact(8).zip(self.u.chunks_exact(8)).zip(self.slack.chunks_exact(8)) {
+            for l in 0..8 {
+                let a = xs[l].abs();
+                ok &= a <= X_LIMIT; // false for NaN
+                dot[l] += xs[l] * us[l];
+                abs[l] += a * al[l];
+            }
+        }
+        if !ok {
+            return f64::INFINITY;
+        }
+        let (s, e): (f32, f32) = (dot.iter().sum(), abs.iter().sum());
+        // Non-negative e: 12 roundings, covered by 1 + 2^-16 (as in CascadeQuery::upper);
+        // the f64 sum's three roundings by 2^-50 of the magnitudes.
+        let e = e as f64 * (1.0 + 1.0 / 65536.0) + self.constant;
+        let (c, s) = (self.c, s as f64);
+        c + s + e + (c.abs() + s.abs() + e) / 1_125_899_906_842_624.0
+    }
+
+    /// Keeps the rows of `rows` whose bound reaches `cut` (indices into `keep`, in order);
+    /// returns the largest bound of the others (`−∞` if none).
+    pub(crate) fn filter(&self, rows: &[Embedding], cut: f64, keep: &mut Vec<u32>) -> f64 {
+        #[cfg(target_arch = "x86_64")]
+        if crate::similarity::has_avx2() {
+            // SAFETY: AVX2 and FMA were just detected; the body only reads the slices.
+            return unsafe { self.filter_avx2(rows, cut, keep) };
+        }
+        self.filter_rows(rows, cut, keep)
+    }
+
+    // The same arithmetic (no FMA contraction: Rust never fuses `*` and `+`), in 8-wide
+    // registers.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn filter_avx2(&self, rows: &[Embedding], cut: f64, keep: &mut Vec<u32>) -> f64 {
+        self.filter_rows(rows, cut, keep)
+    }
+
+    #[inline(always)]
+    fn filter_rows(&self, rows: &[Embedding], cut: f64, keep: &mut Vec<u32>) -> f64 {
+        let mut left = f64::NEG_INFINITY;
+        for (i, x) in rows.iter().enumerate() {
+            let u = self.upper(x);
+            // `!(u < cut)`: a NaN bound (never produced) keeps the row too.
+            if !(u < cut) {
+                keep.push(i as u32);
+            } else {
+                left = left.max(u);
+            }
+        }
+        left
+    }
 }
 
 impl CascadeQuery {
@@ -364,6 +518,18 @@ mod tests {
                     let pq = mlp.prepare(&q);
                     let cq = cascade.prepare(&mlp.weights(), pq.first_layer_base()).expect("in range");
                     let exact = crate::kernel::tests::exact_logits(&pq, &rows);
+                    let best = exact.iter().fold(f32::NEG_INFINITY, |a, b| a.max(*b)) as f64;
+                    let lin = cq.linear.as_ref().expect("the linear stage is on and in range");
+                    let mut below = 0;
+                    for i in 0..rows.len() {
+                        let u = lin.upper(&rows[i]);
+                        assert!(u >= exact[i] as f64, "{name} q{qi} linear stage row {i}: bound {u} < logit {}", exact[i]);
+                        below += (u < best) as usize;
+                    }
+                    if qi == 0 {
+                        let gap: f64 = (0..rows.len()).map(|i| lin.upper(&rows[i]) - exact[i] as f64).sum::<f64>() / rows.len() as f64;
+                        eprintln!("{name} linear stage: mean bound − z {gap:.3}, {below} of {} rows below the best logit", rows.len());
+                    }
                     for (si, stage) in cq.stages.iter().enumerate() {
                         let mut z = vec![0f32; rows.len()];
                         pq.stage_logits(stage, &rows, &mut z);
@@ -398,6 +564,31 @@ mod tests {
         }
     }
 
+    /// The linear stage's bound holds on rows far from the data too: scaled up to near the
+    /// guard, zero, with subnormal or signed-zero values; and it can be turned off.
+    #[test]
+    fn the_linear_stage_bounds_odd_rows() {
+        for (name, mlp) in [("real", real_mlp()), ("monotone", synthetic::monotone_mlp(4, 256, 64)), ("distance", synthetic::distance_mlp(1))] {
+            let Some(cascade) = mlp.cascade() else { continue };
+            let data = synthetic::robot_log(500, 2);
+            let mut rows = vec![Embedding([0.0; DIM]), Embedding([-0.0; DIM]), Embedding([f32::MIN_POSITIVE / 4.0; DIM])];
+            for (i, e) in data.iter().enumerate().take(200) {
+                let scale = [1.0f32, -1.0, 30.0, 1000.0, -4000.0][i % 5];
+                rows.push(Embedding(std::array::from_fn(|d| if d % 7 == i % 7 { 1e-40 } else { e.0[d] * scale })));
+            }
+            for qi in 0..10 {
+                let pq = mlp.prepare(&data[qi * 37]);
+                let cq = cascade.prepare(&mlp.weights(), pq.first_layer_base()).expect("in range");
+                let exact = crate::kernel::tests::exact_logits(&pq, &rows);
+                match &cq.linear {
+                    Some(lin) => (0..rows.len()).for_each(|i| assert!(lin.upper(&rows[i]) >= exact[i] as f64, "{name} q{qi} row {i}")),
+                    None => eprintln!("note: {name} q{qi} has no linear stage (out of range)"),
+                }
+                assert!(cascade.with_linear(false).prepare(&mlp.weights(), pq.first_layer_base()).unwrap().linear.is_none());
+            }
+        }
+    }
+
     #[test]
     fn guarded_rows_and_queries() {
         let mlp = synthetic::monotone_mlp(4, 256, 64);
@@ -410,6 +601,10 @@ mod tests {
         assert_eq!(cq.upper(&bad, -50.0), f64::INFINITY);
         bad.0[4] = X_LIMIT * 2.0;
         assert_eq!(cq.upper(&bad, -50.0), f64::INFINITY);
+        let lin = cq.linear.as_ref().expect("in range");
+        assert_eq!(lin.upper(&bad), f64::INFINITY);
+        bad.0[4] = f32::NAN;
+        assert_eq!(lin.upper(&bad), f64::INFINITY);
         let huge = mlp.prepare(&Embedding([1e20; DIM]));
         assert!(cascade.prepare(&mlp.weights(), huge.first_layer_base()).is_none());
     }

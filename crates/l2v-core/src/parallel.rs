@@ -7,11 +7,15 @@
 //! (`std::thread::scope`), so no thread outlives a call and a panic in one reaches the
 //! caller.
 //!
-//! Answers do not depend on the thread count: each thread keeps its own [`TopK`] over its
-//! rows, and the union of those holds the global top k (a row of the global top k is in the
-//! top k of its part), merged with the one key of [`crate::topk`]. Every row's score is the
-//! fp32 kernel's, the same bits in any block, so ids and score bits are identical for 1 and
-//! N threads (tested).
+//! Answers do not depend on the thread count: the threads take blocks of rows in turn from a
+//! shared counter (a thread slowed by the load, or joining late, takes fewer) and share one
+//! [`TopK`]. Each scores a block with the shared k-th score as its cut (read without a lock,
+//! [`SharedThreshold`]), so two threads rule out as many rows as one, and offers the rows
+//! that reach it to the shared set under its lock. A row of the top k of all rows reaches
+//! every cut (a cut is the k-th score of rows offered so far), so it is offered; the set is
+//! then the top k of all rows whatever the order, by the one key of [`crate::topk`]. Every
+//! row's score is the fp32 kernel's, the same bits in any block, so ids and score bits are
+//! identical for 1 and N threads (tested).
 //!
 //! AMX: Linux grants the tile state per process (`arch_prctl(ARCH_REQ_XCOMP_PERM)` applies
 //! to every thread of the process, present and future; see the kernel's
@@ -20,7 +24,7 @@
 
 use crate::embedding::Embedding;
 use crate::similarity::{BlockScorer, PreparedQuery, ScorerStats};
-use crate::topk::TopK;
+use crate::topk::{SharedThreshold, TopK};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
@@ -68,14 +72,18 @@ pub fn for_each_part<T: Send>(parts: &mut [T], work: impl Fn(usize, &mut T) + Sy
     }
 }
 
-/// Runs every part on a thread of its own while the calling thread runs `caller` (the
-/// database reading the next rows, say), and returns `caller`'s result once all are done.
+/// Runs parts `1..` on threads of their own while the calling thread runs `caller` (the
+/// database reading the next rows, say), then part 0 on the calling thread (a lone part
+/// gets a thread: the reading and the work still overlap); returns `caller`'s result once
+/// all are done. Work that claims its share as it goes ([`ParallelTopK`]) leaves part 0
+/// what the others have not taken, so the calling thread does not idle once it has read.
 /// If `caller` panics (a database error), the threads finish their parts first.
 pub fn for_each_part_while<T: Send, R>(parts: &mut [T], work: impl Fn(usize, &mut T) + Sync, caller: impl FnOnce() -> R) -> R {
-    if parts.is_empty() {
-        return caller();
+    match parts.len() {
+        0 => caller(),
+        1 => run_parts(parts, 0, work, caller),
+        _ => run_parts(parts, 1, work, caller),
     }
-    run_parts(parts, 0, work, caller)
 }
 
 /// Parts `on_caller..` on scoped threads (signals blocked), `caller` then parts
@@ -148,18 +156,48 @@ pub fn part_range(n: usize, parts: usize, i: usize) -> std::ops::Range<usize> {
     start..start + q + usize::from(i < r)
 }
 
-/// One thread's state: its scorer and its top k.
+/// One thread's state: its scorer, and the rows of a block that may enter the top k.
 struct Part {
     scorer: BlockScorer,
-    top: TopK,
+    entering: Vec<(i64, f32)>,
+}
+
+/// The one top k the threads share, and its k-th score for reading without the lock.
+struct Shared {
+    top: Mutex<TopK>,
+    kth: SharedThreshold,
 }
 
 impl Part {
-    /// Share `i` of `used` of the rows, offered to this part's top k a block at a time.
-    fn offer_share(&mut self, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], used: usize, i: usize) {
-        let r = part_range(rows.len(), used, i);
-        for (ids, rows) in ids[r.clone()].chunks(BLOCK).zip(rows[r].chunks(BLOCK)) {
-            self.scorer.offer_block(pq, ids, rows, &mut self.top);
+    /// Blocks of the rows claimed in turn from `next` (a block index) until none is left:
+    /// each scored with the shared k-th score as its cut, the rows that reach it offered to
+    /// the shared top k (after the first blocks, a few rows a block, so the lock is rarely
+    /// taken and never waited on long).
+    fn offer_claimed(&mut self, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], next: &AtomicUsize, shared: &Shared) {
+        loop {
+            let start = next.fetch_add(1, Ordering::Relaxed).saturating_mul(BLOCK);
+            if start >= rows.len() {
+                return;
+            }
+            let r = start..(start + BLOCK).min(rows.len());
+            let (ids, t) = (&ids[r.clone()], shared.kth.get());
+            let entering = &mut self.entering;
+            entering.clear();
+            self.scorer.score_reaching(pq, &rows[r], t, |i, s| {
+                // Ties with the k-th may still enter (by id); lower scores cannot.
+                if t.is_none_or(|t| s.total_cmp(&t).is_ge()) {
+                    entering.push((ids[i], s));
+                }
+            });
+            if !entering.is_empty() {
+                let mut top = shared.top.lock().unwrap_or_else(|e| e.into_inner());
+                for (id, s) in entering.iter() {
+                    top.offer(*id, *s);
+                }
+                if let Some(t) = top.threshold() {
+                    shared.kth.raise(t);
+                }
+            }
         }
     }
 }
@@ -168,8 +206,8 @@ impl Part {
 /// notes). Offer large batches (thousands of rows per thread); finish with
 /// [`Self::into_topk`].
 pub struct ParallelTopK {
-    k: usize,
     parts: Vec<Part>,
+    shared: Shared,
 }
 
 impl ParallelTopK {
@@ -180,8 +218,8 @@ impl ParallelTopK {
 
     /// With `threads` threads, each with the scorer `scorer()` makes.
     pub fn with(k: usize, threads: usize, scorer: impl Fn() -> BlockScorer) -> Self {
-        let parts = (0..threads.clamp(1, MAX_THREADS)).map(|_| Part { scorer: scorer(), top: TopK::new(k) }).collect();
-        ParallelTopK { k, parts }
+        let parts = (0..threads.clamp(1, MAX_THREADS)).map(|_| Part { scorer: scorer(), entering: Vec::new() }).collect();
+        ParallelTopK { parts, shared: Shared { top: Mutex::new(TopK::new(k)), kth: SharedThreshold::new() } }
     }
 
     pub fn threads(&self) -> usize {
@@ -192,14 +230,17 @@ impl ParallelTopK {
     /// share is scored on fewer threads.
     pub fn offer(&mut self, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding]) {
         let used = self.used(ids, rows);
-        for_each_part(&mut self.parts[..used], |i, p| p.offer_share(pq, ids, rows, used, i));
+        let (next, shared) = (AtomicUsize::new(0), &self.shared);
+        for_each_part(&mut self.parts[..used], |_, p| p.offer_claimed(pq, ids, rows, &next, shared));
     }
 
-    /// [`Self::offer`] on threads of their own while the calling thread runs `caller`
-    /// (reads the next batch: reading and scoring overlap); returns its result.
+    /// [`Self::offer`] on the other threads while the calling thread runs `caller` (reads
+    /// the next batch: reading and scoring overlap), after which it scores what they have
+    /// not taken yet; returns `caller`'s result.
     pub fn offer_while<R>(&mut self, pq: &PreparedQuery, ids: &[i64], rows: &[Embedding], caller: impl FnOnce() -> R) -> R {
         let used = if rows.is_empty() { 0 } else { self.used(ids, rows) };
-        for_each_part_while(&mut self.parts[..used], |i, p| p.offer_share(pq, ids, rows, used, i), caller)
+        let (next, shared) = (AtomicUsize::new(0), &self.shared);
+        for_each_part_while(&mut self.parts[..used], |_, p| p.offer_claimed(pq, ids, rows, &next, shared), caller)
     }
 
     /// How many threads share `rows`.
@@ -213,17 +254,9 @@ impl ParallelTopK {
         self.parts.iter().fold(ScorerStats::default(), |a, p| a + p.scorer.stats())
     }
 
-    /// The merged top k: the same set, scores and order whatever the thread count.
+    /// The top k: the same set, scores and order whatever the thread count.
     pub fn into_topk(self) -> TopK {
-        let mut parts = self.parts.into_iter();
-        let Some(first) = parts.next() else { return TopK::new(self.k) };
-        let mut top = first.top;
-        for p in parts {
-            for s in p.top.into_sorted() {
-                top.offer(s.id, s.similarity);
-            }
-        }
-        top
+        self.shared.top.into_inner().unwrap_or_else(|e| e.into_inner())
     }
 }
 

@@ -130,6 +130,13 @@ impl SimilarityMlp {
         Some(self)
     }
 
+    /// The model with the cascade's linear stage on or off ([`Cascade::with_linear`]);
+    /// `None` if it has no cascade.
+    pub fn with_cascade_linear(mut self, on: bool) -> Option<Self> {
+        self.cascade = Some(Arc::new(self.cascade()?.with_linear(on)));
+        Some(self)
+    }
+
     /// Whether the fast kernels can score this model (see [`crate::kernel`]).
     pub fn has_fast_kernels(&self) -> bool {
         self.fast.is_some()
@@ -478,6 +485,8 @@ pub struct ScorerStats {
     /// Rows scored exactly in fp32 (all rows on an fp32 path; on a fast path those whose
     /// bound reached the cut, plus every row while the top k was not full).
     pub exact: u64,
+    /// Rows bounded by the cascade's linear stage (it runs before the others).
+    pub linear: u64,
     /// Rows scored by each stage of the cascade ([`crate::cascade::Cascade::stages`]; zero
     /// without one). Stage `s + 1` scores the rows stage `s` could not rule out.
     pub stage: [u64; MAX_STAGES],
@@ -492,6 +501,7 @@ impl std::ops::Add for ScorerStats {
             rows: self.rows + o.rows,
             fast: self.fast + o.fast,
             exact: self.exact + o.exact,
+            linear: self.linear + o.linear,
             stage: std::array::from_fn(|s| self.stage[s] + o.stage[s]),
             survived: self.survived + o.survived,
         }
@@ -708,6 +718,13 @@ impl BlockScorer {
         let b3 = pq.mlp.b3;
         let tiles = self.path == KernelPath::Bf16Amx && cq.stages.iter().any(|st| st.tile_weights(b3).is_some());
         let mut first = true;
+        // The linear stage first, on every path: `DIM` multiply-adds a row.
+        if let Some(lin) = &cq.linear {
+            left = lin.filter(rows, cut, cand_idx);
+            cand.extend(cand_idx.iter().map(|i| rows[*i as usize]));
+            self.stats.linear += rows.len() as u64;
+            first = false;
+        }
         for (s, stage) in cq.stages.iter().enumerate() {
             let on_tiles = if tiles { stage.tile_weights(b3) } else { None };
             if tiles && on_tiles.is_none() {

@@ -8,6 +8,7 @@
 
 use std::cmp::{Ordering, Reverse};
 use std::collections::BinaryHeap;
+use std::sync::atomic::{AtomicU32, Ordering as MemOrder};
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Scored {
@@ -135,6 +136,61 @@ impl TopK<()> {
     }
 }
 
+/// The best k-th score any of several top-k sets over parts of the same rows has reached:
+/// a row scoring below it is in none of the global top k (the set that reached it holds k
+/// rows scoring at least that), so every part may skip such rows; ties with it may still
+/// enter (by id). Threads share one: a monotone maximum of the f32's bits, in the order of
+/// `f32::total_cmp` (the order of [`Ranked`]), lock-free.
+#[derive(Debug)]
+pub struct SharedThreshold(AtomicU32);
+
+impl Default for SharedThreshold {
+    fn default() -> Self {
+        SharedThreshold::new()
+    }
+}
+
+impl SharedThreshold {
+    /// None yet (`0`: no f32's key, see `key`).
+    pub fn new() -> Self {
+        SharedThreshold(AtomicU32::new(0))
+    }
+
+    /// Raises the shared value to `t` if `t` is higher (`total_cmp`).
+    pub fn raise(&self, t: f32) {
+        self.0.fetch_max(key(t), MemOrder::Relaxed);
+    }
+
+    /// The highest value raised so far, if any.
+    pub fn get(&self) -> Option<f32> {
+        match self.0.load(MemOrder::Relaxed) {
+            0 => None,
+            k => Some(unkey(k)),
+        }
+    }
+
+    /// The cut a part prunes with: the higher of its own k-th score and the shared one.
+    pub fn with_local(&self, local: Option<f32>) -> Option<f32> {
+        match (local, self.get()) {
+            (Some(a), Some(b)) => Some(if a.total_cmp(&b) == Ordering::Less { b } else { a }),
+            (a, b) => a.or(b),
+        }
+    }
+}
+
+/// A u32 whose order is `f32::total_cmp`'s: negative values' bits flipped, positive values'
+/// sign bit set. Only the negative NaN with every bit set maps to 0; it is mapped to 1
+/// (next to the other negative NaNs, below every number), so 0 stays "none".
+fn key(t: f32) -> u32 {
+    let b = t.to_bits();
+    let k = if b >> 31 == 1 { !b } else { b | 0x8000_0000 };
+    k.max(1)
+}
+
+fn unkey(k: u32) -> f32 {
+    f32::from_bits(if k >> 31 == 1 { k & 0x7fff_ffff } else { !k })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -161,6 +217,26 @@ mod tests {
             b.offer(id, 0.5);
         }
         assert_eq!(a.into_sorted(), b.into_sorted());
+    }
+
+    #[test]
+    fn shared_threshold_is_the_maximum_in_total_order() {
+        let s = SharedThreshold::new();
+        assert_eq!(s.get(), None);
+        assert_eq!(s.with_local(Some(0.25)), Some(0.25));
+        for t in [0.5f32, -0.0, 0.0, 0.75, f32::NEG_INFINITY, 0.7499999] {
+            s.raise(t);
+        }
+        assert_eq!(s.get().map(f32::to_bits), Some(0.75f32.to_bits()));
+        assert_eq!(s.with_local(Some(0.8)), Some(0.8));
+        assert_eq!(s.with_local(Some(0.1)), Some(0.75));
+        assert_eq!(s.with_local(None), Some(0.75));
+        // The key's order is total_cmp's, signed zeros and infinities included.
+        let v = [f32::NEG_INFINITY, -1.0, -0.0, 0.0, 1e-45, 0.5, 1.0, f32::INFINITY];
+        for w in v.windows(2) {
+            assert!(key(w[0]) < key(w[1]), "{} {}", w[0], w[1]);
+            assert_eq!(unkey(key(w[0])).to_bits(), w[0].to_bits());
+        }
     }
 
     #[test]
