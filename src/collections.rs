@@ -251,7 +251,7 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
         return (c, sorted(top));
     }
     // Without an index: read in batches, each scored on threads (pure arithmetic; this
-    // thread alone talks to the database) with a top k each, this thread reading the next
+    // thread alone talks to the database) sharing one top k, this thread reading the next
     // batch while n − 1 threads score the last, then scoring what they have not taken
     // (l2v.threads = n > 1; a thread that waited for the read idled a core); with 1, it
     // does both in turn.

@@ -15,9 +15,11 @@
 //!
 //! The path table runs with the cascade off (the paths alone); `--cascade` measures it.
 //!
-//! `--cascade`: instead, the certified cascade of a monotone head ([`l2v_core::cascade`]) off
-//! and on, for `auto` and `f32-avx512`, on 1 and 2 threads: ms and ns per row, and the rows
-//! that reach each stage, the fast kernel and fp32; with `--write` to docs/results/cascade.md.
+//! `--cascade`: instead, the certified cascade of a monotone head ([`l2v_core::cascade`]) off,
+//! with its unit stages only, and on (the linear stage first), for `auto` and `f32-avx512`
+//! (one row where both resolve to the same path), on 1 and 2 threads: ms and ns per row, and
+//! the rows that reach each stage, the fast kernel and fp32; with `--write` to
+//! docs/results/cascade.md.
 //!
 //! `--threads`: instead, the exact top-k on 1, 2, … threads (up to `l2v.threads`' default:
 //! the cores visible, at most 8) through `parallel::ParallelTopK`, as `l2v_topk` runs it, in
