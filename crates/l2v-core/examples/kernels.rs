@@ -309,12 +309,13 @@ fn main() {
 
 fn threads_main(Setup { args, write, n, nq, k, mlp }: Setup) {
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())).unwrap_or_default();
     let mut out = String::new();
     let _ = writeln!(out, "Command: `nice -n 10 cargo run --release -p l2v-core --example kernels -- {}`  ", args.join(" "));
     let _ = writeln!(
         out,
-        "{} CPUs visible (shared with other work); load average at start {}. Path `{}` (auto); {nq} queries, k = {k}; \
-         wall-clock time of `ParallelTopK` (per-thread top-k, merged), batches of 16,384 rows per thread as in `l2v_topk`, \
+        "{cpu}, {} CPUs visible (shared with other work); load average at start {}. Path `{}` (auto); {nq} queries, k = {k}; \
+         wall-clock time of `ParallelTopK` (one top k shared by the threads, blocks of 256 rows taken in turn), batches of 16,384 rows per thread as in `l2v_topk`, \
          and the CPU time of all its threads (the work: if it stays that of one thread, the wall time divides by the \
          threads wherever the cores are free; on a loaded machine the wall time shows the load).\n",
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),

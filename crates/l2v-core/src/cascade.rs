@@ -410,7 +410,7 @@ impl LinearStage {
     /// returns the largest bound of the others (`−∞` if none).
     pub(crate) fn filter(&self, rows: &[Embedding], cut: f64, keep: &mut Vec<u32>) -> f64 {
         #[cfg(target_arch = "x86_64")]
-        if crate::similarity::has_avx2() {
+        if kernel::KernelPath::F32Avx2.available() {
             // SAFETY: AVX2 and FMA were just detected; the body only reads the slices.
             return unsafe { self.filter_avx2(rows, cut, keep) };
         }

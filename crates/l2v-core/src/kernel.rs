@@ -1357,8 +1357,9 @@ pub(crate) mod tests {
     }
 
     /// Every path, with the cascade on and off, against the portable fp32 kernel scoring every
-    /// row: the shipped model (v3, monotone: the cascade runs), a synthetic monotone head, the
-    /// distance-shaped fixture (monotone too) and a random head (not monotone: it falls back).
+    /// row: the shipped model (v3, monotone: the cascade runs; with other stages, and without
+    /// the linear stage), a synthetic monotone head, the distance-shaped fixture (monotone
+    /// too) and a random head (not monotone: it falls back).
     #[test]
     fn every_path_gives_the_scalar_fp32_top_k() {
         let rows = near_tie_rows(450, 5);
@@ -1373,6 +1374,7 @@ pub(crate) mod tests {
             ("monotone-256-64", synthetic::monotone_mlp(4, 256, 64)),
             ("distance", synthetic::distance_mlp(2)),
             ("real, other stages", real_mlp().with_cascade_stages(&[(16, 16), (48, 32), (128, 48)]).unwrap_or_else(|| synthetic::distance_mlp(3))),
+            ("real, no linear stage", real_mlp().with_cascade_linear(false).unwrap_or_else(|| synthetic::monotone_mlp(5, 256, 64).with_cascade_linear(false).expect("monotone"))),
         ];
         assert!(models[1].1.cascade().is_none() && models[2].1.cascade().is_some() && models[3].1.cascade().is_some());
         for (name, mlp) in models {
