@@ -146,6 +146,10 @@ def main(argv=None):
     ph = sub.add_parser("head", help="train a new similarity head on a bundle's frozen embeddings (v3)")
     from . import head as headmod
     headmod.add_args(ph)
+    from . import snapshot as snapmod
+    psn = sub.add_parser("snapshot", help="a compact snapshot of a run directory, to commit (resume in a later session)")
+    prs = sub.add_parser("restore", help="re-create a run directory from a snapshot (then train --resume)")
+    snapmod.add_args(psn, prs)
     pv = sub.add_parser("verify", help="check manifest sha256s / model_id of a bundle")
     pv.add_argument("--bundle", default="models")
     args = p.parse_args(argv)
@@ -164,6 +168,10 @@ def main(argv=None):
         cmd_evaluate(args)
     elif args.cmd == "head":
         headmod.run(args, argv)
+    elif args.cmd == "snapshot":
+        snapmod.cmd_snapshot(args)
+    elif args.cmd == "restore":
+        snapmod.cmd_restore(args)
     elif args.cmd == "verify":
         cmd_verify(args)
 

@@ -107,6 +107,31 @@ def embed_cached(model, cache, n, dev, batch=256):
     return torch.cat(out)
 
 
+def vae_step(model, head, opt, sampler, rng, buf, dev, cl, bf16, beta, metric_weight):
+    """One optimizer step of the VAE stage on a batch of ``len(buf)`` bitmaps drawn by
+    ``sampler`` (reconstruction + KL at weight ``beta``, + the InfoNCE pair loss).  Returns
+    the losses, the batch's means and the pair kinds drawn."""
+    specs, logk, scan, partner, kinds = sampler.sample(rng, len(buf))
+    for t, sp in enumerate(specs):
+        sp.raster(buf[t, 0])
+    x = torch.from_numpy(buf).to(dev)
+    if cl:
+        x = vaemod.to_channels_last(x)
+    with vaemod.autocast(bf16 and dev.type == "cpu"):
+        zraw, mu, lv = model(x)
+        loss, rec, kl = vaemod.fused_vae_loss(zraw, x, mu, lv, kl_weight=beta)
+        if metric_weight > 0:
+            ok = torch.from_numpy(sampler.negative_mask(logk, scan, partner))
+            nce, acc = vaemod.pair_nce_loss(mu, torch.from_numpy(partner), ok.to(dev), head)
+            loss = loss + metric_weight * nce
+        else:
+            nce = acc = torch.zeros(())
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    return loss, rec, kl, nce, acc, mu, kinds
+
+
 def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lambda: None):
     """The VAE of the paper (reconstruction 50:1 + KL) plus, with ``--metric-weight`` > 0, an
     InfoNCE loss on the mean over pose-based pairs (``places.PairSampler``).  Resumes from
@@ -233,27 +258,11 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         frozen = el < freeze_s
         for p_ in model.encoder.parameters():
             p_.requires_grad_(not frozen)
-        specs, logk, scan, partner, kinds = sampler.sample(rng, B)
+        beta = min(1.0, el / max(args.kl_warmup * budget, 1e-9)) if args.kl_warmup > 0 else 1.0
+        loss, rec, kl, nce, acc, mu, kinds = vae_step(model, head, opt, sampler, rng, buf, dev, cl, bf16,
+                                                      beta, args.metric_weight)
         for k, v in kinds.items():
             kinds_tot[k] = kinds_tot.get(k, 0) + v
-        for t, sp in enumerate(specs):
-            sp.raster(buf[t, 0])
-        x = torch.from_numpy(buf).to(dev)
-        if cl:
-            x = vaemod.to_channels_last(x)
-        beta = min(1.0, el / max(args.kl_warmup * budget, 1e-9)) if args.kl_warmup > 0 else 1.0
-        with vaemod.autocast(bf16 and dev.type == "cpu"):
-            zraw, mu, lv = model(x)
-            loss, rec, kl = vaemod.fused_vae_loss(zraw, x, mu, lv, kl_weight=beta)
-            if args.metric_weight > 0:
-                ok = torch.from_numpy(sampler.negative_mask(logk, scan, partner))
-                nce, acc = vaemod.pair_nce_loss(mu, torch.from_numpy(partner), ok.to(dev), head)
-                loss = loss + args.metric_weight * nce
-            else:
-                nce = acc = torch.zeros(())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
         step += 1
         seen += B
         if step % args.log_every == 0 or step == 1:
@@ -468,6 +477,9 @@ def similarity_stage(logs, vae, args, run_dir, state, log, stop):
 def _merge_resume_args(args, argv):
     """Options of the run being resumed, overridden by the ones given with --resume."""
     path = Path(args.resume) / "args.json"
+    if (Path(args.resume) / "snapshot.json").exists():
+        raise SystemExit(f"{args.resume} is a run snapshot (snapshot.json): restore it first, "
+                         f"python3 -m training restore {args.resume} NEW_RUN_DIR, then train --resume NEW_RUN_DIR")
     saved = ckpt.read_json(path)
     given = {a.split("=")[0].lstrip("-").replace("-", "_") for a in argv if a.startswith("--")}
     for k, v in saved.items():
