@@ -70,9 +70,24 @@ def add_args(p):
     p.add_argument("--hard", type=int, default=48)
     p.add_argument("--random", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--init", choices=["l2", "distance"], default="l2",
-                   help="start: similarity.init_l2_like (unpaired units with thresholds) or v2's "
-                        "init_distance_like (pairs over random directions)")
+    p.add_argument("--init", choices=["l2", "distance", "bundle"], default="l2",
+                   help="start: similarity.init_l2_like (unpaired units with thresholds), v2's "
+                        "init_distance_like (pairs over random directions) or the --from bundle's head "
+                        "(with --first-layer query: similarity.mirrored_head, twice its width)")
+    p.add_argument("--first-layer", choices=["difference", "query"], default="difference",
+                   help="difference: units of q - v only (v3); query: units that also see q "
+                        "(similarity.project_query_gated: still self-best and monotone for the cascade)")
+    p.add_argument("--partial-weight", type=float, default=0.0,
+                   help="weight of the partial-scan term (partial.partial_pairs: Table III-sized windows "
+                        "injected into other train scans, identical / noised)")
+    p.add_argument("--partial-pairs", type=int, default=6000, help="partial-scan pairs to embed (cached)")
+    p.add_argument("--partial-batch", type=int, default=48)
+    p.add_argument("--table3", action="store_true",
+                   help="also measure a Table III-like partial-scan precision on the validation "
+                        "building at every validation (partial.table3_precision)")
+    p.add_argument("--recall-floor", default=None, metavar="R1,R10",
+                   help="with --table3: keep the step with the best Table III mean among those whose "
+                        "validation recall@1 / @10 are at least these")
     p.add_argument("--tolerance", type=float, default=0.01,
                    help="ship the smallest variant within this validation recall@10 of the best")
     p.add_argument("--val-queries", type=int, default=300)
@@ -199,24 +214,63 @@ def validation_recall(model, lg, emb, qidx) -> dict:
     return {"recall@1": r["recall@1"], "recall@10": r["recall@10"]}
 
 
-def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print):
-    """One variant: distance-like monotone start, Adam, projection after every step; the
-    state with the best validation recall@10 (then @1) is returned."""
+def _new_head(datas, h1, args):
+    """The start of a variant and its projection (called after every step)."""
+    query = args.first_layer == "query"
+    if args.init == "bundle":
+        start = copy.deepcopy(args._bundle_head)
+        model, partner = simmod.mirrored_head(start) if query else (start, None)
+        if model.l1.out_features != h1:
+            raise SystemExit(f"--init bundle: variant h1 {h1} but the bundle's head gives {model.l1.out_features}")
+        init = {"from": "bundle", "h1": model.l1.out_features}
+    else:
+        model = simmod.SimilarityMLP(h1=h1)
+        allv = torch.cat([d.emb for d in datas])
+        paired = args.init == "distance"
+        if query and paired:
+            raise SystemExit("--first-layer query starts from --init l2 or bundle")
+        init_fn = simmod.init_distance_like if paired else simmod.init_l2_like
+        init = init_fn(model, {"q": allv, "a": allv, "b": allv}, args.seed)
+        partner = simmod.l2_like_partners(h1, model.l1.in_features // 2) if query else None
+    if query:
+        project = lambda: simmod.project_query_gated(model, partner)
+    else:
+        project = lambda: simmod.project_monotone(model, paired=args.init == "distance")
+    project()
+    return model, project, init
+
+
+def _validate(model, val, args):
+    lg, emb, qidx = val[:3]
+    r = validation_recall(model, lg, emb, qidx)
+    if len(val) > 3 and val[3] is not None:
+        from . import partial as partialmod
+        t3 = partialmod.table3_precision(partialmod.mlp_score(model), emb, val[3])
+        r.update({"table3_identical": t3["mean"]["identical"], "table3_noised": t3["mean"]["noised"]})
+    return r
+
+
+def _selection_key(r, args):
+    if "table3_identical" in r and args.recall_floor:
+        f1, f10 = (float(v) for v in args.recall_floor.split(","))
+        ok = r["recall@1"] >= f1 and r["recall@10"] >= f10
+        return (ok, r["table3_identical"] + r["table3_noised"], r["recall@10"], r["recall@1"])
+    return (r["recall@10"], r["recall@1"])
+
+
+def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print, partial=None):
+    """One variant: monotone start, Adam, projection after every step; the state with the best
+    validation recall@10 (then @1) is returned (with --table3 --recall-floor: the best Table III
+    mean among the states within the recall floors)."""
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    model = simmod.SimilarityMLP(h1=h1)
-    allv = torch.cat([d.emb for d in datas])
-    paired = args.init == "distance"
-    init_fn = simmod.init_distance_like if paired else simmod.init_l2_like
-    init = init_fn(model, {"q": allv, "a": allv, "b": allv}, args.seed)
-    simmod.project_monotone(model, paired=paired)
+    model, project, init = _new_head(datas, h1, args)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     w = np.array([len(d.queries) for d in datas], np.float64) ** 0.5
     p = w / w.sum()
-    lg, emb, qidx = val
-    best = {"step": 0, **validation_recall(model, lg, emb, qidx)}
+    best = {"step": 0, **_validate(model, val, args)}
     best_state = copy.deepcopy(model.state_dict())
-    log(f"  variant h1={h1} bce={bce_weight}: start ({args.init}-like) validation {best}")
+    log(f"  variant h1={h1} bce={bce_weight}: start ({args.init}-like, first layer {args.first_layer}) validation {best}")
     t0 = last = time.time()
     step = 0
     hist = []
@@ -234,25 +288,31 @@ def train_head(datas, pools, h1, bce_weight, seconds, args, val, log=print):
             z2 = _logits(model, q2, c2)
             loss = loss + args.pair_weight * simmod.multi_positive_nce(z2, pos2, valid2)
             bce = bce + _bce(z2, tgt2)
+        if partial is not None and args.partial_weight > 0:
+            from . import partial as partialmod
+            q3, c3, pos3, valid3 = partialmod.in_batch(rng, partial, args.partial_batch)
+            loss = loss + args.partial_weight * simmod.multi_positive_nce(_logits(model, q3, c3), pos3, valid3)
         total = loss + bce_weight * bce
         opt.zero_grad()
         total.backward()
         opt.step()
-        simmod.project_monotone(model, paired=paired)
+        project()
         step += 1
         due = step % args.val_steps == 0 if args.val_steps else time.time() - last > args.val_every
         if due or time.time() - t0 >= seconds or step >= max_steps:
-            r = validation_recall(model, lg, emb, qidx)
+            r = _validate(model, val, args)
             hist.append({"step": step, "seconds": time.time() - t0, "loss": float(loss.detach()), "bce": float(bce.detach()), **r})
+            t3 = f" table III {r['table3_identical']:.3f} / {r['table3_noised']:.3f}" if "table3_identical" in r else ""
             log(f"  step {step} loss {hist[-1]['loss']:.3f} bce {hist[-1]['bce']:.3f} validation recall@1 "
-                f"{r['recall@1']:.3f} @10 {r['recall@10']:.3f}")
-            if (r["recall@10"], r["recall@1"]) > (best["recall@10"], best["recall@1"]):
+                f"{r['recall@1']:.3f} @10 {r['recall@10']:.3f}{t3}")
+            if _selection_key(r, args) > _selection_key(best, args):
                 best = {"step": step, **r}
                 best_state = copy.deepcopy(model.state_dict())
             last = time.time()
     model.load_state_dict(best_state)
     model.eval()
-    return model, {"h1": h1, "bce_weight": bce_weight, "init": args.init, "steps": step, "seconds": time.time() - t0,
+    return model, {"h1": h1, "bce_weight": bce_weight, "init": args.init, "first_layer": args.first_layer,
+                   "partial_weight": args.partial_weight, "steps": step, "seconds": time.time() - t0,
                    "best": best, "history": hist, "distance_init": init}
 
 
@@ -359,10 +419,37 @@ def run(args, argv):
     l2 = ev.revisit_recall(vlg, ev.l2_scorer(vemb), vq)
     log(f"validation {vlg.name}: {len(vq)} revisit queries; embedding_l2 recall@1 {l2['recall@1']:.3f} "
         f"@10 {l2['recall@10']:.3f}")
+    if args.init == "bundle":
+        args._bundle_head = simmod.from_json(json.loads((src / "similarity.json").read_text()))
+    tset = partial = None
+    if args.table3 or args.partial_weight > 0:
+        from . import partial as partialmod
+        tkey = {**key, "what": "table3", "seed": args.seed}
+        tpath = run_dir / "table3.pt"
+        saved = ckpt.load_torch(tpath) if tpath.exists() else None
+        if saved is not None and saved.get("key") == tkey:
+            full = saved["set"]
+        else:
+            full = partialmod.table3_set(enc, vlg, partialmod.load_templates(datamod.data_dir()),
+                                         injected=20 if args.smoke else 500, seed=args.seed + 9, log=log)
+            ckpt.save_torch({"key": tkey, "set": full}, tpath)
+        t3 = partialmod.table3_precision(partialmod.l2_score, vemb, full)
+        log(f"validation {vlg.name}: table III-like precision@{t3['k']} of embedding_l2: "
+            f"identical {t3['mean']['identical']:.3f}, noised {t3['mean']['noised']:.3f}")
+        tset = full if args.table3 else None
+    if args.partial_weight > 0:
+        pkey = {**key, "what": "partial", "n": args.partial_pairs, "seed": args.seed}
+        ppath = run_dir / "partial_pairs.pt"
+        saved = ckpt.load_torch(ppath) if ppath.exists() else None
+        if saved is not None and saved.get("key") == pkey:
+            partial = saved["pairs"]
+        else:
+            partial = partialmod.partial_pairs(enc, train_logs, embs, args.partial_pairs, args.seed + 11, log=log)
+            ckpt.save_torch({"key": pkey, "pairs": partial}, ppath)
     seconds = 2.0 if args.smoke else args.minutes * 60.0
     results, models = [], []
     for h1, w in variants:
-        m, info = train_head(datas, pools, h1, w, seconds, args, (vlg, vemb, vq), log)
+        m, info = train_head(datas, pools, h1, w, seconds, args, (vlg, vemb, vq, tset), log, partial=partial)
         results.append(info)
         models.append(m)
         log(f"variant h1={h1} bce={w}: best validation {info['best']}")
@@ -376,7 +463,9 @@ def run(args, argv):
     cal.update({"a": a, "c": c, "reliability": simmod.reliability(s, y)})
     log(f"logit calibration on {vlg.name}: a {a:.4f} c {c:.4f}; median s(q,q) {cal['self']:.3f}, "
         f"median > 10 m {cal['far']:.3f}; reliability {cal['reliability']}")
-    final = validation_recall(model, vlg, vemb, vq)
+    final = _validate(model, (vlg, vemb, vq, tset), args)
+    final.update({k: v for k, v in ev.self_match(vlg, ev.mlp_scorer(model, vemb), args.val_queries, args.seed + 4).items()})
+    log(f"final validation {vlg.name}: " + json.dumps(final))
     info = {"command": command, "seconds": time.time() - T0, "variants": results, "chosen": k,
             "rule": f"smallest h1 within {args.tolerance} validation recall@10 of the best",
             "validation": {"log": vlg.name, "embedding_l2": {"recall@1": l2["recall@1"], "recall@10": l2["recall@10"]},

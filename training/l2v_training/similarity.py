@@ -580,6 +580,63 @@ def project_monotone(model: SimilarityMLP, paired: bool = True) -> None:
     model.l3.weight.clamp_(max=0.0)
 
 
+def l2_like_partners(h1: int, dim: int) -> torch.Tensor:
+    """The mirror unit of each first-layer unit of ``init_l2_like``: unit (i, sign, m) at
+    ``(2 i + sign) M + m`` and (i, -sign, m) have the same threshold and layer-2 weight."""
+    M = h1 // (2 * dim)
+    k = torch.arange(h1)
+    i, s, m = k // (2 * M), (k // M) % 2, k % M
+    return (2 * i + (1 - s)) * M + m
+
+
+def mirrored_head(model: SimilarityMLP):
+    """A monotone difference head (v3: units relu(w.(q - v) + b), b <= 0) as a query-gated one
+    of twice the width: each unit and its mirror relu(-w.(q - v) + b), each with half the
+    layer-2 weight (the same function for pairs where s(q, v) = s(v, q)); the partner map."""
+    h1, D = model.l1.out_features, model.l1.in_features // 2
+    out = SimilarityMLP(D, 2 * h1, model.l2.out_features)
+    with torch.no_grad():
+        W, b = model.l1.weight, model.l1.bias
+        out.l1.weight.copy_(torch.cat([W, torch.cat([W[:, D:], W[:, :D]], 1)]))
+        out.l1.bias.copy_(torch.cat([b, b]))
+        out.l2.weight.copy_(0.5 * torch.cat([model.l2.weight, model.l2.weight], 1))
+        out.l2.bias.copy_(model.l2.bias)
+        out.l3.load_state_dict(model.l3.state_dict())
+        out.mean.copy_(model.mean)
+        out.std.copy_(model.std)
+    return out, torch.cat([torch.arange(h1, 2 * h1), torch.arange(h1)])
+
+
+@torch.no_grad()
+def project_query_gated(model: SimilarityMLP, partner: torch.Tensor) -> None:
+    """A head whose first layer also sees the query, still self-best and still monotone in
+    the cascade's sense (layer 2 >= 0, layer 3 <= 0: crates/l2v-core/src/cascade.rs).  Write a
+    first-layer row on (x_q, x_v) as w.(x_q - x_v) + u.x_q + b: ``u`` moves the unit's
+    threshold with what the query holds (a partial scan can open a dead zone where it has no
+    returns), which v3's units relu(w.(x_q - x_v) - t) cannot.  Units come in pairs (``partner``)
+    with opposite ``w``, the same ``u`` and ``b`` and the same layer-2 weights, so each pair
+    adds relu(x + c) + relu(-x + c) (x = w.(x_q - x_v), c = u.x_q + b): even and convex in x,
+    smallest at x_q = x_v.  Layer 2 >= 0 and layer 3 <= 0 then make s(q, q) >= s(q, v) for
+    every v, whatever c.  Nearest such weights (least squares in (w, u, b)), after every step."""
+    D = model.l1.in_features // 2
+    W1, b1, W2 = model.l1.weight, model.l1.bias, model.l2.weight
+    j = torch.arange(W1.shape[0])
+    j, jp = j[j < partner], partner[j < partner]
+    w, u = -W1[:, D:], W1[:, :D] + W1[:, D:]
+    wb = 0.5 * (w[j] - w[jp])
+    ub = 0.5 * (u[j] + u[jp])
+    bb = 0.5 * (b1[j] + b1[jp])
+    for rows, sign in ((j, 1.0), (jp, -1.0)):
+        W1[rows, :D] = sign * wb + ub
+        W1[rows, D:] = -sign * wb
+        b1[rows] = bb
+    w2 = 0.5 * (W2[:, j] + W2[:, jp])
+    W2[:, j] = w2
+    W2[:, jp] = w2
+    W2.clamp_(min=0.0)
+    model.l3.weight.clamp_(max=0.0)
+
+
 def _calibration_pairs(pool, idx, g):
     """(q, v, target) of the batch's triples with an absolute target, plus each q against
     the A of a triple from another log (DIFFERENT)."""

@@ -28,6 +28,7 @@ stops with an error naming the file when one is missing or damaged.
 """
 from __future__ import annotations
 
+import copy
 import gzip
 import hashlib
 import io
@@ -371,7 +372,7 @@ def check_resume(run_dir, steps: int, limit: int = 300, log=print) -> dict:
         head = vaemod.MetricHead(args["metric_tau"], args["metric_floor"])
         head.load_state_dict(ck["head"])
         opt = torch.optim.Adam(model.parameters(), lr=lr)
-        opt.load_state_dict(opt_sd)
+        opt.load_state_dict(copy.deepcopy(opt_sd))     # Adam updates the loaded tensors in place
         for g in opt.param_groups:
             g["lr"] = lr
         rng = np.random.default_rng(int(ck["step"]))

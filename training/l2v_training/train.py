@@ -561,6 +561,9 @@ def _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0):
     log(f"laser2vec training; out={out} run={run_dir} device={dev} torch={torch.__version__} "
         f"threads={torch.get_num_threads()} smoke={smoke} precision={args.precision} "
         f"channels_last={args.channels_last} widths={args.widths}")
+    if dev.type == "cpu" and args.precision == "bf16" and not vaemod.cpu_has_native_bf16():
+        log("WARNING: this CPU has neither AVX512-BF16 nor AMX: bf16 autocast is emulated and "
+            "several times slower than --precision fp32 (a run resumes with --precision fp32)")
     secs = {}
 
     # ---------------------------------------------------------------- data

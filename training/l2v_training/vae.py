@@ -251,5 +251,16 @@ def autocast(enabled: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bf16 matmuls natively (AVX512-BF16 or AMX, Linux flags).
+    Without them bf16 autocast is emulated: measured on an AMD EPYC without either (session 7),
+    a 16/32/64/64 step of 128 took ~12 CPU s in bf16 against 2.4 s in fp32."""
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        return True        # not Linux: assume the documented machines
+    return any(f in flags for f in ("avx512_bf16", "amx_bf16"))
+
+
 def to_channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last)

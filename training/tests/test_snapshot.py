@@ -77,12 +77,15 @@ def test_snapshot_restore_resume(data_dir, tmp_path):
     a = _run_until(cmd, run / "vae_ckpt.pt", 3)
     k = a["step"]
 
+    # a model-selection candidate near the current weights (a long run has one after its KL warm-up)
+    best = {n: v + 1e-3 * torch.randn(v.shape) if v.is_floating_point() else v for n, v in a["model"].items()}
+    torch.save(best, run / "vae_best.pt")
     r = _cli("snapshot", str(run), str(snap))
     assert r.returncode == 0, r.stderr
     man = json.loads((snap / "snapshot.json").read_text())
     assert man["progress"]["step"] == k and man["progress"]["elapsed_s"] == a["elapsed"]
-    assert set(man["files"]) == {"args.json", "state.json", "log.txt.gz", "vae_ckpt.pt"}
-    assert man["bytes"] < 15e6            # the 16/32/64/64 VAE, Adam in log8
+    assert set(man["files"]) == {"args.json", "state.json", "log.txt.gz", "vae_ckpt.pt", "vae_best.pt"}
+    assert man["files"]["vae_ckpt.pt"]["bytes"] < 15e6      # the 16/32/64/64 VAE, Adam in log8
 
     r = _cli("restore", str(snap), str(run2))
     assert r.returncode == 0, r.stderr
@@ -90,6 +93,8 @@ def test_snapshot_restore_resume(data_dir, tmp_path):
     assert b["step"] == k and b["seen"] == a["seen"] and b["elapsed"] == a["elapsed"]
     assert all(torch.equal(a["model"][n], b["model"][n]) for n in a["model"])      # weights exact
     assert torch.equal(a["torch_rng"], b["torch_rng"]) and a["numpy_rng"] == b["numpy_rng"]
+    best2 = torch.load(run2 / "vae_best.pt", weights_only=False)
+    assert all(torch.equal(best[n], best2[n]) for n in best)
     args2 = json.loads((run2 / "args.json").read_text())
     assert args2["run_dir"] == str(run2) and args2["out"] == str(run2 / "bundle")
 
