@@ -75,12 +75,14 @@ def test_parse_variants_wants_multiples_of_64():
 
 def _args(**kw):
     a = dict(queries=8, pairs=8, pair_weight=1.0, init="l2", positives=2, hard=6, random=4, lr=1e-2, val_every=0.0, seed=0,
-             steps=0, val_steps=0)
+             steps=0, val_steps=0, first_layer="difference", partial_weight=0.0, partial_batch=8,
+             recall_floor=None)
     a.update(kw)
     return argparse.Namespace(**a)
 
 
-def test_train_head_on_a_loop_log_keeps_self_best_and_learns_revisits():
+@pytest.mark.parametrize("first_layer", ["difference", "query"])
+def test_train_head_on_a_loop_log_keeps_self_best_and_learns_revisits(first_layer):
     lg = loop_log()
     # embeddings: the position along the loop (both laps agree) plus noise, so a revisit
     # is near in embedding space; the head must rank it above far scans
@@ -103,8 +105,12 @@ def test_train_head_on_a_loop_log_keeps_self_best_and_learns_revisits():
     qidx = list(d.queries[:40])
     with warnings.catch_warnings(record=True) as caught:    # the logged losses are detached
         warnings.simplefilter("always")
-        model, info = headmod.train_head([d], {"subset": pool}, 64, 0.5, 1.0, _args(), (lg, emb, qidx),
-                                         log=lambda *a: None)
+        # query: + the partial-scan term on pairs (q = a noised part of a scan, pos = that scan)
+        partial = {"q": emb[:50] * 0.5, "pos": emb[:50], "neg": emb[50:100]}
+        model, info = headmod.train_head([d], {"subset": pool}, 64, 0.5, 1.0,
+                                         _args(first_layer=first_layer, partial_weight=1.0),
+                                         (lg, emb, qidx), log=lambda *a: None,
+                                         partial=partial if first_layer == "query" else None)
     assert not [w for w in caught if "requires_grad" in str(w.message)]
     assert info["steps"] > 0 and info["best"]["recall@10"] >= info["history"][0]["recall@10"] - 1.0
     with torch.no_grad():
@@ -112,6 +118,7 @@ def test_train_head_on_a_loop_log_keeps_self_best_and_learns_revisits():
             s = model(emb[i][None].expand(n, -1), emb)
             assert float(s[i]) >= float(s.max())
     assert info["best"]["recall@10"] > 0.5
+    assert bool((model.l2.weight >= 0).all()) and bool((model.l3.weight <= 0).all())   # the cascade's condition
 
 
 def test_init_l2_like_ranks_like_l2_and_unpaired_projection_keeps_self_best():
