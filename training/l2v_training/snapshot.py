@@ -167,14 +167,6 @@ def _decode_opt(eopt):
 
 # ---------------------------------------------------------------------------- files
 
-def _sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for b in iter(lambda: fh.read(1 << 20), b""):
-            h.update(b)
-    return h.hexdigest()
-
-
 def _torch_bytes(obj) -> bytes:
     bio = io.BytesIO()
     torch.save(obj, bio, pickle_protocol=4)     # protocol 2 would store bytes as latin-1 text (+50 %)
