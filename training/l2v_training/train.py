@@ -558,6 +558,9 @@ def run_train(args, argv):
 
 def _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0):
     dev = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+    if args.precision == "auto":
+        # chosen per sitting: a run resumed on another machine takes what that CPU does natively
+        args.precision = "bf16" if vaemod.cpu_has_native_bf16() else "fp32"
     log(f"laser2vec training; out={out} run={run_dir} device={dev} torch={torch.__version__} "
         f"threads={torch.get_num_threads()} smoke={smoke} precision={args.precision} "
         f"channels_last={args.channels_last} widths={args.widths}")
@@ -781,8 +784,9 @@ def add_args(p):
                         "process's CPU time (time a niced or SIGSTOPped run does not get is not spent)")
     p.add_argument("--vae-batch", type=int, default=128)
     p.add_argument("--widths", default="16/32/64/64", help="conv widths of the VAE (decoder mirrors them)")
-    p.add_argument("--precision", choices=["bf16", "fp32"], default="bf16",
-                   help="VAE training forward/backward under bf16 autocast on CPU (export stays fp32)")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                   help="VAE training forward/backward under bf16 autocast on CPU (export stays fp32); "
+                        "auto: bf16 where the CPU has AVX512-BF16 or AMX, else fp32 (emulated bf16 is ~5x slower)")
     p.add_argument("--no-channels-last", dest="channels_last", action="store_false",
                    help="keep NCHW (channels_last is faster with bf16 on CPU)")
     p.add_argument("--metric-weight", type=float, default=50.0,
