@@ -1,9 +1,11 @@
 //! `ORDER BY embedding <~> q`: the paper's Algorithm 1 over leaf pages with certified
 //! pruning, then exact ordered emission (`l2v_core::paged`, where the method is described).
 //!
-//! On the first `amgettuple` the directory is read and every leaf gets a certified upper
-//! bound of the similarity of its rows to `q` (IBP and CROWN through the MLP over the leaf's
-//! box, `l2v_core::bounds::BoxBounds`), computed when first needed.
+//! On the first `amgettuple` the directory is read; leaves and groups of consecutive leaves
+//! (`l2v_core::paged::Groups`: leaves are in median-split order, so neighbours are alike)
+//! get a certified upper bound of the similarity of their rows to `q` (IBP and CROWN
+//! through the MLP over the box, `l2v_core::bounds::BoxBounds`), computed when first
+//! needed, groups first: a group below the k-th score prunes its leaves unbounded.
 //! Phase 1 runs Algorithm 1 with k = `l2v.search_k` (or the k of the `l2v_topk` call that
 //! opened the scan): random leaves, then the leaves of the ε-graph neighbours of the best
 //! `l2v.expansion` rows, skipping leaves whose bound is below the k-th score. Phase 2 returns rows best
@@ -18,7 +20,7 @@ use super::page::*;
 use crate::model;
 use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::search::Budget;
-use l2v_core::paged::{box_bound_fn, split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
+use l2v_core::paged::{split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
 use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
@@ -127,8 +129,9 @@ pub fn record_topk_stats(read: &'static str, stats: SearchStats) {
 /// Counts of the last `l2v` index scan or `l2v_topk` call of this backend, as JSON; NULL
 /// when none ran yet. Leaves are scored by random sampling, by ε-graph expansion (Algorithm 1) or while rows
 /// are returned; pruned ones were skipped on a certified bound; rescored ones were scored
-/// again to return rows first set aside as below the k-th score; bounds are abandoned when
-/// they do not prune enough to pay for themselves. After `l2v_topk`, "read" says how it read
+/// again to return rows first set aside as below the k-th score; bounds (of leaves and of
+/// groups of leaves) are abandoned when they do not prune enough to pay for themselves; a
+/// pruned group (its bound below the k-th score) settles all its leaves with one bound. After `l2v_topk`, "read" says how it read
 /// the collection: "index" (its l2v index's ordered scan, called directly), "table" (every
 /// row, read through the table access method), "sql-index" and "sql" (the same through an
 /// SQL query: row-level security and the like), "partitions" (a partitioned or foreign
@@ -149,6 +152,9 @@ fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
         "leaves_pruned": s.leaves_total - scored,
         "leaves_rescored": s.leaves_rescored,
         "bounds_computed": s.bounds_computed,
+        "groups_total": s.groups_total,
+        "groups_bounded": s.groups_bounded,
+        "groups_pruned": s.groups_pruned,
         "bounds_abandoned": s.bounds_abandoned,
         "exact": !s.budget_stopped,
     })))
@@ -400,9 +406,12 @@ impl State {
             let started = model::current();
             self.model = Some((started.clone(), model::fingerprint(&started)));
             let m = started.borrow();
-            let bound = if self.query.is_some() { box_bound_fn(&m.bundle.similarity, &q, lo, hi) } else { Box::new(|_| 1.0f32) as _ };
+            let mut search = if self.query.is_some() {
+                PagedSearch::over_boxes(&m.bundle.similarity, &q, lo, hi, self.params.clone())
+            } else {
+                PagedSearch::new(n, Box::new(|_, _| 1.0f32), self.params.clone())
+            };
             let mut store = PgLeaves { index, blknos, leaf_at };
-            let mut search = PagedSearch::new(n, bound, self.params.clone());
             if self.query.is_some() {
                 search.run(&mut store, &m.bundle.similarity.prepare(&q));
             }

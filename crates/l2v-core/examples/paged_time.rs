@@ -1,16 +1,24 @@
-//! Time of the index's evaluator (`l2v_core::paged`) in memory, exact, against the brute-force
-//! kernel, on real embeddings tiled to N rows (no PostgreSQL: the cost of the method itself).
+//! Time of the index's evaluator (`l2v_core::paged`) in memory, against the brute-force
+//! kernel, on real embeddings tiled to N rows (no PostgreSQL: the cost of the method itself),
+//! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
+//! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--write]
+//!
+//! `--write` also writes the table to docs/results/paged.md.
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
+use l2v_core::search::Budget;
+use std::collections::HashSet;
+use std::fmt::Write as _;
 use std::time::Instant;
 
 mod common;
 
 fn main() {
     let (n, nq, k) = (common::arg(1, 1_000_000), common::arg(2, 10), 200);
+    let write = std::env::args().any(|a| a == "--write");
     let mut r = SplitMix64(1);
     let Some((bundle, rows)) = common::setup("paged_time", n, &mut r) else { return };
     let jitter = common::jitter;
@@ -19,29 +27,58 @@ fn main() {
     let eps = bundle.manifest.epsilon.map(|e| e as f32).unwrap_or(f32::INFINITY);
     let t = Instant::now();
     let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: eps, max_degree: MAX_DEGREE, ..Default::default() });
-    println!("N = {n}: leaves + ε-graph built in {:.1} s", t.elapsed().as_secs_f64());
+    let mut out = String::new();
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {n} {nq}`  \n");
+    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s)  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads());
+    let _ = writeln!(out, "N = {n} real v3 embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
     let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
-    let nl = boxes.len();
-    let (mut tb, mut trun, mut temit, mut scored, mut bounded) = (Vec::new(), Vec::new(), Vec::new(), 0u64, 0u64);
-    for _ in 0..nq {
-        let q = { let j = r.below(n); jitter(&rows[j], &mut r) };
-        let pq = mlp.prepare(&q);
+    let qs: Vec<_> = (0..nq).map(|_| { let j = r.below(n); jitter(&rows[j], &mut r) }).collect();
+    let mut tb = Vec::new();
+    let truths: Vec<Vec<i64>> = qs.iter().map(|q| {
         let t = Instant::now();
-        let want = brute_force(&pq, &ids, &rows, k);
+        let want = brute_force(&mlp.prepare(q), &ids, &rows, k);
         tb.push(t.elapsed().as_secs_f64() * 1e3);
-        let t = Instant::now();
-        let mut s = PagedSearch::new(nl, box_bound_fn(mlp, &q, lo.clone(), hi.clone()), SearchParams { k, ..Default::default() });
-        s.run(&mut store, &pq);
-        trun.push(t.elapsed().as_secs_f64() * 1e3);
-        bounded += s.stats().bounds_computed;
-        let t = Instant::now();
-        let got: Vec<i64> = (0..k).filter_map(|_| s.next(&mut store, &pq).map(|x| x.0)).collect();
-        temit.push(t.elapsed().as_secs_f64() * 1e3);
-        assert_eq!(got, want.iter().map(|s| s.id).collect::<Vec<_>>(), "exact");
-        scored += s.stats().rows_scored;
-    }
+        want.iter().map(|s| s.id).collect()
+    }).collect();
     let med = |v: &mut Vec<f64>| { v.sort_by(f64::total_cmp); v[v.len() / 2] };
-    println!("median ms over {nq} queries, top-{k}: brute-force kernel {:.1}; index evaluator: Algorithm 1 with pruning {:.1} + emission {:.1}; rows scored {:.0}, leaf bounds computed {:.0} of {nl} per query (exact, checked)",
-        med(&mut tb), med(&mut trun), med(&mut temit), scored as f64 / nq as f64, bounded as f64 / nq as f64);
+    let _ = writeln!(out, "Brute-force kernel (every row scored): {:.1} ms.\n", med(&mut tb));
+    let _ = writeln!(out, "| mode | group fan-out | start (bounder) | Algorithm 1 | emission | total | rows scored | bounds computed (of them groups) | groups pruned | recall |");
+    let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000)] {
+        for fanout in [1usize, 2, GROUP_FANOUT] {
+            let (mut ts, mut trun, mut temit, mut ttot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            let (mut scored, mut bounded, mut gb, mut gp, mut rec) = (0u64, 0u64, 0u64, 0u64, 0f64);
+            for (q, want) in qs.iter().zip(&truths) {
+                let t = Instant::now();
+                let pq = mlp.prepare(q);
+                let mut s = PagedSearch::over_boxes(mlp, q, lo.clone(), hi.clone(), SearchParams { k, budget, group_fanout: fanout, ..Default::default() });
+                let t1 = t.elapsed().as_secs_f64() * 1e3;
+                s.run(&mut store, &pq);
+                let t2 = t.elapsed().as_secs_f64() * 1e3;
+                let got: Vec<i64> = (0..k).filter_map(|_| s.next(&mut store, &pq).map(|x| x.0)).collect();
+                let t3 = t.elapsed().as_secs_f64() * 1e3;
+                (ts.push(t1), trun.push(t2 - t1), temit.push(t3 - t2), ttot.push(t3));
+                if budget.is_exact() {
+                    assert_eq!(&got, want, "exact, fan-out {fanout}");
+                }
+                let truth: HashSet<i64> = want.iter().copied().collect();
+                rec += got.iter().filter(|id| truth.contains(id)).count() as f64 / k as f64;
+                let st = s.stats();
+                (scored += st.rows_scored, bounded += st.bounds_computed, gb += st.groups_bounded, gp += st.groups_pruned);
+            }
+            let f = nq as f64;
+            let mode = match budget.max_evaluations { None => "exact".to_string(), Some(m) => format!("anytime {m}") };
+            let _ = writeln!(out, "| {mode} | {fanout} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.0} ({:.0}) | {:.0} | {:.3} |",
+                med(&mut ts), med(&mut trun), med(&mut temit), med(&mut ttot), scored as f64 / f, bounded as f64 / f, gb as f64 / f, gp as f64 / f, rec / f);
+        }
+    }
+    let _ = writeln!(out, "\n\"start\" copies the leaves' boxes and builds the bounder (group boxes and the query's IBP/CROWN preparation); exact answers were checked equal to brute force (ids, in order).");
+    print!("{out}");
+    if write {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/paged.md");
+        std::fs::write(&p, format!("# The index's evaluator in memory (`examples/paged_time.rs`)\n\n{out}")).expect("write docs/results/paged.md");
+        println!("wrote {}", p.display());
+    }
 }

@@ -744,6 +744,12 @@ impl BoxBounds {
     /// A certified upper bound on the similarity of every embedding in `[lo, hi]` (a box
     /// inside the one given to [`BoxBounds::new`]).
     pub fn upper_bound(&mut self, lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
+        self.upper_bound_below(lo, hi, None)
+    }
+
+    /// As [`Self::upper_bound`], but with `Some(t)` IBP's bound is returned as it is when
+    /// already below `t` (CROWN, the costlier part, would only tighten what prunes anyway).
+    pub fn upper_bound_below(&mut self, lo: &[f32; DIM], hi: &[f32; DIM], threshold: Option<f32>) -> f32 {
         let w = self.mlp.weights();
         box_centre_radius(&w, &self.abs_w1v_t, lo, hi, &self.zero, &mut self.cw, &mut self.rw);
         let s = &mut self.scratch;
@@ -759,7 +765,7 @@ impl BoxBounds {
             s.radius[u] = 0.5 * (ua - la);
         }
         let mut out = [0f32];
-        propagate(&w, &self.abs_w2_t, &self.w2, &self.slack, 1, s, &mut out, None);
+        propagate(&w, &self.abs_w2_t, &self.w2, &self.slack, 1, s, &mut out, threshold);
         out[0]
     }
 }

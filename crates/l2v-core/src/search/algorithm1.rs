@@ -58,19 +58,104 @@ use std::collections::BinaryHeap;
 /// Bound not computed yet.
 const UNKNOWN: f32 = f32::NAN;
 
-/// The certified bound of a leaf (see [`BoxBounds`]), computed on demand.
-pub type BoundFn = Box<dyn FnMut(usize) -> f32>;
+/// The certified bound of a unit — a leaf, or a group of leaves ([`Groups`]) — computed on
+/// demand. With `Some(t)` a looser bound may come back once it is below `t` (it prunes
+/// anyway: IBP alone, without CROWN's tightening).
+pub type BoundFn = Box<dyn FnMut(usize, Option<f32>) -> f32>;
 
-/// Bounds of leaves from their boxes (`lo`, `hi`: `DIM` values per leaf) for query `q`:
-/// IBP and CROWN over each box ([`BoxBounds`], the one bound module), with the rounding
-/// slack taken over the box of all leaves.
-pub fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f32>) -> BoundFn {
+/// Bounds of the units of `groups` from the leaves' boxes (`lo`, `hi`: `DIM` values per
+/// leaf) for query `q`: IBP and CROWN over each box ([`BoxBounds`], the one bound module),
+/// a group's box being the bounding box of its leaves'; the rounding slack is taken over
+/// the box of all leaves (the root's).
+fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, mut lo: Vec<f32>, mut hi: Vec<f32>, groups: &Groups) -> BoundFn {
     fn as_dim(c: &[f32]) -> &[f32; DIM] {
-        c.try_into().expect("DIM values per leaf")
+        c.try_into().expect("DIM values per unit")
+    }
+    debug_assert_eq!(lo.len(), groups.leaves() * DIM);
+    for node in groups.leaves()..groups.units() {
+        let (lo_b, hi_b) = {
+            let c = groups.children(node);
+            let (l, h) = (&lo[c.start * DIM..c.end * DIM], &hi[c.start * DIM..c.end * DIM]);
+            bounding_box(l.chunks_exact(DIM).chain(h.chunks_exact(DIM)).map(as_dim))
+        };
+        lo.extend_from_slice(&lo_b);
+        hi.extend_from_slice(&hi_b);
     }
     let (all_lo, all_hi) = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
     let mut bb = BoxBounds::new(&mlp.prepare(q), &all_lo, &all_hi);
-    Box::new(move |i| bb.upper_bound(as_dim(&lo[i * DIM..(i + 1) * DIM]), as_dim(&hi[i * DIM..(i + 1) * DIM])))
+    Box::new(move |i, below| bb.upper_bound_below(as_dim(&lo[i * DIM..(i + 1) * DIM]), as_dim(&hi[i * DIM..(i + 1) * DIM]), below))
+}
+
+/// Leaves per group, and groups per group above, when `SearchParams::group_fanout` is 0.
+/// Leaves are laid out in median-split order ([`crate::geometry::order_into_leaves`]), so
+/// consecutive leaves are alike and a group's box is not much wider than its leaves'.
+pub const GROUP_FANOUT: usize = 8;
+
+/// The units a search bounds: the `n` leaves (units `0..n`), then groups of `fanout`
+/// consecutive units of the level below, level by level, up to one root. A group whose
+/// certified bound is below the k-th score prunes its leaves without bounding each; a
+/// group's bound is an upper bound for every row of its leaves, so exactness still needs
+/// only `bound ≥ score`. Fan-out 1 (or fewer than two leaves): no groups.
+#[derive(Clone, Debug)]
+pub struct Groups {
+    fanout: usize,
+    /// The first unit of each level, then the number of units.
+    starts: Vec<usize>,
+}
+
+impl Groups {
+    pub fn new(n: usize, fanout: usize) -> Groups {
+        let mut starts = vec![0, n];
+        let mut len = n;
+        while fanout > 1 && len > 1 {
+            len = len.div_ceil(fanout);
+            starts.push(starts.last().unwrap() + len);
+        }
+        Groups { fanout, starts }
+    }
+
+    pub fn leaves(&self) -> usize {
+        self.starts[1]
+    }
+
+    /// Leaves and groups.
+    pub fn units(&self) -> usize {
+        *self.starts.last().unwrap()
+    }
+
+    /// Levels, the leaves' included.
+    fn levels(&self) -> usize {
+        self.starts.len() - 1
+    }
+
+    fn level_len(&self, l: usize) -> usize {
+        self.starts[l + 1] - self.starts[l]
+    }
+
+    fn level(&self, unit: usize) -> usize {
+        self.starts.partition_point(|&s| s <= unit) - 1
+    }
+
+    /// The units of the top level (the root; every leaf when there are no groups).
+    fn top(&self) -> std::ops::Range<usize> {
+        let l = self.starts.len();
+        self.starts[l - 2]..self.starts[l - 1]
+    }
+
+    /// The group holding `unit`, if any.
+    fn parent(&self, unit: usize) -> Option<usize> {
+        let l = self.level(unit);
+        (l + 2 < self.starts.len()).then(|| self.starts[l + 1] + (unit - self.starts[l]) / self.fanout)
+    }
+
+    /// The units of the level below that group `unit` holds.
+    fn children(&self, unit: usize) -> std::ops::Range<usize> {
+        let l = self.level(unit);
+        debug_assert!(l > 0, "a leaf has no children");
+        let j = unit - self.starts[l];
+        let a = self.starts[l - 1] + j * self.fanout;
+        a..(a + self.fanout).min(self.starts[l])
+    }
 }
 
 /// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
@@ -93,11 +178,14 @@ pub struct SearchParams {
     /// Anytime mode: stop phase 1 and further scoring when this is spent.
     pub budget: Budget,
     pub seed: u64,
+    /// Units per group of the bound hierarchy ([`Groups`]); 0 means [`GROUP_FANOUT`], 1 no
+    /// groups (every leaf bounded on its own). Exact answers do not depend on it.
+    pub group_fanout: usize,
 }
 
 impl Default for SearchParams {
     fn default() -> Self {
-        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed }
+        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0 }
     }
 }
 
@@ -117,9 +205,15 @@ pub struct SearchStats {
     pub leaves_pruned: u64,
     /// Deferred leaves scored again because emission went below their cut.
     pub leaves_rescored: u64,
-    /// Leaf bounds computed, and whether phase 1 stopped computing them as not paying.
+    /// Bounds computed (of leaves and of groups), and whether phase 1 stopped computing them
+    /// as not paying.
     pub bounds_computed: u64,
     pub bounds_abandoned: bool,
+    /// Groups of leaves ([`Groups`]): how many there are, how many were bounded, and how
+    /// many had a bound below the k-th score (each prunes all its leaves at once).
+    pub groups_total: u64,
+    pub groups_bounded: u64,
+    pub groups_pruned: u64,
     pub rows_returned: u64,
     /// Whether a budget stopped the search (the order may then be approximate).
     pub budget_stopped: bool,
@@ -146,9 +240,15 @@ struct Expansion {
 
 /// One query's search over a set of leaves (see the module notes).
 pub struct PagedSearch {
-    /// Per leaf: its certified bound once computed ([`UNKNOWN`] before), or for a deferred
-    /// leaf the best of its unreturned rows.
+    /// Per unit (leaves, then groups: [`Groups`]): its certified bound once computed
+    /// ([`UNKNOWN`] before), or for a deferred leaf the best of its unreturned rows.
     bounds: Vec<f32>,
+    groups: Groups,
+    /// Per group, whether its bound was found below the k-th score (counted once).
+    group_pruned: Vec<bool>,
+    /// Per level of groups: bounds computed against a threshold, those below it, and
+    /// whether the level is still bounded ([`Self::group_prunes`]).
+    level_checks: Vec<(u64, u64, bool)>,
     bound_fn: BoundFn,
     bounding: bool,
     state: Vec<Leaf>,
@@ -169,10 +269,12 @@ pub struct PagedSearch {
     batch: Vec<usize>,
     /// Scored rows waiting to be returned, best first (ties: the smaller key).
     waiting: BinaryHeap<Ranked>,
-    /// Unscored leaves best bound first, built when emission starts.
-    by_bound: Vec<u32>,
+    /// Emission's best-first search over units: leaves not scored and groups holding one
+    /// (`open`, per group, set when emission starts), keyed by their bound (a unit's key is
+    /// also capped by its group's, both being certified).
+    pending: BinaryHeap<Ranked>,
+    open: Vec<bool>,
     cut: Vec<f32>,
-    cursor: usize,
     emitting: bool,
     stats: SearchStats,
     /// The rows of the leaves being scored (one leaf, or a batch: see [`Self::run`]), and
@@ -206,10 +308,29 @@ impl ScorePart {
 }
 
 impl PagedSearch {
-    /// `n` leaves; `bound(i)`: a certified upper bound of the similarity of every row of leaf
-    /// `i` to the query.
+    /// A search over leaves with boxes `lo`, `hi` (`DIM` values per leaf, see
+    /// [`crate::search::store::MemoryLeaves::build`] or the index's directory) for query `q`,
+    /// bounded by [`BoxBounds`] over the leaves and their groups.
+    pub fn over_boxes(mlp: &SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f32>, params: SearchParams) -> Self {
+        let groups = Self::groups_for(lo.len() / DIM, &params);
+        let bound = box_bound_fn(mlp, q, lo, hi, &groups);
+        Self::with_groups(groups, bound, params)
+    }
+
+    fn groups_for(n: usize, params: &SearchParams) -> Groups {
+        Groups::new(n, if params.group_fanout == 0 { GROUP_FANOUT } else { params.group_fanout })
+    }
+
+    /// `n` leaves; `bound(i)`: a certified upper bound of the similarity to the query of every
+    /// row of unit `i` (leaf `i`, or for `i ≥ n` a group of [`Groups::new`] with the params'
+    /// fan-out).
     pub fn new(n: usize, bound: BoundFn, params: SearchParams) -> Self {
-        let bounds = vec![UNKNOWN; n];
+        Self::with_groups(Self::groups_for(n, &params), bound, params)
+    }
+
+    fn with_groups(groups: Groups, bound: BoundFn, params: SearchParams) -> Self {
+        let n = groups.leaves();
+        let bounds = vec![UNKNOWN; groups.units()];
         let k = params.k.max(1);
         let e = if params.expansion == 0 { k.saturating_mul(EXPANSION_FACTOR) } else { params.expansion.max(k) };
         let t = params.sample_period.max(1) as u64;
@@ -225,15 +346,18 @@ impl PagedSearch {
             expand_set: TopK::new(e),
             params,
             bounds,
+            group_pruned: vec![false; groups.units() - n],
+            level_checks: vec![(0, 0, true); groups.levels()],
+            stats: SearchStats { leaves_total: n as u64, groups_total: (groups.units() - n) as u64, ..Default::default() },
+            groups,
             bound_fn: bound,
             bounding: true,
             frontier: BinaryHeap::new(),
             waiting: BinaryHeap::new(),
-            by_bound: Vec::new(),
+            pending: BinaryHeap::new(),
+            open: Vec::new(),
             cut: Vec::new(),
-            cursor: 0,
             emitting: false,
-            stats: SearchStats { leaves_total: n as u64, ..Default::default() },
             rows: LeafRows::default(),
             starts: Vec::new(),
             scores: Vec::new(),
@@ -243,7 +367,8 @@ impl PagedSearch {
 
     /// A search without bounds (nothing is pruned; emission scores every leaf it needs).
     pub fn unbounded(n: usize, params: SearchParams) -> Self {
-        let mut s = PagedSearch::new(n, Box::new(|_| f32::INFINITY), params);
+        // Groups would only cost: every bound is infinite.
+        let mut s = PagedSearch::new(n, Box::new(|_, _| f32::INFINITY), SearchParams { group_fanout: 1, ..params });
         s.bounding = false;
         s
     }
@@ -270,7 +395,7 @@ impl PagedSearch {
     /// the thread count.
     fn batch_leaves(&self) -> usize {
         let exact = self.params.budget.is_exact();
-        let judged = !self.bounding || bounding_decided(self.bounds.len() as u64, self.stats.bounds_computed);
+        let judged = !self.bounding || bounding_decided(self.state.len() as u64, self.stats.bounds_computed - self.stats.groups_bounded);
         if exact && judged && self.parts.len() > 1 {
             self.parts.len() * LEAVES_PER_THREAD
         } else {
@@ -300,28 +425,72 @@ impl PagedSearch {
         over
     }
 
-    /// Leaf `i`'s bound, computed now if need be.
+    /// Unit `i`'s bound, computed now if need be.
     fn bound(&mut self, i: usize) -> f32 {
+        self.bound_below(i, None)
+    }
+
+    /// Unit `i`'s bound, or with `Some(t)` possibly a looser one below `t` (kept: `t` only
+    /// rises in phase 1, so it still prunes; emission only needs bounds to be certified).
+    fn bound_below(&mut self, i: usize, t: Option<f32>) -> f32 {
         if self.bounds[i].is_nan() {
-            self.bounds[i] = (self.bound_fn)(i);
+            self.bounds[i] = (self.bound_fn)(i, t);
             self.stats.bounds_computed += 1;
+            self.stats.groups_bounded += (i >= self.state.len()) as u64;
         }
         self.bounds[i]
     }
 
-    /// Whether leaf `i` cannot hold a row of the top k (its bound is below the k-th score);
-    /// also decides when bounding stops paying ([`bounding_pays`]).
+    /// Whether leaf `i` cannot hold a row of the top k: the bound of the leaf or of a group
+    /// holding it is below the k-th score. Groups come first, from the top: one bound below
+    /// the score settles every leaf under it, which are then pruned without a bound of their
+    /// own. Also decides when bounding stops paying ([`bounding_pays`]; the leaves a group
+    /// prunes count as they are met).
     fn prunable(&mut self, i: usize) -> bool {
         let Some(t) = self.kset.threshold() else { return false };
         if !self.bounding {
             return false;
         }
-        let prune = self.bound(i) < t;
-        if !bounding_pays(self.bounds.len() as u64, self.stats.bounds_computed, self.stats.leaves_pruned + prune as u64) {
+        let mut chain = [0usize; 64];
+        let mut len = 0;
+        let mut u = self.groups.parent(i);
+        while let Some(unit) = u {
+            chain[len] = unit;
+            len += 1;
+            u = self.groups.parent(unit);
+        }
+        let n = self.state.len();
+        let by_group = chain[..len].iter().rev().any(|&g| self.group_prunes(g, t));
+        let prune = by_group || self.bound_below(i, Some(t)) < t;
+        let leaf_bounds = self.stats.bounds_computed - self.stats.groups_bounded;
+        if !bounding_pays(n as u64, leaf_bounds, self.stats.leaves_pruned + prune as u64) {
             self.bounding = false;
             self.stats.bounds_abandoned = true;
         }
         prune
+    }
+
+    /// Whether group `g`'s bound is below `t`, while its level's bounds pay: each level above
+    /// the leaves is judged on its own by [`bounding_pays`] (its groups checked against pruned),
+    /// so levels too wide to prune stop costing bounds.
+    fn group_prunes(&mut self, g: usize, t: f32) -> bool {
+        let l = self.groups.level(g);
+        let (checked, pruned, on) = self.level_checks[l];
+        let fresh = self.bounds[g].is_nan();
+        if fresh && !on {
+            return false;
+        }
+        let below = self.bound_below(g, Some(t)) < t;
+        let n = self.state.len();
+        if below && !self.group_pruned[g - n] {
+            self.group_pruned[g - n] = true;
+            self.stats.groups_pruned += 1;
+        }
+        if fresh {
+            let (checked, pruned) = (checked + 1, pruned + below as u64);
+            self.level_checks[l] = (checked, pruned, bounding_pays(self.groups.level_len(l) as u64, checked, pruned));
+        }
+        below
     }
 
     /// Scores leaf `i`. In phase 1 rows below the k-th score so far cannot be among the first
@@ -435,7 +604,7 @@ impl PagedSearch {
         }
         if let Some(t) = keep_from.filter(|_| deferred_best > f32::NEG_INFINITY) {
             if self.cut.is_empty() {
-                self.cut = vec![0.0; self.bounds.len()];
+                self.cut = vec![0.0; self.state.len()];
             }
             self.state[i] = Leaf::Deferred;
             self.bounds[i] = deferred_best;
@@ -564,27 +733,55 @@ impl PagedSearch {
         }
     }
 
+    /// Puts unit `u` on emission's walk, keyed by its bound capped by `cap` (its group's),
+    /// unless nothing under it is left to score.
+    fn push_pending(&mut self, u: usize, cap: f32) {
+        let n = self.state.len();
+        let key = if u < n {
+            match self.state[u] {
+                Leaf::Scored => return,
+                Leaf::Deferred => self.bounds[u],
+                Leaf::Unscored | Leaf::Pruned => self.bound(u).min(cap),
+            }
+        } else if !self.open[u - n] {
+            return;
+        } else if self.bounds[u].is_nan() && !self.level_checks[self.groups.level(u)].2 {
+            // A level phase 1 stopped bounding (its groups did not prune): walked through
+            // on the group above's key, without a bound of its own.
+            cap
+        } else {
+            self.bound(u).min(cap)
+        };
+        self.pending.push(Ranked::new(u as i64, key, ()));
+    }
+
     /// Phase 2: the next row, best first (see the module notes); None when all are out.
     pub fn next(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery) -> Option<(i64, f32)> {
+        let n = self.state.len();
         if !self.emitting {
             self.emitting = true;
             self.frontier.clear();
-            let mut v: Vec<u32> = (0..self.bounds.len() as u32).filter(|&i| self.state[i as usize] != Leaf::Scored).collect();
-            for &i in &v {
-                self.bound(i as usize);
+            // Only groups holding a leaf not scored yet are walked (emission scores leaves
+            // only through this walk, so a group closed now stays closed).
+            self.open = vec![false; self.groups.units() - n];
+            for leaf in (0..n).filter(|&l| self.state[l] != Leaf::Scored) {
+                let mut u = leaf;
+                while let Some(g) = self.groups.parent(u) {
+                    if std::mem::replace(&mut self.open[g - n], true) {
+                        break;
+                    }
+                    u = g;
+                }
             }
-            v.sort_by(|&a, &b| self.bounds[b as usize].total_cmp(&self.bounds[a as usize]).then(a.cmp(&b)));
-            self.by_bound = v;
+            for u in self.groups.top() {
+                self.push_pending(u, f32::INFINITY);
+            }
         }
-        while self.cursor < self.by_bound.len() {
-            let leaf = self.by_bound[self.cursor] as usize;
-            if self.state[leaf] == Leaf::Scored {
-                self.cursor += 1;
-                continue;
-            }
+        while let Some(top) = self.pending.peek() {
+            let (unit, key) = (top.id as usize, top.similarity);
             if let Some(best) = self.waiting.peek().map(|r| r.similarity) {
-                // (A deferred leaf's bound is its best unreturned row.)
-                if self.bounds[leaf] < best {
+                // (A deferred leaf's key is its best unreturned row.)
+                if key < best {
                     break;
                 }
                 // Anytime: return what was scored before scoring more.
@@ -592,11 +789,17 @@ impl PagedSearch {
                     break;
                 }
             }
-            self.cursor += 1;
-            if self.state[leaf] != Leaf::Deferred {
+            self.pending.pop();
+            if unit >= n {
+                for c in self.groups.children(unit) {
+                    self.push_pending(c, key);
+                }
+                continue;
+            }
+            if self.state[unit] != Leaf::Deferred {
                 self.stats.leaves_emission += 1;
             }
-            self.score_leaf(store, pq, leaf);
+            self.score_leaf(store, pq, unit);
         }
         let r = self.waiting.pop()?;
         self.stats.rows_returned += 1;
@@ -625,7 +828,7 @@ mod tests {
     fn search(mlp: &crate::similarity::SimilarityMlp, q: &Embedding, boxes: &[(Embedding, Embedding)], p: SearchParams) -> PagedSearch {
         let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
         let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
-        PagedSearch::new(boxes.len(), box_bound_fn(mlp, q, lo, hi), p)
+        PagedSearch::over_boxes(mlp, q, lo, hi, p)
     }
 
 
@@ -721,6 +924,98 @@ mod tests {
     }
 
     #[test]
+    fn groups_cover_every_leaf_once() {
+        for (n, fanout) in [(0usize, 8usize), (1, 8), (7, 8), (8, 8), (9, 8), (100, 3), (21_277, 8), (5, 1), (64, 64), (65, 64)] {
+            let g = Groups::new(n, fanout);
+            let mut leaves = Vec::new();
+            let mut stack: Vec<usize> = g.top().collect();
+            while let Some(u) = stack.pop() {
+                if u < n {
+                    leaves.push(u);
+                    continue;
+                }
+                for c in g.children(u) {
+                    assert_eq!(g.parent(c), Some(u), "n {n}, fan-out {fanout}");
+                    stack.push(c);
+                }
+            }
+            leaves.sort();
+            assert_eq!(leaves, (0..n).collect::<Vec<_>>(), "n {n}, fan-out {fanout}");
+            assert!(g.top().len() <= 1 || fanout == 1, "n {n}, fan-out {fanout}");
+            assert!(g.top().all(|u| g.parent(u).is_none()));
+        }
+    }
+
+    /// The grouped search, at every fan-out, returns the rows and score bits of brute force on
+    /// 120 queries of the shipped model with near-ties (duplicated and one-ulp-moved rows),
+    /// also after deletes (rows gone from leaves whose boxes stay, as VACUUM leaves the
+    /// directory) and inserts (leaves of rows in arrival order appended after the built
+    /// ones, as the index appends them); on one thread and on several.
+    #[test]
+    fn groups_give_the_brute_force_answer() {
+        let mlp = crate::kernel::tests::real_mlp();
+        let mut rows = synthetic::robot_log(5000, 4);
+        for i in 0..200 {
+            let mut e = rows[i * 23];
+            if i % 2 == 0 {
+                e.0[i % DIM] = e.0[i % DIM].next_up();
+            }
+            rows.push(e);
+        }
+        let ids: Vec<i64> = (0..rows.len() as i64).map(|i| (i * 7919) % 10_007).collect();
+        let (mut store, mut boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: f32::INFINITY, max_degree: MAX_DEGREE, ..Default::default() });
+        // Deletes: every third leaf loses its rows at odd slots; its box stays.
+        for leaf in store.leaves.iter_mut().step_by(3) {
+            let mut kept = LeafRows::default();
+            for r in (0..leaf.keys.len()).step_by(2) {
+                kept.push(leaf.embeddings[r], leaf.keys[r], leaf.neighbours(r));
+            }
+            *leaf = kept;
+        }
+        // Inserts: new rows (copies of rows at random places, moved a little) in leaves of
+        // 40 in arrival order, without graph refs.
+        let mut r = crate::graph::SplitMix64(17);
+        let new: Vec<(Embedding, i64)> = (0..700).map(|i| {
+            let e = rows[r.below(rows.len())];
+            (Embedding(std::array::from_fn(|d| e.0[d] + 0.01 * ((i + d) % 5) as f32)), 20_000 + i as i64)
+        }).collect();
+        for chunk in new.chunks(40) {
+            let (lo, hi) = bounding_box(chunk.iter().map(|x| &x.0 .0));
+            boxes.push((Embedding(lo), Embedding(hi)));
+            let mut leaf = LeafRows::default();
+            chunk.iter().for_each(|x| leaf.push(x.0, x.1, &[]));
+            store.leaves.push(leaf);
+        }
+        let live_ids: Vec<i64> = store.leaves.iter().flat_map(|l| l.keys.iter().copied()).collect();
+        let live_rows: Vec<Embedding> = store.leaves.iter().flat_map(|l| l.embeddings.iter().copied()).collect();
+        let (mut pruned_by_groups, mut queries) = (0u64, 0);
+        for qi in 0..120usize {
+            let base = if qi % 4 == 3 { new[qi * 5 % new.len()].0 } else { live_rows[qi * 977 % live_rows.len()] };
+            let q = Embedding(std::array::from_fn(|d| base.0[d] + 0.004 * ((qi + d) % 3) as f32));
+            let pq = mlp.prepare(&q);
+            let k = [1usize, 10, 200, 50][qi % 4];
+            let want = brute_force(&pq, &live_ids, &live_rows, k + 60);
+            for (fanout, threads) in [(1usize, 1usize), (2, 1), (GROUP_FANOUT, 1), (GROUP_FANOUT, 2), (64, 1)] {
+                let mut s = search(&mlp, &q, &boxes, SearchParams { k, group_fanout: fanout, ..Default::default() });
+                s.set_threads(threads);
+                s.run(&mut store, &pq);
+                for (i, w) in want.iter().enumerate() {
+                    let got = s.next(&mut store, &pq).map(|(key, sim)| (key, sim.to_bits()));
+                    assert_eq!(got, Some((w.id, w.similarity.to_bits())), "query {qi}, k {k}, fan-out {fanout}, {threads} threads, rank {i}");
+                }
+                let st = s.stats();
+                assert_eq!(st.groups_total == 0, fanout == 1, "{st:?}");
+                assert!(st.groups_bounded <= st.bounds_computed && st.groups_pruned <= st.groups_bounded, "{st:?}");
+                pruned_by_groups += st.groups_pruned;
+            }
+            queries += 1;
+        }
+        assert_eq!(queries, 120);
+        // The groups did prune (else this would test nothing of them).
+        assert!(pruned_by_groups > 0);
+    }
+
+    #[test]
     fn every_row_comes_out_once() {
         let (mlp, _ids, rows, mut store, boxes) = setup(500, 20);
         let q = rows[17];
@@ -785,12 +1080,14 @@ mod tests {
         let (mlp, ids, rows, mut store, _boxes) = setup(12000, 40);
         let q = rows[99];
         let pq = mlp.prepare(&q);
-        let mut s = PagedSearch::new(store.leaves.len(), Box::new(|_| 1.0), SearchParams { k: 20, ..Default::default() });
+        let mut s = PagedSearch::new(store.leaves.len(), Box::new(|_, _| 1.0), SearchParams { k: 20, ..Default::default() });
         s.set_threads(1);
         s.run(&mut store, &pq);
         let st = s.stats();
         assert!(st.bounds_abandoned, "{st:?}");
-        assert!(st.bounds_computed < store.leaves.len() as u64 / 2, "{st:?}");
+        // Leaves' bounds stop early; groups' cost at most one bound each.
+        assert!(st.bounds_computed - st.groups_bounded < store.leaves.len() as u64 / 2, "{st:?}");
+        assert!(st.groups_bounded <= st.groups_total, "{st:?}");
         for w in brute_force(&pq, &ids, &rows, 20) {
             assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
         }
