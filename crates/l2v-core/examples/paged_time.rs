@@ -47,7 +47,7 @@ fn main() {
     let _ = writeln!(out, "| mode | group fan-out | start (bounder) | Algorithm 1 | emission | total | rows scored | bounds computed (of them groups) | groups pruned | recall |");
     let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000)] {
-        for fanout in [1usize, 2, GROUP_FANOUT] {
+        for fanout in [1usize, GROUP_FANOUT, 8] {
             let (mut ts, mut trun, mut temit, mut ttot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             let (mut scored, mut bounded, mut gb, mut gp, mut rec) = (0u64, 0u64, 0u64, 0u64, 0f64);
             for (q, want) in qs.iter().zip(&truths) {

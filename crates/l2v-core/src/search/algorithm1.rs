@@ -88,8 +88,12 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, mut lo: Vec<f32>, mut hi: Ve
 
 /// Leaves per group, and groups per group above, when `SearchParams::group_fanout` is 0.
 /// Leaves are laid out in median-split order ([`crate::geometry::order_into_leaves`]), so
-/// consecutive leaves are alike and a group's box is not much wider than its leaves'.
-pub const GROUP_FANOUT: usize = 8;
+/// consecutive leaves are alike and a group's box is not much wider than its leaves'. Box
+/// bounds loosen fast as groups grow (32 dimensions): on 1M real v3 embeddings, top-200,
+/// exact, 1,847 of 10.6K pairs pruned against 167 of 2.7K groups of 8, and 12,750 bounds
+/// computed per query with pairs, 13,422 with groups of 8, 21,272 without groups
+/// (`examples/paged_time.rs`, docs/results/paged.md).
+pub const GROUP_FANOUT: usize = 2;
 
 /// The units a search bounds: the `n` leaves (units `0..n`), then groups of `fanout`
 /// consecutive units of the level below, level by level, up to one root. A group whose
@@ -995,7 +999,7 @@ mod tests {
             let pq = mlp.prepare(&q);
             let k = [1usize, 10, 200, 50][qi % 4];
             let want = brute_force(&pq, &live_ids, &live_rows, k + 60);
-            for (fanout, threads) in [(1usize, 1usize), (2, 1), (GROUP_FANOUT, 1), (GROUP_FANOUT, 2), (64, 1)] {
+            for (fanout, threads) in [(1usize, 1usize), (GROUP_FANOUT, 1), (GROUP_FANOUT, 2), (8, 1), (64, 1)] {
                 let mut s = search(&mlp, &q, &boxes, SearchParams { k, group_fanout: fanout, ..Default::default() });
                 s.set_threads(threads);
                 s.run(&mut store, &pq);
