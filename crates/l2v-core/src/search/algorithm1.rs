@@ -887,21 +887,28 @@ mod tests {
         }
     }
 
+    /// `n` robot-log rows and `copies` near-ties (every `stride`-th row again, half of them
+    /// moved by one ulp in one dimension), with scattered ids.
+    fn near_ties(n: usize, seed: u64, copies: usize, stride: usize) -> (Vec<Embedding>, Vec<i64>) {
+        let mut rows = synthetic::robot_log(n, seed);
+        for i in 0..copies {
+            let mut e = rows[i * stride];
+            if i % 2 == 0 {
+                e.0[i % DIM] = e.0[i % DIM].next_up();
+            }
+            rows.push(e);
+        }
+        let ids = (0..rows.len() as i64).map(|i| (i * 7919) % 10_007).collect();
+        (rows, ids)
+    }
+
     /// The index's exact scan on 1 and N threads: the same rows in the same order with the
     /// same score bits, on the shipped model and every kernel path, with near-ties
     /// (duplicated and one-ulp-moved rows), k from 1 to past the rows, pulling past k.
     #[test]
     fn answers_do_not_depend_on_threads() {
         let mlp = crate::kernel::tests::real_mlp();
-        let mut rows = synthetic::robot_log(9000, 5);
-        for i in 0..300 {
-            let mut e = rows[i * 29];
-            if i % 2 == 0 {
-                e.0[i % DIM] = e.0[i % DIM].next_up();
-            }
-            rows.push(e);
-        }
-        let ids: Vec<i64> = (0..rows.len() as i64).map(|i| (i * 7919) % 10_007).collect();
+        let (rows, ids) = near_ties(9000, 5, 300, 29);
         let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: f32::INFINITY, max_degree: MAX_DEGREE, ..Default::default() });
         let mut queries = 0;
         for path in [KernelPath::Auto, KernelPath::F32Avx512].into_iter().filter(|p| p.available()) {
@@ -958,15 +965,7 @@ mod tests {
     #[test]
     fn groups_give_the_brute_force_answer() {
         let mlp = crate::kernel::tests::real_mlp();
-        let mut rows = synthetic::robot_log(5000, 4);
-        for i in 0..200 {
-            let mut e = rows[i * 23];
-            if i % 2 == 0 {
-                e.0[i % DIM] = e.0[i % DIM].next_up();
-            }
-            rows.push(e);
-        }
-        let ids: Vec<i64> = (0..rows.len() as i64).map(|i| (i * 7919) % 10_007).collect();
+        let (rows, ids) = near_ties(5000, 4, 200, 23);
         let (mut store, mut boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: f32::INFINITY, max_degree: MAX_DEGREE, ..Default::default() });
         // Deletes: every third leaf loses its rows at odd slots; its box stays.
         for leaf in store.leaves.iter_mut().step_by(3) {
