@@ -29,7 +29,7 @@ fn main() {
     let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: eps, max_degree: MAX_DEGREE, ..Default::default() });
     let mut out = String::new();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {n} {nq}`  \n");
+    let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {n} {nq} --write`  \n");
     let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s)  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads());
     let _ = writeln!(out, "N = {n} real v3 embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();

@@ -72,12 +72,18 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, mut lo: Vec<f32>, mut hi: Ve
         c.try_into().expect("DIM values per unit")
     }
     debug_assert_eq!(lo.len(), groups.leaves() * DIM);
+    lo.reserve((groups.units() - groups.leaves()) * DIM);
+    hi.reserve((groups.units() - groups.leaves()) * DIM);
     for node in groups.leaves()..groups.units() {
-        let (lo_b, hi_b) = {
-            let c = groups.children(node);
-            let (l, h) = (&lo[c.start * DIM..c.end * DIM], &hi[c.start * DIM..c.end * DIM]);
-            bounding_box(l.chunks_exact(DIM).chain(h.chunks_exact(DIM)).map(as_dim))
-        };
+        // The group's box: the smallest lo and largest hi of its children's, per dimension.
+        let c = groups.children(node);
+        let (mut lo_b, mut hi_b) = ([f32::INFINITY; DIM], [f32::NEG_INFINITY; DIM]);
+        for (l, h) in lo[c.start * DIM..c.end * DIM].chunks_exact(DIM).zip(hi[c.start * DIM..c.end * DIM].chunks_exact(DIM)) {
+            for ((lb, hb), (x, y)) in lo_b.iter_mut().zip(hi_b.iter_mut()).zip(l.iter().zip(h)) {
+                *lb = lb.min(*x);
+                *hb = hb.max(*y);
+            }
+        }
         lo.extend_from_slice(&lo_b);
         hi.extend_from_slice(&hi_b);
     }
