@@ -96,8 +96,8 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, mut lo: Vec<f32>, mut hi: Ve
 /// Leaves are laid out in median-split order ([`crate::geometry::order_into_leaves`]), so
 /// consecutive leaves are alike and a group's box is not much wider than its leaves'. Box
 /// bounds loosen fast as groups grow (32 dimensions): on 1M real v3 embeddings, top-200,
-/// exact, 1,847 of 10.6K pairs pruned against 167 of 2.7K groups of 8, and 12,750 bounds
-/// computed per query with pairs, 13,422 with groups of 8, 21,272 without groups
+/// exact, 2,824 groups pruned per query with pairs against 261 with groups of 8, and 9,571
+/// bounds computed with pairs, 11,448 with groups of 8, 21,272 without groups
 /// (`examples/paged_time.rs`, docs/results/paged.md).
 pub const GROUP_FANOUT: usize = 2;
 
