@@ -168,14 +168,6 @@ impl SharedThreshold {
             k => Some(unkey(k)),
         }
     }
-
-    /// The cut a part prunes with: the higher of its own k-th score and the shared one.
-    pub fn with_local(&self, local: Option<f32>) -> Option<f32> {
-        match (local, self.get()) {
-            (Some(a), Some(b)) => Some(if a.total_cmp(&b) == Ordering::Less { b } else { a }),
-            (a, b) => a.or(b),
-        }
-    }
 }
 
 /// A u32 whose order is `f32::total_cmp`'s: negative values' bits flipped, positive values'
@@ -223,14 +215,10 @@ mod tests {
     fn shared_threshold_is_the_maximum_in_total_order() {
         let s = SharedThreshold::new();
         assert_eq!(s.get(), None);
-        assert_eq!(s.with_local(Some(0.25)), Some(0.25));
         for t in [0.5f32, -0.0, 0.0, 0.75, f32::NEG_INFINITY, 0.7499999] {
             s.raise(t);
         }
         assert_eq!(s.get().map(f32::to_bits), Some(0.75f32.to_bits()));
-        assert_eq!(s.with_local(Some(0.8)), Some(0.8));
-        assert_eq!(s.with_local(Some(0.1)), Some(0.75));
-        assert_eq!(s.with_local(None), Some(0.75));
         // The key's order is total_cmp's, signed zeros and infinities included.
         let v = [f32::NEG_INFINITY, -1.0, -0.0, 0.0, 1e-45, 0.5, 1.0, f32::INFINITY];
         for w in v.windows(2) {
