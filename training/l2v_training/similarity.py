@@ -140,6 +140,12 @@ def from_json(d: dict) -> SimilarityMLP:
     return m
 
 
+def exported(model: SimilarityMLP) -> SimilarityMLP:
+    """The network exactly as similarity.json stores it (standardisation folded into the first
+    layer, float32 weights): what the extension computes, for reference values."""
+    return from_json(to_json(model)).eval()
+
+
 def numpy_forward(d: dict, q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Reference forward of similarity.json in float32 numpy (what the extension does)."""
     x = np.concatenate([q, v], axis=-1).astype(np.float32)

@@ -357,9 +357,15 @@ def pick_reference(test_logs, vae, sim, seed):
         s["embedding"] = [ex.f32(t) for t in v.tolist()]
     pairs = []
     pair_idx = [(0, 1), (1, 0), (0, 0), (2, 3), (3, 4), (4, 5), (5, 0), (6, 0), (7, 3), (6, 7)]
+    # the pairs are scored by PyTorch on the network as exported (similarity.json), not on the
+    # trained module: that one standardises its input before the first layer, the file has
+    # the standardisation folded in and rounded to float32, and the two differ by up to ~1e-5
+    # (a smoke bundle once failed the 1e-5 parity check of numpy against it).  On the same
+    # weights PyTorch, numpy and Rust differ only in the order of summation (~1e-12 here).
+    shipped = simmod.exported(sim)
     with torch.no_grad():
         for a, b in pair_idx:
-            s = float(sim(e[a][None], e[b][None])[0])
+            s = float(shipped(e[a][None], e[b][None])[0])
             pairs.append({"a": a, "b": b, "similarity": s})
     return {"scans": scans, "pairs": pairs,
             "note": "embedding = PyTorch VAE mean head on the contract bitmap of ranges[first_beam..=last_beam]; "
