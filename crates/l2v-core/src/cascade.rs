@@ -54,7 +54,9 @@
 //! Rounding: `c` and `u` are sums of exact f64 products of f32 weights, each within
 //! `γ_n` (f64, `n ≤ DIM + h1 + h2 + 4`) of its absolute sum, taken as `10⁻¹²` of it;
 //! `u` is rounded to f32 (`2⁻²⁴` relative) and `u·x` is summed in f32 in 8 lanes of 4
-//! products and 7 adds (`γ₁₂ < 2⁻²⁰` of `Σ|u_i x_i|`), so the per-dimension slack
+//! products and 7 adds (`γ₁₂ < 2⁻²⁰` of `Σ|u_i x_i|`; the AVX2 path of eight rows at a
+//! time, [`LinearStage::each_bound`], fuses the products and sums the lanes by a tree: 7
+//! roundings a term), so the per-dimension slack
 //! `β_i = 2⁻¹⁹|u_i|` covers both, added to the fp32 kernel's `α_i`: the bound is
 //! `c + fl(u·x) + Σ(α_i + β_i)|x_i| + E's constant`, that sum's own roundings covered as in
 //! [`CascadeQuery::upper`]. Underflow in the 64 products and sums adds at most `2⁻¹²⁶` each.
@@ -409,36 +411,111 @@ impl LinearStage {
     /// Keeps the rows of `rows` whose bound reaches `cut` (indices into `keep`, in order);
     /// returns the largest bound of the others (`−∞` if none).
     pub(crate) fn filter(&self, rows: &[Embedding], cut: f64, keep: &mut Vec<u32>) -> f64 {
-        #[cfg(target_arch = "x86_64")]
-        if kernel::KernelPath::F32Avx2.available() {
-            // SAFETY: AVX2 and FMA were just detected; the body only reads the slices.
-            return unsafe { self.filter_avx2(rows, cut, keep) };
-        }
-        self.filter_rows(rows, cut, keep)
-    }
-
-    // The same arithmetic (no FMA contraction: Rust never fuses `*` and `+`), in 8-wide
-    // registers.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn filter_avx2(&self, rows: &[Embedding], cut: f64, keep: &mut Vec<u32>) -> f64 {
-        self.filter_rows(rows, cut, keep)
-    }
-
-    #[inline(always)]
-    fn filter_rows(&self, rows: &[Embedding], cut: f64, keep: &mut Vec<u32>) -> f64 {
         let mut left = f64::NEG_INFINITY;
-        for (i, x) in rows.iter().enumerate() {
-            let u = self.upper(x);
+        self.each_bound(rows, |i, u| {
             // `!(u < cut)`: a NaN bound (never produced) keeps the row too.
             if !(u < cut) {
                 keep.push(i as u32);
             } else {
                 left = left.max(u);
             }
-        }
+        });
         left
     }
+
+    /// `each(i, bound of row i)` for every row, in order: eight rows at a time in AVX2
+    /// registers where the CPU has them, else (and for the last `len % 8` rows) [`Self::upper`].
+    #[inline]
+    pub(crate) fn each_bound(&self, rows: &[Embedding], mut each: impl FnMut(usize, f64)) {
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        if kernel::KernelPath::F32Avx2.available() {
+            // SAFETY: AVX2 and FMA were just detected; the body reads whole groups of eight
+            // rows inside the slice only.
+            done = unsafe { self.each_bound_avx2(rows, &mut each) };
+        }
+        for (i, x) in rows.iter().enumerate().skip(done) {
+            each(i, self.upper(x));
+        }
+    }
+
+    /// The rows `..len − len % 8` of [`Self::each_bound`]; returns how many it did. Per row
+    /// the dot product and the slack are four fused multiply-adds in 8 lanes, summed across
+    /// the lanes by a 3-level tree: a term sees at most 4 + 3 = 7 roundings, within the 12
+    /// [`Self::upper`]'s margins cover (module notes). The guard is an integer maximum of the
+    /// |value| bits of the eight rows (a NaN's bits exceed every finite value's); a group
+    /// with a value beyond it goes to [`Self::upper`] row by row. The f64 steps are
+    /// [`Self::upper`]'s, in the same order (mul, add: no fusion), four rows a register.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn each_bound_avx2(&self, rows: &[Embedding], each: &mut impl FnMut(usize, f64)) -> usize {
+        use std::arch::x86_64::*;
+        let groups = rows.len() / 8;
+        let x = crate::similarity::embeddings_as_f32(rows).as_ptr();
+        // SAFETY (loads): `u` and `slack` are DIM = 32 floats; row r of a group is read at
+        // x + (8g + r)·DIM .. + DIM, inside the slice for g < groups.
+        let u: [__m256; 4] = std::array::from_fn(|c| unsafe { _mm256_loadu_ps(self.u.as_ptr().add(8 * c)) });
+        let sl: [__m256; 4] = std::array::from_fn(|c| unsafe { _mm256_loadu_ps(self.slack.as_ptr().add(8 * c)) });
+        let abs_mask = _mm256_set1_epi32(0x7fff_ffff);
+        let limit = _mm256_set1_epi32(X_LIMIT.to_bits() as i32);
+        let (grow, c) = (_mm256_set1_pd(1.0 + 1.0 / 65536.0), _mm256_set1_pd(self.c));
+        let (constant, tiny) = (_mm256_set1_pd(self.constant), _mm256_set1_pd(1.0 / 1_125_899_906_842_624.0));
+        let abs_pd = _mm256_castsi256_pd(_mm256_set1_epi64x(0x7fff_ffff_ffff_ffff));
+        let mut out = [0f64; 8];
+        for g in 0..groups {
+            let (mut dot, mut mag) = ([_mm256_setzero_ps(); 8], [_mm256_setzero_ps(); 8]);
+            let mut top = _mm256_setzero_si256();
+            for r in 0..8 {
+                let row = unsafe { x.add((8 * g + r) * DIM) };
+                for ch in 0..4 {
+                    let v = unsafe { _mm256_loadu_ps(row.add(8 * ch)) };
+                    let a = _mm256_and_si256(_mm256_castps_si256(v), abs_mask);
+                    top = _mm256_max_epi32(top, a);
+                    dot[r] = _mm256_fmadd_ps(v, u[ch], dot[r]);
+                    mag[r] = _mm256_fmadd_ps(_mm256_castsi256_ps(a), sl[ch], mag[r]);
+                }
+            }
+            if _mm256_movemask_epi8(_mm256_cmpgt_epi32(top, limit)) != 0 {
+                for r in 0..8 {
+                    each(8 * g + r, self.upper(&rows[8 * g + r]));
+                }
+                continue;
+            }
+            let (s, e) = (sum_lanes(&dot), sum_lanes(&mag));
+            for half in 0..2 {
+                let (s, e) = if half == 0 {
+                    (_mm256_cvtps_pd(_mm256_castps256_ps128(s)), _mm256_cvtps_pd(_mm256_castps256_ps128(e)))
+                } else {
+                    (_mm256_cvtps_pd(_mm256_extractf128_ps(s, 1)), _mm256_cvtps_pd(_mm256_extractf128_ps(e, 1)))
+                };
+                let e = _mm256_add_pd(_mm256_mul_pd(e, grow), constant);
+                let mag = _mm256_add_pd(_mm256_add_pd(_mm256_and_pd(c, abs_pd), _mm256_and_pd(s, abs_pd)), e);
+                let bound = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(c, s), e), _mm256_mul_pd(mag, tiny));
+                // SAFETY: 4 f64 into out[4·half ..][..4].
+                unsafe { _mm256_storeu_pd(out.as_mut_ptr().add(4 * half), bound) };
+            }
+            for (r, b) in out.iter().enumerate() {
+                each(8 * g + r, *b);
+            }
+        }
+        groups * 8
+    }
+}
+
+/// The eight lane sums of eight 8-lane vectors, lane r the sum of `v[r]`: two levels of
+/// pairwise horizontal adds and one of the 128-bit halves (three roundings per term).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn sum_lanes(v: &[std::arch::x86_64::__m256; 8]) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    // hadd(a, b) = [a0+a1, a2+a3, b0+b1, b2+b3 | a4+a5, a6+a7, b4+b5, b6+b7]
+    let (h01, h23, h45, h67) = (_mm256_hadd_ps(v[0], v[1]), _mm256_hadd_ps(v[2], v[3]), _mm256_hadd_ps(v[4], v[5]), _mm256_hadd_ps(v[6], v[7]));
+    // [Σ0lo, Σ1lo, Σ2lo, Σ3lo | Σ0hi, Σ1hi, Σ2hi, Σ3hi] over each 128-bit half
+    let (q0, q1) = (_mm256_hadd_ps(h01, h23), _mm256_hadd_ps(h45, h67));
+    // low halves of q0, q1 and high halves of q0, q1: lane r gets v[r]'s two half sums
+    let lo = _mm256_permute2f128_ps(q0, q1, 0x20);
+    let hi = _mm256_permute2f128_ps(q0, q1, 0x31);
+    _mm256_add_ps(lo, hi)
 }
 
 impl CascadeQuery {
@@ -585,6 +662,63 @@ mod tests {
                     None => eprintln!("note: {name} q{qi} has no linear stage (out of range)"),
                 }
                 assert!(cascade.with_linear(false).prepare(&mlp.weights(), pq.first_layer_base()).unwrap().linear.is_none());
+            }
+        }
+    }
+
+    /// The eight-row AVX2 bounds (where the CPU has AVX2) hold as the scalar ones do: on
+    /// real rows and on odd ones (zero, subnormal, scaled near the guard, NaN and beyond the
+    /// guard at every position of a group of eight, a tail shorter than eight), every bound
+    /// is at least the fp32 logit, a guarded row's is `+∞`, the two ways agree to rounding,
+    /// and `filter` keeps exactly the rows whose bound reaches the cut.
+    #[test]
+    fn eight_row_bounds_hold_like_the_scalar_ones() {
+        if !crate::kernel::KernelPath::F32Avx2.available() {
+            eprintln!("note: no AVX2 here; each_bound is the scalar bound");
+        }
+        for (name, mlp) in [("real", real_mlp()), ("monotone", synthetic::monotone_mlp(4, 256, 64))] {
+            let Some(cascade) = mlp.cascade() else { continue };
+            let data = synthetic::robot_log(1000, 5);
+            let mut rows: Vec<Embedding> = data[..600].to_vec();
+            rows.extend([Embedding([0.0; DIM]), Embedding([-0.0; DIM]), Embedding([f32::MIN_POSITIVE / 4.0; DIM])]);
+            for i in 0..64 {
+                let mut e = data[600 + i];
+                match i % 4 {
+                    0 => e.0[i % DIM] = f32::NAN,
+                    1 => e.0[(i * 5) % DIM] = X_LIMIT * 1.5,
+                    2 => e.0.iter_mut().for_each(|v| *v *= 3000.0),
+                    _ => e.0[i % DIM] = -X_LIMIT,
+                }
+                rows.push(e);
+            }
+            rows.extend_from_slice(&data[700..705]); // 672 + 5: a tail of 5
+            for qi in 0..8 {
+                let pq = mlp.prepare(&data[qi * 97]);
+                let cq = cascade.prepare(&mlp.weights(), pq.first_layer_base()).expect("in range");
+                let Some(lin) = cq.linear.as_ref() else { continue };
+                let exact = crate::kernel::tests::exact_logits(&pq, &rows);
+                let mut bounds = vec![f64::NAN; rows.len()];
+                lin.each_bound(&rows, |i, u| bounds[i] = u);
+                for (i, x) in rows.iter().enumerate() {
+                    let (u, s) = (bounds[i], lin.upper(x));
+                    let guarded = x.0.iter().any(|v| !(v.abs() <= X_LIMIT));
+                    if guarded {
+                        assert_eq!(u, f64::INFINITY, "{name} q{qi} row {i}: a guarded row");
+                        continue;
+                    }
+                    assert!(u >= exact[i] as f64, "{name} q{qi} row {i}: bound {u} < logit {}", exact[i]);
+                    assert!((u - s).abs() <= 1e-5 * (1.0 + s.abs()), "{name} q{qi} row {i}: {u} vs scalar {s}");
+                }
+                let mut sorted = bounds.clone();
+                sorted.sort_by(f64::total_cmp);
+                for cut in [sorted[10], sorted[rows.len() / 2], sorted[rows.len() - 80]] {
+                    let mut keep = Vec::new();
+                    let left = lin.filter(&rows, cut, &mut keep);
+                    let want: Vec<u32> = (0..rows.len() as u32).filter(|i| !(bounds[*i as usize] < cut)).collect();
+                    assert_eq!(keep, want, "{name} q{qi} cut {cut}");
+                    let max_left = bounds.iter().copied().filter(|u| *u < cut).fold(f64::NEG_INFINITY, f64::max);
+                    assert_eq!(left, max_left);
+                }
             }
         }
     }

@@ -223,6 +223,7 @@ fn ros_bags_counts_per_topic() {
     assert_eq!(labelled, 1204);
 }
 
+#[cfg(feature = "ros2")]
 fn same_scans(a: &Log, b: &Log, what: &str) {
     assert_eq!(a.scans.len(), b.scans.len(), "{what}");
     for (x, y) in a.scans.iter().zip(&b.scans) {
