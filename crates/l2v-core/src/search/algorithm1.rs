@@ -545,11 +545,15 @@ impl PagedSearch {
         }
         self.starts.push(self.rows.embeddings.len());
         self.stats.rows_scored += self.rows.embeddings.len() as u64;
-        // In phase 1 a row below K's threshold (at most the k-th score: K holds more rows)
-        // enters neither set and is deferred, so its exact score is not needed now: with a
-        // fast kernel, rows whose certified bound is below it are skipped, and their bound
-        // goes into the leaf's (the set of deferred rows is the same: exact < cut either way).
-        let reach = if self.emitting { None } else { self.expand_set.threshold() };
+        // In phase 1 a row below the k-th score is deferred (its leaf keeps its score as a
+        // bound, see keep_scored), so its exact score is not needed now: rows whose certified
+        // bound is below the k-th score are skipped (the cascade, a fast kernel) and their
+        // bound goes into the leaf's. Such a row would otherwise only have joined K (the
+        // `expansion` best rows, well below the k-th): skipping it changes the order of
+        // work, never the answer. With K's threshold as the cut (K = 50k rows) far more rows
+        // passed the cascade; the k-th's made phase 1 ~2.5× faster on 300K real rows, exact
+        // and anytime, with the same anytime recall (examples/paged_time.rs, paged_recall.rs).
+        let reach = if self.emitting { None } else { self.kset.threshold() };
         let used = parts_for(leaves.len(), self.parts.len(), 1);
         let (rows, starts, n) = (&self.rows.embeddings, &self.starts, leaves.len());
         for_each_part(&mut self.parts[..used], |p, part| {
