@@ -748,20 +748,26 @@ impl PagedSearch {
     }
 
     /// Puts unit `u` on emission's walk, keyed by its bound capped by `cap` (its group's),
-    /// unless nothing under it is left to score.
+    /// unless nothing under it is left to score. A unit phase 1 did not bound (a leaf a group
+    /// pruned, a group below it or on a level that stopped bounding) is keyed by `cap` alone,
+    /// itself a certified bound of every row under it: a box bound costs more than scoring
+    /// a leaf through the cascade, and the first k rows never need it (a pruned unit's cap
+    /// is below the k-th score). On 100K real rows, fan-out 2, computing them made emission
+    /// 15 of an exact search's 48 ms (`examples/paged_time.rs`). Only the top units, without a
+    /// cap, are bounded here.
     fn push_pending(&mut self, u: usize, cap: f32) {
         let n = self.state.len();
+        let unknown = self.bounds[u].is_nan();
         let key = if u < n {
             match self.state[u] {
                 Leaf::Scored => return,
                 Leaf::Deferred => self.bounds[u],
+                Leaf::Unscored | Leaf::Pruned if unknown && cap.is_finite() => cap,
                 Leaf::Unscored | Leaf::Pruned => self.bound(u).min(cap),
             }
         } else if !self.open[u - n] {
             return;
-        } else if self.bounds[u].is_nan() && !self.level_checks[self.groups.level(u)].2 {
-            // A level phase 1 stopped bounding (its groups did not prune): walked through
-            // on the group above's key, without a bound of its own.
+        } else if unknown && (cap.is_finite() || !self.level_checks[self.groups.level(u)].2) {
             cap
         } else {
             self.bound(u).min(cap)
