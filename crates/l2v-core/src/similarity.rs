@@ -371,42 +371,60 @@ pub(crate) fn affine(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize
     affine_rows::<TILE_ROWS, 8>(x, n, w_t, n_in, n_out, init, out, relu)
 }
 
+// `affine`'s single rows (the box bounds' centre and radius) in 8 vector registers of
+// chains, pairs likewise.
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn affine_avx512(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
-    affine_rows::<TILE_ROWS, 64>(x, n, w_t, n_in, n_out, init, out, relu)
+    affine_rows_wide::<TILE_ROWS, 64, 64, 128>(x, n, w_t, n_in, n_out, init, out, relu)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn affine_avx2(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
-    affine_rows::<TILE_ROWS, 16>(x, n, w_t, n_in, n_out, init, out, relu)
+    affine_rows_wide::<TILE_ROWS, 16, 32, 64>(x, n, w_t, n_in, n_out, init, out, relu)
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn affine_rows<const R: usize, const C: usize>(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
+    affine_rows_wide::<R, C, C, C>(x, n, w_t, n_in, n_out, init, out, relu)
+}
+
+/// [`affine_rows`] with the ragged pair and single rows in tiles `W2` and `W1` wide.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn affine_rows_wide<const R: usize, const C: usize, const W2: usize, const W1: usize>(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
     let mut r = 0;
     while r + R <= n {
-        affine_cols::<R, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
+        affine_cols::<R, C, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
         r += R;
     }
-    // Ragged bottom edge: a pair (the bounds evaluate children in pairs), then singles.
+    // Ragged bottom edge: a pair (the bounds evaluate children in pairs), then singles, in
+    // wider tiles where given so as many chains run at once (a lone row in a C-wide tile
+    // waits on the FMA latency: the box bounds' single rows spent most of their time
+    // there). Each output is still its own chain, in the same order: the same bits.
     if R > 2 && r + 2 <= n {
-        affine_cols::<2, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
+        affine_cols::<2, W2, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
         r += 2;
     }
     while r < n {
-        affine_cols::<1, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
+        affine_cols::<1, W1, C>(&x[r * n_in..], w_t, n_in, n_out, init, &mut out[r * n_out..], relu);
         r += 1;
     }
 }
 
+/// Outputs in tiles of `W`, then of `C`, then one at a time.
 #[inline(always)]
-fn affine_cols<const R: usize, const C: usize>(x: &[f32], w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
+fn affine_cols<const R: usize, const W: usize, const C: usize>(x: &[f32], w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
     let mut c = 0;
+    while W > C && c + W <= n_out {
+        affine_tile::<R, W>(x, w_t, n_in, n_out, c, init, out, relu);
+        c += W;
+    }
     while c + C <= n_out {
         affine_tile::<R, C>(x, w_t, n_in, n_out, c, init, out, relu);
         c += C;
