@@ -480,6 +480,28 @@ def similarity_stage(logs, vae, args, run_dir, state, log, stop):
     return models[chosen], chosen, results, val_pools, pool_seconds
 
 
+def given_dests(argv):
+    """The destinations of the options on a train command line, as argparse maps them
+    (``--no-channels-last`` sets ``channels_last``; unique prefixes are accepted)."""
+    import argparse
+    p = argparse.ArgumentParser(add_help=False)
+    add_args(p)
+    actions = p._option_string_actions
+    given = set()
+    for a in argv:
+        if not a.startswith("--"):
+            continue
+        opt = a.split("=")[0]
+        act = actions.get(opt)
+        if act is None:
+            matches = {actions[o].dest for o in actions if o.startswith(opt)}
+            act_dest = matches.pop() if len(matches) == 1 else opt.lstrip("-").replace("-", "_")
+            given.add(act_dest)
+        else:
+            given.add(act.dest)
+    return given
+
+
 def _merge_resume_args(args, argv):
     """Options of the run being resumed, overridden by the ones given with --resume."""
     path = Path(args.resume) / "args.json"
@@ -487,7 +509,7 @@ def _merge_resume_args(args, argv):
         raise SystemExit(f"{args.resume} is a run snapshot (snapshot.json): restore it first, "
                          f"python3 -m training restore {args.resume} NEW_RUN_DIR, then train --resume NEW_RUN_DIR")
     saved = ckpt.read_json(path)
-    given = {a.split("=")[0].lstrip("-").replace("-", "_") for a in argv if a.startswith("--")}
+    given = given_dests(argv)
     for k, v in saved.items():
         if k not in given and k != "resume":
             setattr(args, k, v)

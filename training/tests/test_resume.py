@@ -104,3 +104,22 @@ def test_cpu_clock_does_not_spend_the_budget_while_stopped(data_dir, tmp_path):
     assert wall >= stop_s
     # the budget advanced by the CPU time of the steps in between, not by the stop
     assert 0 < b["elapsed"] - a["elapsed"] < wall - stop_s / 2
+
+
+def test_resume_overrides_follow_argparse_destinations(tmp_path):
+    """`--resume RUN --no-channels-last` turns channels_last off (the option's name is not
+    its destination), and the override is saved for later sittings."""
+    from l2v_training import train as trainmod
+    import argparse
+    p = argparse.ArgumentParser()
+    trainmod.add_args(p)
+    saved = vars(p.parse_args(["--threads", "1", "--vae-min", "7"]))
+    assert saved["channels_last"] is True and saved["vae_minutes"] == 7.0
+    (tmp_path / "args.json").write_text(json.dumps(saved))
+    argv = ["train", "--resume", str(tmp_path), "--no-channels-last", "--thr", "2"]
+    args = p.parse_args(argv[1:])
+    trainmod._merge_resume_args(args, argv)
+    assert args.channels_last is False and args.threads == 2 and args.vae_minutes == 7.0
+    again = json.loads((tmp_path / "args.json").read_text())
+    assert again["channels_last"] is False and again["threads"] == 2
+    assert trainmod.given_dests(argv) == {"resume", "channels_last", "threads"}
