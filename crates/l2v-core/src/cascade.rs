@@ -451,7 +451,7 @@ impl LinearStage {
     unsafe fn each_bound_avx2(&self, rows: &[Embedding], each: &mut impl FnMut(usize, f64)) -> usize {
         use std::arch::x86_64::*;
         let groups = rows.len() / 8;
-        let x = crate::similarity::embeddings_as_f32(rows).as_ptr();
+        let x = crate::embedding::embeddings_as_f32(rows).as_ptr();
         // SAFETY (loads): `u` and `slack` are DIM = 32 floats; row r of a group is read at
         // x + (8g + r)·DIM .. + DIM, inside the slice for g < groups.
         let u: [__m256; 4] = std::array::from_fn(|c| unsafe { _mm256_loadu_ps(self.u.as_ptr().add(8 * c)) });

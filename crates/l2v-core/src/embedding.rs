@@ -14,6 +14,13 @@ pub struct Embedding(pub [f32; DIM]);
 /// below that, with room for any sane weights.
 pub const MAX_ABS: f32 = 1e9;
 
+/// A slice of embeddings as the contiguous `n × DIM` matrix it is.
+pub fn embeddings_as_f32(rows: &[Embedding]) -> &[f32] {
+    // SAFETY: Embedding is repr(C) [f32; DIM], so a slice of them is a contiguous n × DIM
+    // matrix of initialised f32, borrowed for as long as the slice.
+    unsafe { std::slice::from_raw_parts(rows.as_ptr() as *const f32, rows.len() * DIM) }
+}
+
 impl Embedding {
     /// A checked embedding: exactly 32 finite values of magnitude at most [`MAX_ABS`].
     pub fn from_slice(v: &[f32]) -> Result<Self> {

@@ -344,12 +344,7 @@ fn score_rows_with<const C1: usize, const C2: usize, const LOGIT: bool>(w: &MlpW
     }
 }
 
-/// A slice of embeddings as the contiguous `n × DIM` matrix it is.
-pub fn embeddings_as_f32(rows: &[Embedding]) -> &[f32] {
-    // SAFETY: Embedding is repr(C) [f32; DIM], so a slice of them is a contiguous n × DIM
-    // matrix of initialised f32, borrowed for as long as the slice.
-    unsafe { std::slice::from_raw_parts(rows.as_ptr() as *const f32, rows.len() * DIM) }
-}
+pub use crate::embedding::embeddings_as_f32;
 
 /// `out[r] = act(init + x[r] · w_t)` for `n` rows of `x` (`n × n_in`, row-major), `w_t`
 /// `n_in × n_out`, `act` ReLU or identity. Each output is the chain
