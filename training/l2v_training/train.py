@@ -480,26 +480,16 @@ def similarity_stage(logs, vae, args, run_dir, state, log, stop):
     return models[chosen], chosen, results, val_pools, pool_seconds
 
 
-def given_dests(argv):
-    """The destinations of the options on a train command line, as argparse maps them
-    (``--no-channels-last`` sets ``channels_last``; unique prefixes are accepted)."""
+def given_dests(train_argv):
+    """The destinations of the options given to ``train`` (the arguments after the word), as
+    argparse itself resolves them: ``--no-channels-last`` sets ``channels_last``, ``--vae-min``
+    ``vae_minutes``.  The same parser with every default suppressed keeps only what was given."""
     import argparse
     p = argparse.ArgumentParser(add_help=False)
     add_args(p)
-    actions = p._option_string_actions
-    given = set()
-    for a in argv:
-        if not a.startswith("--"):
-            continue
-        opt = a.split("=")[0]
-        act = actions.get(opt)
-        if act is None:
-            matches = {actions[o].dest for o in actions if o.startswith(opt)}
-            act_dest = matches.pop() if len(matches) == 1 else opt.lstrip("-").replace("-", "_")
-            given.add(act_dest)
-        else:
-            given.add(act.dest)
-    return given
+    for action in p._actions:
+        action.default = argparse.SUPPRESS
+    return set(vars(p.parse_args(train_argv)))
 
 
 def _merge_resume_args(args, argv):
@@ -509,7 +499,7 @@ def _merge_resume_args(args, argv):
         raise SystemExit(f"{args.resume} is a run snapshot (snapshot.json): restore it first, "
                          f"python3 -m training restore {args.resume} NEW_RUN_DIR, then train --resume NEW_RUN_DIR")
     saved = ckpt.read_json(path)
-    given = given_dests(argv)
+    given = given_dests(argv[1:])
     for k, v in saved.items():
         if k not in given and k != "resume":
             setattr(args, k, v)
@@ -865,7 +855,7 @@ SMOKE_OVERRIDES = dict(vae_minutes=1.0, vae_max_steps=3, vae_batch=8, vae_val_sc
 
 def apply_smoke(args, argv):
     if args.smoke:
-        given = {a.split("=")[0].lstrip("-").replace("-", "_") for a in argv if a.startswith("--")}
+        given = given_dests(argv)
         for k, v in SMOKE_OVERRIDES.items():
             if k not in given:
                 setattr(args, k, v)

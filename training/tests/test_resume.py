@@ -122,4 +122,7 @@ def test_resume_overrides_follow_argparse_destinations(tmp_path):
     assert args.channels_last is False and args.threads == 2 and args.vae_minutes == 7.0
     again = json.loads((tmp_path / "args.json").read_text())
     assert again["channels_last"] is False and again["threads"] == 2
-    assert trainmod.given_dests(argv) == {"resume", "channels_last", "threads"}
+    assert trainmod.given_dests(argv[1:]) == {"resume", "channels_last", "threads"}
+    # --smoke's overrides spare options given abbreviated too
+    smoke = trainmod.apply_smoke(p.parse_args(["--smoke", "--vae-min", "5"]), ["--smoke", "--vae-min", "5"])
+    assert smoke.vae_minutes == 5.0 and smoke.vae_max_steps == trainmod.SMOKE_OVERRIDES["vae_max_steps"]

@@ -366,9 +366,6 @@ pub(crate) fn affine(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize
     affine_rows::<TILE_ROWS, 8>(x, n, w_t, n_in, n_out, init, out, relu)
 }
 
-// `affine`'s single rows (the box bounds' centre and radius) in 8 vector registers of
-// chains, pairs likewise.
-
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -389,7 +386,8 @@ fn affine_rows<const R: usize, const C: usize>(x: &[f32], n: usize, w_t: &[f32],
     affine_rows_wide::<R, C, C, C>(x, n, w_t, n_in, n_out, init, out, relu)
 }
 
-/// [`affine_rows`] with the ragged pair and single rows in tiles `W2` and `W1` wide.
+/// [`affine_rows`] with the ragged pair and single rows in tiles `W2` and `W1` wide: `affine`
+/// gives them 8 vector registers of chains (the box bounds' centre and radius are single rows).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn affine_rows_wide<const R: usize, const C: usize, const W2: usize, const W1: usize>(x: &[f32], n: usize, w_t: &[f32], n_in: usize, n_out: usize, init: &[f32], out: &mut [f32], relu: bool) {
