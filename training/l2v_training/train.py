@@ -361,7 +361,8 @@ def pick_reference(test_logs, vae, sim, seed):
     # trained module: that one standardises its input before the first layer, the file has
     # the standardisation folded in and rounded to float32, and the two differ by up to ~1e-5
     # (a smoke bundle once failed the 1e-5 parity check of numpy against it).  On the same
-    # weights PyTorch, numpy and Rust differ only in the order of summation (~1e-12 here).
+    # weights PyTorch, numpy and Rust differ only in the order of summation (~1e-12 on the
+    # shipped bundle, but up to ~1.2e-5 on smoke models: the 1e-5 check is still flaky).
     shipped = simmod.exported(sim)
     with torch.no_grad():
         for a, b in pair_idx:
