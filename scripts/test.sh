@@ -39,6 +39,9 @@ bash tests/crash/build_vacuum_crash.sh
 log "damaged index files: XX002 naming the index and block, never a crash"
 bash tests/index/corrupt_index.sh
 
+log "CREATE INDEX: its phases in pg_stat_progress_create_index; a cancel during the ε-graph build ends it there"
+bash tests/index/build_cancel.sh
+
 log "TID reuse: a cursor across VACUUM and inserts that take over scored TIDs"
 bash tests/index/tid_reuse.sh
 

@@ -14,6 +14,37 @@ use l2v_core::paged::{graph_refs, MAX_DEGREE, NO_REF};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
 
+/// CREATE INDEX's phases as `pg_stat_progress_create_index.phase` shows them, after
+/// PostgreSQL's own "initializing" (1); the heap scan reports its blocks itself, and the
+/// writing phase counts rows in `tuples_done` of `tuples_total`.
+const PHASES: [(i64, &std::ffi::CStr); 4] = [
+    (2, c"loading rows"),
+    (3, c"ordering rows into leaves"),
+    (4, c"building the epsilon-graph"),
+    (5, c"writing leaves"),
+];
+
+/// # Safety
+/// Called by PostgreSQL as `ambuildphasename`, from any backend reading the progress view.
+#[pg_guard]
+pub unsafe extern "C-unwind" fn ambuildphasename(phase: i64) -> *mut std::ffi::c_char {
+    // PostgreSQL only reads the name (nbtree returns string constants too).
+    PHASES.iter().find(|p| p.0 == phase).map_or(std::ptr::null_mut(), |p| p.1.as_ptr().cast_mut())
+}
+
+/// Sets `pg_stat_progress_create_index.phase` to `PHASES[i]`.
+fn report_phase(i: usize) {
+    // SAFETY: a plain write to this backend's own progress slot (a no-op outside a command
+    // that reports progress).
+    unsafe { pg_sys::pgstat_progress_update_param(pg_sys::PROGRESS_CREATEIDX_SUBPHASE as i32, PHASES[i].0) }
+}
+
+/// Sets one counter of the progress view (`PROGRESS_CREATEIDX_TUPLES_*`).
+fn report_count(param: u32, n: usize) {
+    // SAFETY: as in `report_phase`.
+    unsafe { pg_sys::pgstat_progress_update_param(param as i32, n as i64) }
+}
+
 /// Visits every row the table AM's index-build scan yields for `index` — the rows its
 /// predicate accepts, with the value its column or expression gives (NULL: not indexed) —
 /// calling `f(tid, embedding)`. The one heap scan of CREATE INDEX and `l2v_index_check`.
@@ -129,6 +160,7 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
             wal.commit();
             let (lo, hi) = bounding_box(chunk.iter().map(|r| &r.emb));
             dir.push(DirItem { blkno: b.blkno(), _pad: 0, lo, hi });
+            report_count(pg_sys::PROGRESS_CREATEIDX_TUPLES_DONE, (i * leaf + chunk.len()).min(rows.len()));
             pg_sys::check_for_interrupts!();
         }
         let mut m = new_meta(leaf, epsilon);
@@ -186,6 +218,7 @@ pub unsafe extern "C-unwind" fn ambuild(
         let epsilon = graph_epsilon();
         write_new_meta(index, pg_sys::ForkNumber::MAIN_FORKNUM, &new_meta(leaf, epsilon));
         let (mut rows, mut heap_tuples) = (Vec::<LeafItem>::new(), 0f64);
+        report_phase(0);
         for_each_heap_row(heap, index, index_info, true, |tid, emb| {
             heap_tuples += 1.0;
             if let Some(emb) = emb {
@@ -195,8 +228,12 @@ pub unsafe extern "C-unwind" fn ambuild(
                 }
             }
         });
+        report_phase(1);
         order_into_leaves(&mut rows, leaf, |r| &r.emb);
+        report_phase(2);
         link_rows(&mut rows, leaf, epsilon);
+        report_phase(3);
+        report_count(pg_sys::PROGRESS_CREATEIDX_TUPLES_TOTAL, rows.len());
         write_index(index, &rows, leaf, epsilon);
         let res = pg_sys::palloc0(std::mem::size_of::<pg_sys::IndexBuildResult>()) as *mut pg_sys::IndexBuildResult;
         (*res).heap_tuples = heap_tuples;
@@ -216,7 +253,11 @@ fn graph_epsilon() -> f32 {
 fn link_rows(rows: &mut [LeafItem], leaf: usize, epsilon: f32) {
     let embs: Vec<Embedding> = rows.iter().map(|r| Embedding(r.emb)).collect();
     let params = GraphParams { epsilon, max_degree: MAX_DEGREE, ..Default::default() };
-    let refs = graph_refs(&embs, leaf, &params, |i| 1 + i as u32);
+    // Minutes at 10M rows: the interrupt check lets cancel, statement_timeout and a fast
+    // shutdown end the build (it unwinds out of the graph, which owns nothing else).
+    let refs = graph_refs(&embs, leaf, &params, |i| 1 + i as u32, &mut || {
+        pg_sys::check_for_interrupts!();
+    });
     for (r, n) in rows.iter_mut().zip(refs) {
         r.neighbours = n;
     }

@@ -93,7 +93,7 @@ pub unsafe extern "C-unwind" fn l2v_amhandler(_fcinfo: pg_sys::FunctionCallInfo)
         a.amcostestimate = Some(cost::amcostestimate);
         a.amoptions = Some(options::amoptions);
         a.amproperty = None;
-        a.ambuildphasename = None;
+        a.ambuildphasename = Some(build::ambuildphasename);
         a.amvalidate = Some(amvalidate);
         a.amadjustmembers = None;
         a.ambeginscan = Some(scan::ambeginscan);

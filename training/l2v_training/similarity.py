@@ -158,6 +158,37 @@ def numpy_forward(d: dict, q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return x[..., 0]
 
 
+U32 = 2.0 ** -24     # unit roundoff of float32
+
+
+def forward_error_bound(d: dict, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """A certified bound on |fl(s(q, v)) - s(q, v)| for ANY float32 evaluation of
+    similarity.json: any order of summation, with or without fma (numpy, PyTorch, the Rust
+    kernels all sum differently).  Two such evaluations differ by at most twice this.
+
+    Per layer y = W x + b with an input carrying error e (|e| <= E), a float32 dot product of
+    n terms plus the bias is within gamma_{n+1} (|W| |x^| + |b|) of its exact value
+    (gamma_m = m u / (1 - m u), Higham, Accuracy and Stability, 3.1), and |x^| <= |h| + E with
+    h the exact activation, so E' = |W| E + gamma_{n+1} (|W| (|h| + E) + |b|); ReLU is exact
+    and 1-Lipschitz.  The sigmoid is 1/4-Lipschitz; its own float32 evaluation (exp within a
+    few ulp, an add, a divide, on a value <= 1) adds 8 u.  h is computed in float64 (its own
+    error, ~1e-16 relative, is covered by the 1e-6 slack)."""
+    x = np.concatenate([q, v], axis=-1).astype(np.float32).astype(np.float64)
+    err = np.zeros_like(x)
+    Ls = d["layers"]
+    for k, layer in enumerate(Ls):
+        W = np.array(layer["weight"], dtype=np.float32).astype(np.float64)
+        b = np.array(layer["bias"], dtype=np.float32).astype(np.float64)
+        n = W.shape[1]
+        gamma = (n + 1) * U32 / (1 - (n + 1) * U32)
+        A = np.abs(W)
+        err = err @ A.T + gamma * ((np.abs(x) + err) @ A.T + np.abs(b))
+        x = x @ W.T + b
+        if k < len(Ls) - 1:
+            x = np.maximum(x, 0)
+    return (err[..., 0] / 4 + 8 * U32) * (1 + 1e-6)
+
+
 # ----------------------------------------------------------------------------- triples
 
 class ScanSpec:

@@ -41,8 +41,13 @@ def check_bundle(d: Path):
     assert sim["format"] == "l2v-similarity-mlp/1" and len(sim["layers"]) == 3
     assert np.array(sim["layers"][0]["weight"]).shape[1] == 64
     for p in ref["pairs"]:
+        # the recorded score is PyTorch's float32 forward of the same weights, numpy sums in
+        # another order: the two agree within twice the certified float32 error of the
+        # network (a fixed 1e-5 was below it on smoke models: up to 1.3e-5 was seen)
         s = simmod.numpy_forward(sim, want[p["a"]], want[p["b"]])
-        assert abs(float(s) - p["similarity"]) <= 1e-5
+        tol = 2 * float(simmod.forward_error_bound(sim, want[p["a"]], want[p["b"]]))
+        assert abs(float(s) - p["similarity"]) <= tol, (float(s), p["similarity"], tol)
+        assert tol < 1e-2            # the bound says something
     # the JSON numbers are the shortest decimal of float32 values (f64 parse -> f32 cast is
     # exact, and printing that float32 shortest gives the same number back)
     for layer in sim["layers"]:

@@ -196,3 +196,41 @@ def test_monotone_mlp_scores_self_highest_after_training():
     for k in range(5):
         sv = simmod.numpy_forward(j, np.repeat(q[k:k + 1].numpy(), 900, 0), emb.numpy())
         assert sq[k] >= sv.max() - 1e-6
+
+
+def test_forward_error_bound_covers_any_float32_order():
+    # a random network of the shipped shape with logits of a few units, evaluated in
+    # float32 by numpy and by a sequential sum in reverse order: both within the certified
+    # bound of the float64 value
+    rng = np.random.default_rng(3)
+    sizes = [(256, 64), (64, 256), (1, 64)]
+    d = {"format": "l2v-similarity-mlp/1", "embedding_dim": 32,
+         "layers": [{"weight": (rng.standard_normal(s) * 2 / np.sqrt(s[1])).astype(np.float32).tolist(),
+                     "bias": (rng.standard_normal(s[0]) * 0.5).astype(np.float32).tolist()}
+                    for s in sizes]}
+    q = (rng.standard_normal((200, 32)) * 4).astype(np.float32)
+    v = (rng.standard_normal((200, 32)) * 4).astype(np.float32)
+
+    def forward(x, dot, dtype):
+        for k, layer in enumerate(d["layers"]):
+            W = np.array(layer["weight"], dtype=np.float32).astype(dtype)
+            b = np.array(layer["bias"], dtype=np.float32).astype(dtype)
+            x = dot(x.astype(dtype), W) + b
+            x = np.maximum(x, 0) if k < 2 else 1 / (1 + np.exp(-x))
+        return x[:, 0]
+
+    def reversed_sum(x, W):          # float32, one term at a time, last input first
+        acc = np.zeros((x.shape[0], W.shape[0]), dtype=np.float32)
+        for i in reversed(range(W.shape[1])):
+            acc = acc + x[:, i:i + 1] * W[None, :, i]
+        return acc
+
+    x = np.concatenate([q, v], 1)
+    exact = forward(x.astype(np.float64), lambda a, W: a @ W.T, np.float64)
+    bound = simmod.forward_error_bound(d, q, v)
+    for got in (simmod.numpy_forward(d, q, v).astype(np.float64),
+                forward(x, reversed_sum, np.float32).astype(np.float64)):
+        assert np.all(np.abs(got - exact) <= bound)
+    # a worst case (every rounding error aligned through three layers), far below the
+    # scores' range: ~0.02 on this network, 1-2e-4 on the shipped one (models/)
+    assert 0 < float(bound.max()) < 0.05

@@ -46,6 +46,14 @@ impl Default for GraphParams {
     }
 }
 
+/// Rows of work (a leaf's pairs or a row's local join) between two calls of a build's poll.
+pub const POLL_EVERY: usize = 4096;
+
+/// A long build calls this on its own thread at least every [`POLL_EVERY`] rows of work: the
+/// database's interrupt check, which may unwind out of the build to cancel it (CREATE INDEX
+/// on 10M rows spends minutes here). The build holds nothing that unwinding can leave broken.
+pub type Poll<'a> = &'a mut dyn FnMut();
+
 /// Adjacency lists in compressed sparse rows, nearest neighbour first.
 #[derive(Clone, Debug)]
 pub struct EpsilonGraph {
@@ -56,6 +64,11 @@ pub struct EpsilonGraph {
 impl EpsilonGraph {
     /// The approximate graph (see the module notes).
     pub fn build(rows: &[Embedding], p: &GraphParams) -> EpsilonGraph {
+        Self::build_polling(rows, p, &mut || {})
+    }
+
+    /// [`EpsilonGraph::build`], calling `poll` as [`Poll`] says.
+    pub fn build_polling(rows: &[Embedding], p: &GraphParams, poll: Poll) -> EpsilonGraph {
         assert!(rows.len() < u32::MAX as usize, "row ids are u32");
         assert!(p.max_degree <= u8::MAX as usize, "degree is capped at 255");
         let n = rows.len();
@@ -67,8 +80,14 @@ impl EpsilonGraph {
         let leaf = p.leaf_size.max(2);
         let mut ids: Vec<u32> = (0..n as u32).collect();
         let mut keys: Vec<(f32, u32)> = Vec::with_capacity(n);
+        let mut since_poll = 0usize;
         for _ in 0..p.trees {
             rp_leaves(rows, &mut ids, leaf, &mut rng, &mut keys, &mut |leaf_ids| {
+                since_poll += leaf_ids.len();
+                if since_poll >= POLL_EVERY {
+                    since_poll = 0;
+                    poll();
+                }
                 for (a, &i) in leaf_ids.iter().enumerate() {
                     for &j in &leaf_ids[a + 1..] {
                         let d = squared_distance(&rows[i as usize], &rows[j as usize]);
@@ -79,7 +98,7 @@ impl EpsilonGraph {
             });
         }
         for _ in 0..p.refine_rounds {
-            if lists.refine(rows) == 0 {
+            if lists.refine(rows, poll) == 0 {
                 break;
             }
         }
@@ -260,7 +279,7 @@ impl Lists {
     /// One local join: for every row `i` and every neighbour `j` of it, `j`'s neighbours
     /// become candidates for `i`, where `j` is new in `i`'s list or the neighbour is new in
     /// `j`'s (old–old pairs were already tried). Returns how many lists changed.
-    fn refine(&mut self, rows: &[Embedding]) -> usize {
+    fn refine(&mut self, rows: &[Embedding], poll: Poll) -> usize {
         let n = self.len.len();
         let m = self.m;
         // Snapshot the lists and their flags, then clear the flags: what this round adds is
@@ -270,6 +289,9 @@ impl Lists {
         let snap_new = std::mem::replace(&mut self.new, vec![false; n * m]);
         let mut changed = 0usize;
         for i in 0..n {
+            if i % POLL_EVERY == POLL_EVERY - 1 {
+                poll();
+            }
             let bi = i * m;
             let mut any = false;
             for a in 0..snap_len[i] as usize {
@@ -386,6 +408,36 @@ mod tests {
         assert!(one.neighbours(0).is_empty());
         let zero_eps = EpsilonGraph::build(&clustered(50, 4), &GraphParams { epsilon: 0.0, ..Default::default() });
         assert_eq!(zero_eps.edges(), 0);
+    }
+
+    #[test]
+    fn build_polls_often_and_a_poll_can_cancel_it() {
+        // The index build's interrupt check runs through `poll`: it must come every
+        // POLL_EVERY rows of work in each phase, and unwinding out of it must end the build.
+        let rows = clustered(6 * POLL_EVERY, 6);
+        let p = GraphParams { max_degree: 8, ..Default::default() };
+        let mut calls = 0usize;
+        let polled = EpsilonGraph::build_polling(&rows, &p, &mut || calls += 1);
+        let rounds = p.trees + 1; // at least one refinement round runs on clustered rows
+        assert!(calls >= rounds * (rows.len() / POLL_EVERY - 1), "{calls} polls");
+        let plain = EpsilonGraph::build(&rows, &p);
+        assert_eq!((polled.offsets, polled.neighbours), (plain.offsets, plain.neighbours));
+        for stop_at in [1, calls / 2, calls] {
+            let mut k = 0usize;
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                EpsilonGraph::build_polling(&rows, &p, &mut || {
+                    k += 1;
+                    if k == stop_at {
+                        panic!("cancelled");
+                    }
+                })
+            }));
+            assert!(r.is_err(), "the build went on after poll {stop_at} unwound");
+            assert_eq!(k, stop_at);
+        }
+        let mut ref_calls = 0usize;
+        crate::graph::refs::graph_refs(&rows, 16, &p, |i| i as u32, &mut || ref_calls += 1);
+        assert!(ref_calls >= rounds * (rows.len() / POLL_EVERY - 1) + rows.len() / POLL_EVERY - 1, "{ref_calls} polls");
     }
 
     #[test]

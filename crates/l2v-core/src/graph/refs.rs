@@ -1,7 +1,7 @@
 //! The ε-graph as the `l2v` index stores it: each row's neighbours as *refs* (leaf unit and
 //! slot, [`make_ref`]) to rows of any leaf, at most [`MAX_DEGREE`] per row.
 
-use crate::graph::{squared_distance, EpsilonGraph, GraphParams};
+use crate::graph::{squared_distance, EpsilonGraph, GraphParams, Poll, POLL_EVERY};
 use crate::embedding::Embedding;
 
 /// Neighbours kept per row (the ε-graph's degree cap in the index).
@@ -39,13 +39,18 @@ pub fn split_ref(r: u32) -> (u32, usize) {
 /// neighbour already kept than to the row. Without it the M nearest of a row that has many
 /// near-duplicates (a robot standing still, or a tiled benchmark) are all duplicates, the
 /// graph falls apart into cliques, and Algorithm 1 cannot walk from one place to the next.
-pub fn graph_refs(rows: &[Embedding], leaf: usize, params: &GraphParams, unit_of_leaf: impl Fn(usize) -> u32) -> Vec<[u32; MAX_DEGREE]> {
+///
+/// `poll` is called as [`Poll`] says (the index build passes the interrupt check).
+pub fn graph_refs(rows: &[Embedding], leaf: usize, params: &GraphParams, unit_of_leaf: impl Fn(usize) -> u32, poll: Poll) -> Vec<[u32; MAX_DEGREE]> {
     assert!(leaf >= 1 && leaf <= MAX_LEAF_ROWS, "leaves hold 1 to {MAX_LEAF_ROWS} rows");
     let p = GraphParams { max_degree: CANDIDATES, ..params.clone() };
-    let g = EpsilonGraph::build(rows, &p);
+    let g = EpsilonGraph::build_polling(rows, &p, &mut *poll);
     let keep = params.max_degree.min(MAX_DEGREE);
     (0..rows.len())
         .map(|i| {
+            if i % POLL_EVERY == POLL_EVERY - 1 {
+                poll();
+            }
             let mut out = [NO_REF; MAX_DEGREE];
             let mut kept: Vec<usize> = Vec::with_capacity(keep);
             let cands = g.neighbours(i);

@@ -79,7 +79,7 @@ impl MemoryLeaves {
         let mut order: Vec<(Embedding, i64)> = rows.iter().copied().zip(ids.iter().copied()).collect();
         order_into_leaves(&mut order, leaf, |r| &r.0 .0);
         let embs: Vec<Embedding> = order.iter().map(|r| r.0).collect();
-        let refs = graph_refs(&embs, leaf, graph, |i| i as u32);
+        let refs = graph_refs(&embs, leaf, graph, |i| i as u32, &mut || {});
         let mut leaves = Vec::new();
         let mut boxes = Vec::new();
         for (c, chunk) in order.chunks(leaf).enumerate() {
