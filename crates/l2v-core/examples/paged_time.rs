@@ -3,9 +3,10 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--write]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write]
 //!
-//! `--write` also writes the table to docs/results/paged.md.
+//! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
+//! (default: the cores, at most 8), the brute-force kernel too.
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
@@ -19,6 +20,10 @@ mod common;
 fn main() {
     let (n, nq, k) = (common::arg(1, 1_000_000), common::arg(2, 10), 200);
     let write = std::env::args().any(|a| a == "--write");
+    let argv: Vec<String> = std::env::args().collect();
+    if let Some(t) = argv.iter().position(|a| a == "--threads").and_then(|i| argv.get(i + 1)) {
+        l2v_core::parallel::set_threads(t.parse().expect("--threads N"));
+    }
     let mut r = SplitMix64(1);
     let Some((bundle, rows)) = common::setup("paged_time", n, &mut r) else { return };
     let jitter = common::jitter;
