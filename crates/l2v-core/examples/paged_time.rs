@@ -6,7 +6,7 @@
 //!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
-//! (default: the cores, at most 8), the brute-force kernel too.
+//! (default: the cores, at most 8; the brute-force kernel stays on one).
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
