@@ -40,14 +40,18 @@ def check_bundle(d: Path):
     sim = json.loads((d / "similarity.json").read_text())
     assert sim["format"] == "l2v-similarity-mlp/1" and len(sim["layers"]) == 3
     assert np.array(sim["layers"][0]["weight"]).shape[1] == 64
+    tols = []
     for p in ref["pairs"]:
         # the recorded score is PyTorch's float32 forward of the same weights, numpy sums in
         # another order: the two agree within twice the certified float32 error of the
-        # network (a fixed 1e-5 was below it on smoke models: up to 1.3e-5 was seen)
+        # network (a fixed 1e-5 was below it on smoke models: up to 1.3e-5 was seen). The
+        # bound is a worst case: ~2e-4 on the shipped network, up to a few 1e-2 on smoke
+        # models' large activations.
         s = simmod.numpy_forward(sim, want[p["a"]], want[p["b"]])
         tol = 2 * float(simmod.forward_error_bound(sim, want[p["a"]], want[p["b"]]))
         assert abs(float(s) - p["similarity"]) <= tol, (float(s), p["similarity"], tol)
-        assert tol < 1e-2            # the bound says something
+        tols.append(tol)
+    man["parity_tolerance"] = max(tols)
     # the JSON numbers are the shortest decimal of float32 values (f64 parse -> f32 cast is
     # exact, and printing that float32 shortest gives the same number back)
     for layer in sim["layers"]:
@@ -62,6 +66,7 @@ def test_shipped_bundle():
         pytest.skip("models/manifest.json not present (run training/train.sh)")
     man = check_bundle(d)
     assert not man["training"]["smoke"]
+    assert man["parity_tolerance"] < 1e-3     # the shipped network's bound says something
 
 
 def test_smoke_training_end_to_end(data_dir, tmp_path):
