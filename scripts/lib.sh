@@ -86,6 +86,12 @@ psql_at() {
 
 # --- helpers for the reliability tests (tests/replication, tests/crash, tests/load) ---
 
+# check WHAT OUTPUT: logs "ok: WHAT" when OUTPUT is "t", else "FAILED: WHAT" and counts it in
+# $fails (the caller sets fails=0 and exits non-zero at the end if it grew).
+check() {
+    if [ "$2" = t ]; then log "ok: $1"; else log "FAILED: $1 (got: $2)"; fails=$((fails + 1)); fi
+}
+
 # SQL defining rnd_emb(seed): a deterministic synthetic embedding per seed, for tests that
 # need many rows without the encoder (feed it to psql).
 sql_rnd_emb() {

@@ -160,7 +160,7 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
             wal.commit();
             let (lo, hi) = bounding_box(chunk.iter().map(|r| &r.emb));
             dir.push(DirItem { blkno: b.blkno(), _pad: 0, lo, hi });
-            report_count(pg_sys::PROGRESS_CREATEIDX_TUPLES_DONE, (i * leaf + chunk.len()).min(rows.len()));
+            report_count(pg_sys::PROGRESS_CREATEIDX_TUPLES_DONE, i * leaf + chunk.len());
             pg_sys::check_for_interrupts!();
         }
         let mut m = new_meta(leaf, epsilon);

@@ -13,9 +13,6 @@ source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
 N="${L2V_BUILD_CANCEL_ROWS:-400000}"
 extension_db buildcancel "${L2V_BUILD_CANCEL_PORT:-54366}" bc
 fails=0
-check() {  # check WHAT CONDITION-OUTPUT: CONDITION-OUTPUT must be "t"
-    if [ "$2" = t ]; then log "ok: $1"; else log "FAILED: $1 (got: $2)"; fails=$((fails + 1)); fi
-}
 q -c "CREATE TABLE t (id bigint, embedding l2v_embedding)"
 q -c "INSERT INTO t SELECT i, rnd_emb(i) FROM generate_series(1, $N) i"
 log "$N rows"

@@ -46,9 +46,6 @@ a() {  # a SQL: run SQL in session A, print its output
     log "session A did not answer"; return 1
 }
 fails=0
-check() {  # check WHAT CONDITION-OUTPUT: CONDITION-OUTPUT must be "t"
-    if [ "$2" = t ]; then log "ok: $1"; else log "FAILED: $1 (got: $2)"; fails=$((fails + 1)); fi
-}
 a "SET enable_seqscan = off; SET l2v.search_k = 1000000"   # k above the row count: no leaf is pruned
 a "BEGIN; DECLARE c CURSOR FOR SELECT id FROM t ORDER BY embedding <~> $Q"
 first=$(a "FETCH 1 FROM c")

@@ -13,7 +13,7 @@ from l2v_training import export as ex
 from l2v_training import similarity as simmod
 
 
-def check_bundle(d: Path):
+def check_bundle(d: Path, max_parity_tolerance: float = float("inf")):
     man = ex.verify_bundle(d)                       # sha256s + model_id
     assert man["format_version"] == 1 and man["embedding_dim"] == 32
     assert man["bitmap"] == {"format": "l2v-bitmap/1", "size": 256, "range_m": 10.0, "pixel_m": 0.078125}
@@ -40,18 +40,17 @@ def check_bundle(d: Path):
     sim = json.loads((d / "similarity.json").read_text())
     assert sim["format"] == "l2v-similarity-mlp/1" and len(sim["layers"]) == 3
     assert np.array(sim["layers"][0]["weight"]).shape[1] == 64
-    tols = []
-    for p in ref["pairs"]:
-        # the recorded score is PyTorch's float32 forward of the same weights, numpy sums in
-        # another order: the two agree within twice the certified float32 error of the
-        # network (a fixed 1e-5 was below it on smoke models: up to 1.3e-5 was seen). The
-        # bound is a worst case: ~2e-4 on the shipped network, up to a few 1e-2 on smoke
-        # models' large activations.
-        s = simmod.numpy_forward(sim, want[p["a"]], want[p["b"]])
-        tol = 2 * float(simmod.forward_error_bound(sim, want[p["a"]], want[p["b"]]))
-        assert abs(float(s) - p["similarity"]) <= tol, (float(s), p["similarity"], tol)
-        tols.append(tol)
-    man["parity_tolerance"] = max(tols)
+    # the recorded scores are PyTorch's float32 forward of the same weights, numpy sums in
+    # another order: the two agree within twice the certified float32 error of the network
+    # (a fixed 1e-5 was below it on smoke models: up to 1.3e-5 was seen). The bound is a worst
+    # case: ~2e-4 on the shipped network, up to a few 1e-2 on smoke models' large activations.
+    a = want[[p["a"] for p in ref["pairs"]]]
+    b = want[[p["b"] for p in ref["pairs"]]]
+    recorded = np.array([p["similarity"] for p in ref["pairs"]])
+    s = simmod.numpy_forward(sim, a, b).astype(np.float64)
+    tol = 2 * simmod.forward_error_bound(sim, a, b)
+    assert np.all(np.abs(s - recorded) <= tol), (s, recorded, tol)
+    assert tol.max() < max_parity_tolerance, tol.max()
     # the JSON numbers are the shortest decimal of float32 values (f64 parse -> f32 cast is
     # exact, and printing that float32 shortest gives the same number back)
     for layer in sim["layers"]:
@@ -64,9 +63,8 @@ def test_shipped_bundle():
     d = REPO / "models"
     if not (d / "manifest.json").exists():
         pytest.skip("models/manifest.json not present (run training/train.sh)")
-    man = check_bundle(d)
+    man = check_bundle(d, max_parity_tolerance=1e-3)    # the shipped network's bound says something
     assert not man["training"]["smoke"]
-    assert man["parity_tolerance"] < 1e-3     # the shipped network's bound says something
 
 
 def test_smoke_training_end_to_end(data_dir, tmp_path):
