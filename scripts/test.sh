@@ -45,6 +45,9 @@ bash tests/index/build_cancel.sh
 log "TID reuse: a cursor across VACUUM and inserts that take over scored TIDs"
 bash tests/index/tid_reuse.sh
 
+log "directory cache: kept between scans, read again after any change to a directory page"
+bash tests/index/directory_cache.sh
+
 log "dump/restore: pg_dump + pg_restore give identical answers"
 bash tests/dump/dump_restore.sh
 

@@ -5,7 +5,8 @@
 //! propagation and CROWN through the MLP, `l2v_core::bounds::BoxBounds`), then exact
 //! ordered emission (`l2v_core::paged`).
 //!
-//! Phases: [`build`] (CREATE INDEX), [`insert`], [`scan`], [`vacuum`], [`cost`], and
+//! Phases: [`build`] (CREATE INDEX), [`insert`], [`scan`] (reading the leaf boxes through
+//! [`directory`], kept across scans), [`vacuum`], [`cost`], and
 //! [`check`] (`l2v_index_check`); the page layout and RAII buffer / Generic WAL guards are
 //! in [`page`], reloptions in [`options`].
 
@@ -15,6 +16,7 @@ use pgrx::prelude::*;
 mod build;
 mod check;
 mod cost;
+mod directory;
 mod insert;
 mod options;
 mod page;
@@ -43,6 +45,7 @@ pub fn index_model(index: pg_sys::Oid) -> Option<String> {
 pub fn init() {
     options::init();
     scan::init_gucs();
+    directory::init_gucs();
 }
 
 /// V1 call-convention record for the handler, which is written by hand because it returns

@@ -214,6 +214,12 @@ impl<'a> PageRef<'a> {
         unsafe { std::ptr::read(self.page as *const pg_sys::PageHeaderData) }
     }
 
+    /// The LSN of the page's last WAL-logged change (0 if none: see `directory`).
+    pub fn lsn(&self) -> u64 {
+        let l = self.header().pd_lsn;
+        ((l.xlogid as u64) << 32) | l.xrecoff as u64
+    }
+
     pub fn is_new(&self) -> bool {
         self.header().pd_upper == 0
     }

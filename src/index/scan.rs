@@ -16,6 +16,7 @@
 //! Anytime mode: `l2v.max_evaluations` and `l2v.max_time_ms` stop the scoring early (the
 //! rows then come best first among those scored); `l2v_last_scan_stats()` reports.
 
+use super::directory::Directory;
 use super::page::*;
 use crate::model;
 use l2v_core::embedding::{Embedding, DIM};
@@ -118,6 +119,7 @@ pub fn last_scan_stats() -> Option<SearchStats> {
 /// earlier query's).
 pub fn forget_last_scan_stats() {
     LAST.with(|l| l.set(None));
+    super::directory::forget_last();
 }
 
 /// Records what an `l2v_topk` call did: `read` says how it read the collection
@@ -135,13 +137,16 @@ pub fn record_topk_stats(read: &'static str, stats: SearchStats) {
 /// the collection: "index" (its l2v index's ordered scan, called directly), "table" (every
 /// row, read through the table access method), "sql-index" and "sql" (the same through an
 /// SQL query: row-level security and the like), "partitions" (a partitioned or foreign
-/// collection); a read of every row scores every row and uses no leaves.
+/// collection); a read of every row scores every row and uses no leaves. "directory" says how
+/// the index scan got its directory of leaf boxes: "cached" (kept from an earlier scan of this
+/// backend, every page unchanged), "read, kept" or "read" (`l2v.directory_cache_mb`).
 #[pg_extern(volatile, parallel_unsafe)]
 fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
     let (s, read) = LAST.with(|l| l.get())?;
     let scored = s.leaves_sampled + s.leaves_expanded + s.leaves_emission;
     Some(pgrx::JsonB(serde_json::json!({
         "read": read,
+        "directory": super::directory::last_read(),
         "rows_scored": s.rows_scored,
         "rows_returned": s.rows_returned,
         "leaves_total": s.leaves_total,
@@ -163,14 +168,12 @@ fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
 /// The leaves of one index as the evaluator reads them.
 struct PgLeaves {
     index: pg_sys::Relation,
-    blknos: Vec<pg_sys::BlockNumber>,
-    /// Leaf position by block number (u32::MAX: not a leaf in the directory).
-    leaf_at: Vec<u32>,
+    dir: std::rc::Rc<Directory>,
 }
 
 impl LeafStore for PgLeaves {
     fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
-        let blk = self.blknos[leaf];
+        let blk = self.dir.blknos[leaf];
         // SAFETY: `self.index` is the scan's index relation, open until amendscan; the page
         // is read under the share lock `b` holds, and items are copied out before it drops.
         unsafe {
@@ -183,8 +186,7 @@ impl LeafStore for PgLeaves {
     }
 
     fn leaf_of(&self, r: u32) -> Option<usize> {
-        let (blk, _) = split_ref(r);
-        self.leaf_at.get(blk as usize).filter(|l| **l != u32::MAX).map(|l| *l as usize)
+        self.dir.leaf_at(split_ref(r).0)
     }
 }
 
@@ -336,15 +338,14 @@ impl State {
     /// # Safety
     /// `index` is the scan's open index relation.
     unsafe fn start(&mut self, index: pg_sys::Relation) {
-        // SAFETY: every page is read under the share lock of its `Buf`, copied out before the
-        // lock is released; `leaf_at` is only written at blocks below `nblocks`.
+        // SAFETY: the meta page is read under the share lock of its `Buf`, copied out before
+        // the lock is released; the directory and leaves are read likewise (`directory`, `PgLeaves`).
         unsafe {
             crate::gucs::apply_kernel();
             let meta = {
                 let mb = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_SHARE);
                 check_meta(index, mb.view())
             };
-            let first = meta.first_dir;
             // The rows were embedded with the index's model: ordering them by another would
             // be silently wrong, so the session must be using that model.
             if let Some(built) = meta.model_id() {
@@ -357,49 +358,8 @@ impl State {
                     );
                 }
             }
-            // Concurrent inserts extend the index while the directory is read (a new leaf's
-            // block exists before its directory entry does), so a block past this size is
-            // checked against the size at that moment before it counts as damage.
-            let size_now = || pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
-            let mut nblocks = size_now();
-            let mut blknos = Vec::new();
-            let mut lo: Vec<f32> = Vec::new();
-            let mut hi: Vec<f32> = Vec::new();
-            let mut blk = first;
-            let mut pages = 0u64;
-            while blk != INVALID_BLOCK {
-                let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
-                for (_, d) in page_items::<DirItem>(index, &b, PAGE_DIR, dir_capacity()) {
-                    if d.blkno >= nblocks {
-                        nblocks = size_now();
-                    }
-                    if d.blkno == META_BLKNO || d.blkno >= nblocks {
-                        corrupt(index, blk, format!("has a directory entry for block {}, but the index has {nblocks} blocks", d.blkno));
-                    }
-                    blknos.push(d.blkno);
-                    lo.extend_from_slice(&d.lo);
-                    hi.extend_from_slice(&d.hi);
-                }
-                let next = b.view().next();
-                pages += 1;
-                if next != INVALID_BLOCK && next >= nblocks {
-                    nblocks = size_now();
-                }
-                if next != INVALID_BLOCK && (next == META_BLKNO || next >= nblocks) {
-                    corrupt(index, blk, format!("links to directory block {next}, but the index has {nblocks} blocks"));
-                }
-                if pages > nblocks as u64 {
-                    corrupt(index, blk, "is in a directory chain that loops");
-                }
-                blk = next;
-            }
-            let n = blknos.len();
-            let mut leaf_at = vec![u32::MAX; nblocks as usize];
-            for (i, b) in blknos.iter().enumerate() {
-                if let Some(slot) = leaf_at.get_mut(*b as usize) {
-                    *slot = i as u32;
-                }
-            }
+            let dir = super::directory::read(index, &meta);
+            let n = dir.blknos.len();
             // Without a query (ORDER BY embedding <~> NULL) every row still comes out, in an
             // arbitrary order: all bounds equal, scored against zeros.
             let q = self.query.unwrap_or(Embedding([0.0; DIM]));
@@ -407,11 +367,11 @@ impl State {
             self.model = Some((started.clone(), model::fingerprint(&started)));
             let m = started.borrow();
             let mut search = if self.query.is_some() {
-                PagedSearch::over_boxes(&m.bundle.similarity, &q, lo, hi, self.params.clone())
+                PagedSearch::over_boxes(&m.bundle.similarity, &q, dir.boxes.clone(), self.params.clone())
             } else {
                 PagedSearch::new(n, Box::new(|_, _| 1.0f32), self.params.clone())
             };
-            let mut store = PgLeaves { index, blknos, leaf_at };
+            let mut store = PgLeaves { index, dir };
             if self.query.is_some() {
                 search.run(&mut store, &m.bundle.similarity.prepare(&q));
             }
@@ -441,10 +401,12 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
         let q = st.query.unwrap_or(Embedding([0.0; DIM]));
         let m = st.model_in_force(index);
         let (search, store) = st.search.as_mut().expect("started");
-        let out = {
+        // Preparing the query (its first-layer product) cost ~6 µs a row returned: only when
+        // a leaf must be scored.
+        let out = search.next_unscored(store).unwrap_or_else(|_| {
             let m = m.borrow();
             search.next(store, &m.bundle.similarity.prepare(&q))
-        };
+        });
         set_last(search.stats());
         match out {
             Some((key, _)) => {

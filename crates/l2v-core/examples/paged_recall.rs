@@ -25,6 +25,7 @@ fn main() {
     let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: eps, max_degree: MAX_DEGREE, ..Default::default() });
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
     let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
+    let unit_boxes = std::rc::Rc::new(UnitBoxes::new(lo, hi, 0));
     // Queries: random rows (originals or tiled copies), jittered again.
     let qs: Vec<Embedding> = (0..nq).map(|_| { let i = r.below(n); jitter(&rows[i], &mut r) }).collect();
     let truths: Vec<HashSet<i64>> = qs.iter().map(|q| brute_force(&mlp.prepare(q), &ids, &rows, k).iter().map(|s| s.id).collect()).collect();
@@ -37,7 +38,7 @@ fn main() {
             for (q, truth) in qs.iter().zip(&truths) {
                 let pq = mlp.prepare(q);
                 let p = SearchParams { k, expansion: factor * k, budget: Budget::evaluations((n as f64 * frac) as u64), ..Default::default() };
-                let mut s = PagedSearch::over_boxes(mlp, q, lo.clone(), hi.clone(), p);
+                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), p);
                 s.run(&mut store, &pq);
                 rec += (0..k).filter_map(|_| s.next(&mut store, &pq)).filter(|x| truth.contains(&x.0)).count() as f64 / k as f64;
             }

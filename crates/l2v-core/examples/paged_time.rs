@@ -53,12 +53,14 @@ fn main() {
     let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000)] {
         for fanout in [1usize, GROUP_FANOUT, 8] {
+            // Once per set of leaves, as the index keeps them across scans.
+            let unit_boxes = std::rc::Rc::new(UnitBoxes::new(lo.clone(), hi.clone(), fanout));
             let (mut ts, mut trun, mut temit, mut ttot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             let (mut scored, mut bounded, mut gb, mut gp, mut rec) = (0u64, 0u64, 0u64, 0u64, 0f64);
             for (q, want) in qs.iter().zip(&truths) {
                 let t = Instant::now();
                 let pq = mlp.prepare(q);
-                let mut s = PagedSearch::over_boxes(mlp, q, lo.clone(), hi.clone(), SearchParams { k, budget, group_fanout: fanout, ..Default::default() });
+                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, ..Default::default() });
                 let t1 = t.elapsed().as_secs_f64() * 1e3;
                 s.run(&mut store, &pq);
                 let t2 = t.elapsed().as_secs_f64() * 1e3;

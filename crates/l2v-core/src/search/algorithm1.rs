@@ -63,33 +63,72 @@ const UNKNOWN: f32 = f32::NAN;
 /// anyway: IBP alone, without CROWN's tightening).
 pub type BoundFn = Box<dyn FnMut(usize, Option<f32>) -> f32>;
 
-/// Bounds of the units of `groups` from the leaves' boxes (`lo`, `hi`: `DIM` values per
-/// leaf) for query `q`: IBP and CROWN over each box ([`BoxBounds`], the one bound module),
-/// a group's box being the bounding box of its leaves'; the rounding slack is taken over
-/// the box of all leaves (the root's).
-fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, mut lo: Vec<f32>, mut hi: Vec<f32>, groups: &Groups) -> BoundFn {
-    fn as_dim(c: &[f32]) -> &[f32; DIM] {
-        c.try_into().expect("DIM values per unit")
-    }
-    debug_assert_eq!(lo.len(), groups.leaves() * DIM);
-    lo.reserve((groups.units() - groups.leaves()) * DIM);
-    hi.reserve((groups.units() - groups.leaves()) * DIM);
-    for node in groups.leaves()..groups.units() {
-        // The group's box: the smallest lo and largest hi of its children's, per dimension.
-        let c = groups.children(node);
-        let (mut lo_b, mut hi_b) = ([f32::INFINITY; DIM], [f32::NEG_INFINITY; DIM]);
-        for (l, h) in lo[c.start * DIM..c.end * DIM].chunks_exact(DIM).zip(hi[c.start * DIM..c.end * DIM].chunks_exact(DIM)) {
-            for ((lb, hb), (x, y)) in lo_b.iter_mut().zip(hi_b.iter_mut()).zip(l.iter().zip(h)) {
-                *lb = lb.min(*x);
-                *hb = hb.max(*y);
+/// The boxes of a search's units — the leaves' (`DIM` lows and highs per leaf), then those of
+/// their [`Groups`] — and the box of them all. They depend on the leaves only, not on the
+/// query, so they are made once and shared by every search over the same leaves (the `l2v`
+/// index keeps them across scans while its directory is unchanged).
+#[derive(Debug)]
+pub struct UnitBoxes {
+    groups: Groups,
+    lo: Vec<f32>,
+    hi: Vec<f32>,
+    /// The root's box (every leaf's): it sizes the bounds' rounding slack.
+    all: ([f32; DIM], [f32; DIM]),
+}
+
+fn as_dim(c: &[f32]) -> &[f32; DIM] {
+    c.try_into().expect("DIM values per unit")
+}
+
+impl UnitBoxes {
+    /// From the leaves' boxes, grouped `fanout` units a group (0: [`GROUP_FANOUT`], 1: no
+    /// groups).
+    pub fn new(mut lo: Vec<f32>, mut hi: Vec<f32>, fanout: usize) -> UnitBoxes {
+        assert_eq!(lo.len(), hi.len(), "as many lows as highs");
+        assert_eq!(lo.len() % DIM, 0, "DIM values per leaf");
+        let groups = Groups::new(lo.len() / DIM, if fanout == 0 { GROUP_FANOUT } else { fanout });
+        lo.reserve_exact((groups.units() - groups.leaves()) * DIM);
+        hi.reserve_exact((groups.units() - groups.leaves()) * DIM);
+        for node in groups.leaves()..groups.units() {
+            // The group's box: the smallest lo and largest hi of its children's, per dimension.
+            let c = groups.children(node);
+            let (mut lo_b, mut hi_b) = ([f32::INFINITY; DIM], [f32::NEG_INFINITY; DIM]);
+            for (l, h) in lo[c.start * DIM..c.end * DIM].chunks_exact(DIM).zip(hi[c.start * DIM..c.end * DIM].chunks_exact(DIM)) {
+                for ((lb, hb), (x, y)) in lo_b.iter_mut().zip(hi_b.iter_mut()).zip(l.iter().zip(h)) {
+                    *lb = lb.min(*x);
+                    *hb = hb.max(*y);
+                }
             }
+            lo.extend_from_slice(&lo_b);
+            hi.extend_from_slice(&hi_b);
         }
-        lo.extend_from_slice(&lo_b);
-        hi.extend_from_slice(&hi_b);
+        let all = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
+        UnitBoxes { groups, lo, hi, all }
     }
-    let (all_lo, all_hi) = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
-    let mut bb = BoxBounds::new(&mlp.prepare(q), &all_lo, &all_hi);
-    Box::new(move |i, below| bb.upper_bound_below(as_dim(&lo[i * DIM..(i + 1) * DIM]), as_dim(&hi[i * DIM..(i + 1) * DIM]), below))
+
+    pub fn leaves(&self) -> usize {
+        self.groups.leaves()
+    }
+
+    /// Unit `i`'s box.
+    pub fn unit(&self, i: usize) -> (&[f32; DIM], &[f32; DIM]) {
+        (as_dim(&self.lo[i * DIM..(i + 1) * DIM]), as_dim(&self.hi[i * DIM..(i + 1) * DIM]))
+    }
+
+    /// Heap bytes held (a cache's accounting).
+    pub fn heap_bytes(&self) -> usize {
+        (self.lo.capacity() + self.hi.capacity()) * std::mem::size_of::<f32>() + self.groups.starts.capacity() * std::mem::size_of::<usize>()
+    }
+}
+
+/// Bounds of the units of `boxes` for query `q`: IBP and CROWN over each box ([`BoxBounds`],
+/// the one bound module); the rounding slack is taken over the root's box.
+fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> BoundFn {
+    let mut bb = BoxBounds::new(&mlp.prepare(q), &boxes.all.0, &boxes.all.1);
+    Box::new(move |i, below| {
+        let (lo, hi) = boxes.unit(i);
+        bb.upper_bound_below(lo, hi, below)
+    })
 }
 
 /// Leaves per group, and groups per group above, when `SearchParams::group_fanout` is 0.
@@ -248,6 +287,10 @@ struct Expansion {
     end: usize,
 }
 
+/// [`PagedSearch::next_unscored`]: the next row needs a leaf scored, so the prepared query.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NeedsQuery;
+
 /// One query's search over a set of leaves (see the module notes).
 pub struct PagedSearch {
     /// Per unit (leaves, then groups: [`Groups`]): its certified bound once computed
@@ -318,12 +361,13 @@ impl ScorePart {
 }
 
 impl PagedSearch {
-    /// A search over leaves with boxes `lo`, `hi` (`DIM` values per leaf, see
+    /// A search over leaves with boxes `boxes` (see [`UnitBoxes`],
     /// [`crate::search::store::MemoryLeaves::build`] or the index's directory) for query `q`,
-    /// bounded by [`BoxBounds`] over the leaves and their groups.
-    pub fn over_boxes(mlp: &SimilarityMlp, q: &Embedding, lo: Vec<f32>, hi: Vec<f32>, params: SearchParams) -> Self {
-        let groups = Self::groups_for(lo.len() / DIM, &params);
-        let bound = box_bound_fn(mlp, q, lo, hi, &groups);
+    /// bounded by [`BoxBounds`] over the leaves and their groups (the boxes' grouping, not
+    /// `params.group_fanout`).
+    pub fn over_boxes(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>, params: SearchParams) -> Self {
+        let groups = boxes.groups.clone();
+        let bound = box_bound_fn(mlp, q, boxes);
         Self::with_groups(groups, bound, params)
     }
 
@@ -777,6 +821,18 @@ impl PagedSearch {
 
     /// Phase 2: the next row, best first (see the module notes); None when all are out.
     pub fn next(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery) -> Option<(i64, f32)> {
+        self.emit(store, Some(pq)).unwrap_or_else(|_| unreachable!("the query was given"))
+    }
+
+    /// As [`Self::next`] while the next row needs no leaf scored (most rows of a top-k, whose
+    /// leaves phase 1 scored): `Err(NeedsQuery)` when it does, and then [`Self::next`] goes
+    /// on from there. A caller whose prepared query costs (the index rebuilds it per row
+    /// returned) makes it only then.
+    pub fn next_unscored(&mut self, store: &mut dyn LeafStore) -> Result<Option<(i64, f32)>, NeedsQuery> {
+        self.emit(store, None)
+    }
+
+    fn emit(&mut self, store: &mut dyn LeafStore, pq: Option<&PreparedQuery>) -> Result<Option<(i64, f32)>, NeedsQuery> {
         let n = self.state.len();
         if !self.emitting {
             self.emitting = true;
@@ -809,21 +865,23 @@ impl PagedSearch {
                     break;
                 }
             }
-            self.pending.pop();
             if unit >= n {
+                self.pending.pop();
                 for c in self.groups.children(unit) {
                     self.push_pending(c, key);
                 }
                 continue;
             }
+            let Some(pq) = pq else { return Err(NeedsQuery) };
+            self.pending.pop();
             if self.state[unit] != Leaf::Deferred {
                 self.stats.leaves_emission += 1;
             }
             self.score_leaf(store, pq, unit);
         }
-        let r = self.waiting.pop()?;
+        let Some(r) = self.waiting.pop() else { return Ok(None) };
         self.stats.rows_returned += 1;
-        Some((r.id, r.similarity))
+        Ok(Some((r.id, r.similarity)))
     }
 }
 
@@ -848,7 +906,7 @@ mod tests {
     fn search(mlp: &crate::similarity::SimilarityMlp, q: &Embedding, boxes: &[(Embedding, Embedding)], p: SearchParams) -> PagedSearch {
         let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
         let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
-        PagedSearch::over_boxes(mlp, q, lo, hi, p)
+        PagedSearch::over_boxes(mlp, q, std::rc::Rc::new(UnitBoxes::new(lo, hi, p.group_fanout)), p)
     }
 
 

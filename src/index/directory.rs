@@ -1,0 +1,232 @@
+//! The directory of an `l2v` index — per leaf, its block and the box of its rows — as a scan
+//! reads it, and this backend's cache of it across scans.
+//!
+//! Without the cache every scan read and copied the whole directory and built the boxes of
+//! the groups of leaves (`l2v_core::paged::UnitBoxes`): at 1M rows, ~700 pages and ~11 MB
+//! of fresh memory, ~24 ms before the first row was scored (an anytime scan of 500 rows
+//! took 24 ms; docs/results/index-bench.md). A cached directory is reused only after every
+//! one of its pages was found unchanged: each directory page is pinned and share-locked
+//! again and its LSN compared with the one it had when cached. Every change of an `l2v`
+//! page goes through Generic WAL, which gives the page the LSN of its new record, so an
+//! equal LSN means equal contents (a new leaf's entry changes the last directory page, a
+//! new directory page the link of the one before it). That holds only where the changes
+//! are WAL-logged: unlogged and temporary indexes, and an index whose storage was created
+//! in the current transaction (with `wal_level = minimal` its changes skip WAL), are never
+//! cached. The key also holds the database, the index's OID and its relfilenode (REINDEX,
+//! TRUNCATE and VACUUM FULL give a new one), and the meta page's directory head and leaf
+//! count are compared too. `l2v.directory_cache_mb` bounds the memory, least recently used
+//! directories going first; 0 turns the cache off.
+
+use super::page::*;
+use l2v_core::embedding::DIM;
+use l2v_core::paged::UnitBoxes;
+use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
+use pgrx::pg_sys;
+use std::cell::RefCell;
+use std::rc::Rc;
+
+pub static DIRECTORY_CACHE_MB: GucSetting<i32> = GucSetting::<i32>::new(128);
+
+pub fn init_gucs() {
+    GucRegistry::define_int_guc(
+        c"l2v.directory_cache_mb",
+        c"Memory per backend for the directories of l2v indexes kept between scans (0 = none).",
+        c"A scan reuses a kept directory after checking each of its pages is unchanged; one of 1M rows takes ~11 MB. Directories of unlogged and temporary indexes are never kept.",
+        &DIRECTORY_CACHE_MB,
+        0,
+        1 << 20,
+        GucContext::Userset,
+        GucFlags::UNIT_MB,
+    );
+}
+
+/// What a scan needs of the directory: the leaves' blocks, where each block's leaf is, and
+/// the boxes of the leaves and their groups.
+pub struct Directory {
+    pub blknos: Vec<pg_sys::BlockNumber>,
+    /// Leaf position by block number (`u32::MAX`: not a leaf in the directory).
+    pub leaf_at: Vec<u32>,
+    pub boxes: Rc<UnitBoxes>,
+}
+
+impl Directory {
+    fn heap_bytes(&self) -> usize {
+        self.blknos.capacity() * 4 + self.leaf_at.capacity() * 4 + self.boxes.heap_bytes()
+    }
+
+    /// The leaf in block `blk`, if the directory has one there.
+    pub fn leaf_at(&self, blk: pg_sys::BlockNumber) -> Option<usize> {
+        self.leaf_at.get(blk as usize).filter(|l| **l != u32::MAX).map(|l| *l as usize)
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+struct Key {
+    db: pg_sys::Oid,
+    index: pg_sys::Oid,
+    relfilenode: pg_sys::Oid,
+}
+
+struct Entry {
+    key: Key,
+    first_dir: pg_sys::BlockNumber,
+    n_leaves: u32,
+    /// The directory pages in chain order, with the LSN each had when read.
+    pages: Vec<(pg_sys::BlockNumber, u64)>,
+    dir: Rc<Directory>,
+    bytes: usize,
+}
+
+thread_local! {
+    /// Most recently used last.
+    static CACHE: RefCell<Vec<Entry>> = const { RefCell::new(Vec::new()) };
+}
+
+thread_local! { static LAST: std::cell::Cell<Option<&'static str>> = const { std::cell::Cell::new(None) }; }
+
+/// How the last scan of this backend got its directory (`l2v_last_scan_stats()`'s
+/// "directory"): "cached" (kept from an earlier scan, every page unchanged), "read, kept"
+/// (read and kept for later scans) or "read" (not kept: the cache is off or too small, or
+/// the index is not WAL-logged); None before any scan, or after [`forget_last`].
+pub fn last_read() -> Option<&'static str> {
+    LAST.with(|l| l.get())
+}
+
+pub fn forget_last() {
+    LAST.with(|l| l.set(None));
+}
+
+/// The key of `index` if its directory may be cached: its every change is WAL-logged (see
+/// the module notes).
+///
+/// # Safety
+/// `index` is an open relation.
+unsafe fn cache_key(index: pg_sys::Relation) -> Option<Key> {
+    // SAFETY: `index` is open, so its relcache entry and `rd_rel` are valid.
+    unsafe {
+        let r = &*index;
+        let logged = (*r.rd_rel).relpersistence as u8 == pg_sys::RELPERSISTENCE_PERMANENT
+            && r.rd_createSubid == INVALID_SUBXACT
+            && r.rd_firstRelfilenodeSubid == INVALID_SUBXACT;
+        logged.then_some(Key { db: r.rd_node.dbNode, index: r.rd_id, relfilenode: r.rd_node.relNode })
+    }
+}
+
+/// `InvalidSubTransactionId` (c.h): the relation's storage was not created in an open
+/// subtransaction of this backend.
+const INVALID_SUBXACT: pg_sys::SubTransactionId = 0;
+
+fn cap_bytes() -> usize {
+    DIRECTORY_CACHE_MB.get().max(0) as usize * 1024 * 1024
+}
+
+/// The directory of `index`, whose checked meta page is `meta`: the cached one if none of
+/// its pages changed since, else read now (and cached if allowed).
+///
+/// # Safety
+/// `index` is the scan's open index relation.
+pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
+    // SAFETY: the contract; pages are read under the share lock of their `Buf`.
+    unsafe {
+        let key = if cap_bytes() > 0 { cache_key(index) } else { None };
+        if let Some(key) = key {
+            let found = CACHE.with(|c| {
+                let mut c = c.borrow_mut();
+                let i = c.iter().position(|e| e.key == key)?;
+                let e = c.remove(i);
+                let same = e.first_dir == meta.first_dir && e.n_leaves == meta.n_leaves && e.pages.iter().all(|&(blk, lsn)| {
+                    let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
+                    b.view().lsn() == lsn
+                });
+                let dir = same.then(|| e.dir.clone());
+                if same {
+                    c.push(e);
+                }
+                dir
+            });
+            if let Some(dir) = found {
+                LAST.with(|l| l.set(Some("cached")));
+                return dir;
+            }
+        }
+        LAST.with(|l| l.set(Some("read")));
+        let (dir, pages) = read_pages(index, meta);
+        let dir = Rc::new(dir);
+        if let Some(key) = key {
+            let bytes = dir.heap_bytes() + pages.capacity() * 16;
+            let cap = cap_bytes();
+            if bytes <= cap {
+                CACHE.with(|c| {
+                    let mut c = c.borrow_mut();
+                    c.retain(|e| e.key != key);
+                    let mut used: usize = c.iter().map(|e| e.bytes).sum();
+                    while used + bytes > cap && !c.is_empty() {
+                        used -= c.remove(0).bytes;
+                    }
+                    c.push(Entry { key, first_dir: meta.first_dir, n_leaves: meta.n_leaves, pages, dir: dir.clone(), bytes });
+                });
+                LAST.with(|l| l.set(Some("read, kept")));
+            }
+        }
+        dir
+    }
+}
+
+/// Reads the directory chain from `meta.first_dir`, with each page's LSN; an index-corruption
+/// ERROR for an entry or link outside the index, or a chain that loops.
+///
+/// # Safety
+/// As [`read`].
+unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<(pg_sys::BlockNumber, u64)>) {
+    // SAFETY: every page is read under the share lock of its `Buf`, copied out before the
+    // lock is released; `leaf_at` is only written at blocks below `nblocks`.
+    unsafe {
+        // Concurrent inserts extend the index while the directory is read (a new leaf's
+        // block exists before its directory entry does), so a block past this size is
+        // checked against the size at that moment before it counts as damage.
+        let size_now = || pg_sys::RelationGetNumberOfBlocksInFork(index, pg_sys::ForkNumber::MAIN_FORKNUM);
+        let mut nblocks = size_now();
+        // (Each leaf has a block: a damaged count cannot make the reservation huge.)
+        let n = (meta.n_leaves as usize).min(nblocks as usize);
+        let mut blknos = Vec::with_capacity(n);
+        // Room for the groups' boxes too (UnitBoxes adds ~one per leaf at fan-out 2).
+        let mut lo: Vec<f32> = Vec::with_capacity(2 * n * DIM);
+        let mut hi: Vec<f32> = Vec::with_capacity(2 * n * DIM);
+        let mut pages = Vec::new();
+        let mut blk = meta.first_dir;
+        while blk != INVALID_BLOCK {
+            let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
+            for (_, d) in page_items::<DirItem>(index, &b, PAGE_DIR, dir_capacity()) {
+                if d.blkno >= nblocks {
+                    nblocks = size_now();
+                }
+                if d.blkno == META_BLKNO || d.blkno >= nblocks {
+                    corrupt(index, blk, format!("has a directory entry for block {}, but the index has {nblocks} blocks", d.blkno));
+                }
+                blknos.push(d.blkno);
+                lo.extend_from_slice(&d.lo);
+                hi.extend_from_slice(&d.hi);
+            }
+            let next = b.view().next();
+            pages.push((blk, b.view().lsn()));
+            if next != INVALID_BLOCK && next >= nblocks {
+                nblocks = size_now();
+            }
+            if next != INVALID_BLOCK && (next == META_BLKNO || next >= nblocks) {
+                corrupt(index, blk, format!("links to directory block {next}, but the index has {nblocks} blocks"));
+            }
+            if pages.len() > nblocks as usize {
+                corrupt(index, blk, "is in a directory chain that loops");
+            }
+            blk = next;
+        }
+        let mut leaf_at = vec![u32::MAX; nblocks as usize];
+        for (i, b) in blknos.iter().enumerate() {
+            if let Some(slot) = leaf_at.get_mut(*b as usize) {
+                *slot = i as u32;
+            }
+        }
+        let boxes = Rc::new(UnitBoxes::new(lo, hi, 0));
+        (Directory { blknos, leaf_at, boxes }, pages)
+    }
+}
