@@ -21,7 +21,8 @@
 //! leaf's IBP bound is ~0.5 above its best row. So every bound is also computed by
 //! **CROWN** (linear relaxation, backward; see `crown()` below) on IBP's intervals, ~4× tighter
 //! there, and the smaller of the two is used; CROWN runs only where IBP has not already
-//! pruned the node.
+//! pruned the node, and for the index's box bounds only while it prunes ([`CrownUse`]: on
+//! a model with a monotone head IBP is already tight past the first layer).
 //!
 //! **Floating point.** The kernel ([`PreparedQuery::score_block`]) computes in f32, and so
 //! do the bounds; a bound that is right in real arithmetic could still fall a few ulps
@@ -326,7 +327,7 @@ impl QueryBounds<'_, '_> {
             let (lo, hi) = iv.split_at(h1);
             centre_radius(lo, hi, &self.lower, &self.upper, &mut s.pre_lo[k.clone()], &mut s.pre_hi[k.clone()], &mut s.centre[k.clone()], &mut s.radius[k]);
         }
-        propagate(&self.w, &self.tree.abs_w2_t, &self.tree.w2, &self.slack, intervals.len(), s, out, threshold);
+        propagate(&self.w, &self.tree.abs_w2_t, &self.tree.w2, &self.slack, intervals.len(), s, out, threshold, None);
     }
 
     /// The bound of one node (decoding its path from the root).
@@ -722,6 +723,7 @@ pub struct BoxBounds {
     cw: Vec<f32>,
     rw: Vec<f32>,
     zero: Vec<f32>,
+    crown: CrownUse,
 }
 
 impl BoxBounds {
@@ -738,7 +740,7 @@ impl BoxBounds {
             let slack = Slack::new(&w, &abs_w1v_t, &abs_w2_t, &base, &abs_max, &hi1);
             (abs_w1v_t, abs_w2_t, transpose(w.w2_t, w.h1, w.h2), slack, w.h1)
         };
-        BoxBounds { mlp, base, abs_w1v_t, abs_w2_t, w2, slack, scratch: Scratch::default(), cw: vec![0.0; h1], rw: vec![0.0; h1], zero: vec![0.0; h1] }
+        BoxBounds { mlp, base, abs_w1v_t, abs_w2_t, w2, slack, scratch: Scratch::default(), cw: vec![0.0; h1], rw: vec![0.0; h1], zero: vec![0.0; h1], crown: CrownUse::default() }
     }
 
     /// A certified upper bound on the similarity of every embedding in `[lo, hi]` (a box
@@ -748,7 +750,8 @@ impl BoxBounds {
     }
 
     /// As [`Self::upper_bound`], but with `Some(t)` IBP's bound is returned as it is when
-    /// already below `t` (CROWN, the costlier part, would only tighten what prunes anyway).
+    /// already below `t` (CROWN, the costlier part, would only tighten what prunes anyway),
+    /// or once CROWN stopped paying for this query ([`CrownUse`]).
     pub fn upper_bound_below(&mut self, lo: &[f32; DIM], hi: &[f32; DIM], threshold: Option<f32>) -> f32 {
         let w = self.mlp.weights();
         box_centre_radius(&w, &self.abs_w1v_t, lo, hi, &self.zero, &mut self.cw, &mut self.rw);
@@ -765,7 +768,7 @@ impl BoxBounds {
             s.radius[u] = 0.5 * (ua - la);
         }
         let mut out = [0f32];
-        propagate(&w, &self.abs_w2_t, &self.w2, &self.slack, 1, s, &mut out, threshold);
+        propagate(&w, &self.abs_w2_t, &self.w2, &self.slack, 1, s, &mut out, threshold, Some(&mut self.crown));
         out[0]
     }
 }
@@ -842,9 +845,10 @@ struct Scratch {
 
 /// Bounds from widened first-layer intervals (`s.pre_lo/pre_hi`, and their ReLU as
 /// `s.centre ± s.radius`, `n × h1`) to similarity upper bounds (`out[..n]`): the smaller of
-/// IBP's and CROWN's (CROWN only where IBP's is not already below `threshold`).
+/// IBP's and CROWN's (CROWN only where IBP's is not already below `threshold`, and with a
+/// `judge`, while it pays).
 #[allow(clippy::too_many_arguments)]
-fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32], threshold: Option<f32>) {
+fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32], threshold: Option<f32>, judge: Option<&mut CrownUse>) {
     let (h1, h2) = (w.h1, w.h2);
     s.centre2.resize(n * h2, 0.0);
     s.radius2.resize(n * h2, 0.0);
@@ -862,7 +866,36 @@ fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usi
     }
     s.selected.clear();
     s.selected.extend((0..n).filter(|&i| !threshold.is_some_and(|th| out[i] < th)));
-    crown(w, w2, slack, s, out);
+    let Some(th) = threshold else { return crown(w, w2, slack, s, out) };
+    match judge {
+        None => crown(w, w2, slack, s, out),
+        Some(j) if j.pays() => {
+            crown(w, w2, slack, s, out);
+            j.checked += s.selected.len() as u64;
+            j.pruned += s.selected.iter().filter(|&&i| out[i] < th).count() as u64;
+        }
+        // IBP's bound stands: certified, only looser.
+        Some(_) => {}
+    }
+}
+
+/// Whether CROWN still pays against a threshold, for one query's box bounds: judged by the
+/// one rule ([`bounding_pays`]) on the bounds CROWN was tried on (IBP had not pruned them)
+/// and those it then pruned. On the shipped v3 model (monotone head: layer-2 weights ≥ 0,
+/// layer-3 ≤ 0, so IBP past the first layer is exact) CROWN pruned none of ~1,600 such
+/// bounds per query (8 queries, 300K real rows, top-200), yet was ~a third of a bound's
+/// cost. Bounds without a threshold (emission's keys) always get CROWN.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CrownUse {
+    checked: u64,
+    pruned: u64,
+}
+
+impl CrownUse {
+    fn pays(&self) -> bool {
+        // The judge's population is open-ended: decide after GIVE_UP_MIN tries.
+        bounding_pays(0, self.checked, self.pruned)
+    }
 }
 
 /// CROWN (linear relaxation, backward; Zhang et al. 2018) on IBP's intervals: each ReLU with
@@ -1072,6 +1105,34 @@ mod tests {
                     assert!(s <= ub, "model {mi} trial {trial}: score {s} above bound {ub}");
                 }
             }
+        }
+    }
+
+    /// CROWN against a threshold stops once it has pruned too few of its tries (the one
+    /// rule), after which bounds are IBP's: looser where CROWN was tighter, still certified;
+    /// bounds without a threshold keep CROWN.
+    #[test]
+    fn crown_that_does_not_prune_is_dropped_and_bounds_stay_certified() {
+        let mut r = SplitMix64(21);
+        let mlp = random_mlp(1, 128, 64);
+        let pq = mlp.prepare(&random_embedding(&mut r, 1.0));
+        let centre = random_embedding(&mut r, 1.0);
+        let lo: [f32; DIM] = std::array::from_fn(|d| centre.0[d] - 0.02);
+        let hi: [f32; DIM] = std::array::from_fn(|d| centre.0[d] + 0.02);
+        let mut bb = BoxBounds::new(&pq, &lo, &hi);
+        let tight = bb.upper_bound(&lo, &hi);
+        // A threshold of 0 is never reached (a sigmoid's bound is > 0): CROWN never prunes.
+        let first = bb.upper_bound_below(&lo, &hi, Some(0.0));
+        assert_eq!(first.to_bits(), tight.to_bits(), "CROWN runs until judged");
+        let mut after = first;
+        for _ in 0..GIVE_UP_MIN + 1 {
+            after = bb.upper_bound_below(&lo, &hi, Some(0.0));
+        }
+        assert!(after > tight, "IBP alone ({after}) is looser than with CROWN ({tight}) on this box");
+        assert_eq!(bb.upper_bound(&lo, &hi).to_bits(), tight.to_bits(), "no threshold: CROWN still runs");
+        for _ in 0..500 {
+            let v = Embedding(std::array::from_fn(|d| lo[d] + (r.unit() as f32) * (hi[d] - lo[d])));
+            assert!(score(&pq, &v) <= after.min(tight));
         }
     }
 
