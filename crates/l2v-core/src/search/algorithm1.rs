@@ -191,6 +191,17 @@ impl Groups {
         self.starts[l - 2]..self.starts[l - 1]
     }
 
+    /// The groups holding leaf `leaf`, bottom up, with their levels: the cheap walk of
+    /// [`Self::parent`] from a leaf (each phase-1 step walks one; a level search per step
+    /// was ~8 % of an anytime scan at 1M rows).
+    fn ancestors(&self, leaf: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let mut j = leaf;
+        (1..self.levels()).map(move |l| {
+            j /= self.fanout;
+            (l, self.starts[l] + j)
+        })
+    }
+
     /// The group holding `unit`, if any.
     fn parent(&self, unit: usize) -> Option<usize> {
         let l = self.level(unit);
@@ -505,16 +516,15 @@ impl PagedSearch {
         if !self.bounding {
             return false;
         }
-        let mut chain = [0usize; 64];
+        // (At most 64 levels: every group above the leaves holds at least two units.)
+        let mut chain = [(0usize, 0usize); 64];
         let mut len = 0;
-        let mut u = self.groups.parent(i);
-        while let Some(unit) = u {
-            chain[len] = unit;
+        for a in self.groups.ancestors(i) {
+            chain[len] = a;
             len += 1;
-            u = self.groups.parent(unit);
         }
         let n = self.state.len();
-        let by_group = chain[..len].iter().rev().any(|&g| self.group_prunes(g, t));
+        let by_group = chain[..len].iter().rev().any(|&(l, g)| self.group_prunes(l, g, t));
         let prune = by_group || self.bound_below(i, Some(t)) < t;
         let leaf_bounds = self.stats.bounds_computed - self.stats.groups_bounded;
         if !bounding_pays(n as u64, leaf_bounds, self.stats.leaves_pruned + prune as u64) {
@@ -527,8 +537,8 @@ impl PagedSearch {
     /// Whether group `g`'s bound is below `t`, while its level's bounds pay: each level above
     /// the leaves is judged on its own by [`bounding_pays`] (its groups checked against pruned),
     /// so levels too wide to prune stop costing bounds.
-    fn group_prunes(&mut self, g: usize, t: f32) -> bool {
-        let l = self.groups.level(g);
+    fn group_prunes(&mut self, l: usize, g: usize, t: f32) -> bool {
+        debug_assert_eq!(l, self.groups.level(g));
         let (checked, pruned, on) = self.level_checks[l];
         let fresh = self.bounds[g].is_nan();
         if fresh && !on {
@@ -841,12 +851,10 @@ impl PagedSearch {
             // only through this walk, so a group closed now stays closed).
             self.open = vec![false; self.groups.units() - n];
             for leaf in (0..n).filter(|&l| self.state[l] != Leaf::Scored) {
-                let mut u = leaf;
-                while let Some(g) = self.groups.parent(u) {
+                for (_, g) in self.groups.ancestors(leaf) {
                     if std::mem::replace(&mut self.open[g - n], true) {
                         break;
                     }
-                    u = g;
                 }
             }
             for u in self.groups.top() {
@@ -1028,6 +1036,16 @@ mod tests {
             assert_eq!(leaves, (0..n).collect::<Vec<_>>(), "n {n}, fan-out {fanout}");
             assert!(g.top().len() <= 1 || fanout == 1, "n {n}, fan-out {fanout}");
             assert!(g.top().all(|u| g.parent(u).is_none()));
+            // ancestors(): the parent() chain of each leaf, with each group's level
+            for leaf in 0..n {
+                let mut want = Vec::new();
+                let mut u = g.parent(leaf);
+                while let Some(p) = u {
+                    want.push((g.level(p), p));
+                    u = g.parent(p);
+                }
+                assert_eq!(g.ancestors(leaf).collect::<Vec<_>>(), want, "n {n}, fan-out {fanout}, leaf {leaf}");
+            }
         }
     }
 
