@@ -3,6 +3,10 @@
 use crate::model;
 use crate::errors::{check, raise};
 use crate::types::L2vEmbedding;
+use l2v_core::embedding::{Embedding, DIM};
+use l2v_core::similarity::QueryParts;
+use std::cell::RefCell;
+use std::rc::Rc;
 use l2v_core::bitmap::{rasterize, to_png};
 use l2v_core::scan::{Scan, Window};
 use pgrx::prelude::*;
@@ -161,13 +165,41 @@ fn l2v_encode_float8_window_with_model(
 /// The learned similarity of `b` to the query `a`, in (0, 1), under the session's model.
 #[pg_extern(stable, strict, parallel_safe, requires = ["l2v_embedding_type"])]
 fn l2v_similarity(a: L2vEmbedding, b: L2vEmbedding) -> f32 {
-    model::current().borrow().bundle.similarity.similarity(&a.0, &b.0)
+    similarity_memo(&model::current(), &a.0, &b.0)
+}
+
+thread_local! {
+    /// The query the similarity functions prepared last, with its model (a `Weak`: it keeps
+    /// the model's address from being reused, not the model).
+    static LAST_QUERY: RefCell<Option<(std::rc::Weak<RefCell<model::Loaded>>, [u32; DIM], QueryParts)>> = const { RefCell::new(None) };
+}
+
+/// `m`'s similarity of (`q`, `v`), reusing the preparation of `q` when the last call had the
+/// same query bits and model: an index scan's `ORDER BY embedding <~> q` evaluates the
+/// operator for every row it returns, and preparing the query cost ~15 µs a call (200 rows:
+/// ~3 ms, most of an anytime scan's time at 1M rows).
+fn similarity_memo(m: &model::Model, q: &Embedding, v: &Embedding) -> f32 {
+    let bits = q.0.map(f32::to_bits);
+    let loaded = m.borrow();
+    let mlp = &loaded.bundle.similarity;
+    let kept = LAST_QUERY.with(|c| {
+        c.borrow().as_ref().filter(|(w, b, _)| *b == bits && std::ptr::eq(w.as_ptr(), Rc::as_ptr(m))).map(|(_, _, p)| p.clone())
+    });
+    let pq = match kept {
+        Some(parts) => mlp.prepared(parts),
+        None => {
+            let pq = mlp.prepare(q);
+            LAST_QUERY.with(|c| *c.borrow_mut() = Some((Rc::downgrade(m), bits, pq.parts())));
+            pq
+        }
+    };
+    pq.score(v)
 }
 
 /// The learned similarity under the named model.
 #[pg_extern(immutable, strict, parallel_safe, name = "l2v_similarity", requires = ["l2v_embedding_type"])]
 fn l2v_similarity_with_model(a: L2vEmbedding, b: L2vEmbedding, model: &str) -> f32 {
-    model::get(model).borrow().bundle.similarity.similarity(&a.0, &b.0)
+    similarity_memo(&model::get(model), &a.0, &b.0)
 }
 
 /// `row <~> query` = 1 − l2v_similarity(query, row): a distance for

@@ -347,6 +347,28 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// l2v_similarity keeps the last query's preparation (an index scan's ORDER BY evaluates
+    /// the operator for every row returned): a call with the same query bits under another
+    /// model, or another query under the same model, still gives that model's exact score.
+    #[pg_test]
+    fn the_kept_query_preparation_is_never_another_models() {
+        Spi::run(&format!("SET LOCAL l2v.model_path = '{}'", repo().join("models/installed").display())).unwrap();
+        let emb = |seed: u32| format!("(SELECT array_agg((sin({seed} * 12.9898 + d * 78.233) * 0.8)::real ORDER BY d)::l2v_embedding FROM generate_series(1, 32) d)");
+        let sql_sim = |q: u32, v: u32, model: Option<&str>| -> f32 {
+            let m = model.map(|m| format!(", '{m}'")).unwrap_or_default();
+            Spi::get_one::<f32>(&format!("SELECT l2v_similarity({}, {}{m})", emb(q), emb(v))).unwrap().unwrap()
+        };
+        let embedding = |seed: u32| Spi::get_one::<crate::types::L2vEmbedding>(&format!("SELECT {}", emb(seed))).unwrap().unwrap().0;
+        let truth = |q: u32, v: u32, model: &str| crate::model::get(model).borrow().bundle.similarity.similarity(&embedding(q), &embedding(v));
+        let built_in = crate::model::current_id();
+        let other = "02c400d0065c8e39";
+        assert_ne!(truth(1, 2, &built_in), truth(1, 2, other), "the two models differ on this pair");
+        for (q, v, model) in [(1, 2, None), (1, 2, Some(other)), (1, 2, None), (1, 3, None), (4, 3, Some(other)), (4, 3, Some(other)), (4, 5, None), (4, 5, Some(other))] {
+            let want = truth(q, v, model.unwrap_or(&built_in));
+            assert_eq!(sql_sim(q, v, model).to_bits(), want.to_bits(), "query {q}, row {v}, model {model:?}");
+        }
+    }
+
     /// A registered collection of `rows` pseudo-random embeddings (`sin` hashes of the row
     /// modulo `period`, times `amplitude`; a tiny step per period keeps repeats distinct).
     fn wavy_collection(table: &str, rows: usize, period: usize, amplitude: f64) {

@@ -160,9 +160,31 @@ impl SimilarityMlp {
     pub fn similarity(&self, q: &Embedding, v: &Embedding) -> f32 {
         self.prepare(q).score(v)
     }
+
+    /// The query prepared from `parts` (of [`PreparedQuery::parts`] of a query this model
+    /// prepared: the same scores, without the first-layer product).
+    pub fn prepared(&self, parts: QueryParts) -> PreparedQuery<'_> {
+        assert_eq!(parts.base.len(), self.b1.len(), "query parts of another model");
+        PreparedQuery { mlp: self, base: parts.base, fast_constant: parts.fast_constant, cascade: OnceLock::new() }
+    }
+}
+
+/// What preparing a query computed (the first layer's query half and the fast kernels'
+/// constants), kept to prepare the same query again with the same model: SQL scores one
+/// query against row after row (`ORDER BY embedding <~> q` evaluates the operator for every
+/// row it returns), and the product cost more than the row.
+#[derive(Clone, Debug)]
+pub struct QueryParts {
+    base: Array1<f32>,
+    fast_constant: [f32; 2],
 }
 
 impl PreparedQuery<'_> {
+    /// See [`QueryParts`].
+    pub fn parts(&self) -> QueryParts {
+        QueryParts { base: self.base.clone(), fast_constant: self.fast_constant }
+    }
+
     /// One row, by the block kernel: the same bits as in any block (see below), so SQL's
     /// `l2v_similarity`, the index and every evaluator agree to the last bit.
     pub fn score(&self, v: &Embedding) -> f32 {

@@ -191,8 +191,8 @@ impl Groups {
         self.starts[l - 2]..self.starts[l - 1]
     }
 
-    /// The groups holding leaf `leaf`, bottom up, with their levels: the cheap walk of
-    /// [`Self::parent`] from a leaf (each phase-1 step walks one; a level search per step
+    /// The groups holding leaf `leaf`, bottom up, with their levels: each unit's parent by
+    /// level arithmetic (each phase-1 step walks one; a level search per step
     /// was ~8 % of an anytime scan at 1M rows).
     fn ancestors(&self, leaf: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
         let mut j = leaf;
@@ -202,7 +202,8 @@ impl Groups {
         })
     }
 
-    /// The group holding `unit`, if any.
+    /// The group holding `unit`, if any (the search walks [`Self::ancestors`]).
+    #[cfg(test)]
     fn parent(&self, unit: usize) -> Option<usize> {
         let l = self.level(unit);
         (l + 2 < self.starts.len()).then(|| self.starts[l + 1] + (unit - self.starts[l]) / self.fanout)
