@@ -127,8 +127,10 @@ VACUUM ANALYZE bench;
 CREATE TABLE bench_l2 AS SELECT id, public.cube(embedding::real[]::float8[]) AS c FROM bench;
 VACUUM ANALYZE bench_l2;
 SELECT l2v_register_collection('bench');
+-- the same queries in every run (setseed holds for this session only)
+SELECT setseed(0.7);
 CREATE TABLE queries AS SELECT row_number() OVER ()::int AS qid, plus(embedding::real[], (SELECT e FROM noise WHERE n = 7)) AS q
-  FROM (SELECT embedding FROM bench ORDER BY random() LIMIT $Q) s;
+  FROM (SELECT embedding FROM bench ORDER BY random(), id LIMIT $Q) s;
 CREATE TABLE runs (plan text, qid int, ms float8, scored bigint, ids bigint[], budget int DEFAULT 0, threads int DEFAULT 1);
 INSERT INTO runs SELECT 'l2seq', * FROM bench_run('l2seq', $K, $Q);
 INSERT INTO runs SELECT 'seqscan', * FROM bench_run('seqscan', $K, $QSEQ);

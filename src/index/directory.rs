@@ -128,7 +128,15 @@ fn cap_bytes() -> usize {
 pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
     // SAFETY: the contract; pages are read under the share lock of their `Buf`.
     unsafe {
-        let key = if cap_bytes() > 0 { cache_key(index) } else { None };
+        let cap = cap_bytes();
+        // A lowered l2v.directory_cache_mb takes effect at the next scan.
+        CACHE.with(|c| {
+            let mut c = c.borrow_mut();
+            while c.iter().map(|e| e.bytes).sum::<usize>() > cap {
+                c.remove(0);
+            }
+        });
+        let key = if cap > 0 { cache_key(index) } else { None };
         if let Some(key) = key {
             let found = CACHE.with(|c| {
                 let mut c = c.borrow_mut();
@@ -154,7 +162,6 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
         let dir = Rc::new(dir);
         if let Some(key) = key {
             let bytes = dir.heap_bytes() + pages.capacity() * 16;
-            let cap = cap_bytes();
             if bytes <= cap {
                 CACHE.with(|c| {
                     let mut c = c.borrow_mut();
