@@ -116,6 +116,14 @@ unsafe fn cache_key(index: pg_sys::Relation) -> Option<Key> {
 /// subtransaction of this backend.
 const INVALID_SUBXACT: pg_sys::SubTransactionId = 0;
 
+/// Drops the least recently used directories until the rest hold at most `bytes`.
+fn evict_to(c: &mut Vec<Entry>, bytes: usize) {
+    let mut used: usize = c.iter().map(|e| e.bytes).sum();
+    while used > bytes {
+        used -= c.remove(0).bytes;
+    }
+}
+
 fn cap_bytes() -> usize {
     DIRECTORY_CACHE_MB.get().max(0) as usize * 1024 * 1024
 }
@@ -130,12 +138,7 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
     unsafe {
         let cap = cap_bytes();
         // A lowered l2v.directory_cache_mb takes effect at the next scan.
-        CACHE.with(|c| {
-            let mut c = c.borrow_mut();
-            while c.iter().map(|e| e.bytes).sum::<usize>() > cap {
-                c.remove(0);
-            }
-        });
+        CACHE.with(|c| evict_to(&mut c.borrow_mut(), cap));
         let key = if cap > 0 { cache_key(index) } else { None };
         if let Some(key) = key {
             let found = CACHE.with(|c| {
@@ -166,10 +169,7 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
                 CACHE.with(|c| {
                     let mut c = c.borrow_mut();
                     c.retain(|e| e.key != key);
-                    let mut used: usize = c.iter().map(|e| e.bytes).sum();
-                    while used + bytes > cap && !c.is_empty() {
-                        used -= c.remove(0).bytes;
-                    }
+                    evict_to(&mut c, cap - bytes);
                     c.push(Entry { key, first_dir: meta.first_dir, n_leaves: meta.n_leaves, pages, dir: dir.clone(), bytes });
                 });
                 LAST.with(|l| l.set(Some("read, kept")));

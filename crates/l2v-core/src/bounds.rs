@@ -883,8 +883,9 @@ fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usi
 /// one rule ([`bounding_pays`]) on the bounds CROWN was tried on (IBP had not pruned them)
 /// and those it then pruned. On the shipped v3 model (monotone head: layer-2 weights ≥ 0,
 /// layer-3 ≤ 0, so IBP past the first layer is exact) CROWN pruned none of the 929–1,664
-/// bounds it was tried on per query (5 queries, 300K real rows, top-200; the same rows and
-/// bounds without it on 8), at about a third of a bound's cost. Bounds without a threshold
+/// bounds it was tried on per query (5 queries, 300K real rows, top-200, measured with
+/// instrumentation not kept in the repository; `examples/paged_time` counts the same rows
+/// and bounds with and without it), at about a third of a bound's cost. Bounds without a threshold
 /// (emission's keys) always get CROWN.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct CrownUse {

@@ -86,7 +86,7 @@ impl UnitBoxes {
     pub fn new(mut lo: Vec<f32>, mut hi: Vec<f32>, fanout: usize) -> UnitBoxes {
         assert_eq!(lo.len(), hi.len(), "as many lows as highs");
         assert_eq!(lo.len() % DIM, 0, "DIM values per leaf");
-        let groups = Groups::new(lo.len() / DIM, if fanout == 0 { GROUP_FANOUT } else { fanout });
+        let groups = Groups::new(lo.len() / DIM, fanout);
         lo.reserve_exact((groups.units() - groups.leaves()) * DIM);
         hi.reserve_exact((groups.units() - groups.leaves()) * DIM);
         for node in groups.leaves()..groups.units() {
@@ -153,7 +153,9 @@ pub struct Groups {
 }
 
 impl Groups {
+    /// Groups of `fanout` units (0: [`GROUP_FANOUT`]; 1: no groups) over `n` leaves.
     pub fn new(n: usize, fanout: usize) -> Groups {
+        let fanout = if fanout == 0 { GROUP_FANOUT } else { fanout };
         let mut starts = vec![0, n];
         let mut len = n;
         while fanout > 1 && len > 1 {
@@ -384,7 +386,7 @@ impl PagedSearch {
     }
 
     fn groups_for(n: usize, params: &SearchParams) -> Groups {
-        Groups::new(n, if params.group_fanout == 0 { GROUP_FANOUT } else { params.group_fanout })
+        Groups::new(n, params.group_fanout)
     }
 
     /// `n` leaves; `bound(i)`: a certified upper bound of the similarity to the query of every
