@@ -1,7 +1,7 @@
 """Writing the model bundle (``docs/model-bundle.md`` section 2).
 
 ``encoder.onnx`` is built directly with ``onnx.helper`` from the PyTorch state dict
-(Conv / Relu / Flatten / Gemm, opset 17) instead of ``torch.onnx.export``: the graph is tiny,
+(Conv / Relu / Flatten / Gemm, and for a mean on a sphere ReduceL2 / Max / Div / Mul; opset 17) instead of ``torch.onnx.export``: the graph is tiny,
 this needs no exporter back end (torch >= 2.9 defaults to the dynamo exporter, which needs
 onnxscript) and the result is byte-for-byte deterministic for given weights.
 """
@@ -47,7 +47,18 @@ def encoder_onnx(enc: Encoder) -> onnx.ModelProto:
     # mean head = the first LATENT rows of the last layer
     w = init("mean.weight", sd["f2.weight"][:LATENT])
     b = init("mean.bias", sd["f2.bias"][:LATENT])
-    nodes.append(helper.make_node("Gemm", ["f1_relu", w, b], ["embedding"], name="mean", transB=1))
+    sphere = float(sd.get("sphere", 0.0))
+    if sphere > 0:
+        # the mean on the sphere of radius ``sphere`` (``Encoder.forward``: F.normalize, eps 1e-6)
+        nodes.append(helper.make_node("Gemm", ["f1_relu", w, b], ["mean_raw"], name="mean", transB=1))
+        nodes.append(helper.make_node("ReduceL2", ["mean_raw"], ["mean_norm"], name="norm", axes=[1], keepdims=1))
+        eps = init("norm_eps", np.array(1e-6, np.float32))
+        nodes.append(helper.make_node("Max", ["mean_norm", eps], ["mean_den"], name="norm_floor"))
+        nodes.append(helper.make_node("Div", ["mean_raw", "mean_den"], ["mean_unit"], name="normalize"))
+        r = init("sphere", np.array(sphere, np.float32))
+        nodes.append(helper.make_node("Mul", ["mean_unit", r], ["embedding"], name="radius"))
+    else:
+        nodes.append(helper.make_node("Gemm", ["f1_relu", w, b], ["embedding"], name="mean", transB=1))
     graph = helper.make_graph(
         nodes, "laser2vec_encoder",
         [helper.make_tensor_value_info("bitmap", TensorProto.FLOAT, ["N", 1, 256, 256])],

@@ -224,4 +224,6 @@ def bundle_weights(bundle) -> tuple:
     f2b = torch.full((2 * L,), LOGVAR_BIAS)
     f2w[:L], f2b[:L] = w["mean.weight"], w["mean.bias"]
     sd["encoder.f2.weight"], sd["encoder.f2.bias"] = f2w, f2b
+    if "sphere" in w:                   # a mean on a sphere (``--mean-sphere``)
+        sd["encoder.sphere"] = w["sphere"].reshape(())
     return widths, sd, False, f"{bundle / 'encoder.onnx'} (encoder only: the bundle has no {WEIGHTS}; decoder untrained)"

@@ -107,7 +107,7 @@ def embed_cached(model, cache, n, dev, batch=256):
     return torch.cat(out)
 
 
-def vae_step(model, head, opt, sampler, rng, buf, dev, cl, bf16, beta, metric_weight):
+def vae_step(model, head, opt, sampler, rng, buf, dev, cl, bf16, beta, metric_weight, recon_weight=1.0):
     """One optimizer step of the VAE stage on a batch of ``len(buf)`` bitmaps drawn by
     ``sampler`` (reconstruction + KL at weight ``beta``, + the InfoNCE pair loss).  Returns
     the losses, the batch's means and the pair kinds drawn."""
@@ -120,9 +120,14 @@ def vae_step(model, head, opt, sampler, rng, buf, dev, cl, bf16, beta, metric_we
     with vaemod.autocast(bf16 and dev.type == "cpu"):
         zraw, mu, lv = model(x)
         loss, rec, kl = vaemod.fused_vae_loss(zraw, x, mu, lv, kl_weight=beta)
+        # --recon-weight < 1 makes the pair loss lead the encoder; the decoder's parameters see
+        # only the VAE loss, and Adam's steps do not depend on its scale, so it keeps learning
+        # (the epsilon estimate decodes)
+        loss = recon_weight * loss
         if metric_weight > 0:
             ok = torch.from_numpy(sampler.negative_mask(logk, scan, partner))
-            nce, acc = vaemod.pair_nce_loss(mu, torch.from_numpy(partner), ok.to(dev), head)
+            nce, acc = vaemod.pair_nce_loss(mu, torch.from_numpy(partner), ok.to(dev), head,
+                                            sphere=float(model.encoder.sphere))
             loss = loss + metric_weight * nce
         else:
             nce = acc = torch.zeros(())
@@ -166,12 +171,15 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
     log(f"vae setup {time.time() - t_setup:.0f}s; validation: {len(vitems)} scans for the loss, "
         f"{sum(len(q) for q in val_q)} revisit queries")
 
-    model = vaemod.VAE(widths).to(dev)
+    sphere = getattr(args, "mean_sphere", None)
+    model = vaemod.VAE(widths, sphere or 0.0).to(dev)
     freeze_s = 0.0
     init = getattr(args, "_init", None)
     if init is not None:                # --from: the bundle's weights (logs.bundle_weights)
         sd, decoder_ok, what = init
         model.load_state_dict({k: v.to(dev) for k, v in sd.items()}, strict=decoder_ok)
+        if sphere is not None:              # this run's choice; else the bundle's
+            model.encoder.sphere.fill_(sphere)
         if not decoder_ok:
             # an untrained decoder's gradients would wreck the encoder: it learns alone first
             freeze_s = args.from_freeze * budget
@@ -260,7 +268,7 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
             p_.requires_grad_(not frozen)
         beta = min(1.0, el / max(args.kl_warmup * budget, 1e-9)) if args.kl_warmup > 0 else 1.0
         loss, rec, kl, nce, acc, mu, kinds = vae_step(model, head, opt, sampler, rng, buf, dev, cl, bf16,
-                                                      beta, args.metric_weight)
+                                                      beta, args.metric_weight, getattr(args, "recon_weight", 1.0))
         for k, v in kinds.items():
             kinds_tot[k] = kinds_tot.get(k, 0) + v
         step += 1
@@ -313,6 +321,7 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
             "val_revisit_l2": vr, "selected": chosen, "best": best, "val_history": hist,
             "train_scans": n_items, "widths": list(widths), "precision": args.precision,
             "channels_last": cl, "metric_weight": args.metric_weight, "tau": float(head.tau().detach()),
+            "mean_sphere": float(model.encoder.sphere), "recon_weight": getattr(args, "recon_weight", 1.0),
             "pairs": kinds_tot, "places": {l.name: ix.summary() for l, ix in zip(train_logs, indexes)}}
     return model, info
 
@@ -810,6 +819,11 @@ def add_args(p):
                    help="keep NCHW (channels_last is faster with bf16 on CPU)")
     p.add_argument("--metric-weight", type=float, default=50.0,
                    help="weight of the InfoNCE pair loss on the VAE mean (0: the paper's VAE only)")
+    p.add_argument("--mean-sphere", type=float, default=None, metavar="R",
+                   help="put the VAE mean on the sphere of radius R (L2 ranks as cosine; the pair "
+                        "loss's logits are cos/tau); 0: the raw mean; default: --from's bundle's, else 0")
+    p.add_argument("--recon-weight", type=float, default=1.0,
+                   help="weight of the VAE loss (reconstruction + KL) against the pair loss")
     p.add_argument("--metric-tau", type=float, default=0.1,
                    help="temperature of the pair loss, relative to the batch's mean squared distance")
     p.add_argument("--metric-floor", type=float, default=8.0,

@@ -61,9 +61,15 @@ def _full(t: torch.Tensor) -> torch.Tensor:
 
 
 class Encoder(nn.Module):
-    def __init__(self, widths=WIDTHS):
+    """``sphere`` > 0: the mean is put on the sphere of that radius (``--mean-sphere``), so L2
+    between embeddings ranks as cosine does and a contrastive loss cannot win by scaling the
+    space; 0 (every bundle before it): the raw mean.  A buffer, so it travels with the state
+    dict and the exported graph; state dicts without it load as 0."""
+
+    def __init__(self, widths=WIDTHS, sphere: float = 0.0):
         super().__init__()
         c1, c2, c3, c4 = widths
+        self.register_buffer("sphere", torch.tensor(float(sphere)))
         self.c1 = nn.Conv2d(1, c1, 4, 4, 0)
         self.c2 = nn.Conv2d(c1, c2, 4, 2, 1)
         self.c3 = nn.Conv2d(c2, c3, 4, 2, 1)
@@ -82,7 +88,14 @@ class Encoder(nn.Module):
         # for distances between embeddings; the layer is tiny)
         with torch.autocast("cpu", enabled=False):
             h = self.f2(_full(x))
-        return h[:, :LATENT], h[:, LATENT:]
+        mu = h[:, :LATENT]
+        if float(self.sphere) > 0:
+            mu = F.normalize(mu, dim=1, eps=1e-6) * self.sphere
+        return mu, h[:, LATENT:]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        state_dict.setdefault(prefix + "sphere", torch.tensor(0.0))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 class Decoder(nn.Module):
@@ -118,10 +131,10 @@ class Decoder(nn.Module):
 
 
 class VAE(nn.Module):
-    def __init__(self, widths=WIDTHS):
+    def __init__(self, widths=WIDTHS, sphere: float = 0.0):
         super().__init__()
         self.widths = tuple(widths)
-        self.encoder = Encoder(widths)
+        self.encoder = Encoder(widths, sphere)
         self.decoder = Decoder(widths)
 
     def forward(self, x):
@@ -225,7 +238,7 @@ class MetricHead(nn.Module):
         return self.tau_
 
 
-def pair_nce_loss(mu, partner, neg_ok, head: MetricHead):
+def pair_nce_loss(mu, partner, neg_ok, head: MetricHead, sphere: float = 0.0):
     """InfoNCE over a batch: row r's positive is column partner[r] (rows with partner < 0,
     the hard negatives, only serve as negatives); columns with neg_ok[r, c] False (the row
     itself, scans of the same place or the same scan) are left out of the softmax.
@@ -233,7 +246,11 @@ def pair_nce_loss(mu, partner, neg_ok, head: MetricHead):
     mu = _full(mu)
     d2 = ((mu[:, None, :] - mu[None, :, :]) ** 2).sum(-1)
     B = mu.shape[0]
-    scale = torch.clamp(d2.detach().sum() / max(B * (B - 1), 1), min=float(head.floor))
+    if sphere > 0:
+        # on the sphere of radius R, d2 = 2 R^2 (1 - cos): logits = cos / tau up to a constant
+        scale = torch.tensor(2.0 * sphere * sphere)
+    else:
+        scale = torch.clamp(d2.detach().sum() / max(B * (B - 1), 1), min=float(head.floor))
     logits = -d2 / (head.tau() * scale)
     rows = partner >= 0
     pos = torch.zeros(B, B, dtype=torch.bool)
