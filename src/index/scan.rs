@@ -369,7 +369,7 @@ impl State {
             let mut search = if self.query.is_some() {
                 PagedSearch::over_boxes(&m.bundle.similarity, &q, dir.boxes.clone(), self.params.clone())
             } else {
-                PagedSearch::new(n, Box::new(|_, _| 1.0f32), self.params.clone())
+                PagedSearch::new(n, Box::new(|_, _, out: &mut [f32]| out.fill(1.0)), self.params.clone())
             };
             let mut store = PgLeaves { index, dir };
             if self.query.is_some() {

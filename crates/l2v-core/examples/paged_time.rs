@@ -3,7 +3,7 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
 //! (default: the cores, at most 8; the brute-force kernel stays on one).
@@ -20,6 +20,8 @@ mod common;
 fn main() {
     let (n, nq, k) = (common::arg(1, 1_000_000), common::arg(2, 10), 200);
     let write = std::env::args().any(|a| a == "--write");
+    // Each query's time and counts on stderr.
+    let per_query = std::env::args().any(|a| a == "--per-query");
     let argv: Vec<String> = std::env::args().collect();
     if let Some(t) = argv.iter().position(|a| a == "--threads").and_then(|i| argv.get(i + 1)) {
         l2v_core::parallel::set_threads(t.parse().expect("--threads N"));
@@ -51,8 +53,17 @@ fn main() {
     let _ = writeln!(out, "Brute-force kernel (every row scored): {:.1} ms.\n", med(&mut tb));
     let _ = writeln!(out, "| mode | group fan-out | start (bounder) | Algorithm 1 | emission | total | rows scored | bounds computed (of them groups) | groups pruned | recall |");
     let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    // `--only exact|anytime` and `--fanout F`: one part of the table (profiling).
+    let only = argv.iter().position(|a| a == "--only").and_then(|i| argv.get(i + 1)).cloned();
+    let fanouts: Vec<usize> = match argv.iter().position(|a| a == "--fanout").and_then(|i| argv.get(i + 1)) {
+        Some(f) => vec![f.parse().expect("--fanout F")],
+        None => vec![1, GROUP_FANOUT, 8],
+    };
     for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000)] {
-        for fanout in [1usize, GROUP_FANOUT, 8] {
+        if only.as_deref().is_some_and(|o| (o == "exact") != budget.is_exact()) {
+            continue;
+        }
+        for &fanout in &fanouts {
             // Once per set of leaves, as the index keeps them across scans.
             let unit_boxes = std::rc::Rc::new(UnitBoxes::new(lo.clone(), hi.clone(), fanout));
             let (mut ts, mut trun, mut temit, mut ttot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -73,6 +84,9 @@ fn main() {
                 let truth: HashSet<i64> = want.iter().copied().collect();
                 rec += got.iter().filter(|id| truth.contains(id)).count() as f64 / k as f64;
                 let st = s.stats();
+                if per_query {
+                    eprintln!("{:?} fan-out {fanout}: {:.1} ms, {} rows scored, {} bounds ({} of groups), {} groups pruned, {:?}", budget.max_evaluations, t3, st.rows_scored, st.bounds_computed, st.groups_bounded, st.groups_pruned, st);
+                }
                 (scored += st.rows_scored, bounded += st.bounds_computed, gb += st.groups_bounded, gp += st.groups_pruned);
             }
             let f = nq as f64;

@@ -21,8 +21,10 @@
 //! leaf's IBP bound is ~0.5 above its best row. So every bound is also computed by
 //! **CROWN** (linear relaxation, backward; see `crown()` below) on IBP's intervals, ~4× tighter
 //! there, and the smaller of the two is used; CROWN runs only where IBP has not already
-//! pruned the node, and for the index's box bounds only while it prunes ([`CrownUse`]: on
-//! a model with a monotone head IBP is already tight past the first layer).
+//! pruned the node, and for the index's box bounds only while it prunes ([`CrownUse`]).
+//! A model with a *monotone* head (layer-2 weights ≥ 0, layer-3 ≤ 0, as v3's) needs neither
+//! past the first layer: its largest logit over the box is the network's at the box's lowest
+//! layer-1 activations, one forward pass ([`corner`]).
 //!
 //! **Floating point.** The kernel ([`PreparedQuery::score_block`]) computes in f32, and so
 //! do the bounds; a bound that is right in real arithmetic could still fall a few ulps
@@ -687,18 +689,29 @@ pub fn box_first_layer(mlp: &SimilarityMlp, lo: &Embedding, hi: &Embedding) -> (
 
 fn box_first_layer_with(w: &MlpWeights, abs_w1v_t: &[f32], lo: &[f32; DIM], hi: &[f32; DIM]) -> (Vec<f32>, Vec<f32>) {
     let (mut cw, mut rw) = (vec![0f32; w.h1], vec![0f32; w.h1]);
-    box_centre_radius(w, abs_w1v_t, lo, hi, &vec![0f32; w.h1], &mut cw, &mut rw);
+    let (mut cs, mut rs) = (Vec::new(), Vec::new());
+    box_centre_radius(w, abs_w1v_t, &[(lo, hi)], &vec![0f32; w.h1], &mut cs, &mut rs, &mut cw, &mut rw);
     (cw.iter().zip(&rw).map(|(c, r)| c - r).collect(), cw.iter().zip(&rw).map(|(c, r)| c + r).collect())
 }
 
-/// `W1v · c` and `|W1v| · r` (`h1` each) for the box's centre `c` and radius `r`; `zero`:
-/// `h1` zeros.
-fn box_centre_radius(w: &MlpWeights, abs_w1v_t: &[f32], lo: &[f32; DIM], hi: &[f32; DIM], zero: &[f32], cw: &mut [f32], rw: &mut [f32]) {
-    let c: [f32; DIM] = std::array::from_fn(|d| 0.5 * (lo[d] + hi[d]));
-    // The radius is rounded up so [c − r, c + r] ⊇ [lo, hi] despite the rounding of c.
-    let r: [f32; DIM] = std::array::from_fn(|d| (hi[d] - c[d]).max(c[d] - lo[d]).next_up().max(0.0));
-    affine(&c, 1, w.w1v_t, DIM, w.h1, zero, cw, false);
-    affine(&r, 1, abs_w1v_t, DIM, w.h1, zero, rw, false);
+/// `W1v · c` and `|W1v| · r` (`h1` each a box, box after box) for the boxes' centres `c` and
+/// radii `r`, all boxes in one product per half (a block of boxes reads the weights once,
+/// and the weights, not the multiply-adds, are what a box bound waits for); `zero`: `h1`
+/// zeros; `cs`, `rs`: scratch.
+#[allow(clippy::too_many_arguments)]
+fn box_centre_radius(w: &MlpWeights, abs_w1v_t: &[f32], boxes: &[(&[f32; DIM], &[f32; DIM])], zero: &[f32], cs: &mut Vec<f32>, rs: &mut Vec<f32>, cw: &mut Vec<f32>, rw: &mut Vec<f32>) {
+    let n = boxes.len();
+    (cs.clear(), rs.clear());
+    for (lo, hi) in boxes {
+        let c: [f32; DIM] = std::array::from_fn(|d| 0.5 * (lo[d] + hi[d]));
+        // The radius is rounded up so [c − r, c + r] ⊇ [lo, hi] despite the rounding of c.
+        rs.extend((0..DIM).map(|d| (hi[d] - c[d]).max(c[d] - lo[d]).next_up().max(0.0)));
+        cs.extend(c);
+    }
+    cw.resize(n * w.h1, 0.0);
+    rw.resize(n * w.h1, 0.0);
+    affine(cs, n, w.w1v_t, DIM, w.h1, zero, cw, false);
+    affine(rs, n, abs_w1v_t, DIM, w.h1, zero, rw, false);
 }
 
 /// A certified upper bound on `pq`'s similarity to every embedding in the box `[lo, hi]`.
@@ -753,23 +766,43 @@ impl BoxBounds {
     /// already below `t` (CROWN, the costlier part, would only tighten what prunes anyway),
     /// or once CROWN stopped paying for this query ([`CrownUse`]).
     pub fn upper_bound_below(&mut self, lo: &[f32; DIM], hi: &[f32; DIM], threshold: Option<f32>) -> f32 {
-        let w = self.mlp.weights();
-        box_centre_radius(&w, &self.abs_w1v_t, lo, hi, &self.zero, &mut self.cw, &mut self.rw);
-        let s = &mut self.scratch;
-        for v in [&mut s.pre_lo, &mut s.pre_hi, &mut s.centre, &mut s.radius] {
-            v.resize(w.h1, 0.0);
-        }
-        for u in 0..w.h1 {
-            let (pl, pu) = (self.cw[u] - self.rw[u] + self.base[u] - self.slack.s1[u], self.cw[u] + self.rw[u] + self.base[u] + self.slack.s1[u]);
-            let (la, ua) = (pl.max(0.0), pu.max(0.0));
-            s.pre_lo[u] = pl;
-            s.pre_hi[u] = pu;
-            s.centre[u] = 0.5 * (la + ua);
-            s.radius[u] = 0.5 * (ua - la);
-        }
         let mut out = [0f32];
-        propagate(&w, &self.abs_w2_t, &self.w2, &self.slack, 1, s, &mut out, threshold, Some(&mut self.crown));
+        self.upper_bounds_below(&[(lo, hi)], threshold, &mut out);
         out[0]
+    }
+
+    /// [`Self::upper_bound_below`] of several boxes (`out[b]` for `boxes[b]`), computed
+    /// together: a bound's time goes to reading the weights (~130 KB of f32, from L2), which a
+    /// block of boxes reads once, so a few boxes cost about what one does. Each box's bound is
+    /// the same as alone, up to rounding.
+    pub fn upper_bounds_below(&mut self, boxes: &[(&[f32; DIM], &[f32; DIM])], threshold: Option<f32>, out: &mut [f32]) {
+        let w = self.mlp.weights();
+        let (n, h1) = (boxes.len(), w.h1);
+        let s = &mut self.scratch;
+        box_centre_radius(&w, &self.abs_w1v_t, boxes, &self.zero, &mut s.cs, &mut s.rs, &mut self.cw, &mut self.rw);
+        let (base, s1) = (&self.base, &self.slack.s1);
+        if self.slack.monotone {
+            // Only the lower ends are needed (`corner`).
+            s.pre_lo.clear();
+            for b in 0..n {
+                let (cw, rw) = (&self.cw[b * h1..(b + 1) * h1], &self.rw[b * h1..(b + 1) * h1]);
+                s.pre_lo.extend(cw.iter().zip(rw).zip(base).zip(s1).map(|(((c, r), b), s1)| c - r + b - s1));
+            }
+            return corner(&w, &self.slack, n, s, out);
+        }
+        for v in [&mut s.pre_lo, &mut s.pre_hi, &mut s.centre, &mut s.radius] {
+            v.resize(n * h1, 0.0);
+        }
+        for k in 0..n * h1 {
+            let u = k % h1;
+            let (pl, pu) = (self.cw[k] - self.rw[k] + base[u] - s1[u], self.cw[k] + self.rw[k] + base[u] + s1[u]);
+            let (la, ua) = (pl.max(0.0), pu.max(0.0));
+            s.pre_lo[k] = pl;
+            s.pre_hi[k] = pu;
+            s.centre[k] = 0.5 * (la + ua);
+            s.radius[k] = 0.5 * (ua - la);
+        }
+        propagate(&w, &self.abs_w2_t, &self.w2, &self.slack, n, s, out, threshold, Some(&mut self.crown));
     }
 }
 
@@ -784,6 +817,9 @@ struct Slack {
     /// `max(w3, 0)` and `min(w3, 0)`: the last layer's halves (kept here, computed once).
     w3_pos: Vec<f32>,
     w3_neg: Vec<f32>,
+    /// A monotone head ([`MlpWeights::is_monotone`]): bounds take the corner shortcut of
+    /// [`propagate`].
+    monotone: bool,
 }
 
 impl Slack {
@@ -821,7 +857,7 @@ impl Slack {
             mag3 += w.w3[v].abs() as f64 * b[v];
         }
         // The bound's own f32 sum over h2 terms is covered by SAFETY (it is one more γ(h2)).
-        Slack { s1, s2, m2, s3: SAFETY * gamma(h2 + 2) * mag3, w3_pos: w.w3.iter().map(|x| x.max(0.0)).collect(), w3_neg: w.w3.iter().map(|x| x.min(0.0)).collect() }
+        Slack { s1, s2, m2, s3: SAFETY * gamma(h2 + 2) * mag3, w3_pos: w.w3.iter().map(|x| x.max(0.0)).collect(), w3_neg: w.w3.iter().map(|x| x.min(0.0)).collect(), monotone: w.is_monotone() }
     }
 }
 
@@ -834,6 +870,11 @@ struct Scratch {
     radius: Vec<f32>,
     centre2: Vec<f32>,
     radius2: Vec<f32>,
+    /// The corner `max(pre_lo, 0)` (`n × h1`) of a monotone head's shortcut.
+    corner: Vec<f32>,
+    /// Boxes' centres and radii (`n × DIM`).
+    cs: Vec<f32>,
+    rs: Vec<f32>,
     /// CROWN's backward coefficients on the second layer's outputs and inputs, and the
     /// constant part of each node's bound.
     lambda: Vec<f32>,
@@ -850,6 +891,9 @@ struct Scratch {
 #[allow(clippy::too_many_arguments)]
 fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32], threshold: Option<f32>, judge: Option<&mut CrownUse>) {
     let (h1, h2) = (w.h1, w.h2);
+    if slack.monotone {
+        return corner(w, slack, n, s, out);
+    }
     s.centre2.resize(n * h2, 0.0);
     s.radius2.resize(n * h2, 0.0);
     affine(&s.centre, n, w.w2_t, h1, h2, w.b2, &mut s.centre2, false);
@@ -876,6 +920,25 @@ fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usi
         }
         // IBP's bound stands: certified, only looser.
         Some(_) => {}
+    }
+}
+
+/// A monotone head's bound ([`MlpWeights::is_monotone`]): its logit never rises with a
+/// layer-1 activation, so over the box of widened first-layer pre-activations the largest
+/// logit is the network's at the lowest activations `max(pre_lo, 0)` — one forward pass of
+/// layers 2 and 3 where IBP does two (centre and radius) and CROWN a relaxation that cannot
+/// beat the exact maximum. Rounding as IBP's lower end: the layer-2 pre-activation lowered by
+/// `s2` (it covers the kernel's sum and this one, `SAFETY` ≥ 2), the logit raised by `s3`.
+fn corner(w: &MlpWeights, slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32]) {
+    let (h1, h2) = (w.h1, w.h2);
+    s.corner.clear();
+    s.corner.extend(s.pre_lo[..n * h1].iter().map(|p| p.max(0.0)));
+    s.centre2.resize(n * h2, 0.0);
+    affine(&s.corner, n, w.w2_t, h1, h2, w.b2, &mut s.centre2, false);
+    for (o, p2) in out[..n].iter_mut().zip(s.centre2.chunks_exact(h2)) {
+        // w3 ≤ 0: the lowest layer-2 activation gives the largest term.
+        let z: f32 = p2.iter().zip(&slack.s2).zip(w.w3).map(|((p, s2), w3)| w3 * (p - s2).max(0.0)).sum();
+        *o = sigmoid_upper(z as f64 + w.b3 as f64 + slack.s3);
     }
 }
 
@@ -1147,6 +1210,49 @@ mod tests {
             let v = random_embedding(&mut r, 1.0);
             let (s, ub) = (score(&pq, &v), box_upper_bound(&pq, &v, &v));
             assert!(s <= ub && ub - s < 1e-3, "{s} vs {ub}");
+        }
+    }
+
+    /// A monotone head's bound is the network at the box's lowest layer-1 activations
+    /// ([`corner`]): certified for every point of the box, and never looser than IBP and
+    /// CROWN on the same box beyond rounding (they bound the same maximum from above).
+    #[test]
+    fn a_monotone_heads_corner_bound_is_certified_and_tighter_than_ibp_and_crown() {
+        let mut r = SplitMix64(41);
+        let mut models = vec![crate::synthetic::monotone_mlp(4, 256, 64), crate::synthetic::monotone_mlp(7, 32, 16)];
+        // The shipped v3 head (monotone) where the repository's model is at hand.
+        models.extend(Some(crate::kernel::tests::real_mlp()).filter(|m| m.weights().is_monotone()));
+        for (mi, mlp) in models.iter().enumerate() {
+            assert!(mlp.weights().is_monotone());
+            let mut tighter = 0;
+            for trial in 0..scaled(80) {
+                let pq = mlp.prepare(&random_embedding(&mut r, 1.0));
+                let centre = random_embedding(&mut r, 1.0);
+                let width = [0.0, 1e-3, 0.05, 0.5][trial % 4];
+                let lo: [f32; DIM] = std::array::from_fn(|d| centre.0[d] - (r.unit() * width) as f32);
+                let hi: [f32; DIM] = std::array::from_fn(|d| centre.0[d] + (r.unit() * width) as f32);
+                let mut bb = BoxBounds::new(&pq, &lo, &hi);
+                let corner = bb.upper_bound(&lo, &hi);
+                bb.slack.monotone = false;
+                let general = bb.upper_bound(&lo, &hi);
+                // Up to rounding: the corner's sums are f32, CROWN's f64.
+                assert!(corner <= general + 1e-6, "model {mi} trial {trial}: corner {corner} looser than IBP/CROWN {general}");
+                tighter += (corner < general) as usize;
+                for p in 0..200 {
+                    let v = Embedding(std::array::from_fn(|d| match p {
+                        0 => lo[d],
+                        1 => hi[d],
+                        _ => lo[d] + (r.unit() as f32) * (hi[d] - lo[d]),
+                    }));
+                    let s = score(&pq, &v);
+                    assert!(s <= corner, "model {mi} trial {trial}: score {s} above the corner bound {corner}");
+                }
+                if width == 0.0 {
+                    let s = score(&pq, &Embedding(lo));
+                    assert!(corner - s < 1e-3, "a point box bounds tightly: {corner} vs {s}");
+                }
+            }
+            assert!(tighter > 0, "model {mi}: the corner was never tighter than IBP/CROWN");
         }
     }
 

@@ -198,8 +198,7 @@ impl Cascade {
         if stages.is_empty() || h2 == 0 {
             return None;
         }
-        // `>= 0.0` is false for NaN (the loader refuses non-finite weights anyway).
-        if !w.w2_t.iter().all(|v| *v >= 0.0) || !w.w3.iter().all(|v| *v <= 0.0) {
+        if !w.is_monotone() {
             return None;
         }
         let subnormal = |v: &f32| *v != 0.0 && v.abs() < f32::MIN_POSITIVE;

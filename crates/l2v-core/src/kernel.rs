@@ -108,6 +108,15 @@ pub struct MlpWeights<'a> {
     pub b3: f32,
 }
 
+impl MlpWeights<'_> {
+    /// A *monotone* head: every layer-2 weight `≥ 0` and every layer-3 weight `≤ 0`, checked
+    /// weight by weight (`>= 0.0` is false for NaN), so the logit never rises when a layer-1
+    /// activation does (what the cascade and the bounds' corner shortcut rest on).
+    pub fn is_monotone(&self) -> bool {
+        self.w2_t.iter().all(|v| *v >= 0.0) && self.w3.iter().all(|v| *v <= 0.0)
+    }
+}
+
 /// The arithmetic that scores a block; see [`set_kernel_path`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(u8)]

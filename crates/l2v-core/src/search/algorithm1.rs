@@ -58,10 +58,13 @@ use std::collections::BinaryHeap;
 /// Bound not computed yet.
 const UNKNOWN: f32 = f32::NAN;
 
-/// The certified bound of a unit — a leaf, or a group of leaves ([`Groups`]) — computed on
-/// demand. With `Some(t)` a looser bound may come back once it is below `t` (it prunes
-/// anyway: IBP alone, without CROWN's tightening).
-pub type BoundFn = Box<dyn FnMut(usize, Option<f32>) -> f32>;
+/// The certified bounds of a run of units — leaves, or groups of leaves ([`Groups`]) —
+/// computed on demand: `bound(units, t, out)` writes unit `units.start + j`'s bound to
+/// `out[j]`. The search asks for a unit with its siblings (the other units of its group,
+/// [`Groups::siblings`]): box bounds of a few boxes cost about one's, and a group that does
+/// not prune has each of its units checked next. With `Some(t)` a looser bound may come back
+/// once it is below `t` (it prunes anyway: IBP alone, without CROWN's tightening).
+pub type BoundFn = Box<dyn FnMut(std::ops::Range<usize>, Option<f32>, &mut [f32])>;
 
 /// The boxes of a search's units — the leaves' (`DIM` lows and highs per leaf), then those of
 /// their [`Groups`] — and the box of them all. They depend on the leaves only, not on the
@@ -125,9 +128,9 @@ impl UnitBoxes {
 /// the one bound module); the rounding slack is taken over the root's box.
 fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> BoundFn {
     let mut bb = BoxBounds::new(&mlp.prepare(q), &boxes.all.0, &boxes.all.1);
-    Box::new(move |i, below| {
-        let (lo, hi) = boxes.unit(i);
-        bb.upper_bound_below(lo, hi, below)
+    Box::new(move |units, below, out| {
+        let b: Vec<_> = units.map(|i| boxes.unit(i)).collect();
+        bb.upper_bounds_below(&b, below, out)
     })
 }
 
@@ -211,6 +214,16 @@ impl Groups {
         (l + 2 < self.starts.len()).then(|| self.starts[l + 1] + (unit - self.starts[l]) / self.fanout)
     }
 
+    /// The units that share `unit`'s group, `unit` among them (`unit` alone at the top).
+    fn siblings(&self, unit: usize) -> std::ops::Range<usize> {
+        let l = self.level(unit);
+        if l + 2 >= self.starts.len() {
+            return unit..unit + 1;
+        }
+        let a = self.starts[l] + (unit - self.starts[l]) / self.fanout * self.fanout;
+        a..(a + self.fanout).min(self.starts[l + 1])
+    }
+
     /// The units of the level below that group `unit` holds.
     fn children(&self, unit: usize) -> std::ops::Range<usize> {
         let l = self.level(unit);
@@ -268,7 +281,7 @@ pub struct SearchStats {
     pub leaves_pruned: u64,
     /// Deferred leaves scored again because emission went below their cut.
     pub leaves_rescored: u64,
-    /// Bounds computed (of leaves and of groups), and whether phase 1 stopped computing them
+    /// Bounds computed (of leaves and of groups; a unit's siblings' come with it), and whether phase 1 stopped computing them
     /// as not paying.
     pub bounds_computed: u64,
     pub bounds_abandoned: bool,
@@ -311,8 +324,15 @@ pub struct PagedSearch {
     /// ([`UNKNOWN`] before), or for a deferred leaf the best of its unreturned rows.
     bounds: Vec<f32>,
     groups: Groups,
-    /// Per group, whether its bound was found below the k-th score (counted once).
+    /// Per group, whether its bound was found below the k-th score (counted once), and
+    /// whether it was checked against one (its level's count, [`Self::group_prunes`]).
     group_pruned: Vec<bool>,
+    group_checked: Vec<bool>,
+    /// Leaves whose own bound was checked against the k-th score (the leaves' count for
+    /// [`bounding_pays`]; siblings' bounds come early, so bounds computed is not it).
+    leaf_checks: u64,
+    /// Scratch of [`Self::bound_below`].
+    bound_out: Vec<f32>,
     /// Per level of groups: bounds computed against a threshold, those below it, and
     /// whether the level is still bounded ([`Self::group_prunes`]).
     level_checks: Vec<(u64, u64, bool)>,
@@ -415,6 +435,9 @@ impl PagedSearch {
             params,
             bounds,
             group_pruned: vec![false; groups.units() - n],
+            group_checked: vec![false; groups.units() - n],
+            leaf_checks: 0,
+            bound_out: Vec::new(),
             level_checks: vec![(0, 0, true); groups.levels()],
             stats: SearchStats { leaves_total: n as u64, groups_total: (groups.units() - n) as u64, ..Default::default() },
             groups,
@@ -436,7 +459,7 @@ impl PagedSearch {
     /// A search without bounds (nothing is pruned; emission scores every leaf it needs).
     pub fn unbounded(n: usize, params: SearchParams) -> Self {
         // Groups would only cost: every bound is infinite.
-        let mut s = PagedSearch::new(n, Box::new(|_, _| f32::INFINITY), SearchParams { group_fanout: 1, ..params });
+        let mut s = PagedSearch::new(n, Box::new(|_, _, out: &mut [f32]| out.fill(f32::INFINITY)), SearchParams { group_fanout: 1, ..params });
         s.bounding = false;
         s
     }
@@ -463,7 +486,7 @@ impl PagedSearch {
     /// the thread count.
     fn batch_leaves(&self) -> usize {
         let exact = self.params.budget.is_exact();
-        let judged = !self.bounding || bounding_decided(self.state.len() as u64, self.stats.bounds_computed - self.stats.groups_bounded);
+        let judged = !self.bounding || bounding_decided(self.state.len() as u64, self.leaf_checks);
         if exact && judged && self.parts.len() > 1 {
             self.parts.len() * LEAVES_PER_THREAD
         } else {
@@ -500,11 +523,22 @@ impl PagedSearch {
 
     /// Unit `i`'s bound, or with `Some(t)` possibly a looser one below `t` (kept: `t` only
     /// rises in phase 1, so it still prunes; emission only needs bounds to be certified).
+    /// Computed with its siblings' ([`BoundFn`]), which are kept for when they are met.
     fn bound_below(&mut self, i: usize, t: Option<f32>) -> f32 {
         if self.bounds[i].is_nan() {
-            self.bounds[i] = (self.bound_fn)(i, t);
-            self.stats.bounds_computed += 1;
-            self.stats.groups_bounded += (i >= self.state.len()) as u64;
+            let units = self.groups.siblings(i);
+            let mut out = std::mem::take(&mut self.bound_out);
+            out.resize(units.len(), UNKNOWN);
+            (self.bound_fn)(units.clone(), t, &mut out);
+            let n = self.state.len();
+            for (u, b) in units.zip(&out) {
+                if self.bounds[u].is_nan() {
+                    self.bounds[u] = *b;
+                    self.stats.bounds_computed += 1;
+                    self.stats.groups_bounded += (u >= n) as u64;
+                }
+            }
+            self.bound_out = out;
         }
         self.bounds[i]
     }
@@ -529,8 +563,8 @@ impl PagedSearch {
         let n = self.state.len();
         let by_group = chain[..len].iter().rev().any(|&(l, g)| self.group_prunes(l, g, t));
         let prune = by_group || self.bound_below(i, Some(t)) < t;
-        let leaf_bounds = self.stats.bounds_computed - self.stats.groups_bounded;
-        if !bounding_pays(n as u64, leaf_bounds, self.stats.leaves_pruned + prune as u64) {
+        self.leaf_checks += !by_group as u64;
+        if !bounding_pays(n as u64, self.leaf_checks, self.stats.leaves_pruned + prune as u64) {
             self.bounding = false;
             self.stats.bounds_abandoned = true;
         }
@@ -543,12 +577,14 @@ impl PagedSearch {
     fn group_prunes(&mut self, l: usize, g: usize, t: f32) -> bool {
         debug_assert_eq!(l, self.groups.level(g));
         let (checked, pruned, on) = self.level_checks[l];
-        let fresh = self.bounds[g].is_nan();
-        if fresh && !on {
+        let n = self.state.len();
+        // A bound computed with a sibling's is used even where the level stopped bounding.
+        if self.bounds[g].is_nan() && !on {
             return false;
         }
+        let fresh = !self.group_checked[g - n];
+        self.group_checked[g - n] = true;
         let below = self.bound_below(g, Some(t)) < t;
-        let n = self.state.len();
         if below && !self.group_pruned[g - n] {
             self.group_pruned[g - n] = true;
             self.stats.groups_pruned += 1;
@@ -1178,13 +1214,14 @@ mod tests {
         let (mlp, ids, rows, mut store, _boxes) = setup(12000, 40);
         let q = rows[99];
         let pq = mlp.prepare(&q);
-        let mut s = PagedSearch::new(store.leaves.len(), Box::new(|_, _| 1.0), SearchParams { k: 20, ..Default::default() });
+        let mut s = PagedSearch::new(store.leaves.len(), Box::new(|_, _, out: &mut [f32]| out.fill(1.0)), SearchParams { k: 20, ..Default::default() });
         s.set_threads(1);
         s.run(&mut store, &pq);
         let st = s.stats();
         assert!(st.bounds_abandoned, "{st:?}");
-        // Leaves' bounds stop early; groups' cost at most one bound each.
-        assert!(st.bounds_computed - st.groups_bounded < store.leaves.len() as u64 / 2, "{st:?}");
+        // Leaves' bounds stop early (after 128 checks, each with its sibling's: at most 256
+        // of the 300); groups' cost at most one bound each.
+        assert!(st.bounds_computed - st.groups_bounded <= 2 * 129, "{st:?}");
         assert!(st.groups_bounded <= st.groups_total, "{st:?}");
         for w in brute_force(&pq, &ids, &rows, 20) {
             assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
