@@ -226,7 +226,11 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
         format!("SELECT {id}::pg_catalog.int8, {emb} {from}")
     };
     let fetch = if indexed { (k as i64 + 1).min(10_000) } else { 10_000 };
-    let _hint = indexed.then(|| crate::index::KHint::set(k as usize));
+    // k + 1: reading stops at the first row strictly below the k-th score, so the index is
+    // asked for k + 1 rows, and Algorithm 1 finds them all before any is returned (asked
+    // for k, the (k + 1)-th came from the ordered emission, which bounds and scores leaves
+    // of its own: at 1M rows, k = 1, twice the bounds).
+    let _hint = indexed.then(|| crate::index::KHint::set(k as usize + 1));
     // The internal query's `<~>` and index scan use the collection's model too. A cursor
     // without LIMIT is planned for reading every row, and for that a sort of the table looks
     // cheaper than the index's ordered scan (auto_explain showed exactly that, a Seq Scan
@@ -268,7 +272,8 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
         crate::direct_read::DirectRead::open(c.oid, &c.id_column, &c.embedding_column)
     };
     if let Some(d) = &direct {
-        let through_index = index.and_then(|ix| d.ordered(ix, &query, |id, e| offer_ordered(&mut top, id, prepared.score(&e))));
+        // The index's order is exact (non-increasing similarity, the same bits as `score`).
+        let through_index = index.and_then(|ix| d.ordered(ix, &query, |id, e| offer_ordered(&mut top, id, prepared.score(&e), 0.0)));
         if through_index.is_some() {
             record_topk_stats("index", crate::index::last_scan_stats().unwrap_or_default());
             return (c, sorted(top));
@@ -301,7 +306,7 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
                 let (Some(id), Some(e)) = (row.get::<i64>(1)?, row.get::<L2vEmbedding>(2)?) else {
                     continue;
                 };
-                if !offer_ordered(&mut top, id, prepared.score(&e.0)) {
+                if !offer_ordered(&mut top, id, prepared.score(&e.0), SORT_SLACK) {
                     break 'fetching;
                 }
             }
@@ -327,10 +332,11 @@ pub(crate) fn topk(query: Option<L2vEmbedding>, k: Option<i32>, collection: Opti
 /// Offers the next row of an ordered read (rows by non-increasing `<~>`: by exact
 /// similarity from the index, or by 1 − similarity rounded to float4 if the planner sorts
 /// instead, so a later row beats this one by at most SORT_SLACK) with its exact score;
-/// false once it is past the k-th score by more than that, when nothing later can enter
-/// (ties with the k-th still may, by id).
-fn offer_ordered(top: &mut TopK, id: i64, s: f32) -> bool {
-    if top.threshold().is_some_and(|t| s + SORT_SLACK < t) {
+/// false once it is below the k-th score by more than `slack` (SORT_SLACK where the planner
+/// may have sorted, 0 for the index's exact order), when nothing later can enter (ties with
+/// the k-th still may, by id).
+fn offer_ordered(top: &mut TopK, id: i64, s: f32, slack: f32) -> bool {
+    if top.threshold().is_some_and(|t| s + slack < t) {
         return false;
     }
     top.offer(id, s);
