@@ -2,7 +2,8 @@
 //! bounding box is tight, every row linked to its ε-graph neighbours, a directory of leaf
 //! boxes, and for `ORDER BY embedding <~> q` the paper's Algorithm 1 over the leaves with
 //! certified pruning by an upper bound of the similarity over each box (interval bound
-//! propagation and CROWN through the MLP, `l2v_core::bounds::BoxBounds`), then exact
+//! propagation and CROWN through the MLP, or for a monotone head one forward pass at the
+//! box's lowest first-layer activations; `l2v_core::bounds::BoxBounds`), then exact
 //! ordered emission (`l2v_core::paged`).
 //!
 //! Phases: [`build`] (CREATE INDEX), [`insert`], [`scan`] (reading the leaf boxes through

@@ -4,8 +4,9 @@
 //! On the first `amgettuple` the directory is read; leaves and groups of consecutive leaves
 //! (`l2v_core::paged::Groups`: leaves are in median-split order, so neighbours are alike)
 //! get a certified upper bound of the similarity of their rows to `q` (IBP and CROWN
-//! through the MLP over the box, `l2v_core::bounds::BoxBounds`), computed when first
-//! needed, groups first: a group below the k-th score prunes its leaves unbounded.
+//! through the MLP over the box, or a monotone head's corner; `l2v_core::bounds::BoxBounds`),
+//! computed when first needed, a unit with its siblings, groups first: a group below the
+//! k-th score prunes its leaves unbounded.
 //! Phase 1 runs Algorithm 1 with k = `l2v.search_k` (or the k of the `l2v_topk` call that
 //! opened the scan): random leaves, then the leaves of the ε-graph neighbours of the best
 //! `l2v.expansion` rows, skipping leaves whose bound is below the k-th score. Phase 2 returns rows best

@@ -129,8 +129,16 @@ impl UnitBoxes {
 fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> BoundFn {
     let mut bb = BoxBounds::new(&mlp.prepare(q), &boxes.all.0, &boxes.all.1);
     Box::new(move |units, below, out| {
-        let b: Vec<_> = units.map(|i| boxes.unit(i)).collect();
-        bb.upper_bounds_below(&b, below, out)
+        // Up to 8 boxes a call, from the stack (a call per bound: no allocation in it).
+        let mut b = [(&boxes.all.0, &boxes.all.1); 8];
+        let mut next = units.start;
+        for part in out[..units.len()].chunks_mut(b.len()) {
+            for (j, slot) in b[..part.len()].iter_mut().enumerate() {
+                *slot = boxes.unit(next + j);
+            }
+            bb.upper_bounds_below(&b[..part.len()], below, part);
+            next += part.len();
+        }
     })
 }
 
@@ -224,6 +232,14 @@ impl Groups {
         a..(a + self.fanout).min(self.starts[l + 1])
     }
 
+    /// The leaves under group (or leaf) `unit`: consecutive, `fanout`^level of them.
+    fn leaves_under(&self, unit: usize) -> std::ops::Range<usize> {
+        let l = self.level(unit);
+        let span = self.fanout.saturating_pow(l as u32);
+        let a = (unit - self.starts[l]).saturating_mul(span);
+        a.min(self.leaves())..a.saturating_add(span).min(self.leaves())
+    }
+
     /// The units of the level below that group `unit` holds.
     fn children(&self, unit: usize) -> std::ops::Range<usize> {
         let l = self.level(unit);
@@ -281,8 +297,8 @@ pub struct SearchStats {
     pub leaves_pruned: u64,
     /// Deferred leaves scored again because emission went below their cut.
     pub leaves_rescored: u64,
-    /// Bounds computed (of leaves and of groups; a unit's siblings' come with it), and whether phase 1 stopped computing them
-    /// as not paying.
+    /// Bounds computed (of leaves and of groups; a unit's siblings' come with it), and
+    /// whether phase 1 stopped computing them as not paying.
     pub bounds_computed: u64,
     pub bounds_abandoned: bool,
     /// Groups of leaves ([`Groups`]): how many there are, how many were bounded, and how
@@ -543,12 +559,13 @@ impl PagedSearch {
         self.bounds[i]
     }
 
-    /// Whether leaf `i` cannot hold a row of the top k: the bound of the leaf or of a group
-    /// holding it is below the k-th score. Groups come first, from the top: one bound below
-    /// the score settles every leaf under it, which are then pruned without a bound of their
-    /// own. Also decides when bounding stops paying ([`bounding_pays`]; the leaves a group
-    /// prunes count as they are met).
-    fn prunable(&mut self, i: usize) -> bool {
+    /// Prunes leaf `i` if it cannot hold a row of the top k: the bound of the leaf or of a
+    /// group holding it is below the k-th score; says whether it did. Groups come first, from
+    /// the top: one bound below the score settles every leaf under it, which are pruned then
+    /// and there ([`Self::group_prunes`]), so phase 1 never visits them one by one (at 1M rows
+    /// an exact scan prunes ~21,000 leaves, and walking each one's ~15 ancestors was 15 % of
+    /// it). Also decides when bounding stops paying ([`bounding_pays`]).
+    fn prune(&mut self, i: usize) -> bool {
         let Some(t) = self.kset.threshold() else { return false };
         if !self.bounding {
             return false;
@@ -563,8 +580,12 @@ impl PagedSearch {
         let n = self.state.len();
         let by_group = chain[..len].iter().rev().any(|&(l, g)| self.group_prunes(l, g, t));
         let prune = by_group || self.bound_below(i, Some(t)) < t;
+        if prune && self.state[i] != Leaf::Pruned {
+            self.state[i] = Leaf::Pruned;
+            self.stats.leaves_pruned += 1;
+        }
         self.leaf_checks += !by_group as u64;
-        if !bounding_pays(n as u64, self.leaf_checks, self.stats.leaves_pruned + prune as u64) {
+        if !bounding_pays(n as u64, self.leaf_checks, self.stats.leaves_pruned) {
             self.bounding = false;
             self.stats.bounds_abandoned = true;
         }
@@ -573,7 +594,8 @@ impl PagedSearch {
 
     /// Whether group `g`'s bound is below `t`, while its level's bounds pay: each level above
     /// the leaves is judged on its own by [`bounding_pays`] (its groups checked against pruned),
-    /// so levels too wide to prune stop costing bounds.
+    /// so levels too wide to prune stop costing bounds. The first time it is, its unscored
+    /// leaves are pruned (`t` only rises in phase 1, so the group stays below it).
     fn group_prunes(&mut self, l: usize, g: usize, t: f32) -> bool {
         debug_assert_eq!(l, self.groups.level(g));
         let (checked, pruned, on) = self.level_checks[l];
@@ -588,6 +610,12 @@ impl PagedSearch {
         if below && !self.group_pruned[g - n] {
             self.group_pruned[g - n] = true;
             self.stats.groups_pruned += 1;
+            for leaf in self.groups.leaves_under(g) {
+                if self.state[leaf] == Leaf::Unscored {
+                    self.state[leaf] = Leaf::Pruned;
+                    self.stats.leaves_pruned += 1;
+                }
+            }
         }
         if fresh {
             let (checked, pruned) = (checked + 1, pruned + below as u64);
@@ -745,9 +773,7 @@ impl PagedSearch {
                 drop(top);
             }
             if let Some(leaf) = found {
-                if self.prunable(leaf) {
-                    self.state[leaf] = Leaf::Pruned;
-                    self.stats.leaves_pruned += 1;
+                if self.prune(leaf) {
                     continue;
                 }
                 return Some(leaf);
@@ -808,10 +834,7 @@ impl PagedSearch {
                         break;
                     }
                     Some(i) if self.state[i as usize] != Leaf::Unscored => continue,
-                    Some(i) if self.prunable(i as usize) => {
-                        self.state[i as usize] = Leaf::Pruned;
-                        self.stats.leaves_pruned += 1;
-                    }
+                    Some(i) if self.prune(i as usize) => {}
                     Some(i) => {
                         self.state[i as usize] = Leaf::Scored;
                         batch.push(i as usize);
@@ -1084,6 +1107,16 @@ mod tests {
                     u = g.parent(p);
                 }
                 assert_eq!(g.ancestors(leaf).collect::<Vec<_>>(), want, "n {n}, fan-out {fanout}, leaf {leaf}");
+            }
+            // siblings(): exactly the children of the unit's parent (the unit alone at the top);
+            // leaves_under(): the leaves whose ancestors include the unit
+            for u in 0..g.units() {
+                let want = g.parent(u).map_or(u..u + 1, |p| g.children(p));
+                assert_eq!(g.siblings(u), want, "n {n}, fan-out {fanout}, unit {u}");
+                if n <= 1000 {
+                    let under: Vec<usize> = (0..n).filter(|&leaf| leaf == u || g.ancestors(leaf).any(|(_, a)| a == u)).collect();
+                    assert_eq!(g.leaves_under(u).collect::<Vec<_>>(), under, "n {n}, fan-out {fanout}, unit {u}");
+                }
             }
         }
     }
