@@ -564,7 +564,7 @@ impl PagedSearch {
     /// the top: one bound below the score settles every leaf under it, which are pruned then
     /// and there ([`Self::group_prunes`]), so phase 1 never visits them one by one (at 1M rows
     /// an exact scan prunes ~21,000 leaves, and walking each one's ~15 ancestors was 15 % of
-    /// it). Also decides when bounding stops paying ([`bounding_pays`]).
+    /// its time in `perf`). Also decides when bounding stops paying ([`bounding_pays`]).
     fn prune(&mut self, i: usize) -> bool {
         let Some(t) = self.kset.threshold() else { return false };
         if !self.bounding {
