@@ -6,7 +6,8 @@
 //! of fresh memory, ~24 ms before the first row was scored (an anytime scan of 500 rows
 //! took 24 ms; docs/results/index-bench.md). A cached directory is reused only after every
 //! one of its pages was found unchanged: each directory page is pinned and share-locked
-//! again and its LSN compared with the one it had when cached. Every change of an `l2v`
+//! again (through the buffer it was in, `ReadRecentBuffer`, while it is still there) and its
+//! LSN compared with the one it had when cached. Every change of an `l2v`
 //! page goes through Generic WAL, which gives the page the LSN of its new record, so an
 //! equal LSN means equal contents (a new leaf's entry changes the last directory page, a
 //! new directory page the link of the one before it). That holds only where the changes
@@ -67,12 +68,16 @@ struct Key {
     relfilenode: pg_sys::Oid,
 }
 
+/// A directory page: its block, the LSN it had when read, and the shared buffer it was in
+/// (checked first next time, [`Buf::read_recent`]).
+type DirPage = (pg_sys::BlockNumber, u64, pg_sys::Buffer);
+
 struct Entry {
     key: Key,
     first_dir: pg_sys::BlockNumber,
     n_leaves: u32,
     /// The directory pages in chain order, with the LSN each had when read.
-    pages: Vec<(pg_sys::BlockNumber, u64)>,
+    pages: Vec<DirPage>,
     dir: Rc<Directory>,
     bytes: usize,
 }
@@ -145,8 +150,8 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
                 let mut c = c.borrow_mut();
                 let i = c.iter().position(|e| e.key == key)?;
                 let e = c.remove(i);
-                let same = e.first_dir == meta.first_dir && e.n_leaves == meta.n_leaves && e.pages.iter().all(|&(blk, lsn)| {
-                    let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
+                let same = e.first_dir == meta.first_dir && e.n_leaves == meta.n_leaves && e.pages.iter().all(|&(blk, lsn, recent)| {
+                    let b = Buf::read_recent(index, blk, recent).unwrap_or_else(|| Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE));
                     b.view().lsn() == lsn
                 });
                 let dir = same.then(|| e.dir.clone());
@@ -164,7 +169,7 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
         let (dir, pages) = read_pages(index, meta);
         let dir = Rc::new(dir);
         if let Some(key) = key {
-            let bytes = dir.heap_bytes() + pages.capacity() * 16;
+            let bytes = dir.heap_bytes() + pages.capacity() * std::mem::size_of::<DirPage>();
             if bytes <= cap {
                 CACHE.with(|c| {
                     let mut c = c.borrow_mut();
@@ -184,7 +189,7 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
 ///
 /// # Safety
 /// As [`read`].
-unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<(pg_sys::BlockNumber, u64)>) {
+unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<DirPage>) {
     // SAFETY: every page is read under the share lock of its `Buf`, copied out before the
     // lock is released; `leaf_at` is only written at blocks below `nblocks`.
     unsafe {
@@ -215,7 +220,7 @@ unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<(p
                 hi.extend_from_slice(&d.hi);
             }
             let next = b.view().next();
-            pages.push((blk, b.view().lsn()));
+            pages.push((blk, b.view().lsn(), b.buffer()));
             if next != INVALID_BLOCK && next >= nblocks {
                 nblocks = size_now();
             }

@@ -152,6 +152,32 @@ impl Buf {
         }
     }
 
+    /// Block `blkno` share-locked if the shared buffer `recent` (where it was read before)
+    /// still holds it, else `None`: `ReadRecentBuffer` pins it without looking it up in the
+    /// buffer mapping table, the bulk of the cost of reading a page already in memory (a
+    /// kept directory's ~700 pages at 1M rows are checked this way every scan).
+    ///
+    /// # Safety
+    /// As [`Buf::read`]; `rel` is not a temporary relation (local buffers are not looked up
+    /// this way).
+    pub unsafe fn read_recent(rel: pg_sys::Relation, blkno: pg_sys::BlockNumber, recent: pg_sys::Buffer) -> Option<Buf> {
+        // SAFETY: the caller's contract; ReadRecentBuffer pins only a valid buffer whose tag
+        // is (rel, main fork, blkno), and the pin is then ours to release.
+        unsafe {
+            if recent <= 0 || !pg_sys::ReadRecentBuffer((*rel).rd_node, pg_sys::ForkNumber::MAIN_FORKNUM, blkno, recent) {
+                return None;
+            }
+            let b = Buf { buf: recent, exclusive: false };
+            pg_sys::LockBuffer(recent, pg_sys::BUFFER_LOCK_SHARE as i32);
+            Some(b)
+        }
+    }
+
+    /// The shared buffer the block is in (for [`Buf::read_recent`] later).
+    pub fn buffer(&self) -> pg_sys::Buffer {
+        self.buf
+    }
+
     /// A new block at the end of `fork`, exclusively locked.
     ///
     /// # Safety

@@ -40,9 +40,12 @@ pub const MIN_ROWS_PER_THREAD: usize = 2048;
 
 static THREADS: AtomicUsize = AtomicUsize::new(0);
 
-/// The default: the cores this process may use, at most [`MAX_THREADS`].
+/// The default: the cores this process may use, at most [`MAX_THREADS`], as found the first
+/// time (`available_parallelism` reads the affinity mask and cgroup files: ~3 % of an anytime
+/// index scan of 500 rows when asked every scan, in `perf`).
 pub fn default_threads() -> usize {
-    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).clamp(1, MAX_THREADS)
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *CORES.get_or_init(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).clamp(1, MAX_THREADS))
 }
 
 /// Sets the process-wide thread count for one query (`0`: [`default_threads`]); clamped to

@@ -319,7 +319,7 @@ pub(crate) fn has_avx2() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn score_avx512(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-    score_rows_with::<64, 64, false>(w, base, x, n, out)
+    score_rows_wide::<64, 64, 64, 128, 64, 128, false>(w, base, x, n, out)
 }
 
 // A cascade stage's layers are multiples of 16 units wide: 32-wide tiles (two zmm a row)
@@ -344,20 +344,29 @@ unsafe fn stage_avx2(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mu
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn score_avx2(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-    score_rows_with::<16, 16, false>(w, base, x, n, out)
+    // Ragged rows in 8 ymm of chains, as affine_avx2's.
+    score_rows_wide::<16, 16, 32, 64, 32, 64, false>(w, base, x, n, out)
 }
 
 /// The whole network for `n` rows, a tile of rows at a time (hidden activations stay in L1):
 /// scores, or logits if `LOGIT`.
 #[inline(always)]
 fn score_rows_with<const C1: usize, const C2: usize, const LOGIT: bool>(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+    score_rows_wide::<C1, C2, C1, C1, C2, C2, LOGIT>(w, base, x, n, out)
+}
+
+/// [`score_rows_with`] with the ragged pair and single rows of each layer in tiles `P·` and
+/// `S·` wide ([`affine_rows_wide`]): a row scored alone (the `<~>` operator's, per row an
+/// index scan returns) in a `C`-wide tile waits on the FMA latency. The same bits.
+#[inline(always)]
+fn score_rows_wide<const C1: usize, const C2: usize, const P1: usize, const S1: usize, const P2: usize, const S2: usize, const LOGIT: bool>(w: &MlpWeights, base: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
     let mut h1 = vec![0f32; TILE_ROWS * w.h1];
     let mut h2 = vec![0f32; TILE_ROWS * w.h2];
     let mut r = 0;
     while r < n {
         let m = TILE_ROWS.min(n - r);
-        affine_rows::<TILE_ROWS, C1>(&x[r * DIM..(r + m) * DIM], m, w.w1v_t, DIM, w.h1, base, &mut h1, true);
-        affine_rows::<TILE_ROWS, C2>(&h1[..m * w.h1], m, w.w2_t, w.h1, w.h2, w.b2, &mut h2, true);
+        affine_rows_wide::<TILE_ROWS, C1, P1, S1>(&x[r * DIM..(r + m) * DIM], m, w.w1v_t, DIM, w.h1, base, &mut h1, true);
+        affine_rows_wide::<TILE_ROWS, C2, P2, S2>(&h1[..m * w.h1], m, w.w2_t, w.h1, w.h2, w.b2, &mut h2, true);
         for i in 0..m {
             let z = dot_lanes(&h2[i * w.h2..(i + 1) * w.h2], w.w3) + w.b3;
             out[r + i] = if LOGIT { z } else { sigmoid(z) };
