@@ -944,12 +944,10 @@ fn corner(w: &MlpWeights, slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f
 
 /// Whether CROWN still pays against a threshold, for one query's box bounds: judged by the
 /// one rule ([`bounding_pays`]) on the bounds CROWN was tried on (IBP had not pruned them)
-/// and those it then pruned. On the shipped v3 model (monotone head: layer-2 weights ≥ 0,
-/// layer-3 ≤ 0, so IBP past the first layer is exact) CROWN pruned none of the 929–1,664
-/// bounds it was tried on per query (5 queries, 300K real rows, top-200, measured with
-/// instrumentation not kept in the repository; `examples/paged_time` counts the same rows
-/// and bounds with and without it), at about a third of a bound's cost. Bounds without a threshold
-/// (emission's keys) always get CROWN.
+/// and those it then pruned. Bounds without a threshold (emission's keys) always get CROWN.
+/// (Monotone heads, v3's, take [`corner`] and never reach CROWN; before that shortcut, CROWN
+/// pruned none of the 929–1,664 v3 bounds it was tried on per query — 5 queries, 300K real
+/// rows, top-200, instrumentation not kept — at about a third of a bound's cost.)
 #[derive(Clone, Copy, Debug, Default)]
 pub struct CrownUse {
     checked: u64,
