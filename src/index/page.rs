@@ -154,8 +154,8 @@ impl Buf {
 
     /// Block `blkno` share-locked if the shared buffer `recent` (where it was read before)
     /// still holds it, else `None`: `ReadRecentBuffer` pins it without looking it up in the
-    /// buffer mapping table, the bulk of the cost of reading a page already in memory (a
-    /// kept directory's ~700 pages at 1M rows are checked this way every scan).
+    /// buffer mapping table (a kept directory's ~700 pages at 1M rows are checked this way
+    /// every scan; the saving was not measurable in this VM's timings).
     ///
     /// # Safety
     /// As [`Buf::read`]; `rel` is not a temporary relation (local buffers are not looked up

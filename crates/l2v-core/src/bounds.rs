@@ -729,7 +729,7 @@ pub struct BoxBounds {
     base: Vec<f32>,
     abs_w1v_t: Vec<f32>,
     abs_w2_t: Vec<f32>,
-    /// `W2` itself (`[h2][h1]`), for CROWN.
+    /// `W2` itself (`[h2][h1]`), for CROWN (empty for a monotone head, which never reaches it).
     w2: Vec<f32>,
     slack: Slack,
     scratch: Scratch,
@@ -751,7 +751,9 @@ impl BoxBounds {
             let (_, hi1) = box_first_layer_with(&w, &abs_w1v_t, all_lo, all_hi);
             let abs_max: [f32; DIM] = std::array::from_fn(|d| all_lo[d].abs().max(all_hi[d].abs()));
             let slack = Slack::new(&w, &abs_w1v_t, &abs_w2_t, &base, &abs_max, &hi1);
-            (abs_w1v_t, abs_w2_t, transpose(w.w2_t, w.h1, w.h2), slack, w.h1)
+            // A monotone head never reaches CROWN (`corner`): no transpose for it.
+            let w2 = if slack.monotone { Vec::new() } else { transpose(w.w2_t, w.h1, w.h2) };
+            (abs_w1v_t, abs_w2_t, w2, slack, w.h1)
         };
         BoxBounds { mlp, base, abs_w1v_t, abs_w2_t, w2, slack, scratch: Scratch::default(), cw: vec![0.0; h1], rw: vec![0.0; h1], zero: vec![0.0; h1], crown: CrownUse::default() }
     }
@@ -1231,7 +1233,10 @@ mod tests {
                 let hi: [f32; DIM] = std::array::from_fn(|d| centre.0[d] + (r.unit() * width) as f32);
                 let mut bb = BoxBounds::new(&pq, &lo, &hi);
                 let corner = bb.upper_bound(&lo, &hi);
+                // The general path (IBP and CROWN) on the same box, with CROWN's W2.
                 bb.slack.monotone = false;
+                let w = mlp.weights();
+                bb.w2 = transpose(w.w2_t, w.h1, w.h2);
                 let general = bb.upper_bound(&lo, &hi);
                 // Up to rounding: the corner's sums are f32, CROWN's f64.
                 assert!(corner <= general + 1e-6, "model {mi} trial {trial}: corner {corner} looser than IBP/CROWN {general}");
