@@ -3,10 +3,12 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
-//! (default: the cores, at most 8; the brute-force kernel stays on one).
+//! (default: the cores, at most 8; the brute-force kernel stays on one); `--floor` also
+//! counts, per exact query, the rows of the leaves whose bound reaches the final k-th score:
+//! the least any order of work with these bounds can score.
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
@@ -22,6 +24,9 @@ fn main() {
     let write = std::env::args().any(|a| a == "--write");
     // Each query's time and counts on stderr.
     let per_query = std::env::args().any(|a| a == "--per-query");
+    // Per exact query, the rows of the leaves whose bound reaches the final k-th score (the
+    // least a search with these bounds scores), on stderr, and their mean in the table.
+    let floor = std::env::args().any(|a| a == "--floor");
     let argv: Vec<String> = std::env::args().collect();
     if let Some(t) = argv.iter().position(|a| a == "--threads").and_then(|i| argv.get(i + 1)) {
         l2v_core::parallel::set_threads(t.parse().expect("--threads N"));
@@ -39,6 +44,7 @@ fn main() {
     let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {n} {nq} --write`  \n");
     let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s)  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads());
     let _ = writeln!(out, "N = {n} real v3 embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
+    let all = l2v_core::geometry::bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0]));
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
     let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
     let qs: Vec<_> = (0..nq).map(|_| { let j = r.below(n); jitter(&rows[j], &mut r) }).collect();
@@ -59,7 +65,8 @@ fn main() {
         Some(f) => vec![f.parse().expect("--fanout F")],
         None => vec![1, GROUP_FANOUT, 8],
     };
-    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000)] {
+    let mut floor_notes = Vec::new();
+    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000), Budget::evaluations(5_000), Budget::evaluations(2_000)] {
         if only.as_deref().is_some_and(|o| (o == "exact") != budget.is_exact()) {
             continue;
         }
@@ -68,6 +75,7 @@ fn main() {
             let unit_boxes = std::rc::Rc::new(UnitBoxes::new(lo.clone(), hi.clone(), fanout));
             let (mut ts, mut trun, mut temit, mut ttot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             let (mut scored, mut bounded, mut gb, mut gp, mut rec) = (0u64, 0u64, 0u64, 0u64, 0f64);
+            let mut floor_rows = 0u64;
             for (q, want) in qs.iter().zip(&truths) {
                 let t = Instant::now();
                 let pq = mlp.prepare(q);
@@ -84,6 +92,23 @@ fn main() {
                 let truth: HashSet<i64> = want.iter().copied().collect();
                 rec += got.iter().filter(|id| truth.contains(id)).count() as f64 / k as f64;
                 let st = s.stats();
+                if floor && budget.is_exact() {
+                    // The least any order of these bounds scores: the leaves whose bound
+                    // reaches the final k-th score.
+                    let kth = s.top_k()[k - 1].similarity;
+                    let mut bb = l2v_core::bounds::BoxBounds::new(&pq, &all.0, &all.1);
+                    let (mut leaves, mut rows_in) = (0, 0);
+                    let mut lr = l2v_core::search::store::LeafRows::default();
+                    for (li, b) in boxes.iter().enumerate() {
+                        if bb.upper_bound(&b.0 .0, &b.1 .0) >= kth {
+                            lr.clear();
+                            store.read_leaf(li, &mut lr);
+                            (leaves += 1, rows_in += lr.embeddings.len());
+                        }
+                    }
+                    eprintln!("floor: k-th score {kth}: {leaves} leaves ({rows_in} rows) have a bound reaching it; the search scored {} rows", s.stats().rows_scored);
+                    floor_rows += rows_in as u64;
+                }
                 if per_query {
                     eprintln!("{:?} fan-out {fanout}: {:.1} ms, {} rows scored, {} bounds ({} of groups), {} groups pruned, {:?}", budget.max_evaluations, t3, st.rows_scored, st.bounds_computed, st.groups_bounded, st.groups_pruned, st);
                 }
@@ -93,9 +118,15 @@ fn main() {
             let mode = match budget.max_evaluations { None => "exact".to_string(), Some(m) => format!("anytime {m}") };
             let _ = writeln!(out, "| {mode} | {fanout} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.0} ({:.0}) | {:.0} | {:.3} |",
                 med(&mut ts), med(&mut trun), med(&mut temit), med(&mut ttot), scored as f64 / f, bounded as f64 / f, gb as f64 / f, gp as f64 / f, rec / f);
+            if floor && budget.is_exact() {
+                floor_notes.push(format!("fan-out {fanout}: {:.0} rows a query in leaves whose bound reaches the k-th score, {:.0} scored", floor_rows as f64 / f, scored as f64 / f));
+            }
         }
     }
     let _ = writeln!(out, "\n\"start\" copies the leaves' boxes and builds the bounder (group boxes and the query's IBP/CROWN preparation); exact answers were checked equal to brute force (ids, in order).");
+    for n in floor_notes {
+        let _ = writeln!(out, "\nFloor, {n}.");
+    }
     print!("{out}");
     if write {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/paged.md");

@@ -370,6 +370,12 @@ pub struct PagedSearch {
     sampled_all: bool,
     phase1_done: bool,
     batch: Vec<usize>,
+    /// An exact search's line 21 ([`Self::next_best_bound`]): units not settled yet, keyed
+    /// by their bound (capped by their group's), best first; filled on first use.
+    descent: BinaryHeap<Ranked>,
+    descent_started: bool,
+    /// Leaves the descent scored.
+    descended: usize,
     /// Scored rows waiting to be returned, best first (ties: the smaller key).
     waiting: BinaryHeap<Ranked>,
     /// Emission's best-first search over units: leaves not scored and groups holding one
@@ -394,6 +400,10 @@ pub struct PagedSearch {
 /// join waits for a thread's next time slice (with 64 leaves, ~3,000 rows, 2 threads took
 /// twice one thread's time at 1M under load average 10: docs/results/index-bench.md).
 const LEAVES_PER_THREAD: usize = 512;
+
+/// Leaves a thread's share of a batch holds at least (~1,500 rows): a descent's first
+/// batches are a few leaves, less work than starting a thread.
+const MIN_PART_LEAVES: usize = 32;
 
 /// One thread's scorer and what it found in its share of a batch of leaves.
 struct ScorePart {
@@ -446,6 +456,9 @@ impl PagedSearch {
             sampled_all: false,
             phase1_done: false,
             batch: Vec::new(),
+            descent: BinaryHeap::new(),
+            descent_started: false,
+            descended: 0,
             kset: TopK::new(k),
             expand_set: TopK::new(e),
             params,
@@ -502,7 +515,8 @@ impl PagedSearch {
     /// the thread count.
     fn batch_leaves(&self) -> usize {
         let exact = self.params.budget.is_exact();
-        let judged = !self.bounding || bounding_decided(self.state.len() as u64, self.leaf_checks);
+        // (A descent sizes its batches itself, see `advance`.)
+        let judged = !self.bounding || self.descent_started || bounding_decided(self.state.len() as u64, self.leaf_checks);
         if exact && judged && self.parts.len() > 1 {
             self.parts.len() * LEAVES_PER_THREAD
         } else {
@@ -675,7 +689,7 @@ impl PagedSearch {
         // passed the cascade; the k-th's made phase 1 ~2.5× faster on 300K real rows, exact
         // and anytime, with the same anytime recall (examples/paged_time.rs, paged_recall.rs).
         let reach = if self.emitting { None } else { self.kset.threshold() };
-        let used = parts_for(leaves.len(), self.parts.len(), 1);
+        let used = parts_for(leaves.len(), self.parts.len(), MIN_PART_LEAVES);
         let (rows, starts, n) = (&self.rows.embeddings, &self.starts, leaves.len());
         for_each_part(&mut self.parts[..used], |p, part| {
             part.picked.clear();
@@ -716,6 +730,8 @@ impl PagedSearch {
     /// exact score) and the bound `skipped_best` of the rows left unscored.
     fn keep_scored(&mut self, i: usize, picked: &[(u32, f32)], skipped_best: f32) {
         let keep_from = if self.emitting { None } else { self.kset.threshold() };
+        // K and the frontier serve expansion only, which a descending search skips.
+        let expanding = !self.descends();
         self.stats.rows_exact += picked.len() as u64;
         let mut deferred_best = skipped_best;
         for &(r, sim) in picked {
@@ -730,6 +746,9 @@ impl PagedSearch {
                 continue;
             }
             self.kset.offer(key, sim);
+            if !expanding {
+                continue;
+            }
             let nb = self.rows.neighbours(r);
             if self.expand_set.offer(key, sim) && nb.first().is_some_and(|&f| f != NO_REF) {
                 let next = self.refs.len();
@@ -805,7 +824,11 @@ impl PagedSearch {
         while !self.phase1_done && self.stats.rows_scored < step_end && !self.out_of_budget() {
             let batch_leaves = self.batch_leaves();
             if self.sampling_left == 0 || self.sampled_all {
-                self.take_expansions(store, &mut batch, batch_leaves);
+                // An exact search that descends does not expand (see `descends`).
+                batch.clear();
+                if !self.descends() {
+                    self.take_expansions(store, &mut batch, batch_leaves);
+                }
                 if !batch.is_empty() {
                     self.score_fresh(store, pq, &batch);
                     self.stats.leaves_expanded += batch.len() as u64;
@@ -815,6 +838,37 @@ impl PagedSearch {
                     // Nothing left to sample or expand.
                     self.phase1_done = true;
                     break;
+                }
+                if self.descends() {
+                    // Line 21, exact: the leaves of the highest bounds instead of random ones.
+                    // On several threads the batch grows with what the descent has scored
+                    // (a quarter of it): a batch is taken with the k-th score from before
+                    // it, so a full one at the start would score leaves a leaf-at-a-time
+                    // descent prunes; this way at most about a quarter more.
+                    let want = batch_leaves.min((self.descended / 4).max(1));
+                    while batch.len() < want {
+                        let Some(leaf) = self.next_best_bound() else { break };
+                        self.state[leaf] = Leaf::Scored;
+                        batch.push(leaf);
+                    }
+                    if batch.is_empty() {
+                        // Every leaf left is below the k-th score (and now marked pruned).
+                        self.phase1_done = true;
+                        break;
+                    }
+                    self.score_fresh(store, pq, &batch);
+                    self.stats.leaves_sampled += batch.len() as u64;
+                    self.descended += batch.len();
+                    // The one give-up rule, on the leaves settled so far (each scored or
+                    // pruned, as a random order checks them): the descent takes the highest
+                    // bounds first, so its own checks rarely prune early even where bounds
+                    // pay well. Bounds that do not prune send it back to random samples.
+                    let (st, n) = (&self.stats, self.state.len() as u64);
+                    if !bounding_pays(n, st.leaves_sampled + st.leaves_expanded + st.leaves_pruned, st.leaves_pruned) {
+                        self.bounding = false;
+                        self.stats.bounds_abandoned = true;
+                    }
+                    continue;
                 }
                 self.sampling_left = t; // line 21
             }
@@ -850,6 +904,89 @@ impl PagedSearch {
         }
         self.batch = batch;
         self.stats.rows_scored - start
+    }
+
+    /// Whether line 21 takes leaves by bound ([`Self::next_best_bound`]): in an exact search
+    /// while bounds pay. Random samples there (the paper's) find the top k just as surely,
+    /// but a leaf scored while the k-th score was still low is scored for nothing if its
+    /// bound is below the final one; taking the highest bound first raises the k-th score
+    /// fastest and scores no leaf whose bound is below it when taken. On 1M real rows,
+    /// top-200, random resampling scored 1.1–7× the rows of the leaves whose bound reaches
+    /// the final k-th score, the least any order of these bounds can score
+    /// (`examples/paged_time.rs`, `L2V_FLOOR=1`). Anytime searches keep the paper's random
+    /// order (what a budget buys is its sample).
+    fn descends(&self) -> bool {
+        self.params.budget.is_exact() && self.bounding
+    }
+
+    /// The unscored leaf of the highest bound, by a best-first walk down the groups: a
+    /// group taken bounds its children (together, [`BoundFn`]) and puts them back keyed by
+    /// their bound, capped by its own (both certified). `None` once the best key left is
+    /// below the k-th score: everything left is then pruned ([`Self::prune_unit`]).
+    fn next_best_bound(&mut self) -> Option<usize> {
+        let n = self.state.len();
+        if !self.descent_started {
+            self.descent_started = true;
+            for u in self.groups.top() {
+                self.push_descent(u, f32::INFINITY);
+            }
+        }
+        loop {
+            let (u, key) = {
+                let top = self.descent.peek()?;
+                (top.id as usize, top.similarity)
+            };
+            if self.kset.threshold().is_some_and(|t| key < t) {
+                while let Some(r) = self.descent.pop() {
+                    self.prune_unit(r.id as usize);
+                }
+                return None;
+            }
+            self.descent.pop();
+            if u >= n {
+                for c in self.groups.children(u) {
+                    self.push_descent(c, key);
+                }
+                continue;
+            }
+            if self.state[u] == Leaf::Unscored {
+                return Some(u);
+            }
+        }
+    }
+
+    /// Puts unit `u` on the descent, unless nothing under it is left to score or its bound
+    /// is below the k-th score (then it is pruned).
+    fn push_descent(&mut self, u: usize, cap: f32) {
+        let n = self.state.len();
+        let open = if u < n { self.state[u] == Leaf::Unscored } else { !self.group_pruned[u - n] };
+        if !open {
+            return;
+        }
+        let t = self.kset.threshold();
+        let key = self.bound_below(u, t).min(cap);
+        if t.is_some_and(|t| key < t) {
+            self.prune_unit(u);
+        } else {
+            self.descent.push(Ranked::new(u as i64, key, ()));
+        }
+    }
+
+    /// Marks the unscored leaves of unit `u` (a leaf, or a group's) pruned.
+    fn prune_unit(&mut self, u: usize) {
+        let n = self.state.len();
+        if u >= n {
+            if std::mem::replace(&mut self.group_pruned[u - n], true) {
+                return;
+            }
+            self.stats.groups_pruned += 1;
+        }
+        for leaf in self.groups.leaves_under(u) {
+            if self.state[leaf] == Leaf::Unscored {
+                self.state[leaf] = Leaf::Pruned;
+                self.stats.leaves_pruned += 1;
+            }
+        }
     }
 
     /// Up to `max` leaves of [`Self::next_expansion`] into `batch` (cleared first), each
@@ -1221,7 +1358,9 @@ mod tests {
 
     #[test]
     fn graph_expansion_runs_and_pruning_is_safe_on_a_distance_like_model() {
-        // A model whose bounds are tight prunes leaves; the answer stays exact.
+        // A model whose bounds are tight prunes leaves; the answer stays exact. An exact
+        // search descends by bound after its first sample (no expansion); an anytime one
+        // runs Algorithm 1's expansion (its budget here covers every row, so it is exact too).
         let mlp = synthetic::distance_mlp(4);
         let rows = synthetic::robot_log(4000, 2);
         let ids: Vec<i64> = (0..rows.len() as i64).collect();
@@ -1229,15 +1368,18 @@ mod tests {
         let q = rows[1234];
         let pq = mlp.prepare(&q);
         let want = brute_force(&pq, &ids, &rows, 50);
-        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 50, ..Default::default() });
-        s.set_threads(1); // the paper's order, one leaf at a time (a batch takes all 125)
-        s.run(&mut store, &pq);
-        let st = s.stats();
-        assert!(st.leaves_expanded > 0, "{st:?}");
-        assert!(st.leaves_pruned > 0, "{st:?}");
-        assert!(!st.bounds_abandoned, "{st:?}");
-        for w in &want {
-            assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
+        for budget in [Budget::EXACT, Budget::evaluations(2 * rows.len() as u64)] {
+            let mut s = search(&mlp, &q, &boxes, SearchParams { k: 50, budget, ..Default::default() });
+            s.set_threads(1); // the paper's order, one leaf at a time (a batch takes all 125)
+            s.run(&mut store, &pq);
+            let st = s.stats();
+            assert_eq!(st.leaves_expanded > 0, !budget.is_exact(), "{st:?}");
+            assert!(st.leaves_pruned > 0, "{st:?}");
+            assert!(!st.bounds_abandoned, "{st:?}");
+            assert!(!st.budget_stopped, "{st:?}");
+            for w in &want {
+                assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
+            }
         }
     }
 
