@@ -3,12 +3,13 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
 //! (default: the cores, at most 8; the brute-force kernel stays on one); `--floor` also
 //! counts, per exact query, the rows of the leaves whose bound reaches the final k-th score:
-//! the least any order of work with these bounds can score.
+//! the least any order of work with these bounds can score; `--graph` runs the paper's order
+//! after the first sample (expansion and random samples) instead of the descent by bound.
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
@@ -27,6 +28,9 @@ fn main() {
     // Per exact query, the rows of the leaves whose bound reaches the final k-th score (the
     // least a search with these bounds scores), on stderr, and their mean in the table.
     let floor = std::env::args().any(|a| a == "--floor");
+    // The paper's order after the first sample (graph expansion, random samples) instead of
+    // the descent by bound.
+    let descend = !std::env::args().any(|a| a == "--graph");
     let argv: Vec<String> = std::env::args().collect();
     if let Some(t) = argv.iter().position(|a| a == "--threads").and_then(|i| argv.get(i + 1)) {
         l2v_core::parallel::set_threads(t.parse().expect("--threads N"));
@@ -41,7 +45,7 @@ fn main() {
     let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: eps, max_degree: MAX_DEGREE, ..Default::default() });
     let mut out = String::new();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {n} {nq} --write`  \n");
+    let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {}`  \n", argv[1..].join(" "));
     let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s)  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads());
     let _ = writeln!(out, "N = {n} real v3 embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
     let all = l2v_core::geometry::bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0]));
@@ -79,7 +83,7 @@ fn main() {
             for (q, want) in qs.iter().zip(&truths) {
                 let t = Instant::now();
                 let pq = mlp.prepare(q);
-                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, ..Default::default() });
+                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, descend, ..Default::default() });
                 let t1 = t.elapsed().as_secs_f64() * 1e3;
                 s.run(&mut store, &pq);
                 let t2 = t.elapsed().as_secs_f64() * 1e3;
@@ -90,7 +94,9 @@ fn main() {
                     assert_eq!(&got, want, "exact, fan-out {fanout}");
                 }
                 let truth: HashSet<i64> = want.iter().copied().collect();
-                rec += got.iter().filter(|id| truth.contains(id)).count() as f64 / k as f64;
+                let r1 = got.iter().filter(|id| truth.contains(id)).count() as f64 / k as f64;
+                rec += r1;
+                if per_query { eprintln!("recall {r1:.3}"); }
                 let st = s.stats();
                 if floor && budget.is_exact() {
                     // The least any order of these bounds scores: the leaves whose bound

@@ -273,11 +273,15 @@ pub struct SearchParams {
     /// Units per group of the bound hierarchy ([`Groups`]); 0 means [`GROUP_FANOUT`], 1 no
     /// groups (every leaf bounded on its own). Exact answers do not depend on it.
     pub group_fanout: usize,
+    /// After the first sample, take leaves by bound ([`PagedSearch::next_best_bound`])
+    /// instead of the paper's expansion and random samples, while bounds pay. Answers of an
+    /// exact search do not depend on it; benchmarks compare.
+    pub descend: bool,
 }
 
 impl Default for SearchParams {
     fn default() -> Self {
-        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0 }
+        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0, descend: true }
     }
 }
 
@@ -906,17 +910,20 @@ impl PagedSearch {
         self.stats.rows_scored - start
     }
 
-    /// Whether line 21 takes leaves by bound ([`Self::next_best_bound`]): in an exact search
-    /// while bounds pay. Random samples there (the paper's) find the top k just as surely,
-    /// but a leaf scored while the k-th score was still low is scored for nothing if its
-    /// bound is below the final one; taking the highest bound first raises the k-th score
-    /// fastest and scores no leaf whose bound is below it when taken. On 1M real rows,
-    /// top-200, random resampling scored 1.1–7× the rows of the leaves whose bound reaches
-    /// the final k-th score, the least any order of these bounds can score
-    /// (`examples/paged_time.rs`, `L2V_FLOOR=1`). Anytime searches keep the paper's random
-    /// order (what a budget buys is its sample).
+    /// Whether line 21 takes leaves by bound ([`Self::next_best_bound`]) and nothing is
+    /// expanded: with [`SearchParams::descend`], while bounds pay. The paper's expansion and
+    /// random samples find the top k just as surely, but at leaf granularity they score many
+    /// leaves while the k-th score is still low, for nothing if a leaf's bound is below the
+    /// final one; taking the highest bound first raises the k-th score fastest and scores no
+    /// leaf whose bound is below it when taken. Measured on 1M real rows, top-200, 20 queries
+    /// (`examples/paged_time.rs --floor`, session 12): exact, the paper's order scored
+    /// 1.1–7× the rows of the leaves whose bound reaches the final k-th score (the least any
+    /// order of these bounds scores), the descent that floor plus its first sample — 47,300
+    /// → 43,300 rows a query, median 26.7 → 9.3 ms; anytime at 100,000 evaluations mean
+    /// recall 0.996 → 1.000 (the worst query 0.925 → 1), at 20,000 0.851 → 0.979. A model
+    /// whose bounds do not prune keeps the paper's order (the give-up rule, `advance`).
     fn descends(&self) -> bool {
-        self.params.budget.is_exact() && self.bounding
+        self.params.descend && self.bounding
     }
 
     /// The unscored leaf of the highest bound, by a best-first walk down the groups: a
@@ -1299,13 +1306,14 @@ mod tests {
             let pq = mlp.prepare(&q);
             let k = [1usize, 10, 200, 50][qi % 4];
             let want = brute_force(&pq, &live_ids, &live_rows, k + 60);
-            for (fanout, threads) in [(1usize, 1usize), (GROUP_FANOUT, 1), (GROUP_FANOUT, 2), (8, 1), (64, 1)] {
-                let mut s = search(&mlp, &q, &boxes, SearchParams { k, group_fanout: fanout, ..Default::default() });
+            // (With `descend` off: the paper's expansion and random samples after the first.)
+            for (fanout, threads, descend) in [(1usize, 1usize, true), (GROUP_FANOUT, 1, true), (GROUP_FANOUT, 2, true), (8, 1, true), (64, 1, true), (GROUP_FANOUT, 1, false), (GROUP_FANOUT, 2, false)] {
+                let mut s = search(&mlp, &q, &boxes, SearchParams { k, group_fanout: fanout, descend, ..Default::default() });
                 s.set_threads(threads);
                 s.run(&mut store, &pq);
                 for (i, w) in want.iter().enumerate() {
                     let got = s.next(&mut store, &pq).map(|(key, sim)| (key, sim.to_bits()));
-                    assert_eq!(got, Some((w.id, w.similarity.to_bits())), "query {qi}, k {k}, fan-out {fanout}, {threads} threads, rank {i}");
+                    assert_eq!(got, Some((w.id, w.similarity.to_bits())), "query {qi}, k {k}, fan-out {fanout}, {threads} threads, descend {descend}, rank {i}");
                 }
                 let st = s.stats();
                 assert_eq!(st.groups_total == 0, fanout == 1, "{st:?}");
@@ -1358,9 +1366,9 @@ mod tests {
 
     #[test]
     fn graph_expansion_runs_and_pruning_is_safe_on_a_distance_like_model() {
-        // A model whose bounds are tight prunes leaves; the answer stays exact. An exact
-        // search descends by bound after its first sample (no expansion); an anytime one
-        // runs Algorithm 1's expansion (its budget here covers every row, so it is exact too).
+        // A model whose bounds are tight prunes leaves; the answer stays exact, whether the
+        // search descends by bound after its first sample (no expansion) or runs the paper's
+        // expansion, exact or with a budget that covers every row.
         let mlp = synthetic::distance_mlp(4);
         let rows = synthetic::robot_log(4000, 2);
         let ids: Vec<i64> = (0..rows.len() as i64).collect();
@@ -1368,12 +1376,12 @@ mod tests {
         let q = rows[1234];
         let pq = mlp.prepare(&q);
         let want = brute_force(&pq, &ids, &rows, 50);
-        for budget in [Budget::EXACT, Budget::evaluations(2 * rows.len() as u64)] {
-            let mut s = search(&mlp, &q, &boxes, SearchParams { k: 50, budget, ..Default::default() });
+        for (budget, descend) in [(Budget::EXACT, true), (Budget::EXACT, false), (Budget::evaluations(2 * rows.len() as u64), false)] {
+            let mut s = search(&mlp, &q, &boxes, SearchParams { k: 50, budget, descend, ..Default::default() });
             s.set_threads(1); // the paper's order, one leaf at a time (a batch takes all 125)
             s.run(&mut store, &pq);
             let st = s.stats();
-            assert_eq!(st.leaves_expanded > 0, !budget.is_exact(), "{st:?}");
+            assert_eq!(st.leaves_expanded > 0, !descend, "{st:?}");
             assert!(st.leaves_pruned > 0, "{st:?}");
             assert!(!st.bounds_abandoned, "{st:?}");
             assert!(!st.budget_stopped, "{st:?}");
