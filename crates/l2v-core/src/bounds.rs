@@ -872,8 +872,6 @@ struct Scratch {
     radius: Vec<f32>,
     centre2: Vec<f32>,
     radius2: Vec<f32>,
-    /// The corner `max(pre_lo, 0)` (`n × h1`) of a monotone head's shortcut.
-    corner: Vec<f32>,
     /// Boxes' centres and radii (`n × DIM`).
     cs: Vec<f32>,
     rs: Vec<f32>,
@@ -931,16 +929,81 @@ fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usi
 /// layers 2 and 3 where IBP does two (centre and radius) and CROWN a relaxation that cannot
 /// beat the exact maximum. Rounding as IBP's lower end: the layer-2 pre-activation lowered by
 /// `s2` (it covers the kernel's sum and this one, `SAFETY` ≥ 2), the logit raised by `s3`.
+///
+/// Most of those activations are zero (82 % over the boxes an exact search bounds on 300K
+/// real rows, v3): layer 2 is summed over the units that are on only, each adding its
+/// weight row ([`corner_layer2`]). Zero terms add nothing and are not rounded, so the sum is
+/// one of the orders `s2` covers.
 fn corner(w: &MlpWeights, slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32]) {
     let (h1, h2) = (w.h1, w.h2);
-    s.corner.clear();
-    s.corner.extend(s.pre_lo[..n * h1].iter().map(|p| p.max(0.0)));
     s.centre2.resize(n * h2, 0.0);
-    affine(&s.corner, n, w.w2_t, h1, h2, w.b2, &mut s.centre2, false);
-    for (o, p2) in out[..n].iter_mut().zip(s.centre2.chunks_exact(h2)) {
+    s.selected.resize(h1, 0);
+    for (b, o) in out[..n].iter_mut().enumerate() {
+        let pre = &s.pre_lo[b * h1..(b + 1) * h1];
+        // The units that are on, without a branch per unit (which is on is data: a branch
+        // would mispredict often).
+        let mut on = 0;
+        for (j, p) in pre.iter().enumerate() {
+            s.selected[on] = j;
+            on += (*p > 0.0) as usize;
+        }
+        let p2 = &mut s.centre2[b * h2..(b + 1) * h2];
+        corner_layer2(pre, &s.selected[..on], w.w2_t, w.b2, p2);
         // w3 ≤ 0: the lowest layer-2 activation gives the largest term.
         let z: f32 = p2.iter().zip(&slack.s2).zip(w.w3).map(|((p, s2), w3)| w3 * (p - s2).max(0.0)).sum();
         *o = sigmoid_upper(z as f64 + w.b3 as f64 + slack.s3);
+    }
+}
+
+/// `out = b2 + Σ_{j ∈ on} a_j · W2[j]` (`W2` as `[h1][h2]`, `w2_t`): a row of weights per
+/// unit that is on, by fused multiply-adds (eight outputs a register on AVX2).
+fn corner_layer2(a: &[f32], on: &[usize], w2_t: &[f32], b2: &[f32], out: &mut [f32]) {
+    let h2 = b2.len();
+    assert!(out.len() == h2 && w2_t.len() == a.len() * h2 && on.iter().all(|&j| j < a.len()));
+    #[cfg(target_arch = "x86_64")]
+    if h2.is_multiple_of(8) && crate::kernel::KernelPath::F32Avx2.available() {
+        // SAFETY: AVX2 and FMA were just detected; the lengths were just checked.
+        return unsafe { corner_layer2_avx2(a, on, w2_t, b2, out) };
+    }
+    out.copy_from_slice(b2);
+    for &j in on {
+        let row = &w2_t[j * h2..(j + 1) * h2];
+        for (o, w) in out.iter_mut().zip(row) {
+            *o = a[j].mul_add(*w, *o);
+        }
+    }
+}
+
+/// [`corner_layer2`] in 8-wide registers, up to 64 outputs (8 registers) at a time.
+///
+/// # Safety
+/// AVX2 and FMA available; `out` and `b2` hold `h2` values (a multiple of 8), `w2_t`
+/// `a.len() · h2`, and every index in `on` is below `a.len()` (as [`corner_layer2`] checks).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn corner_layer2_avx2(a: &[f32], on: &[usize], w2_t: &[f32], b2: &[f32], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let h2 = b2.len();
+    let mut c = 0;
+    while c < h2 {
+        let regs = ((h2 - c) / 8).min(8);
+        let mut acc: [__m256; 8] = [_mm256_setzero_ps(); 8];
+        // SAFETY (every load and store below): c + 8·regs ≤ h2, and row j of w2_t is
+        // w2_t[j·h2 .. (j+1)·h2] with j < a.len() (the contract).
+        for (r, v) in acc.iter_mut().enumerate().take(regs) {
+            *v = unsafe { _mm256_loadu_ps(b2.as_ptr().add(c + 8 * r)) };
+        }
+        for &j in on {
+            let x = _mm256_set1_ps(unsafe { *a.get_unchecked(j) });
+            let row = unsafe { w2_t.as_ptr().add(j * h2 + c) };
+            for (r, v) in acc.iter_mut().enumerate().take(regs) {
+                *v = _mm256_fmadd_ps(x, unsafe { _mm256_loadu_ps(row.add(8 * r)) }, *v);
+            }
+        }
+        for (r, v) in acc.iter().enumerate().take(regs) {
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(c + 8 * r), *v) };
+        }
+        c += 8 * regs;
     }
 }
 

@@ -16,7 +16,15 @@
 //!    K (lines 12–20); then sample again (line 21). A leaf whose certified bound is below
 //!    the k-th score so far is never scored (it cannot hold a row of the top k); the phase
 //!    ends when every leaf is scored or pruned — or early, in anytime mode, when
-//!    `max_evaluations` or the deadline is reached. K holds the best `expansion` rows, by
+//!    `max_evaluations` or the deadline is reached.
+//!    **With bounds that prune** (the index's default, [`SearchParams::descend`]) the phase
+//!    after the first sample takes, instead of expansions and random samples, the unscored
+//!    leaf of the highest bound, found best first down the groups
+//!    ([`PagedSearch::next_best_bound`]), and ends when the best bound left is below the
+//!    k-th score: no leaf is scored whose bound was below the k-th score when it was
+//!    taken, so an exact search scores little more than the leaves whose bound reaches the
+//!    final k-th score, and an anytime one spends its budget on the likeliest leaves (the
+//!    measurements are at `descends`). The paper's order stays where bounds do not pay. K holds the best `expansion` rows, by
 //!    default [`EXPANSION_FACTOR`]·k rather than the paper's k: with K = k expansion stops
 //!    as soon as K is good, which at leaf granularity leaves true top-k rows unvisited
 //!    (measured on 100K real embeddings, top-200, 20 random queries, 20 % of the rows
@@ -145,11 +153,12 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes
 /// Leaves per group, and groups per group above, when `SearchParams::group_fanout` is 0.
 /// Leaves are laid out in median-split order ([`crate::geometry::order_into_leaves`]), so
 /// consecutive leaves are alike and a group's box is not much wider than its leaves'. Box
-/// bounds loosen fast as groups grow (32 dimensions): on 1M real v3 embeddings, top-200,
-/// exact, 2,824 groups pruned per query with pairs against 261 with groups of 8, and 9,571
-/// bounds computed with pairs, 11,448 with groups of 8, 21,272 without groups
-/// (`examples/paged_time.rs`, docs/results/paged.md).
-pub const GROUP_FANOUT: usize = 2;
+/// bounds loosen fast as groups grow (32 dimensions), and a descent bounds every child of a
+/// group it opens. On 1M real v3 embeddings, top-200, exact, one thread, the descent
+/// (session 12, `examples/paged_time.rs --fanout F`): pairs 8,476 bounds a query and a
+/// median 12.1 / 15.5 ms, groups of 4 7,348 and 10.0 / 10.8 ms, of 8 8,064 and 15.7 ms, no
+/// groups 21,272 bounds and 70 ms (the same 43,301 rows scored but without groups).
+pub const GROUP_FANOUT: usize = 4;
 
 /// The units a search bounds: the `n` leaves (units `0..n`), then groups of `fanout`
 /// consecutive units of the level below, level by level, up to one root. A group whose
@@ -293,7 +302,8 @@ pub struct SearchStats {
     /// bound is below the K set's threshold.
     pub rows_exact: u64,
     pub leaves_total: u64,
-    /// Leaves scored by sampling (lines 5–9), by expansion (12–20), and while emitting.
+    /// Leaves scored by sampling (lines 5–9, and line 21's: random, or by bound when the
+    /// search descends), by expansion (12–20), and while emitting.
     pub leaves_sampled: u64,
     pub leaves_expanded: u64,
     pub leaves_emission: u64,
