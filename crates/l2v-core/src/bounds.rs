@@ -965,6 +965,13 @@ fn corner_layer2(a: &[f32], on: &[usize], w2_t: &[f32], b2: &[f32], out: &mut [f
         // SAFETY: AVX2 and FMA were just detected; the lengths were just checked.
         return unsafe { corner_layer2_avx2(a, on, w2_t, b2, out) };
     }
+    corner_layer2_scalar(a, on, w2_t, b2, out);
+}
+
+/// [`corner_layer2`] one output at a time: the same fused steps in the same order as the
+/// AVX2 path, so the same bits (tested).
+fn corner_layer2_scalar(a: &[f32], on: &[usize], w2_t: &[f32], b2: &[f32], out: &mut [f32]) {
+    let h2 = b2.len();
     out.copy_from_slice(b2);
     for &j in on {
         let row = &w2_t[j * h2..(j + 1) * h2];
@@ -1279,6 +1286,26 @@ mod tests {
     /// A monotone head's bound is the network at the box's lowest layer-1 activations
     /// ([`corner`]): certified for every point of the box, and never looser than IBP and
     /// CROWN on the same box beyond rounding (they bound the same maximum from above).
+    #[test]
+    fn the_corners_layer_2_is_the_same_on_every_path_and_sums_only_the_units_that_are_on() {
+        let mut r = crate::util::SplitMix64(5);
+        for (h1, h2) in [(256usize, 64usize), (64, 24), (32, 8), (48, 200)] {
+            let w2_t: Vec<f32> = (0..h1 * h2).map(|_| r.unit() as f32).collect();
+            let b2: Vec<f32> = (0..h2).map(|_| r.unit() as f32 - 0.5).collect();
+            let a: Vec<f32> = (0..h1).map(|_| r.unit() as f32 - 0.7).collect();
+            let on: Vec<usize> = (0..h1).filter(|&j| a[j] > 0.0).collect();
+            let (mut fast, mut scalar) = (vec![0f32; h2], vec![0f32; h2]);
+            corner_layer2(&a, &on, &w2_t, &b2, &mut fast);
+            corner_layer2_scalar(&a, &on, &w2_t, &b2, &mut scalar);
+            assert_eq!(fast.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), scalar.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), "{h1}×{h2}");
+            // Against the dense sum over max(a, 0) in f64.
+            for (k, v) in fast.iter().enumerate() {
+                let want = b2[k] as f64 + (0..h1).map(|j| (a[j].max(0.0) * w2_t[j * h2 + k]) as f64).sum::<f64>();
+                assert!((*v as f64 - want).abs() <= 1e-4 * (1.0 + want.abs()), "{h1}×{h2} output {k}: {v} vs {want}");
+            }
+        }
+    }
+
     #[test]
     fn a_monotone_heads_corner_bound_is_certified_and_tighter_than_ibp_and_crown() {
         let mut r = SplitMix64(41);
