@@ -24,9 +24,10 @@
 //!    k-th score: no leaf is scored whose bound was below the k-th score when it was
 //!    taken, so an exact search scores little more than the leaves whose bound reaches the
 //!    final k-th score, and an anytime one spends its budget on the likeliest leaves (the
-//!    measurements are at `descends`). The paper's order stays where bounds do not pay. K holds the best `expansion` rows, by
-//!    default [`EXPANSION_FACTOR`]·k rather than the paper's k: with K = k expansion stops
-//!    as soon as K is good, which at leaf granularity leaves true top-k rows unvisited
+//!    measurements are at `descends`). The paper's order stays where bounds do not pay.
+//!    K holds the best `expansion` rows, by default [`EXPANSION_FACTOR`]·k rather than the
+//!    paper's k: with K = k expansion stops as soon as K is good, which at leaf granularity
+//!    leaves true top-k rows unvisited
 //!    (measured on 100K real embeddings, top-200, 20 random queries, 20 % of the rows
 //!    scored: recall 0.84 with K = k, 0.92 with 5k, 0.98 with 50k; `examples/paged_recall.rs`).
 //! 2. **Ordered emission** ([`PagedSearch::next`]): scored rows leave best first; before a row
@@ -155,9 +156,10 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes
 /// consecutive leaves are alike and a group's box is not much wider than its leaves'. Box
 /// bounds loosen fast as groups grow (32 dimensions), and a descent bounds every child of a
 /// group it opens. On 1M real v3 embeddings, top-200, exact, one thread, the descent
-/// (session 12, `examples/paged_time.rs --fanout F`): pairs 8,476 bounds a query and a
-/// median 12.1 / 15.5 ms, groups of 4 7,348 and 10.0 / 10.8 ms, of 8 8,064 and 15.7 ms, no
-/// groups 21,272 bounds and 70 ms (the same 43,301 rows scored but without groups).
+/// (`examples/paged_time.rs --fanout F`, docs/results/paged.md): pairs 8,476 bounds a query
+/// and a median of 12.1 ms, groups of 4 7,348 and 8.9 ms, of 8 8,064 and 11.0 ms (the same
+/// 43,301 rows scored); without groups every leaf is bounded against the first sample's
+/// k-th score (21,272 bounds), few prune that early, and one query gave bounding up.
 pub const GROUP_FANOUT: usize = 4;
 
 /// The units a search bounds: the `n` leaves (units `0..n`), then groups of `fanout`
@@ -384,7 +386,7 @@ pub struct PagedSearch {
     sampled_all: bool,
     phase1_done: bool,
     batch: Vec<usize>,
-    /// An exact search's line 21 ([`Self::next_best_bound`]): units not settled yet, keyed
+    /// A descending search's line 21 ([`Self::next_best_bound`]): units not settled yet, keyed
     /// by their bound (capped by their group's), best first; filled on first use.
     descent: BinaryHeap<Ranked>,
     descent_started: bool,
@@ -838,7 +840,7 @@ impl PagedSearch {
         while !self.phase1_done && self.stats.rows_scored < step_end && !self.out_of_budget() {
             let batch_leaves = self.batch_leaves();
             if self.sampling_left == 0 || self.sampled_all {
-                // An exact search that descends does not expand (see `descends`).
+                // A search that descends does not expand (see `descends`).
                 batch.clear();
                 if !self.descends() {
                     self.take_expansions(store, &mut batch, batch_leaves);
@@ -854,7 +856,7 @@ impl PagedSearch {
                     break;
                 }
                 if self.descends() {
-                    // Line 21, exact: the leaves of the highest bounds instead of random ones.
+                    // Line 21, descending: the leaves of the highest bounds, not random ones.
                     // On several threads the batch grows with what the descent has scored
                     // (a quarter of it): a batch is taken with the k-th score from before
                     // it, so a full one at the start would score leaves a leaf-at-a-time
@@ -926,12 +928,13 @@ impl PagedSearch {
     /// leaves while the k-th score is still low, for nothing if a leaf's bound is below the
     /// final one; taking the highest bound first raises the k-th score fastest and scores no
     /// leaf whose bound is below it when taken. Measured on 1M real rows, top-200, 20 queries
-    /// (`examples/paged_time.rs --floor`, session 12): exact, the paper's order scored
-    /// 1.1–7× the rows of the leaves whose bound reaches the final k-th score (the least any
-    /// order of these bounds scores), the descent that floor plus its first sample — 47,300
-    /// → 43,300 rows a query, median 26.7 → 9.3 ms; anytime at 100,000 evaluations mean
-    /// recall 0.996 → 1.000 (the worst query 0.925 → 1), at 20,000 0.851 → 0.979. A model
-    /// whose bounds do not prune keeps the paper's order (the give-up rule, `advance`).
+    /// (`examples/paged_time.rs --floor [--graph]`, one thread, docs/results/paged.md): exact,
+    /// the paper's order scored 1.01–7.5× the rows of the leaves whose bound reaches the final
+    /// k-th score (the least any order of these bounds scores), the descent that floor plus
+    /// its first sample — 47,966 → 43,301 rows a query (floor 43,071), median 25.4 → 8.9 ms;
+    /// anytime at 100,000 evaluations mean recall 0.996 → 1.000 (the worst query 0.925 → 1),
+    /// at 20,000 0.851 → 0.979. A model whose bounds do not prune keeps the paper's order (the
+    /// give-up rule, `advance`).
     fn descends(&self) -> bool {
         self.params.descend && self.bounding
     }
