@@ -931,7 +931,7 @@ fn propagate(w: &MlpWeights, abs_w2_t: &[f32], w2: &[f32], slack: &Slack, n: usi
 /// `s2` (it covers the kernel's sum and this one, `SAFETY` ≥ 2), the logit raised by `s3`.
 ///
 /// Most of those activations are zero (82 % over the boxes an exact search bounds on 300K
-/// real rows, v3): layer 2 is summed over the units that are on only, each adding its
+/// real rows, v3, counted with a probe in session 12): layer 2 is summed over the units that are on only, each adding its
 /// weight row ([`corner_layer2`]). Zero terms add nothing and are not rounded, so the sum is
 /// one of the orders `s2` covers.
 fn corner(w: &MlpWeights, slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f32]) {
@@ -1283,9 +1283,6 @@ mod tests {
         }
     }
 
-    /// A monotone head's bound is the network at the box's lowest layer-1 activations
-    /// ([`corner`]): certified for every point of the box, and never looser than IBP and
-    /// CROWN on the same box beyond rounding (they bound the same maximum from above).
     #[test]
     fn the_corners_layer_2_is_the_same_on_every_path_and_sums_only_the_units_that_are_on() {
         let mut r = crate::util::SplitMix64(5);
@@ -1306,6 +1303,9 @@ mod tests {
         }
     }
 
+    /// A monotone head's bound is the network at the box's lowest layer-1 activations
+    /// ([`corner`]): certified for every point of the box, and never looser than IBP and
+    /// CROWN on the same box beyond rounding (they bound the same maximum from above).
     #[test]
     fn a_monotone_heads_corner_bound_is_certified_and_tighter_than_ibp_and_crown() {
         let mut r = SplitMix64(41);
