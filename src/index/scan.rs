@@ -8,8 +8,11 @@
 //! computed when first needed, a unit with its siblings, groups first: a group below the
 //! k-th score prunes its leaves unbounded.
 //! Phase 1 runs Algorithm 1 with k = `l2v.search_k` (or the k of the `l2v_topk` call that
-//! opened the scan): random leaves, then the leaves of the ε-graph neighbours of the best
-//! `l2v.expansion` rows, skipping leaves whose bound is below the k-th score. Phase 2 returns rows best
+//! opened the scan): random leaves (`l2v.sampling_period` rows), then, while the bounds prune,
+//! the unscored leaf of the highest bound, best first down the groups, until the best bound
+//! left is below the k-th score; where bounds do not pay, the paper's order: the leaves of the
+//! ε-graph neighbours of the best `l2v.expansion` rows and more random leaves, skipping leaves
+//! whose bound is below the k-th score. Phase 2 returns rows best
 //! first, scoring further leaves best bound first whenever one could still hold a better
 //! row. So rows come out in non-increasing similarity, ties by TID, for any LIMIT and any
 //! filter on top (the executor just keeps pulling).
@@ -68,8 +71,8 @@ pub fn init_gucs() {
     );
     GucRegistry::define_int_guc(
         c"l2v.expansion",
-        c"Size of Algorithm 1's set K in l2v index scans, whose members' graph neighbours are scored first (0 = 50 x k).",
-        c"Larger finds the true top k sooner in anytime mode; exact answers do not depend on it.",
+        c"Size of Algorithm 1's set K in l2v index scans, whose members' graph neighbours are scored first (0 = 50 x k), when the scan takes the paper's order.",
+        c"Scans take leaves by certified bound while the bounds prune, and the paper's order (graph expansion, random samples) otherwise; exact answers do not depend on it.",
         &EXPANSION,
         0,
         i32::MAX,
@@ -78,7 +81,7 @@ pub fn init_gucs() {
     );
     GucRegistry::define_int_guc(
         c"l2v.sampling_period",
-        c"t of Algorithm 1: rows scored at random before each round of graph expansion.",
+        c"t of Algorithm 1: rows scored at random first, and before each round of graph expansion in the paper's order.",
         c"Any value gives exact answers; it changes how soon an anytime scan (l2v.max_evaluations, l2v.max_time_ms) finds the best rows.",
         &SAMPLING_PERIOD,
         1,
