@@ -112,7 +112,7 @@ fn main() {
                             (leaves += 1, rows_in += lr.embeddings.len());
                         }
                     }
-                    eprintln!("floor: k-th score {kth}: {leaves} leaves ({rows_in} rows) have a bound reaching it; the search scored {} rows", s.stats().rows_scored);
+                    eprintln!("floor: k-th score {kth}: {leaves} leaves ({rows_in} rows) have a bound reaching it; the search scored {} rows", st.rows_scored);
                     floor_rows += rows_in as u64;
                 }
                 if per_query {

@@ -596,6 +596,7 @@ impl PagedSearch {
     /// an exact scan prunes ~21,000 leaves, and walking each one's ~15 ancestors was 15 % of
     /// its time in `perf`). Also decides when bounding stops paying ([`bounding_pays`]).
     fn prune(&mut self, i: usize) -> bool {
+        debug_assert!(self.state[i] == Leaf::Unscored, "only unscored leaves are checked");
         let Some(t) = self.kset.threshold() else { return false };
         if !self.bounding {
             return false;
@@ -610,16 +611,21 @@ impl PagedSearch {
         let n = self.state.len();
         let by_group = chain[..len].iter().rev().any(|&(l, g)| self.group_prunes(l, g, t));
         let prune = by_group || self.bound_below(i, Some(t)) < t;
-        if prune && self.state[i] != Leaf::Pruned {
-            self.state[i] = Leaf::Pruned;
-            self.stats.leaves_pruned += 1;
+        if prune {
+            self.prune_unit(i);
         }
         self.leaf_checks += !by_group as u64;
-        if !bounding_pays(n as u64, self.leaf_checks, self.stats.leaves_pruned) {
+        self.bound_while_it_pays(n as u64, self.leaf_checks, self.stats.leaves_pruned);
+        prune
+    }
+
+    /// The one give-up rule ([`bounding_pays`]) on `checked` of `total` leaves, `pruned` of
+    /// them pruned: stops bounding for the rest of the search when it does not pay.
+    fn bound_while_it_pays(&mut self, total: u64, checked: u64, pruned: u64) {
+        if !bounding_pays(total, checked, pruned) {
             self.bounding = false;
             self.stats.bounds_abandoned = true;
         }
-        prune
     }
 
     /// Whether group `g`'s bound is below `t`, while its level's bounds pay: each level above
@@ -637,15 +643,8 @@ impl PagedSearch {
         let fresh = !self.group_checked[g - n];
         self.group_checked[g - n] = true;
         let below = self.bound_below(g, Some(t)) < t;
-        if below && !self.group_pruned[g - n] {
-            self.group_pruned[g - n] = true;
-            self.stats.groups_pruned += 1;
-            for leaf in self.groups.leaves_under(g) {
-                if self.state[leaf] == Leaf::Unscored {
-                    self.state[leaf] = Leaf::Pruned;
-                    self.stats.leaves_pruned += 1;
-                }
-            }
+        if below {
+            self.prune_unit(g);
         }
         if fresh {
             let (checked, pruned) = (checked + 1, pruned + below as u64);
@@ -879,11 +878,8 @@ impl PagedSearch {
                     // pruned, as a random order checks them): the descent takes the highest
                     // bounds first, so its own checks rarely prune early even where bounds
                     // pay well. Bounds that do not prune send it back to random samples.
-                    let (st, n) = (&self.stats, self.state.len() as u64);
-                    if !bounding_pays(n, st.leaves_sampled + st.leaves_expanded + st.leaves_pruned, st.leaves_pruned) {
-                        self.bounding = false;
-                        self.stats.bounds_abandoned = true;
-                    }
+                    let st = self.stats;
+                    self.bound_while_it_pays(self.state.len() as u64, st.leaves_sampled + st.leaves_expanded + st.leaves_pruned, st.leaves_pruned);
                     continue;
                 }
                 self.sampling_left = t; // line 21
@@ -992,7 +988,8 @@ impl PagedSearch {
         }
     }
 
-    /// Marks the unscored leaves of unit `u` (a leaf, or a group's) pruned.
+    /// Marks the unscored leaves of unit `u` (a leaf, or a group's) pruned; a group counts
+    /// once.
     fn prune_unit(&mut self, u: usize) {
         let n = self.state.len();
         if u >= n {
