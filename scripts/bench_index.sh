@@ -31,6 +31,7 @@ DATA="${L2V_DATA_DIR:-$ROOT/../shared/data}"
 PSQL=(psql -X -q -v ON_ERROR_STOP=1 -At)
 export PGOPTIONS="${PGOPTIONS:-} -c client_min_messages=warning"
 [ -d "$DATA/fullrate" ] || { echo "SKIP: no real data at $DATA"; exit 0; }
+python3 -c "import numpy" 2>/dev/null || { echo "bench_index.sh: needs python3 with numpy (scripts/bench_rows.py makes the rows)" >&2; exit 1; }
 L2V="$ROOT/target/release/l2v"
 [ -x "$L2V" ] || (cd "$ROOT" && cargo build --release -q -p l2v-cli)
 
@@ -110,6 +111,11 @@ CREATE FUNCTION sims(q l2v_embedding, ids bigint[]) RETURNS real[] LANGUAGE sql 
   $$ SELECT array_agg(l2v_similarity(q, b.embedding) ORDER BY o) FROM unnest(ids) WITH ORDINALITY u(id, o) JOIN bench b USING (id) $$;
 SQL
 
+# the tiles of every N's rows, dumped once for scripts/bench_rows.py
+TILES="$BUNDLE/tiles"; mkdir "$TILES"
+"${PSQL[@]}" "${DB[@]}" -c "COPY real_emb (rid, v) TO STDOUT" > "$TILES/real"
+"${PSQL[@]}" "${DB[@]}" -c "COPY noise (n, e) TO STDOUT" > "$TILES/noise"
+
 row() { printf '| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |\n' "$@"; }
 for N in $NS; do
   echo
@@ -117,12 +123,13 @@ for N in $NS; do
   echo
   row N plan "p50 ms" "p95 ms" "÷ L2" "rows scored" recall notes
   row ---: --- ---: ---: ---: ---: ---: ---
+  "${PSQL[@]}" "${DB[@]}" -c "DROP TABLE IF EXISTS bench, bench_l2, queries, truth, runs" \
+    -c "CREATE TABLE bench (id bigint, embedding l2v_embedding)"
+  # row i = real_emb[i mod R] (+ noise[(i · 2654435761) mod 4096] from i = R on), made by
+  # scripts/bench_rows.py bit for bit as SQL would (SQL took minutes a million rows)
+  python3 "$ROOT/scripts/bench_rows.py" "$N" "$TILES/real" "$TILES/noise" \
+    | "${PSQL[@]}" "${DB[@]}" -c "COPY bench FROM STDIN (FORMAT binary)"
   "${PSQL[@]}" "${DB[@]}" <<SQL
-DROP TABLE IF EXISTS bench, bench_l2, queries, truth, runs;
-CREATE TABLE bench (id bigint, embedding l2v_embedding);
-INSERT INTO bench SELECT i, CASE WHEN i < (SELECT count(*) FROM real_emb) THEN r.v::l2v_embedding
-                                 ELSE plus(r.v, (SELECT e FROM noise WHERE n = (i * 2654435761) % 4096)) END
-  FROM generate_series(0, $N - 1) i JOIN real_emb r ON r.rid = i % (SELECT count(*) FROM real_emb);
 VACUUM ANALYZE bench;
 CREATE TABLE bench_l2 AS SELECT id, public.cube(embedding::real[]::float8[]) AS c FROM bench;
 VACUUM ANALYZE bench_l2;

@@ -15,7 +15,10 @@
 //! in the current transaction (with `wal_level = minimal` its changes skip WAL), are never
 //! cached. The key also holds the database, the index's OID and its relfilenode (REINDEX,
 //! TRUNCATE and VACUUM FULL give a new one), and the meta page's directory head and leaf
-//! count are compared too. `l2v.directory_cache_mb` bounds the memory, least recently used
+//! count are compared too. A kept directory also keeps the query-independent part of its
+//! units' box bounds as scans compute them (`l2v_core::bounds::FirstLayerCache`, ~1 KB a
+//! leaf or group: the first layer, 2·32·256 of a bound's multiply-adds), within the room the
+//! cap leaves it. `l2v.directory_cache_mb` bounds the memory of both, least recently used
 //! directories going first; 0 turns the cache off.
 
 use super::page::*;
@@ -32,7 +35,7 @@ pub fn init_gucs() {
     GucRegistry::define_int_guc(
         c"l2v.directory_cache_mb",
         c"Memory per backend for the directories of l2v indexes kept between scans (0 = none).",
-        c"A scan reuses a kept directory after checking each of its pages is unchanged; one of 1M rows takes ~11 MB. Directories of unlogged and temporary indexes are never kept.",
+        c"A scan reuses a kept directory after checking each of its pages is unchanged; one of 1M rows takes ~11 MB, and up to ~29 MB more for the first layer of its bounds (kept as scans compute them, within the room left). Directories of unlogged and temporary indexes are never kept.",
         &DIRECTORY_CACHE_MB,
         0,
         1 << 20,
@@ -138,7 +141,7 @@ fn cap_bytes() -> usize {
 ///
 /// # Safety
 /// `index` is the scan's open index relation.
-pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
+pub unsafe fn read(index: pg_sys::Relation, meta: &Meta, first_layer_bytes_per_unit: usize) -> Rc<Directory> {
     // SAFETY: the contract; pages are read under the share lock of their `Buf`.
     unsafe {
         let cap = cap_bytes();
@@ -168,9 +171,18 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta) -> Rc<Directory> {
         LAST.with(|l| l.set(Some("read")));
         let (dir, pages) = read_pages(index, meta);
         let dir = Rc::new(dir);
+        // A directory read for one scan keeps no first layers: a scan bounds a unit once.
+        dir.boxes.limit_first_layer_cache(0);
         if let Some(key) = key {
             let bytes = dir.heap_bytes() + pages.capacity() * std::mem::size_of::<DirPage>();
             if bytes <= cap {
+                // The bounds' first layers of its units (`FirstLayerCache`), with what room the
+                // cap leaves: all of them (~1 KB a unit, 29 MB at 1M rows) where it fits, else
+                // those bounded first (the top groups, which every scan bounds).
+                let units = dir.boxes.units();
+                let first_layer = (units * (4 + first_layer_bytes_per_unit)).min(cap - bytes);
+                dir.boxes.limit_first_layer_cache(first_layer);
+                let bytes = bytes + first_layer;
                 CACHE.with(|c| {
                     let mut c = c.borrow_mut();
                     c.retain(|e| e.key != key);

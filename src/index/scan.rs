@@ -23,6 +23,7 @@
 use super::directory::Directory;
 use super::page::*;
 use crate::model;
+use l2v_core::bounds::FirstLayerCache;
 use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::search::Budget;
 use l2v_core::paged::{split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
@@ -362,14 +363,14 @@ impl State {
                     );
                 }
             }
-            let dir = super::directory::read(index, &meta);
+            let started = model::current();
+            self.model = Some((started.clone(), model::fingerprint(&started)));
+            let m = started.borrow();
+            let dir = super::directory::read(index, &meta, FirstLayerCache::bytes_per_unit(&m.bundle.similarity));
             let n = dir.blknos.len();
             // Without a query (ORDER BY embedding <~> NULL) every row still comes out, in an
             // arbitrary order: all bounds equal, scored against zeros.
             let q = self.query.unwrap_or(Embedding([0.0; DIM]));
-            let started = model::current();
-            self.model = Some((started.clone(), model::fingerprint(&started)));
-            let m = started.borrow();
             let mut search = if self.query.is_some() {
                 PagedSearch::over_boxes(&m.bundle.similarity, &q, dir.boxes.clone(), self.params.clone())
             } else {

@@ -737,6 +737,104 @@ pub struct BoxBounds {
     rw: Vec<f32>,
     zero: Vec<f32>,
     crown: CrownUse,
+    /// Identifies `W1v` for a [`FirstLayerCache`] ([`first_layer_key`]).
+    w1v_key: u64,
+    /// First-layer ends of boxes (`Self::ends_per_box` numbers a box), and of those of a block of
+    /// units not in a cache.
+    ends: Vec<f32>,
+    missed: Vec<f32>,
+}
+
+/// The part of box bounds' first layer that does not depend on the query, kept per unit
+/// (leaf or group) of one set of boxes across queries (the `l2v` index keeps one with its
+/// directory): `W1v·c − |W1v|·r` per first-layer unit, and `W1v·c + |W1v|·r` for a head
+/// that is not monotone — the very numbers [`BoxBounds`] computes for the box, so a bound is
+/// the same with or without it. They are 2·DIM·h1 of a monotone bound's ~2.4·DIM·h1
+/// multiply-adds (h1 = 256, ~18 % of layer-1 units on); kept, a bound adds h1 numbers
+/// instead. Filled as units are first bounded, up to `max_bytes` (beyond it bounds are
+/// computed whole, as without a cache); emptied when weights of another first layer use it.
+#[derive(Debug)]
+pub struct FirstLayerCache {
+    /// The weights (a fingerprint of `W1v`) and the numbers per unit it holds.
+    key: (u64, usize),
+    /// Per unit, its slot in `data` (`u32::MAX`: not kept); sized on first use.
+    at: Vec<u32>,
+    data: Vec<f32>,
+    units: usize,
+    max_bytes: usize,
+}
+
+impl FirstLayerCache {
+    /// For a set of `units` boxes, holding at most `max_bytes`.
+    pub fn new(units: usize, max_bytes: usize) -> FirstLayerCache {
+        FirstLayerCache { key: (0, 0), at: Vec::new(), data: Vec::new(), units, max_bytes }
+    }
+
+    /// Bytes a unit takes under `mlp`'s weights.
+    pub fn bytes_per_unit(mlp: &SimilarityMlp) -> usize {
+        let w = mlp.weights();
+        // As `BoxBounds::ends_per_box`.
+        (if w.is_monotone() { w.h1 } else { 2 * w.h1 }) * std::mem::size_of::<f32>()
+    }
+
+    /// The most it will hold.
+    pub fn max_bytes(&self) -> usize {
+        self.max_bytes
+    }
+
+    /// Heap bytes held now.
+    pub fn heap_bytes(&self) -> usize {
+        self.at.capacity() * std::mem::size_of::<u32>() + self.data.capacity() * std::mem::size_of::<f32>()
+    }
+
+    /// Units kept.
+    pub fn kept(&self) -> usize {
+        self.data.len() / self.key.1.max(1)
+    }
+
+    /// Ready for weights `key`: emptied if it held another's.
+    fn use_for(&mut self, key: (u64, usize)) {
+        if self.key != key {
+            (self.key, self.at, self.data) = (key, Vec::new(), Vec::new());
+        }
+    }
+
+    fn get(&self, unit: usize) -> Option<&[f32]> {
+        let per = self.key.1;
+        let slot = *self.at.get(unit)?;
+        (slot != u32::MAX).then(|| &self.data[slot as usize * per..(slot as usize + 1) * per])
+    }
+
+    fn keep(&mut self, unit: usize, ends: &[f32]) {
+        let per = self.key.1;
+        if self.at.is_empty() {
+            // The most units that fit, reserved at once so the memory held stays within the
+            // limit (pages the kernel maps only as they are written).
+            let room = self.max_bytes.saturating_sub(self.units * 4) / (per * 4).max(1);
+            if room == 0 {
+                return;
+            }
+            self.at = vec![u32::MAX; self.units];
+            self.data.reserve_exact(room.min(self.units).min(u32::MAX as usize) * per);
+        }
+        if unit >= self.units || self.data.len() + per > self.data.capacity() {
+            return;
+        }
+        if self.at[unit] == u32::MAX {
+            self.at[unit] = self.kept() as u32;
+            self.data.extend_from_slice(ends);
+        }
+    }
+}
+
+
+/// Identifies a first layer's `W1v` (FNV-1a over the bits).
+fn first_layer_key(w: &MlpWeights) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for x in w.w1v_t {
+        h = (h ^ x.to_bits() as u64).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h ^ (w.h1 as u64) << 32
 }
 
 impl BoxBounds {
@@ -744,7 +842,7 @@ impl BoxBounds {
     pub fn new(pq: &PreparedQuery, all_lo: &[f32; DIM], all_hi: &[f32; DIM]) -> BoxBounds {
         let mlp = pq.mlp().clone();
         let base = pq.first_layer_base().to_vec();
-        let (abs_w1v_t, abs_w2_t, w2, slack, h1) = {
+        let (abs_w1v_t, abs_w2_t, w2, slack, h1, w1v_key) = {
             let w = mlp.weights();
             let abs_w1v_t: Vec<f32> = w.w1v_t.iter().map(|x| x.abs()).collect();
             let abs_w2_t: Vec<f32> = w.w2_t.iter().map(|x| x.abs()).collect();
@@ -753,9 +851,9 @@ impl BoxBounds {
             let slack = Slack::new(&w, &abs_w1v_t, &abs_w2_t, &base, &abs_max, &hi1);
             // A monotone head never reaches CROWN (`corner`): no transpose for it.
             let w2 = if slack.monotone { Vec::new() } else { transpose(w.w2_t, w.h1, w.h2) };
-            (abs_w1v_t, abs_w2_t, w2, slack, w.h1)
+            (abs_w1v_t, abs_w2_t, w2, slack, w.h1, first_layer_key(&w))
         };
-        BoxBounds { mlp, base, abs_w1v_t, abs_w2_t, w2, slack, scratch: Scratch::default(), cw: vec![0.0; h1], rw: vec![0.0; h1], zero: vec![0.0; h1], crown: CrownUse::default() }
+        BoxBounds { mlp, base, abs_w1v_t, abs_w2_t, w2, slack, scratch: Scratch::default(), cw: vec![0.0; h1], rw: vec![0.0; h1], zero: vec![0.0; h1], crown: CrownUse::default(), w1v_key, ends: Vec::new(), missed: Vec::new() }
     }
 
     /// A certified upper bound on the similarity of every embedding in `[lo, hi]` (a box
@@ -778,17 +876,102 @@ impl BoxBounds {
     /// block of boxes reads once, so a few boxes cost about what one does. Each box's bound is
     /// the same as alone, up to rounding.
     pub fn upper_bounds_below(&mut self, boxes: &[(&[f32; DIM], &[f32; DIM])], threshold: Option<f32>, out: &mut [f32]) {
+        let mut ends = std::mem::take(&mut self.ends);
+        self.first_layer_ends(boxes, &mut ends);
+        let per = self.ends_per_box();
+        for (block, part) in ends.chunks(8 * per).zip(out[..boxes.len()].chunks_mut(8)) {
+            let mut e: [&[f32]; 8] = [&[]; 8];
+            for (j, x) in block.chunks(per).enumerate() {
+                e[j] = x;
+            }
+            self.bounds_from_ends(&e[..part.len()], threshold, part);
+        }
+        self.ends = ends;
+    }
+
+    /// [`Self::upper_bounds_below`] of units `units` of a set of boxes (`unit(i)`: unit `i`'s
+    /// box; `out[j]` for unit `units.start + j`), with their first layers from `cache` where
+    /// kept, and kept there as computed while it has room. The same bounds as without it.
+    pub fn upper_bounds_of_units<'b>(&mut self, cache: &mut FirstLayerCache, units: std::ops::Range<usize>, unit: impl Fn(usize) -> (&'b [f32; DIM], &'b [f32; DIM]), threshold: Option<f32>, out: &mut [f32]) {
+        let per = self.ends_per_box();
+        cache.use_for((self.w1v_key, per));
+        let mut missed = std::mem::take(&mut self.missed);
+        // Blocks of 8 boxes (what a caller bounds at once: a group's children), from the stack.
+        let mut boxes = [unit(units.start); 8];
+        let mut at = [0usize; 8];
+        for (b, part) in out[..units.len()].chunks_mut(boxes.len()).enumerate() {
+            let first = units.start + b * boxes.len();
+            let mut n_missed = 0;
+            for j in 0..part.len() {
+                if cache.get(first + j).is_none() {
+                    (boxes[n_missed], at[n_missed]) = (unit(first + j), j);
+                    n_missed += 1;
+                }
+            }
+            if n_missed > 0 {
+                self.first_layer_ends(&boxes[..n_missed], &mut missed);
+            }
+            // Read in place (a copy of the kept ends cost ~9 % of an anytime search).
+            let mut ends: [&[f32]; 8] = [&[]; 8];
+            let mut m = 0;
+            for (j, e) in ends[..part.len()].iter_mut().enumerate() {
+                *e = match cache.get(first + j) {
+                    Some(e) => e,
+                    None => {
+                        m += 1;
+                        &missed[(m - 1) * per..m * per]
+                    }
+                };
+            }
+            self.bounds_from_ends(&ends[..part.len()], threshold, part);
+            for (m, &j) in at[..n_missed].iter().enumerate() {
+                cache.keep(first + j, &missed[m * per..(m + 1) * per]);
+            }
+        }
+        self.missed = missed;
+    }
+
+    /// Numbers of a box's first-layer ends: the lower ends, and the upper ones unless the
+    /// head is monotone (its bound reads only the lower, [`corner`]).
+    fn ends_per_box(&self) -> usize {
+        let h1 = self.base.len();
+        if self.slack.monotone { h1 } else { 2 * h1 }
+    }
+
+    /// The boxes' first-layer ends without the query's part (`W1v·c ∓ |W1v|·r`,
+    /// [`Self::ends_per_box`] numbers a box, box after box), into `ends`.
+    fn first_layer_ends(&mut self, boxes: &[(&[f32; DIM], &[f32; DIM])], ends: &mut Vec<f32>) {
         let w = self.mlp.weights();
-        let (n, h1) = (boxes.len(), w.h1);
+        let (n, h1, per) = (boxes.len(), w.h1, self.ends_per_box());
         let s = &mut self.scratch;
         box_centre_radius(&w, &self.abs_w1v_t, boxes, &self.zero, &mut s.cs, &mut s.rs, &mut self.cw, &mut self.rw);
+        ends.resize(n * per, 0.0);
+        for b in 0..n {
+            let (cw, rw) = (&self.cw[b * h1..(b + 1) * h1], &self.rw[b * h1..(b + 1) * h1]);
+            let e = &mut ends[b * per..(b + 1) * per];
+            for u in 0..h1 {
+                e[u] = cw[u] - rw[u];
+            }
+            if per > h1 {
+                for u in 0..h1 {
+                    e[h1 + u] = cw[u] + rw[u];
+                }
+            }
+        }
+    }
+
+    /// The bounds of boxes from their first-layer ends ([`Self::first_layer_ends`], a slice a
+    /// box).
+    fn bounds_from_ends(&mut self, ends: &[&[f32]], threshold: Option<f32>, out: &mut [f32]) {
+        let w = self.mlp.weights();
+        let (n, h1) = (ends.len(), w.h1);
+        let s = &mut self.scratch;
         let (base, s1) = (&self.base, &self.slack.s1);
         if self.slack.monotone {
             // Only the lower ends are needed (`corner`).
             s.pre_lo.clear();
             for b in 0..n {
-                let (cw, rw) = (&self.cw[b * h1..(b + 1) * h1], &self.rw[b * h1..(b + 1) * h1]);
-                s.pre_lo.extend(cw.iter().zip(rw).zip(base).zip(s1).map(|(((c, r), b), s1)| c - r + b - s1));
+                s.pre_lo.extend(ends[b][..h1].iter().zip(base).zip(s1).map(|((d, b), s1)| d + b - s1));
             }
             return corner(&w, &self.slack, n, s, out);
         }
@@ -796,8 +979,8 @@ impl BoxBounds {
             v.resize(n * h1, 0.0);
         }
         for k in 0..n * h1 {
-            let u = k % h1;
-            let (pl, pu) = (self.cw[k] - self.rw[k] + base[u] - s1[u], self.cw[k] + self.rw[k] + base[u] + s1[u]);
+            let (b, u) = (k / h1, k % h1);
+            let (pl, pu) = (ends[b][u] + base[u] - s1[u], ends[b][h1 + u] + base[u] + s1[u]);
             let (la, ua) = (pl.max(0.0), pu.max(0.0));
             s.pre_lo[k] = pl;
             s.pre_hi[k] = pu;
@@ -940,12 +1123,19 @@ fn corner(w: &MlpWeights, slack: &Slack, n: usize, s: &mut Scratch, out: &mut [f
     s.selected.resize(h1, 0);
     for (b, o) in out[..n].iter_mut().enumerate() {
         let pre = &s.pre_lo[b * h1..(b + 1) * h1];
-        // The units that are on, without a branch per unit (which is on is data: a branch
-        // would mispredict often).
+        // The units that are on, in order: a mask of 64 units at a time (compares the
+        // compiler vectorises), then its set bits; no branch per unit (which is on is data).
         let mut on = 0;
-        for (j, p) in pre.iter().enumerate() {
-            s.selected[on] = j;
-            on += (*p > 0.0) as usize;
+        for (c, chunk) in pre.chunks(64).enumerate() {
+            let mut m = 0u64;
+            for (i, p) in chunk.iter().enumerate() {
+                m |= ((*p > 0.0) as u64) << i;
+            }
+            while m != 0 {
+                s.selected[on] = c * 64 + m.trailing_zeros() as usize;
+                on += 1;
+                m &= m - 1;
+            }
         }
         let p2 = &mut s.centre2[b * h2..(b + 1) * h2];
         corner_layer2(pre, &s.selected[..on], w.w2_t, w.b2, p2);
@@ -1346,6 +1536,50 @@ mod tests {
                 }
             }
             assert!(tighter > 0, "model {mi}: the corner was never tighter than IBP/CROWN");
+        }
+    }
+
+    #[test]
+    fn kept_first_layers_give_the_same_bounds_and_keep_to_their_limit() {
+        let mut r = SplitMix64(43);
+        // Monotone (the corner) and general (IBP and CROWN) heads; two of the same shapes so
+        // the cache meets another model's weights.
+        let models = [crate::synthetic::monotone_mlp(4, 256, 64), random_mlp(3, 128, 64), crate::synthetic::monotone_mlp(5, 256, 64)];
+        let units: Vec<([f32; DIM], [f32; DIM])> = (0..50)
+            .map(|i| {
+                let c = random_embedding(&mut r, 1.0);
+                let width = [0.0, 1e-3, 0.05, 0.5][i % 4];
+                (std::array::from_fn(|d| c.0[d] - (r.unit() * width) as f32), std::array::from_fn(|d| c.0[d] + (r.unit() * width) as f32))
+            })
+            .collect();
+        let all = crate::geometry::bounding_box(units.iter().flat_map(|(l, h)| [l, h]));
+        let unit = |i: usize| (&units[i].0, &units[i].1);
+        // Unlimited, and room for 7 units.
+        for max_bytes in [usize::MAX, 50 * 4 + 7 * FirstLayerCache::bytes_per_unit(&models[0])] {
+            let mut cache = FirstLayerCache::new(units.len(), max_bytes);
+            for round in 0..3 {
+                for (mi, mlp) in models.iter().enumerate() {
+                    let pq = mlp.prepare(&random_embedding(&mut r, 1.0));
+                    // Two bounders, the same calls: with a threshold CROWN is used while it
+                    // pays, judged from the calls before.
+                    let (mut bb, mut plain) = (BoxBounds::new(&pq, &all.0, &all.1), BoxBounds::new(&pq, &all.0, &all.1));
+                    for threshold in [None, Some(0.5)] {
+                        // Runs of units as a search asks for them: a group's children, and more
+                        // than a block of 8.
+                        for range in [0..4, 4..16, 16..50, 0..50, 3..4] {
+                            let mut kept = vec![0f32; range.len()];
+                            bb.upper_bounds_of_units(&mut cache, range.clone(), unit, threshold, &mut kept);
+                            let mut whole = vec![0f32; range.len()];
+                            let boxes: Vec<_> = range.clone().map(unit).collect();
+                            plain.upper_bounds_below(&boxes, threshold, &mut whole);
+                            assert_eq!(kept, whole, "model {mi}, round {round}, units {range:?}, {threshold:?}");
+                        }
+                    }
+                    assert!(cache.heap_bytes() <= max_bytes, "{} bytes kept, limit {max_bytes}", cache.heap_bytes());
+                    let expect = if max_bytes == usize::MAX { units.len() } else { 7 };
+                    assert_eq!(cache.kept(), expect, "model {mi}: units kept");
+                }
+            }
         }
     }
 

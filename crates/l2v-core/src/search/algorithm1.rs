@@ -51,7 +51,7 @@
 //! (the store may be the database) and scores it on all threads; the answer is the same
 //! rows and score bits as one leaf at a time (tested), only the order of work differs.
 
-use crate::bounds::{bounding_decided, bounding_pays, BoxBounds};
+use crate::bounds::{bounding_decided, bounding_pays, BoxBounds, FirstLayerCache};
 use crate::embedding::{Embedding, DIM};
 use crate::geometry::bounding_box;
 use crate::graph::refs::NO_REF;
@@ -86,6 +86,9 @@ pub struct UnitBoxes {
     hi: Vec<f32>,
     /// The root's box (every leaf's): it sizes the bounds' rounding slack.
     all: ([f32; DIM], [f32; DIM]),
+    /// The units' first layers, kept as queries bound them (the bound's query-independent
+    /// part; one search at a time uses it, on the thread that bounds).
+    first_layer: std::cell::RefCell<FirstLayerCache>,
 }
 
 fn as_dim(c: &[f32]) -> &[f32; DIM] {
@@ -115,7 +118,24 @@ impl UnitBoxes {
             hi.extend_from_slice(&hi_b);
         }
         let all = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
-        UnitBoxes { groups, lo, hi, all }
+        let first_layer = std::cell::RefCell::new(FirstLayerCache::new(groups.units(), usize::MAX));
+        UnitBoxes { groups, lo, hi, all, first_layer }
+    }
+
+    /// Keeps at most `bytes` of the units' first layers from now on ([`FirstLayerCache`];
+    /// until this is called, no limit: ~1 KB a unit under v3's weights). 0: none kept.
+    pub fn limit_first_layer_cache(&self, bytes: usize) {
+        self.first_layer.replace(FirstLayerCache::new(self.groups.units(), bytes));
+    }
+
+    /// The limit of the kept first layers, and the bytes and units they hold now.
+    pub fn first_layer_cache(&self) -> (usize, usize, usize) {
+        let c = self.first_layer.borrow();
+        (c.max_bytes(), c.heap_bytes(), c.kept())
+    }
+
+    pub fn units(&self) -> usize {
+        self.groups.units()
     }
 
     pub fn leaves(&self) -> usize {
@@ -127,7 +147,7 @@ impl UnitBoxes {
         (as_dim(&self.lo[i * DIM..(i + 1) * DIM]), as_dim(&self.hi[i * DIM..(i + 1) * DIM]))
     }
 
-    /// Heap bytes held (a cache's accounting).
+    /// Heap bytes held (a cache's accounting), without the kept first layers.
     pub fn heap_bytes(&self) -> usize {
         (self.lo.capacity() + self.hi.capacity()) * std::mem::size_of::<f32>() + self.groups.starts.capacity() * std::mem::size_of::<usize>()
     }
@@ -138,16 +158,8 @@ impl UnitBoxes {
 fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> BoundFn {
     let mut bb = BoxBounds::new(&mlp.prepare(q), &boxes.all.0, &boxes.all.1);
     Box::new(move |units, below, out| {
-        // Up to 8 boxes a call, from the stack (a call per bound: no allocation in it).
-        let mut b = [(&boxes.all.0, &boxes.all.1); 8];
-        let mut next = units.start;
-        for part in out[..units.len()].chunks_mut(b.len()) {
-            for (j, slot) in b[..part.len()].iter_mut().enumerate() {
-                *slot = boxes.unit(next + j);
-            }
-            bb.upper_bounds_below(&b[..part.len()], below, part);
-            next += part.len();
-        }
+        let mut kept = boxes.first_layer.borrow_mut();
+        bb.upper_bounds_of_units(&mut kept, units, |i| boxes.unit(i), below, out);
     })
 }
 
