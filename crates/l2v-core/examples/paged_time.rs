@@ -3,13 +3,15 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
 //! (default: the cores, at most 8; the brute-force kernel stays on one); `--floor` also
 //! counts, per exact query, the rows of the leaves whose bound reaches the final k-th score:
 //! the least any order of work with these bounds can score; `--graph` runs the paper's order
-//! after the first sample (expansion and random samples) instead of the descent by bound.
+//! after the first sample (expansion and random samples) instead of the descent by bound;
+//! `--no-kept-layers` computes every box bound whole (no `FirstLayerCache`: the units'
+//! first layers are kept across the queries of a run otherwise, as the index keeps them).
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
@@ -31,6 +33,9 @@ fn main() {
     // The paper's order after the first sample (graph expansion, random samples) instead of
     // the descent by bound.
     let descend = !std::env::args().any(|a| a == "--graph");
+    // Box bounds computed whole every time, as before the kept first layers
+    // (`l2v_core::bounds::FirstLayerCache`), for comparison.
+    let keep_first_layers = !std::env::args().any(|a| a == "--no-kept-layers");
     let argv: Vec<String> = std::env::args().collect();
     if let Some(t) = argv.iter().position(|a| a == "--threads").and_then(|i| argv.get(i + 1)) {
         l2v_core::parallel::set_threads(t.parse().expect("--threads N"));
@@ -77,6 +82,9 @@ fn main() {
         for &fanout in &fanouts {
             // Once per set of leaves, as the index keeps them across scans.
             let unit_boxes = std::rc::Rc::new(UnitBoxes::new(lo.clone(), hi.clone(), fanout));
+            if !keep_first_layers {
+                unit_boxes.limit_first_layer_cache(0);
+            }
             let (mut ts, mut trun, mut temit, mut ttot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             let (mut scored, mut bounded, mut gb, mut gp, mut rec) = (0u64, 0u64, 0u64, 0u64, 0f64);
             let mut floor_rows = 0u64;

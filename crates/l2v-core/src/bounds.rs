@@ -827,7 +827,6 @@ impl FirstLayerCache {
     }
 }
 
-
 /// Identifies a first layer's `W1v` (FNV-1a over the bits).
 fn first_layer_key(w: &MlpWeights) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -893,6 +892,9 @@ impl BoxBounds {
     /// box; `out[j]` for unit `units.start + j`), with their first layers from `cache` where
     /// kept, and kept there as computed while it has room. The same bounds as without it.
     pub fn upper_bounds_of_units<'b>(&mut self, cache: &mut FirstLayerCache, units: std::ops::Range<usize>, unit: impl Fn(usize) -> (&'b [f32; DIM], &'b [f32; DIM]), threshold: Option<f32>, out: &mut [f32]) {
+        if units.is_empty() {
+            return;
+        }
         let per = self.ends_per_box();
         cache.use_for((self.w1v_key, per));
         let mut missed = std::mem::take(&mut self.missed);

@@ -225,6 +225,15 @@ fn dot(a: &[f32; DIM], b: &[f32; DIM]) -> f32 {
     acc.iter().sum()
 }
 
+/// Whether `j` is in a whole list (its unused slots hold `u32::MAX`, never a row id, as
+/// `Lists::new` fills them and `Lists::insert` writes only at or below a list's length): a
+/// compare of every slot without an early exit, which vectorises. Against `slice::contains`
+/// on the used part, at 300K rows (paged_time's rows, timed by hand): a refinement round
+/// 1.71 → 1.48 s, the trees 1.15 → 0.99 s, the same graph (edges hashed).
+fn has(list: &[u32], j: u32) -> bool {
+    list.iter().fold(false, |found, &x| found | (x == j))
+}
+
 /// Fixed-capacity neighbour lists during the build: per row, up to M (distance², id) pairs
 /// sorted nearest first, each flagged new until a refinement round has used it.
 struct Lists {
@@ -243,7 +252,7 @@ impl Lists {
 
     fn contains(&self, i: u32, j: u32) -> bool {
         let b = i as usize * self.m;
-        self.id[b..b + self.len[i as usize] as usize].contains(&j)
+        has(&self.id[b..b + self.m], j)
     }
 
     /// Offers `j` at squared distance `d` to row `i`'s list; true if it was added.
@@ -259,7 +268,7 @@ impl Lists {
         if len == m && !worse(m - 1, &self.dist, &self.id) {
             return false;
         }
-        if self.id[b..b + len].contains(&j) {
+        if has(&self.id[b..b + m], j) {
             return false;
         }
         let mut k = len.min(m - 1);
