@@ -92,6 +92,18 @@ thread_local! {
 
 thread_local! { static LAST: std::cell::Cell<Option<&'static str>> = const { std::cell::Cell::new(None) }; }
 
+thread_local! {
+    /// The directory the last scan used, while it is alive (kept, or still in a scan).
+    static LAST_DIR: RefCell<std::rc::Weak<Directory>> = const { RefCell::new(std::rc::Weak::new()) };
+}
+
+/// The first layers the last scan's directory keeps now ([`UnitBoxes::first_layer_cache`]):
+/// its limit, the bytes held and the leaves and groups kept; None when that directory is gone
+/// (it was not kept, or has been dropped since) or before any scan.
+pub fn last_first_layers() -> Option<(usize, usize, usize)> {
+    LAST_DIR.with(|d| d.borrow().upgrade()).map(|d| d.boxes.first_layer_cache())
+}
+
 /// How the last scan of this backend got its directory (`l2v_last_scan_stats()`'s
 /// "directory"): "cached" (kept from an earlier scan, every page unchanged), "read, kept"
 /// (read and kept for later scans) or "read" (not kept: the cache is off or too small, or
@@ -102,6 +114,7 @@ pub fn last_read() -> Option<&'static str> {
 
 pub fn forget_last() {
     LAST.with(|l| l.set(None));
+    LAST_DIR.with(|d| *d.borrow_mut() = std::rc::Weak::new());
 }
 
 /// The key of `index` if its directory may be cached: its every change is WAL-logged (see
@@ -165,12 +178,14 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta, first_layer_bytes_per_u
             });
             if let Some(dir) = found {
                 LAST.with(|l| l.set(Some("cached")));
+                LAST_DIR.with(|d| *d.borrow_mut() = Rc::downgrade(&dir));
                 return dir;
             }
         }
         LAST.with(|l| l.set(Some("read")));
         let (dir, pages) = read_pages(index, meta);
         let dir = Rc::new(dir);
+        LAST_DIR.with(|d| *d.borrow_mut() = Rc::downgrade(&dir));
         // A directory read for one scan keeps no first layers: a scan bounds a unit once.
         dir.boxes.limit_first_layer_cache(0);
         if let Some(key) = key {

@@ -144,11 +144,15 @@ pub fn record_topk_stats(read: &'static str, stats: SearchStats) {
 /// SQL query: row-level security and the like), "partitions" (a partitioned or foreign
 /// collection); a read of every row scores every row and uses no leaves. "directory" says how
 /// the index scan got its directory of leaf boxes: "cached" (kept from an earlier scan of this
-/// backend, every page unchanged), "read, kept" or "read" (`l2v.directory_cache_mb`).
+/// backend, every page unchanged), "read, kept" or "read" (`l2v.directory_cache_mb`);
+/// "first_layers_kept" and "first_layers_kept_bytes" how many leaves and groups that directory
+/// now keeps the first layer of their box bounds for, and in how much memory (NULL once the
+/// directory is gone: a directory read for one scan is dropped with it).
 #[pg_extern(volatile, parallel_unsafe)]
 fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
     let (s, read) = LAST.with(|l| l.get())?;
     let scored = s.leaves_sampled + s.leaves_expanded + s.leaves_emission;
+    let kept = super::directory::last_first_layers();
     Some(pgrx::JsonB(serde_json::json!({
         "read": read,
         "directory": super::directory::last_read(),
@@ -166,6 +170,8 @@ fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
         "groups_bounded": s.groups_bounded,
         "groups_pruned": s.groups_pruned,
         "bounds_abandoned": s.bounds_abandoned,
+        "first_layers_kept": kept.map(|k| k.2),
+        "first_layers_kept_bytes": kept.map(|k| k.1),
         "exact": !s.budget_stopped,
     })))
 }

@@ -20,16 +20,19 @@ CREATE INDEX u_l2v ON u USING l2v (embedding);
 -- probe(table, query, id): how the index scan got its directory, whether its order of all
 -- rows is the sequential scan's, and whether row id is in it.
 CREATE FUNCTION probe(tab regclass, qe l2v_embedding, want bigint DEFAULT NULL) RETURNS text LANGUAGE plpgsql AS $$
-DECLARE by_index bigint[]; by_seq bigint[]; dir text;
+DECLARE by_index bigint[]; by_seq bigint[]; dir text; kept boolean;
 BEGIN
   PERFORM set_config('enable_seqscan', 'off', true);
   EXECUTE format('SELECT array_agg(id) FROM (SELECT id FROM %s ORDER BY embedding <~> $1) s', tab) INTO by_index USING qe;
   dir := l2v_last_scan_stats()->>'directory';
+  -- a kept directory keeps the first layers of the bounds the scan computed; one read for
+  -- this scan only is gone with it (NULL)
+  kept := coalesce((l2v_last_scan_stats()->>'first_layers_kept')::int > 0, false);
   PERFORM set_config('enable_seqscan', 'on', true);
   PERFORM set_config('enable_indexscan', 'off', true);
   EXECUTE format('SELECT array_agg(id) FROM (SELECT id FROM %s ORDER BY l2v_similarity($1, embedding) DESC, ctid) s', tab) INTO by_seq USING qe;
   PERFORM set_config('enable_indexscan', 'on', true);
-  RETURN dir || '|' || (by_index = by_seq) || '|' || coalesce(want = ANY(by_index), false);
+  RETURN dir || '|' || (by_index = by_seq) || '|' || coalesce(want = ANY(by_index), false) || '|' || kept;
 END $$;
 SQL
 # One session; `\!` runs another backend's INSERT in the middle of it. An inserted row is a
@@ -56,15 +59,15 @@ SQL
 printf '%s\n' "$out" | sed 's/^/    /' >&2
 line() { printf '%s\n' "$out" | sed -n "${1}p"; }
 is() { [ "$(line "$1")" = "$2" ] && echo t || line "$1"; }
-check "first scan: directory read and kept, exact" "$(is 1 'read, kept|true|false')"
-check "second scan, same query: directory cached, exact" "$(is 2 'cached|true|false')"
-check "another query: cached, exact" "$(is 3 'cached|true|false')"
-check "after this session's INSERT: read again, exact, the new row in it" "$(is 4 'read, kept|true|true')"
-check "then cached again" "$(is 5 'cached|true|true')"
-check "after another backend's INSERT: read again, exact, its row in it" "$(is 6 'read, kept|true|true')"
-check "after REINDEX: read (a new relfilenode), exact" "$(is 7 'read, kept|true|true')"
-check "then cached" "$(is 8 'cached|true|true')"
-check "unlogged index: never kept" "$([ "$(line 9)$(line 10)" = 'read|true|falseread|true|false' ] && echo t || echo "$(line 9) $(line 10)")"
-check "l2v.directory_cache_mb = 0: not used" "$(is 11 'read|true|false')"
+check "first scan: directory read and kept (with its bounds' first layers), exact" "$(is 1 'read, kept|true|false|true')"
+check "second scan, same query: directory cached, exact" "$(is 2 'cached|true|false|true')"
+check "another query: cached, exact" "$(is 3 'cached|true|false|true')"
+check "after this session's INSERT: read again, exact, the new row in it" "$(is 4 'read, kept|true|true|true')"
+check "then cached again" "$(is 5 'cached|true|true|true')"
+check "after another backend's INSERT: read again, exact, its row in it" "$(is 6 'read, kept|true|true|true')"
+check "after REINDEX: read (a new relfilenode), exact" "$(is 7 'read, kept|true|true|true')"
+check "then cached" "$(is 8 'cached|true|true|true')"
+check "unlogged index: never kept (nor its first layers)" "$([ "$(line 9)$(line 10)" = 'read|true|false|falseread|true|false|false' ] && echo t || echo "$(line 9) $(line 10)")"
+check "l2v.directory_cache_mb = 0: not used" "$(is 11 'read|true|false|false')"
 [ "$fails" = 0 ] || { log "directory cache test: $fails FAILED"; exit 1; }
 log "directory cache test passed"
