@@ -87,7 +87,8 @@ pub struct UnitBoxes {
     /// The root's box (every leaf's): it sizes the bounds' rounding slack.
     all: ([f32; DIM], [f32; DIM]),
     /// The units' first layers, kept as queries bound them (the bound's query-independent
-    /// part; one search at a time uses it, on the thread that bounds).
+    /// part). Borrowed for one bound call at a time, on the thread that bounds, so several
+    /// searches over the same boxes (two scans of one index in a query) can share it.
     first_layer: std::cell::RefCell<FirstLayerCache>,
 }
 
