@@ -23,6 +23,7 @@
 
 use super::page::*;
 use l2v_core::embedding::DIM;
+use l2v_core::bounds::FirstLayerCache;
 use l2v_core::paged::UnitBoxes;
 use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
 use pgrx::pg_sys;
@@ -98,9 +99,9 @@ thread_local! {
 }
 
 /// The first layers the last scan's directory keeps now ([`UnitBoxes::first_layer_cache`]):
-/// its limit, the bytes held and the leaves and groups kept; None when that directory is gone
-/// (it was not kept, or has been dropped since) or before any scan.
-pub fn last_first_layers() -> Option<(usize, usize, usize)> {
+/// the bytes held and the leaves and groups kept; None when that directory is gone (it was
+/// not kept, or has been dropped since) or before any scan.
+pub fn last_first_layers() -> Option<(usize, usize)> {
     LAST_DIR.with(|d| d.borrow().upgrade()).map(|d| d.boxes.first_layer_cache())
 }
 
@@ -195,7 +196,7 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta, first_layer_bytes_per_u
                 // cap leaves: all of them (~1 KB a unit, 29 MB at 1M rows) where it fits, else
                 // those bounded first (the top groups, which every scan bounds).
                 let units = dir.boxes.units();
-                let first_layer = (units * (4 + first_layer_bytes_per_unit)).min(cap - bytes);
+                let first_layer = FirstLayerCache::bytes_for(units, units, first_layer_bytes_per_unit).min(cap - bytes);
                 dir.boxes.limit_first_layer_cache(first_layer);
                 let bytes = bytes + first_layer;
                 CACHE.with(|c| {

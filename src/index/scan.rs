@@ -170,8 +170,8 @@ fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
         "groups_bounded": s.groups_bounded,
         "groups_pruned": s.groups_pruned,
         "bounds_abandoned": s.bounds_abandoned,
-        "first_layers_kept": kept.map(|k| k.2),
-        "first_layers_kept_bytes": kept.map(|k| k.1),
+        "first_layers_kept": kept.map(|k| k.1),
+        "first_layers_kept_bytes": kept.map(|k| k.0),
         "exact": !s.budget_stopped,
     })))
 }

@@ -770,16 +770,17 @@ impl FirstLayerCache {
         FirstLayerCache { key: (0, 0), at: Vec::new(), data: Vec::new(), units, max_bytes }
     }
 
-    /// Bytes a unit takes under `mlp`'s weights.
+    /// Bytes a unit's first layer takes under `mlp`'s weights.
     pub fn bytes_per_unit(mlp: &SimilarityMlp) -> usize {
         let w = mlp.weights();
-        // As `BoxBounds::ends_per_box`.
-        (if w.is_monotone() { w.h1 } else { 2 * w.h1 }) * std::mem::size_of::<f32>()
+        ends_per_box(w.h1, w.is_monotone()) * std::mem::size_of::<f32>()
     }
 
-    /// The most it will hold.
-    pub fn max_bytes(&self) -> usize {
-        self.max_bytes
+    /// Bytes that keeping `kept` of `units` units at `bytes_per_unit` takes: their first
+    /// layers and the slot of every unit (the accounting of [`Self::keep`] and of a limit
+    /// that holds them all).
+    pub fn bytes_for(units: usize, kept: usize, bytes_per_unit: usize) -> usize {
+        units * std::mem::size_of::<u32>() + kept * bytes_per_unit
     }
 
     /// Heap bytes held now.
@@ -810,7 +811,8 @@ impl FirstLayerCache {
         if self.at.is_empty() {
             // The most units that fit, reserved at once so the memory held stays within the
             // limit (pages the kernel maps only as they are written).
-            let room = self.max_bytes.saturating_sub(self.units * 4) / (per * 4).max(1);
+            let per_unit = per * std::mem::size_of::<f32>();
+            let room = self.max_bytes.saturating_sub(Self::bytes_for(self.units, 0, per_unit)) / per_unit.max(1);
             if room == 0 {
                 return;
             }
@@ -825,6 +827,12 @@ impl FirstLayerCache {
             self.data.extend_from_slice(ends);
         }
     }
+}
+
+/// Numbers of a box's first-layer ends: the lower ends, and the upper ones unless the head is
+/// monotone (its bound reads only the lower, [`corner`]).
+fn ends_per_box(h1: usize, monotone: bool) -> usize {
+    if monotone { h1 } else { 2 * h1 }
 }
 
 /// Identifies a first layer's `W1v` (FNV-1a over the bits).
@@ -933,11 +941,9 @@ impl BoxBounds {
         self.missed = missed;
     }
 
-    /// Numbers of a box's first-layer ends: the lower ends, and the upper ones unless the
-    /// head is monotone (its bound reads only the lower, [`corner`]).
+    /// [`ends_per_box`] of these weights (as the bound treats the head).
     fn ends_per_box(&self) -> usize {
-        let h1 = self.base.len();
-        if self.slack.monotone { h1 } else { 2 * h1 }
+        ends_per_box(self.base.len(), self.slack.monotone)
     }
 
     /// The boxes' first-layer ends without the query's part (`W1v·c ∓ |W1v|·r`,

@@ -129,10 +129,10 @@ impl UnitBoxes {
         self.first_layer.replace(FirstLayerCache::new(self.groups.units(), bytes));
     }
 
-    /// The limit of the kept first layers, and the bytes and units they hold now.
-    pub fn first_layer_cache(&self) -> (usize, usize, usize) {
+    /// The bytes the kept first layers hold now, and the units they are kept for.
+    pub fn first_layer_cache(&self) -> (usize, usize) {
         let c = self.first_layer.borrow();
-        (c.max_bytes(), c.heap_bytes(), c.kept())
+        (c.heap_bytes(), c.kept())
     }
 
     pub fn units(&self) -> usize {
