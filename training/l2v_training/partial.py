@@ -134,6 +134,17 @@ def l2_score(q, rows):
     return -(rows - q[None]).norm(dim=1)
 
 
+def random_window(rng, a):
+    """(first, last): a random 10-91 deg beam window of log ``a``'s scans inside the front
+    180 degrees, like the template finders' windows."""
+    inc = a.angle_increment
+    L = max(2, int(round(math.radians(rng.uniform(10.0, 91.0)) / inc)))
+    lo = max(0, int(math.ceil((-math.pi / 2 - a.angle_min) / inc)))
+    hi = min(a.n_beams - 1, int(math.floor((math.pi / 2 - a.angle_min) / inc)))
+    first = int(rng.integers(lo, max(lo + 1, hi - L + 2)))
+    return first, min(hi, first + L - 1)
+
+
 def partial_pairs(enc, logs, embs, n, seed, batch=256, log=print):
     """``n`` training pairs on the train logs: q = a 10-91 deg window of a scan, pos = another
     random train scan with it injected (identical or noised), neg = index of that scan
@@ -152,12 +163,7 @@ def partial_pairs(enc, logs, embs, n, seed, batch=256, log=print):
             a = logs[int(rng.choice(len(logs), p=p))]
             i = int(rng.integers(len(a)))
             inc = a.angle_increment
-            L = max(2, int(round(math.radians(rng.uniform(10.0, 91.0)) / inc)))
-            # inside the front 180 degrees, like the finders' windows
-            lo = max(0, int(math.ceil((-math.pi / 2 - a.angle_min) / inc)))
-            hi = min(a.n_beams - 1, int(math.floor((math.pi / 2 - a.angle_min) / inc)))
-            first = int(rng.integers(lo, max(lo + 1, hi - L + 2)))
-            last = min(hi, first + L - 1)
+            first, last = random_window(rng, a)
             k = int(rng.choice(len(logs), p=p))
             b = logs[k]
             j = int(rng.integers(len(b)))

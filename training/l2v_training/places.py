@@ -15,6 +15,10 @@
   (5-50 % of the field of view: the paper's Table III templates span 10-91 of 180 beams) of
   a scan with range noise, the positive is the whole scan, turned by up to 30 degrees half of
   the time (the noised Table III protocol turns the injected template by U(-30, 30) deg).
+  With probability ``p_inject``, an *injection pair* (Table III itself): the anchor is a
+  10-91 deg window of a scan, the positive another train scan with that window injected
+  (``partial.inject``, identical or noised half each), and that scan without it is the
+  pair's hard negative: "the scan that contains this part" against "the same scan without".
   Hard negative = a scan of the same building more than ``far_m`` away that is among the
   ``hard_k`` closest to the anchor in the memory bank (current embeddings); random far scan
   while there is no bank.  Each pair shares one random rotation / mirror (which keeps the
@@ -190,8 +194,10 @@ def hard_negative(rng, index: PlaceIndex, i: int, bank: Optional[np.ndarray], k:
 
 class PairSampler:
     def __init__(self, logs: List[Log], indexes: List[PlaceIndex], weight_power: float = 0.5,
-                 p_subset: float = 0.2, p_revisit: float = 0.7, hard_k: int = 10, log=print):
+                 p_subset: float = 0.2, p_revisit: float = 0.7, hard_k: int = 10, p_inject: float = 0.0,
+                 log=print):
         self.logs, self.indexes = logs, indexes
+        self.p_inject = p_inject
         w = np.array([len(l) for l in logs], dtype=np.float64) ** weight_power
         self.p = w / w.sum()
         self.p_subset, self.p_revisit, self.hard_k = p_subset, p_revisit, hard_k
@@ -232,6 +238,21 @@ class PairSampler:
             p = window(p, rng, 0.5, 1.0)
         return a, p, i, "synthetic"
 
+    def _injection(self, rng, k, i):
+        """(window of scan i of log k, log kb, scan j, scan j with the window injected)."""
+        from . import partial
+        a = self.logs[k]
+        first, last = partial.random_window(rng, a)
+        kb = int(rng.choice(len(self.logs), p=self.p))
+        b = self.logs[kb]
+        j = int(rng.integers(len(b)))
+        max_rot, sigma = partial.NOISED["noised"] if rng.random() < 0.5 else partial.NOISED["identical"]
+        rot = max_rot * (2.0 * rng.random() - 1.0)
+        inj = partial.inject(b.ranges[j], b.angle_min, b.angle_increment, b.range_max,
+                             a.ranges[i], a.angle_min, a.angle_increment, a.range_max, first, last, rot, sigma, rng)
+        q = ScanSpec(a.ranges[i], a.angle_min, a.angle_increment, a.range_max, first, last)
+        return q, kb, j, ScanSpec(inj, b.angle_min, b.angle_increment, b.range_max)
+
     def sample(self, rng, B: int):
         """specs [B], and per item: log id, scan index, partner (batch index of its positive,
         -1 for hard negatives), kind counts."""
@@ -242,17 +263,30 @@ class PairSampler:
         for t in range(P):
             k = int(rng.choice(len(self.logs), p=self.p))
             i = int(rng.integers(len(self.logs[k])))
-            q, p, j, kind = self._positive(rng, k, i)
             aug = draw_aug(rng)
+            if self.p_inject > 0 and rng.random() < self.p_inject:
+                q, kb, j, p = self._injection(rng, k, i)
+                kind, pk, forced = "inject", kb, (kb, j)
+            else:
+                q, p, j, kind = self._positive(rng, k, i)
+                pk, forced = k, None
             q, p = apply_aug(q, *aug), apply_aug(p, *aug)
             specs[2 * t], specs[2 * t + 1] = q, p
-            logk[2 * t] = logk[2 * t + 1] = k
+            logk[2 * t], logk[2 * t + 1] = k, pk
             scan[2 * t], scan[2 * t + 1] = i, j
             partner[2 * t], partner[2 * t + 1] = 2 * t + 1, 2 * t
             kinds[kind] = kinds.get(kind, 0) + 1
-            anchors.append((k, i, aug))
+            anchors.append((k, i, aug, forced))
+        # injection pairs' negatives (the scan without the window) come first: they are the point
+        anchors.sort(key=lambda a: a[3] is None)
         for h in range(H):
-            k, i, aug = anchors[h % P]
+            k, i, aug, forced = anchors[h % P]
+            if forced is not None:
+                k, j = forced
+                specs[2 * P + h] = apply_aug(spec_of(self.logs[k], j), *aug)
+                logk[2 * P + h], scan[2 * P + h] = k, j
+                kinds["inject_negative"] = kinds.get("inject_negative", 0) + 1
+                continue
             ix = self.indexes[k]
             bank = self.banks[k] if self.banks is not None else None
             j = hard_negative(rng, ix, i, bank, self.hard_k)

@@ -154,7 +154,8 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
     log(f"pose pairs (within {places.RADIUS_M} m and {places.HEADING_DEG:.0f} deg; revisit = separated "
         f"in time; hard negatives > {places.FAR_M} m):")
     sampler = places.PairSampler(train_logs, indexes, weight_power=args.log_weight_power,
-                                 p_subset=args.p_subset, p_revisit=args.p_revisit, log=log)
+                                 p_subset=args.p_subset, p_revisit=args.p_revisit,
+                                 p_inject=getattr(args, "p_inject", 0.0), log=log)
     caches = [places.PixelCache(l) for l in train_logs]
     val_caches = [places.PixelCache(l) for l in val_logs]
     bank = Bank(train_logs, caches)
@@ -228,13 +229,46 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         n = xv.shape[0]
         return tot / n, rec / n, kl / n
 
+    table3 = getattr(args, "val_table3", False) and not args.smoke
+    if table3:
+        from . import partial
+        templates = partial.load_templates(datamod.data_dir())
+
+    class _Enc:                     # partial.table3_set's encoder: this model's means
+        @staticmethod
+        def embed(x):
+            with torch.no_grad():
+                return model.encoder(torch.from_numpy(x).to(dev))[0].float().cpu()
+
     def val_recall():
-        rs = []
+        rs, t3 = [], []
+        was = model.training
+        model.eval()
         for lg, c, q in zip(val_logs, val_caches, val_q):
             emb = embed_cached(model, c, len(lg), dev)
             rs.append(ev.revisit_recall(lg, ev.l2_scorer(emb), q))
-        return {"recall@1": float(np.mean([r["recall@1"] for r in rs])),
-                "recall@10": float(np.mean([r["recall@10"] for r in rs]))}
+            if table3:
+                # the same injections every time (seed), embedded by the current encoder
+                tset = partial.table3_set(_Enc, lg, templates, seed=args.seed + 5, log=lambda *_: None)
+                t3.append(partial.table3_precision(partial.l2_score, emb, tset)["mean"])
+        model.train(was)
+        out = {"recall@1": float(np.mean([r["recall@1"] for r in rs])),
+               "recall@10": float(np.mean([r["recall@10"] for r in rs]))}
+        if t3:
+            out["table3_identical"] = float(np.mean([t["identical"] for t in t3]))
+            out["table3_noised"] = float(np.mean([t["noised"] for t in t3]))
+        return out
+
+    def selection_score(vr):
+        # --val-table3: revisits and partial-scan queries count alike (issue 11's must-shows)
+        if "table3_identical" in vr:
+            return (vr["recall@10"] + vr["table3_identical"] + vr["table3_noised"]) / 3.0
+        return vr["recall@10"]
+
+    def fmt(vr):
+        t = (f"; Table III-like (L2) identical {vr['table3_identical']:.3f} noised {vr['table3_noised']:.3f}"
+             if "table3_identical" in vr else "")
+        return f"@1 {vr['recall@1']:.3f} @10 {vr['recall@10']:.3f}{t}"
 
     # the budget's clock: wall time, or this process's CPU time ("cpu": a run niced on a shared
     # machine, or stopped with SIGSTOP, has its schedule advance only with the work it did)
@@ -248,6 +282,10 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         tb = time.time()
         sampler.banks = bank.refresh(model, dev, bf16)
         log(f"memory bank of {n_items} train embeddings in {time.time() - tb:.0f}s")
+    if table3 and step == 0:
+        vr = val_recall()
+        hist.append({"step": 0, "seconds": 0.0, **{f"val_{k}": v for k, v in vr.items()}})
+        log(f"  validation at the start: revisit recall (L2 on embeddings) {fmt(vr)}")
     last_ck = last_bank = last_val = time.time()
     kinds_tot = {}
     buf = np.zeros((B, 1, 256, 256), np.float32)
@@ -287,9 +325,9 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         if args.val_minutes > 0 and time.time() - last_val > args.val_minutes * 60:
             vr = val_recall()
             hist.append({"step": step, "seconds": elapsed(), **{f"val_{k}": v for k, v in vr.items()}})
-            log(f"  validation revisit recall (L2 on embeddings) @1 {vr['recall@1']:.3f} @10 {vr['recall@10']:.3f}")
+            log(f"  validation revisit recall (L2 on embeddings) {fmt(vr)}")
             # model selection on the VALIDATION building, once the KL weight has reached 1
-            if beta >= 1.0 and (best is None or vr["recall@10"] >= best["recall@10"]):
+            if beta >= 1.0 and (best is None or selection_score(vr) >= selection_score(best)):
                 best = {"step": step, **vr}
                 ckpt.save_torch(model.state_dict(), run_dir / "vae_best.pt")
             last_val = time.time()
@@ -303,15 +341,15 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
     vr = val_recall()
     hist.append({"step": step, "seconds": elapsed(), "val_loss": vl[0], **{f"val_{k}": v for k, v in vr.items()}})
     chosen = "final"
-    if best is not None and best["recall@10"] > vr["recall@10"] and (run_dir / "vae_best.pt").exists():
+    if best is not None and selection_score(best) > selection_score(vr) and (run_dir / "vae_best.pt").exists():
         model.load_state_dict(ckpt.load_torch(run_dir / "vae_best.pt"))
         chosen = f"step {best['step']}"
         vl = val_loss()
-        vr = {"recall@1": best["recall@1"], "recall@10": best["recall@10"]}
+        vr = {k: v for k, v in best.items() if k != "step"}
     save_ck("done")
     log(f"vae done: {step} steps, {seen / n_items:.2f} epochs, {elapsed():.0f}s, val loss {vl[0]:.1f} "
-        f"(rec {vl[1]:.1f} kl {vl[2]:.1f}), validation revisit recall (L2) @1 {vr['recall@1']:.3f} "
-        f"@10 {vr['recall@10']:.3f}; using the {chosen} model; pairs {kinds_tot}")
+        f"(rec {vl[1]:.1f} kl {vl[2]:.1f}), validation revisit recall (L2) {fmt(vr)}; "
+        f"using the {chosen} model; pairs {kinds_tot}")
     model = model.cpu().to(memory_format=torch.contiguous_format).eval()
     model.decoder.raw_output = False
     for p_ in model.parameters():       # plain NCHW weights for export / evaluation
@@ -830,6 +868,13 @@ def add_args(p):
                    help="the temperature's scale is at least this mean squared distance (keeps the "
                         "posterior from collapsing into a tiny embedding space)")
     p.add_argument("--p-subset", type=float, default=0.2, help="fraction of subset (beam window) pairs")
+    p.add_argument("--p-inject", type=float, default=0.0,
+                   help="fraction of injection pairs (Table III: a 10-91 deg window of a scan against "
+                        "another scan with it injected; that scan without it is the hard negative)")
+    p.add_argument("--val-table3", action="store_true",
+                   help="also measure a Table III-like precision (L2, partial.table3_precision) on the "
+                        "validation building at the start and at every validation; select on the mean "
+                        "of recall@10 and its identical / noised means")
     p.add_argument("--p-revisit", type=float, default=0.7,
                    help="probability of a revisit positive (else a nearby scan) when one exists")
     p.add_argument("--log-weight-power", type=float, default=0.5,

@@ -86,6 +86,38 @@ def test_sampler_pairs_and_mask_with_poses():
     assert not (ok & (d < places.MASK_M)).any() and not ok.diagonal().any()
 
 
+def test_injection_pairs_and_their_negative():
+    # p_inject = 1: every pair is (a window of a scan, another scan with that window injected),
+    # and the hard negatives are those scans without it, ahead of any bank negative
+    lg = loop_log()
+    ix = places.PlaceIndex(lg)
+    sampler = places.PairSampler([lg], [ix], p_inject=1.0, log=lambda *a: None)
+    specs, logk, scan, partner, kinds = sampler.sample(np.random.default_rng(3), 32)
+    P, H = sampler.layout(32)
+    assert kinds["inject"] == P and kinds["inject_negative"] == H
+    injected = {2 * t + 1: scan[2 * t + 1] for t in range(P)}
+    for t in range(P):
+        q, p = specs[2 * t], specs[2 * t + 1]
+        assert q.first is not None and p.first is None           # a window against a whole scan
+        assert 9.0 <= math.degrees((q.last - q.first + 1) * q.inc) <= 92.0
+    for h in range(H):                        # each negative is some pair's positive scan
+        assert scan[2 * P + h] in injected.values()
+    # before the pair's shared rotation / mirror: the positive is the scan it names, changed
+    # over the window's beams only (turned by at most 30 deg, so shifted by <= 30 beams)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        q, kb, j, p = sampler._injection(rng, 0, int(rng.integers(len(lg))))
+        assert p.first is None and kb == 0
+        changed = np.flatnonzero(p.ranges != lg.ranges[j])
+        assert changed.size <= q.last - q.first + 2       # a half-beam either side
+        if changed.size:
+            assert changed.min() >= q.first - 31 and changed.max() <= q.last + 31
+    ok = sampler.negative_mask(logk, scan, partner)
+    for r, j in injected.items():             # a positive is never pushed from its own scan
+        same = np.flatnonzero(scan[2 * P:] == j) + 2 * P
+        assert not ok[r, same].any()
+
+
 def test_fused_loss_matches_paper_loss():
     # float64, so that only the formulas are compared (not float32 summation orders)
     torch.manual_seed(0)
