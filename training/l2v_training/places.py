@@ -43,6 +43,8 @@ FAR_M = 8.0
 MASK_M = 3.0
 # Table III template widths, as a fraction of the field of view (10/180 .. 91/180 beams)
 SUBSET_FRAC = (0.05, 0.5)
+# --p-moved pairs: the viewpoint moves up to this far (the same-place radius)
+MOVED_M = RADIUS_M
 
 
 def wrap(a):
@@ -160,6 +162,31 @@ def window(spec: ScanSpec, rng, lo: float, hi: float, log_uniform: bool = False)
     return ScanSpec(spec.ranges, spec.angle_min, spec.inc, spec.rmax, first, first + L - 1)
 
 
+def moved(spec: ScanSpec, dx: float, dy: float, dtheta: float) -> ScanSpec:
+    """The scan a robot would have written ``(dx, dy)`` metres away (in the scan's frame) and
+    turned by ``dtheta``, from this scan's points: each return re-projected into the new
+    frame and binned to the nearest beam of the same angular grid, the nearest return of a
+    beam kept (a crude occlusion); beams that no point falls on, and points outside the field
+    of view, are no return. It sees nothing the original did not (no newly visible walls),
+    but its geometry is exact: a positive pair for "same place", offset and turned as a
+    revisit can be (``--p-moved``)."""
+    r = np.asarray(spec.ranges, np.float64)
+    n = r.size
+    a = spec.angle_min + np.arange(n) * spec.inc
+    ok = np.isfinite(r) & (r > 0) & (r < spec.rmax)
+    if spec.first is not None:
+        w = np.zeros(n, bool)
+        w[spec.first:spec.last + 1] = True
+        ok &= w
+    x, y = r[ok] * np.cos(a[ok]) - dx, r[ok] * np.sin(a[ok]) - dy
+    rr = np.hypot(x, y)
+    k = np.rint((np.arctan2(y, x) - dtheta - spec.angle_min) / spec.inc).astype(np.int64)
+    keep = (k >= 0) & (k < n) & (rr > 0) & (rr < spec.rmax)
+    out = np.full(n, np.inf)
+    np.minimum.at(out, k[keep], rr[keep])
+    return ScanSpec(out.astype(np.float32), spec.angle_min, spec.inc, spec.rmax)
+
+
 def spec_of(log: Log, i: int) -> ScanSpec:
     return ScanSpec(log.ranges[i], log.angle_min, log.angle_increment, log.range_max)
 
@@ -195,9 +222,9 @@ def hard_negative(rng, index: PlaceIndex, i: int, bank: Optional[np.ndarray], k:
 class PairSampler:
     def __init__(self, logs: List[Log], indexes: List[PlaceIndex], weight_power: float = 0.5,
                  p_subset: float = 0.2, p_revisit: float = 0.7, hard_k: int = 10, p_inject: float = 0.0,
-                 log=print):
+                 p_moved: float = 0.0, log=print):
         self.logs, self.indexes = logs, indexes
-        self.p_inject = p_inject
+        self.p_inject, self.p_moved = p_inject, p_moved
         w = np.array([len(l) for l in logs], dtype=np.float64) ** weight_power
         self.p = w / w.sum()
         self.p_subset, self.p_revisit, self.hard_k = p_subset, p_revisit, hard_k
@@ -218,6 +245,13 @@ class PairSampler:
     def _positive(self, rng, k, i):
         lg, ix = self.logs[k], self.indexes[k]
         a = spec_of(lg, i)
+        if self.p_moved > 0 and rng.random() < self.p_moved:
+            # a viewpoint up to 1.5 m away (uniform over the disc) turned by up to 45 deg: the
+            # revisits the model misses most are the offset and turned ones
+            rad, phi = MOVED_M * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
+            p = moved(a, rad * math.cos(phi), rad * math.sin(phi),
+                      math.radians(rng.uniform(-HEADING_DEG, HEADING_DEG)))
+            return a, noisy(p, rng, float(rng.uniform(0, 0.03))), i, "moved"
         if rng.random() < self.p_subset:
             q = noisy(window(a, rng, *SUBSET_FRAC, log_uniform=True), rng, float(rng.uniform(0, 0.1)))
             p = a.rotated(float(rng.uniform(-math.pi / 6, math.pi / 6))) if rng.random() < 0.5 else a

@@ -155,7 +155,8 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
         f"in time; hard negatives > {places.FAR_M} m):")
     sampler = places.PairSampler(train_logs, indexes, weight_power=args.log_weight_power,
                                  p_subset=args.p_subset, p_revisit=args.p_revisit,
-                                 p_inject=getattr(args, "p_inject", 0.0), log=log)
+                                 p_inject=getattr(args, "p_inject", 0.0),
+                                 p_moved=getattr(args, "p_moved", 0.0), log=log)
     caches = [places.PixelCache(l) for l in train_logs]
     val_caches = [places.PixelCache(l) for l in val_logs]
     bank = Bank(train_logs, caches)
@@ -871,6 +872,9 @@ def add_args(p):
     p.add_argument("--p-inject", type=float, default=0.0,
                    help="fraction of injection pairs (Table III: a 10-91 deg window of a scan against "
                         "another scan with it injected; that scan without it is the hard negative)")
+    p.add_argument("--p-moved", type=float, default=0.0,
+                   help="fraction of moved-viewpoint pairs (places.moved: the scan re-projected from a "
+                        "pose up to 1.5 m away, turned by up to 45 deg, as its positive)")
     p.add_argument("--val-table3", action="store_true",
                    help="also measure a Table III-like precision (L2, partial.table3_precision) on the "
                         "validation building at the start and at every validation; select on the mean "

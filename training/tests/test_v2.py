@@ -118,6 +118,26 @@ def test_injection_pairs_and_their_negative():
         assert not ok[r, same].any()
 
 
+def test_moved_viewpoint():
+    lg = loop_log()
+    a = places.spec_of(lg, 5)
+    same = places.moved(a, 0.0, 0.0, 0.0)
+    assert np.array_equal(np.isfinite(same.ranges), np.isfinite(a.ranges))
+    assert np.allclose(same.ranges, a.ranges, atol=1e-5)
+    # turned by exactly 3 beams: the ranges shift by 3 beams
+    t = places.moved(a, 0.0, 0.0, 3 * a.inc)
+    assert np.allclose(t.ranges[:-3], a.ranges[3:], atol=1e-4) and np.all(np.isinf(t.ranges[-3:]))
+    # 1 m forward: the return straight ahead is 1 m closer
+    f = places.moved(a, 1.0, 0.0, 0.0)
+    mid = len(a.ranges) // 2
+    assert abs(f.ranges[mid] - (a.ranges[mid] - 1.0)) < 1e-4
+    # the sampler's moved pairs: the scan against itself seen from elsewhere
+    sampler = places.PairSampler([lg], [places.PlaceIndex(lg)], p_moved=1.0, log=lambda *a: None)
+    specs, logk, scan, partner, kinds = sampler.sample(np.random.default_rng(5), 32)
+    P, _ = sampler.layout(32)
+    assert kinds["moved"] == P and np.all(scan[0:2 * P:2] == scan[1:2 * P:2])
+
+
 def test_fused_loss_matches_paper_loss():
     # float64, so that only the formulas are compared (not float32 summation orders)
     torch.manual_seed(0)
