@@ -90,7 +90,8 @@ def cmd_evaluate(args):
         logs = [datamod.read_log(datamod.data_dir() / p, args.limit) for p in split["validation"]]
     import torch
     torch.set_num_threads(args.threads)
-    res = ev.evaluate_bundle(Path(args.bundle), logs, args.queries, args.seed, log=lambda *a: None)
+    res = ev.evaluate_bundle(Path(args.bundle), logs, args.queries, args.seed, log=lambda *a: None,
+                             breakdown=args.breakdown, table3=args.table3)
     man = json.loads((Path(args.bundle) / "manifest.json").read_text())
     print(f"bundle {args.bundle} (model_id {man['model_id']}); same place = within {ev.REVISIT_M} m, "
           f"heading within {ev.REVISIT_DEG:.0f} deg, > {ev.REVISIT_S:.0f} s apart")
@@ -103,6 +104,18 @@ def cmd_evaluate(args):
         print(f"  self-match rate {mlp['self_match_rate']:.3f} ({mlp['self_match_queries']} random scans); "
               f"median s(q,q) {f(mlp['median_self'])}, best revisit {f(mlp['median_best_revisit'])}, "
               f"scans > 10 m away {f(mlp['median_far10m'])}")
+        if args.breakdown:
+            print("  recall@10 by the query's easiest revisit (queries):")
+            for what in ("turn", "offset"):
+                for b in l2["breakdown"][what]:
+                    a, m = l2["breakdown"][what][b], mlp["breakdown"][what][b]
+                    print(f"    {what} {b:>11}: {a['queries']:4d}  L2 {f(a['recall@10'])}  MLP {f(m['recall@10'])}")
+        if args.table3:
+            for m in ("embedding_l2", "laser2vec"):
+                t = r["table3"][m]
+                per = "  ".join(f"{k} {v:.3f}" for k, v in t["precision"]["identical"].items())
+                print(f"  Table III-like ({m}): identical {t['mean']['identical']:.3f}, noised "
+                      f"{t['mean']['noised']:.3f} (top {t['k']}; identical per template: {per})")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(res, fh, indent=1)
@@ -143,6 +156,11 @@ def main(argv=None):
     pe.add_argument("--seed", type=int, default=0)
     pe.add_argument("--threads", type=int, default=1)
     pe.add_argument("--json", default=None, help="also write the numbers to this file")
+    pe.add_argument("--breakdown", action="store_true",
+                    help="recall@10 by how turned / how far the query's easiest revisit is")
+    pe.add_argument("--table3", action="store_true",
+                    help="a Table III-like partial-scan precision on each log (9 templates x 500 "
+                         "injected scans, top 200; L2 and the MLP)")
     ph = sub.add_parser("head", help="train a new similarity head on a bundle's frozen embeddings (v3)")
     from . import head as headmod
     headmod.add_args(ph)

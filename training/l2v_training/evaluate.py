@@ -397,6 +397,41 @@ def revisit_recall(log: Log, scorer, qidx) -> dict:
     return {"queries": len(qidx), "database": N, "recall@1": hits[1] / n, "recall@10": hits[10] / n}
 
 
+HEADING_BINS = ((0, 10), (10, 20), (20, 30), (30, 45))
+OFFSET_BINS = ((0.0, 0.3), (0.3, 0.6), (0.6, 1.0), (1.0, 1.5))
+
+
+def revisit_breakdown(log: Log, scorer, qidx) -> dict:
+    """Where revisit recall@10 is lost: the queries binned by how turned (the smallest heading
+    difference of any of its revisits, degrees) and how far (the nearest revisit, metres) its
+    easiest revisit is; per bin the number of queries and their recall@10 (same rules as
+    ``revisit_recall``)."""
+    N = len(log)
+    P = log.poses
+    allidx = np.arange(N)
+    turn, off, hit = [], [], []
+    for i in qidx:
+        sep = log.separated(np.full(N, i), allidx, seconds=REVISIT_S)
+        d = np.hypot(P[:, 0] - P[i, 0], P[:, 1] - P[i, 1])
+        dh = np.degrees(np.abs(_wrap(P[:, 2] - P[i, 2])))
+        pos = sep & (d < REVISIT_M) & (dh < REVISIT_DEG)
+        s = np.where(sep, scorer(i), -np.inf)
+        top = np.argsort(-s, kind="stable")[:10]
+        turn.append(dh[pos].min())
+        off.append(d[pos].min())
+        hit.append(bool(pos[top].any()))
+    turn, off, hit = np.array(turn), np.array(off), np.array(hit)
+
+    def bins(v, edges, unit):
+        out = {}
+        for lo, hi in edges:
+            m = (v >= lo) & (v < hi)
+            out[f"{lo}-{hi} {unit}"] = {"queries": int(m.sum()),
+                                        "recall@10": float(hit[m].mean()) if m.any() else None}
+        return out
+    return {"turn": bins(turn, HEADING_BINS, "deg"), "offset": bins(off, OFFSET_BINS, "m")}
+
+
 def self_match(log: Log, scorer, queries: int, seed: int) -> dict:
     """Is a scan its own best match?  For random scans i of the log: s(q_i, v_i) >= s(q_i, v_j)
     for every scan j of the log (a tie counts as a match: a robot standing still writes the
@@ -425,21 +460,29 @@ def self_match(log: Log, scorer, queries: int, seed: int) -> dict:
             "median_self": med(self_s), "median_far10m": med(far_s), "median_best_revisit": med(rev_s)}
 
 
-def validation_report(log: Log, emb: torch.Tensor, sim=None, queries: int = 500, seed: int = 0) -> dict:
+def validation_report(log: Log, emb: torch.Tensor, sim=None, queries: int = 500, seed: int = 0,
+                      breakdown: bool = False) -> dict:
     """Revisit recall (L2 on the embeddings and, with ``sim``, the MLP) and the MLP's
-    self-match on one log."""
+    self-match on one log; with ``breakdown``, ``revisit_breakdown`` of each."""
     qidx = revisit_queries(log, queries, seed)
     out = {"log": log.name, "embedding_l2": revisit_recall(log, l2_scorer(emb), qidx)}
+    if breakdown:
+        out["embedding_l2"]["breakdown"] = revisit_breakdown(log, l2_scorer(emb), qidx)
     if sim is not None:
         sc = mlp_scorer(sim, emb)
         out["laser2vec"] = revisit_recall(log, sc, qidx)
         out["laser2vec"].update(self_match(log, sc, queries, seed + 1))
+        if breakdown:
+            out["laser2vec"]["breakdown"] = revisit_breakdown(log, sc, qidx)
     return out
 
 
-def evaluate_bundle(bundle, logs: List[Log], queries: int = 500, seed: int = 0, log=print) -> dict:
+def evaluate_bundle(bundle, logs: List[Log], queries: int = 500, seed: int = 0, log=print,
+                    breakdown: bool = False, table3: bool = False) -> dict:
     """The bundle as the extension uses it: encoder.onnx (onnxruntime, 1 thread) on the
-    contract bitmaps, similarity.json (its float32 weights)."""
+    contract bitmaps, similarity.json (its float32 weights). ``breakdown``: recall@10 by how
+    turned / offset the revisits are; ``table3``: a Table III-like partial-scan precision on
+    each log (``partial.table3_precision``, L2 and the MLP)."""
     import json
     from pathlib import Path
     from . import export as ex
@@ -455,6 +498,18 @@ def evaluate_bundle(bundle, logs: List[Log], queries: int = 500, seed: int = 0, 
             x = raster_log(lg, np.arange(s, min(len(lg), s + 256)))
             embs.append(sess.run(["embedding"], {"bitmap": x})[0])
         emb = torch.from_numpy(np.concatenate(embs))
-        res[lg.name] = validation_report(lg, emb, sim, queries, seed)
+        res[lg.name] = validation_report(lg, emb, sim, queries, seed, breakdown)
+        if table3:
+            from . import data as datamod
+            from . import partial
+
+            class Enc:
+                @staticmethod
+                def embed(x):
+                    return torch.from_numpy(sess.run(["embedding"], {"bitmap": x})[0])
+            tset = partial.table3_set(Enc, lg, partial.load_templates(datamod.data_dir()), seed=seed + 5,
+                                      log=lambda *a: None)
+            res[lg.name]["table3"] = {"embedding_l2": partial.table3_precision(partial.l2_score, emb, tset),
+                                      "laser2vec": partial.table3_precision(partial.mlp_score(sim), emb, tset)}
         log(f"{lg.name}: {json.dumps(res[lg.name])} ({time.time() - t:.0f}s)")
     return res
