@@ -187,11 +187,12 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta, first_layer_bytes_per_u
         let (dir, pages) = read_pages(index, meta);
         let dir = Rc::new(dir);
         LAST_DIR.with(|d| *d.borrow_mut() = Rc::downgrade(&dir));
-        // A directory read for one scan keeps no first layers: a scan bounds a unit once.
-        dir.boxes.limit_first_layer_cache(0);
-        if let Some(key) = key {
-            let bytes = dir.heap_bytes() + pages.capacity() * std::mem::size_of::<DirPage>();
-            if bytes <= cap {
+        // Kept across scans when its bytes fit the cap; else read for this scan only.
+        let kept = key.map(|key| (key, dir.heap_bytes() + pages.capacity() * std::mem::size_of::<DirPage>())).filter(|&(_, bytes)| bytes <= cap);
+        match kept {
+            // A directory read for one scan keeps no first layers: a scan bounds a unit once.
+            None => dir.boxes.limit_first_layer_cache(0),
+            Some((key, bytes)) => {
                 // The bounds' first layers of its units (`FirstLayerCache`), with what room the
                 // cap leaves: all of them (~1 KB a unit, 29 MB at 1M rows) where it fits, else
                 // those bounded first (the top groups, which every scan bounds).

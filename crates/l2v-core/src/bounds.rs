@@ -911,27 +911,24 @@ impl BoxBounds {
         let mut at = [0usize; 8];
         for (b, part) in out[..units.len()].chunks_mut(boxes.len()).enumerate() {
             let first = units.start + b * boxes.len();
+            // One lookup a unit: kept ends are read in place (a copy of them cost ~9 % of an
+            // anytime search), the misses' are computed together, then sliced.
+            let mut ends: [&[f32]; 8] = [&[]; 8];
             let mut n_missed = 0;
-            for j in 0..part.len() {
-                if cache.get(first + j).is_none() {
-                    (boxes[n_missed], at[n_missed]) = (unit(first + j), j);
-                    n_missed += 1;
+            for (j, e) in ends[..part.len()].iter_mut().enumerate() {
+                match cache.get(first + j) {
+                    Some(kept) => *e = kept,
+                    None => {
+                        (boxes[n_missed], at[n_missed]) = (unit(first + j), j);
+                        n_missed += 1;
+                    }
                 }
             }
             if n_missed > 0 {
                 self.first_layer_ends(&boxes[..n_missed], &mut missed);
             }
-            // Read in place (a copy of the kept ends cost ~9 % of an anytime search).
-            let mut ends: [&[f32]; 8] = [&[]; 8];
-            let mut m = 0;
-            for (j, e) in ends[..part.len()].iter_mut().enumerate() {
-                *e = match cache.get(first + j) {
-                    Some(e) => e,
-                    None => {
-                        m += 1;
-                        &missed[(m - 1) * per..m * per]
-                    }
-                };
+            for (m, &j) in at[..n_missed].iter().enumerate() {
+                ends[j] = &missed[m * per..(m + 1) * per];
             }
             self.bounds_from_ends(&ends[..part.len()], threshold, part);
             for (m, &j) in at[..n_missed].iter().enumerate() {
