@@ -220,6 +220,13 @@ def test_revisit_recall_and_self_match():
     # a scorer that prefers the next scan over the scan itself fails self-match
     bad = lambda i: -np.abs(np.arange(len(lg)) - (i + 1)).astype(float)
     assert ev.self_match(lg, bad, 40, 0)["self_match_rate"] < 0.1
+    # the breakdown bins every query once, by turn and by offset, with the same hits
+    b = ev.revisit_breakdown(lg, ev.l2_scorer(emb), q)
+    for what in ("turn", "offset"):
+        assert sum(v["queries"] for v in b[what].values()) == len(q)
+        assert all(v["recall@10"] in (None, 1.0) for v in b[what].values())
+    # the laps are 0.05 m apart (sigma) and face alike: the easiest revisit is close and straight
+    assert b["turn"]["0-10 deg"]["queries"] == len(q) and b["offset"]["0.0-0.3 m"]["queries"] > 0.9 * len(q)
 
 
 def test_monotone_mlp_scores_self_highest_after_training():
