@@ -50,7 +50,7 @@ pub fn init() {
     GucRegistry::define_string_guc(
         c"l2v.kernel",
         c"Scoring kernel: auto, f32-scalar, f32-avx2, f32-avx512, bf16-avx512 or bf16-amx.",
-        c"Every path gives the same exact answers (fast paths rescore in fp32 where their certified error bound could change the top k); auto (the default) picks the fastest this CPU has. A path the CPU lacks falls back to the best fp32 one.",
+        c"Every path gives the same exact answers (fast paths rescore in fp32 where their certified error bound could change the top k); auto (the default) picks the fastest this CPU has (AMX, else AVX512-BF16, else fp32) and turns to fp32 in a search where the fast bound rescores more than a quarter of the rows. A path the CPU lacks falls back to the best fp32 one.",
         &KERNEL,
         GucContext::Userset,
         GucFlags::default(),

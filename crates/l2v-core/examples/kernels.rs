@@ -293,10 +293,12 @@ fn main() {
         against the reference's, ids and score bits, every query (the benchmark stops otherwise). The certified cascade of \
         monotone heads is off in this table (the paths alone); `--cascade` measures it (docs/results/cascade.md).\n\n\
         Why: `bf16-amx` computes each multiply-add as three bf16 tile products (hi·hi + lo·hi + hi·lo, fp32 accumulation), \
-        so its certified bound is a few thousandths of a logit and only the rows near the k-th score are rescored; \
-        `vdpbf16ps` does no more multiply-adds per cycle than fp32 FMA on this CPU, and its one-product bound (about a \
-        third of a logit) is wider than the spread of the shipped model's scores, so most rows are rescored and it loses \
-        to fp32 — `auto` does not choose it. The bound and its derivation: crates/l2v-core/src/kernel.rs. Timings on a \
+        so its certified bound is a few thousandths of a logit and only the rows near the k-th score are rescored. \
+        `bf16-avx512` (`vdpbf16ps`) does one bf16 product per multiply-add: its bound keeps 8 bits per operand, so how \
+        many rows it rescores depends on how wide the model's scores spread against it, and its speed on the CPU \
+        (on Intel Sapphire Rapids no more multiply-adds per cycle than fp32 FMA; on AMD EPYC with AVX512-BF16 about \
+        three times as many). `auto` takes AMX, else AVX512-BF16, else fp32, and a scorer that rescores more than a \
+        quarter of its rows turns to fp32. The bound and its derivation: crates/l2v-core/src/kernel.rs. Timings on a \
         machine shared with other work vary by ±20 % from run to run (the load average is printed above).\n";
     out.push_str(notes);
     println!("{notes}");

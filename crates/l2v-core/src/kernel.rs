@@ -20,11 +20,14 @@
 //!   a top-200 of 1M rows rescores ~0.3 % of them. 3× the products, but a tile product does
 //!   8,192 multiply-adds. ≈ 60–80 ns a row against ≈ 340 for fp32 AVX-512.
 //! * **AVX512-BF16** (`vdpbf16ps`, [`KernelPath::Bf16Avx512`]): one bf16 product per
-//!   multiply-add. On this CPU `vdpbf16ps` does no more multiply-adds per cycle than fp32
-//!   FMA (measured), so it is only a little faster than fp32, and its bound (8 bits per
-//!   operand) is about a third of a logit, which on the shipped model is wider than the
-//!   spread of the scores: most rows are rescored. Kept as a forced path (and for CPUs where
-//!   it is faster); [`KernelPath::Auto`] does not choose it.
+//!   multiply-add, so the bound (8 bits per operand) is looser. What it is worth depends on
+//!   the CPU and the model (docs/results/kernels.md): on AMD EPYC with AVX512-BF16 (no AMX)
+//!   its kernel takes a third of fp32's time and, with the shipped 256×64 head, rescores
+//!   0.3 % of 1M rows: an exact top-200 2.9× faster. On Intel (Sapphire Rapids) `vdpbf16ps`
+//!   does no more multiply-adds per cycle than fp32 FMA, and with the earlier 128×64 head
+//!   the bound was wider than the scores' spread (68–85 % rescored): slower than fp32.
+//!   [`KernelPath::Auto`] takes it where AMX is not available, and a scorer falls back to
+//!   fp32 when it rescores more than a quarter of its rows (`similarity::AUTO_FALLBACK_ROWS`).
 //!
 //! # The bound (why it is certified)
 //!
@@ -121,10 +124,11 @@ impl MlpWeights<'_> {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum KernelPath {
-    /// The fastest available: AMX where it runs, else the best fp32 kernel. (Not
-    /// AVX512-BF16: its single-product bound is a third of a logit on the shipped model,
-    /// wider than the scores' spread, so most rows are rescored and a top-k takes longer
-    /// than fp32 alone; see docs/results/kernels.md.)
+    /// The fastest available: AMX where it runs, else AVX512-BF16, else the best fp32
+    /// kernel. A scorer on a fast path that rescores more than a quarter of its rows turns
+    /// to fp32 (`similarity::AUTO_FALLBACK_ROWS`): where the single-product bound is wider
+    /// than the scores' spread, the fast kernel only adds its cost. See
+    /// docs/results/kernels.md.
     Auto = 0,
     /// fp32, portable (`mul_add`): every row exact, slowest.
     F32Scalar = 1,
@@ -185,8 +189,10 @@ impl KernelPath {
         if self.available() && self != KernelPath::Auto {
             return self;
         }
-        if self == KernelPath::Auto && KernelPath::Bf16Amx.available() {
-            return KernelPath::Bf16Amx;
+        if self == KernelPath::Auto {
+            if let Some(fast) = [KernelPath::Bf16Amx, KernelPath::Bf16Avx512].into_iter().find(|p| p.available()) {
+                return fast;
+            }
         }
         let f32_from = match self {
             KernelPath::F32Avx2 => 1,
@@ -1464,6 +1470,41 @@ pub(crate) mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn auto_falls_back_to_fp32_when_the_fast_bound_rescores_most_rows() {
+        let auto = KernelPath::Auto.resolve();
+        if !auto.is_fast() {
+            eprintln!("note: Auto is fp32 on this CPU ({auto:?}); nothing falls back");
+            return;
+        }
+        let mlp = real_mlp();
+        let rows = near_tie_rows(3000, 9);
+        let mut r = SplitMix64(21);
+        let pq = mlp.prepare(&query_near(&rows, &mut r));
+        let exact = pq.score_many(&rows);
+        let mut sorted = exact.clone();
+        sorted.sort_by(|a, b| b.total_cmp(a));
+        // A cut far below every score: every row passes the bound and is rescored.
+        let (mut low, mut high) = (BlockScorer::new_auto(), BlockScorer::new_auto());
+        let mut forced = BlockScorer::with_path(auto);
+        let mut seen = 0u64;
+        while seen < crate::similarity::AUTO_FALLBACK_ROWS + rows.len() as u64 {
+            for (bs, t) in [(&mut low, 1e-30f32), (&mut forced, 1e-30), (&mut high, sorted[10])] {
+                let mut got = Vec::new();
+                bs.score_reaching(&pq, &rows, Some(t), |i, s| got.push((i, s)));
+                for (i, s) in &got {
+                    assert_eq!(s.to_bits(), exact[*i].to_bits(), "{:?}", bs.path());
+                }
+                let want = exact.iter().filter(|s| **s >= t).count();
+                assert!(got.len() >= want, "a row reaching t was left out");
+            }
+            seen += rows.len() as u64;
+        }
+        assert_eq!(low.path(), KernelPath::F32Avx512, "Auto kept a fast path that rescored every row");
+        assert_eq!(forced.path(), auto, "a forced path never falls back");
+        assert_eq!(high.path(), auto, "Auto left a fast path whose bound prunes ({:?})", high.stats());
     }
 
     #[test]

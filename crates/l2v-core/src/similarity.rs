@@ -559,9 +559,23 @@ impl std::ops::Add for ScorerStats {
 /// offered with their fp32 scores only, so the answer (ties included: score desc, id asc)
 /// is the fp32 network's on every path.
 ///
+/// With `Auto`, a fast path gives way to fp32 once it has seen this many rows (with a cut)
+/// and rescored more than [`AUTO_FALLBACK_SHARE`] of them: the fast kernel then costs more
+/// than it saves. Its cost is ~35 % of fp32's on AVX512-BF16 (AMD EPYC) and ~70 % on Intel's
+/// (docs/results/kernels.md), so a quarter is below the break-even of both.
+pub const AUTO_FALLBACK_ROWS: u64 = 8192;
+/// (numerator, denominator) of the share of rows rescored above which `Auto` falls back.
+pub const AUTO_FALLBACK_SHARE: (u64, u64) = (1, 4);
+
 /// Query-independent: keep one per search (or thread) and pass each block's query.
 pub struct BlockScorer {
     path: KernelPath,
+    /// The path came from `Auto`: a fast path that rescores most rows gives way to fp32
+    /// (see [`AUTO_FALLBACK_ROWS`]).
+    auto: bool,
+    /// Rows through the fast kernel in a search with a cut, and those of them rescored.
+    fast_seen: u64,
+    fast_rescored: u64,
     cascade: bool,
     scratch: kernel::Scratch,
     /// The cascade's survivors (rows, their indices in the block) and stage logits.
@@ -588,11 +602,20 @@ impl BlockScorer {
         BlockScorer::with_path(kernel::kernel_path())
     }
 
+    /// With `Auto`, whatever the process-wide setting (tests).
+    #[cfg(test)]
+    pub(crate) fn new_auto() -> Self {
+        BlockScorer::with_path(KernelPath::Auto)
+    }
+
     /// With `path`, resolved to what this CPU runs ([`KernelPath::resolve`]), and the
     /// process-wide cascade setting ([`crate::cascade::set_enabled`]).
     pub fn with_path(path: KernelPath) -> Self {
         BlockScorer {
             path: path.resolve(),
+            auto: path == KernelPath::Auto,
+            fast_seen: 0,
+            fast_rescored: 0,
             cascade: crate::cascade::enabled(),
             scratch: kernel::Scratch::default(),
             cand: Vec::new(),
@@ -607,7 +630,8 @@ impl BlockScorer {
         }
     }
 
-    /// The path that runs.
+    /// The path that runs (an `Auto` scorer's may turn to fp32 as it goes, see
+    /// [`AUTO_FALLBACK_ROWS`]).
     pub fn path(&self) -> KernelPath {
         self.path
     }
@@ -725,6 +749,13 @@ impl BlockScorer {
             self.stats.exact += self.rows.len() as u64;
             for (i, s) in self.picked.iter().zip(&self.exact) {
                 each(orig(*i as usize), *s);
+            }
+            self.fast_seen += m as u64;
+            self.fast_rescored += self.rows.len() as u64;
+            if self.auto && self.fast_seen >= AUTO_FALLBACK_ROWS && self.fast_rescored * AUTO_FALLBACK_SHARE.1 > self.fast_seen * AUTO_FALLBACK_SHARE.0 {
+                // The bound is too wide for this model and query (most rows pass it):
+                // the fast kernel only adds its cost. The fp32 kernel gives the same bits.
+                self.path = KernelPath::F32Avx512.resolve();
             }
         } else {
             self.exact.resize(sub.len(), 0.0);
