@@ -3,7 +3,7 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
 //! (default: the cores, at most 8; the brute-force kernel stays on one); `--floor` also
@@ -11,7 +11,8 @@
 //! the least any order of work with these bounds can score; `--graph` runs the paper's order
 //! after the first sample (expansion and random samples) instead of the descent by bound;
 //! `--no-kept-layers` computes every box bound whole (no `FirstLayerCache`: the units'
-//! first layers are kept across the queries of a run otherwise, as the index keeps them).
+//! first layers are kept across the queries of a run otherwise, as the index keeps them);
+//! `--kernel PATH` sets the scoring path (`l2v.kernel`'s names; default `auto`).
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
@@ -39,6 +40,9 @@ fn main() {
     let argv: Vec<String> = std::env::args().collect();
     if let Some(t) = argv.iter().position(|a| a == "--threads").and_then(|i| argv.get(i + 1)) {
         l2v_core::parallel::set_threads(t.parse().expect("--threads N"));
+    }
+    if let Some(name) = argv.iter().position(|a| a == "--kernel").and_then(|i| argv.get(i + 1)) {
+        l2v_core::kernel::set_kernel_path(l2v_core::kernel::KernelPath::from_name(name).expect("--kernel auto|f32-scalar|f32-avx2|f32-avx512|bf16-avx512|bf16-amx"));
     }
     let mut r = SplitMix64(1);
     let Some((bundle, rows)) = common::setup("paged_time", n, &mut r) else { return };
