@@ -192,7 +192,8 @@ LOGVAR_BIAS = -4.0
 
 
 def bundle_weights(bundle) -> tuple:
-    """(widths, VAE state dict (maybe partial), decoder_trained, what) of a bundle.
+    """(widths, VAE state dict (maybe partial), decoder_trained, what) of a bundle, or of a
+    run snapshot whose VAE stage was done (``training/checkpoints/NAME``: its ``vae.pt``).
 
     A bundle written by this version keeps the whole VAE in ``weights.pt``.  Older bundles
     (``models/`` before it) hold only ``encoder.onnx``: its initializers are the encoder's
@@ -202,8 +203,15 @@ def bundle_weights(bundle) -> tuple:
     import torch
     from . import vae as vaemod
     bundle = Path(bundle)
+    from . import snapshot as snapmod
+    if (bundle / snapmod.SNAPSHOT_JSON).is_file():     # a run snapshot (training/checkpoints/)
+        try:
+            sd = snapmod.finished_vae(bundle)
+        except snapmod.SnapshotError as e:
+            raise SystemExit(f"--from {bundle}: {e}")
+        return vaemod.widths_of(sd), sd, True, f"{bundle / 'vae.pt'} (a run snapshot's finished VAE: encoder and decoder)"
     if not (bundle / "manifest.json").is_file():
-        raise SystemExit(f"--from {bundle}: no manifest.json, not a model bundle")
+        raise SystemExit(f"--from {bundle}: no manifest.json, not a model bundle or a run snapshot")
     wp = bundle / WEIGHTS
     if wp.is_file():
         saved = torch.load(wp, map_location="cpu", weights_only=False)

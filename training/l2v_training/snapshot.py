@@ -274,6 +274,17 @@ def read_manifest(snap) -> dict:
     return man
 
 
+def finished_vae(snap) -> dict:
+    """The finished VAE's state dict held by the snapshot ``snap`` (checked against its
+    ``snapshot.json``), for ``train --from SNAPSHOT``: a run whose VAE stage was done."""
+    snap = Path(snap)
+    man = read_manifest(snap)
+    if "vae.pt" not in man["files"]:
+        raise SnapshotError(f"{snap}: its VAE stage was not done ({man.get('progress')}): "
+                            f"restore it and resume the run instead (python3 -m training restore)")
+    return _decode_state_dict(_torch_from(snap, "vae.pt", _checked(snap, man, "vae.pt"))["vae"])
+
+
 def restore(snap, run_dir, log=print) -> dict:
     """Re-creates a run directory from a snapshot (checks every file first); then
     ``python3 -m training train --resume RUN_DIR`` continues the run."""

@@ -834,8 +834,8 @@ def add_args(p):
     p.add_argument("--topic", action="append", default=None, help="with --logs: the laser topic(s) to read")
     p.add_argument("--logs-limit", type=int, default=0, help="with --logs: at most this many scans a log")
     p.add_argument("--from", dest="from_bundle", default=None, metavar="DIR",
-                   help="fine-tune the VAE of this bundle (its weights.pt, else encoder.onnx's weights) "
-                        "instead of starting from random weights; the similarity MLP is trained anew")
+                   help="fine-tune the VAE of this bundle (its weights.pt, else encoder.onnx's weights), or "
+                        "of a run snapshot whose VAE stage was done (training/checkpoints/NAME), instead of starting from random weights; the similarity MLP is trained anew")
     p.add_argument("--from-freeze", type=float, default=0.2,
                    help="with --from a bundle without weights.pt: the encoder stays frozen for this "
                         "fraction of the VAE budget while the (untrained) decoder learns")

@@ -133,3 +133,36 @@ def test_snapshot_restore_resume(data_dir, tmp_path):
     assert r.returncode != 0 and f"{bad / 'snapshot.json'}: missing" in r.stderr
     r = _cli("restore", str(snap), str(run2))           # never over a run
     assert r.returncode != 0 and "already holds a run" in r.stderr
+
+
+def test_from_a_snapshot_of_a_finished_run(tmp_path):
+    """``train --from training/checkpoints/NAME``: the snapshot's finished VAE, exact; a
+    snapshot taken in the middle of the VAE stage, or a damaged one, is an error naming it."""
+    from l2v_training import logs, vae as vaemod
+    run, snap = tmp_path / "run", tmp_path / "snap"
+    run.mkdir()
+    (run / "args.json").write_text("{}")
+    (run / "state.json").write_text(json.dumps({"stages": {"vae": {"done": True, "info": {"steps": 7}}}, "sittings": []}))
+    torch.manual_seed(3)
+    sd = vaemod.VAE((4, 8, 8, 8), sphere=5.0).state_dict()
+    torch.save(sd, run / "vae.pt")
+    snapmod.snapshot(run, snap, log=lambda *a: None)
+    widths, got, decoder_ok, what = logs.bundle_weights(snap)
+    assert widths == (4, 8, 8, 8) and decoder_ok and "snapshot" in what
+    assert set(got) == set(sd) and all(torch.equal(got[k], sd[k]) for k in sd)
+    data = bytearray((snap / "vae.pt").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (snap / "vae.pt").write_bytes(bytes(data))
+    try:
+        logs.bundle_weights(snap)
+        raise AssertionError("a damaged snapshot was taken")
+    except SystemExit as e:
+        assert f"{snap / 'vae.pt'}: damaged" in str(e)
+    mid = tmp_path / "mid"
+    mid.mkdir()
+    (mid / "snapshot.json").write_text(json.dumps({"format": snapmod.FORMAT, "files": {}, "progress": {"step": 3}}))
+    try:
+        logs.bundle_weights(mid)
+        raise AssertionError("a mid-VAE snapshot was taken")
+    except SystemExit as e:
+        assert "VAE stage was not done" in str(e) and "restore" in str(e)
