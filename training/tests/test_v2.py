@@ -66,12 +66,16 @@ def test_no_pose_ground_truth_falls_back_to_synthetic_pairs():
     assert not (ok & close).any()
 
 
-def test_sampler_pairs_and_mask_with_poses():
+def _sampled(seed, **options):
+    """A pair sampler over the loop log with ``options``, and one batch of 32 from it:
+    (log, sampler, (specs, logk, scan, partner, kinds), (P, H))."""
     lg = loop_log()
-    ix = places.PlaceIndex(lg)
-    sampler = places.PairSampler([lg], [ix], p_subset=0.0, log=lambda *a: None)
-    specs, logk, scan, partner, kinds = sampler.sample(np.random.default_rng(2), 32)
-    P, H = sampler.layout(32)
+    sampler = places.PairSampler([lg], [places.PlaceIndex(lg)], log=lambda *a: None, **options)
+    return lg, sampler, sampler.sample(np.random.default_rng(seed), 32), sampler.layout(32)
+
+
+def test_sampler_pairs_and_mask_with_poses():
+    lg, sampler, (specs, logk, scan, partner, kinds), (P, H) = _sampled(2, p_subset=0.0)
     assert len(specs) == 32 and H == 32 - 2 * P
     for t in range(P):
         a, b = scan[2 * t], scan[2 * t + 1]
@@ -89,11 +93,7 @@ def test_sampler_pairs_and_mask_with_poses():
 def test_injection_pairs_and_their_negative():
     # p_inject = 1: every pair is (a window of a scan, another scan with that window injected),
     # and the hard negatives are those scans without it, ahead of any bank negative
-    lg = loop_log()
-    ix = places.PlaceIndex(lg)
-    sampler = places.PairSampler([lg], [ix], p_inject=1.0, log=lambda *a: None)
-    specs, logk, scan, partner, kinds = sampler.sample(np.random.default_rng(3), 32)
-    P, H = sampler.layout(32)
+    lg, sampler, (specs, logk, scan, partner, kinds), (P, H) = _sampled(3, p_inject=1.0)
     assert kinds["inject"] == P and kinds["inject_negative"] == H
     injected = {2 * t + 1: scan[2 * t + 1] for t in range(P)}
     for t in range(P):
@@ -132,9 +132,7 @@ def test_moved_viewpoint():
     mid = len(a.ranges) // 2
     assert abs(f.ranges[mid] - (a.ranges[mid] - 1.0)) < 1e-4
     # the sampler's moved pairs: the scan against itself seen from elsewhere
-    sampler = places.PairSampler([lg], [places.PlaceIndex(lg)], p_moved=1.0, log=lambda *a: None)
-    specs, logk, scan, partner, kinds = sampler.sample(np.random.default_rng(5), 32)
-    P, _ = sampler.layout(32)
+    _, _, (specs, logk, scan, partner, kinds), (P, _) = _sampled(5, p_moved=1.0)
     assert kinds["moved"] == P and np.all(scan[0:2 * P:2] == scan[1:2 * P:2])
 
 
