@@ -23,7 +23,7 @@
 //!   multiply-add, so the bound (8 bits per operand) is looser. What it is worth depends on
 //!   the CPU and the model (docs/results/kernels.md): on AMD EPYC with AVX512-BF16 (no AMX)
 //!   its kernel takes a third of fp32's time and, with the shipped 256×64 head, rescores
-//!   0.3 % of 1M rows: an exact top-200 2.9× faster. On Intel (Sapphire Rapids) `vdpbf16ps`
+//!   0.3 % of 1M rows: an exact top-200 2.9–4.1× faster. On Intel (Sapphire Rapids) `vdpbf16ps`
 //!   does no more multiply-adds per cycle than fp32 FMA, and with the earlier 128×64 head
 //!   the bound was wider than the scores' spread (68–85 % rescored): slower than fp32.
 //!   [`KernelPath::Auto`] takes it where AMX is not available, and a scorer falls back to

@@ -561,7 +561,7 @@ impl std::ops::Add for ScorerStats {
 ///
 /// With `Auto`, a fast path gives way to fp32 once it has seen this many rows (with a cut)
 /// and rescored more than [`AUTO_FALLBACK_SHARE`] of them: the fast kernel then costs more
-/// than it saves. Its cost is ~35 % of fp32's on AVX512-BF16 (AMD EPYC) and ~70 % on Intel's
+/// than it saves. Its cost is 25–35 % of fp32's on AVX512-BF16 (AMD EPYC) and ~75 % on Intel's
 /// (docs/results/kernels.md), so a quarter is below the break-even of both.
 pub const AUTO_FALLBACK_ROWS: u64 = 8192;
 /// (numerator, denominator) of the share of rows rescored above which `Auto` falls back.
