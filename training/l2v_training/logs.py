@@ -201,9 +201,8 @@ def bundle_weights(bundle) -> tuple:
     start at weight 0, bias ``LOGVAR_BIAS`` and the decoder starts untrained (the training
     then keeps the encoder frozen while the decoder learns, see ``train_vae``)."""
     import torch
-    from . import vae as vaemod
+    from . import snapshot as snapmod, vae as vaemod
     bundle = Path(bundle)
-    from . import snapshot as snapmod
     if (bundle / snapmod.SNAPSHOT_JSON).is_file():     # a run snapshot (training/checkpoints/)
         try:
             sd = snapmod.finished_vae(bundle)

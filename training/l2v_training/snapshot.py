@@ -282,7 +282,18 @@ def finished_vae(snap) -> dict:
     if "vae.pt" not in man["files"]:
         raise SnapshotError(f"{snap}: its VAE stage was not done ({man.get('progress')}): "
                             f"restore it and resume the run instead (python3 -m training restore)")
-    return _decode_state_dict(_torch_from(snap, "vae.pt", _checked(snap, man, "vae.pt"))["vae"])
+    data = _checked(snap, man, "vae.pt")
+    try:
+        return _vae_of(snap, data)
+    except SnapshotError:
+        raise
+    except Exception as e:
+        raise SnapshotError(f"{snap}: a checkpoint does not decode ({type(e).__name__}: {e})") from e
+
+
+def _vae_of(snap, data: bytes) -> dict:
+    """The VAE state dict of a snapshot's ``vae.pt`` (its bytes, already checked)."""
+    return _decode_state_dict(_torch_from(snap, "vae.pt", data)["vae"])
 
 
 def restore(snap, run_dir, log=print) -> dict:
@@ -312,7 +323,7 @@ def restore(snap, run_dir, log=print) -> dict:
                 b = _torch_from(snap, "vae_best.pt", blobs["vae_best.pt"])
                 decoded["vae_best.pt"] = _decode_state_dict(b["vae"], ck["model"])
         if "vae.pt" in blobs:
-            decoded["vae.pt"] = _decode_state_dict(_torch_from(snap, "vae.pt", blobs["vae.pt"])["vae"])
+            decoded["vae.pt"] = _vae_of(snap, blobs["vae.pt"])
     except SnapshotError:
         raise
     except Exception as e:

@@ -1487,7 +1487,7 @@ pub(crate) mod tests {
         let mut sorted = exact.clone();
         sorted.sort_by(|a, b| b.total_cmp(a));
         // A cut far below every score: every row passes the bound and is rescored.
-        let (mut low, mut high) = (BlockScorer::new_auto(), BlockScorer::new_auto());
+        let (mut low, mut high) = (BlockScorer::with_path(KernelPath::Auto), BlockScorer::with_path(KernelPath::Auto));
         let mut forced = BlockScorer::with_path(auto);
         let mut seen = 0u64;
         while seen < crate::similarity::AUTO_FALLBACK_ROWS + rows.len() as u64 {

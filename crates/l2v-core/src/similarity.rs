@@ -602,12 +602,6 @@ impl BlockScorer {
         BlockScorer::with_path(kernel::kernel_path())
     }
 
-    /// With `Auto`, whatever the process-wide setting (tests).
-    #[cfg(test)]
-    pub(crate) fn new_auto() -> Self {
-        BlockScorer::with_path(KernelPath::Auto)
-    }
-
     /// With `path`, resolved to what this CPU runs ([`KernelPath::resolve`]), and the
     /// process-wide cascade setting ([`crate::cascade::set_enabled`]).
     pub fn with_path(path: KernelPath) -> Self {
