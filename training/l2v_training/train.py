@@ -150,8 +150,12 @@ def train_vae(train_logs, val_logs, args, dev, run_dir, log, stop, heartbeat=lam
     B = args.vae_batch
     budget = args.vae_minutes * 60.0
     t_setup = time.time()
-    indexes = [places.PlaceIndex(l) for l in train_logs]
-    log(f"pose pairs (within {places.RADIUS_M} m and {places.HEADING_DEG:.0f} deg; revisit = separated "
+    # --pos-radius / --pos-heading: the positives' definition for training only (validation keeps
+    # the evaluation's 1.5 m / 45 deg)
+    pos_m = getattr(args, "pos_radius", places.RADIUS_M)
+    pos_deg = getattr(args, "pos_heading", places.HEADING_DEG)
+    indexes = [places.PlaceIndex(l, radius=pos_m, heading_deg=pos_deg) for l in train_logs]
+    log(f"pose pairs (within {pos_m} m and {pos_deg:.0f} deg; revisit = separated "
         f"in time; hard negatives > {places.FAR_M} m):")
     sampler = places.PairSampler(train_logs, indexes, weight_power=args.log_weight_power,
                                  p_subset=args.p_subset, p_revisit=args.p_revisit,
@@ -824,6 +828,7 @@ def _run_stages(args, command, out, run_dir, state, log, stop, smoke, T0):
 
 
 def add_args(p):
+    from . import places
     p.add_argument("--out", default=None, help="bundle directory (default for --smoke: a temp dir)")
     p.add_argument("--run-dir", default=None, help="checkpoints/log (default training/runs/<time>)")
     p.add_argument("--smoke", action="store_true", help="a few steps on a handful of real scans")
@@ -879,6 +884,11 @@ def add_args(p):
                    help="also measure a Table III-like precision (L2, partial.table3_precision) on the "
                         "validation building at the start and at every validation; select on the mean "
                         "of recall@10 and its identical / noised means")
+    p.add_argument("--pos-radius", type=float, default=places.RADIUS_M,
+                   help="train positives (revisits, nearby scans) are within this many metres "
+                        "(validation and evaluation keep 1.5 m)")
+    p.add_argument("--pos-heading", type=float, default=places.HEADING_DEG,
+                   help="and facing within this many degrees (validation keeps 45)")
     p.add_argument("--p-revisit", type=float, default=0.7,
                    help="probability of a revisit positive (else a nearby scan) when one exists")
     p.add_argument("--log-weight-power", type=float, default=0.5,

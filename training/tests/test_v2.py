@@ -49,6 +49,30 @@ def test_place_index_revisits_and_heading():
     assert ix.has_revisit[i] and ix.far(i).size and np.all(ix.distances(i)[ix.far(i)] > places.FAR_M)
 
 
+def test_narrower_train_positives():
+    """train --pos-radius / --pos-heading: PlaceIndex keeps only the pairs within both, a
+    subset of the default pairs; the command line carries them."""
+    from l2v_training import train as trainmod
+    import argparse
+    lg = loop_log()
+    wide, narrow = places.PlaceIndex(lg), places.PlaceIndex(lg, radius=0.5, heading_deg=10.0)
+    fewer = 0
+    for i in range(len(lg)):
+        n, w = narrow.neighbours(i)[0], wide.neighbours(i)[0]
+        assert np.isin(n, w).all()
+        d = np.hypot(*(lg.poses[n, :2] - lg.poses[i, :2]).T)
+        assert np.all(d < 0.5)
+        assert np.all(np.abs(places.wrap(lg.poses[n, 2] - lg.poses[i, 2])) < math.radians(10.0))
+        fewer += int(n.size < w.size)
+    assert fewer > 0
+    p = argparse.ArgumentParser()
+    trainmod.add_args(p)
+    a = p.parse_args(["--pos-radius", "0.75", "--pos-heading", "25"])
+    assert (a.pos_radius, a.pos_heading) == (0.75, 25.0)
+    d = p.parse_args([])
+    assert (d.pos_radius, d.pos_heading) == (places.RADIUS_M, places.HEADING_DEG)
+
+
 def test_no_pose_ground_truth_falls_back_to_synthetic_pairs():
     lg = loop_log(path="odometry.log")        # neither *-corrected nor derived poses
     msgs = []
