@@ -17,7 +17,8 @@
 # certified pruning, exact) through ORDER BY <~> LIMIT k and through l2v_topk (both
 # l2v_topk plans also with l2v.topk_direct_read = off: reading through an SQL query, as
 # before the direct read of src/direct_read.rs), the index in
-# anytime mode (l2v.max_evaluations) at the smallest budget with mean recall ≥ 0.99; rows
+# anytime mode (l2v.max_evaluations) at the smallest budget with mean recall ≥ 0.99, leaves
+# taken by bound and (l2v.anytime_order = distance) by box distance; rows
 # scored per query; index build time and bytes per row; insert throughput into the indexed
 # table; l2v_index_check time. Then the same index under a distance-like synthetic model
 # (sigmoid(4 − ‖q − v‖₁), one IBP bounds tightly) to show what the pruning does when the
@@ -82,8 +83,10 @@ DECLARE r record; t0 timestamptz;
 BEGIN
   PERFORM set_config('l2v.max_evaluations', budget::text, true);
   PERFORM set_config('l2v.threads', threads::text, true);
-  PERFORM set_config('enable_indexscan', CASE WHEN plan IN ('index', 'topk', 'topk_sql') THEN 'on' ELSE 'off' END, true);
-  PERFORM set_config('enable_seqscan', CASE WHEN plan IN ('index', 'topk', 'topk_sql') THEN 'off' ELSE 'on' END, true);
+  PERFORM set_config('enable_indexscan', CASE WHEN plan IN ('index', 'index_distance', 'topk', 'topk_sql') THEN 'on' ELSE 'off' END, true);
+  PERFORM set_config('enable_seqscan', CASE WHEN plan IN ('index', 'index_distance', 'topk', 'topk_sql') THEN 'off' ELSE 'on' END, true);
+  -- index_distance: an anytime scan that takes leaves by box distance (l2v.anytime_order)
+  PERFORM set_config('l2v.anytime_order', CASE WHEN plan = 'index_distance' THEN 'distance' ELSE 'bounds' END, true);
   -- *_sql: l2v_topk reading through an SQL query (its path before the direct read)
   PERFORM set_config('l2v.topk_direct_read', CASE WHEN plan LIKE '%\_sql' THEN 'off' ELSE 'on' END, true);
   FOR r IN SELECT qq.qid, qq.q FROM queries qq WHERE qq.qid <= nq ORDER BY qq.qid LOOP
@@ -101,7 +104,7 @@ BEGIN
       SELECT array_agg(id) INTO ids FROM (SELECT id FROM bench ORDER BY embedding <~> r.q LIMIT k) s;
     END IF;
     ms := extract(epoch FROM clock_timestamp() - t0) * 1000;
-    scored := CASE WHEN plan = 'index' THEN (l2v_last_scan_stats()->>'rows_scored')::bigint
+    scored := CASE WHEN plan IN ('index', 'index_distance') THEN (l2v_last_scan_stats()->>'rows_scored')::bigint
                    WHEN plan LIKE 'topk%' THEN (l2v_last_scan_stats()->>'rows_scored')::bigint
                    ELSE (SELECT count(*) FROM bench) END;
     RETURN NEXT;
@@ -173,12 +176,26 @@ SQL
     ladder="$ladder $b rows: $rec;"
     if [ "$(echo "$rec >= 0.99" | bc)" = 1 ]; then break; fi
   done
+  # the same ladder with leaves taken by box distance (l2v.anytime_order = distance)
+  ladder_d=""
+  for f in 0.005 0.01 0.015 0.02 0.05 0.1 0.2 0.4 0.7; do
+    b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
+    rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
+INSERT INTO runs SELECT 'anytime_distance', *, $b FROM bench_run('index_distance', $K, $Q, $b);
+SELECT round(avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K), 3)
+  FROM runs r JOIN truth t USING (qid) WHERE r.plan = 'anytime_distance' AND r.budget = $b;
+SQL
+)
+    ladder_d="$ladder_d $b rows: $rec;"
+    if [ "$(echo "$rec >= 0.99" | bc)" = 1 ]; then break; fi
+  done
   "${PSQL[@]}" "${DB[@]}" <<SQL
 WITH s AS (
   SELECT r.plan, r.budget, r.threads, percentile_cont(0.5) WITHIN GROUP (ORDER BY r.ms) AS p50, percentile_cont(0.95) WITHIN GROUP (ORDER BY r.ms) AS p95,
          avg(r.scored) AS scored,
          avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K) AS recall,
-         bool_and(r.plan IN ('anytime', 'l2seq') OR r.ids = t.ids OR sims(q.q, r.ids) = sims(q.q, t.ids)) AS same
+         min(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K) AS worst,
+         bool_and(r.plan IN ('anytime', 'anytime_distance', 'l2seq') OR r.ids = t.ids OR sims(q.q, r.ids) = sims(q.q, t.ids)) AS same
     FROM runs r JOIN truth t USING (qid) JOIN queries q USING (qid) GROUP BY r.plan, r.budget, r.threads),
 l2 AS (SELECT p50 FROM s WHERE plan = 'l2seq'),
 exact AS (SELECT bool_and(sims(q.q, r.ids) = sims(q.q, t.ids)) AS ok FROM runs r JOIN truth t USING (qid) JOIN queries q USING (qid) WHERE r.plan = 'seqscan')
@@ -190,17 +207,18 @@ SELECT format('| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |', $N,
             WHEN 'index' THEN 'l2v index, exact (ORDER BY <~> LIMIT k)'
             WHEN 'topk' THEN 'l2v index, exact (l2v_topk)'
             WHEN 'topk_sql' THEN 'l2v index, exact (l2v_topk read through SQL)'
+            WHEN 'anytime_distance' THEN 'l2v index, anytime by distance (max_evaluations ' || budget || ')'
             ELSE 'l2v index, anytime (max_evaluations ' || budget || ')' END
     || CASE WHEN plan IN ('topk_noindex', 'topk_noindex_sql', 'index', 'topk', 'topk_sql') THEN ', ' || threads || CASE threads WHEN 1 THEN ' thread' ELSE ' threads' END ELSE '' END,
   round(p50::numeric, 1), round(p95::numeric, 1), round((p50 / (SELECT p50 FROM l2))::numeric, 2), round(scored),
   CASE WHEN plan = 'l2seq' THEN '' ELSE round(recall, 3)::text END,
   CASE WHEN plan = 'l2seq' THEN 'exact L2 top-k (another metric): the yardstick'
-       WHEN plan = 'anytime' THEN 'approximate'
+       WHEN plan IN ('anytime', 'anytime_distance') THEN 'approximate; worst query ' || round(worst, 3)
        WHEN plan = 'index' THEN 'exact: same similarities as the seq scan: ' || (SELECT ok FROM exact)
        ELSE 'exact: ' || same END)
-FROM s WHERE plan <> 'anytime' OR budget = (SELECT max(budget) FROM runs WHERE plan = 'anytime')
+FROM s WHERE plan NOT IN ('anytime', 'anytime_distance') OR budget = (SELECT max(budget) FROM runs r WHERE r.plan = s.plan)
 ORDER BY CASE plan WHEN 'l2seq' THEN -1 WHEN 'seqscan' THEN 0 WHEN 'topk_noindex' THEN 1 WHEN 'topk_noindex_sql' THEN 1.5
-                   WHEN 'index' THEN 2 WHEN 'topk' THEN 3 WHEN 'topk_sql' THEN 3.5 ELSE 4 END, threads;
+                   WHEN 'index' THEN 2 WHEN 'topk' THEN 3 WHEN 'topk_sql' THEN 3.5 WHEN 'anytime' THEN 4 ELSE 5 END, threads;
 SQL
   # The rows are made first (plus() and the noise look-up cost more than the insert), so
   # the time is the INSERT's own: the heap and the l2v index. The same rows into a copy of
@@ -225,6 +243,8 @@ SQL
 )
   echo
   echo "Anytime mean recall by l2v.max_evaluations:$ladder"
+  echo
+  echo "The same by box distance (l2v.anytime_order = distance):$ladder_d"
   echo
   echo "N = $N: CREATE INDEX $(cut -d' ' -f1 <<<"$build") s, $(cut -d' ' -f2 <<<"$build") index bytes per row ($(echo "$(cut -d' ' -f2 <<<"$build") - 128" | bc) beyond the 128-byte embedding); INSERT into the indexed table (one statement, 10000 rows made beforehand): $ins; l2v_index_check: $chk s."
   # the same index under the distance-like model, checked against its own seq scan

@@ -25,7 +25,7 @@ use super::page::*;
 use crate::model;
 use l2v_core::bounds::FirstLayerCache;
 use l2v_core::embedding::{Embedding, DIM};
-use l2v_core::search::Budget;
+use l2v_core::search::{AnytimeOrder, Budget};
 use l2v_core::paged::{split_ref, LeafRows, LeafStore, PagedSearch, SearchParams, SearchStats};
 use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
 use pgrx::pg_sys;
@@ -38,6 +38,16 @@ pub static MAX_TIME_MS: GucSetting<i32> = GucSetting::<i32>::new(0);
 pub static SEARCH_K: GucSetting<i32> = GucSetting::<i32>::new(200);
 pub static SAMPLING_PERIOD: GucSetting<i32> = GucSetting::<i32>::new(200);
 pub static EXPANSION: GucSetting<i32> = GucSetting::<i32>::new(0);
+pub static ANYTIME_ORDER: GucSetting<AnytimeOrderGuc> = GucSetting::<AnytimeOrderGuc>::new(AnytimeOrderGuc::Bounds);
+
+/// `l2v.anytime_order` (see `l2v_core::search::AnytimeOrder`).
+#[derive(pgrx::PostgresGucEnum, Clone, Copy, PartialEq, Eq, Debug)]
+pub enum AnytimeOrderGuc {
+    #[name = c"bounds"]
+    Bounds,
+    #[name = c"distance"]
+    Distance,
+}
 
 pub fn init_gucs() {
     GucRegistry::define_int_guc(
@@ -77,6 +87,14 @@ pub fn init_gucs() {
         &EXPANSION,
         0,
         i32::MAX,
+        GucContext::Userset,
+        GucFlags::default(),
+    );
+    GucRegistry::define_enum_guc(
+        c"l2v.anytime_order",
+        c"Order in which an anytime l2v index scan (l2v.max_evaluations, l2v.max_time_ms) takes leaves: bounds or distance.",
+        c"bounds (the default): by certified bound, as exact scans, which prunes leaves but costs about a row's score per leaf and group met; distance: by the query's distance to each leaf's box in embedding space, nearest first, which costs almost nothing per leaf and prunes nothing (suits models whose similarity falls with embedding distance, as the built-in one). Exact scans always use bounds.",
+        &ANYTIME_ORDER,
         GucContext::Userset,
         GucFlags::default(),
     );
@@ -314,6 +332,10 @@ pub unsafe extern "C-unwind" fn amrescan(
             budget: Budget {
                 max_evaluations: (budget > 0).then_some(budget as u64),
                 deadline: (ms > 0).then(|| Instant::now() + Duration::from_millis(ms as u64)),
+            },
+            anytime_order: match ANYTIME_ORDER.get() {
+                AnytimeOrderGuc::Bounds => AnytimeOrder::Bounds,
+                AnytimeOrderGuc::Distance => AnytimeOrder::BoxDistance,
             },
             ..SearchParams::default()
         };

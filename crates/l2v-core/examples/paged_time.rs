@@ -3,7 +3,7 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH] [--order bounds|distance] [--no-cascade]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
 //! (default: the cores, at most 8; the brute-force kernel stays on one); `--floor` also
@@ -12,7 +12,9 @@
 //! after the first sample (expansion and random samples) instead of the descent by bound;
 //! `--no-kept-layers` computes every box bound whole (no `FirstLayerCache`: the units'
 //! first layers are kept across the queries of a run otherwise, as the index keeps them);
-//! `--kernel PATH` sets the scoring path (`l2v.kernel`'s names; default `auto`).
+//! `--kernel PATH` sets the scoring path (`l2v.kernel`'s names; default `auto`); `--order
+//! distance` orders anytime searches by box distance ([`AnytimeOrder::BoxDistance`], `l2v.anytime_order`); `--no-cascade` scores
+//! without the cascade (`l2v.cascade = off`).
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
@@ -44,6 +46,14 @@ fn main() {
     if let Some(name) = argv.iter().position(|a| a == "--kernel").and_then(|i| argv.get(i + 1)) {
         l2v_core::kernel::set_kernel_path(l2v_core::kernel::KernelPath::from_name(name).expect("--kernel auto|f32-scalar|f32-avx2|f32-avx512|bf16-avx512|bf16-amx"));
     }
+    let anytime_order = match argv.iter().position(|a| a == "--order").and_then(|i| argv.get(i + 1)).map(String::as_str) {
+        None | Some("bounds") => AnytimeOrder::Bounds,
+        Some("distance") => AnytimeOrder::BoxDistance,
+        Some(o) => panic!("--order bounds|distance, not {o}"),
+    };
+    if std::env::args().any(|a| a == "--no-cascade") {
+        l2v_core::cascade::set_enabled(false);
+    }
     let mut r = SplitMix64(1);
     let Some((bundle, rows)) = common::setup("paged_time", n, &mut r) else { return };
     let jitter = common::jitter;
@@ -55,8 +65,8 @@ fn main() {
     let mut out = String::new();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {}`  \n", argv[1..].join(" "));
-    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s)  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads());
-    let _ = writeln!(out, "N = {n} real v3 embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
+    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s), anytime order {:?}, cascade {}  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads(), anytime_order, if l2v_core::cascade::enabled() { "on" } else { "off" });
+    let _ = writeln!(out, "N = {n} real embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
     let all = l2v_core::geometry::bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0]));
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
     let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
@@ -95,7 +105,7 @@ fn main() {
             for (q, want) in qs.iter().zip(&truths) {
                 let t = Instant::now();
                 let pq = mlp.prepare(q);
-                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, descend, ..Default::default() });
+                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, descend, anytime_order, ..Default::default() });
                 let t1 = t.elapsed().as_secs_f64() * 1e3;
                 s.run(&mut store, &pq);
                 let t2 = t.elapsed().as_secs_f64() * 1e3;

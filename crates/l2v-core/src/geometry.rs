@@ -32,3 +32,35 @@ pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DI
     }
     (lo, hi)
 }
+
+/// Squared L2 distance from `q` to the nearest point of the box `lo..=hi` (0 inside it): a
+/// lower bound of `q`'s distance to every row in the box, and no more than the distance of a
+/// box holding it (so a group's is at most its children's).
+pub fn box_squared_distance(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
+    let mut acc = [0f32; 8];
+    for c in 0..DIM / 8 {
+        for l in 0..8 {
+            let d = c * 8 + l;
+            let x = (lo[d] - q[d]).max(q[d] - hi[d]).max(0.0);
+            acc[l] += x * x;
+        }
+    }
+    acc.iter().sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_distance_is_zero_inside_and_nearest_point_outside() {
+        let (lo, hi) = ([0f32; DIM], [1f32; DIM]);
+        assert_eq!(box_squared_distance(&[0.5; DIM], &lo, &hi), 0.0);
+        let mut q = [0.5f32; DIM];
+        (q[0], q[7]) = (3.0, -2.0);
+        assert_eq!(box_squared_distance(&q, &lo, &hi), 4.0 + 4.0);
+        // A box holding another is no farther.
+        let (lo2, hi2) = ([-1f32; DIM], [1f32; DIM]);
+        assert!(box_squared_distance(&q, &lo2, &hi2) <= box_squared_distance(&q, &lo, &hi));
+    }
+}

@@ -132,6 +132,18 @@ RESET l2v.max_evaluations;
 SET l2v.max_time_ms = 1;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
 RESET l2v.max_time_ms;
+-- leaves by box distance (l2v.anytime_order): a budget stops it as well; one that covers every
+-- row scores every leaf, and the answer is the exact one (filters included)
+SET l2v.anytime_order = 'distance';
+SET l2v.max_evaluations = 20;
+SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
+SELECT (l2v_last_scan_stats()->>'rows_scored')::int < 100 AS few_scored_by_distance, (l2v_last_scan_stats()->>'exact')::boolean AS exact_by_distance;
+SET l2v.max_evaluations = 1000000;
+SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, g)) AS exact_by_distance_covering_all
+  FROM iqueries, (VALUES (1), (50)) ks(k), (VALUES (NULL), (3)) gs(g);
+RESET l2v.max_evaluations;
+SET l2v.anytime_order = 'nearest';
+RESET l2v.anytime_order;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
 SELECT (l2v_last_scan_stats()->>'exact')::boolean AS exact_again;
 -- a NULL query: rows come back (all at distance NULL), no crash

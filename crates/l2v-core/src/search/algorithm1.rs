@@ -164,6 +164,19 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes
     })
 }
 
+/// A descent key per unit, larger first ([`AnytimeOrder::BoxDistance`]).
+type OrderKey = Box<dyn Fn(usize) -> f32>;
+
+/// Minus the squared distance from `q` to unit `u`'s box: a group's key is at least its
+/// children's, so the best-first descent meets leaves nearest box first.
+fn box_distance_key(q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> OrderKey {
+    let q = q.0;
+    Box::new(move |u| {
+        let (lo, hi) = boxes.unit(u);
+        -crate::geometry::box_squared_distance(&q, lo, hi)
+    })
+}
+
 /// Leaves per group, and groups per group above, when `SearchParams::group_fanout` is 0.
 /// Leaves are laid out in median-split order ([`crate::geometry::order_into_leaves`]), so
 /// consecutive leaves are alike and a group's box is not much wider than its leaves'. Box
@@ -301,11 +314,28 @@ pub struct SearchParams {
     /// instead of the paper's expansion and random samples, while bounds pay. Answers of an
     /// exact search do not depend on it; benchmarks compare.
     pub descend: bool,
+    /// What an anytime search's descent orders units by (exact searches: bounds always).
+    pub anytime_order: AnytimeOrder,
+}
+
+/// The key of an anytime search's descent ([`SearchParams::anytime_order`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum AnytimeOrder {
+    /// The certified bounds, as an exact search: right for any model, at one bound (about a
+    /// row's score) per unit met, which at 1M rows is as much work as the rows scored.
+    #[default]
+    Bounds,
+    /// The query's distance to the unit's box in embedding space
+    /// ([`crate::geometry::box_squared_distance`], nearest first): `DIM` operations a unit.
+    /// It suits models whose similarity falls with that distance, as the ε-graph's
+    /// neighbourhoods already assume (the shipped heads start as L2 and stay monotone in
+    /// |q − v|). Not a bound, so it prunes nothing: the search spends its whole budget.
+    BoxDistance,
 }
 
 impl Default for SearchParams {
     fn default() -> Self {
-        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0, descend: true }
+        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0, descend: true, anytime_order: AnytimeOrder::Bounds }
     }
 }
 
@@ -403,6 +433,9 @@ pub struct PagedSearch {
     /// by their bound (capped by their group's), best first; filled on first use.
     descent: BinaryHeap<Ranked>,
     descent_started: bool,
+    /// [`AnytimeOrder::BoxDistance`]: the descent's key of a unit (minus its box distance),
+    /// instead of its bound; `None` otherwise.
+    order_key: Option<OrderKey>,
     /// Leaves the descent scored.
     descended: usize,
     /// Scored rows waiting to be returned, best first (ties: the smaller key).
@@ -456,8 +489,11 @@ impl PagedSearch {
     /// `params.group_fanout`).
     pub fn over_boxes(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>, params: SearchParams) -> Self {
         let groups = boxes.groups.clone();
+        let order_key = (params.anytime_order == AnytimeOrder::BoxDistance && !params.budget.is_exact()).then(|| box_distance_key(q, boxes.clone()));
         let bound = box_bound_fn(mlp, q, boxes);
-        Self::with_groups(groups, bound, params)
+        let mut s = Self::with_groups(groups, bound, params);
+        s.order_key = order_key;
+        s
     }
 
     fn groups_for(n: usize, params: &SearchParams) -> Groups {
@@ -487,6 +523,7 @@ impl PagedSearch {
             batch: Vec::new(),
             descent: BinaryHeap::new(),
             descent_started: false,
+            order_key: None,
             descended: 0,
             kset: TopK::new(k),
             expand_set: TopK::new(e),
@@ -891,8 +928,11 @@ impl PagedSearch {
                     // pruned, as a random order checks them): the descent takes the highest
                     // bounds first, so its own checks rarely prune early even where bounds
                     // pay well. Bounds that do not prune send it back to random samples.
+                    // (A descent by box distance prunes nothing, and bounds nothing to give up.)
                     let st = self.stats;
-                    self.bound_while_it_pays(self.state.len() as u64, st.leaves_sampled + st.leaves_expanded + st.leaves_pruned, st.leaves_pruned);
+                    if self.order_key.is_none() {
+                        self.bound_while_it_pays(self.state.len() as u64, st.leaves_sampled + st.leaves_expanded + st.leaves_pruned, st.leaves_pruned);
+                    }
                     continue;
                 }
                 self.sampling_left = t; // line 21
@@ -945,7 +985,7 @@ impl PagedSearch {
     /// at 20,000 0.851 → 0.979. A model whose bounds do not prune keeps the paper's order (the
     /// give-up rule, `advance`).
     fn descends(&self) -> bool {
-        self.params.descend && self.bounding
+        self.params.descend && (self.bounding || self.order_key.is_some())
     }
 
     /// The unscored leaf of the highest bound, by a best-first walk down the groups: a
@@ -965,7 +1005,8 @@ impl PagedSearch {
                 let top = self.descent.peek()?;
                 (top.id as usize, top.similarity)
             };
-            if self.kset.threshold().is_some_and(|t| key < t) {
+            // (Box-distance keys are not scores: nothing is pruned by them.)
+            if self.order_key.is_none() && self.kset.threshold().is_some_and(|t| key < t) {
                 while let Some(r) = self.descent.pop() {
                     self.prune_unit(r.id as usize);
                 }
@@ -990,6 +1031,10 @@ impl PagedSearch {
         let n = self.state.len();
         let open = if u < n { self.state[u] == Leaf::Unscored } else { !self.group_pruned[u - n] };
         if !open {
+            return;
+        }
+        if let Some(key) = &self.order_key {
+            self.descent.push(Ranked::new(u as i64, key(u).min(cap), ()));
             return;
         }
         let t = self.kset.threshold();
@@ -1385,6 +1430,59 @@ mod tests {
             n += 1;
         }
         assert_eq!(n, rows.len());
+    }
+
+    /// Records the order leaves are read in.
+    struct Recording<'a>(&'a mut MemoryLeaves, Vec<usize>);
+
+    impl LeafStore for Recording<'_> {
+        fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
+            self.1.push(leaf);
+            self.0.read_leaf(leaf, out)
+        }
+        fn leaf_of(&self, r: u32) -> Option<usize> {
+            self.0.leaf_of(r)
+        }
+    }
+
+    #[test]
+    fn anytime_by_box_distance_takes_the_nearest_boxes_first_and_bounds_little() {
+        let (mlp, ids, rows, mut store, boxes) = setup(6000, 40);
+        let q = rows[777];
+        let pq = mlp.prepare(&q);
+        let by = |store: &mut MemoryLeaves, order, budget| {
+            let mut s = search(&mlp, &q, &boxes, SearchParams { k: 20, budget, anytime_order: order, ..Default::default() });
+            let mut rec = Recording(store, Vec::new());
+            s.run(&mut rec, &pq);
+            (s.stats(), rec.1, s)
+        };
+        let (bst, _, _) = by(&mut store, AnytimeOrder::Bounds, Budget::evaluations(1200));
+        let (st, read, _) = by(&mut store, AnytimeOrder::BoxDistance, Budget::evaluations(1200));
+        assert!(st.budget_stopped && st.rows_scored >= 1200 && st.rows_scored < 1240, "{st:?}");
+        assert!(st.leaves_pruned == 0, "{st:?}");
+        // Only the first random sample's checks bound anything: a budget of the sample alone
+        // computes as many bounds; the descent by bound computes more.
+        let (sample, _, _) = by(&mut store, AnytimeOrder::BoxDistance, Budget::evaluations(200));
+        assert_eq!(st.bounds_computed, sample.bounds_computed, "{st:?} against {sample:?}");
+        assert!(st.bounds_computed < bst.bounds_computed, "{st:?} against {bst:?}");
+        // After the sample (200 rows: 5 leaves), leaves come nearest box first.
+        let d: Vec<f32> = read[5..].iter().map(|&l| crate::geometry::box_squared_distance(&q.0, &boxes[l].0 .0, &boxes[l].1 .0)).collect();
+        assert!(d.windows(2).all(|w| w[0] <= w[1]), "{d:?}");
+        // The nearest boxes hold the query's own row.
+        assert!(read.iter().any(|&l| boxes[l].0 .0.iter().zip(&q.0).all(|(lo, x)| lo <= x) && boxes[l].1 .0.iter().zip(&q.0).all(|(hi, x)| hi >= x)));
+        // A budget covering every row scores every leaf: the exact answer, in order.
+        let (st, _, mut s) = by(&mut store, AnytimeOrder::BoxDistance, Budget::evaluations(rows.len() as u64 + 1));
+        assert_eq!(st.rows_scored, rows.len() as u64, "{st:?}");
+        for w in brute_force(&pq, &ids, &rows, 20) {
+            assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
+        }
+        // Exact searches ignore it: bounds, pruning, the same answer.
+        let mut s = search(&mlp, &q, &boxes, SearchParams { k: 20, anytime_order: AnytimeOrder::BoxDistance, ..Default::default() });
+        s.run(&mut store, &pq);
+        assert!(s.stats().bounds_computed > 0 && !s.stats().budget_stopped);
+        for w in brute_force(&pq, &ids, &rows, 20) {
+            assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
+        }
     }
 
     #[test]

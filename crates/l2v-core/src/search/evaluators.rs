@@ -292,7 +292,7 @@ struct RowSearch<'a> {
 impl<'a> RowSearch<'a> {
     fn new(index: &'a Index, pq: &'a PreparedQuery<'a>, k: usize, sample_period: usize, seed: u64, graph: bool) -> Self {
         let kk = k.max(1);
-        let params = SearchParams { k: kk, expansion: kk, sample_period, sample_block: BLOCK, budget: Budget::EXACT, seed, group_fanout: 1, descend: false };
+        let params = SearchParams { k: kk, expansion: kk, sample_period, sample_block: BLOCK, budget: Budget::EXACT, seed, group_fanout: 1, descend: false, ..Default::default() };
         let mut search = PagedSearch::unbounded(index.len(), params);
         search.set_threads(1);
         // With k = 0 nothing enters K, so nothing is expanded: the random order.

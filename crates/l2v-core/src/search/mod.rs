@@ -16,7 +16,7 @@ pub mod budget;
 pub mod evaluators;
 pub mod store;
 
-pub use algorithm1::{PagedSearch, SearchParams, SearchStats, UnitBoxes};
+pub use algorithm1::{AnytimeOrder, PagedSearch, SearchParams, SearchStats, UnitBoxes};
 pub use budget::Budget;
 pub use evaluators::{brute_force, Algorithm1, Anytime, Index, LinearScan};
 pub use store::{LeafRows, LeafStore, MemoryLeaves};
