@@ -14,16 +14,26 @@ pub fn quote_ident(s: &str) -> String {
 }
 
 /// The extension's schema, quoted, for splicing `schema.l2v_collections` and
-/// `OPERATOR(schema.<~>)` into internal SQL.
+/// `OPERATOR(schema.<~>)` into internal SQL: the namespace of its `l2v_embedding` type (an
+/// extension's objects live in its schema, and ALTER EXTENSION SET SCHEMA moves them all),
+/// read from the syscache. An SPI query here was planned at every planning of a query
+/// using `<~>` (the model check) and cost more than that planning itself.
 pub fn extension_schema() -> String {
-    crate::spi::one::<String>(
-        "SELECT n.nspname::pg_catalog.text FROM pg_catalog.pg_extension e \
-           JOIN pg_catalog.pg_namespace n ON n.oid OPERATOR(pg_catalog.=) e.extnamespace \
-          WHERE e.extname OPERATOR(pg_catalog.=) 'laser2vec'::pg_catalog.name",
-        &[],
-    )
-    .map(|s| quote_ident(&s))
-    .unwrap_or_else(|| error!("the laser2vec extension is not installed in this database"))
+    let ty = embedding_type_oid();
+    // SAFETY: a syscache look-up of a type OID; the tuple is only read before it is
+    // released, and get_namespace_name returns a palloc'd copy (NULL if there is none).
+    let name = unsafe {
+        let tup = pg_sys::SearchSysCache1(pg_sys::SysCacheIdentifier::TYPEOID as i32, pg_sys::Datum::from(ty));
+        if tup.is_null() {
+            None
+        } else {
+            let nsp = (*pg_sys::heap_tuple_get_struct::<pg_sys::FormData_pg_type>(tup)).typnamespace;
+            pg_sys::ReleaseSysCache(tup);
+            let n = pg_sys::get_namespace_name(nsp);
+            (!n.is_null()).then(|| CStr::from_ptr(n).to_string_lossy().into_owned())
+        }
+    };
+    name.map(|s| quote_ident(&s)).unwrap_or_else(|| error!("the laser2vec extension is not installed in this database"))
 }
 
 static EMBEDDING_TYPE: AtomicU32 = AtomicU32::new(0);

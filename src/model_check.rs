@@ -86,19 +86,34 @@ unsafe fn table_columns(root: *mut pg_sys::PlannerInfo, args: *mut pg_sys::List)
     out
 }
 
+thread_local! {
+    /// The registry look-up of [`check_column`], planned once per backend (and extension
+    /// schema): it runs at every planning of a query using `<~>` or `l2v_similarity` on a
+    /// table's column, and planning it each time was ~0.2 ms of each such query (perf of a
+    /// backend running index scans).
+    static LOOKUP: std::cell::RefCell<Option<(String, crate::spi::KeptPlan)>> = const { std::cell::RefCell::new(None) };
+}
+
 /// An ERROR if the column is a registered collection's embedding column made with another
 /// model than the session's.
 fn check_column(rel: Oid, att: i16) {
     let schema = crate::catalog::extension_schema();
-    let recorded = crate::spi::one::<String>(
-        &format!(
-            "SELECT c.model_id FROM {schema}.l2v_collections c \
-               JOIN pg_catalog.pg_attribute a ON a.attrelid OPERATOR(pg_catalog.=) c.collection::pg_catalog.oid \
-                AND a.attname OPERATOR(pg_catalog.=) c.embedding_column \
-              WHERE c.collection::pg_catalog.oid OPERATOR(pg_catalog.=) $1 AND a.attnum OPERATOR(pg_catalog.=) $2"
-        ),
-        &[rel.into(), att.into()],
-    );
+    let recorded = LOOKUP.with(|l| {
+        let mut l = l.borrow_mut();
+        if l.as_ref().is_none_or(|(s, _)| *s != schema) {
+            let plan = crate::spi::KeptPlan::new(
+                &format!(
+                    "SELECT c.model_id FROM {schema}.l2v_collections c \
+                       JOIN pg_catalog.pg_attribute a ON a.attrelid OPERATOR(pg_catalog.=) c.collection::pg_catalog.oid \
+                        AND a.attname OPERATOR(pg_catalog.=) c.embedding_column \
+                      WHERE c.collection::pg_catalog.oid OPERATOR(pg_catalog.=) $1 AND a.attnum OPERATOR(pg_catalog.=) $2"
+                ),
+                &[pg_sys::OIDOID, pg_sys::INT2OID],
+            );
+            *l = Some((schema, plan));
+        }
+        l.as_ref().expect("planned").1.one::<String>(&[rel.into(), att.into()])
+    });
     let Some(recorded) = recorded else { return };
     let session = crate::model::current_id();
     if recorded != session {
