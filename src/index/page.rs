@@ -339,6 +339,18 @@ impl<'a> PageRef<'a> {
 /// # Safety
 /// `rel` is open and `b` one of its blocks.
 pub unsafe fn page_items<T: OnPage>(rel: pg_sys::Relation, b: &Buf, kind: u16, max: usize) -> Vec<(u16, T)> {
+    let mut out = Vec::with_capacity(b.view().n_items() as usize);
+    // SAFETY: the contract.
+    unsafe { page_each(rel, b, kind, max, |off, t: &T| out.push((off, *t))) };
+    out
+}
+
+/// [`page_items`] handed to `f` one at a time, without collecting them (the scan reads
+/// every leaf it scores this way: a vector per leaf was a copy and an allocation too many).
+///
+/// # Safety
+/// `rel` is open and `b` one of its blocks.
+pub unsafe fn page_each<T: OnPage>(rel: pg_sys::Relation, b: &Buf, kind: u16, max: usize, mut f: impl FnMut(u16, &T)) {
     let (p, blk) = (b.view(), b.blkno());
     // SAFETY (for `corrupt`): the contract.
     unsafe {
@@ -349,15 +361,13 @@ pub unsafe fn page_items<T: OnPage>(rel: pg_sys::Relation, b: &Buf, kind: u16, m
         if n > max {
             corrupt(rel, blk, format!("has {n} line pointers, more than the {max} {} page can hold", kind_name(kind)));
         }
-        let mut out = Vec::with_capacity(n);
         for off in 1..=n as u16 {
             match p.slot::<T>(off) {
                 Slot::Unused => {}
-                Slot::Item(t) => out.push((off, t)),
+                Slot::Item(t) => f(off, &t),
                 Slot::Damaged(what) => corrupt(rel, blk, what),
             }
         }
-        out
     }
 }
 

@@ -207,9 +207,7 @@ impl LeafStore for PgLeaves {
         // is read under the share lock `b` holds, and items are copied out before it drops.
         unsafe {
             let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
-            for (_, it) in page_items::<LeafItem>(self.index, &b, PAGE_LEAF, leaf_capacity()) {
-                out.push(Embedding(it.emb), tid_key(&it.tid), &it.neighbours);
-            }
+            page_each(self.index, &b, PAGE_LEAF, leaf_capacity(), |_, it: &LeafItem| out.push(Embedding(it.emb), tid_key(&it.tid), &it.neighbours));
         }
         pg_sys::check_for_interrupts!();
     }

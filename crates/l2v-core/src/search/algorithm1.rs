@@ -737,6 +737,12 @@ impl PagedSearch {
     /// do. A cut from before the batch is lower than each leaf's own would have been, so more
     /// rows are scored exactly, never fewer; a row's score is the same bits either way.
     fn score_fresh(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, leaves: &[usize]) {
+        // Neighbour refs serve expansion only ([`Self::keep_scored`]): a descent or emission
+        // reads the rows without them (a third of a leaf item's bytes).
+        let degree = if self.descends() || self.emitting { 0 } else { store.degree() };
+        if self.rows.degree() != degree {
+            self.rows = LeafRows::new(degree);
+        }
         self.rows.clear();
         self.starts.clear();
         for &i in leaves {
@@ -881,9 +887,6 @@ impl PagedSearch {
     pub fn advance(&mut self, store: &mut dyn LeafStore, pq: &PreparedQuery, rows: u64) -> u64 {
         let start = self.stats.rows_scored;
         let step_end = start.saturating_add(rows);
-        if self.rows.degree() != store.degree() {
-            self.rows = LeafRows::new(store.degree());
-        }
         let t = self.params.sample_period.max(1) as u64;
         let mut batch = std::mem::take(&mut self.batch);
         while !self.phase1_done && self.stats.rows_scored < step_end && !self.out_of_budget() {
