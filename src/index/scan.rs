@@ -38,11 +38,13 @@ pub static MAX_TIME_MS: GucSetting<i32> = GucSetting::<i32>::new(0);
 pub static SEARCH_K: GucSetting<i32> = GucSetting::<i32>::new(200);
 pub static SAMPLING_PERIOD: GucSetting<i32> = GucSetting::<i32>::new(200);
 pub static EXPANSION: GucSetting<i32> = GucSetting::<i32>::new(0);
-pub static ANYTIME_ORDER: GucSetting<AnytimeOrderGuc> = GucSetting::<AnytimeOrderGuc>::new(AnytimeOrderGuc::Bounds);
+pub static ANYTIME_ORDER: GucSetting<AnytimeOrderGuc> = GucSetting::<AnytimeOrderGuc>::new(AnytimeOrderGuc::Auto);
 
 /// `l2v.anytime_order` (see `l2v_core::search::AnytimeOrder`).
 #[derive(pgrx::PostgresGucEnum, Clone, Copy, PartialEq, Eq, Debug)]
 pub enum AnytimeOrderGuc {
+    #[name = c"auto"]
+    Auto,
     #[name = c"bounds"]
     Bounds,
     #[name = c"distance"]
@@ -92,8 +94,8 @@ pub fn init_gucs() {
     );
     GucRegistry::define_enum_guc(
         c"l2v.anytime_order",
-        c"Order in which an anytime l2v index scan (l2v.max_evaluations, l2v.max_time_ms) takes leaves: bounds or distance.",
-        c"bounds (the default): by certified bound, as exact scans, which prunes leaves but costs about a row's score per leaf and group met; distance: by the query's distance to each leaf's box in embedding space, nearest first, which costs almost nothing per leaf and prunes nothing (suits models whose similarity falls with embedding distance, as the built-in one). Exact scans always use bounds.",
+        c"Order in which an anytime l2v index scan (l2v.max_evaluations, l2v.max_time_ms) takes leaves: auto, bounds or distance.",
+        c"bounds: by certified bound, as exact scans, which prunes leaves but costs about a row's score per leaf and group met; distance: by the query's distance to each leaf's box in embedding space, nearest first, which costs almost nothing per leaf and prunes nothing (suits models whose similarity falls with embedding distance); auto (the default): distance for a monotone head (the built-in one), bounds for any other. Exact scans always use bounds.",
         &ANYTIME_ORDER,
         GucContext::Userset,
         GucFlags::default(),
@@ -332,6 +334,7 @@ pub unsafe extern "C-unwind" fn amrescan(
                 deadline: (ms > 0).then(|| Instant::now() + Duration::from_millis(ms as u64)),
             },
             anytime_order: match ANYTIME_ORDER.get() {
+                AnytimeOrderGuc::Auto => AnytimeOrder::Auto,
                 AnytimeOrderGuc::Bounds => AnytimeOrder::Bounds,
                 AnytimeOrderGuc::Distance => AnytimeOrder::BoxDistance,
             },

@@ -132,8 +132,10 @@ RESET l2v.max_evaluations;
 SET l2v.max_time_ms = 1;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
 RESET l2v.max_time_ms;
--- leaves by box distance (l2v.anytime_order): a budget stops it as well; one that covers every
--- row scores every leaf, and the answer is the exact one (filters included)
+-- leaves by box distance (l2v.anytime_order; auto, the default, takes it for the built-in
+-- monotone head): a budget stops it as well; one that covers every row scores every leaf, and
+-- the answer is the exact one (filters included)
+SHOW l2v.anytime_order;
 SET l2v.anytime_order = 'distance';
 SET l2v.max_evaluations = 20;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;

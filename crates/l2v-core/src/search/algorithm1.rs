@@ -331,6 +331,10 @@ pub enum AnytimeOrder {
     /// neighbourhoods already assume (the shipped heads start as L2 and stay monotone in
     /// |q − v|). Not a bound, so it prunes nothing: the search spends its whole budget.
     BoxDistance,
+    /// `BoxDistance` for a monotone head ([`crate::kernel::MlpWeights::is_monotone`]: its
+    /// score never rises with a first-layer activation, and the shipped monotone heads' units
+    /// are functions of `q − v` that start as L2), `Bounds` for any other.
+    Auto,
 }
 
 impl Default for SearchParams {
@@ -489,7 +493,12 @@ impl PagedSearch {
     /// `params.group_fanout`).
     pub fn over_boxes(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>, params: SearchParams) -> Self {
         let groups = boxes.groups.clone();
-        let order_key = (params.anytime_order == AnytimeOrder::BoxDistance && !params.budget.is_exact()).then(|| box_distance_key(q, boxes.clone()));
+        let by_distance = match params.anytime_order {
+            AnytimeOrder::Bounds => false,
+            AnytimeOrder::BoxDistance => true,
+            AnytimeOrder::Auto => mlp.weights().is_monotone(),
+        };
+        let order_key = (by_distance && !params.budget.is_exact()).then(|| box_distance_key(q, boxes.clone()));
         let bound = box_bound_fn(mlp, q, boxes);
         let mut s = Self::with_groups(groups, bound, params);
         s.order_key = order_key;
@@ -1478,6 +1487,14 @@ mod tests {
         assert_eq!(st.rows_scored, rows.len() as u64, "{st:?}");
         for w in brute_force(&pq, &ids, &rows, 20) {
             assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
+        }
+        // Auto takes box distance for a monotone head, bounds for another.
+        let mono = synthetic::monotone_mlp(4, 64, 32);
+        assert!(mono.weights().is_monotone() && !mlp.weights().is_monotone());
+        for (m, want_distance) in [(&mono, true), (&mlp, false)] {
+            let mut s = search(m, &q, &boxes, SearchParams { k: 20, budget: Budget::evaluations(1200), anytime_order: AnytimeOrder::Auto, ..Default::default() });
+            s.run(&mut store, &m.prepare(&q));
+            assert_eq!(s.order_key.is_some(), want_distance);
         }
         // Exact searches ignore it: bounds, pruning, the same answer.
         let mut s = search(&mlp, &q, &boxes, SearchParams { k: 20, anytime_order: AnytimeOrder::BoxDistance, ..Default::default() });
