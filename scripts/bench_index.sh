@@ -208,7 +208,7 @@ SELECT format('| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |', $N,
             WHEN 'topk' THEN 'l2v index, exact (l2v_topk)'
             WHEN 'topk_sql' THEN 'l2v index, exact (l2v_topk read through SQL)'
             WHEN 'anytime_distance' THEN 'l2v index, anytime by distance (max_evaluations ' || budget || ')'
-            ELSE 'l2v index, anytime (max_evaluations ' || budget || ')' END
+            ELSE 'l2v index, anytime by bound (max_evaluations ' || budget || ')' END
     || CASE WHEN plan IN ('topk_noindex', 'topk_noindex_sql', 'index', 'topk', 'topk_sql') THEN ', ' || threads || CASE threads WHEN 1 THEN ' thread' ELSE ' threads' END ELSE '' END,
   round(p50::numeric, 1), round(p95::numeric, 1), round((p50 / (SELECT p50 FROM l2))::numeric, 2), round(scored),
   CASE WHEN plan = 'l2seq' THEN '' ELSE round(recall, 3)::text END,
