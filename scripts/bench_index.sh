@@ -119,6 +119,23 @@ TILES="$BUNDLE/tiles"; mkdir "$TILES"
 "${PSQL[@]}" "${DB[@]}" -c "COPY real_emb (rid, v) TO STDOUT" > "$TILES/real"
 "${PSQL[@]}" "${DB[@]}" -c "COPY noise (n, e) TO STDOUT" > "$TILES/noise"
 
+# anytime_ladder PLAN RUN: runs bench_run(RUN) at budgets of 0.5 %, 1 %, 1.5 %, 2 %, 5 %, ... of
+# N rows into runs as PLAN, smallest first, until mean recall ≥ 0.99; prints "B rows: R;" each.
+anytime_ladder() {
+  local out="" f b rec
+  for f in 0.005 0.01 0.015 0.02 0.05 0.1 0.2 0.4 0.7; do
+    b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
+    rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
+INSERT INTO runs SELECT '$1', *, $b FROM bench_run('$2', $K, $Q, $b);
+SELECT round(avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K), 3)
+  FROM runs r JOIN truth t USING (qid) WHERE r.plan = '$1' AND r.budget = $b;
+SQL
+)
+    out="$out $b rows: $rec;"
+    if [ "$(echo "$rec >= 0.99" | bc)" = 1 ]; then break; fi
+  done
+  echo "$out"
+}
 row() { printf '| %9s | %-52s | %8s | %8s | %8s | %11s | %7s | %s |\n' "$@"; }
 for N in $NS; do
   echo
@@ -163,32 +180,9 @@ INSERT INTO runs SELECT 'topk_sql', *, 0, 1 FROM bench_run('topk_sql', $K, $Q, 0
 -- the exact answer of each query, checked against the seq scan where it ran
 CREATE TABLE truth AS SELECT qid, ids FROM runs WHERE plan = 'index' AND threads = 1;
 SQL
-  # anytime: budgets as fractions of N, smallest first, until mean recall ≥ 0.99
-  ladder=""
-  for f in 0.005 0.01 0.02 0.05 0.1 0.2 0.4 0.7; do
-    b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
-    rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
-INSERT INTO runs SELECT 'anytime', *, $b FROM bench_run('index', $K, $Q, $b);
-SELECT round(avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K), 3)
-  FROM runs r JOIN truth t USING (qid) WHERE r.plan = 'anytime' AND r.budget = $b;
-SQL
-)
-    ladder="$ladder $b rows: $rec;"
-    if [ "$(echo "$rec >= 0.99" | bc)" = 1 ]; then break; fi
-  done
-  # the same ladder with leaves taken by box distance (l2v.anytime_order = distance)
-  ladder_d=""
-  for f in 0.005 0.01 0.015 0.02 0.05 0.1 0.2 0.4 0.7; do
-    b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
-    rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
-INSERT INTO runs SELECT 'anytime_distance', *, $b FROM bench_run('index_distance', $K, $Q, $b);
-SELECT round(avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K), 3)
-  FROM runs r JOIN truth t USING (qid) WHERE r.plan = 'anytime_distance' AND r.budget = $b;
-SQL
-)
-    ladder_d="$ladder_d $b rows: $rec;"
-    if [ "$(echo "$rec >= 0.99" | bc)" = 1 ]; then break; fi
-  done
+  # anytime: budgets as fractions of N, smallest first, until mean recall ≥ 0.99; leaves by
+  # bound (plan anytime) and by box distance (anytime_distance, l2v.anytime_order = distance)
+  ladder=$(anytime_ladder anytime index); ladder_d=$(anytime_ladder anytime_distance index_distance)
   "${PSQL[@]}" "${DB[@]}" <<SQL
 WITH s AS (
   SELECT r.plan, r.budget, r.threads, percentile_cont(0.5) WITHIN GROUP (ORDER BY r.ms) AS p50, percentile_cont(0.95) WITHIN GROUP (ORDER BY r.ms) AS p95,
