@@ -34,8 +34,8 @@ pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DI
 }
 
 /// Squared L2 distance from `q` to the nearest point of the box `lo..=hi` (0 inside it): a
-/// lower bound of `q`'s distance to every row in the box, and no more than the distance of a
-/// box holding it (so a group's is at most its children's).
+/// lower bound of `q`'s distance to every row in the box; a box holding another is no farther
+/// (so a group's is at most its children's).
 pub fn box_squared_distance(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
     let mut acc = [0f32; 8];
     for c in 0..DIM / 8 {
