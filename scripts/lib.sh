@@ -45,7 +45,12 @@ fsync = on
 CONF
     fi
     if ! as_postgres "$PG_BIN/pg_ctl" -D "$dir" status >/dev/null 2>&1; then
-        as_postgres "$PG_BIN/pg_ctl" -D "$dir" -l "$dir/server.log" -w -t 60 start >/dev/null
+        if ! as_postgres "$PG_BIN/pg_ctl" -D "$dir" -l "$dir/server.log" -w -t 60 start >/dev/null; then
+            # (a test's trap removes the directory: say why here)
+            echo "cluster_start: the server in $dir (port $port) did not start; the end of its log:" >&2
+            tail -n 30 "$dir/server.log" >&2
+            return 1
+        fi
     fi
 }
 
