@@ -493,12 +493,15 @@ impl PagedSearch {
     /// `params.group_fanout`).
     pub fn over_boxes(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>, params: SearchParams) -> Self {
         let groups = boxes.groups.clone();
-        let by_distance = match params.anytime_order {
-            AnytimeOrder::Bounds => false,
-            AnytimeOrder::BoxDistance => true,
-            AnytimeOrder::Auto => mlp.weights().is_monotone(),
-        };
-        let order_key = (by_distance && !params.budget.is_exact()).then(|| box_distance_key(q, boxes.clone()));
+        // (Exact searches decide nothing here: `Auto`'s look at every layer-2 weight is only
+        // for anytime ones.)
+        let by_distance = !params.budget.is_exact()
+            && match params.anytime_order {
+                AnytimeOrder::Bounds => false,
+                AnytimeOrder::BoxDistance => true,
+                AnytimeOrder::Auto => mlp.weights().is_monotone(),
+            };
+        let order_key = by_distance.then(|| box_distance_key(q, boxes.clone()));
         let bound = box_bound_fn(mlp, q, boxes);
         let mut s = Self::with_groups(groups, bound, params);
         s.order_key = order_key;
