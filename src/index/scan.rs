@@ -177,6 +177,8 @@ fn l2v_last_scan_stats() -> Option<pgrx::JsonB> {
         "read": read,
         "directory": super::directory::last_read(),
         "rows_scored": s.rows_scored,
+        "rows_exact": s.rows_exact,
+        "rows_held": s.rows_held,
         "rows_returned": s.rows_returned,
         "leaves_total": s.leaves_total,
         "leaves_visited": scored,

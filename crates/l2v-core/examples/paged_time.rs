@@ -3,7 +3,7 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH] [--order bounds|distance] [--no-cascade]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH] [--order bounds|distance] [--gate M|off] [--no-cascade]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
 //! (default: the cores, at most 8; the brute-force kernel stays on one); `--floor` also
@@ -13,8 +13,10 @@
 //! `--no-kept-layers` computes every box bound whole (no `FirstLayerCache`: the units'
 //! first layers are kept across the queries of a run otherwise, as the index keeps them);
 //! `--kernel PATH` sets the scoring path (`l2v.kernel`'s names; default `auto`); `--order
-//! distance` orders anytime searches by box distance ([`AnytimeOrder::BoxDistance`], `l2v.anytime_order`); `--no-cascade` scores
-//! without the cascade (`l2v.cascade = off`).
+//! distance` orders anytime searches by box distance ([`AnytimeOrder::BoxDistance`], `l2v.anytime_order`); `--gate M|off` sets the distance gate of a descent by
+//! distance (`SearchParams::distance_gate`: rows scored with the similarity only while among
+//! the M nearest read; default 4·k); `--no-cascade` scores without the cascade
+//! (`l2v.cascade = off`).
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
@@ -51,6 +53,12 @@ fn main() {
         Some("distance") => AnytimeOrder::BoxDistance,
         Some(o) => panic!("--order bounds|distance, not {o}"),
     };
+    // `--gate M|off`: the distance gate's rows (`SearchParams::distance_gate`; default GATE_FACTOR·k).
+    let distance_gate = match argv.iter().position(|a| a == "--gate").and_then(|i| argv.get(i + 1)).map(String::as_str) {
+        None => 0,
+        Some("off") => usize::MAX,
+        Some(m) => m.parse().expect("--gate M|off"),
+    };
     if std::env::args().any(|a| a == "--no-cascade") {
         l2v_core::cascade::set_enabled(false);
     }
@@ -65,7 +73,7 @@ fn main() {
     let mut out = String::new();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {}`  \n", argv[1..].join(" "));
-    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s), anytime order {:?}, cascade {}  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads(), anytime_order, if l2v_core::cascade::enabled() { "on" } else { "off" });
+    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s), anytime order {:?} (distance gate {}), cascade {}  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads(), anytime_order, match distance_gate { 0 => format!("{}·k", GATE_FACTOR), usize::MAX => "off".into(), m => m.to_string() }, if l2v_core::cascade::enabled() { "on" } else { "off" });
     let _ = writeln!(out, "N = {n} real embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
     let all = l2v_core::geometry::bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0]));
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
@@ -80,7 +88,7 @@ fn main() {
     }).collect();
     let med = |v: &mut Vec<f64>| { v.sort_by(f64::total_cmp); v[v.len() / 2] };
     let _ = writeln!(out, "Brute-force kernel (every row scored): {:.1} ms.\n", med(&mut tb));
-    let _ = writeln!(out, "| mode | group fan-out | start (bounder) | Algorithm 1 | emission | total | rows scored | bounds computed (of them groups) | groups pruned | recall |");
+    let _ = writeln!(out, "| mode | group fan-out | start (bounder) | Algorithm 1 | emission | total | rows scored (of them exact) | bounds computed (of them groups) | groups pruned | recall |");
     let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     // `--only exact|anytime` and `--fanout F`: one part of the table (profiling).
     let only = argv.iter().position(|a| a == "--only").and_then(|i| argv.get(i + 1)).cloned();
@@ -89,7 +97,7 @@ fn main() {
         None => vec![1, GROUP_FANOUT, 8],
     };
     let mut floor_notes = Vec::new();
-    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000), Budget::evaluations(5_000), Budget::evaluations(2_000)] {
+    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000), Budget::evaluations(10_000), Budget::evaluations(5_000), Budget::evaluations(2_000)] {
         if only.as_deref().is_some_and(|o| (o == "exact") != budget.is_exact()) {
             continue;
         }
@@ -100,12 +108,12 @@ fn main() {
                 unit_boxes.limit_first_layer_cache(0);
             }
             let (mut ts, mut trun, mut temit, mut ttot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-            let (mut scored, mut bounded, mut gb, mut gp, mut rec) = (0u64, 0u64, 0u64, 0u64, 0f64);
+            let (mut scored, mut exact, mut bounded, mut gb, mut gp, mut rec) = (0u64, 0u64, 0u64, 0u64, 0u64, 0f64);
             let mut floor_rows = 0u64;
             for (q, want) in qs.iter().zip(&truths) {
                 let t = Instant::now();
                 let pq = mlp.prepare(q);
-                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, descend, anytime_order, ..Default::default() });
+                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, descend, anytime_order, distance_gate, ..Default::default() });
                 let t1 = t.elapsed().as_secs_f64() * 1e3;
                 s.run(&mut store, &pq);
                 let t2 = t.elapsed().as_secs_f64() * 1e3;
@@ -140,12 +148,12 @@ fn main() {
                 if per_query {
                     eprintln!("{:?} fan-out {fanout}: {:.1} ms, {} rows scored, {} bounds ({} of groups), {} groups pruned, {:?}", budget.max_evaluations, t3, st.rows_scored, st.bounds_computed, st.groups_bounded, st.groups_pruned, st);
                 }
-                (scored += st.rows_scored, bounded += st.bounds_computed, gb += st.groups_bounded, gp += st.groups_pruned);
+                (scored += st.rows_scored, exact += st.rows_exact, bounded += st.bounds_computed, gb += st.groups_bounded, gp += st.groups_pruned);
             }
             let f = nq as f64;
             let mode = match budget.max_evaluations { None => "exact".to_string(), Some(m) => format!("anytime {m}") };
-            let _ = writeln!(out, "| {mode} | {fanout} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.0} ({:.0}) | {:.0} | {:.3} |",
-                med(&mut ts), med(&mut trun), med(&mut temit), med(&mut ttot), scored as f64 / f, bounded as f64 / f, gb as f64 / f, gp as f64 / f, rec / f);
+            let _ = writeln!(out, "| {mode} | {fanout} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} ({:.0}) | {:.0} ({:.0}) | {:.0} | {:.3} |",
+                med(&mut ts), med(&mut trun), med(&mut temit), med(&mut ttot), scored as f64 / f, exact as f64 / f, bounded as f64 / f, gb as f64 / f, gp as f64 / f, rec / f);
             if floor && budget.is_exact() {
                 floor_notes.push(format!("fan-out {fanout}: {:.0} rows a query in leaves whose bound reaches the k-th score, {:.0} scored", floor_rows as f64 / f, scored as f64 / f));
             }

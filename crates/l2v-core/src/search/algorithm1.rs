@@ -177,6 +177,65 @@ fn box_distance_key(q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> OrderKey {
     })
 }
 
+/// The distance gate of an anytime descent by box distance ([`SearchParams::distance_gate`]):
+/// of the rows the descent reads, only those among the `m` nearest to the query (L2) so far
+/// are scored with the similarity. A distance costs `DIM` operations, a similarity
+/// thousands, and a monotone head's similarity falls with the distance (1M real rows under
+/// v8, top-200, 20 queries: the 400 nearest rows held 0.9998 of the top 200, the 800 nearest
+/// all of them), so rows read far from the query cost little more than their reading. Not
+/// certified, as the descent's order is not: a leaf with rows held back is deferred with an
+/// unknown key (`+∞`, under its group's certified bound), so emission scores those rows
+/// before returning any row they might precede when the budget did not stop the search
+/// (which stays exact), and after the rows waiting otherwise.
+struct DistanceGate {
+    q: Embedding,
+    /// The nearest rows so far, keyed by minus their squared distance.
+    nearest: TopK,
+    /// Per leaf read, the set's threshold before its rows were offered: its rows below it
+    /// were held back (`−∞`: none were).
+    held_below: Vec<f32>,
+    /// Scratch: a leaf's rows let through, and their slots in the leaf's rows.
+    rows: Vec<Embedding>,
+    slots: Vec<u32>,
+}
+
+impl DistanceGate {
+    fn new(q: &Embedding, m: usize, leaves: usize) -> Self {
+        DistanceGate { q: *q, nearest: TopK::new(m), held_below: vec![f32::NEG_INFINITY; leaves], rows: Vec::new(), slots: Vec::new() }
+    }
+
+    /// Minus the squared distance of `e` (the nearest set's key; the same bits every time).
+    fn key(&self, e: &Embedding) -> f32 {
+        -crate::graph::squared_distance(&self.q, e)
+    }
+
+    /// Whether row `e` of leaf `leaf` was held back when the leaf was read.
+    fn held(&self, leaf: usize, e: &Embedding) -> bool {
+        let t = self.held_below[leaf];
+        t > f32::NEG_INFINITY && self.key(e) < t
+    }
+
+    /// Lets leaf `leaf`'s rows (`rows`, with `keys`) through into `self.rows`/`self.slots`
+    /// against the threshold from before them, offering them to the nearest set; says
+    /// whether any row was held back.
+    fn admit(&mut self, leaf: usize, rows: &[Embedding], keys: &[i64]) -> bool {
+        let t = self.nearest.threshold();
+        self.rows.clear();
+        self.slots.clear();
+        for (r, (e, &key)) in rows.iter().zip(keys).enumerate() {
+            let d = self.key(e);
+            if t.is_none_or(|t| d >= t) {
+                self.nearest.offer(key, d);
+                self.rows.push(*e);
+                self.slots.push(r as u32);
+            }
+        }
+        let held = self.rows.len() < rows.len();
+        self.held_below[leaf] = if held { t.unwrap_or(f32::NEG_INFINITY) } else { f32::NEG_INFINITY };
+        held
+    }
+}
+
 /// Leaves per group, and groups per group above, when `SearchParams::group_fanout` is 0.
 /// Leaves are laid out in median-split order ([`crate::geometry::order_into_leaves`]), so
 /// consecutive leaves are alike and a group's box is not much wider than its leaves'. Box
@@ -290,6 +349,9 @@ impl Groups {
 /// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
 pub const EXPANSION_FACTOR: usize = 50;
 
+/// The distance gate's rows as a multiple of k when `SearchParams::distance_gate` is 0.
+pub const GATE_FACTOR: usize = 4;
+
 #[derive(Clone, Debug)]
 pub struct SearchParams {
     /// The rank whose score prunes leaves (the query's k).
@@ -316,6 +378,11 @@ pub struct SearchParams {
     pub descend: bool,
     /// What an anytime search's descent orders units by (exact searches: bounds always).
     pub anytime_order: AnytimeOrder,
+    /// A descent by box distance scores with the similarity only the rows among the
+    /// `distance_gate` nearest to the query (L2) of those it read so far (the **distance
+    /// gate**); 0 means [`GATE_FACTOR`]·k, `usize::MAX` no gate; never below k. See
+    /// [`DistanceGate`].
+    pub distance_gate: usize,
 }
 
 /// The key of an anytime search's descent ([`SearchParams::anytime_order`]).
@@ -339,12 +406,13 @@ pub enum AnytimeOrder {
 
 impl Default for SearchParams {
     fn default() -> Self {
-        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0, descend: true, anytime_order: AnytimeOrder::Bounds }
+        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0, descend: true, anytime_order: AnytimeOrder::Bounds, distance_gate: 0 }
     }
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SearchStats {
+    /// Rows read and scored, each once (a deferred leaf scored again is not counted again).
     pub rows_scored: u64,
     /// Of those, rows whose exact (fp32) score was computed: all of them on an fp32 kernel
     /// path; with a fast kernel ([`crate::kernel`]) phase 1 skips rows whose certified
@@ -370,6 +438,9 @@ pub struct SearchStats {
     pub groups_bounded: u64,
     pub groups_pruned: u64,
     pub rows_returned: u64,
+    /// Rows of `rows_scored` the distance gate held back in phase 1 ([`DistanceGate`]): read
+    /// and measured, not scored with the similarity.
+    pub rows_held: u64,
     /// Whether a budget stopped the search (the order may then be approximate).
     pub budget_stopped: bool,
 }
@@ -440,6 +511,8 @@ pub struct PagedSearch {
     /// [`AnytimeOrder::BoxDistance`]: the descent's key of a unit (minus its box distance),
     /// instead of its bound; `None` otherwise.
     order_key: Option<OrderKey>,
+    /// With `order_key`: the distance gate, unless the params turned it off.
+    gate: Option<DistanceGate>,
     /// Leaves the descent scored.
     descended: usize,
     /// Scored rows waiting to be returned, best first (ties: the smaller key).
@@ -503,8 +576,16 @@ impl PagedSearch {
             };
         let order_key = by_distance.then(|| box_distance_key(q, boxes.clone()));
         let bound = box_bound_fn(mlp, q, boxes);
+        let gate = match params.distance_gate {
+            _ if !by_distance => None,
+            usize::MAX => None,
+            0 => Some(params.k.max(1).saturating_mul(GATE_FACTOR)),
+            m => Some(m.max(params.k.max(1))),
+        };
+        let leaves = groups.leaves();
         let mut s = Self::with_groups(groups, bound, params);
         s.order_key = order_key;
+        s.gate = gate.map(|m| DistanceGate::new(q, m, leaves));
         s
     }
 
@@ -536,6 +617,7 @@ impl PagedSearch {
             descent: BinaryHeap::new(),
             descent_started: false,
             order_key: None,
+            gate: None,
             descended: 0,
             kset: TopK::new(k),
             expand_set: TopK::new(e),
@@ -729,13 +811,16 @@ impl PagedSearch {
         self.rows.clear();
         store.read_leaf(i, &mut self.rows);
         let n = self.rows.embeddings.len();
-        self.stats.rows_scored += n as u64;
+        // (Its rows were counted when first read: `rows_scored` and `rows_exact` count rows,
+        // not readings, so a budget covering every row leaves emission free to finish
+        // exactly; `leaves_rescored` counts these.)
         self.scores.resize(n, 0.0);
         self.parts[0].scorer.score_exact(pq, &self.rows.embeddings, &mut self.scores);
-        self.stats.rows_exact += n as u64;
-        // The rows kept the first time are out already or waiting.
+        // The rows kept the first time are out already or waiting; those the distance gate
+        // held back are not.
+        let gate = self.gate.as_ref();
         for r in 0..n {
-            if self.scores[r] < cut {
+            if self.scores[r] < cut || gate.is_some_and(|g| g.held(i, &self.rows.embeddings[r])) {
                 self.waiting.push(Ranked::new(self.rows.keys[r], self.scores[r], ()));
             }
         }
@@ -771,6 +856,9 @@ impl PagedSearch {
         // work, never the answer. With K's threshold as the cut (K = 50k rows) far more rows
         // passed the cascade; the k-th's made phase 1 ~2.5× faster on 300K real rows, exact
         // and anytime, with the same anytime recall (examples/paged_time.rs, paged_recall.rs).
+        if !self.emitting && self.gate.is_some() {
+            return self.score_gated(pq, leaves);
+        }
         let reach = if self.emitting { None } else { self.kset.threshold() };
         let used = parts_for(leaves.len(), self.parts.len(), MIN_PART_LEAVES);
         let (rows, starts, n) = (&self.rows.embeddings, &self.starts, leaves.len());
@@ -807,6 +895,29 @@ impl PagedSearch {
             }
         }
         self.parts = std::mem::take(&mut parts);
+    }
+
+    /// [`Self::score_fresh`]'s scoring behind the distance gate, a leaf at a time on this
+    /// thread (an anytime search takes one leaf at a time): rows held back go into their
+    /// leaf's deferred key as unknown (`+∞`).
+    fn score_gated(&mut self, pq: &PreparedQuery, leaves: &[usize]) {
+        let mut gate = self.gate.take().expect("a gate");
+        let mut picked = std::mem::take(&mut self.parts[0].picked);
+        for (j, &i) in leaves.iter().enumerate() {
+            let (a, b) = (self.starts[j], self.starts[j + 1]);
+            let held = gate.admit(i, &self.rows.embeddings[a..b], &self.rows.keys[a..b]);
+            self.stats.rows_held += (b - a - gate.rows.len()) as u64;
+            // (The gate's set holds at least k rows, all scored and offered to the k set
+            // before any is held back: a row held back always finds a threshold to defer to.)
+            debug_assert!(!held || self.kset.threshold().is_some());
+            picked.clear();
+            let reach = self.kset.threshold();
+            let slots = &gate.slots;
+            let left_out = self.parts[0].scorer.score_reaching(pq, &gate.rows, reach, |r, s| picked.push((a as u32 + slots[r], s)));
+            self.keep_scored(i, &picked, if held { f32::INFINITY } else { left_out });
+        }
+        self.parts[0].picked = picked;
+        self.gate = Some(gate);
     }
 
     /// The sets' step for freshly scored leaf `i`: its rows `picked` (row in `self.rows`,
@@ -1505,6 +1616,57 @@ mod tests {
         assert!(s.stats().bounds_computed > 0 && !s.stats().budget_stopped);
         for w in brute_force(&pq, &ids, &rows, 20) {
             assert_eq!(s.next(&mut store, &pq).map(|r| r.0), Some(w.id));
+        }
+    }
+
+    /// The distance gate ([`DistanceGate`]): a descent by distance scores with the
+    /// similarity only rows among the nearest read, rows it held back still come out (each
+    /// once) when pulled, and a budget covering every row stays exact.
+    #[test]
+    fn distance_gate_scores_the_nearest_rows_and_loses_none() {
+        let mono = synthetic::monotone_mlp(4, 64, 32);
+        let rows = synthetic::robot_log(6000, 9);
+        let ids: Vec<i64> = (0..rows.len() as i64).map(|i| (i * 7919) % 6007).collect();
+        let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 40, &GraphParams { epsilon: f32::INFINITY, max_degree: MAX_DEGREE, ..Default::default() });
+        let k = 20;
+        for qi in [5usize, 777, 4321] {
+            let q = Embedding(std::array::from_fn(|d| rows[qi].0[d] + 0.003 * (d % 5) as f32));
+            let pq = mono.prepare(&q);
+            let want = brute_force(&pq, &ids, &rows, rows.len());
+            let run = |store: &mut MemoryLeaves, gate: usize, budget: Budget| {
+                let mut s = search(&mono, &q, &boxes, SearchParams { k, budget, anytime_order: AnytimeOrder::Auto, distance_gate: gate, ..Default::default() });
+                s.run(store, &pq);
+                let st = s.stats();
+                let all: Vec<(i64, f32)> = std::iter::from_fn(|| s.next(store, &pq)).collect();
+                (st, all)
+            };
+            let budget = Budget::evaluations(2000);
+            let (open, open_rows) = run(&mut store, usize::MAX, budget);
+            let (gated, gated_rows) = run(&mut store, 0, budget);
+            assert_eq!(gated.rows_scored, open.rows_scored, "the same leaves read");
+            // Of ~2,000 rows read, only the gate's 4·k = 80 nearest so far (and any nearer
+            // found later) are scored; without it every row the cascade cannot rule out.
+            assert_eq!(open.rows_held, 0);
+            assert!(gated.rows_held > gated.rows_scored / 2, "{gated:?}");
+            assert!(gated.rows_exact + gated.rows_held <= gated.rows_scored, "{gated:?}");
+            // Held-back rows come out too: every row once, whatever the gate did.
+            for got in [&open_rows, &gated_rows] {
+                let mut keys: Vec<i64> = got.iter().map(|r| r.0).collect();
+                keys.sort_unstable();
+                let mut all = ids.clone();
+                all.sort_unstable();
+                assert_eq!(keys, all);
+            }
+            // The first k: the gate's nearest rows hold the query's best under this head.
+            let truth: std::collections::HashSet<i64> = want[..k].iter().map(|w| w.id).collect();
+            let hits = |got: &[(i64, f32)]| got[..k].iter().filter(|r| truth.contains(&r.0)).count();
+            assert!(hits(&gated_rows) + 1 >= hits(&open_rows), "gated {} against {} of {k}", hits(&gated_rows), hits(&open_rows));
+            // A budget covering every row: exact, in order, bits and all.
+            let (st, exact) = run(&mut store, 0, Budget::evaluations(rows.len() as u64 + 1));
+            assert!(!st.budget_stopped);
+            for (got, w) in exact.iter().zip(&want) {
+                assert_eq!((got.0, got.1.to_bits()), (w.id, w.similarity.to_bits()));
+            }
         }
     }
 
