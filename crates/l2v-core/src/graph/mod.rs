@@ -163,17 +163,8 @@ fn epsilon_squared(epsilon: f32) -> f32 {
     }
 }
 
-/// `‖a − b‖²` in 8 lanes so it vectorises.
-pub fn squared_distance(a: &Embedding, b: &Embedding) -> f32 {
-    let mut acc = [0f32; 8];
-    for (ca, cb) in a.0.chunks_exact(8).zip(b.0.chunks_exact(8)) {
-        for l in 0..8 {
-            let d = ca[l] - cb[l];
-            acc[l] += d * d;
-        }
-    }
-    (acc[0] + acc[4]) + (acc[1] + acc[5]) + (acc[2] + acc[6]) + (acc[3] + acc[7])
-}
+/// (Kept here for the graph's callers; it lives with the other distances.)
+pub use crate::geometry::squared_distance;
 
 /// The leaves of one random-projection tree over `ids`, handed to `visit` (reorders `ids`).
 fn rp_leaves(

@@ -524,6 +524,8 @@ pub struct PagedSearch {
     open: Vec<bool>,
     cut: Vec<f32>,
     emitting: bool,
+    /// Whether emission's walk (`pending`, `open`) was set up (see `emit`).
+    walk_started: bool,
     stats: SearchStats,
     /// The rows of the leaves being scored (one leaf, or a batch: see [`Self::run`]), and
     /// where each leaf's rows start in it.
@@ -585,6 +587,11 @@ impl PagedSearch {
         let leaves = groups.leaves();
         let mut s = Self::with_groups(groups, bound, params);
         s.order_key = order_key;
+        if by_distance {
+            // No random sample first: it would only spend the budget far from the query
+            // (its k-th score serves bounds, which a descent by distance does not use).
+            s.sampling_left = 0;
+        }
         s.gate = gate.map(|m| DistanceGate::new(q, m, leaves));
         s
     }
@@ -638,6 +645,7 @@ impl PagedSearch {
             open: Vec::new(),
             cut: Vec::new(),
             emitting: false,
+            walk_started: false,
             rows: LeafRows::default(),
             starts: Vec::new(),
             scores: Vec::new(),
@@ -1247,6 +1255,13 @@ impl PagedSearch {
         if !self.emitting {
             self.emitting = true;
             self.frontier.clear();
+        }
+        // Anytime, once the budget is spent, rows waiting leave before any leaf is scored:
+        // the walk over units (bounds of the top ones, and a pass over every leaf) waits
+        // until none is left.
+        let waiting_first = !self.waiting.is_empty() && (self.stats.budget_stopped || self.out_of_budget());
+        if !self.walk_started && !waiting_first {
+            self.walk_started = true;
             // Only groups holding a leaf not scored yet are walked (emission scores leaves
             // only through this walk, so a group closed now stays closed).
             self.open = vec![false; self.groups.units() - n];
@@ -1586,13 +1601,12 @@ mod tests {
         let (st, read, _) = by(&mut store, AnytimeOrder::BoxDistance, Budget::evaluations(1200));
         assert!(st.budget_stopped && st.rows_scored >= 1200 && st.rows_scored < 1240, "{st:?}");
         assert!(st.leaves_pruned == 0, "{st:?}");
-        // Only the first random sample's checks bound anything: a budget of the sample alone
-        // computes as many bounds; the descent by bound computes more.
-        let (sample, _, _) = by(&mut store, AnytimeOrder::BoxDistance, Budget::evaluations(200));
-        assert_eq!(st.bounds_computed, sample.bounds_computed, "{st:?} against {sample:?}");
-        assert!(st.bounds_computed < bst.bounds_computed, "{st:?} against {bst:?}");
-        // After the sample (200 rows: 5 leaves), leaves come nearest box first.
-        let d: Vec<f32> = read[5..].iter().map(|&l| crate::geometry::box_squared_distance(&q.0, &boxes[l].0 .0, &boxes[l].1 .0)).collect();
+        // No random sample first and no bound at all in phase 1; the descent by bound
+        // computes many.
+        assert_eq!(st.bounds_computed, 0, "{st:?}");
+        assert!(bst.bounds_computed > 0, "{bst:?}");
+        // Leaves come nearest box first, from the first.
+        let d: Vec<f32> = read.iter().map(|&l| crate::geometry::box_squared_distance(&q.0, &boxes[l].0 .0, &boxes[l].1 .0)).collect();
         assert!(d.windows(2).all(|w| w[0] <= w[1]), "{d:?}");
         // The nearest boxes hold the query's own row.
         assert!(read.iter().any(|&l| boxes[l].0 .0.iter().zip(&q.0).all(|(lo, x)| lo <= x) && boxes[l].1 .0.iter().zip(&q.0).all(|(hi, x)| hi >= x)));
