@@ -119,11 +119,11 @@ TILES="$BUNDLE/tiles"; mkdir "$TILES"
 "${PSQL[@]}" "${DB[@]}" -c "COPY real_emb (rid, v) TO STDOUT" > "$TILES/real"
 "${PSQL[@]}" "${DB[@]}" -c "COPY noise (n, e) TO STDOUT" > "$TILES/noise"
 
-# anytime_ladder PLAN RUN: runs bench_run(RUN) at budgets of 0.5 %, 1 %, 1.5 %, 2 %, 5 %, ... of
+# anytime_ladder PLAN RUN: runs bench_run(RUN) at budgets of 0.5 %, 0.75 %, 1 %, 1.5 %, 2 %, 5 %, ... of
 # N rows into runs as PLAN, smallest first, until mean recall ≥ 0.99; prints "B rows: R;" each.
 anytime_ladder() {
   local out="" f b rec
-  for f in 0.005 0.01 0.015 0.02 0.05 0.1 0.2 0.4 0.7; do
+  for f in 0.005 0.0075 0.01 0.015 0.02 0.05 0.1 0.2 0.4 0.7; do
     b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
     rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
 INSERT INTO runs SELECT '$1', *, $b FROM bench_run('$2', $K, $Q, $b);
