@@ -292,28 +292,57 @@ impl<'a> PageRef<'a> {
         (lower.saturating_sub(hdr) / size_of::<pg_sys::ItemIdData>()) as u16
     }
 
-    /// Item `off` (1-based), copied out, checked to lie inside the page with `T`'s size.
-    pub fn slot<T: OnPage>(&self, off: u16) -> Slot<T> {
+    /// Where item `off` (1-based) starts, checked to lie inside the page with `T`'s size:
+    /// `Ok(None)` for an unused line pointer, `Err` (the reason) for anything l2v never writes.
+    fn item_start<T: OnPage>(&self, off: u16) -> Result<Option<usize>, String> {
         if off == 0 || off > self.n_items() {
-            return Slot::Damaged(format!("item {off} does not exist ({} line pointers)", self.n_items()));
+            return Err(format!("item {off} does not exist ({} line pointers)", self.n_items()));
         }
         let h = self.header();
         // SAFETY: `off` is within the line pointer array, which lies below pd_lower (checked
-        // by PostgreSQL to be inside the page); the item is read only when its line pointer
-        // is in use, exactly `size_of::<T>()` bytes long and between pd_upper and pd_special,
-        // i.e. inside the page; unaligned, since PostgreSQL aligns items to MAXALIGN only; any
-        // bit pattern is a valid `T` (`OnPage`).
-        unsafe {
+        // by PostgreSQL to be inside the page).
+        let (start, len, flags) = unsafe {
             let id = pg_sys::PageGetItemId(self.page, off);
-            let (start, len) = ((*id).lp_off() as usize, (*id).lp_len() as usize);
-            match (*id).lp_flags() {
-                pg_sys::LP_UNUSED => Slot::Unused,
-                pg_sys::LP_NORMAL if len != size_of::<T>() => Slot::Damaged(format!("item {off} is {len} bytes, not {}", size_of::<T>())),
-                pg_sys::LP_NORMAL if start < h.pd_upper as usize || start + len > h.pd_special as usize => {
-                    Slot::Damaged(format!("item {off} (bytes {start}..{}) lies outside the page's item space", start + len))
-                }
-                pg_sys::LP_NORMAL => Slot::Item(std::ptr::read_unaligned((self.page as *const u8).add(start) as *const T)),
-                flags => Slot::Damaged(format!("item {off} has line pointer state {flags}, which l2v never writes")),
+            ((*id).lp_off() as usize, (*id).lp_len() as usize, (*id).lp_flags())
+        };
+        match flags {
+            pg_sys::LP_UNUSED => Ok(None),
+            pg_sys::LP_NORMAL if len != size_of::<T>() => Err(format!("item {off} is {len} bytes, not {}", size_of::<T>())),
+            pg_sys::LP_NORMAL if start < h.pd_upper as usize || start + len > h.pd_special as usize => {
+                Err(format!("item {off} (bytes {start}..{}) lies outside the page's item space", start + len))
+            }
+            pg_sys::LP_NORMAL => Ok(Some(start)),
+            flags => Err(format!("item {off} has line pointer state {flags}, which l2v never writes")),
+        }
+    }
+
+    /// Item `off` (1-based), copied out, checked to lie inside the page with `T`'s size.
+    pub fn slot<T: OnPage>(&self, off: u16) -> Slot<T> {
+        match self.item_start::<T>(off) {
+            Err(what) => Slot::Damaged(what),
+            Ok(None) => Slot::Unused,
+            // SAFETY: the item's `size_of::<T>()` bytes lie inside the page (`item_start`);
+            // unaligned, since PostgreSQL aligns items to MAXALIGN only; any bit pattern is a
+            // valid `T` (`OnPage`).
+            Ok(Some(start)) => Slot::Item(unsafe { std::ptr::read_unaligned((self.page as *const u8).add(start) as *const T) }),
+        }
+    }
+
+    /// Item `off` handed to `f` where it lies on the page, without a copy when its address
+    /// suits `T`'s alignment (always for l2v's items: MAXALIGN'd, of 4-byte fields), else
+    /// copied; as [`Self::slot`] otherwise (`Ok(None)`: unused).
+    pub fn with_item<T: OnPage, R>(&self, off: u16, f: impl FnOnce(&T) -> R) -> Result<Option<R>, String> {
+        let Some(start) = self.item_start::<T>(off)? else { return Ok(None) };
+        // SAFETY: the item's `size_of::<T>()` bytes lie inside the page (`item_start`), which
+        // the caller's buffer lock keeps in place and unchanged for `self`'s lifetime, longer
+        // than `f`'s borrow; the pointer is checked aligned for `T` before it is referenced;
+        // any bit pattern is a valid `T` (`OnPage`).
+        unsafe {
+            let ptr = (self.page as *const u8).add(start) as *const T;
+            if ptr.is_aligned() {
+                Ok(Some(f(&*ptr)))
+            } else {
+                Ok(Some(f(&std::ptr::read_unaligned(ptr))))
             }
         }
     }
@@ -362,10 +391,8 @@ pub unsafe fn page_each<T: OnPage>(rel: pg_sys::Relation, b: &Buf, kind: u16, ma
             corrupt(rel, blk, format!("has {n} line pointers, more than the {max} {} page can hold", kind_name(kind)));
         }
         for off in 1..=n as u16 {
-            match p.slot::<T>(off) {
-                Slot::Unused => {}
-                Slot::Item(t) => f(off, &t),
-                Slot::Damaged(what) => corrupt(rel, blk, what),
+            if let Err(what) = p.with_item::<T, ()>(off, |t| f(off, t)) {
+                corrupt(rel, blk, what);
             }
         }
     }

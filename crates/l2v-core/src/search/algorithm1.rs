@@ -53,7 +53,7 @@
 
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds, FirstLayerCache};
 use crate::embedding::{Embedding, DIM};
-use crate::geometry::bounding_box;
+use crate::geometry::{bounding_box, coarse_squared_distance, CoarseBoxes};
 use crate::graph::refs::NO_REF;
 use crate::kernel::KernelPath;
 use crate::sampling::RandomOrder;
@@ -86,6 +86,9 @@ pub struct UnitBoxes {
     hi: Vec<f32>,
     /// The root's box (every leaf's): it sizes the bounds' rounding slack.
     all: ([f32; DIM], [f32; DIM]),
+    /// The same boxes on a grid over `all`, for a descent by box distance
+    /// ([`AnytimeOrder::BoxDistance`]).
+    coarse: CoarseBoxes,
     /// The units' first layers, kept as queries bound them (the bound's query-independent
     /// part). Borrowed for one bound call at a time, on the thread that bounds, so several
     /// searches over the same boxes (two scans of one index in a query) can share it.
@@ -120,7 +123,8 @@ impl UnitBoxes {
         }
         let all = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
         let first_layer = std::cell::RefCell::new(FirstLayerCache::new(groups.units(), usize::MAX));
-        UnitBoxes { groups, lo, hi, all, first_layer }
+        let coarse = CoarseBoxes::new(&lo, &hi, &all);
+        UnitBoxes { groups, lo, hi, all, coarse, first_layer }
     }
 
     /// Keeps at most `bytes` of the units' first layers from now on ([`FirstLayerCache`];
@@ -150,7 +154,7 @@ impl UnitBoxes {
 
     /// Heap bytes held (a cache's accounting), without the kept first layers.
     pub fn heap_bytes(&self) -> usize {
-        (self.lo.capacity() + self.hi.capacity()) * std::mem::size_of::<f32>() + self.groups.starts.capacity() * std::mem::size_of::<usize>()
+        (self.lo.capacity() + self.hi.capacity()) * std::mem::size_of::<f32>() + self.groups.starts.capacity() * std::mem::size_of::<usize>() + self.coarse.heap_bytes()
     }
 }
 
@@ -167,14 +171,12 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes
 /// A descent key per unit, larger first ([`AnytimeOrder::BoxDistance`]).
 type OrderKey = Box<dyn Fn(usize) -> f32>;
 
-/// Minus the squared distance from `q` to unit `u`'s box: a group's key is at least its
-/// children's, so the best-first descent meets leaves nearest box first.
+/// Minus the squared distance from `q` to unit `u`'s box on the grid ([`CoarseBoxes`]: a
+/// quarter of the bytes, and the descent meets ~20 units a leaf it scores): a group's key is
+/// at least its children's, so the best-first descent meets leaves nearest box first.
 fn box_distance_key(q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> OrderKey {
-    let q = q.0;
-    Box::new(move |u| {
-        let (lo, hi) = boxes.unit(u);
-        -crate::geometry::box_squared_distance(&q, lo, hi)
-    })
+    let cq = boxes.coarse.query(&q.0);
+    Box::new(move |u| -coarse_squared_distance(&cq, boxes.coarse.unit(u)))
 }
 
 /// The distance gate of an anytime descent by box distance ([`SearchParams::distance_gate`]):
@@ -392,8 +394,8 @@ pub enum AnytimeOrder {
     /// row's score) per unit met, which at 1M rows is as much work as the rows scored.
     #[default]
     Bounds,
-    /// The query's distance to the unit's box in embedding space
-    /// ([`crate::geometry::box_squared_distance`], nearest first): `DIM` operations a unit.
+    /// The query's distance to the unit's box in embedding space, nearest first (the box on
+    /// a grid, [`crate::geometry::CoarseBoxes`]): `DIM` operations a unit.
     /// It suits models whose similarity falls with that distance, as the ε-graph's
     /// neighbourhoods already assume (the shipped heads start as L2 and stay monotone in
     /// |q − v|). Not a bound, so it prunes nothing: the search spends its whole budget.
@@ -1605,8 +1607,11 @@ mod tests {
         // computes many.
         assert_eq!(st.bounds_computed, 0, "{st:?}");
         assert!(bst.bounds_computed > 0, "{bst:?}");
-        // Leaves come nearest box first, from the first.
-        let d: Vec<f32> = read.iter().map(|&l| crate::geometry::box_squared_distance(&q.0, &boxes[l].0 .0, &boxes[l].1 .0)).collect();
+        // Leaves come nearest box first (on the grid over every leaf's box), from the first.
+        let (lo, hi): (Vec<f32>, Vec<f32>) = (boxes.iter().flat_map(|b| b.0 .0).collect(), boxes.iter().flat_map(|b| b.1 .0).collect());
+        let coarse = CoarseBoxes::new(&lo, &hi, &bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0])));
+        let cq = coarse.query(&q.0);
+        let d: Vec<f32> = read.iter().map(|&l| coarse_squared_distance(&cq, coarse.unit(l))).collect();
         assert!(d.windows(2).all(|w| w[0] <= w[1]), "{d:?}");
         // The nearest boxes hold the query's own row.
         assert!(read.iter().any(|&l| boxes[l].0 .0.iter().zip(&q.0).all(|(lo, x)| lo <= x) && boxes[l].1 .0.iter().zip(&q.0).all(|(hi, x)| hi >= x)));
