@@ -159,10 +159,17 @@ impl UnitBoxes {
 }
 
 /// Bounds of the units of `boxes` for query `q`: IBP and CROWN over each box ([`BoxBounds`],
-/// the one bound module); the rounding slack is taken over the root's box.
-fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> BoundFn {
-    let mut bb = BoxBounds::new(&mlp.prepare(q), &boxes.all.0, &boxes.all.1);
+/// the one bound module); the rounding slack is taken over the root's box. `lazy`: the
+/// bounder is made on the first bound asked for (a search that may need none: an anytime
+/// descent by distance bounds only once its rows run out), at the cost of a copy of the model.
+fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes>, lazy: bool) -> BoundFn {
+    let make = |mlp: &SimilarityMlp, q: &Embedding, boxes: &UnitBoxes| BoxBounds::new(&mlp.prepare(q), &boxes.all.0, &boxes.all.1);
+    let (mut bb, mut later) = if lazy { (None, Some((mlp.clone(), *q))) } else { (Some(make(mlp, q, &boxes)), None) };
     Box::new(move |units, below, out| {
+        let bb = bb.get_or_insert_with(|| {
+            let (mlp, q) = later.take().expect("the model, until the bounder is made");
+            make(&mlp, &q, &boxes)
+        });
         let mut kept = boxes.first_layer.borrow_mut();
         bb.upper_bounds_of_units(&mut kept, units, |i| boxes.unit(i), below, out);
     })
@@ -579,7 +586,7 @@ impl PagedSearch {
                 AnytimeOrder::Auto => mlp.weights().is_monotone(),
             };
         let order_key = by_distance.then(|| box_distance_key(q, boxes.clone()));
-        let bound = box_bound_fn(mlp, q, boxes);
+        let bound = box_bound_fn(mlp, q, boxes, by_distance);
         let gate = match params.distance_gate {
             _ if !by_distance => None,
             usize::MAX => None,
