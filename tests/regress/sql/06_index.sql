@@ -144,6 +144,18 @@ SET l2v.max_evaluations = 1000000;
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, g)) AS exact_by_distance_covering_all
   FROM iqueries, (VALUES (1), (50)) ks(k), (VALUES (NULL), (3)) gs(g);
 RESET l2v.max_evaluations;
+-- the distance gate: with k = 5 (a gate of 20 rows) most of the 400 rows read are held back,
+-- not scored with the similarity; pulled past k, every row still comes out, once
+SET l2v.search_k = 5;
+SET l2v.max_evaluations = 400;
+SELECT count(*) = (SELECT count(*) FROM iscans WHERE embedding IS NOT NULL) AS every_row, count(DISTINCT id) = count(*) AS each_once
+  FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 100000) s;
+SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 77) LIMIT 5) s;
+SELECT (s->>'rows_held')::int > (s->>'rows_scored')::int / 2 AS most_held,
+       (s->>'rows_exact')::int + (s->>'rows_held')::int <= (s->>'rows_scored')::int AS held_not_scored
+  FROM l2v_last_scan_stats() s;
+RESET l2v.search_k;
+SET l2v.max_evaluations = 1000000;
 SET l2v.anytime_order = 'nearest';
 RESET l2v.anytime_order;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
