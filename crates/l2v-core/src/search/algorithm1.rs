@@ -179,8 +179,9 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes
 type OrderKey = Box<dyn Fn(usize) -> f32>;
 
 /// Minus the squared distance from `q` to unit `u`'s box on the grid ([`CoarseBoxes`]: a
-/// quarter of the bytes, and the descent meets ~20 units a leaf it scores): a group's key is
-/// at least its children's, so the best-first descent meets leaves nearest box first.
+/// quarter of the bytes; a descent meets ~20 units a leaf it scores, ~4,800 for 10,000 rows of
+/// 1M in a throwaway count): a group's key is at least its children's, so the best-first
+/// descent meets leaves nearest box first.
 fn box_distance_key(q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> OrderKey {
     let cq = boxes.coarse.query(&q.0);
     Box::new(move |u| -coarse_squared_distance(&cq, boxes.coarse.unit(u)))
@@ -190,8 +191,9 @@ fn box_distance_key(q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> OrderKey {
 /// of the rows the descent reads, only those among the `m` nearest to the query (L2) so far
 /// are scored with the similarity. A distance costs `DIM` operations, a similarity
 /// thousands, and a monotone head's similarity falls with the distance (1M real rows under
-/// v8, top-200, 20 queries: the 400 nearest rows held 0.9998 of the top 200, the 800 nearest
-/// all of them), so rows read far from the query cost little more than their reading. Not
+/// v8, top-200, 20 queries, a throwaway count, not repo output: the 400 nearest rows held
+/// 0.9998 of the top 200, the 800 nearest all of them), so rows read far from the query cost
+/// little more than their reading (docs/results/paged.md: the gate's share). Not
 /// certified, as the descent's order is not: a leaf with rows held back is deferred with an
 /// unknown key (`+∞`, under its group's certified bound), so emission scores those rows
 /// before returning any row they might precede when the budget did not stop the search
