@@ -4,6 +4,26 @@
 
 use crate::embedding::{Embedding, DIM};
 
+/// `pub fn $name` running `$portable` compiled for AVX2 where the CPU has it: the same IEEE
+/// operations in the same order, so the same bits, in wider registers.
+macro_rules! vectorised {
+    ($(#[$doc:meta])* pub fn $name:ident($($a:ident: $t:ty),*) -> $r:ty = $portable:ident) => {
+        $(#[$doc])*
+        pub fn $name($($a: $t),*) -> $r {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                #[target_feature(enable = "avx2")]
+                unsafe fn wide($($a: $t),*) -> $r {
+                    $portable($($a),*)
+                }
+                // SAFETY: the feature was just detected.
+                return unsafe { wide($($a),*) };
+            }
+            $portable($($a),*)
+        }
+    };
+}
+
 /// Orders `rows` so that consecutive runs of `leaf` rows have tight boxes: split on the
 /// widest dimension at a multiple of `leaf` rows near the median, recursively.
 pub fn order_into_leaves<T>(rows: &mut [T], leaf: usize, emb: fn(&T) -> &[f32; DIM]) {
@@ -33,24 +53,13 @@ pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DI
     (lo, hi)
 }
 
-/// Squared L2 distance from `q` to the nearest point of the box `lo..=hi` (0 inside it): a
-/// lower bound of `q`'s distance to every row in the box; a box holding another is no farther
-/// (so a group's is at most its children's). Vectorised where the CPU allows (the same IEEE
-/// operations in the same order either way, so the same bits).
-pub fn box_squared_distance(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the feature was just detected.
-        return unsafe { box_squared_distance_avx2(q, lo, hi) };
-    }
-    box_squared_distance_portable(q, lo, hi)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn box_squared_distance_avx2(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
-    box_squared_distance_portable(q, lo, hi)
-}
+vectorised!(
+    /// Squared L2 distance from `q` to the nearest point of the box `lo..=hi` (0 inside it): a
+    /// lower bound of `q`'s distance to every row in the box; a box holding another is no farther
+    /// (so a group's is at most its children's). Vectorised where the CPU allows (the same IEEE
+    /// operations in the same order either way, so the same bits).
+    pub fn box_squared_distance(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 = box_squared_distance_portable
+);
 
 #[inline(always)]
 fn box_squared_distance_portable(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
@@ -65,21 +74,10 @@ fn box_squared_distance_portable(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM
     acc.iter().sum()
 }
 
-/// `‖a − b‖²` in 8 lanes, vectorised where the CPU allows (the same bits either way).
-pub fn squared_distance(a: &Embedding, b: &Embedding) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the feature was just detected.
-        return unsafe { squared_distance_avx2(a, b) };
-    }
-    squared_distance_portable(a, b)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn squared_distance_avx2(a: &Embedding, b: &Embedding) -> f32 {
-    squared_distance_portable(a, b)
-}
+vectorised!(
+    /// `‖a − b‖²` in 8 lanes, vectorised where the CPU allows (the same bits either way).
+    pub fn squared_distance(a: &Embedding, b: &Embedding) -> f32 = squared_distance_portable
+);
 
 #[inline(always)]
 fn squared_distance_portable(a: &Embedding, b: &Embedding) -> f32 {
@@ -144,22 +142,11 @@ pub struct CoarseQuery {
     step2: [f32; DIM],
 }
 
-/// Squared L2 distance from the query to a coarse box (as [`box_squared_distance`] to the box
-/// widened to the grid, up to rounding). Vectorised where the CPU allows (the same bits).
-pub fn coarse_squared_distance(q: &CoarseQuery, codes: &[u8; 2 * DIM]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the feature was just detected.
-        return unsafe { coarse_squared_distance_avx2(q, codes) };
-    }
-    coarse_squared_distance_portable(q, codes)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn coarse_squared_distance_avx2(q: &CoarseQuery, codes: &[u8; 2 * DIM]) -> f32 {
-    coarse_squared_distance_portable(q, codes)
-}
+vectorised!(
+    /// Squared L2 distance from the query to a coarse box (as [`box_squared_distance`] to the box
+    /// widened to the grid, up to rounding). Vectorised where the CPU allows (the same bits).
+    pub fn coarse_squared_distance(q: &CoarseQuery, codes: &[u8; 2 * DIM]) -> f32 = coarse_squared_distance_portable
+);
 
 #[inline(always)]
 fn coarse_squared_distance_portable(q: &CoarseQuery, codes: &[u8; 2 * DIM]) -> f32 {
