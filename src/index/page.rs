@@ -318,13 +318,10 @@ impl<'a> PageRef<'a> {
 
     /// Item `off` (1-based), copied out, checked to lie inside the page with `T`'s size.
     pub fn slot<T: OnPage>(&self, off: u16) -> Slot<T> {
-        match self.item_start::<T>(off) {
+        match self.with_item::<T, T>(off, |t| *t) {
             Err(what) => Slot::Damaged(what),
             Ok(None) => Slot::Unused,
-            // SAFETY: the item's `size_of::<T>()` bytes lie inside the page (`item_start`);
-            // unaligned, since PostgreSQL aligns items to MAXALIGN only; any bit pattern is a
-            // valid `T` (`OnPage`).
-            Ok(Some(start)) => Slot::Item(unsafe { std::ptr::read_unaligned((self.page as *const u8).add(start) as *const T) }),
+            Ok(Some(t)) => Slot::Item(t),
         }
     }
 

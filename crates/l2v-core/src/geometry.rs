@@ -53,16 +53,12 @@ pub fn bounding_box<'a>(rows: impl Iterator<Item = &'a [f32; DIM]>) -> ([f32; DI
     (lo, hi)
 }
 
-vectorised!(
-    /// Squared L2 distance from `q` to the nearest point of the box `lo..=hi` (0 inside it): a
-    /// lower bound of `q`'s distance to every row in the box; a box holding another is no farther
-    /// (so a group's is at most its children's). Vectorised where the CPU allows (the same IEEE
-    /// operations in the same order either way, so the same bits).
-    pub fn box_squared_distance(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 = box_squared_distance_portable
-);
-
-#[inline(always)]
-fn box_squared_distance_portable(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
+/// Squared L2 distance from `q` to the nearest point of the box `lo..=hi` (0 inside it): a
+/// lower bound of `q`'s distance to every row in the box; a box holding another is no farther
+/// (so a group's is at most its children's). The reference [`coarse_squared_distance`] is
+/// tested against (the search keys units by their coarse boxes).
+#[cfg(test)]
+fn box_squared_distance(q: &[f32; DIM], lo: &[f32; DIM], hi: &[f32; DIM]) -> f32 {
     let mut acc = [0f32; 8];
     for c in 0..DIM / 8 {
         for l in 0..8 {
@@ -143,8 +139,9 @@ pub struct CoarseQuery {
 }
 
 vectorised!(
-    /// Squared L2 distance from the query to a coarse box (as [`box_squared_distance`] to the box
-    /// widened to the grid, up to rounding). Vectorised where the CPU allows (the same bits).
+    /// Squared L2 distance from the query to the nearest point of a coarse box (0 inside it):
+    /// a lower bound of its distance to every row in the box, up to rounding, and a group's is
+    /// at most its children's. Vectorised where the CPU allows (the same bits).
     pub fn coarse_squared_distance(q: &CoarseQuery, codes: &[u8; 2 * DIM]) -> f32 = coarse_squared_distance_portable
 );
 
@@ -212,9 +209,7 @@ mod tests {
         let mut r = crate::graph::SplitMix64(3);
         for _ in 0..200 {
             let v = |r: &mut crate::graph::SplitMix64| std::array::from_fn::<f32, DIM, _>(|_| (r.below(2001) as f32 - 1000.0) * 1e-3);
-            let (q, a, b) = (v(&mut r), v(&mut r), v(&mut r));
-            let (lo, hi) = (std::array::from_fn(|d| a[d].min(b[d])), std::array::from_fn(|d| a[d].max(b[d])));
-            assert_eq!(box_squared_distance(&q, &lo, &hi).to_bits(), box_squared_distance_portable(&q, &lo, &hi).to_bits());
+            let (q, a) = (v(&mut r), v(&mut r));
             assert_eq!(squared_distance(&Embedding(q), &Embedding(a)).to_bits(), squared_distance_portable(&Embedding(q), &Embedding(a)).to_bits());
         }
     }

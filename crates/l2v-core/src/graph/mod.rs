@@ -23,6 +23,7 @@
 pub mod refs;
 
 use crate::embedding::{Embedding, DIM};
+use crate::geometry::squared_distance;
 
 #[derive(Clone, Debug)]
 pub struct GraphParams {
@@ -162,9 +163,6 @@ fn epsilon_squared(epsilon: f32) -> f32 {
         f32::INFINITY
     }
 }
-
-/// (Kept here for the graph's callers; it lives with the other distances.)
-pub use crate::geometry::squared_distance;
 
 /// The leaves of one random-projection tree over `ids`, handed to `visit` (reorders `ids`).
 fn rp_leaves(

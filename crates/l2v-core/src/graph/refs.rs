@@ -1,7 +1,8 @@
 //! The ε-graph as the `l2v` index stores it: each row's neighbours as *refs* (leaf unit and
 //! slot, [`make_ref`]) to rows of any leaf, at most [`MAX_DEGREE`] per row.
 
-use crate::graph::{squared_distance, EpsilonGraph, GraphParams, Poll, POLL_EVERY};
+use crate::geometry::squared_distance;
+use crate::graph::{EpsilonGraph, GraphParams, Poll, POLL_EVERY};
 use crate::embedding::Embedding;
 
 /// Neighbours kept per row (the ε-graph's degree cap in the index).

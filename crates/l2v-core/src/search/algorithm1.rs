@@ -203,8 +203,10 @@ struct DistanceGate {
     /// The nearest rows so far, keyed by minus their squared distance.
     nearest: TopK,
     /// Per leaf read, the set's threshold before its rows were offered: its rows below it
-    /// were held back (`−∞`: none were).
+    /// were held back (`−∞`: none were). Empty until a row is held back (made on demand,
+    /// as `cut` is: a vector of every leaf for every query would cost with the index's size).
     held_below: Vec<f32>,
+    leaves: usize,
     /// Scratch: a leaf's rows let through, and their slots in the leaf's rows.
     rows: Vec<Embedding>,
     slots: Vec<u32>,
@@ -212,17 +214,17 @@ struct DistanceGate {
 
 impl DistanceGate {
     fn new(q: &Embedding, m: usize, leaves: usize) -> Self {
-        DistanceGate { q: *q, nearest: TopK::new(m), held_below: vec![f32::NEG_INFINITY; leaves], rows: Vec::new(), slots: Vec::new() }
+        DistanceGate { q: *q, nearest: TopK::new(m), held_below: Vec::new(), leaves, rows: Vec::new(), slots: Vec::new() }
     }
 
     /// Minus the squared distance of `e` (the nearest set's key; the same bits every time).
     fn key(&self, e: &Embedding) -> f32 {
-        -crate::graph::squared_distance(&self.q, e)
+        -crate::geometry::squared_distance(&self.q, e)
     }
 
     /// Whether row `e` of leaf `leaf` was held back when the leaf was read.
     fn held(&self, leaf: usize, e: &Embedding) -> bool {
-        let t = self.held_below[leaf];
+        let t = self.held_below.get(leaf).copied().unwrap_or(f32::NEG_INFINITY);
         t > f32::NEG_INFINITY && self.key(e) < t
     }
 
@@ -242,7 +244,12 @@ impl DistanceGate {
             }
         }
         let held = self.rows.len() < rows.len();
-        self.held_below[leaf] = if held { t.unwrap_or(f32::NEG_INFINITY) } else { f32::NEG_INFINITY };
+        if held {
+            if self.held_below.is_empty() {
+                self.held_below = vec![f32::NEG_INFINITY; self.leaves];
+            }
+            self.held_below[leaf] = t.unwrap_or(f32::NEG_INFINITY);
+        }
         held
     }
 }
