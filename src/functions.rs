@@ -174,12 +174,33 @@ thread_local! {
     static LAST_QUERY: RefCell<Option<(std::rc::Weak<RefCell<model::Loaded>>, [u32; DIM], QueryParts)>> = const { RefCell::new(None) };
 }
 
+thread_local! {
+    /// The row an `l2v` index scan returned last, with its query, model and similarity
+    /// ([`remember_returned`]).
+    static RETURNED: RefCell<Option<(std::rc::Weak<RefCell<model::Loaded>>, [u32; DIM], [u32; DIM], f32)>> = const { RefCell::new(None) };
+}
+
+/// Records that an index scan under `m` just returned the row `v` with similarity `s` to
+/// `q`: `ORDER BY embedding <~> q` evaluates the operator on that row next (the executor
+/// projects the sort key), and scoring it again cost ~1 µs a row returned (a sixth of an
+/// anytime scan of 500 rows at 1M; `perf record` of the backend). `s` is the exact f32
+/// network's, the bits [`similarity_memo`] would compute, so reusing it changes no answer.
+pub fn remember_returned(m: &model::Model, q: &Embedding, v: &Embedding, s: f32) {
+    RETURNED.with(|c| *c.borrow_mut() = Some((Rc::downgrade(m), q.0.map(f32::to_bits), v.0.map(f32::to_bits), s)));
+}
+
 /// `m`'s similarity of (`q`, `v`), reusing the preparation of `q` when the last call had the
 /// same query bits and model: an index scan's `ORDER BY embedding <~> q` evaluates the
 /// operator for every row it returns, and preparing the query cost ~15 µs a call (200 rows:
 /// ~3 ms, most of an anytime scan's time at 1M rows).
 fn similarity_memo(m: &model::Model, q: &Embedding, v: &Embedding) -> f32 {
     let bits = q.0.map(f32::to_bits);
+    let returned = RETURNED.with(|c| {
+        c.borrow().as_ref().filter(|(w, qb, vb, _)| *qb == bits && *vb == v.0.map(f32::to_bits) && std::ptr::eq(w.as_ptr(), Rc::as_ptr(m))).map(|r| r.3)
+    });
+    if let Some(s) = returned {
+        return s;
+    }
     let loaded = m.borrow();
     let mlp = &loaded.bundle.similarity;
     let kept = LAST_QUERY.with(|c| {

@@ -13,6 +13,7 @@ pub static COLLECTION: GucSetting<Option<CString>> = GucSetting::<Option<CString
 pub static THREADS: GucSetting<i32> = GucSetting::<i32>::new(0);
 pub static TOPK_DIRECT_READ: GucSetting<bool> = GucSetting::<bool>::new(true);
 pub static CASCADE: GucSetting<bool> = GucSetting::<bool>::new(true);
+pub static MALLOC_KEEP_MB: GucSetting<i32> = GucSetting::<i32>::new(16);
 
 pub fn init() {
     GucRegistry::define_string_guc(
@@ -64,6 +65,16 @@ pub fn init() {
         GucFlags::default(),
     );
     GucRegistry::define_int_guc(
+        c"l2v.malloc_keep_mb",
+        c"Freed memory a backend keeps for reuse instead of returning it to the system (glibc's malloc), set when the library loads.",
+        c"A search allocates ~1 MB of working memory; with glibc's default thresholds it went back to the system after each query and was faulted in again by the next, ~0.5 ms of a 2 ms anytime index scan at 1M rows. 16 (the default): allocations under 4 MB come from the backend's heap and up to 16 MB of free heap is kept (glibc's own adaptive thresholds go up to 32 and 64 MB). 0 leaves glibc's settings as they are. Read when a backend loads laser2vec: set it in postgresql.conf or with ALTER ROLE/DATABASE ... SET.",
+        &MALLOC_KEEP_MB,
+        0,
+        1024,
+        GucContext::Suset,
+        GucFlags::UNIT_MB,
+    );
+    GucRegistry::define_int_guc(
         c"l2v.threads",
         c"Threads that score one exact search (l2v_topk, an l2v index's exact scan).",
         c"0 (the default) means the cores this server may use, at most 8. The threads only compute scores of rows the backend read (l2v_topk without an index: the backend reads the next batch while n - 1 threads score the last); answers are the same for every value.",
@@ -113,4 +124,20 @@ pub fn apply_kernel() {
     set_kernel_path(path);
     l2v_core::cascade::set_enabled(CASCADE.get());
     l2v_core::parallel::set_threads(THREADS.get().max(0) as usize);
+}
+
+/// Applies `l2v.malloc_keep_mb` to this backend's malloc (once, as the library loads; see the
+/// setting's description). glibc only: elsewhere malloc keeps its own behaviour.
+pub fn apply_malloc_keep() {
+    let keep = MALLOC_KEEP_MB.get();
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if keep > 0 {
+        // SAFETY: mallopt only changes two thresholds of glibc's allocator (no memory is
+        // touched); setting them also ends glibc's adaptive adjustment of both, as intended.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, (4 << 20).min(keep << 20));
+            libc::mallopt(libc::M_TRIM_THRESHOLD, keep << 20);
+        }
+    }
+    let _ = keep;
 }

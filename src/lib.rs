@@ -24,6 +24,7 @@ pgrx::pg_module_magic!();
 #[pg_guard]
 pub extern "C-unwind" fn _PG_init() {
     gucs::init();
+    gucs::apply_malloc_keep();
     catalog::init();
     index::init();
 }

@@ -445,7 +445,10 @@ pub unsafe extern "C-unwind" fn amgettuple(scan: pg_sys::IndexScanDesc, directio
         });
         set_last(search.stats());
         match out {
-            Some((key, _)) => {
+            Some((key, score)) => {
+                if let (Some(q), Some(row)) = (st.query.as_ref(), search.returned_row()) {
+                    crate::functions::remember_returned(&m, q, row, score);
+                }
                 (*scan).xs_heaptid = key_tid(key);
                 (*scan).xs_recheck = false;
                 (*scan).xs_recheckorderby = false;

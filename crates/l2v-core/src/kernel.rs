@@ -647,7 +647,26 @@ const TILE: usize = 16;
 /// Groups of 16 rows per sweep of the AMX kernel (its batch buffer holds their h̃1).
 const BATCH: usize = 16;
 
+thread_local! {
+    /// A thread's spare [`Scratch`] ([`Scratch::reused`], [`Scratch::keep`]).
+    static SPARE: std::cell::Cell<Option<Scratch>> = const { std::cell::Cell::new(None) };
+}
+
 impl Scratch {
+    /// This thread's spare scratch, or a new one. Each search makes its scorers afresh, and
+    /// fitting a new scratch (~300 KB at the shipped widths) zeroed fresh pages every query:
+    /// page faults were ~9 % of an anytime index scan of 7,500 rows (`perf record` of the
+    /// backend); a kept one is already the right size.
+    pub fn reused() -> Scratch {
+        SPARE.with(|c| c.take()).unwrap_or_default()
+    }
+
+    /// Keeps `s` as this thread's spare (one at most: a thread scores with one scorer at a
+    /// time).
+    pub fn keep(s: Scratch) {
+        SPARE.with(|c| c.set(Some(s)));
+    }
+
     fn fit(&mut self, fw: &FastWeights) {
         // Two slots of the inputs, h̃1 and h̃2 (neighbouring groups), a batch of h̃1 halves
         // and bound partials (see the AMX kernel).

@@ -596,6 +596,12 @@ impl Default for BlockScorer {
     }
 }
 
+impl Drop for BlockScorer {
+    fn drop(&mut self) {
+        kernel::Scratch::keep(std::mem::take(&mut self.scratch));
+    }
+}
+
 impl BlockScorer {
     /// With the process-wide path ([`kernel::set_kernel_path`], `Auto` unless set).
     pub fn new() -> Self {
@@ -611,7 +617,7 @@ impl BlockScorer {
             fast_seen: 0,
             fast_rescored: 0,
             cascade: crate::cascade::enabled(),
-            scratch: kernel::Scratch::default(),
+            scratch: kernel::Scratch::reused(),
             cand: Vec::new(),
             cand_idx: Vec::new(),
             stage_z: Vec::new(),

@@ -1,5 +1,6 @@
 -- Privileges: a role without superuser cannot point the server at files (l2v.model_dir,
--- l2v.onnxruntime_library: SET, SET LOCAL, set_config, ALTER ROLE), and can use everything
+-- l2v.onnxruntime_library: SET, SET LOCAL, set_config, ALTER ROLE) or size its processes'
+-- memory (l2v.malloc_keep_mb), and can use everything
 -- else: the type, encoding, similarity, an l2v index, a collection of its own, l2v_topk.
 -- It cannot change other roles' registrations and reads tables only with its own rights.
 -- docs/privileges.md lists every object and what it needs.
@@ -17,6 +18,8 @@ SELECT set_config('l2v.model_dir', '/etc', false);
 BEGIN; SELECT set_config('l2v.onnxruntime_library', '/tmp/libevil.so', true); ROLLBACK;
 ALTER ROLE l2v_priv_user SET l2v.model_dir = '/tmp';
 SHOW l2v.model_dir;
+-- and so is the memory a backend keeps (l2v.malloc_keep_mb: it sizes the server's processes)
+SET l2v.malloc_keep_mb = 1024;
 -- the other settings are the user's own
 SET l2v.max_evaluations = 10;
 RESET l2v.max_evaluations;

@@ -533,8 +533,14 @@ pub struct PagedSearch {
     gate: Option<DistanceGate>,
     /// Leaves the descent scored.
     descended: usize,
-    /// Scored rows waiting to be returned, best first (ties: the smaller key).
-    waiting: BinaryHeap<Ranked>,
+    /// Scored rows waiting to be returned, best first (ties: the smaller key), each with its
+    /// embedding's place in `kept` (`NOT_KEPT` once `kept` is full).
+    waiting: BinaryHeap<Ranked<u32>>,
+    /// Embeddings of the rows pushed to `waiting`, up to [`KEPT_ROWS`]: the caller may reuse
+    /// a returned row's score ([`Self::returned_row`]) instead of scoring it again.
+    kept: Vec<Embedding>,
+    /// `kept`'s place of the row returned last, or `NOT_KEPT`.
+    returned: u32,
     /// Emission's best-first search over units: leaves not scored and groups holding one
     /// (`open`, per group, set when emission starts), keyed by their bound (a unit's key is
     /// also capped by its group's, both being certified).
@@ -552,6 +558,21 @@ pub struct PagedSearch {
     scores: Vec<f32>,
     /// One per thread ([`crate::parallel`]); part 0 runs on the calling thread.
     parts: Vec<ScorePart>,
+}
+
+/// Rows waiting to be returned whose embeddings a search keeps (128 bytes each, 1 MB in all):
+/// an anytime top-200 pushes ~700 (docs/results/paged.md, "rows scored (of them exact)"),
+/// an exact one a few thousand; past it rows are still returned, without their embedding.
+const KEPT_ROWS: usize = 8192;
+const NOT_KEPT: u32 = u32::MAX;
+
+/// `e`'s place in `kept`, or `NOT_KEPT` when full.
+fn keep_row(kept: &mut Vec<Embedding>, e: &Embedding) -> u32 {
+    if kept.len() >= KEPT_ROWS {
+        return NOT_KEPT;
+    }
+    kept.push(*e);
+    (kept.len() - 1) as u32
 }
 
 /// Leaves per thread in one batch of phase 1 on several threads: ~24,000 rows, so a batch
@@ -659,6 +680,8 @@ impl PagedSearch {
             bounding: true,
             frontier: BinaryHeap::new(),
             waiting: BinaryHeap::new(),
+            kept: Vec::new(),
+            returned: NOT_KEPT,
             pending: BinaryHeap::new(),
             open: Vec::new(),
             cut: Vec::new(),
@@ -847,7 +870,8 @@ impl PagedSearch {
         let gate = self.gate.as_ref();
         for r in 0..n {
             if self.scores[r] < cut || gate.is_some_and(|g| g.held(i, &self.rows.embeddings[r])) {
-                self.waiting.push(Ranked::new(self.rows.keys[r], self.scores[r], ()));
+                let at = keep_row(&mut self.kept, &self.rows.embeddings[r]);
+                self.waiting.push(Ranked::new(self.rows.keys[r], self.scores[r], at));
             }
         }
         self.stats.leaves_rescored += 1;
@@ -960,7 +984,8 @@ impl PagedSearch {
             if keep_from.is_some_and(|t| sim < t) {
                 deferred_best = deferred_best.max(sim);
             } else {
-                self.waiting.push(Ranked::new(key, sim, ()));
+                let at = keep_row(&mut self.kept, &self.rows.embeddings[r]);
+                self.waiting.push(Ranked::new(key, sim, at));
             }
             if self.emitting {
                 continue;
@@ -1268,6 +1293,12 @@ impl PagedSearch {
         self.emit(store, None)
     }
 
+    /// The embedding of the row [`Self::next`] returned last, while kept: its score is the
+    /// one returned with it, the same bits as scoring it again (the exact f32 network).
+    pub fn returned_row(&self) -> Option<&Embedding> {
+        self.kept.get(self.returned as usize)
+    }
+
     fn emit(&mut self, store: &mut dyn LeafStore, pq: Option<&PreparedQuery>) -> Result<Option<(i64, f32)>, NeedsQuery> {
         let n = self.state.len();
         if !self.emitting {
@@ -1320,7 +1351,11 @@ impl PagedSearch {
             }
             self.score_leaf(store, pq, unit);
         }
-        let Some(r) = self.waiting.pop() else { return Ok(None) };
+        let Some(r) = self.waiting.pop() else {
+            self.returned = NOT_KEPT;
+            return Ok(None);
+        };
+        self.returned = r.item;
         self.stats.rows_returned += 1;
         Ok(Some((r.id, r.similarity)))
     }
