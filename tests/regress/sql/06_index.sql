@@ -37,6 +37,22 @@ CREATE VIEW ks(k) AS VALUES (1), (5), (16), (17), (100), (599), (2000);
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k)) AS exact FROM iqueries, ks;
 SELECT count(*) AS checks, bool_and(index_matches_brute_force('iscans', q, k, g)) AS exact_filtered
   FROM iqueries, (VALUES (1), (10), (50)) ks(k), generate_series(0, 4) g;
+-- the distances an index scan's ORDER BY projects (the scan hands over the score it returned
+-- with each row instead of scoring the row again) are 1 - l2v_similarity computed afresh,
+-- bit for bit, exact and anytime
+CREATE FUNCTION index_distances_match(q l2v_embedding, k int, budget int) RETURNS boolean LANGUAGE plpgsql AS $$
+DECLARE got real[]; ids bigint[]; fresh real[];
+BEGIN
+  PERFORM set_config('l2v.max_evaluations', budget::text, true);
+  SELECT array_agg(d ORDER BY rn), array_agg(id ORDER BY rn) INTO got, ids
+    FROM (SELECT id, embedding <~> q AS d, row_number() OVER () AS rn FROM (SELECT id, embedding FROM iscans ORDER BY embedding <~> q LIMIT k) s) t;
+  SELECT array_agg(1 - l2v_similarity(q, i.embedding) ORDER BY u.o) INTO fresh
+    FROM unnest(ids) WITH ORDINALITY u(id, o) JOIN iscans i ON i.id = u.id;
+  PERFORM set_config('l2v.max_evaluations', '0', true);
+  RETURN got = fresh AND cardinality(got) = k;
+END $$;
+SELECT count(*) AS checks, bool_and(index_distances_match(q, k, b)) AS same_distances
+  FROM iqueries, (VALUES (1), (20), (200)) ks(k), (VALUES (0), (50)) bs(b);
 -- a full index scan returns every non-NULL row once, in non-increasing similarity
 SELECT count(*) AS rows, count(DISTINCT id) AS distinct_rows, bool_and(prev IS NULL OR sim <= prev) AS non_increasing
   FROM (SELECT id, sim, lag(sim) OVER (ORDER BY rn) AS prev
