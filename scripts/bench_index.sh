@@ -63,7 +63,7 @@ echo "# Index benchmark (issues 4 and 12)"
 echo
 echo "Command: \`PGHOST=… PGPORT=… L2V_BENCH_NS=\"$NS\" L2V_BENCH_QUERIES=$Q scripts/bench_index.sh\` ($(date -u +%F), laser2vec $("${PSQL[@]}" "${DB[@]}" -c "SELECT extversion FROM pg_extension WHERE extname = 'laser2vec'"), similarity.json sha256 $(sha256sum "$ROOT/models/similarity.json" | cut -c1-16)…)  "
 echo "# $REAL real scans ingested and encoded in $(printf '%.0f' "$(echo "$(date +%s.%N) - $t0" | bc)") s; model $("${PSQL[@]}" "${DB[@]}" -c "SELECT l2v_model_info()->>'model_id'")"
-echo "# $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores visible; load average at start: $(cut -d' ' -f1-3 /proc/loadavg)"
+echo "# $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores visible; load average at start: $(cut -d' ' -f1-3 /proc/loadavg); shared_buffers $("${PSQL[@]}" "${DB[@]}" -c 'SHOW shared_buffers') (at 1M rows the index is ~175 MB and the table ~160 MB: below ~1GB, scans also read pages from the OS cache)"
 
 "${PSQL[@]}" "${DB[@]}" <<'SQL'
 SET check_function_bodies = off;

@@ -9,5 +9,5 @@
 from .embedding import DIM, as_embedding, from_binary, from_text, to_binary, to_text
 from .encode import encode_many, encode_ranges
 
-__version__ = "0.5.0"
+__version__ = "0.6.0"
 __all__ = ["DIM", "as_embedding", "from_binary", "from_text", "to_binary", "to_text", "encode_many", "encode_ranges"]

@@ -1,5 +1,6 @@
 //! CREATE INDEX: collect (TID, embedding) from the heap, order the rows into leaves with
-//! tight boxes (`l2v_core::paged::order_into_leaves`), build the paper's ε-graph over them
+//! tight boxes along the rows' principal axes (`l2v_core::geometry::order_into_leaves`, `Axes`),
+//! build the paper's ε-graph over them
 //! (ε from the model manifest, degree capped at `MAX_DEGREE`), write the leaf pages with
 //! each row's neighbour refs, the directory of leaf boxes and the meta page, all through
 //! Generic WAL. Leaf `i` is block `1 + i`: the refs are computed before the pages exist.
@@ -9,7 +10,8 @@ use super::page::*;
 use crate::model;
 use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::graph::GraphParams;
-use l2v_core::geometry::{bounding_box, order_into_leaves};
+use l2v_core::geometry::{bounding_box, order_into_leaves, Axes};
+use l2v_core::kernel::{bf16_above, bf16_below};
 use l2v_core::paged::{graph_refs, MAX_DEGREE, NO_REF};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
@@ -111,6 +113,7 @@ fn new_meta(leaf: usize, epsilon: f32) -> Meta {
         epsilon,
         _reserved: 0,
         model_id: [0; MODEL_ID_BYTES],
+        axes: Axes::identity().0,
     };
     m.set_model_id(&model::current_id());
     m
@@ -139,7 +142,7 @@ unsafe fn write_new_meta(index: pg_sys::Relation, fork: pg_sys::ForkNumber::Type
 ///
 /// # Safety
 /// `index` is open and exclusively locked by CREATE INDEX (no concurrent readers or writers).
-unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, epsilon: f32) -> usize {
+unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, epsilon: f32, axes: &Axes, boxes_in_axes: &[([f32; DIM], [f32; DIM])]) -> usize {
     // SAFETY: the contract (the relation is open and ours); pages change only through `Wal`
     // images, whose lifetimes the guards check.
     unsafe {
@@ -159,11 +162,13 @@ unsafe fn write_index(index: pg_sys::Relation, rows: &[LeafItem], leaf: usize, e
             }
             wal.commit();
             let (lo, hi) = bounding_box(chunk.iter().map(|r| &r.emb));
-            dir.push(DirItem { blkno: b.blkno(), _pad: 0, lo, hi });
+            let (klo, khi) = &boxes_in_axes[i];
+            dir.push(DirItem { blkno: b.blkno(), _pad: 0, lo, hi, key_lo: klo.map(bf16_below), key_hi: khi.map(bf16_above) });
             report_count(pg_sys::PROGRESS_CREATEIDX_TUPLES_DONE, i * leaf + chunk.len());
             pg_sys::check_for_interrupts!();
         }
         let mut m = new_meta(leaf, epsilon);
+        m.axes = axes.0;
         m.n_leaves = dir.len() as u32;
         m.last_leaf = dir.last().map(|d| d.blkno).unwrap_or(INVALID_BLOCK);
         // Directory pages, chained: write each page, then link the previous one to it.
@@ -229,12 +234,13 @@ pub unsafe extern "C-unwind" fn ambuild(
             }
         });
         report_phase(1);
-        order_into_leaves(&mut rows, leaf, |r| &r.emb);
+        let axes = Axes::principal(&rows, |r| &r.emb);
+        let boxes_in_axes = order_into_leaves(&mut rows, leaf, &axes, |r| &r.emb);
         report_phase(2);
         link_rows(&mut rows, leaf, epsilon);
         report_phase(3);
         report_count(pg_sys::PROGRESS_CREATEIDX_TUPLES_TOTAL, rows.len());
-        write_index(index, &rows, leaf, epsilon);
+        write_index(index, &rows, leaf, epsilon, &axes, &boxes_in_axes);
         let res = pg_sys::palloc0(std::mem::size_of::<pg_sys::IndexBuildResult>()) as *mut pg_sys::IndexBuildResult;
         (*res).heap_tuples = heap_tuples;
         (*res).index_tuples = rows.len() as f64;

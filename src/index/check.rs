@@ -1,7 +1,8 @@
 //! `l2v_index_check(index)`: verifies an `l2v` index the way amcheck verifies a B-tree —
 //! page structure (meta page, directory chain, leaf pages and their items), that every row
 //! lies inside its leaf's box (the box is what the bounds are computed from, so a row
-//! outside it could be pruned wrongly), that the graph's refs name leaf pages, and that
+//! outside it could be pruned wrongly) and its box in the index's axes (the anytime
+//! descent's key), that the graph's refs name leaf pages, and that
 //! every live heap row is in the index with the same embedding.
 //!
 //! The heap is read first, by the table AM's index-build scan under an MVCC snapshot (as
@@ -132,6 +133,10 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
         };
         epsilon = meta.epsilon;
         model_id = meta.model_id();
+        let axes = l2v_core::geometry::Axes(meta.axes);
+        if axes.0.iter().flatten().any(|x| !x.is_finite()) {
+            note("the meta page's principal axes are not finite".into());
+        }
         // The directory chain.
         let mut dir: Vec<DirItem> = Vec::new();
         let mut kind_of = vec![0u16; nblocks as usize];
@@ -203,7 +208,7 @@ fn l2v_index_check(index: crate::collections::Regclass) -> pgrx::JsonB {
                 if emb.iter().any(|x| !x.is_finite()) {
                     note(format!("leaf block {} item {off} holds a non-finite embedding", d.blkno));
                 }
-                if (0..emb.len()).any(|i| emb[i] < d.lo[i] || emb[i] > d.hi[i]) {
+                if !d.holds(&emb, &axes.apply(&emb)) {
                     note(format!("leaf block {} item {off} lies outside its leaf's box", d.blkno));
                 }
                 let mut ended = false;

@@ -24,6 +24,8 @@
 use super::page::*;
 use l2v_core::embedding::DIM;
 use l2v_core::bounds::FirstLayerCache;
+use l2v_core::geometry::Axes;
+use l2v_core::kernel::bf16_value;
 use l2v_core::paged::UnitBoxes;
 use pgrx::guc::{GucContext, GucFlags, GucRegistry, GucSetting};
 use pgrx::pg_sys;
@@ -233,6 +235,9 @@ unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<Di
         // Room for the groups' boxes too (UnitBoxes adds ~one per leaf at fan-out 2).
         let mut lo: Vec<f32> = Vec::with_capacity(2 * n * DIM);
         let mut hi: Vec<f32> = Vec::with_capacity(2 * n * DIM);
+        // The leaves' boxes in the index's axes, the descent's keys (groups' added by UnitBoxes).
+        let mut key_lo: Vec<f32> = Vec::with_capacity(2 * n * DIM);
+        let mut key_hi: Vec<f32> = Vec::with_capacity(2 * n * DIM);
         let mut pages = Vec::new();
         let mut blk = meta.first_dir;
         while blk != INVALID_BLOCK {
@@ -247,6 +252,8 @@ unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<Di
                 blknos.push(d.blkno);
                 lo.extend_from_slice(&d.lo);
                 hi.extend_from_slice(&d.hi);
+                key_lo.extend(d.key_lo.map(bf16_value));
+                key_hi.extend(d.key_hi.map(bf16_value));
             }
             let next = b.view().next();
             pages.push((blk, b.view().lsn(), b.buffer()));
@@ -267,7 +274,7 @@ unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<Di
                 *slot = i as u32;
             }
         }
-        let boxes = Rc::new(UnitBoxes::new(lo, hi, 0));
+        let boxes = Rc::new(UnitBoxes::with_keys(lo, hi, Some((Axes(meta.axes), key_lo, key_hi)), 0));
         (Directory { blknos, leaf_at, boxes }, pages)
     }
 }

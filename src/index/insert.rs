@@ -1,5 +1,5 @@
 //! INSERT: append the row to the last leaf (or a new leaf when it is full) and widen that
-//! leaf's box in the directory, in one Generic WAL record. Inserts are serialised by the
+//! leaf's boxes in the directory (its rows' box, and their box in the index's axes), in one Generic WAL record. Inserts are serialised by the
 //! exclusive lock on the meta page; rows arriving in log order stay in tight-ish leaves
 //! because consecutive scans of a robot log are alike. REINDEX re-packs everything.
 //!
@@ -13,13 +13,6 @@ use l2v_core::embedding::{Embedding, DIM};
 use l2v_core::paged::{make_ref, neighbours_among, split_ref, MAX_DEGREE, NO_REF};
 use pgrx::pg_sys;
 use pgrx::prelude::*;
-
-fn widen(d: &mut DirItem, e: &[f32; DIM]) {
-    for i in 0..DIM {
-        d.lo[i] = d.lo[i].min(e[i]);
-        d.hi[i] = d.hi[i].max(e[i]);
-    }
-}
 
 /// The rows of a leaf page with their refs; an index-corruption ERROR if it is damaged.
 ///
@@ -95,6 +88,8 @@ pub unsafe extern "C-unwind" fn aminsert(
         let mut item = LeafItem { tid: *heap_tid, _pad: 0, emb, neighbours: [NO_REF; MAX_DEGREE] };
         let meta_buf = Buf::read(index, META_BLKNO, pg_sys::BUFFER_LOCK_EXCLUSIVE);
         let mut m = check_meta(index, meta_buf.view());
+        // The row in the index's axes: its leaf's key box must hold it too.
+        let in_axes = l2v_core::geometry::Axes(m.axes).apply(&emb);
 
         // Fast path: room on the last leaf.
         if m.last_leaf != INVALID_BLOCK && m.last_dir != INVALID_BLOCK {
@@ -117,7 +112,7 @@ pub unsafe extern "C-unwind" fn aminsert(
                             error!("l2v: leaf page overflow");
                         };
                         link_back(&mut lp, at, &item.neighbours, make_ref(leaf.blkno(), at as usize - 1));
-                        dp.update_item::<DirItem>(off, |d| widen(d, &emb));
+                        dp.update_item::<DirItem>(off, |d| d.widen(&emb, &in_axes));
                         wal.commit();
                         return false;
                     }
@@ -133,7 +128,7 @@ pub unsafe extern "C-unwind" fn aminsert(
             item.neighbours = neighbours_among(&Embedding(emb), &rows_of(index, &prev), m.epsilon);
         }
         let leaf = Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM);
-        let entry = DirItem { blkno: leaf.blkno(), _pad: 0, lo: emb, hi: emb };
+        let entry = DirItem::of_row(leaf.blkno(), &emb, &in_axes);
         let old_dir = if m.last_dir != INVALID_BLOCK { Some(last_dir(index, &m)) } else { None };
         let room = old_dir.as_ref().map(|d| d.view().has_room::<DirItem>()).unwrap_or(false);
         let new_dir = if room { None } else { Some(Buf::extend(index, pg_sys::ForkNumber::MAIN_FORKNUM)) };

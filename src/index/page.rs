@@ -19,6 +19,7 @@
 //! ([`Slot`]), so a damaged page is an index-corruption ERROR ([`corrupt`]), never a wild read.
 
 use l2v_core::embedding::DIM;
+use l2v_core::kernel::{bf16_above, bf16_below, bf16_value};
 use l2v_core::paged::MAX_DEGREE;
 use pgrx::pg_sys;
 use std::marker::PhantomData;
@@ -26,7 +27,7 @@ use std::mem::size_of;
 
 pub const MAGIC: u32 = 0x4C32_5649; // "L2VI"
 /// 2: leaf items carry ε-graph neighbours (laser2vec 0.2).
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
 pub const META_BLKNO: pg_sys::BlockNumber = 0;
 pub const INVALID_BLOCK: pg_sys::BlockNumber = pg_sys::InvalidBlockNumber;
 
@@ -61,6 +62,10 @@ pub struct Meta {
     /// model_id (ASCII) of the model the index was built under, NUL-padded; all zeros in
     /// indexes built before 0.3.0 (the page's unused space is zero), read as "unknown".
     pub model_id: [u8; MODEL_ID_BYTES],
+    /// The principal axes of the rows at build (`l2v_core::geometry::Axes`; the identity for
+    /// an index built empty), along which the leaves were split and in which each leaf's
+    /// `DirItem::key_lo`/`key_hi` box is kept (format 3).
+    pub axes: [[f32; DIM]; DIM],
 }
 
 pub const MODEL_ID_BYTES: usize = 32;
@@ -91,14 +96,45 @@ pub struct LeafItem {
     pub neighbours: [u32; MAX_DEGREE],
 }
 
-/// One leaf's directory entry. 264 bytes.
+/// One leaf's directory entry. 392 bytes.
 #[repr(C)]
 #[derive(Clone, Copy)]
 pub struct DirItem {
     pub blkno: pg_sys::BlockNumber,
     pub _pad: u32,
+    /// The box of the leaf's rows: what the certified bounds are computed from.
     pub lo: [f32; DIM],
     pub hi: [f32; DIM],
+    /// The box of the rows in the meta page's axes, in bf16 rounded outward: the key of an
+    /// anytime descent by distance (an order, not a certificate, so 128 bytes do).
+    pub key_lo: [u16; DIM],
+    pub key_hi: [u16; DIM],
+}
+
+impl DirItem {
+    /// The entry of a leaf in block `blkno` holding the one row `e` (`at`: `e` in the axes).
+    pub fn of_row(blkno: pg_sys::BlockNumber, e: &[f32; DIM], at: &[f32; DIM]) -> DirItem {
+        DirItem { blkno, _pad: 0, lo: *e, hi: *e, key_lo: at.map(bf16_below), key_hi: at.map(bf16_above) }
+    }
+
+    /// Widens the boxes to hold the row `e` (`at`: `e` in the axes).
+    pub fn widen(&mut self, e: &[f32; DIM], at: &[f32; DIM]) {
+        for i in 0..DIM {
+            self.lo[i] = self.lo[i].min(e[i]);
+            self.hi[i] = self.hi[i].max(e[i]);
+            if at[i] < bf16_value(self.key_lo[i]) {
+                self.key_lo[i] = bf16_below(at[i]);
+            }
+            if at[i] > bf16_value(self.key_hi[i]) {
+                self.key_hi[i] = bf16_above(at[i]);
+            }
+        }
+    }
+
+    /// Whether the row `e` (`at` in the axes) lies in both boxes.
+    pub fn holds(&self, e: &[f32; DIM], at: &[f32; DIM]) -> bool {
+        (0..DIM).all(|i| self.lo[i] <= e[i] && e[i] <= self.hi[i] && bf16_value(self.key_lo[i]) <= at[i] && at[i] <= bf16_value(self.key_hi[i]))
+    }
 }
 
 /// A type stored as page items and read back from page bytes.
@@ -114,7 +150,8 @@ unsafe impl OnPage for DirItem {}
 
 const _: () = assert!(size_of::<LeafItem>() == 168);
 const _: () = assert!(leaf_capacity() <= l2v_core::paged::MAX_LEAF_ROWS);
-const _: () = assert!(size_of::<DirItem>() == 264);
+const _: () = assert!(size_of::<DirItem>() == 392);
+const _: () = assert!(size_of::<Meta>() + size_of::<pg_sys::PageHeaderData>() + size_of::<Opaque>() <= pg_sys::BLCKSZ as usize);
 
 /// Rows a leaf page holds at most (line pointer included).
 pub const fn leaf_capacity() -> usize {

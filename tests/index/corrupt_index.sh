@@ -93,8 +93,8 @@ expect "directory link past the end" "$DIR_BLK" "$SCAN"
 cluster_stop "$DIR/data"
 
 # The first directory entry's block number (the item nearest the end of the item space:
-# the first item added sits just below the special space).
-damage "$DIR_BLK" $((8192 - 8 - 264)) I 5555
+# the first item added sits just below the special space; a DirItem is 392 bytes).
+damage "$DIR_BLK" $((8192 - 8 - 392)) I 5555
 expect "directory entry past the end" "$DIR_BLK" "$SCAN"
 cluster_stop "$DIR/data"
 

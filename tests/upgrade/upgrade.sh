@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # ALTER EXTENSION laser2vec UPDATE from the first release (0.1.0) to the current one (through
-# every upgrade script: 0.1.0 → 0.2.0 → 0.3.0 → 0.4.0 → 0.5.0) keeps
+# every upgrade script: 0.1.0 → 0.2.0 → 0.3.0 → 0.4.0 → 0.5.0 → 0.6.0) keeps
 # every answer, rebuilds the l2v indexes in the new on-disk format, and leaves the same
 # extension objects as a fresh CREATE EXTENSION.
 #
 # The database starts from the 0.1.0 install script, but only the current library is
-# installed, so its l2v indexes are already built in format 2 and the upgrade's REINDEX would
-# be harmless and untested. To test it, the meta page of each index is set back to format 1
-# (the 0.1.0 library's) while the cluster is down: the library must then refuse the index
-# until the upgrade has rebuilt it.
+# installed, so its l2v indexes are already built in the current format and the upgrades'
+# REINDEX would be harmless and untested. To test them, the meta page of each index is set
+# back to format 1 (the 0.1.0 library's) while the cluster is down, and after an update to
+# 0.5.0 back to format 2 (0.5.0's): the library must refuse the index each time until the
+# next update has rebuilt it.
 # Expects the extension installed (scripts/setup.sh). Usage: tests/upgrade/upgrade.sh
 source "$(dirname "${BASH_SOURCE[0]}")/../../scripts/lib.sh"
 throwaway_cluster upgrade "${L2V_UPGRADE_PORT:-54380}"
@@ -67,7 +68,7 @@ cluster_start "$DIR/data" "$PORT"
 if out=$(q old -c "SET enable_seqscan = off" -c "SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 1" 2>&1); then
     fail "a format-1 index was not refused: $out"
 fi
-grep -q 'has on-disk format 1; this library reads format 2' <<<"$out" || fail "unexpected error for a format-1 index: $out"
+grep -q 'has on-disk format 1; this library reads format 3' <<<"$out" || fail "unexpected error for a format-1 index: $out"
 
 # 0.1.0 and 0.2.0 left a registry row behind when a registered table was dropped; the update
 # to 0.3.0 deletes such rows.
@@ -75,6 +76,19 @@ q old -c "CREATE TABLE gone (id bigint, embedding l2v_embedding)" -c "SELECT l2v
 dangling_sql="SELECT count(*) FROM l2v_collections c WHERE NOT EXISTS (SELECT 1 FROM pg_class r WHERE r.oid = c.collection)"
 [ "$(q old -c "$dangling_sql")" = 1 ] || fail "the old version did not leave the dangling registry row this test expects"
 
+# To 0.5.0 first (0.1.0 → 0.2.0 rebuilds the indexes, in this library's format), then the
+# indexes back to format 2 (0.5.0's), which this library refuses too, so that the last step
+# (0.5.0 → 0.6.0) must rebuild them itself.
+q old -c "ALTER EXTENSION laser2vec UPDATE TO '0.5.0'" 2>"$DIR/update.log" >/dev/null || fail "ALTER EXTENSION UPDATE TO 0.5.0: $(cat "$DIR/update.log")"
+files=$(q old -c "SELECT pg_relation_filepath(c.oid) $l2v_indexes")
+q old -c "DROP TABLE filenodes" -c "CREATE TABLE filenodes AS SELECT c.oid, c.relfilenode $l2v_indexes" >/dev/null
+cluster_stop "$DIR/data"
+for f in $files; do printf '\002\000\000\000' | dd of="$DIR/data/$f" bs=1 seek=28 conv=notrunc status=none; done
+cluster_start "$DIR/data" "$PORT"
+if out=$(q old -c "SET enable_seqscan = off" -c "SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 1" 2>&1); then
+    fail "a format-2 index was not refused: $out"
+fi
+grep -q 'has on-disk format 2; this library reads format 3' <<<"$out" || fail "unexpected error for a format-2 index: $out"
 q old -c "ALTER EXTENSION laser2vec UPDATE" 2>"$DIR/update.log" >/dev/null || fail "ALTER EXTENSION UPDATE: $(cat "$DIR/update.log")"
 rebuilt=$(q old -c "SELECT count(*) FROM filenodes f JOIN pg_class c ON c.oid = f.oid WHERE c.relfilenode <> f.relfilenode")
 version=$(q old -c "SELECT extversion FROM pg_extension WHERE extname = 'laser2vec'")
@@ -98,7 +112,7 @@ for j in hashjoin mergejoin; do
     [ "$got" = "$nested" ] || fail "the $j on = counts $got rows, the nested loop $nested"
 done
 checks=$(q old -c "SELECT count(*) FROM (SELECT l2v_index_check(c.oid) r $l2v_indexes) s
-                     WHERE (r->>'format_version')::int = 2 AND (r->>'index_rows')::bigint > 0 AND (r->>'heap_rows_missing')::bigint = 0")
+                     WHERE (r->>'format_version')::int = 3 AND (r->>'index_rows')::bigint > 0 AND (r->>'heap_rows_missing')::bigint = 0")
 
 # A release that ships another model: with a second bundle installed and made the
 # database's default, the upgraded collection still answers exactly as before (it is

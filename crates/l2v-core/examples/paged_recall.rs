@@ -25,7 +25,7 @@ fn main() {
     let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: eps, max_degree: MAX_DEGREE, ..Default::default() });
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
     let hi: Vec<f32> = boxes.iter().flat_map(|b| b.1 .0).collect();
-    let unit_boxes = std::rc::Rc::new(UnitBoxes::new(lo, hi, 0));
+    let unit_boxes = std::rc::Rc::new(UnitBoxes::with_keys(lo, hi, Some(store.keys()), 0));
     // Queries: random rows (originals or tiled copies), jittered again.
     let qs: Vec<Embedding> = (0..nq).map(|_| { let i = r.below(n); jitter(&rows[i], &mut r) }).collect();
     let truths: Vec<HashSet<i64>> = qs.iter().map(|q| brute_force(&mlp.prepare(q), &ids, &rows, k).iter().map(|s| s.id).collect()).collect();

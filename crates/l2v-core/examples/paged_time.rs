@@ -3,7 +3,7 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH] [--order bounds|distance] [--gate M|off] [--no-cascade]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH] [--order bounds|distance] [--gate M|off] [--no-cascade] [--coordinates]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
 //! (default: the cores, at most 8; the brute-force kernel stays on one); `--floor` also
@@ -16,7 +16,9 @@
 //! distance` orders anytime searches by box distance ([`AnytimeOrder::BoxDistance`], `l2v.anytime_order`); `--gate M|off` sets the distance gate of a descent by
 //! distance (`SearchParams::distance_gate`: rows scored with the similarity only while among
 //! the M nearest read; default 4·k); `--no-cascade` scores without the cascade
-//! (`l2v.cascade = off`).
+//! (`l2v.cascade = off`); `--coordinates` splits the leaves along the embedding's
+//! coordinates and keys the descent by distance by their boxes there, as the index did before
+//! principal axes ([`l2v_core::geometry::Axes`]).
 use l2v_core::evaluator::brute_force;
 use l2v_core::graph::{GraphParams, SplitMix64};
 use l2v_core::paged::*;
@@ -69,11 +71,14 @@ fn main() {
     let mlp = &bundle.similarity;
     let eps = bundle.manifest.epsilon.map(|e| e as f32).unwrap_or(f32::INFINITY);
     let t = Instant::now();
-    let (mut store, boxes) = MemoryLeaves::build(&ids, &rows, 47, &GraphParams { epsilon: eps, max_degree: MAX_DEGREE, ..Default::default() });
+    // `--coordinates`: leaves split along the embedding's coordinates and keyed by their boxes
+    // there (the index before principal axes), for comparison.
+    let axes = if std::env::args().any(|a| a == "--coordinates") { l2v_core::geometry::Axes::identity() } else { l2v_core::geometry::Axes::principal(&rows, |r| &r.0) };
+    let (mut store, boxes) = MemoryLeaves::build_in(&ids, &rows, 47, &GraphParams { epsilon: eps, max_degree: MAX_DEGREE, ..Default::default() }, axes);
     let mut out = String::new();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {}`  \n", argv[1..].join(" "));
-    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s), anytime order {:?} (distance gate {}), cascade {}  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads(), anytime_order, match distance_gate { 0 => format!("{}·k", GATE_FACTOR), usize::MAX => "off".into(), m => m.to_string() }, if l2v_core::cascade::enabled() { "on" } else { "off" });
+    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s), anytime order {:?} (distance gate {}), cascade {}, leaves split and keyed along {}  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads(), anytime_order, match distance_gate { 0 => format!("{}·k", GATE_FACTOR), usize::MAX => "off".into(), m => m.to_string() }, if l2v_core::cascade::enabled() { "on" } else { "off" }, if store.axes.is_identity() { "the coordinates" } else { "the principal axes" });
     let _ = writeln!(out, "N = {n} real embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
     let all = l2v_core::geometry::bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0]));
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
@@ -97,13 +102,13 @@ fn main() {
         None => vec![1, GROUP_FANOUT, 8],
     };
     let mut floor_notes = Vec::new();
-    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000), Budget::evaluations(10_000), Budget::evaluations(5_000), Budget::evaluations(2_000)] {
+    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000), Budget::evaluations(10_000), Budget::evaluations(7_500), Budget::evaluations(5_000), Budget::evaluations(3_000), Budget::evaluations(2_000)] {
         if only.as_deref().is_some_and(|o| (o == "exact") != budget.is_exact()) {
             continue;
         }
         for &fanout in &fanouts {
             // Once per set of leaves, as the index keeps them across scans.
-            let unit_boxes = std::rc::Rc::new(UnitBoxes::new(lo.clone(), hi.clone(), fanout));
+            let unit_boxes = std::rc::Rc::new(UnitBoxes::with_keys(lo.clone(), hi.clone(), Some(store.keys()), fanout));
             if !keep_first_layers {
                 unit_boxes.limit_first_layer_cache(0);
             }

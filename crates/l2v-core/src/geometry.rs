@@ -24,20 +24,168 @@ macro_rules! vectorised {
     };
 }
 
-/// Orders `rows` so that consecutive runs of `leaf` rows have tight boxes: split on the
-/// widest dimension at a multiple of `leaf` rows near the median, recursively.
-pub fn order_into_leaves<T>(rows: &mut [T], leaf: usize, emb: fn(&T) -> &[f32; DIM]) {
+/// An orthonormal basis of embedding space, one axis a row: the rows' principal axes by
+/// decreasing variance ([`Axes::principal`]), or the identity. Leaves are split along these
+/// axes and their boxes in it key the anytime descent by distance: a rotation keeps every
+/// distance, and the shipped model's embeddings put 79 % of their variance on 10 principal
+/// axes against 44 % on the 10 widest coordinates (41,277 real scans under v8, a throwaway
+/// numpy count, not repo output), so the ~15 splits down to a leaf of 1M rows cut the
+/// directions that matter and its box there is tight where a box over coordinates is not.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Axes(pub [[f32; DIM]; DIM]);
+
+impl Axes {
+    pub fn identity() -> Axes {
+        Axes(std::array::from_fn(|i| std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 })))
+    }
+
+    pub fn is_identity(&self) -> bool {
+        *self == Axes::identity()
+    }
+
+    /// The principal axes of `rows` (up to 65,536 of them, evenly spaced, are used): the
+    /// eigenvectors of their covariance (Jacobi's method, in f64), by decreasing eigenvalue,
+    /// each signed so its largest component is positive (deterministic for the same rows).
+    /// Fewer than two rows: the identity.
+    pub fn principal<T>(rows: &[T], emb: impl Fn(&T) -> &[f32; DIM]) -> Axes {
+        if rows.len() < 2 {
+            return Axes::identity();
+        }
+        let step = rows.len().div_ceil(1 << 16);
+        let n = rows.len().div_ceil(step) as f64;
+        let mut mean = [0f64; DIM];
+        for r in rows.iter().step_by(step) {
+            for (m, x) in mean.iter_mut().zip(emb(r)) {
+                *m += *x as f64;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        let mut cov = [[0f64; DIM]; DIM];
+        for r in rows.iter().step_by(step) {
+            let c: [f64; DIM] = std::array::from_fn(|d| emb(r)[d] as f64 - mean[d]);
+            for i in 0..DIM {
+                for j in i..DIM {
+                    cov[i][j] += c[i] * c[j];
+                }
+            }
+        }
+        for i in 0..DIM {
+            for j in 0..i {
+                cov[i][j] = cov[j][i];
+            }
+        }
+        let (values, vectors) = symmetric_eigen(cov);
+        let mut order: Vec<usize> = (0..DIM).collect();
+        order.sort_by(|&a, &b| values[b].total_cmp(&values[a]).then(a.cmp(&b)));
+        Axes(std::array::from_fn(|i| {
+            let v: [f64; DIM] = std::array::from_fn(|d| vectors[d][order[i]]);
+            let big = (0..DIM).max_by(|&a, &b| v[a].abs().total_cmp(&v[b].abs()).then(b.cmp(&a))).unwrap_or(0);
+            let sign = if v[big] < 0.0 { -1.0 } else { 1.0 };
+            std::array::from_fn(|d| (sign * v[d]) as f32)
+        }))
+    }
+
+    /// `x` in these axes (coordinate `i` = axis `i` · `x`, summed in 8 lanes).
+    pub fn apply(&self, x: &[f32; DIM]) -> [f32; DIM] {
+        std::array::from_fn(|i| {
+            let a = &self.0[i];
+            let mut acc = [0f32; 8];
+            for c in 0..DIM / 8 {
+                for l in 0..8 {
+                    acc[l] += a[c * 8 + l] * x[c * 8 + l];
+                }
+            }
+            (acc[0] + acc[4]) + (acc[1] + acc[5]) + (acc[2] + acc[6]) + (acc[3] + acc[7])
+        })
+    }
+}
+
+/// Eigenvalues and eigenvectors (columns) of the symmetric `a`: cyclic Jacobi rotations until
+/// the off-diagonal part vanishes (32 × 32: microseconds).
+fn symmetric_eigen(mut a: [[f64; DIM]; DIM]) -> ([f64; DIM], [[f64; DIM]; DIM]) {
+    let mut v: [[f64; DIM]; DIM] = std::array::from_fn(|i| std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 }));
+    let scale: f64 = (0..DIM).map(|i| a[i][i].abs()).sum::<f64>().max(f64::MIN_POSITIVE);
+    for _sweep in 0..100 {
+        let off: f64 = (0..DIM).flat_map(|p| (p + 1..DIM).map(move |q| (p, q))).map(|(p, q)| a[p][q] * a[p][q]).sum();
+        if off.sqrt() <= 1e-15 * scale {
+            break;
+        }
+        for p in 0..DIM {
+            for q in p + 1..DIM {
+                if a[p][q] == 0.0 {
+                    continue;
+                }
+                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for row in a.iter_mut() {
+                    let (kp, kq) = (row[p], row[q]);
+                    row[p] = c * kp - s * kq;
+                    row[q] = s * kp + c * kq;
+                }
+                for k in 0..DIM {
+                    let (pk, qk) = (a[p][k], a[q][k]);
+                    a[p][k] = c * pk - s * qk;
+                    a[q][k] = s * pk + c * qk;
+                }
+                for row in v.iter_mut() {
+                    let (kp, kq) = (row[p], row[q]);
+                    row[p] = c * kp - s * kq;
+                    row[q] = s * kp + c * kq;
+                }
+            }
+        }
+    }
+    (std::array::from_fn(|i| a[i][i]), v)
+}
+
+/// Orders `rows` so that consecutive runs of `leaf` rows have tight boxes in `axes`: split on
+/// the widest of its coordinates at a multiple of `leaf` rows near the median, recursively.
+/// Returns each leaf's box in `axes` (low, high).
+pub fn order_into_leaves<T: Copy>(rows: &mut [T], leaf: usize, axes: &Axes, emb: fn(&T) -> &[f32; DIM]) -> Vec<([f32; DIM], [f32; DIM])> {
     let leaf = leaf.max(1);
+    // The rows in `axes` with their places (132 bytes a row while building).
+    let mut at: Vec<([f32; DIM], u32)> = rows.iter().enumerate().map(|(i, r)| (axes.apply(emb(r)), i as u32)).collect();
+    split_into_leaves(&mut at, leaf);
+    let boxes = at.chunks(leaf).map(|c| bounding_box(c.iter().map(|r| &r.0))).collect();
+    let mut order: Vec<u32> = at.into_iter().map(|r| r.1).collect();
+    permute(rows, &mut order);
+    boxes
+}
+
+fn split_into_leaves(rows: &mut [([f32; DIM], u32)], leaf: usize) {
     if rows.len() <= leaf {
         return;
     }
-    let (lo, hi) = bounding_box(rows.iter().map(emb));
+    let (lo, hi) = bounding_box(rows.iter().map(|r| &r.0));
     let dim = (0..DIM).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
     let split = (rows.len().div_ceil(leaf) / 2) * leaf;
-    rows.select_nth_unstable_by(split, |a, b| emb(a)[dim].total_cmp(&emb(b)[dim]));
+    rows.select_nth_unstable_by(split, |a, b| a.0[dim].total_cmp(&b.0[dim]).then(a.1.cmp(&b.1)));
     let (left, right) = rows.split_at_mut(split);
-    order_into_leaves(left, leaf, emb);
-    order_into_leaves(right, leaf, emb);
+    split_into_leaves(left, leaf);
+    split_into_leaves(right, leaf);
+}
+
+/// `rows[i] = old rows[order[i]]`, in place (cycle by cycle; `order` is used up).
+fn permute<T: Copy>(rows: &mut [T], order: &mut [u32]) {
+    for start in 0..rows.len() {
+        if order[start] == u32::MAX {
+            continue;
+        }
+        let first = rows[start];
+        let mut i = start;
+        loop {
+            let src = order[i] as usize;
+            order[i] = u32::MAX;
+            if src == start {
+                rows[i] = first;
+                break;
+            }
+            rows[i] = rows[src];
+            i = src;
+        }
+    }
 }
 
 /// Box of a set of embeddings.
@@ -94,6 +242,8 @@ fn squared_distance_portable(a: &Embedding, b: &Embedding) -> f32 {
 /// query, scattered over the units: a quarter of the bytes is a quarter of the cache misses.
 #[derive(Debug, Clone)]
 pub struct CoarseBoxes {
+    /// The axes the boxes are taken in (None: the embedding's coordinates).
+    axes: Option<Box<Axes>>,
     origin: [f32; DIM],
     step: [f32; DIM],
     codes: Vec<u8>,
@@ -112,12 +262,19 @@ impl CoarseBoxes {
             codes.extend((0..DIM).map(|d| ((l[d] - origin[d]) / step[d]).floor().clamp(0.0, 255.0) as u8));
             codes.extend((0..DIM).map(|d| ((h[d] - origin[d]) / step[d]).ceil().clamp(0.0, 255.0) as u8));
         }
-        CoarseBoxes { origin, step, codes }
+        CoarseBoxes { axes: None, origin, step, codes }
+    }
+
+    /// The same for boxes taken in `axes` (a query is turned into them first).
+    pub fn in_axes(axes: Axes, lo: &[f32], hi: &[f32], frame: &([f32; DIM], [f32; DIM])) -> CoarseBoxes {
+        let axes = (!axes.is_identity()).then(|| Box::new(axes));
+        CoarseBoxes { axes, ..CoarseBoxes::new(lo, hi, frame) }
     }
 
     /// The query in grid units and the squared step per dimension, for
     /// [`coarse_squared_distance`].
     pub fn query(&self, q: &[f32; DIM]) -> CoarseQuery {
+        let q = self.axes.as_ref().map_or(*q, |a| a.apply(q));
         CoarseQuery { at: std::array::from_fn(|d| (q[d] - self.origin[d]) / self.step[d]), step2: self.step.map(|s| s * s) }
     }
 
@@ -127,7 +284,7 @@ impl CoarseBoxes {
     }
 
     pub fn heap_bytes(&self) -> usize {
-        self.codes.capacity()
+        self.codes.capacity() + self.axes.as_ref().map_or(0, |_| std::mem::size_of::<Axes>())
     }
 }
 
@@ -201,6 +358,58 @@ mod tests {
             // Inside a box: 0.
             let c = coarse.query(&std::array::from_fn(|d| 0.5 * (boxes[0].0[d] + boxes[0].1[d])));
             assert_eq!(coarse_squared_distance(&c, coarse.unit(0)), 0.0);
+        }
+    }
+
+    #[test]
+    fn principal_axes_are_orthonormal_by_decreasing_variance() {
+        // Rows stretched along a known direction, then less along a second one.
+        let mut r = crate::graph::SplitMix64(11);
+        let u: [f32; DIM] = std::array::from_fn(|d| if d < 4 { 0.5 } else { 0.0 });
+        let w: [f32; DIM] = std::array::from_fn(|d| match d { 10 => 0.6, 11 => -0.8, _ => 0.0 });
+        let rows: Vec<[f32; DIM]> = (0..3000).map(|_| {
+            let (a, b) = (r.unit() as f32 * 20.0 - 10.0, r.unit() as f32 * 6.0 - 3.0);
+            std::array::from_fn(|d| a * u[d] + b * w[d] + (r.unit() as f32 - 0.5) * 0.1)
+        }).collect();
+        let axes = Axes::principal(&rows, |x| x);
+        for i in 0..DIM {
+            for j in 0..DIM {
+                let dot: f32 = (0..DIM).map(|d| axes.0[i][d] * axes.0[j][d]).sum();
+                assert!((dot - if i == j { 1.0 } else { 0.0 }).abs() < 1e-4, "axes {i}·{j} = {dot}");
+            }
+        }
+        let first: f32 = (0..DIM).map(|d| axes.0[0][d] * u[d]).sum();
+        let second: f32 = (0..DIM).map(|d| axes.0[1][d] * w[d]).sum();
+        assert!(first > 0.999 && second.abs() > 0.999, "{first} {second}");
+        let var = |i: usize| -> f64 { rows.iter().map(|x| (axes.apply(x)[i] as f64).powi(2)).sum::<f64>() };
+        for i in 1..DIM {
+            assert!(var(i) <= var(i - 1) * 1.05 + 1e-3, "axis {i}");
+        }
+        // Distances are kept, and the identity is the identity.
+        let (a, b) = (axes.apply(&rows[0]), axes.apply(&rows[1]));
+        let d2 = |x: &[f32; DIM], y: &[f32; DIM]| -> f32 { (0..DIM).map(|d| (x[d] - y[d]).powi(2)).sum() };
+        assert!((d2(&a, &b) - d2(&rows[0], &rows[1])).abs() < 1e-3 * d2(&rows[0], &rows[1]).max(1.0));
+        assert_eq!(Axes::identity().apply(&rows[5]), rows[5]);
+        assert!(Axes::principal(&rows[..1], |x| x).is_identity());
+    }
+
+    #[test]
+    fn leaves_keep_every_row_and_their_boxes_in_the_axes_hold_them() {
+        let mut r = crate::graph::SplitMix64(12);
+        let rows: Vec<([f32; DIM], u32)> = (0..1000).map(|i| (std::array::from_fn(|_| r.unit() as f32 - 0.5), i)).collect();
+        let axes = Axes::principal(&rows, |x| &x.0);
+        let mut ordered = rows.clone();
+        let boxes = order_into_leaves(&mut ordered, 47, &axes, |x| &x.0);
+        assert_eq!(boxes.len(), 1000usize.div_ceil(47));
+        let mut ids: Vec<u32> = ordered.iter().map(|x| x.1).collect();
+        ids.sort();
+        assert_eq!(ids, (0..1000).collect::<Vec<_>>());
+        for (leaf, (lo, hi)) in ordered.chunks(47).zip(&boxes) {
+            for x in leaf {
+                assert_eq!(x.0, rows[x.1 as usize].0);
+                let at = axes.apply(&x.0);
+                assert!((0..DIM).all(|d| lo[d] <= at[d] && at[d] <= hi[d]));
+            }
         }
     }
 

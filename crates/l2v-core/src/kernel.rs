@@ -348,8 +348,22 @@ pub(crate) fn bf16_bits(v: f32) -> u16 {
     ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
 }
 
-pub(crate) fn bf16_value(b: u16) -> f32 {
+pub fn bf16_value(b: u16) -> f32 {
     f32::from_bits((b as u32) << 16)
+}
+
+/// The largest bf16 at most `v` (finite `v`; a box's low side kept in bf16 stays below).
+pub fn bf16_below(v: f32) -> u16 {
+    // Truncation rounds toward zero: below for positives, above for negatives, where one
+    // more unit in the last place (a larger magnitude) is below.
+    let t = (v.to_bits() >> 16) as u16;
+    if bf16_value(t) <= v { t } else { t + 1 }
+}
+
+/// The smallest bf16 at least `v` (finite `v`).
+pub fn bf16_above(v: f32) -> u16 {
+    let t = (v.to_bits() >> 16) as u16;
+    if bf16_value(t) >= v { t } else { t + 1 }
 }
 
 /// How a fast kernel represents values in bf16, which sets its bound's constants.
@@ -1534,6 +1548,33 @@ pub(crate) mod tests {
         assert_eq!(kernel_path(), KernelPath::F32Scalar);
         assert_eq!(BlockScorer::new().path(), KernelPath::F32Scalar);
         set_kernel_path(before);
+    }
+
+    #[test]
+    fn bf16_directed_rounding_brackets_the_value() {
+        let mut r = crate::graph::SplitMix64(9);
+        for i in 0..20_000 {
+            let v = match i {
+                0 => 0.0,
+                1 => -0.0,
+                2 => f32::MAX,
+                3 => -f32::MAX,
+                _ => f32::from_bits(r.next_u64() as u32),
+            };
+            if !v.is_finite() {
+                continue;
+            }
+            let (lo, hi) = (bf16_value(bf16_below(v)), bf16_value(bf16_above(v)));
+            assert!(lo <= v && v <= hi, "{v}: {lo} {hi}");
+            // Adjacent (or equal when v is a bf16).
+            assert!(bf16_above(v).abs_diff(bf16_below(v)) <= 1, "{v}");
+            if bf16_value(bits16(v)) == v {
+                assert_eq!((lo, hi), (v, v));
+            }
+        }
+        fn bits16(v: f32) -> u16 {
+            (v.to_bits() >> 16) as u16
+        }
     }
 
     #[test]

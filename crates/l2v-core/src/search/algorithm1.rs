@@ -53,7 +53,7 @@
 
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds, FirstLayerCache};
 use crate::embedding::{Embedding, DIM};
-use crate::geometry::{bounding_box, coarse_squared_distance, CoarseBoxes};
+use crate::geometry::{bounding_box, coarse_squared_distance, Axes, CoarseBoxes};
 use crate::graph::refs::NO_REF;
 use crate::kernel::KernelPath;
 use crate::sampling::RandomOrder;
@@ -95,35 +95,54 @@ pub struct UnitBoxes {
     first_layer: std::cell::RefCell<FirstLayerCache>,
 }
 
+/// Appends each group's box (per dimension the smallest low and largest high of its
+/// children's) to the leaves' boxes `lo`, `hi`.
+fn add_group_boxes(groups: &Groups, lo: &mut Vec<f32>, hi: &mut Vec<f32>) {
+    lo.reserve_exact((groups.units() - groups.leaves()) * DIM);
+    hi.reserve_exact((groups.units() - groups.leaves()) * DIM);
+    for node in groups.leaves()..groups.units() {
+        let c = groups.children(node);
+        let (mut lo_b, mut hi_b) = ([f32::INFINITY; DIM], [f32::NEG_INFINITY; DIM]);
+        for (l, h) in lo[c.start * DIM..c.end * DIM].chunks_exact(DIM).zip(hi[c.start * DIM..c.end * DIM].chunks_exact(DIM)) {
+            for ((lb, hb), (x, y)) in lo_b.iter_mut().zip(hi_b.iter_mut()).zip(l.iter().zip(h)) {
+                *lb = lb.min(*x);
+                *hb = hb.max(*y);
+            }
+        }
+        lo.extend_from_slice(&lo_b);
+        hi.extend_from_slice(&hi_b);
+    }
+}
+
 fn as_dim(c: &[f32]) -> &[f32; DIM] {
     c.try_into().expect("DIM values per unit")
 }
 
 impl UnitBoxes {
     /// From the leaves' boxes, grouped `fanout` units a group (0: [`GROUP_FANOUT`], 1: no
-    /// groups).
-    pub fn new(mut lo: Vec<f32>, mut hi: Vec<f32>, fanout: usize) -> UnitBoxes {
+    /// groups); a descent by distance keys units by these boxes.
+    pub fn new(lo: Vec<f32>, hi: Vec<f32>, fanout: usize) -> UnitBoxes {
+        UnitBoxes::with_keys(lo, hi, None, fanout)
+    }
+
+    /// The same, a descent by distance keying units by their boxes in the given axes
+    /// (`(axes, low, high)`, `DIM` values a leaf each: the leaves' boxes there) instead.
+    pub fn with_keys(mut lo: Vec<f32>, mut hi: Vec<f32>, keys: Option<(Axes, Vec<f32>, Vec<f32>)>, fanout: usize) -> UnitBoxes {
         assert_eq!(lo.len(), hi.len(), "as many lows as highs");
         assert_eq!(lo.len() % DIM, 0, "DIM values per leaf");
         let groups = Groups::new(lo.len() / DIM, fanout);
-        lo.reserve_exact((groups.units() - groups.leaves()) * DIM);
-        hi.reserve_exact((groups.units() - groups.leaves()) * DIM);
-        for node in groups.leaves()..groups.units() {
-            // The group's box: the smallest lo and largest hi of its children's, per dimension.
-            let c = groups.children(node);
-            let (mut lo_b, mut hi_b) = ([f32::INFINITY; DIM], [f32::NEG_INFINITY; DIM]);
-            for (l, h) in lo[c.start * DIM..c.end * DIM].chunks_exact(DIM).zip(hi[c.start * DIM..c.end * DIM].chunks_exact(DIM)) {
-                for ((lb, hb), (x, y)) in lo_b.iter_mut().zip(hi_b.iter_mut()).zip(l.iter().zip(h)) {
-                    *lb = lb.min(*x);
-                    *hb = hb.max(*y);
-                }
-            }
-            lo.extend_from_slice(&lo_b);
-            hi.extend_from_slice(&hi_b);
-        }
+        add_group_boxes(&groups, &mut lo, &mut hi);
         let all = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
         let first_layer = std::cell::RefCell::new(FirstLayerCache::new(groups.units(), usize::MAX));
-        let coarse = CoarseBoxes::new(&lo, &hi, &all);
+        let coarse = match keys {
+            None => CoarseBoxes::new(&lo, &hi, &all),
+            Some((axes, mut klo, mut khi)) => {
+                assert!(klo.len() == groups.leaves() * DIM && khi.len() == klo.len(), "a box in the axes per leaf");
+                add_group_boxes(&groups, &mut klo, &mut khi);
+                let frame = if klo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(klo.chunks_exact(DIM).chain(khi.chunks_exact(DIM)).map(as_dim)) };
+                CoarseBoxes::in_axes(axes, &klo, &khi, &frame)
+            }
+        };
         UnitBoxes { groups, lo, hi, all, coarse, first_layer }
     }
 

@@ -2,8 +2,8 @@
 //! index pages in the extension, [`MemoryLeaves`] in tests and benchmarks, the rows of an
 //! in-memory index as one-row leaves in [`super::evaluators::RowLeaves`].
 
-use crate::embedding::Embedding;
-use crate::geometry::{bounding_box, order_into_leaves};
+use crate::embedding::{Embedding, DIM};
+use crate::geometry::{bounding_box, order_into_leaves, Axes};
 use crate::graph::refs::{graph_refs, split_ref, MAX_DEGREE, NO_REF};
 use crate::graph::GraphParams;
 
@@ -70,14 +70,24 @@ pub trait LeafStore {
 /// Leaves in memory, for tests and benchmarks; a ref's unit is the leaf's position.
 pub struct MemoryLeaves {
     pub leaves: Vec<LeafRows>,
+    /// The rows' principal axes, along which the leaves were split, and each leaf's box there
+    /// (low, high), as the index keeps them ([`Self::unit_boxes`]).
+    pub axes: Axes,
+    pub boxes_in_axes: Vec<([f32; DIM], [f32; DIM])>,
 }
 
 impl MemoryLeaves {
     /// Leaves of `leaf` rows over `rows` (ids in `ids`), ordered and linked as the index
     /// builds them; returns the store and each leaf's box.
     pub fn build(ids: &[i64], rows: &[Embedding], leaf: usize, graph: &GraphParams) -> (MemoryLeaves, Vec<(Embedding, Embedding)>) {
+        MemoryLeaves::build_in(ids, rows, leaf, graph, Axes::principal(rows, |r| &r.0))
+    }
+
+    /// [`Self::build`] with the leaves split along `axes` (the identity: the index before
+    /// principal axes, for comparison).
+    pub fn build_in(ids: &[i64], rows: &[Embedding], leaf: usize, graph: &GraphParams, axes: Axes) -> (MemoryLeaves, Vec<(Embedding, Embedding)>) {
         let mut order: Vec<(Embedding, i64)> = rows.iter().copied().zip(ids.iter().copied()).collect();
-        order_into_leaves(&mut order, leaf, |r| &r.0 .0);
+        let boxes_in_axes = order_into_leaves(&mut order, leaf, &axes, |r| &r.0 .0);
         let embs: Vec<Embedding> = order.iter().map(|r| r.0).collect();
         let refs = graph_refs(&embs, leaf, graph, |i| i as u32, &mut || {});
         let mut leaves = Vec::new();
@@ -91,7 +101,13 @@ impl MemoryLeaves {
             }
             leaves.push(rows);
         }
-        (MemoryLeaves { leaves }, boxes)
+        (MemoryLeaves { leaves, axes, boxes_in_axes }, boxes)
+    }
+
+    /// The descent's keys as the index keeps them: the principal axes and the leaves' boxes
+    /// there, lows and highs (`UnitBoxes::with_keys`).
+    pub fn keys(&self) -> (Axes, Vec<f32>, Vec<f32>) {
+        (self.axes.clone(), self.boxes_in_axes.iter().flat_map(|b| b.0).collect(), self.boxes_in_axes.iter().flat_map(|b| b.1).collect())
     }
 }
 
