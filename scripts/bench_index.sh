@@ -119,13 +119,18 @@ TILES="$BUNDLE/tiles"; mkdir "$TILES"
 "${PSQL[@]}" "${DB[@]}" -c "COPY real_emb (rid, v) TO STDOUT" > "$TILES/real"
 "${PSQL[@]}" "${DB[@]}" -c "COPY noise (n, e) TO STDOUT" > "$TILES/noise"
 
-# anytime_ladder PLAN RUN: runs bench_run(RUN) at budgets of 0.5 %, 0.75 %, 1 %, 1.5 %, 2 %, 5 %, ... of
+# anytime_ladder PLAN RUN: runs bench_run(RUN) at budgets of 0.5 %, 0.75 %, 0.875 %, 1 %, 1.5 %, 2 %, 5 %, ... of
 # N rows into runs as PLAN, smallest first, until mean recall ≥ 0.99; prints "B rows: R;" each.
+# Each budget's queries run once untimed first, in the same session (as the exact index plans
+# do): the times are of a server whose pages and directory are in memory, not of the first
+# touch of each leaf, which read it from the OS (a fresh backend per budget, and a larger
+# budget reads leaves the smaller ones did not).
 anytime_ladder() {
   local out="" f b rec
-  for f in 0.005 0.0075 0.01 0.015 0.02 0.05 0.1 0.2 0.4 0.7; do
+  for f in 0.005 0.0075 0.00875 0.01 0.015 0.02 0.05 0.1 0.2 0.4 0.7; do
     b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
     rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
+DO \$\$ BEGIN PERFORM count(*) FROM bench_run('$2', $K, $Q, $b); END \$\$;
 INSERT INTO runs SELECT '$1', *, $b FROM bench_run('$2', $K, $Q, $b);
 SELECT round(avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K), 3)
   FROM runs r JOIN truth t USING (qid) WHERE r.plan = '$1' AND r.budget = $b;
@@ -172,6 +177,7 @@ SELECT round(extract(epoch FROM clock_timestamp() - t)::numeric, 1) || ' ' || ro
 SQL
 )
   "${PSQL[@]}" "${DB[@]}" <<SQL
+DO \$\$ BEGIN PERFORM count(*) FROM bench_run('index', $K, $Q, 0, 1); PERFORM count(*) FROM bench_run('topk', $K, $Q, 0, 1); END \$\$;
 INSERT INTO runs SELECT 'index', *, 0, 1 FROM bench_run('index', $K, $Q, 0, 1);
 INSERT INTO runs SELECT 'topk', *, 0, 1 FROM bench_run('topk', $K, $Q, 0, 1);
 INSERT INTO runs SELECT 'index', *, 0, $T FROM bench_run('index', $K, $Q, 0, $T);

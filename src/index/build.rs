@@ -112,6 +112,7 @@ fn new_meta(leaf: usize, epsilon: f32) -> Meta {
         n_leaves: 0,
         epsilon,
         _reserved: 0,
+        dir_changes: 0,
         model_id: [0; MODEL_ID_BYTES],
         axes: Axes::identity().0,
     };

@@ -4,18 +4,17 @@
 //! Without the cache every scan read and copied the whole directory and built the boxes of
 //! the groups of leaves (`l2v_core::paged::UnitBoxes`): at 1M rows, ~700 pages and ~11 MB
 //! of fresh memory, ~24 ms before the first row was scored (an anytime scan of 500 rows
-//! took 24 ms; docs/results/index-bench.md). A cached directory is reused only after every
-//! one of its pages was found unchanged: each directory page is pinned and share-locked
-//! again (through the buffer it was in, `ReadRecentBuffer`, while it is still there) and its
-//! LSN compared with the one it had when cached. Every change of an `l2v`
-//! page goes through Generic WAL, which gives the page the LSN of its new record, so an
-//! equal LSN means equal contents (a new leaf's entry changes the last directory page, a
-//! new directory page the link of the one before it). That holds only where the changes
-//! are WAL-logged: unlogged and temporary indexes, and an index whose storage was created
-//! in the current transaction (with `wal_level = minimal` its changes skip WAL), are never
-//! cached. The key also holds the database, the index's OID and its relfilenode (REINDEX,
-//! TRUNCATE and VACUUM FULL give a new one), and the meta page's directory head and leaf
-//! count are compared too. A kept directory also keeps the query-independent part of its
+//! took 24 ms; docs/results/index-bench.md). A cached directory is reused only while the
+//! meta page's count of directory changes (`Meta::dir_changes`, read by the scan under the
+//! meta page's lock) is the one it was cached with: every insert changes the directory (a
+//! leaf's boxes, a new entry, a new page) in a WAL record that also bumps the count, under
+//! the meta page's exclusive lock, so an equal count means an unchanged directory (at 1M rows
+//! the check was ~1,000 directory pages pinned and compared by LSN each scan, ~0.2 ms).
+//! Unlogged and temporary indexes, and an index whose storage was created in the current
+//! transaction, are never cached (conservatively, as when the check was by LSN). The key
+//! also holds the database, the index's OID and its relfilenode (REINDEX, TRUNCATE and
+//! VACUUM FULL give a new one), and the meta page's directory head and leaf count are
+//! compared too. A kept directory also keeps the query-independent part of its
 //! units' box bounds as scans compute them (`l2v_core::bounds::FirstLayerCache`, ~1 KB a
 //! leaf or group: the first layer, 2·32·256 of a bound's multiply-adds), within the room the
 //! cap leaves it. `l2v.directory_cache_mb` bounds the memory of both, least recently used
@@ -38,7 +37,7 @@ pub fn init_gucs() {
     GucRegistry::define_int_guc(
         c"l2v.directory_cache_mb",
         c"Memory per backend for the directories of l2v indexes kept between scans (0 = none).",
-        c"A scan reuses a kept directory after checking each of its pages is unchanged; one of 1M rows takes ~11 MB, and up to ~29 MB more for the first layer of its bounds (kept as scans compute them, within the room left). Directories of unlogged and temporary indexes are never kept.",
+        c"A scan reuses a kept directory while the index's count of directory changes is unchanged; one of 1M rows takes ~11 MB, and up to ~29 MB more for the first layer of its bounds (kept as scans compute them, within the room left). Directories of unlogged and temporary indexes are never kept.",
         &DIRECTORY_CACHE_MB,
         0,
         1 << 20,
@@ -74,16 +73,12 @@ struct Key {
     relfilenode: pg_sys::Oid,
 }
 
-/// A directory page: its block, the LSN it had when read, and the shared buffer it was in
-/// (checked first next time, [`Buf::read_recent`]).
-type DirPage = (pg_sys::BlockNumber, u64, pg_sys::Buffer);
-
 struct Entry {
     key: Key,
     first_dir: pg_sys::BlockNumber,
     n_leaves: u32,
-    /// The directory pages in chain order, with the LSN each had when read.
-    pages: Vec<DirPage>,
+    /// The meta page's count of directory changes when it was read.
+    dir_changes: u64,
     dir: Rc<Directory>,
     bytes: usize,
 }
@@ -153,7 +148,7 @@ fn cap_bytes() -> usize {
 }
 
 /// The directory of `index`, whose checked meta page is `meta`: the cached one if none of
-/// its pages changed since, else read now (and cached if allowed).
+/// it changed since, else read now (and cached if allowed).
 ///
 /// # Safety
 /// `index` is the scan's open index relation.
@@ -169,10 +164,7 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta, first_layer_bytes_per_u
                 let mut c = c.borrow_mut();
                 let i = c.iter().position(|e| e.key == key)?;
                 let e = c.remove(i);
-                let same = e.first_dir == meta.first_dir && e.n_leaves == meta.n_leaves && e.pages.iter().all(|&(blk, lsn, recent)| {
-                    let b = Buf::read_recent(index, blk, recent).unwrap_or_else(|| Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE));
-                    b.view().lsn() == lsn
-                });
+                let same = e.first_dir == meta.first_dir && e.n_leaves == meta.n_leaves && e.dir_changes == meta.dir_changes;
                 let dir = same.then(|| e.dir.clone());
                 if same {
                     c.push(e);
@@ -186,11 +178,11 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta, first_layer_bytes_per_u
             }
         }
         LAST.with(|l| l.set(Some("read")));
-        let (dir, pages) = read_pages(index, meta);
+        let dir = read_pages(index, meta);
         let dir = Rc::new(dir);
         LAST_DIR.with(|d| *d.borrow_mut() = Rc::downgrade(&dir));
         // Kept across scans when its bytes fit the cap; else read for this scan only.
-        let kept = key.map(|key| (key, dir.heap_bytes() + pages.capacity() * std::mem::size_of::<DirPage>())).filter(|&(_, bytes)| bytes <= cap);
+        let kept = key.map(|key| (key, dir.heap_bytes())).filter(|&(_, bytes)| bytes <= cap);
         match kept {
             // A directory read for one scan keeps no first layers: a scan bounds a unit once.
             None => dir.boxes.limit_first_layer_cache(0),
@@ -206,7 +198,7 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta, first_layer_bytes_per_u
                     let mut c = c.borrow_mut();
                     c.retain(|e| e.key != key);
                     evict_to(&mut c, cap - bytes);
-                    c.push(Entry { key, first_dir: meta.first_dir, n_leaves: meta.n_leaves, pages, dir: dir.clone(), bytes });
+                    c.push(Entry { key, first_dir: meta.first_dir, n_leaves: meta.n_leaves, dir_changes: meta.dir_changes, dir: dir.clone(), bytes });
                 });
                 LAST.with(|l| l.set(Some("read, kept")));
             }
@@ -220,7 +212,7 @@ pub unsafe fn read(index: pg_sys::Relation, meta: &Meta, first_layer_bytes_per_u
 ///
 /// # Safety
 /// As [`read`].
-unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<DirPage>) {
+unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> Directory {
     // SAFETY: every page is read under the share lock of its `Buf`, copied out before the
     // lock is released; `leaf_at` is only written at blocks below `nblocks`.
     unsafe {
@@ -238,7 +230,7 @@ unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<Di
         // The leaves' boxes in the index's axes, the descent's keys (groups' added by UnitBoxes).
         let mut key_lo: Vec<f32> = Vec::with_capacity(2 * n * DIM);
         let mut key_hi: Vec<f32> = Vec::with_capacity(2 * n * DIM);
-        let mut pages = Vec::new();
+        let mut pages = 0usize;
         let mut blk = meta.first_dir;
         while blk != INVALID_BLOCK {
             let b = Buf::read(index, blk, pg_sys::BUFFER_LOCK_SHARE);
@@ -256,14 +248,14 @@ unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<Di
                 key_hi.extend(d.key_hi.map(bf16_value));
             }
             let next = b.view().next();
-            pages.push((blk, b.view().lsn(), b.buffer()));
+            pages += 1;
             if next != INVALID_BLOCK && next >= nblocks {
                 nblocks = size_now();
             }
             if next != INVALID_BLOCK && (next == META_BLKNO || next >= nblocks) {
                 corrupt(index, blk, format!("links to directory block {next}, but the index has {nblocks} blocks"));
             }
-            if pages.len() > nblocks as usize {
+            if pages > nblocks as usize {
                 corrupt(index, blk, "is in a directory chain that loops");
             }
             blk = next;
@@ -275,6 +267,6 @@ unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> (Directory, Vec<Di
             }
         }
         let boxes = Rc::new(UnitBoxes::with_keys(lo, hi, Some((Axes(meta.axes), key_lo, key_hi)), 0));
-        (Directory { blknos, leaf_at, boxes }, pages)
+        Directory { blknos, leaf_at, boxes }
     }
 }

@@ -108,11 +108,14 @@ pub unsafe extern "C-unwind" fn aminsert(
                         let wal = Wal::start(index);
                         let mut lp = wal.register(&leaf, false);
                         let mut dp = wal.register(&dir, false);
+                        let mut mp = wal.register(&meta_buf, false);
                         let Some(at) = lp.add_item(&item) else {
                             error!("l2v: leaf page overflow");
                         };
                         link_back(&mut lp, at, &item.neighbours, make_ref(leaf.blkno(), at as usize - 1));
                         dp.update_item::<DirItem>(off, |d| d.widen(&emb, &in_axes));
+                        m.dir_changes += 1;
+                        mp.write_meta(&m);
                         wal.commit();
                         return false;
                     }
@@ -164,6 +167,7 @@ pub unsafe extern "C-unwind" fn aminsert(
         }
         m.last_leaf = leaf.blkno();
         m.n_leaves += 1;
+        m.dir_changes += 1;
         mp.write_meta(&m);
         wal.commit();
         false

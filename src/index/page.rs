@@ -59,6 +59,10 @@ pub struct Meta {
     /// ε of the graph (from the model manifest at build; inserts link within it).
     pub epsilon: f32,
     pub _reserved: u32,
+    /// Changes of the directory since the build: every WAL record that changes a directory
+    /// page bumps it in the same record (insert), so a backend's cached directory is current
+    /// exactly while it is unchanged (`directory::read`; format 3).
+    pub dir_changes: u64,
     /// model_id (ASCII) of the model the index was built under, NUL-padded; all zeros in
     /// indexes built before 0.3.0 (the page's unused space is zero), read as "unknown".
     pub model_id: [u8; MODEL_ID_BYTES],
@@ -189,32 +193,6 @@ impl Buf {
         }
     }
 
-    /// Block `blkno` share-locked if the shared buffer `recent` (where it was read before)
-    /// still holds it, else `None`: `ReadRecentBuffer` pins it without looking it up in the
-    /// buffer mapping table (a kept directory's ~700 pages at 1M rows are checked this way
-    /// every scan; the saving was not measurable in this VM's timings).
-    ///
-    /// # Safety
-    /// As [`Buf::read`]; `rel` is not a temporary relation (local buffers are not looked up
-    /// this way).
-    pub unsafe fn read_recent(rel: pg_sys::Relation, blkno: pg_sys::BlockNumber, recent: pg_sys::Buffer) -> Option<Buf> {
-        // SAFETY: the caller's contract; ReadRecentBuffer pins only a valid buffer whose tag
-        // is (rel, main fork, blkno), and the pin is then ours to release.
-        unsafe {
-            if recent <= 0 || !pg_sys::ReadRecentBuffer((*rel).rd_node, pg_sys::ForkNumber::MAIN_FORKNUM, blkno, recent) {
-                return None;
-            }
-            let b = Buf { buf: recent, exclusive: false };
-            pg_sys::LockBuffer(recent, pg_sys::BUFFER_LOCK_SHARE as i32);
-            Some(b)
-        }
-    }
-
-    /// The shared buffer the block is in (for [`Buf::read_recent`] later).
-    pub fn buffer(&self) -> pg_sys::Buffer {
-        self.buf
-    }
-
     /// A new block at the end of `fork`, exclusively locked.
     ///
     /// # Safety
@@ -277,11 +255,6 @@ impl<'a> PageRef<'a> {
         unsafe { std::ptr::read(self.page as *const pg_sys::PageHeaderData) }
     }
 
-    /// The LSN of the page's last WAL-logged change (0 if none: see `directory`).
-    pub fn lsn(&self) -> u64 {
-        let l = self.header().pd_lsn;
-        ((l.xlogid as u64) << 32) | l.xrecoff as u64
-    }
 
     pub fn is_new(&self) -> bool {
         self.header().pd_upper == 0

@@ -216,6 +216,23 @@ impl LeafStore for PgLeaves {
         pg_sys::check_for_interrupts!();
     }
 
+    fn read_leaf_where(&mut self, leaf: usize, out: &mut LeafRows, keep: &mut dyn FnMut(&[f32; DIM]) -> bool) -> usize {
+        let blk = self.dir.blknos[leaf];
+        let mut n = 0;
+        // SAFETY: as in `read_leaf`; `keep` sees each item in place, under the lock.
+        unsafe {
+            let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
+            page_each(self.index, &b, PAGE_LEAF, leaf_capacity(), |_, it: &LeafItem| {
+                n += 1;
+                if keep(&it.emb) {
+                    out.push(Embedding(it.emb), tid_key(&it.tid), &it.neighbours);
+                }
+            });
+        }
+        pg_sys::check_for_interrupts!();
+        n
+    }
+
     fn leaf_of(&self, r: u32) -> Option<usize> {
         self.dir.leaf_at(split_ref(r).0)
     }

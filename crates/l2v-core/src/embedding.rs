@@ -22,6 +22,13 @@ pub fn embeddings_as_f32(rows: &[Embedding]) -> &[f32] {
 }
 
 impl Embedding {
+    /// `v` read as an embedding where it lies (unchecked, as `Embedding(v)` is).
+    pub fn of_array(v: &[f32; DIM]) -> &Embedding {
+        // SAFETY: Embedding is repr(C) with the one field [f32; DIM]: the same size, alignment
+        // and layout, borrowed for as long as `v`.
+        unsafe { &*(v as *const [f32; DIM] as *const Embedding) }
+    }
+
     /// A checked embedding: exactly 32 finite values of magnitude at most [`MAX_ABS`].
     pub fn from_slice(v: &[f32]) -> Result<Self> {
         if v.len() != DIM {

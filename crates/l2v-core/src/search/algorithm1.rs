@@ -247,10 +247,11 @@ impl DistanceGate {
         t > f32::NEG_INFINITY && self.key(e) < t
     }
 
-    /// Lets leaf `leaf`'s rows (`rows`, with `keys`) through into `self.rows`/`self.slots`
-    /// against the threshold from before them, offering them to the nearest set; says
-    /// whether any row was held back.
-    fn admit(&mut self, leaf: usize, rows: &[Embedding], keys: &[i64]) -> bool {
+    /// Lets leaf `leaf`'s rows (`rows`, with `keys`; of its `total` rows, those not already
+    /// left out below an earlier threshold) through into `self.rows`/`self.slots` against
+    /// the threshold from before them, offering them to the nearest set; says whether any
+    /// row was held back.
+    fn admit(&mut self, leaf: usize, rows: &[Embedding], keys: &[i64], total: usize) -> bool {
         let t = self.nearest.threshold();
         self.rows.clear();
         self.slots.clear();
@@ -262,7 +263,7 @@ impl DistanceGate {
                 self.slots.push(r as u32);
             }
         }
-        let held = self.rows.len() < rows.len();
+        let held = self.rows.len() < total;
         if held {
             if self.held_below.is_empty() {
                 self.held_below = vec![f32::NEG_INFINITY; self.leaves];
@@ -574,6 +575,8 @@ pub struct PagedSearch {
     /// where each leaf's rows start in it.
     rows: LeafRows,
     starts: Vec<usize>,
+    /// Rows each leaf of the batch has (`rows` may hold fewer: see `score_fresh`).
+    leaf_rows: Vec<usize>,
     scores: Vec<f32>,
     /// One per thread ([`crate::parallel`]); part 0 runs on the calling thread.
     parts: Vec<ScorePart>,
@@ -708,6 +711,7 @@ impl PagedSearch {
             walk_started: false,
             rows: LeafRows::default(),
             starts: Vec::new(),
+            leaf_rows: Vec::new(),
             scores: Vec::new(),
             parts: (0..crate::parallel::threads()).map(|_| ScorePart::new(crate::kernel::kernel_path())).collect(),
         }
@@ -911,12 +915,25 @@ impl PagedSearch {
         }
         self.rows.clear();
         self.starts.clear();
+        self.leaf_rows.clear();
+        // Behind the distance gate, rows below the gate's threshold now are left where they
+        // lie: the gate would hold them back (its threshold only rises, see `admit`).
+        let gate = if self.emitting { None } else { self.gate.as_ref() };
+        let floor = gate.and_then(|g| g.nearest.threshold());
         for &i in leaves {
             self.starts.push(self.rows.embeddings.len());
-            store.read_leaf(i, &mut self.rows);
+            let n = match (gate, floor) {
+                (Some(g), Some(t)) => store.read_leaf_where(i, &mut self.rows, &mut |e| g.key(Embedding::of_array(e)) >= t),
+                _ => {
+                    let before = self.rows.embeddings.len();
+                    store.read_leaf(i, &mut self.rows);
+                    self.rows.embeddings.len() - before
+                }
+            };
+            self.leaf_rows.push(n);
         }
         self.starts.push(self.rows.embeddings.len());
-        self.stats.rows_scored += self.rows.embeddings.len() as u64;
+        self.stats.rows_scored += self.leaf_rows.iter().sum::<usize>() as u64;
         // In phase 1 a row below the k-th score is deferred (its leaf keeps its score as a
         // bound, see keep_scored), so its exact score is not needed now: rows whose certified
         // bound is below the k-th score are skipped (the cascade, a fast kernel) and their
@@ -974,8 +991,9 @@ impl PagedSearch {
         let mut picked = std::mem::take(&mut self.parts[0].picked);
         for (j, &i) in leaves.iter().enumerate() {
             let (a, b) = (self.starts[j], self.starts[j + 1]);
-            let held = gate.admit(i, &self.rows.embeddings[a..b], &self.rows.keys[a..b]);
-            self.stats.rows_held += (b - a - gate.rows.len()) as u64;
+            let n = self.leaf_rows[j];
+            let held = gate.admit(i, &self.rows.embeddings[a..b], &self.rows.keys[a..b], n);
+            self.stats.rows_held += (n - gate.rows.len()) as u64;
             // (The gate's set holds at least k rows, all scored and offered to the k set
             // before any is held back: a row held back always finds a threshold to defer to.)
             debug_assert!(!held || self.kset.threshold().is_some());

@@ -59,6 +59,28 @@ impl LeafRows {
 pub trait LeafStore {
     /// Appends the rows of leaf `leaf` (0-based, in the order the bounds were given) to `out`.
     fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows);
+    /// Appends only the rows of leaf `leaf` that `keep` accepts; returns the rows the leaf
+    /// has. A store reading pages tests them where they lie, so rows left out are not
+    /// copied (the distance gate leaves out most rows a descent reads).
+    fn read_leaf_where(&mut self, leaf: usize, out: &mut LeafRows, keep: &mut dyn FnMut(&[f32; DIM]) -> bool) -> usize {
+        let start = out.embeddings.len();
+        self.read_leaf(leaf, out);
+        let n = out.embeddings.len() - start;
+        let degree = out.degree;
+        let mut w = start;
+        for r in start..start + n {
+            if keep(&out.embeddings[r].0) {
+                out.embeddings[w] = out.embeddings[r];
+                out.keys[w] = out.keys[r];
+                out.neighbours.copy_within(r * degree..(r + 1) * degree, w * degree);
+                w += 1;
+            }
+        }
+        out.embeddings.truncate(w);
+        out.keys.truncate(w);
+        out.neighbours.truncate(w * degree);
+        n
+    }
     /// The leaf holding the row `r` names, if any.
     fn leaf_of(&self, r: u32) -> Option<usize>;
     /// Neighbour refs per row ([`LeafRows::new`]).
