@@ -387,8 +387,11 @@ impl Groups {
 /// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
 pub const EXPANSION_FACTOR: usize = 50;
 
-/// The distance gate's rows as a multiple of k when `SearchParams::distance_gate` is 0.
-pub const GATE_FACTOR: usize = 4;
+/// The distance gate's rows as a multiple of k when `SearchParams::distance_gate` is 0. 2·k:
+/// the 400 nearest rows held 0.9998 of the top 200 (see [`DistanceGate`]); in memory at 1M
+/// rows, 50 queries, the same recall at every budget as 4·k with a tenth fewer rows scored
+/// exactly (`examples/paged_time.rs --gate 400` against `--gate 800`, docs/results/paged.md).
+pub const GATE_FACTOR: usize = 2;
 
 #[derive(Clone, Debug)]
 pub struct SearchParams {
@@ -1751,7 +1754,7 @@ mod tests {
             let (open, open_rows) = run(&mut store, usize::MAX, budget);
             let (gated, gated_rows) = run(&mut store, 0, budget);
             assert_eq!(gated.rows_scored, open.rows_scored, "the same leaves read");
-            // Of ~2,000 rows read, only the gate's 4·k = 80 nearest so far (and any nearer
+            // Of ~2,000 rows read, only the gate's 2·k = 40 nearest so far (and any nearer
             // found later) are scored; without it every row the cascade cannot rule out.
             assert_eq!(open.rows_held, 0);
             assert!(gated.rows_held > gated.rows_scored / 2, "{gated:?}");
