@@ -1427,6 +1427,29 @@ mod tests {
 
 
     #[test]
+    fn a_returned_row_comes_with_its_embedding_and_score() {
+        let (mlp, ids, rows, mut store, boxes) = setup(3000, 47);
+        let by_id: std::collections::HashMap<i64, Embedding> = ids.iter().copied().zip(rows.iter().copied()).collect();
+        for (order, budget) in [(AnytimeOrder::Bounds, Budget::EXACT), (AnytimeOrder::BoxDistance, Budget::evaluations(600))] {
+            let q = Embedding(std::array::from_fn(|d| rows[321].0[d] + 0.02));
+            let pq = mlp.prepare(&q);
+            let mut s = search(&mlp, &q, &boxes, SearchParams { k: 50, budget, anytime_order: order, ..Default::default() });
+            s.run(&mut store, &pq);
+            let mut with_row = 0;
+            for _ in 0..400 {
+                let Some((id, score)) = s.next(&mut store, &pq) else { break };
+                if let Some(e) = s.returned_row() {
+                    // The row's own embedding, and the score of scoring it again, bit for bit.
+                    assert_eq!(*e, by_id[&id]);
+                    assert_eq!(score.to_bits(), pq.score(e).to_bits());
+                    with_row += 1;
+                }
+            }
+            assert!(with_row >= 50, "{order:?}: {with_row} rows came with their embedding");
+        }
+    }
+
+    #[test]
     fn emits_exactly_the_brute_force_order_for_any_k() {
         let (mlp, ids, rows, mut store, boxes) = setup(3000, 47);
         for (qi, k) in [(5usize, 1usize), (700, 10), (1999, 200), (2500, 5000)] {
