@@ -57,18 +57,24 @@ answers >"$DIR/before.txt"
 explain=$(q old -c "SET enable_seqscan = off" -c "EXPLAIN (COSTS OFF) SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 25")
 grep -q "Index Scan using scans_l2v" <<<"$explain" || fail "the ORDER BY query does not use the l2v index: $explain"
 
-# Set both indexes' meta pages back to format 1 (u32 version after the u32 magic, right
-# after the 24-byte page header; the cluster has no data checksums).
+# set_format N: both indexes' meta pages set back to on-disk format N while the cluster is
+# down (u32 version after the u32 magic, right after the 24-byte page header; the cluster has
+# no data checksums), their relfilenodes noted in `filenodes`; then the library must refuse
+# them.
 l2v_indexes="FROM pg_class c JOIN pg_am a ON a.oid = c.relam WHERE a.amname = 'l2v'"
-files=$(q old -c "SELECT pg_relation_filepath(c.oid) $l2v_indexes")
-q old -c "CREATE TABLE filenodes AS SELECT c.oid, c.relfilenode $l2v_indexes" >/dev/null
-cluster_stop "$DIR/data"
-for f in $files; do printf '\001\000\000\000' | dd of="$DIR/data/$f" bs=1 seek=28 conv=notrunc status=none; done
-cluster_start "$DIR/data" "$PORT"
-if out=$(q old -c "SET enable_seqscan = off" -c "SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 1" 2>&1); then
-    fail "a format-1 index was not refused: $out"
-fi
-grep -q 'has on-disk format 1; this library reads format 3' <<<"$out" || fail "unexpected error for a format-1 index: $out"
+set_format() {
+    local files out
+    files=$(q old -c "SELECT pg_relation_filepath(c.oid) $l2v_indexes")
+    q old -c "DROP TABLE IF EXISTS filenodes" -c "CREATE TABLE filenodes AS SELECT c.oid, c.relfilenode $l2v_indexes" >/dev/null
+    cluster_stop "$DIR/data"
+    for f in $files; do printf "\\00$1\\000\\000\\000" | dd of="$DIR/data/$f" bs=1 seek=28 conv=notrunc status=none; done
+    cluster_start "$DIR/data" "$PORT"
+    if out=$(q old -c "SET enable_seqscan = off" -c "SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 1" 2>&1); then
+        fail "a format-$1 index was not refused: $out"
+    fi
+    grep -q "has on-disk format $1; this library reads format 3" <<<"$out" || fail "unexpected error for a format-$1 index: $out"
+}
+set_format 1
 
 # 0.1.0 and 0.2.0 left a registry row behind when a registered table was dropped; the update
 # to 0.3.0 deletes such rows.
@@ -80,15 +86,7 @@ dangling_sql="SELECT count(*) FROM l2v_collections c WHERE NOT EXISTS (SELECT 1 
 # indexes back to format 2 (0.5.0's), which this library refuses too, so that the last step
 # (0.5.0 → 0.6.0) must rebuild them itself.
 q old -c "ALTER EXTENSION laser2vec UPDATE TO '0.5.0'" 2>"$DIR/update.log" >/dev/null || fail "ALTER EXTENSION UPDATE TO 0.5.0: $(cat "$DIR/update.log")"
-files=$(q old -c "SELECT pg_relation_filepath(c.oid) $l2v_indexes")
-q old -c "DROP TABLE filenodes" -c "CREATE TABLE filenodes AS SELECT c.oid, c.relfilenode $l2v_indexes" >/dev/null
-cluster_stop "$DIR/data"
-for f in $files; do printf '\002\000\000\000' | dd of="$DIR/data/$f" bs=1 seek=28 conv=notrunc status=none; done
-cluster_start "$DIR/data" "$PORT"
-if out=$(q old -c "SET enable_seqscan = off" -c "SELECT id FROM scans ORDER BY embedding <~> (SELECT embedding FROM scans WHERE id = 42) LIMIT 1" 2>&1); then
-    fail "a format-2 index was not refused: $out"
-fi
-grep -q 'has on-disk format 2; this library reads format 3' <<<"$out" || fail "unexpected error for a format-2 index: $out"
+set_format 2
 q old -c "ALTER EXTENSION laser2vec UPDATE" 2>"$DIR/update.log" >/dev/null || fail "ALTER EXTENSION UPDATE: $(cat "$DIR/update.log")"
 rebuilt=$(q old -c "SELECT count(*) FROM filenodes f JOIN pg_class c ON c.oid = f.oid WHERE c.relfilenode <> f.relfilenode")
 version=$(q old -c "SELECT extversion FROM pg_extension WHERE extname = 'laser2vec'")
