@@ -204,22 +204,15 @@ struct PgLeaves {
     dir: std::rc::Rc<Directory>,
 }
 
-impl LeafStore for PgLeaves {
-    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
-        let blk = self.dir.blknos[leaf];
-        // SAFETY: `self.index` is the scan's index relation, open until amendscan; the page
-        // is read under the share lock `b` holds, and items are copied out before it drops.
-        unsafe {
-            let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
-            page_each(self.index, &b, PAGE_LEAF, leaf_capacity(), |_, it: &LeafItem| out.push(Embedding(it.emb), tid_key(&it.tid), &it.neighbours));
-        }
-        pg_sys::check_for_interrupts!();
-    }
-
-    fn read_leaf_where(&mut self, leaf: usize, out: &mut LeafRows, keep: &mut dyn FnMut(&[f32; DIM]) -> bool) -> usize {
+impl PgLeaves {
+    /// Appends the rows of leaf `leaf` that `keep` accepts (tested where they lie on the page)
+    /// to `out`; returns the rows the leaf has.
+    fn read_rows(&mut self, leaf: usize, out: &mut LeafRows, mut keep: impl FnMut(&[f32; DIM]) -> bool) -> usize {
         let blk = self.dir.blknos[leaf];
         let mut n = 0;
-        // SAFETY: as in `read_leaf`; `keep` sees each item in place, under the lock.
+        // SAFETY: `self.index` is the scan's index relation, open until amendscan; the page
+        // is read under the share lock `b` holds, and items are tested and copied out before
+        // it drops.
         unsafe {
             let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
             page_each(self.index, &b, PAGE_LEAF, leaf_capacity(), |_, it: &LeafItem| {
@@ -231,6 +224,16 @@ impl LeafStore for PgLeaves {
         }
         pg_sys::check_for_interrupts!();
         n
+    }
+}
+
+impl LeafStore for PgLeaves {
+    fn read_leaf(&mut self, leaf: usize, out: &mut LeafRows) {
+        self.read_rows(leaf, out, |_| true);
+    }
+
+    fn read_leaf_where(&mut self, leaf: usize, out: &mut LeafRows, keep: &mut dyn FnMut(&[f32; DIM]) -> bool) -> usize {
+        self.read_rows(leaf, out, keep)
     }
 
     fn leaf_of(&self, r: u32) -> Option<usize> {

@@ -114,6 +114,14 @@ fn add_group_boxes(groups: &Groups, lo: &mut Vec<f32>, hi: &mut Vec<f32>) {
     }
 }
 
+/// The box of every box `lo[i·DIM..]`, `hi[i·DIM..]` (zeros for none).
+fn frame_of(lo: &[f32], hi: &[f32]) -> ([f32; DIM], [f32; DIM]) {
+    if lo.is_empty() {
+        return ([0f32; DIM], [0f32; DIM]);
+    }
+    bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim))
+}
+
 fn as_dim(c: &[f32]) -> &[f32; DIM] {
     c.try_into().expect("DIM values per unit")
 }
@@ -132,15 +140,14 @@ impl UnitBoxes {
         assert_eq!(lo.len() % DIM, 0, "DIM values per leaf");
         let groups = Groups::new(lo.len() / DIM, fanout);
         add_group_boxes(&groups, &mut lo, &mut hi);
-        let all = if lo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(as_dim)) };
+        let all = frame_of(&lo, &hi);
         let first_layer = std::cell::RefCell::new(FirstLayerCache::new(groups.units(), usize::MAX));
         let coarse = match keys {
             None => CoarseBoxes::new(&lo, &hi, &all),
             Some((axes, mut klo, mut khi)) => {
                 assert!(klo.len() == groups.leaves() * DIM && khi.len() == klo.len(), "a box in the axes per leaf");
                 add_group_boxes(&groups, &mut klo, &mut khi);
-                let frame = if klo.is_empty() { ([0f32; DIM], [0f32; DIM]) } else { bounding_box(klo.chunks_exact(DIM).chain(khi.chunks_exact(DIM)).map(as_dim)) };
-                CoarseBoxes::in_axes(axes, &klo, &khi, &frame)
+                CoarseBoxes::in_axes(axes, &klo, &khi, &frame_of(&klo, &khi))
             }
         };
         UnitBoxes { groups, lo, hi, all, coarse, first_layer }
