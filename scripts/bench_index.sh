@@ -17,7 +17,7 @@
 # certified pruning, exact) through ORDER BY <~> LIMIT k and through l2v_topk (both
 # l2v_topk plans also with l2v.topk_direct_read = off: reading through an SQL query, as
 # before the direct read of src/direct_read.rs), the index in
-# anytime mode (l2v.max_evaluations) at the smallest budget with mean recall ≥ 0.99, leaves
+# anytime mode (l2v.max_evaluations) at the smallest budget (in rows) with mean recall ≥ 0.99 and none below 0.9, leaves
 # taken by bound and (l2v.anytime_order = distance) by box distance; rows
 # scored per query; index build time and bytes per row; insert throughput into the indexed
 # table; l2v_index_check time. Then the same index under a distance-like synthetic model
@@ -119,25 +119,28 @@ TILES="$BUNDLE/tiles"; mkdir "$TILES"
 "${PSQL[@]}" "${DB[@]}" -c "COPY real_emb (rid, v) TO STDOUT" > "$TILES/real"
 "${PSQL[@]}" "${DB[@]}" -c "COPY noise (n, e) TO STDOUT" > "$TILES/noise"
 
-# anytime_ladder PLAN RUN: runs bench_run(RUN) at budgets of 0.5 %, 0.75 %, 0.875 %, 1 %, 1.5 %, 2 %, 5 %, ... of
-# N rows into runs as PLAN, smallest first, until mean recall ≥ 0.99; prints "B rows: R;" each.
+# anytime_ladder PLAN RUN: runs bench_run(RUN) at budgets of 2,000 … 1,000,000 rows (absolute: the
+# rows an anytime query needs grow far slower than N, so fractions of N started a 10M run at
+# 50,000 rows), below N, into runs as PLAN, smallest first, until mean recall ≥ 0.99 with no
+# query below 0.9 (issue 12's bar); prints "B rows: R (worst W);" each.
 # Each budget's queries run once untimed first, in the same session (as the exact index plans
 # do): the times are of a server whose pages and directory are in memory, not of the first
 # touch of each leaf, which read it from the OS (a fresh backend per budget, and a larger
 # budget reads leaves the smaller ones did not).
 anytime_ladder() {
-  local out="" f b rec
-  for f in 0.005 0.0075 0.00875 0.01 0.015 0.02 0.05 0.1 0.2 0.4 0.7; do
-    b=$(printf '%.0f' "$(echo "$N * $f" | bc)")
+  local out="" b rec
+  for b in 2000 3000 5000 6000 7000 7500 8000 8750 10000 12500 15000 20000 30000 50000 100000 200000 500000 1000000; do
+    [ "$b" -lt "$N" ] || break
     rec=$("${PSQL[@]}" "${DB[@]}" <<SQL
 DO \$\$ BEGIN PERFORM count(*) FROM bench_run('$2', $K, $Q, $b); END \$\$;
 INSERT INTO runs SELECT '$1', *, $b FROM bench_run('$2', $K, $Q, $b);
-SELECT round(avg(cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K), 3)
-  FROM runs r JOIN truth t USING (qid) WHERE r.plan = '$1' AND r.budget = $b;
+SELECT round(avg(x), 3) || ' ' || round(min(x), 3) FROM (
+  SELECT cardinality(ARRAY(SELECT unnest(r.ids) INTERSECT SELECT unnest(t.ids)))::numeric / $K AS x
+    FROM runs r JOIN truth t USING (qid) WHERE r.plan = '$1' AND r.budget = $b) s;
 SQL
 )
-    out="$out $b rows: $rec;"
-    if [ "$(echo "$rec >= 0.99" | bc)" = 1 ]; then break; fi
+    out="$out $b rows: ${rec% *} (worst ${rec#* });"
+    if [ "$(echo "${rec% *} >= 0.99 && ${rec#* } >= 0.9" | bc)" = 1 ]; then break; fi
   done
   echo "$out"
 }
@@ -186,7 +189,7 @@ INSERT INTO runs SELECT 'topk_sql', *, 0, 1 FROM bench_run('topk_sql', $K, $Q, 0
 -- the exact answer of each query, checked against the seq scan where it ran
 CREATE TABLE truth AS SELECT qid, ids FROM runs WHERE plan = 'index' AND threads = 1;
 SQL
-  # anytime: budgets as fractions of N, smallest first, until mean recall ≥ 0.99; leaves by
+  # anytime: budgets in rows, smallest first, until mean recall ≥ 0.99 (worst ≥ 0.9); leaves by
   # bound (plan anytime) and by box distance (anytime_distance, l2v.anytime_order = distance)
   ladder=$(anytime_ladder anytime index); ladder_d=$(anytime_ladder anytime_distance index_distance)
   "${PSQL[@]}" "${DB[@]}" <<SQL

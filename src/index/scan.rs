@@ -95,7 +95,7 @@ pub fn init_gucs() {
     GucRegistry::define_enum_guc(
         c"l2v.anytime_order",
         c"Order in which an anytime l2v index scan (l2v.max_evaluations, l2v.max_time_ms) takes leaves: auto, bounds or distance.",
-        c"bounds: by certified bound, as exact scans, which prunes leaves but costs about a row's score per leaf and group met; distance: by the query's distance to each leaf's box in embedding space, nearest first, which costs almost nothing per leaf and prunes nothing (suits models whose similarity falls with embedding distance); auto (the default): distance for a monotone head (the built-in one), bounds for any other. Exact scans always use bounds.",
+        c"bounds: by certified bound, as exact scans, which prunes leaves but costs about a row's score per leaf and group met; distance: by the query's distance to each leaf's box in embedding space and to its centre, nearest first, which costs almost nothing per leaf and prunes nothing (suits models whose similarity falls with embedding distance); auto (the default): distance for a monotone head (the built-in one), bounds for any other. Exact scans always use bounds.",
         &ANYTIME_ORDER,
         GucContext::Userset,
         GucFlags::default(),

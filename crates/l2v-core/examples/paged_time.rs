@@ -3,7 +3,7 @@
 //! by the fan-out of the bound hierarchy (1: every leaf bounded on its own, the index before
 //! groups), exact and in anytime mode; every exact answer is checked against brute force.
 //!
-//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH] [--order bounds|distance] [--gate M|off] [--no-cascade] [--coordinates]
+//!     cargo run --release -p l2v-core --example paged_time -- [N=1000000] [queries=10] [--threads T] [--write] [--per-query] [--only exact|anytime] [--fanout F] [--floor] [--graph] [--no-kept-layers] [--kernel PATH] [--order bounds|distance] [--gate M|off] [--centre-weight W] [--no-cascade] [--coordinates]
 //!
 //! `--write` also writes the table to docs/results/paged.md; `--threads T` scores on T threads
 //! (default: the cores, at most 8; the brute-force kernel stays on one); `--floor` also
@@ -61,6 +61,9 @@ fn main() {
         Some("off") => usize::MAX,
         Some(m) => m.parse().expect("--gate M|off"),
     };
+    // `--centre-weight W`: the weight of a leaf box's centre in a descent by distance
+    // (`SearchParams::centre_weight`; default CENTRE_WEIGHT, 0 the box distance alone).
+    let centre_weight = argv.iter().position(|a| a == "--centre-weight").and_then(|i| argv.get(i + 1)).map_or(CENTRE_WEIGHT, |w| w.parse().expect("--centre-weight W"));
     if std::env::args().any(|a| a == "--no-cascade") {
         l2v_core::cascade::set_enabled(false);
     }
@@ -78,7 +81,7 @@ fn main() {
     let mut out = String::new();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let _ = writeln!(out, "Command: `cargo run --release -p l2v-core --example paged_time -- {}`  \n", argv[1..].join(" "));
-    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s), anytime order {:?} (distance gate {}), cascade {}, leaves split and keyed along {}  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads(), anytime_order, match distance_gate { 0 => format!("{}·k", GATE_FACTOR), usize::MAX => "off".into(), m => m.to_string() }, if l2v_core::cascade::enabled() { "on" } else { "off" }, if store.axes.is_identity() { "the coordinates" } else { "the principal axes" });
+    let _ = writeln!(out, "Model {}; load average at start {}; kernel path {:?}, {} thread(s), anytime order {:?} (distance gate {}, centre weight {}), cascade {}, leaves split and keyed along {}  \n", bundle.manifest.model_id, load.split(' ').take(3).collect::<Vec<_>>().join(" "), l2v_core::kernel::kernel_path(), l2v_core::parallel::threads(), anytime_order, match distance_gate { 0 => format!("{}·k", GATE_FACTOR), usize::MAX => "off".into(), m => m.to_string() }, centre_weight, if l2v_core::cascade::enabled() { "on" } else { "off" }, if store.axes.is_identity() { "the coordinates" } else { "the principal axes" });
     let _ = writeln!(out, "N = {n} real embeddings (tiled, σ {} jitter), {} leaves of 47 rows; leaves + ε-graph built in {:.1} s. Top-{k}, {nq} random queries, median ms per query; one query at a time.\n", common::JITTER, boxes.len(), t.elapsed().as_secs_f64());
     let all = l2v_core::geometry::bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0]));
     let lo: Vec<f32> = boxes.iter().flat_map(|b| b.0 .0).collect();
@@ -93,7 +96,7 @@ fn main() {
     }).collect();
     let med = |v: &mut Vec<f64>| { v.sort_by(f64::total_cmp); v[v.len() / 2] };
     let _ = writeln!(out, "Brute-force kernel (every row scored): {:.1} ms.\n", med(&mut tb));
-    let _ = writeln!(out, "| mode | group fan-out | start (bounder) | Algorithm 1 | emission | total | rows scored (of them exact) | bounds computed (of them groups) | groups pruned | recall |");
+    let _ = writeln!(out, "| mode | group fan-out | start (bounder) | Algorithm 1 | emission | total | rows scored (of them exact) | bounds computed (of them groups) | groups pruned | recall (worst query) |");
     let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     // `--only exact|anytime` and `--fanout F`: one part of the table (profiling).
     let only = argv.iter().position(|a| a == "--only").and_then(|i| argv.get(i + 1)).cloned();
@@ -102,7 +105,7 @@ fn main() {
         None => vec![1, GROUP_FANOUT, 8],
     };
     let mut floor_notes = Vec::new();
-    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000), Budget::evaluations(10_000), Budget::evaluations(7_500), Budget::evaluations(5_000), Budget::evaluations(3_000), Budget::evaluations(2_000)] {
+    for budget in [Budget::EXACT, Budget::evaluations(100_000), Budget::evaluations(20_000), Budget::evaluations(10_000), Budget::evaluations(7_500), Budget::evaluations(5_000), Budget::evaluations(4_000), Budget::evaluations(3_000), Budget::evaluations(2_000)] {
         if only.as_deref().is_some_and(|o| (o == "exact") != budget.is_exact()) {
             continue;
         }
@@ -113,12 +116,12 @@ fn main() {
                 unit_boxes.limit_first_layer_cache(0);
             }
             let (mut ts, mut trun, mut temit, mut ttot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-            let (mut scored, mut exact, mut bounded, mut gb, mut gp, mut rec) = (0u64, 0u64, 0u64, 0u64, 0u64, 0f64);
+            let (mut scored, mut exact, mut bounded, mut gb, mut gp, mut rec, mut worst) = (0u64, 0u64, 0u64, 0u64, 0u64, 0f64, 1f64);
             let mut floor_rows = 0u64;
             for (q, want) in qs.iter().zip(&truths) {
                 let t = Instant::now();
                 let pq = mlp.prepare(q);
-                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, descend, anytime_order, distance_gate, ..Default::default() });
+                let mut s = PagedSearch::over_boxes(mlp, q, unit_boxes.clone(), SearchParams { k, budget, group_fanout: fanout, descend, anytime_order, distance_gate, centre_weight, ..Default::default() });
                 let t1 = t.elapsed().as_secs_f64() * 1e3;
                 s.run(&mut store, &pq);
                 let t2 = t.elapsed().as_secs_f64() * 1e3;
@@ -131,6 +134,7 @@ fn main() {
                 let truth: HashSet<i64> = want.iter().copied().collect();
                 let r1 = got.iter().filter(|id| truth.contains(id)).count() as f64 / k as f64;
                 rec += r1;
+                worst = worst.min(r1);
                 if per_query { eprintln!("recall {r1:.3}"); }
                 let st = s.stats();
                 if floor && budget.is_exact() {
@@ -157,8 +161,8 @@ fn main() {
             }
             let f = nq as f64;
             let mode = match budget.max_evaluations { None => "exact".to_string(), Some(m) => format!("anytime {m}") };
-            let _ = writeln!(out, "| {mode} | {fanout} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} ({:.0}) | {:.0} ({:.0}) | {:.0} | {:.3} |",
-                med(&mut ts), med(&mut trun), med(&mut temit), med(&mut ttot), scored as f64 / f, exact as f64 / f, bounded as f64 / f, gb as f64 / f, gp as f64 / f, rec / f);
+            let _ = writeln!(out, "| {mode} | {fanout} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} ({:.0}) | {:.0} ({:.0}) | {:.0} | {:.3} ({:.3}) |",
+                med(&mut ts), med(&mut trun), med(&mut temit), med(&mut ttot), scored as f64 / f, exact as f64 / f, bounded as f64 / f, gb as f64 / f, gp as f64 / f, rec / f, worst);
             if floor && budget.is_exact() {
                 floor_notes.push(format!("fan-out {fanout}: {:.0} rows a query in leaves whose bound reaches the k-th score, {:.0} scored", floor_rows as f64 / f, scored as f64 / f));
             }

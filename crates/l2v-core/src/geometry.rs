@@ -247,6 +247,10 @@ pub struct CoarseBoxes {
     origin: [f32; DIM],
     step: [f32; DIM],
     codes: Vec<u8>,
+    /// Per group (unit `leaves + j`, [`Self::add_group_centres`]): the box of its leaves'
+    /// centres on the same grid, rounded outward, `DIM` lows then `DIM` highs.
+    centres: Vec<u8>,
+    leaves: usize,
 }
 
 impl CoarseBoxes {
@@ -262,13 +266,47 @@ impl CoarseBoxes {
             codes.extend((0..DIM).map(|d| ((l[d] - origin[d]) / step[d]).floor().clamp(0.0, 255.0) as u8));
             codes.extend((0..DIM).map(|d| ((h[d] - origin[d]) / step[d]).ceil().clamp(0.0, 255.0) as u8));
         }
-        CoarseBoxes { axes: None, origin, step, codes }
+        CoarseBoxes { axes: None, origin, step, codes, centres: Vec::new(), leaves: 0 }
     }
 
     /// The same for boxes taken in `axes` (a query is turned into them first).
     pub fn in_axes(axes: Axes, lo: &[f32], hi: &[f32], frame: &([f32; DIM], [f32; DIM])) -> CoarseBoxes {
         let axes = (!axes.is_identity()).then(|| Box::new(axes));
         CoarseBoxes { axes, ..CoarseBoxes::new(lo, hi, frame) }
+    }
+
+    /// Gives each group the box of its leaves' centres ([`coarse_group_distance`]): units
+    /// `0..leaves` are leaves, each later unit `u` a group of the units `children(u)`, all
+    /// below `u`.
+    pub fn add_group_centres(&mut self, leaves: usize, children: impl Fn(usize) -> std::ops::Range<usize>) {
+        let units = self.codes.len() / (2 * DIM);
+        self.leaves = leaves;
+        self.centres = Vec::with_capacity((units - leaves) * 2 * DIM);
+        for u in leaves..units {
+            let (mut lo, mut hi) = ([u8::MAX; DIM], [0u8; DIM]);
+            for c in children(u) {
+                for d in 0..DIM {
+                    // A leaf's centre is half the sum of its codes: floor and ceil of it.
+                    let (l, h) = if c < leaves {
+                        let s = self.unit(c)[d] as u16 + self.unit(c)[DIM + d] as u16;
+                        ((s / 2) as u8, s.div_ceil(2) as u8)
+                    } else {
+                        let g = self.group_centres(c);
+                        (g[d], g[DIM + d])
+                    };
+                    lo[d] = lo[d].min(l);
+                    hi[d] = hi[d].max(h);
+                }
+            }
+            self.centres.extend_from_slice(&lo);
+            self.centres.extend_from_slice(&hi);
+        }
+    }
+
+    /// Group `u`'s box of its leaves' centres (after [`Self::add_group_centres`]).
+    pub fn group_centres(&self, u: usize) -> &[u8; 2 * DIM] {
+        let j = u - self.leaves;
+        self.centres[j * 2 * DIM..(j + 1) * 2 * DIM].try_into().expect("2·DIM codes a group")
     }
 
     /// The query in grid units and the squared step per dimension, for
@@ -284,7 +322,7 @@ impl CoarseBoxes {
     }
 
     pub fn heap_bytes(&self) -> usize {
-        self.codes.capacity() + self.axes.as_ref().map_or(0, |_| std::mem::size_of::<Axes>())
+        self.codes.capacity() + self.centres.capacity() + self.axes.as_ref().map_or(0, |_| std::mem::size_of::<Axes>())
     }
 }
 
@@ -301,6 +339,58 @@ vectorised!(
     /// at most its children's. Vectorised where the CPU allows (the same bits).
     pub fn coarse_squared_distance(q: &CoarseQuery, codes: &[u8; 2 * DIM]) -> f32 = coarse_squared_distance_portable
 );
+
+vectorised!(
+    /// The descent key of a leaf's coarse box: its squared distance to the query
+    /// ([`coarse_squared_distance`]) plus `w` times the squared distance from the query to
+    /// the box's centre. In 32 dimensions a leaf's box spans the query in most of them, so
+    /// many boxes lie about as near; the centre tells where their rows are. A group's key
+    /// ([`coarse_group_distance`]) is at most its leaves'.
+    pub fn coarse_centred_distance(q: &CoarseQuery, codes: &[u8; 2 * DIM], w: f32) -> f32 = coarse_centred_distance_portable
+);
+
+vectorised!(
+    /// A group's key for a descent by [`coarse_centred_distance`]: per dimension, its box's
+    /// gap to the query plus `w` times the gap of the box of its leaves' centres (`centres`,
+    /// [`CoarseBoxes::group_centres`]). Each of its leaves' boxes lies in its box and each
+    /// centre in that box, so for `w ≥ 0` it is at most every one of its leaves' keys: a
+    /// best-first descent still meets leaves in the order of their keys, and the centres'
+    /// box is far tighter than the group's (which bounds the centres too: `1 + w` times the
+    /// box distance), so it opens fewer groups on the way.
+    pub fn coarse_group_distance(q: &CoarseQuery, codes: &[u8; 2 * DIM], centres: &[u8; 2 * DIM], w: f32) -> f32 = coarse_group_distance_portable
+);
+
+#[inline(always)]
+fn coarse_group_distance_portable(q: &CoarseQuery, codes: &[u8; 2 * DIM], centres: &[u8; 2 * DIM], w: f32) -> f32 {
+    let (lo, hi) = codes.split_at(DIM);
+    let (clo, chi) = centres.split_at(DIM);
+    let mut acc = [0f32; 8];
+    for c in 0..DIM / 8 {
+        for l in 0..8 {
+            let d = c * 8 + l;
+            let x = (lo[d] as f32 - q.at[d]).max(q.at[d] - hi[d] as f32).max(0.0);
+            let y = (clo[d] as f32 - q.at[d]).max(q.at[d] - chi[d] as f32).max(0.0);
+            acc[l] += (x * x + w * (y * y)) * q.step2[d];
+        }
+    }
+    acc.iter().sum()
+}
+
+#[inline(always)]
+fn coarse_centred_distance_portable(q: &CoarseQuery, codes: &[u8; 2 * DIM], w: f32) -> f32 {
+    let (lo, hi) = codes.split_at(DIM);
+    let mut acc = [0f32; 8];
+    for c in 0..DIM / 8 {
+        for l in 0..8 {
+            let d = c * 8 + l;
+            let (l_, h_) = (lo[d] as f32, hi[d] as f32);
+            let x = (l_ - q.at[d]).max(q.at[d] - h_).max(0.0);
+            let m = 0.5 * (l_ + h_) - q.at[d];
+            acc[l] += (x * x + w * (m * m)) * q.step2[d];
+        }
+    }
+    acc.iter().sum()
+}
 
 #[inline(always)]
 fn coarse_squared_distance_portable(q: &CoarseQuery, codes: &[u8; 2 * DIM]) -> f32 {
@@ -358,6 +448,66 @@ mod tests {
             // Inside a box: 0.
             let c = coarse.query(&std::array::from_fn(|d| 0.5 * (boxes[0].0[d] + boxes[0].1[d])));
             assert_eq!(coarse_squared_distance(&c, coarse.unit(0)), 0.0);
+        }
+    }
+
+    #[test]
+    fn a_groups_key_is_at_most_its_leaves_keys() {
+        let mut r = crate::graph::SplitMix64(17);
+        let v = |r: &mut crate::graph::SplitMix64| std::array::from_fn::<f32, DIM, _>(|_| (r.below(2001) as f32 - 1000.0) * 1e-3);
+        // 64 leaves, groups of 4 consecutive units level by level up to one root (as
+        // `paged::Groups` lays them out), each group's box the union of its children's.
+        let (mut lo, mut hi) = (Vec::new(), Vec::new());
+        for _ in 0..64 {
+            let (a, b) = (v(&mut r), v(&mut r));
+            lo.extend((0..DIM).map(|d| a[d].min(b[d])));
+            hi.extend((0..DIM).map(|d| a[d].max(b[d])));
+        }
+        let mut children = Vec::new();
+        let (mut level, mut next) = (0..64usize, 64usize);
+        while level.len() > 1 {
+            let start = next;
+            for c in level.clone().step_by(4) {
+                let kids = c..(c + 4).min(level.end);
+                for d in 0..DIM {
+                    lo.push(kids.clone().map(|k| lo[k * DIM + d]).fold(f32::INFINITY, f32::min));
+                    hi.push(kids.clone().map(|k| hi[k * DIM + d]).fold(f32::NEG_INFINITY, f32::max));
+                }
+                children.push(kids);
+                next += 1;
+            }
+            level = start..next;
+        }
+        let frame = bounding_box(lo.chunks_exact(DIM).chain(hi.chunks_exact(DIM)).map(|c| <&[f32; DIM]>::try_from(c).unwrap()));
+        let mut coarse = CoarseBoxes::new(&lo, &hi, &frame);
+        coarse.add_group_centres(64, |u| children[u - 64].clone());
+        let under = |u: usize| -> Vec<usize> {
+            let mut stack = vec![u];
+            let mut out = Vec::new();
+            while let Some(x) = stack.pop() {
+                if x < 64 { out.push(x) } else { stack.extend(children[x - 64].clone()) }
+            }
+            out
+        };
+        for _ in 0..50 {
+            let q = v(&mut r);
+            let cq = coarse.query(&q);
+            for w in [0.0f32, 0.5, 2.0] {
+                for g in 64..next {
+                    let gk = coarse_group_distance(&cq, coarse.unit(g), coarse.group_centres(g), w);
+                    assert_eq!(gk.to_bits(), coarse_group_distance_portable(&cq, coarse.unit(g), coarse.group_centres(g), w).to_bits());
+                    // Tighter than the group's box alone, which bounds the centres too.
+                    assert!(gk >= coarse_squared_distance(&cq, coarse.unit(g)) * (1.0 - 1e-6));
+                    for l in under(g) {
+                        let key = coarse_centred_distance(&cq, coarse.unit(l), w);
+                        assert_eq!(key.to_bits(), coarse_centred_distance_portable(&cq, coarse.unit(l), w).to_bits());
+                        assert!(gk <= key, "w {w}: group {g} {gk} > leaf {l} {key}");
+                    }
+                }
+                // Weight 0: a leaf's key is its box distance (up to summation order).
+                let (k0, m) = (coarse_centred_distance(&cq, coarse.unit(3), 0.0), coarse_squared_distance(&cq, coarse.unit(3)));
+                assert!((k0 - m).abs() <= 1e-5 * m + 1e-9, "{k0} vs {m}");
+            }
         }
     }
 

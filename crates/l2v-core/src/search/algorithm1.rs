@@ -53,7 +53,7 @@
 
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds, FirstLayerCache};
 use crate::embedding::{Embedding, DIM};
-use crate::geometry::{bounding_box, coarse_squared_distance, Axes, CoarseBoxes};
+use crate::geometry::{bounding_box, coarse_centred_distance, coarse_group_distance, coarse_squared_distance, Axes, CoarseBoxes};
 use crate::graph::refs::NO_REF;
 use crate::kernel::KernelPath;
 use crate::sampling::RandomOrder;
@@ -142,7 +142,7 @@ impl UnitBoxes {
         add_group_boxes(&groups, &mut lo, &mut hi);
         let all = frame_of(&lo, &hi);
         let first_layer = std::cell::RefCell::new(FirstLayerCache::new(groups.units(), usize::MAX));
-        let coarse = match keys {
+        let mut coarse = match keys {
             None => CoarseBoxes::new(&lo, &hi, &all),
             Some((axes, mut klo, mut khi)) => {
                 assert!(klo.len() == groups.leaves() * DIM && khi.len() == klo.len(), "a box in the axes per leaf");
@@ -150,6 +150,7 @@ impl UnitBoxes {
                 CoarseBoxes::in_axes(axes, &klo, &khi, &frame_of(&klo, &khi))
             }
         };
+        coarse.add_group_centres(groups.leaves(), |u| groups.children(u));
         UnitBoxes { groups, lo, hi, all, coarse, first_layer }
     }
 
@@ -204,13 +205,21 @@ fn box_bound_fn(mlp: &SimilarityMlp, q: &Embedding, boxes: std::rc::Rc<UnitBoxes
 /// A descent key per unit, larger first ([`AnytimeOrder::BoxDistance`]).
 type OrderKey = Box<dyn Fn(usize) -> f32>;
 
-/// Minus the squared distance from `q` to unit `u`'s box on the grid ([`CoarseBoxes`]: a
-/// quarter of the bytes; a descent meets ~20 units a leaf it scores, ~4,800 for 10,000 rows of
-/// 1M in a throwaway count): a group's key is at least its children's, so the best-first
-/// descent meets leaves nearest box first.
-fn box_distance_key(q: &Embedding, boxes: std::rc::Rc<UnitBoxes>) -> OrderKey {
+/// Minus a leaf's [`coarse_centred_distance`] from `q` (its box on the grid, [`CoarseBoxes`]:
+/// a quarter of the bytes), `w` the weight of its centre; minus a group's
+/// [`coarse_group_distance`], at least the key of every leaf under it, so the best-first
+/// descent meets leaves in the order of their own keys.
+fn box_distance_key(q: &Embedding, boxes: std::rc::Rc<UnitBoxes>, w: f32) -> OrderKey {
     let cq = boxes.coarse.query(&q.0);
-    Box::new(move |u| -coarse_squared_distance(&cq, boxes.coarse.unit(u)))
+    let leaves = boxes.leaves();
+    Box::new(move |u| {
+        let codes = boxes.coarse.unit(u);
+        if u < leaves {
+            -coarse_centred_distance(&cq, codes, w)
+        } else {
+            -coarse_group_distance(&cq, codes, boxes.coarse.group_centres(u), w)
+        }
+    })
 }
 
 /// The distance gate of an anytime descent by box distance ([`SearchParams::distance_gate`]):
@@ -394,6 +403,15 @@ impl Groups {
 /// K's size as a multiple of k when `SearchParams::expansion` is 0 (see the module notes).
 pub const EXPANSION_FACTOR: usize = 50;
 
+/// The weight of a leaf box's centre in the descent by distance ([`coarse_centred_distance`],
+/// `SearchParams::centre_weight`). On 1M real rows under v8, top-200, 50 queries, in memory
+/// (`examples/paged_time.rs --centre-weight W`, docs/results/paged.md), mean recall (worst
+/// query) at 5,000 rows read: 0.985 (0.665) by the box alone (weight 0), 0.995 (0.825) at 0.5;
+/// at 7,500 0.992 (0.740) → 0.999 (0.945); on 100K rows at 10,000 0.969 (0.490) → 0.991
+/// (0.805). (0.3 and 1 gave about the same as 0.5 in throwaway runs; the leaves' means in
+/// place of their boxes' centres no better.)
+pub const CENTRE_WEIGHT: f32 = 0.5;
+
 /// The distance gate's rows as a multiple of k when `SearchParams::distance_gate` is 0. 2·k:
 /// the 400 nearest rows held 0.9998 of the top 200 (see [`DistanceGate`]); in memory at 1M
 /// rows, 50 queries, the same recall at every budget as 4·k with a tenth fewer rows scored
@@ -431,6 +449,9 @@ pub struct SearchParams {
     /// gate**); 0 means [`GATE_FACTOR`]·k, `usize::MAX` no gate; never below k. See
     /// [`DistanceGate`].
     pub distance_gate: usize,
+    /// The weight of a leaf box's centre in a descent by box distance (see
+    /// [`CENTRE_WEIGHT`], the default; 0: the box distance alone).
+    pub centre_weight: f32,
 }
 
 /// The key of an anytime search's descent ([`SearchParams::anytime_order`]).
@@ -440,8 +461,9 @@ pub enum AnytimeOrder {
     /// row's score) per unit met, which at 1M rows is as much work as the rows scored.
     #[default]
     Bounds,
-    /// The query's distance to the unit's box in embedding space, nearest first (the box on
-    /// a grid, [`crate::geometry::CoarseBoxes`]): `DIM` operations a unit.
+    /// The query's distance to the unit's box in embedding space, and to the box's centre
+    /// ([`CENTRE_WEIGHT`]), nearest first (the box on a grid,
+    /// [`crate::geometry::CoarseBoxes`]): `DIM` operations a unit.
     /// It suits models whose similarity falls with that distance, as the ε-graph's
     /// neighbourhoods already assume (the shipped heads start as L2 and stay monotone in
     /// |q − v|). Not a bound, so it prunes nothing: the search spends its whole budget.
@@ -454,7 +476,7 @@ pub enum AnytimeOrder {
 
 impl Default for SearchParams {
     fn default() -> Self {
-        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0, descend: true, anytime_order: AnytimeOrder::Bounds, distance_gate: 0 }
+        SearchParams { k: 100, expansion: 0, sample_period: 200, sample_block: 1, budget: Budget::EXACT, seed: 0x5eed, group_fanout: 0, descend: true, anytime_order: AnytimeOrder::Bounds, distance_gate: 0, centre_weight: CENTRE_WEIGHT }
     }
 }
 
@@ -647,7 +669,7 @@ impl PagedSearch {
                 AnytimeOrder::BoxDistance => true,
                 AnytimeOrder::Auto => mlp.weights().is_monotone(),
             };
-        let order_key = by_distance.then(|| box_distance_key(q, boxes.clone()));
+        let order_key = by_distance.then(|| box_distance_key(q, boxes.clone(), params.centre_weight.max(0.0)));
         let bound = box_bound_fn(mlp, q, boxes, by_distance);
         let gate = match params.distance_gate {
             _ if !by_distance => None,
@@ -1728,12 +1750,20 @@ mod tests {
         // computes many.
         assert_eq!(st.bounds_computed, 0, "{st:?}");
         assert!(bst.bounds_computed > 0, "{bst:?}");
-        // Leaves come nearest box first (on the grid over every leaf's box), from the first.
+        // Leaves come nearest first by their key (box and centre, on the grid over every
+        // leaf's box), from the first; the groups' keys bound them, up to rounding.
         let (lo, hi): (Vec<f32>, Vec<f32>) = (boxes.iter().flat_map(|b| b.0 .0).collect(), boxes.iter().flat_map(|b| b.1 .0).collect());
         let coarse = CoarseBoxes::new(&lo, &hi, &bounding_box(boxes.iter().flat_map(|b| [&b.0 .0, &b.1 .0])));
         let cq = coarse.query(&q.0);
-        let d: Vec<f32> = read.iter().map(|&l| coarse_squared_distance(&cq, coarse.unit(l))).collect();
-        assert!(d.windows(2).all(|w| w[0] <= w[1]), "{d:?}");
+        let d: Vec<f32> = read.iter().map(|&l| coarse_centred_distance(&cq, coarse.unit(l), CENTRE_WEIGHT)).collect();
+        assert!(d.windows(2).all(|w| w[0] <= w[1] * (1.0 + 1e-5)), "{d:?}");
+        // Weight 0 takes them by box distance alone.
+        let mut s0 = search(&mlp, &q, &boxes, SearchParams { k: 20, budget: Budget::evaluations(1200), anytime_order: AnytimeOrder::BoxDistance, centre_weight: 0.0, ..Default::default() });
+        let mut rec = Recording(&mut store, Vec::new());
+        s0.run(&mut rec, &pq);
+        let d0: Vec<f32> = rec.1.iter().map(|&l| coarse_squared_distance(&cq, coarse.unit(l))).collect();
+        assert!(d0.windows(2).all(|w| w[0] <= w[1] * (1.0 + 1e-5)), "{d0:?}");
+        assert_ne!(rec.1, read);
         // The nearest boxes hold the query's own row.
         assert!(read.iter().any(|&l| boxes[l].0 .0.iter().zip(&q.0).all(|(lo, x)| lo <= x) && boxes[l].1 .0.iter().zip(&q.0).all(|(hi, x)| hi >= x)));
         // A budget covering every row scores every leaf: the exact answer, in order.
