@@ -53,11 +53,13 @@ pub struct Directory {
     /// Leaf position by block number (`u32::MAX`: not a leaf in the directory).
     pub leaf_at: Vec<u32>,
     pub boxes: Rc<UnitBoxes>,
+    /// Per leaf, the buffer its page was in when a scan last read it (`Buf::read_recent`).
+    pub recent: Vec<std::cell::Cell<pg_sys::Buffer>>,
 }
 
 impl Directory {
     fn heap_bytes(&self) -> usize {
-        self.blknos.capacity() * 4 + self.leaf_at.capacity() * 4 + self.boxes.heap_bytes()
+        self.blknos.capacity() * 4 + self.leaf_at.capacity() * 4 + self.recent.capacity() * 4 + self.boxes.heap_bytes()
     }
 
     /// The leaf in block `blk`, if the directory has one there.
@@ -267,6 +269,7 @@ unsafe fn read_pages(index: pg_sys::Relation, meta: &Meta) -> Directory {
             }
         }
         let boxes = Rc::new(UnitBoxes::with_keys(lo, hi, Some((Axes(meta.axes), key_lo, key_hi)), 0));
-        Directory { blknos, leaf_at, boxes }
+        let recent = (0..blknos.len()).map(|_| std::cell::Cell::new(pg_sys::InvalidBuffer as pg_sys::Buffer)).collect();
+        Directory { blknos, leaf_at, boxes, recent }
     }
 }

@@ -193,6 +193,43 @@ impl Buf {
         }
     }
 
+    /// As [`Buf::read`] with a share lock, trying `recent` first (the buffer this block was
+    /// in when last read; `InvalidBuffer` for none): `ReadRecentBuffer` pins it without the
+    /// buffer-table look-up when it still holds the block (~3 % of an anytime scan of 1M
+    /// rows went to that look-up, perf). Sets `recent` to the buffer read.
+    ///
+    /// # Safety
+    /// As [`Buf::read`]; `recent` is `InvalidBuffer` or a buffer `read_recent` returned in
+    /// this backend (a shared buffer's number stays valid while the server runs, and
+    /// `ReadRecentBuffer` checks it still holds this relation file's block before pinning).
+    pub unsafe fn read_recent(rel: pg_sys::Relation, blkno: pg_sys::BlockNumber, recent: &std::cell::Cell<pg_sys::Buffer>) -> Buf {
+        // SAFETY: the caller's contract. Temporary indexes (local buffers) take the plain
+        // read: only shared buffers are measured and tested here.
+        unsafe {
+            let r = recent.get();
+            let shared = (*(*rel).rd_rel).relpersistence != pg_sys::RELPERSISTENCE_TEMP as std::ffi::c_char;
+            if shared && r > 0 && pg_sys::ReadRecentBuffer((*rel).rd_node, pg_sys::ForkNumber::MAIN_FORKNUM, blkno, r) {
+                let b = Buf { buf: r, exclusive: false };
+                // ReadRecentBuffer counts the hit in pgBufferUsage (EXPLAIN BUFFERS) but not
+                // in the relation's statistics, which ReadBufferExtended would: count it
+                // there (pgstat_count_buffer_read and _hit), so pg_statio_*_indexes stay
+                // right.
+                if (*rel).pgstat_info.is_null() && (*rel).pgstat_enabled {
+                    pg_sys::pgstat_assoc_relation(rel);
+                }
+                if let Some(st) = (*rel).pgstat_info.as_mut() {
+                    st.t_counts.t_blocks_fetched += 1;
+                    st.t_counts.t_blocks_hit += 1;
+                }
+                pg_sys::LockBuffer(r, pg_sys::BUFFER_LOCK_SHARE as i32);
+                return b;
+            }
+            let b = Self::read(rel, blkno, pg_sys::BUFFER_LOCK_SHARE);
+            recent.set(if shared { b.buf } else { pg_sys::InvalidBuffer as pg_sys::Buffer });
+            b
+        }
+    }
+
     /// A new block at the end of `fork`, exclusively locked.
     ///
     /// # Safety

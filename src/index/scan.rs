@@ -214,7 +214,7 @@ impl PgLeaves {
         // is read under the share lock `b` holds, and items are tested and copied out before
         // it drops.
         unsafe {
-            let b = Buf::read(self.index, blk, pg_sys::BUFFER_LOCK_SHARE);
+            let b = Buf::read_recent(self.index, blk, &self.dir.recent[leaf]);
             page_each(self.index, &b, PAGE_LEAF, leaf_capacity(), |_, it: &LeafItem| {
                 n += 1;
                 if keep(&it.emb) {

@@ -176,6 +176,15 @@ SET l2v.anytime_order = 'nearest';
 RESET l2v.anytime_order;
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
 SELECT (l2v_last_scan_stats()->>'exact')::boolean AS exact_again;
+-- leaf pages read again through the buffer an earlier scan found them in (ReadRecentBuffer)
+-- still count in the index's statistics, a block a leaf, as ReadBuffer's reads do
+SELECT pg_stat_force_next_flush();
+SELECT idx_blks_hit + idx_blks_read AS blks_before FROM pg_statio_user_indexes WHERE indexrelname = 'iscans_l2v' \gset
+SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> (SELECT q FROM iqueries WHERE qid = 1) LIMIT 10) s;
+SELECT (l2v_last_scan_stats()->>'leaves_visited')::int AS leaves_read \gset
+SELECT pg_stat_force_next_flush();
+SELECT idx_blks_hit + idx_blks_read - :blks_before >= :leaves_read AND :leaves_read > 0 AS leaf_reads_counted
+  FROM pg_statio_user_indexes WHERE indexrelname = 'iscans_l2v';
 -- a NULL query: rows come back (all at distance NULL), no crash
 SELECT count(*) AS rows FROM (SELECT id FROM iscans ORDER BY embedding <~> NULL LIMIT 7) s;
 -- without ORDER BY the index is never used

@@ -53,7 +53,7 @@
 
 use crate::bounds::{bounding_decided, bounding_pays, BoxBounds, FirstLayerCache};
 use crate::embedding::{Embedding, DIM};
-use crate::geometry::{bounding_box, coarse_centred_distance, coarse_group_distance, coarse_squared_distance, Axes, CoarseBoxes};
+use crate::geometry::{bounding_box, coarse_centred_distance, coarse_group_distance, Axes, CoarseBoxes};
 use crate::graph::refs::NO_REF;
 use crate::kernel::KernelPath;
 use crate::sampling::RandomOrder;
@@ -1434,6 +1434,7 @@ impl PagedSearch {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::coarse_squared_distance;
     use crate::search::evaluators::brute_force;
     use crate::search::store::MemoryLeaves;
     use crate::graph::GraphParams;
