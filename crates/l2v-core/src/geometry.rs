@@ -360,50 +360,49 @@ vectorised!(
     pub fn coarse_group_distance(q: &CoarseQuery, codes: &[u8; 2 * DIM], centres: &[u8; 2 * DIM], w: f32) -> f32 = coarse_group_distance_portable
 );
 
+/// `Σ_d term(d) · step²_d` in 8 lanes, the one summation order of the coarse keys (a group's
+/// key is at most its leaves' because each term is, summed alike).
 #[inline(always)]
-fn coarse_group_distance_portable(q: &CoarseQuery, codes: &[u8; 2 * DIM], centres: &[u8; 2 * DIM], w: f32) -> f32 {
-    let (lo, hi) = codes.split_at(DIM);
-    let (clo, chi) = centres.split_at(DIM);
+fn coarse_sum(q: &CoarseQuery, term: impl Fn(usize) -> f32) -> f32 {
     let mut acc = [0f32; 8];
     for c in 0..DIM / 8 {
         for l in 0..8 {
             let d = c * 8 + l;
-            let x = (lo[d] as f32 - q.at[d]).max(q.at[d] - hi[d] as f32).max(0.0);
-            let y = (clo[d] as f32 - q.at[d]).max(q.at[d] - chi[d] as f32).max(0.0);
-            acc[l] += (x * x + w * (y * y)) * q.step2[d];
+            acc[l] += term(d) * q.step2[d];
         }
     }
     acc.iter().sum()
+}
+
+/// The query's gap to the code range `[lo, hi]` in dimension `d` (0 inside).
+#[inline(always)]
+fn coarse_gap(q: &CoarseQuery, d: usize, lo: u8, hi: u8) -> f32 {
+    (lo as f32 - q.at[d]).max(q.at[d] - hi as f32).max(0.0)
+}
+
+#[inline(always)]
+fn coarse_group_distance_portable(q: &CoarseQuery, codes: &[u8; 2 * DIM], centres: &[u8; 2 * DIM], w: f32) -> f32 {
+    coarse_sum(q, |d| {
+        let (x, y) = (coarse_gap(q, d, codes[d], codes[DIM + d]), coarse_gap(q, d, centres[d], centres[DIM + d]));
+        x * x + w * (y * y)
+    })
 }
 
 #[inline(always)]
 fn coarse_centred_distance_portable(q: &CoarseQuery, codes: &[u8; 2 * DIM], w: f32) -> f32 {
-    let (lo, hi) = codes.split_at(DIM);
-    let mut acc = [0f32; 8];
-    for c in 0..DIM / 8 {
-        for l in 0..8 {
-            let d = c * 8 + l;
-            let (l_, h_) = (lo[d] as f32, hi[d] as f32);
-            let x = (l_ - q.at[d]).max(q.at[d] - h_).max(0.0);
-            let m = 0.5 * (l_ + h_) - q.at[d];
-            acc[l] += (x * x + w * (m * m)) * q.step2[d];
-        }
-    }
-    acc.iter().sum()
+    coarse_sum(q, |d| {
+        let x = coarse_gap(q, d, codes[d], codes[DIM + d]);
+        let m = 0.5 * (codes[d] as f32 + codes[DIM + d] as f32) - q.at[d];
+        x * x + w * (m * m)
+    })
 }
 
 #[inline(always)]
 fn coarse_squared_distance_portable(q: &CoarseQuery, codes: &[u8; 2 * DIM]) -> f32 {
-    let (lo, hi) = codes.split_at(DIM);
-    let mut acc = [0f32; 8];
-    for c in 0..DIM / 8 {
-        for l in 0..8 {
-            let d = c * 8 + l;
-            let x = (lo[d] as f32 - q.at[d]).max(q.at[d] - hi[d] as f32).max(0.0);
-            acc[l] += x * x * q.step2[d];
-        }
-    }
-    acc.iter().sum()
+    coarse_sum(q, |d| {
+        let x = coarse_gap(q, d, codes[d], codes[DIM + d]);
+        x * x
+    })
 }
 
 #[cfg(test)]
