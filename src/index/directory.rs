@@ -31,13 +31,13 @@ use pgrx::pg_sys;
 use std::cell::RefCell;
 use std::rc::Rc;
 
-pub static DIRECTORY_CACHE_MB: GucSetting<i32> = GucSetting::<i32>::new(128);
+pub static DIRECTORY_CACHE_MB: GucSetting<i32> = GucSetting::<i32>::new(256);
 
 pub fn init_gucs() {
     GucRegistry::define_int_guc(
         c"l2v.directory_cache_mb",
         c"Memory per backend for the directories of l2v indexes kept between scans (0 = none).",
-        c"A scan reuses a kept directory while the index's count of directory changes is unchanged; one of 1M rows takes ~11 MB, and up to ~29 MB more for the first layer of its bounds (kept as scans compute them, within the room left). Directories of unlogged and temporary indexes are never kept.",
+        c"A scan reuses a kept directory while the index's count of directory changes is unchanged; one of 1M rows takes ~11 MB (one of 10M rows between 128 and 160 MB, hence the default of 256), and up to ~29 MB per 1M rows more for the first layer of its bounds (kept as scans compute them, within the room left). Directories of unlogged and temporary indexes are never kept.",
         &DIRECTORY_CACHE_MB,
         0,
         1 << 20,
