@@ -285,22 +285,28 @@ impl CoarseBoxes {
         for u in leaves..units {
             let (mut lo, mut hi) = ([u8::MAX; DIM], [0u8; DIM]);
             for c in children(u) {
+                let r = self.centre_range(c);
                 for d in 0..DIM {
-                    // A leaf's centre is half the sum of its codes: floor and ceil of it.
-                    let (l, h) = if c < leaves {
-                        let s = self.unit(c)[d] as u16 + self.unit(c)[DIM + d] as u16;
-                        ((s / 2) as u8, s.div_ceil(2) as u8)
-                    } else {
-                        let g = self.group_centres(c);
-                        (g[d], g[DIM + d])
-                    };
-                    lo[d] = lo[d].min(l);
-                    hi[d] = hi[d].max(h);
+                    lo[d] = lo[d].min(r[d]);
+                    hi[d] = hi[d].max(r[DIM + d]);
                 }
             }
             self.centres.extend_from_slice(&lo);
             self.centres.extend_from_slice(&hi);
         }
+    }
+
+    /// Unit `c`'s range of centres (`DIM` lows then highs): a leaf's is its centre, half the
+    /// sum of its codes, floor and ceil; a group's is kept (it comes before its parent).
+    fn centre_range(&self, c: usize) -> [u8; 2 * DIM] {
+        if c >= self.leaves {
+            return *self.group_centres(c);
+        }
+        let b = self.unit(c);
+        std::array::from_fn(|i| {
+            let s = b[i % DIM] as u16 + b[DIM + i % DIM] as u16;
+            if i < DIM { (s / 2) as u8 } else { s.div_ceil(2) as u8 }
+        })
     }
 
     /// Group `u`'s box of its leaves' centres (after [`Self::add_group_centres`]).
